@@ -164,13 +164,16 @@ def experiment_yaml(name: str, seconds: float) -> dict:
             "duration_s": round(seconds, 6), "end": "vent", "start_at": "work_point", "setpoints": {"all": segs}}
 
 
-def rig_yaml(rate_hz: float, priority: int, cpu: int | None, max_rate: float | None) -> dict:
-    """config/sim.yaml with the loop's rate, priority (and CPU) set."""
+def rig_yaml(rate_hz: float, priority: int, cpu: int | None, max_rate: float | None,
+             spin_us: float | None = None) -> dict:
+    """config/sim.yaml with the loop's rate, priority (and CPU, spin) set."""
     rig = yaml.safe_load(default_paths()[0].read_text())
     rig["name"] = "sim-isolator-bench"
     rig["loop"] = {**rig.get("loop", {}), "rate_hz": rate_hz, "priority": priority}
     if cpu is not None:
         rig["loop"]["cpu"] = cpu
+    if spin_us is not None:
+        rig["loop"]["spin_us"] = spin_us
     if max_rate is not None:
         rig["safety"] = {**rig.get("safety", {}), "max_rate_pa_per_s": max_rate}
     return rig
@@ -279,13 +282,17 @@ class Monitor(threading.Thread):
         self._quit = threading.Event()
 
     @staticmethod
-    def cpu_times() -> tuple[float, float, float]:
-        """(idle s summed over the CPUs, CPU pressure 'some' s, monotonic s). Both counters
-        are exact (idle from /proc/uptime, pressure from /proc/pressure/cpu); /proc/stat's
-        busy ticks are sampled at HZ and miss most of a 1 kHz loop's spin."""
+    def cpu_times() -> tuple[float, float, float, float]:
+        """(idle s summed over the CPUs, CPU pressure 'some' s, monotonic s, steal s). The first
+        two are exact (idle from /proc/uptime, pressure from /proc/pressure/cpu); /proc/stat's
+        busy ticks are sampled at HZ and miss most of a 1 kHz loop's spin. Steal (/proc/stat,
+        USER_HZ ticks summed over the CPUs) is the time the hypervisor ran something else
+        while one of our vCPUs wanted to run: a stolen vCPU wakes no loop, whatever its priority."""
         idle = float(_read("/proc/uptime").split()[1])
         psi = _read("/proc/pressure/cpu").split("total=")
-        return idle, (float(psi[1].split()[0]) / 1e6 if len(psi) > 1 else math.nan), time.monotonic()
+        cpu = _read("/proc/stat").split("\n", 1)[0].split()
+        steal = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else math.nan
+        return (idle, (float(psi[1].split()[0]) / 1e6 if len(psi) > 1 else math.nan), time.monotonic(), steal)
 
     def scan(self) -> None:
         ours = set(self.ours())
@@ -319,7 +326,8 @@ def busy_between(a, b) -> dict:
         return {}
     n = len(os.sched_getaffinity(0))
     return {"busy_cores": round(n - (b[0] - a[0]) / wall, 2),
-            "cpu_pressure_pct": round(100 * (b[1] - a[1]) / wall, 1)}
+            "cpu_pressure_pct": round(100 * (b[1] - a[1]) / wall, 1),
+            "steal_ms": round(1000 * (b[3] - a[3]))}
 
 
 def wait_quiet(max_s: float, monitor: Monitor, busy_max: float = 0.25) -> dict:
@@ -510,7 +518,8 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
                      "holder_preempted_by": sorted({x[1] for x in preempted if x[0] == waker})})
     rows.sort(key=lambda r: -r["latency_us"])
     return {"loop_tid": loop, "roles": {str(t): r for t, r in role.items()}, "late_us": LATE_US,
-            "late_ticks": int(late.size), "causes": causes, "gil_holders": holders, "worst": rows[:10]}
+            "late_ticks": int(late.size), "causes": causes, "gil_holders": holders, "worst": rows[:10],
+            "cause_of": {r["tick"]: r["cause"] for r in rows}}
 
 
 # --------------------------------------------------------------------------- (a) rtctl
@@ -584,6 +593,12 @@ def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: fl
         cfg = yaml.safe_load(rig.read_text())["loop"]
         out["trace"] = classify_late_ticks(parse_trace(text), out["latency_us"], out["tick"],
                                            1.0 / cfg["rate_hz"], cfg.get("spin_us", 200.0) * 1e-6, cfg["priority"])
+        if "cause_of" in out["trace"]:            # why each overrun that missed ticks was late
+            mc: dict[str, int] = {}
+            for g in out["gaps"]:
+                c = out["trace"]["cause_of"].get(g["after_tick"], "late compute")
+                mc[c] = mc.get(c, 0) + g["missed"]
+            out["trace"]["missed_causes"] = mc
     return out
 
 
@@ -714,6 +729,16 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     if loaded:
         checks.append(("machine quiet (busy cores as expected)", False,
                        f"other work ran meanwhile ({', '.join(loaded)} cores): numbers not trustworthy", False))
+    stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for lbl, x in [(r["label"], r) for r in runs] + [("cyclictest", ct)]
+              if x.get("machine", {}).get("steal_ms", 0) > 0]
+    if stolen:
+        causes = {}
+        for r in runs:
+            for k, v in ((r.get("trace") or {}).get("missed_causes") or {}).items():
+                causes[k] = causes.get(k, 0) + v
+        checks.append(("host idle (no vCPU time stolen by the hypervisor)", False,
+                       f"stolen: {', '.join(stolen)}" + (f"; causes of the missed ticks (trace): {causes}"
+                                                         if causes else ""), False))
     if args.foreign:
         checks.append(("machine quiet (no other real-time process)", False,
                        f"{len(args.foreign)} other real-time process(es) ran meanwhile: numbers not trustworthy",
@@ -740,10 +765,11 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           + (f"; rtctl helper threads on CPU {args.helpers_cpu}" if args.helpers_cpu is not None else "")
           + (f"; rtctl helper threads at nice {args.helpers_nice}" if args.helpers_nice is not None else ""))
     busy = "; ".join(f"{lbl} {x.get('machine', {}).get('busy_cores')} cores, "
-                     f"{x.get('machine', {}).get('cpu_pressure_pct')} %"
+                     f"{x.get('machine', {}).get('cpu_pressure_pct')} %, steal {x.get('machine', {}).get('steal_ms')} ms"
                      for lbl, x in [(r["label"], r) for r in runs] + [("cyclictest", ct)])
     foreign = "; ".join(f"pid {k} {v}" for k, v in args.foreign.items()) or "none"
-    print(f"machine load during each (busy of {m['cores']} cores, ours included; CPU pressure 'some'): {busy}; "
+    print(f"machine load during each (busy of {m['cores']} cores, ours included; CPU pressure 'some'; "
+          f"vCPU time stolen by the host): {busy}; "
           f"real-time threads of other processes: {foreign}")
     if before is not None:
         print(f"before: {'idle' if before['quiet'] else 'NOT idle'} after waiting {before['waited_s']} s "
@@ -808,6 +834,8 @@ def parse_args(argv):
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (cyclictest -i 1e6/rate us)")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority of both (0: SCHED_OTHER)")
     ap.add_argument("--cpu", type=int, default=None, help="pin rtctl's loop thread and cyclictest to this CPU")
+    ap.add_argument("--spin-us", type=float, default=None, metavar="US",
+                    help="rtctl's loop.spin_us (default: config/sim.yaml's); the period or more: never sleep")
     ap.add_argument("--hog", action="store_true",
                     help="a CPU hog during both, pinned to the other core (the last CPU other than --cpu, or than 0)")
     ap.add_argument("--order", choices=("aba", "ab"), default="aba",
@@ -866,7 +894,7 @@ def main(argv=None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_loop_"))
     work.mkdir(parents=True, exist_ok=True)
     rig = work / "rig.yaml"
-    rig.write_text(yaml.safe_dump(rig_yaml(args.rate, args.priority, args.cpu, args.max_rate), sort_keys=False))
+    rig.write_text(yaml.safe_dump(rig_yaml(args.rate, args.priority, args.cpu, args.max_rate, args.spin_us), sort_keys=False))
 
     children, runs, ct = Children(), [], None
     monitor = Monitor(lambda: [p.pid for _, p in children.procs])

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from hal.table import read_time_table
+
 __all__ = ["Motion", "Held", "Sinusoid", "Chirp", "Recorded", "load_velocity_csv"]
 
 
@@ -116,26 +118,8 @@ class Recorded(Motion):
 
 def load_velocity_csv(path: str | Path) -> Recorded:
     """Read a CSV of ``t_s,v_m_s`` rows (a header row is allowed). Raises ValueError with the row."""
-    t, v = [], []
-    with open(path, encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's BOM is not a header
-        for n, line in enumerate(fh, 1):
-            cells = [c.strip() for c in line.split(",")]
-            if not line.strip() or (n == 1 and not _is_number(cells[0])):
-                continue
-            if len(cells) != 2 or not all(_is_number(c) for c in cells):
-                raise ValueError(f"{path}:{n}: expected two numbers 't_s,v_m_s', got {line.strip()!r}")
-            if t and float(cells[0]) <= t[-1]:
-                raise ValueError(f"{path}:{n}: time {cells[0]} s does not increase (previous row {t[-1]:g} s)")
-            t.append(float(cells[0]))
-            v.append(float(cells[1]))
+    t, v = read_time_table(path, "t_s,v_m_s")
     try:
         return Recorded.from_velocity(t, v)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
-
-
-def _is_number(text: str) -> bool:
-    try:
-        return math.isfinite(float(text))
-    except ValueError:
-        return False

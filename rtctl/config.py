@@ -256,8 +256,10 @@ def load_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
         raise ConfigError(path, "", "no such file") from None
     except IsADirectoryError:
         raise ConfigError(path, "", "is a directory, expected a YAML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(path, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"not a text file (byte {exc.start} is not UTF-8); expected YAML") from None
+    except OSError as exc:
+        raise ConfigError(path, "", f"cannot read: {(exc.strerror or str(exc)).lower()}") from None
     try:
         data = yaml.safe_load(text)
         node = yaml.compose(text, Loader=yaml.SafeLoader)
@@ -416,6 +418,12 @@ def _semantics(cfg: RigConfig, fail) -> None:
         fail(("mpc", "period_s"),
              f"must be a whole multiple of the loop period ({1.0 / loop.rate_hz:g} s at loop.rate_hz "
              f"{loop.rate_hz:g}), got {m.period_s:g} s")
+    if loop.timing == "on_demand" and loop.spin_us * 1e-6 * loop.rate_hz >= 0.5:
+        # A loop that spins most of its period gains nothing and, at SCHED_FIFO, is stopped by
+        # the kernel's real-time throttling (sched_rt_runtime_us: 50 ms in every second):
+        # measured as ~45 missed ticks once a second with spin_us = the period.
+        fail(("loop", "spin_us"), f"must be less than half the loop period ({0.5e6 / loop.rate_hz:g} us at "
+                                  f"loop.rate_hz {loop.rate_hz:g}), got {loop.spin_us:g}")
     lo, hi = cfg.valve.range_v
     if not lo < cfg.valve.centre_v < hi:
         fail(("valve", "centre_v"), f"must lie inside valve.range_v [{lo:g}, {hi:g}], got {cfg.valve.centre_v:g}")

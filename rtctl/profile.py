@@ -23,6 +23,8 @@ import bisect
 import math
 from dataclasses import dataclass
 
+from hal.table import read_time_table
+
 __all__ = ["Segment", "Profile", "load_setpoint_csv"]
 
 
@@ -102,38 +104,9 @@ def load_setpoint_csv(path: str, parse_value) -> tuple[tuple[float, ...], tuple[
 
     Raises ValueError naming the file and row.
     """
-    ts, ps = [], []
-    try:
-        fh = open(path, encoding="utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read setpoint file {path}: {exc.strerror or exc}") from None
-    with fh:
-        for n, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            cells = [c.strip() for c in line.split(",")]
-            if n == 1 and not _is_number(cells[0]):
-                continue
-            if len(cells) != 2 or not _is_number(cells[0]):
-                raise ValueError(f"{path}:{n}: expected 't_s,setpoint', got {line.strip()!r}")
-            try:
-                p = parse_value(cells[1])
-            except ValueError as exc:
-                raise ValueError(f"{path}:{n}: {exc}") from None
-            t = float(cells[0])
-            if ts and t <= ts[-1]:
-                raise ValueError(f"{path}:{n}: times must increase, got {t} after {ts[-1]}")
-            ts.append(t)
-            ps.append(p)
+    ts, ps = read_time_table(path, "t_s,setpoint", parse_value)
     if len(ts) < 2:
         raise ValueError(f"{path}: needs at least two rows of 't_s,setpoint'")
     if ts[0] != 0.0:
         raise ValueError(f"{path}: the first row's time must be 0 (relative to the segment start)")
     return tuple(ts), tuple(ps)
-
-
-def _is_number(text: str) -> bool:
-    try:
-        return math.isfinite(float(text))
-    except ValueError:
-        return False

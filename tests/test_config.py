@@ -68,6 +68,8 @@ CASES = {
                                    "'4.4 kgf/cm2 gauge' or '533 kPa abs'"),
     "pressure as a bare number": ("  supply: 6.0 kgf/cm2 gauge", "  supply: 600000", "gas.supply", "reference: abs or gauge"),
     "list where a mapping belongs": ("  rate_hz: 1000 ", "  rate_hz: [1000] ", "loop.rate_hz", "valid number"),
+    "spin longer than half the period": ("  timing: on_demand\n", "  timing: on_demand\n  spin_us: 600\n",
+                                         "loop.spin_us", "less than half the loop period (500 us"),
     "bad enum": ("backend: sim", "backend: simulated", "backend", "'sim' or 'ni'"),
     "bad model source": ("    model: {source: physics}\n    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0",
                          "    model: {source: guess}\n    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0",
