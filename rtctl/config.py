@@ -260,6 +260,8 @@ def load_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
         raise ConfigError(path, "", f"not a text file (byte {exc.start} is not UTF-8); expected YAML") from None
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read: {(exc.strerror or str(exc)).lower()}") from None
+    if not text.strip():
+        raise ConfigError(path, "", "is empty; expected YAML keys (see config/ for examples)")
     try:
         data = yaml.safe_load(text)
         node = yaml.compose(text, Loader=yaml.SafeLoader)

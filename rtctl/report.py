@@ -25,7 +25,8 @@ def load_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     """A run folder's summary and data. Raises ConfigError (one line) if it is not one."""
     run = Path(run)
     if not run.is_dir():
-        raise ConfigError(run, "", "not a run folder (no such directory)")
+        raise ConfigError(run, "", "not a run folder (" + ("a file, not a directory" if run.exists()
+                                                        else "no such directory") + ")")
     data_path = run / "data.tdms"
     if not data_path.is_file():
         raise ConfigError(run, "", "not a run folder: it has no data.tdms")

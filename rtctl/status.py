@@ -399,6 +399,16 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
     Raises :class:`StatusUnavailable` when nothing answers there, :class:`StatusError`
     when the daemon answers with an error or not with JSON.
     """
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise StatusUnavailable(f"no daemon: {path} does not exist") from None
+    except OSError as exc:
+        raise StatusUnavailable(f"no daemon at {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISSOCK(mode):
+        what = "a directory" if stat.S_ISDIR(mode) else "a regular file" if stat.S_ISREG(mode) else "not a socket"
+        raise StatusUnavailable(f"{path} is not a daemon's socket ({what}); give --socket the path from "
+                                f"the run's events.jsonl (event status_socket)")
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     deadline = time.monotonic() + timeout
@@ -422,9 +432,19 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
             raise StatusUnavailable(f"no daemon at {path}: {exc.strerror or exc}") from None
         buf = b""
         try:
-            s.sendall(b"status\n")
+            try:
+                s.sendall(b"status\n")
+            except (BrokenPipeError, ConnectionResetError):
+                pass                                  # closed on us: read what it said, if anything
             while b"\n" not in buf and len(buf) <= MAX_REPLY:
-                chunk = s.recv(65536)
+                left = deadline - time.monotonic()   # the whole reply within the timeout, not each chunk
+                if left <= 0:
+                    raise socket.timeout
+                s.settimeout(left)
+                try:
+                    chunk = s.recv(65536)
+                except ConnectionResetError:
+                    break
                 if not chunk:
                     break
                 buf += chunk
@@ -434,14 +454,20 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
             raise StatusUnavailable(f"{path}: {exc.strerror or exc}") from None
     finally:
         s.close()
+    if b"\n" not in buf and len(buf) > MAX_REPLY:
+        raise StatusError(f"{path}: the reply is longer than {MAX_REPLY} bytes: not an rtctl daemon")
+    if not buf:
+        raise StatusError(f"{path}: closed without a reply: not an rtctl daemon, or it is stopping")
     try:
         reply = json.loads(buf.split(b"\n", 1)[0])
     except ValueError:
-        raise StatusError(f"{path}: the reply is not JSON ({len(buf)} bytes)") from None
+        raise StatusError(f"{path}: the reply is not JSON ({len(buf)} bytes): not an rtctl daemon") from None
     if not isinstance(reply, dict):
-        raise StatusError(f"{path}: the reply is not a JSON object")
+        raise StatusError(f"{path}: the reply is not a JSON object: not an rtctl daemon")
     if "error" in reply:
         raise StatusError(f"{path}: {reply['error']}")
+    if not isinstance(reply.get("state"), str):
+        raise StatusError(f"{path}: the reply has no 'state': not an rtctl daemon's status")
     return reply
 
 
@@ -493,5 +519,11 @@ def status_main(args) -> int:
     if getattr(args, "json", False):
         print(json.dumps(reply, indent=2))
     else:
-        print(format_status(reply))
+        try:
+            table = format_status(reply)
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a reply of some other JSON shape
+            print(f"rtctl: {path}: the reply is not an rtctl daemon's status ({exc.__class__.__name__}: {exc})",
+                  file=sys.stderr)
+            return 2
+        print(table)
     return 0

@@ -3,6 +3,7 @@
 The notify socket is one the test binds itself (no systemd manager is started).
 """
 
+import concurrent.futures as cf
 import json
 import os
 import signal
@@ -138,3 +139,59 @@ def test_end_hold_keeps_holding_after_the_profile_until_stopped_then_vents(tmp_p
     held = (d["t_s"] > 1.5) & (d["state"] == 1)
     assert held.sum() > 1000                  # controlled, running, after the profile's end
     assert abs(d["upper.pressure_pa"][held] - d["upper.setpoint_pa"][held]).mean() < 2000
+
+
+def _abuse(path: str, stop_at: float) -> int:
+    """Garbage, oversized, half-closed and silent clients on the status socket until ``stop_at``."""
+    sent = 0
+    while time.monotonic() < stop_at:
+        for payload, shut, linger in ((b"\x00\xff garbage\n", False, 0.0), (b"s" * (1 << 20), False, 0.0),
+                                      (b"stat", True, 0.0), (b"", False, 0.3)):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(2.0)
+            try:
+                s.connect(path)
+                if payload:
+                    s.sendall(payload)
+                if shut:
+                    s.shutdown(socket.SHUT_WR)
+                time.sleep(linger)
+                sent += 1
+            except OSError:
+                pass
+            finally:
+                s.close()
+    return sent
+
+
+def test_bad_status_clients_do_not_disturb_the_loop(tmp_path):
+    """While four threads feed the socket garbage, 1 MB requests, half-closed and silent
+    connections, the loop keeps ticking, status still answers, and the run ends complete."""
+    proc, out = start(tmp_path, experiment(tmp_path, duration="4"))
+    try:
+        assert wait_for(lambda: (out / "events.jsonl").exists() and "status_socket" in (out / "events.jsonl").read_text())
+        sock_path = next(json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()
+                         if '"status_socket"' in line)["path"]
+        stop_at = time.monotonic() + 2.5
+        with cf.ThreadPoolExecutor(4) as pool:
+            abusers = [pool.submit(_abuse, sock_path, stop_at) for _ in range(4)]
+            ticks = []
+            for _ in range(2):
+                time.sleep(0.8)
+                q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", sock_path, "--json",
+                                    "--timeout", "10"], capture_output=True, text=True, timeout=60)
+                assert q.returncode == 0, q.stderr
+                ticks.append(json.loads(q.stdout)["tick"])
+            assert sum(a.result() for a in abusers) > 20
+        assert ticks[1] > ticks[0] + 300, f"the loop did not advance while the socket was abused: {ticks}"
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["end_reason"] == "completed" and not s["faults"]
+    assert s["rows"] == len(read_run_data(out / "data.tdms")["t_s"])
+    tm = s["timing"]
+    assert tm["ticks"] >= 3900 and tm["overruns"] <= 0.01 * tm["ticks"], tm
