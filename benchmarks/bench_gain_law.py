@@ -24,7 +24,8 @@ import time
 import numpy as np
 
 from rtctl.mpc import PA_PER_KGF_CM2 as P
-from rtctl.mpc import GainLaw, design_mpc, first_order_ss
+from rtctl.gainlaw import GainLaw
+from rtctl.mpc import design_mpc, first_order_ss
 
 try:
     import daqp

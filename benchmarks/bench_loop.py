@@ -351,7 +351,8 @@ def wait_quiet(max_s: float, monitor: Monitor, busy_max: float = 0.25) -> dict:
 TRACEFS = Path("/sys/kernel/tracing")
 TRACE_EVENTS = ("sched:sched_switch", "sched:sched_waking", "syscalls:sys_enter_futex", "syscalls:sys_exit_futex",
                 "syscalls:sys_enter_clock_nanosleep", "syscalls:sys_exit_clock_nanosleep",
-                "irq:irq_handler_entry", "irq:irq_handler_exit", "irq:softirq_entry", "irq:softirq_exit")
+                "irq:irq_handler_entry", "irq:irq_handler_exit", "irq:softirq_entry", "irq:softirq_exit",
+                "exceptions:page_fault_user")
 LATE_US = 100.0
 _TRACE_LINE = re.compile(r"^\s*(.+?)-(\d+)\s+\[(\d+)\]\s+\S+\s+([\d.]+): (.*)$")
 _SWITCH = re.compile(r"prev_pid=(\d+) prev_prio=(\d+) prev_state=(\S+) ==> "
@@ -455,6 +456,10 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
     role = {t: r for r, j in (("recorder", i0 - 2), ("status", i0 - 1), ("supervisor", i0 + 1), ("notify", i0 + 2))
             if 0 <= j < len(ranked) for t in [ranked[j]]}
     role[loop] = "loop"
+    role[ranked[0]] = "main"               # the process's first thread (tid = pid)
+    for _, tid, comm, _, _ in ev:          # rtctl names its threads (rtctl-status...): better than rank
+        if comm.startswith("rtctl-") and tid in own:
+            role[tid] = comm[len("rtctl-"):]
     exits = np.array([t for t, tid, _, kind, _ in ev if tid == loop and kind == "sys_exit_clock_nanosleep"])
     if exits.size < 10:
         return {"error": "too few sleeps of the loop thread in the trace"}
@@ -469,42 +474,7 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
     for i in late:
         D = t0 + int(tick[i]) * period_s
         T, wake = D - spin_s, D + lat_us[i] * 1e-6
-        a, b = np.searchsorted(ts, D - period_s), np.searchsorted(ts, wake + 20e-6)
-        sysc, sched, since, acc, waker, preempted = None, "run", T, dict.fromkeys(causes, 0.0), None, set()
-
-        def add(t):
-            lo = max(since, T)
-            if t > lo:
-                key = ("run" if sched == "run" else "irq" if sched == "irq" else "cpu" if sched == "rq" else
-                       "timer" if sysc == "nanosleep" else "gil" if sysc == "futex" else "run")
-                acc[key] += t - lo
-        for t, tid, comm, kind, rest in ev[a:b]:
-            if tid == loop and kind in ("irq_handler_entry", "softirq_entry", "irq_handler_exit", "softirq_exit"):
-                if sched in ("run", "irq"):        # an interrupt taken while the loop thread was on its CPU
-                    add(t)
-                    sched, since = ("irq" if kind.endswith("entry") else "run"), t
-            elif tid == loop and kind.startswith("sys_"):
-                sysc = (kind[10:] if kind.startswith("sys_enter_") else None)
-                sysc = {"clock_nanosleep": "nanosleep"}.get(sysc, sysc)
-            elif kind == "sched_waking" and f"pid={loop} " in rest + " ":
-                add(t)
-                sched, since = "rq", t
-                if sysc == "futex":
-                    waker = tid
-            elif kind == "sched_switch":
-                m = _SWITCH.search(rest)
-                if not m:
-                    continue
-                prev, state, nxt = int(m.group(1)), m.group(3), int(m.group(5))
-                if prev == loop:
-                    add(t)
-                    sched, since = ("rq" if state.startswith("R") else "S"), t
-                elif nxt == loop:
-                    add(t)
-                    sched, since = "run", t
-                elif t > T and prev in own and state.startswith("R"):
-                    preempted.add((prev, f"{m.group(4)}-{nxt} prio {m.group(6)}"))
-        add(wake)
+        acc, waker, preempted, _ = _account(ev, ts, loop, own, D - period_s, T, wake, "run")
         acc["run"] = max(0.0, acc["run"] - spin_s)   # the spin itself is the normal use of the margin
         main = max(acc, key=acc.get)
         causes[main] += 1
@@ -516,10 +486,74 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
                      "us": {k2: round(v * 1e6) for k2, v in acc.items() if v},
                      "gil_from": None if waker is None else f"{role.get(waker, 'thread')} {waker}",
                      "holder_preempted_by": sorted({x[1] for x in preempted if x[0] == waker})})
+    # Ticks that overran (a gap in the recorded ticks follows them): where did their time go
+    # between the wake-up and the loop's next sleep? Same causes; 'run' is the tick's own work
+    # plus any time the hypervisor stopped the vCPU; page faults are counted.
+    long_compute = []
+    sleeps = np.array([t for t, tid, _, kind, _ in ev if tid == loop and kind == "sys_enter_clock_nanosleep"])
+    for i in np.nonzero(np.diff(tick) > 1)[0]:
+        D = t0 + int(tick[i]) * period_s
+        start = D + (lat_us[i] * 1e-6 if np.isfinite(lat_us[i]) else 0.0)
+        j = np.searchsorted(sleeps, start)
+        if j >= sleeps.size:
+            continue
+        end = float(sleeps[j])
+        acc, waker, preempted, faults = _account(ev, ts, loop, own, start, start, end, "run")
+        main = max(acc, key=acc.get)
+        long_compute.append({"tick": int(tick[i]), "compute_us": round((end - start) * 1e6), "cause": main,
+                             "us": {k2: round(v * 1e6) for k2, v in acc.items() if v}, "page_faults": faults,
+                             "gil_from": None if waker is None else f"{role.get(waker, 'thread')} {waker}"})
     rows.sort(key=lambda r: -r["latency_us"])
     return {"loop_tid": loop, "roles": {str(t): r for t, r in role.items()}, "late_us": LATE_US,
             "late_ticks": int(late.size), "causes": causes, "gil_holders": holders, "worst": rows[:10],
-            "cause_of": {r["tick"]: r["cause"] for r in rows}}
+            "cause_of": {r["tick"]: r["cause"] for r in rows}, "long_compute": long_compute}
+
+
+def _account(ev: list[tuple], ts: np.ndarray, loop: int, own: set, look_from: float, T: float, end: float,
+             sched: str) -> tuple[dict, int | None, set, int]:
+    """The loop thread's time between ``T`` and ``end`` by state (events from ``look_from`` on,
+    to learn the state at ``T``): timer, cpu, gil, irq, run; also the thread that woke it from a
+    futex, the rtctl threads preempted meanwhile, and its page faults."""
+    a, b = np.searchsorted(ts, look_from), np.searchsorted(ts, end + 20e-6)
+    acc = {"timer": 0.0, "cpu": 0.0, "gil": 0.0, "irq": 0.0, "run": 0.0}
+    sysc, since, waker, preempted, faults = None, T, None, set(), 0
+
+    def add(t):
+        lo = max(since, T)
+        if t > lo:
+            key = ("run" if sched == "run" else "irq" if sched == "irq" else "cpu" if sched == "rq" else
+                   "timer" if sysc == "nanosleep" else "gil" if sysc == "futex" else "run")
+            acc[key] += min(t, end) - lo
+    for t, tid, comm, kind, rest in ev[a:b]:
+        if tid == loop and kind in ("irq_handler_entry", "softirq_entry", "irq_handler_exit", "softirq_exit"):
+            if sched in ("run", "irq"):        # an interrupt taken while the loop thread was on its CPU
+                add(t)
+                sched, since = ("irq" if kind.endswith("entry") else "run"), t
+        elif tid == loop and kind == "page_fault_user":
+            faults += T <= t <= end
+        elif tid == loop and kind.startswith("sys_"):
+            sysc = (kind[10:] if kind.startswith("sys_enter_") else None)
+            sysc = {"clock_nanosleep": "nanosleep"}.get(sysc, sysc)
+        elif kind == "sched_waking" and f"pid={loop} " in rest + " ":
+            add(t)
+            sched, since = "rq", t
+            if sysc == "futex":
+                waker = tid
+        elif kind == "sched_switch":
+            m = _SWITCH.search(rest)
+            if not m:
+                continue
+            prev, state, nxt = int(m.group(1)), m.group(3), int(m.group(5))
+            if prev == loop:
+                add(t)
+                sched, since = ("rq" if state.startswith("R") else "S"), t
+            elif nxt == loop:
+                add(t)
+                sched, since = "run", t
+            elif t > T and prev in own and state.startswith("R"):
+                preempted.add((prev, f"{m.group(4)}-{nxt} prio {m.group(6)}"))
+    add(end)
+    return acc, waker, preempted, faults
 
 
 # --------------------------------------------------------------------------- (a) rtctl
@@ -595,8 +629,11 @@ def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: fl
                                            1.0 / cfg["rate_hz"], cfg.get("spin_us", 200.0) * 1e-6, cfg["priority"])
         if "cause_of" in out["trace"]:            # why each overrun that missed ticks was late
             mc: dict[str, int] = {}
+            lc = {c["tick"]: c for c in out["trace"].get("long_compute", [])}
             for g in out["gaps"]:
-                c = out["trace"]["cause_of"].get(g["after_tick"], "late compute")
+                wake_c, comp = out["trace"]["cause_of"].get(g["after_tick"]), lc.get(g["after_tick"])
+                c = (f"wake: {wake_c}" if wake_c and (comp is None or comp["compute_us"] < 500) else
+                     f"compute: {comp['cause']}" if comp else "unknown")
                 mc[c] = mc.get(c, 0) + g["missed"]
             out["trace"]["missed_causes"] = mc
     return out
@@ -820,6 +857,10 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
                       + (f" from {w['gil_from']}" if w["cause"] == "gil" else "")
                       + (f", holder preempted by {', '.join(w['holder_preempted_by'])}"
                          if w["holder_preempted_by"] else ""))
+            for c in tr.get("long_compute", [])[:5]:
+                print(f"    overrun after tick {c['tick']}: compute {c['compute_us']} us, {c['cause']} {c['us']}"
+                      + (f", {c['page_faults']} page fault(s)" if c["page_faults"] else "")
+                      + (f", GIL from {c['gil_from']}" if c["cause"] == "gil" else ""))
     print(f"cyclictest: rc {ct.get('rc')}, {res['cyclictest']['count']} cycles, overflows {ct['overflows']}, "
           f"wall {ct.get('wall_s')} s")
     print()

@@ -2,7 +2,7 @@
 
 Run ``python benchmarks/bench_ni.py`` (``--cycles``, ``--rounds``; ``--address host:port``
 to use a running NI gRPC Device Server or simcard instead of spawning one). The simulated
-card runs in a separate process (``python -m hal.simcard --port 0``), so its work does not
+card runs in a separate process (``python -m hal.simcard_server --port 0``), so its work does not
 share this process's interpreter lock.
 
 Three cases, on-demand timing, interleaved round by round so machine noise hits them alike
@@ -136,7 +136,7 @@ def python_only(address: str, n: int = 20_000) -> tuple[float, float]:
 
 def spawn_simcard() -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hal.simcard", "--port", "0", "--device", DEVICE],
+        [sys.executable, "-m", "hal.simcard_server", "--port", "0", "--device", DEVICE],
         stdout=subprocess.PIPE, text=True, cwd=os.path.join(os.path.dirname(__file__), ".."),
     )
     line = proc.stdout.readline()

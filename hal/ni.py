@@ -19,7 +19,7 @@ loop's AO task cannot be trusted (hardware-timed and stopped or broken), a fresh
 AO task is created for the vent. ``vent()`` is serialised with ``write()`` by a lock.
 
 gRPC: with ``NiOptions.grpc_address`` the same code drives a card behind an NI gRPC Device
-Server (or ``hal.simcard``); task names double as server session names
+Server (or ``hal.simcard_server``); task names double as server session names
 (``<grpc_session>-ai``, ``-ao``, ``-do``).
 """
 

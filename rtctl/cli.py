@@ -131,7 +131,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_simcard(args: argparse.Namespace) -> int:
     """A simulated PXI-6070E on loopback with the config's chambers behind its channels."""
     from hal.rig import CardPlant
-    from hal.simcard import run_simcard
+    from hal.simcard_server import run_simcard
     from rtctl.config import SimCfg, load_rig
     from rtctl.experiment import default_paths
     from rtctl.plant import chamber_models, io_config, sim_rig

@@ -12,7 +12,7 @@ import math
 from typing import Sequence
 
 from hal.interface import Sample
-from rtctl.mpc import GainLaw
+from rtctl.gainlaw import GainLaw
 from rtctl.plant import ChamberPlan
 from rtctl.profile import Profile
 

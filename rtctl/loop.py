@@ -21,7 +21,7 @@ from hal.interface import Backend, BackendError, LateSample
 from rtctl.control import Controller
 from rtctl.record import STATE_CODES, Recorder
 from rtctl.safety import Safety
-from rtctl.timing import Histogram, RealtimeReport, make_realtime, now, release_realtime, wait_until
+from rtctl.timing import Histogram, RealtimeReport, make_realtime, name_thread, now, release_realtime, wait_until
 
 __all__ = ["LoopSettings", "Loop"]
 
@@ -178,6 +178,7 @@ class Loop:
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
         """Run until the end, a stop request or a fault; then vent. Call on the loop thread."""
+        name_thread("rtctl-loop")
         s = self.s
         try:
             self.rt = make_realtime(s.priority, s.cpu, s.lock_memory)

@@ -19,6 +19,8 @@ import threading
 import time
 from typing import Callable, Mapping
 
+from rtctl.timing import name_thread
+
 __all__ = ["Notifier", "NotifyThread", "status_line"]
 
 
@@ -202,6 +204,7 @@ class NotifyThread(threading.Thread):
         self.notifier.status(text)
 
     def run(self) -> None:
+        name_thread("rtctl-notify")
         if not self.notifier.enabled:
             return
         n, loop = self.notifier, self.loop

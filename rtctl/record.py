@@ -33,6 +33,8 @@ import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
 from nptdms.log import log_manager as _nptdms_log
 
+from rtctl.timing import name_thread
+
 __all__ = ["Recorder", "columns_for", "read_run_data", "GROUP", "STATE_CODES"]
 
 GROUP = "ticks"
@@ -207,6 +209,7 @@ def _writer_main(shm_name: str, path: str, columns: list[str], block_rows: int, 
     """The writer process: blocks in, TDMS segments out, until told to stop or orphaned."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C and SIGTERM are for rtctl, which then
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # closes us; a dead rtctl shows as end of pipe
+    name_thread("rtctl-writer")
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         _write_blocks(shm, path, columns, block_rows, inbox, outbox, props)

@@ -39,6 +39,7 @@ from rtctl.plant import gains_json, plan
 from rtctl.record import Recorder, read_run_data
 from rtctl.safety import Safety
 from rtctl.status import StatusError, StatusServer, loop_snapshot, server_path
+from rtctl.timing import name_thread
 
 __all__ = ["RunRequest", "prepare", "execute"]
 
@@ -146,6 +147,7 @@ class Supervisor(threading.Thread):
     START_S = 5.0
 
     def run(self) -> None:
+        name_thread("rtctl-supervis")
         last, since = 0, time.monotonic()
         while not self._quit.wait(self.timeout_s / 4):
             if self.loop.done.is_set():

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from rtctl.timing import name_thread
+
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
            "server_path", "default_socket", "query", "format_status", "status_main", "add_arguments"]
 
@@ -229,6 +231,7 @@ class StatusServer(threading.Thread):
 
     # ------------------------------------------------------------------ the thread
     def run(self) -> None:
+        name_thread("rtctl-status")
         while not self._closed:
             timeout = None
             if self._clients:

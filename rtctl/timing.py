@@ -10,7 +10,7 @@ import os
 import time
 from dataclasses import dataclass
 
-__all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime"]
+__all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime", "name_thread"]
 
 now = time.monotonic
 
@@ -74,6 +74,24 @@ class RealtimeReport:
 
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_NAME = 15
+_libc = None
+
+
+def _c():
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return _libc
+
+
+def name_thread(name: str) -> None:
+    """Give the calling thread a kernel name (``top -H``, ``ps -L``, ftrace show it), at most 15
+    bytes. Python 3.11 leaves every thread named after the process. Best effort."""
+    try:
+        _c().prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 def make_realtime(priority: int | None, cpu: int | None, lock_memory: bool) -> RealtimeReport:
@@ -96,7 +114,7 @@ def make_realtime(priority: int | None, cpu: int | None, lock_memory: bool) -> R
         except (OSError, ValueError) as exc:
             notes.append(f"CPU affinity {cpu} not permitted ({exc})")
     if lock_memory:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc = _c()
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             rep.memory_locked = True
         else:

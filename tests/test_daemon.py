@@ -22,6 +22,13 @@ ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
 
 
+def _safe_read(path: Path) -> str:
+    try:
+        return path.read_text()
+    except OSError:             # a process that ended meanwhile
+        return ""
+
+
 def experiment(tmp_path: Path, extra: str = "", duration: str = "hold") -> Path:
     path = tmp_path / "exp.yaml"
     path.write_text(f"kind: experiment\nrig: {SIM}\nname: daemon\nduration_s: {duration}\n"
@@ -106,6 +113,13 @@ def test_status_of_a_running_daemon(tmp_path):
         sock_path = event["path"]
         assert oct(os.stat(sock_path).st_mode & 0o777) == "0o660"
         time.sleep(1.0)
+        # Its threads carry their names for top -H, ps -L and ftrace; the TDMS writer is a process.
+        names = {Path(t, "comm").read_text().strip() for t in Path(f"/proc/{proc.pid}/task").iterdir()}
+        assert {"rtctl-loop", "rtctl-status", "rtctl-supervis"} <= names, names
+        writers = [p for p in Path("/proc").glob("[0-9]*")
+                   if (p / "stat").exists() and f" {proc.pid} " in _safe_read(p / "stat")
+                   and _safe_read(p / "comm").strip() == "rtctl-writer"]
+        assert writers, "no rtctl-writer child process"
         q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", sock_path, "--json"],
                            capture_output=True, text=True, timeout=30)
         assert q.returncode == 0, q.stderr

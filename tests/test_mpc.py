@@ -14,8 +14,9 @@ from collections import deque
 import numpy as np
 import pytest
 
+from rtctl.gainlaw import CommandHorizon, GainLaw
 from rtctl.mpc import (
-    PA_PER_KGF_CM2, CommandHorizon, GainLaw, augment_input_delay, c2d_zoh,
+    PA_PER_KGF_CM2, augment_input_delay, c2d_zoh,
     closed_loop_poles, design_mpc, first_order_ss, mpc_gain, prediction_matrices,
     weight_matrices,
 )
@@ -395,9 +396,10 @@ def test_every_public_argument_is_documented():
     import inspect
     import re
 
+    import rtctl.gainlaw as gainlaw
     import rtctl.mpc as mpc
-    for name in mpc.__all__:
-        obj = getattr(mpc, name)
+    for mod, name in [(m, n) for m in (mpc, gainlaw) for n in m.__all__]:
+        obj = getattr(mod, name)
         if not callable(obj) or name == "MpcDesign":
             continue
         members = [obj] + [getattr(obj, m) for m in ("step", "reset", "push", "fill")

@@ -38,7 +38,8 @@ from hal.interface import (
     WriteFault,
 )
 from hal.ni import NiBackend, NiOptions
-from hal.simcard import ManualClock, SimCard, serve
+from hal.simcard import ManualClock, SimCard
+from hal.simcard_server import serve
 
 DEVICE = "PXI1Slot2"
 P_ATM = 101_325.0
@@ -656,7 +657,7 @@ def test_serve_on_ipv6_loopback():
 
 
 def test_simcard_main_serves_until_sigterm_and_prints_one_line():
-    proc = subprocess.Popen([sys.executable, "-m", "hal.simcard", "--port", "0", "--device", DEVICE],
+    proc = subprocess.Popen([sys.executable, "-m", "hal.simcard_server", "--port", "0", "--device", DEVICE],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
