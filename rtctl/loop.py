@@ -25,6 +25,15 @@ from rtctl.timing import Histogram, RealtimeReport, make_realtime, name_thread, 
 
 __all__ = ["LoopSettings", "Loop"]
 
+# The interpreter lock, from the loop's side. While the loop waits (its sleep, or the card's
+# blocking read) the other threads run; one that still holds the lock when the loop wakes
+# must give it up within SWITCH_WAIT_S. While the loop spins and ticks, a thread that asks
+# for the lock may force it away only after SWITCH_TICK_S, which a tick never lasts: so the
+# others run when the loop next waits, not in the middle of its spin or tick. (One global
+# interval of 100 us let them break into the spin: 2 kHz ticks started up to 60 us late.)
+SWITCH_WAIT_S = 20e-6
+SWITCH_TICK_S = 5e-3
+
 
 @dataclass(frozen=True)
 class LoopSettings:
@@ -58,6 +67,7 @@ class Loop:
         self.end_reason: str | None = None  # completed | signal | fault
         self.stop_cause: str | None = None
         self.rt = RealtimeReport()
+        self._hw = backend.hardware_timed
         self.vent_confirmed = False
         self.last_sample = None
         self._row = [0.0] * (5 + 4 * self.n)
@@ -103,7 +113,12 @@ class Loop:
 
     def _read(self, k: int):
         try:
-            sample = self.backend.read()
+            if self._hw:                # the card's blocking read is the loop's wait
+                sys.setswitchinterval(SWITCH_WAIT_S)
+                sample = self.backend.read()
+                sys.setswitchinterval(SWITCH_TICK_S)
+            else:
+                sample = self.backend.read()
         except LateSample:
             self.late_samples += 1      # a missed slot: counted as an overrun, the tick skipped
             self.safety.note_overrun(k, k * self.period, 1)
@@ -179,13 +194,12 @@ class Loop:
     def run(self) -> None:
         """Run until the end, a stop request or a fault; then vent. Call on the loop thread."""
         name_thread("rtctl-loop")
-        s = self.s
+        s, interval = self.s, sys.getswitchinterval()
         try:
             self.rt = make_realtime(s.priority, s.cpu, s.lock_memory)
             gc.collect()
             gc.freeze()
             gc.disable()
-            sys.setswitchinterval(1e-4)  # other threads give the interpreter back fast
             self._loop()
         except BaseException as exc:  # anything unforeseen still ends vented, with its cause
             self.safety.trip(self.tick * self.period, self.tick, "exception", f"{exc.__class__.__name__}: {exc}")
@@ -194,6 +208,7 @@ class Loop:
             try:
                 self._vent()
             finally:
+                sys.setswitchinterval(interval)
                 release_realtime(self.rt)
                 self.done.set()
 
@@ -207,7 +222,7 @@ class Loop:
                 latency = math.nan
             else:
                 deadline = t0 + k * period
-                wake = wait_until(deadline, self.s.spin_s)
+                wake = wait_until(deadline, self.s.spin_s, SWITCH_WAIT_S, SWITCH_TICK_S)
                 latency = (wake - deadline) * 1e6
                 self.wake.add(latency)
             ok = self._tick(k, latency)
@@ -242,6 +257,7 @@ class Loop:
     def _vent(self) -> None:
         """Safe commands until the pressures are below the vent level, then rest. Not real-time."""
         b, s, safety = self.backend, self.s, self.safety
+        sys.setswitchinterval(SWITCH_WAIT_S)   # venting: whoever holds the interpreter hands it back fast
         vent_error = None
         try:
             b.vent()

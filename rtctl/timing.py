@@ -7,6 +7,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import sys
 import time
 from dataclasses import dataclass
 
@@ -48,15 +49,23 @@ class Histogram:
                 "max": self.max}
 
 
-def wait_until(deadline: float, spin_s: float) -> float:
+def wait_until(deadline: float, spin_s: float, switch_sleep_s: float | None = None,
+               switch_spin_s: float | None = None) -> float:
     """Sleep until ``spin_s`` before the deadline, then spin; returns the wake time. Real-time safe.
 
-    ``time.sleep`` sleeps on CLOCK_MONOTONIC (Python 3.11 has no clock_nanosleep).
+    ``time.sleep`` sleeps on CLOCK_MONOTONIC (Python 3.11 has no clock_nanosleep). With
+    ``switch_sleep_s``/``switch_spin_s``, the interpreter's switch interval is set to the first
+    for the sleep (how soon another thread must hand back the lock when this one wakes) and to
+    the second for the spin (how long others wait before they may force it away).
     """
     t = now()
     rest = deadline - t - spin_s
     if rest > 0:
+        if switch_sleep_s is not None:
+            sys.setswitchinterval(switch_sleep_s)
         time.sleep(rest)
+        if switch_spin_s is not None:
+            sys.setswitchinterval(switch_spin_s)
     t = now()
     while t < deadline:
         t = now()
