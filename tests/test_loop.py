@@ -169,3 +169,41 @@ def test_a_loop_that_resumes_after_the_supervisor_vented_writes_nothing_more(tmp
     assert vented.is_set() and loop.safety.fault.kind == "stall"
     assert writes_after_vent == []
     assert backend.last_commands() in ([0.0, 0.0], [5.0, 5.0])   # safe, or rest after a confirmed vent
+
+
+def test_other_threads_may_break_in_only_while_the_loop_waits(tmp_path):
+    """The interpreter's switch interval: short while the loop waits (a thread that holds the
+    lock when the loop wakes hands it back within 20 us), long while it ticks (no other
+    thread may force the lock away mid-tick); restored when the run ends."""
+    import sys
+
+    from rtctl.loop import SWITCH_TICK_S, SWITCH_WAIT_S
+
+    for fast in (False, True):      # on demand: the loop sleeps; fast sim: the read is the wait
+        seen = {"read": set(), "write": set()}
+
+        class Spy:
+            def __init__(self, inner):
+                self.inner, self.hardware_timed = inner, inner.hardware_timed
+
+            def read(self):
+                if loop.safety.state == "running":
+                    seen["read"].add(sys.getswitchinterval())
+                return self.inner.read()
+
+            def write(self, c):
+                if loop.safety.state == "running":
+                    seen["write"].add(sys.getswitchinterval())
+                return self.inner.write(c)
+
+            def __getattr__(self, name):
+                return getattr(self.inner, name)
+
+        before = sys.getswitchinterval()
+        loop, _ = build(tmp_path, fast=fast, duration=0.05, backend_wrap=Spy)
+        loop.run()
+        assert loop.end_reason == "completed"
+        us = lambda xs: {round(x * 1e6) for x in xs}   # the interpreter keeps whole microseconds
+        assert us(seen["write"]) == us([SWITCH_TICK_S]), (fast, seen)
+        assert us(seen["read"]) == us([SWITCH_WAIT_S if fast else SWITCH_TICK_S]), (fast, seen)
+        assert sys.getswitchinterval() == before
