@@ -252,8 +252,11 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
     secs = 10 if quick else 30
     js = work / f"loop-{rate}-{'hog' if hog else 'idle'}.json"
     label = f"loop {rate} Hz {'--hog' if hog else 'idle'}"
+    # With ftrace at hand (root, tracefs mounted), the idle runs also say why each missed tick
+    # was missed (bench_loop.py --trace): the host's doing (timer, run) or rtctl's (gil, cpu).
+    trace = not hog and os.geteuid() == 0 and Path("/sys/kernel/tracing/trace").exists()
     r = run(label, ["benchmarks/bench_loop.py", "--rate", str(rate), "--seconds", str(secs), "--json", str(js),
-                    *(["--hog"] if hog else [])], secs * 4 + 180)
+                    *(["--hog"] if hog else []), *(["--trace"] if trace else [])], secs * 4 + 180)
     if not js.exists():
         r.error(f"no --json output (exit {r.rc}): {r.err.strip()[-300:]}")
         return r
@@ -271,9 +274,16 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
           f"p99 {_f(res.get('ratio_p99'))}x",
           f"<= 1.0: {_pf(ratio_c['pass'])}" if ratio_c else "-")
     missed_c = next((c for c in checks if c["check"].startswith("no missed tick")), None)
+    host = next((c["detail"] for c in checks if c["check"].startswith("host idle")), "stolen: none")
+    steal, _, causes = host.partition("; causes of the missed ticks (trace): ")
+    # The missed-tick target is for 1 kHz on an idle machine; 2 kHz and --hog are shown.
+    judged = missed_c is not None and missed_c["counted"] and rate == 1000
     r.add(f"missed ticks {label} (overruns)", f"{res['missed_ticks']} ({res['overruns']})",
-          f"cyclictest cycles a period late: {res['full_period_late']['cyclictest_cycles']}", "-",
-          (f"0 on idle: {_pf(missed_c['pass'])}" if missed_c and missed_c["counted"] else "info (not a target)"))
+          f"cyclictest cycles a period late: {res['full_period_late']['cyclictest_cycles']}; "
+          f"vCPU time the host {steal.replace('stolen: ', 'stole: ')}"
+          + (f"; missed ticks by cause (ftrace): {causes}" if causes else ""), "-",
+          f"0 on idle: {_pf(missed_c['pass'])}" if judged else
+          "info (not a target)" if hog else "info (the target is at 1 kHz)")
     fault_c = next((c for c in checks if c["check"].startswith("rtctl runs completed")), None)
     if fault_c:
         r.add(f"no fault {label}", fault_c["detail"][:80], "-", "-", _pf(fault_c["pass"]))
