@@ -870,6 +870,7 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
 
 
 def parse_args(argv):
+    global LATE_US
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="measured seconds of each (rtctl: two halves)")
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (cyclictest -i 1e6/rate us)")
@@ -899,10 +900,13 @@ def parse_args(argv):
     ap.add_argument("--trace", action="store_true",
                     help="record scheduler events of rtctl (ftrace, root) and say why each tick later "
                          f"than {LATE_US:g} us was late: timer, cpu, gil, irq or run")
+    ap.add_argument("--late-us", type=float, default=LATE_US, metavar="US",
+                    help=f"with --trace: classify ticks later than this (default {LATE_US:g} us)")
     ap.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
     ap.add_argument("--json", metavar="FILE", help="write every number to FILE")
     ap.add_argument("--keep", metavar="DIR", help="keep the run folders and cyclictest files in DIR")
     args = ap.parse_args(argv)
+    LATE_US = args.late_us
     if not (args.seconds > 0 and args.rate > 0):
         ap.error("--seconds and --rate must be positive")
     if args.helpers_cpu is not None and args.cpu is None:
