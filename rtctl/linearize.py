@@ -13,8 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from scipy.optimize import brentq
-
 from hal.physics import ChamberGeometry, Gas, Orifice, ProportionalValve, net_mass_flow
 
 __all__ = ["ChamberModel", "work_point_input", "linearize_chamber"]
@@ -47,6 +45,7 @@ class ChamberModel:
 
 def _held_pressure(u: float, valve: ProportionalValve, bleed: Orifice | None, gas: Gas) -> float:
     """Pressure (Pa abs) at which command ``u`` gives zero net flow."""
+    from scipy.optimize import brentq  # here, not at the top: see rtctl.plant.plan_isolated
     return brentq(lambda p: net_mass_flow(u, p, valve, bleed, gas), gas.p_a, gas.p_s, xtol=1e-6)
 
 
@@ -67,6 +66,8 @@ def work_point_input(
     ValueError
         If no command in [u_min, u_max] holds ``p0``; the message gives the reachable range.
     """
+    from scipy.optimize import brentq  # here, not at the top: see rtctl.plant.plan_isolated
+
     def q(u: float) -> float:
         return net_mass_flow(u, p0, valve, bleed, gas)
 

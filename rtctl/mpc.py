@@ -1,7 +1,8 @@
 """State-space MPC with a gain computed once: the design (paper Secs. 4.2 and 5, Eqs. 19-36).
 
 Everything is in deviation variables around the work point: x = p - p0 (Pa),
-u = volts - u0 (V). The design functions (numpy/scipy) run once, before the loop starts;
+u = volts - u0 (V). The design functions (numpy/scipy) run once, before the loop starts
+(the daemon runs them in a child process, so that it never maps scipy);
 the per-MPC-step, real-time part that applies the gain (Eqs. 37-44) is
 :mod:`rtctl.gainlaw`.
 """
@@ -13,7 +14,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from hal.physics import KGF_CM2 as PA_PER_KGF_CM2  # Pa per kgf/cm^2, the paper's unit
 
@@ -118,6 +118,7 @@ def c2d_zoh(A, B, Ts):
     Ts = _num("Ts", Ts, positive=True)
     M = np.zeros((n + nu, n + nu))
     M[:n, :n], M[:n, n:] = A, B
+    import scipy.linalg  # here, not at the top: see rtctl.plant.plan_isolated
     E = scipy.linalg.expm(M * Ts)
     return E[:n, :n], E[:n, n:]
 
@@ -241,6 +242,7 @@ def mpc_gain(Theta, Q, R, nu=1):
         raise ValueError(f"Q must be {(Theta.shape[0],) * 2} and R {(Theta.shape[1],) * 2}, "
                          f"got Q {Q.shape}, R {R.shape}")
     TQ = Theta.T @ Q
+    import scipy.linalg  # here, not at the top: see rtctl.plant.plan_isolated
     with warnings.catch_warnings():
         warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
         try:

@@ -6,6 +6,7 @@ Not real-time: runs once, before the loop starts. Everything that can be precomp
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,7 @@ from rtctl.linearize import ChamberModel, linearize_chamber
 from rtctl.mpc import MpcDesign, design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "chamber_models", "plan",
-           "io_config", "sim_rig", "make_backend"]
+           "plan_isolated", "io_config", "sim_rig", "make_backend"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -111,6 +112,48 @@ def plan(cfg: RigConfig) -> dict[str, ChamberPlan]:
             raise ConfigError(cfg.path, "mpc", f"chamber {name}: {exc}") from None
         out[name] = ChamberPlan(name=name, model=lin, A=A, B=B, C=C, design=design)
     return out
+
+
+def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
+    """:func:`plan` in a forked child process: the same result, but this process never maps scipy.
+
+    The design needs scipy (``expm``, ``solve``, ``brentq``); the loop does not. Under the
+    loop's mlockall every library mapped stays resident and locked, and scipy is about
+    120 MB of the daemon's memory; so the daemon designs in a child and gets the plans back
+    (numpy arrays and dataclasses, pickled). Raises what :func:`plan` raises
+    (ConfigError). Falls back to :func:`plan` where fork is unavailable. Not real-time:
+    call before any thread starts.
+    """
+    if "fork" not in mp.get_all_start_methods():
+        return plan(cfg)
+    ctx = mp.get_context("fork")
+    inbox, outbox = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_plan_child, args=(cfg, outbox), name="rtctl-design", daemon=True)
+    child.start()
+    outbox.close()
+    try:
+        kind, value = inbox.recv()
+    except EOFError:
+        kind, value = "died", None
+    finally:
+        inbox.close()
+        child.join()
+    if kind == "ok":
+        return value
+    if kind == "config":
+        raise ConfigError(*value)
+    raise RuntimeError(f"the MPC design process failed: {value or f'exit status {child.exitcode}'}")
+
+
+def _plan_child(cfg: RigConfig, outbox) -> None:
+    try:
+        result = ("ok", plan(cfg))
+    except ConfigError as exc:
+        result = ("config", (exc.file, exc.path, exc.message, exc.line))
+    except BaseException as exc:  # reported by the parent, which has the user's terminal
+        result = ("error", f"{exc.__class__.__name__}: {exc}")
+    outbox.send(result)
+    outbox.close()
 
 
 # --------------------------------------------------------------------------- backends

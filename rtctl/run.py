@@ -35,7 +35,7 @@ from rtctl.experiment import LoadedExperiment, default_experiment, default_paths
 from rtctl.loop import Loop, LoopSettings
 from rtctl.metrics import chamber_metrics
 from rtctl.notify import Notifier, NotifyThread
-from rtctl.plant import gains_json, plan
+from rtctl.plant import gains_json, plan_isolated
 from rtctl.record import Recorder, read_run_data
 from rtctl.safety import Safety
 from rtctl.status import StatusError, StatusServer, loop_snapshot, server_path
@@ -88,7 +88,7 @@ def prepare(req: RunRequest) -> Prepared:
     if req.fast and exp.spec.end == "hold":
         raise ConfigError(exp_path, "end", "'hold' goes on until stopped: not with --fast (simulated time "
                                            "would run away); use end: vent")
-    return Prepared(req, rig_path, exp_path, exp, exp.rig, plan(exp.rig), duration)
+    return Prepared(req, rig_path, exp_path, exp, exp.rig, plan_isolated(exp.rig), duration)
 
 
 def output_dir(out: str | None, name: str, marker: str, what: str = "run") -> Path:

@@ -89,3 +89,8 @@ def test_an_unreachable_work_point_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert "chambers.upper.work_point" in proc.stderr
+    # rtctl run designs in a child process (rtctl.plant.plan_isolated): the same one line.
+    out = tmp_path / "run"
+    ran = rtctl("run", "--config", str(path), "--fast", "--duration", "0.1", "--out", str(out))
+    assert ran.returncode == 2 and ran.stderr.strip().splitlines() == proc.stderr.strip().splitlines()
+    assert not out.exists()

@@ -120,6 +120,9 @@ def test_status_of_a_running_daemon(tmp_path):
                    if (p / "stat").exists() and f" {proc.pid} " in _safe_read(p / "stat")
                    and _safe_read(p / "comm").strip() == "rtctl-writer"]
         assert writers, "no rtctl-writer child process"
+        # The design ran in a child: the daemon never mapped scipy (~120 MB locked otherwise).
+        maps = Path(f"/proc/{proc.pid}/maps").read_text()
+        assert "site-packages/scipy/" not in maps
         q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", sock_path, "--json"],
                            capture_output=True, text=True, timeout=30)
         assert q.returncode == 0, q.stderr
