@@ -47,7 +47,9 @@ def _mat(name, M):
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a 2-D array of finite numbers, got {M!r}") from None
     if M.ndim != 2 or not np.all(np.isfinite(M)):
-        raise ValueError(f"{name} must be a 2-D array of finite numbers, got {M!r}")
+        bad = int(np.size(M) - np.count_nonzero(np.isfinite(M)))
+        raise ValueError(f"{name} must be a 2-D array of finite numbers, got shape {M.shape}"
+                         + (f" with {bad} non-finite value(s)" if bad else ""))
     return M
 
 
@@ -218,6 +220,12 @@ def weight_matrices(Hp, Hu, q, alpha, rho, ny=1, nu=1):
     ny, nu = _int("ny", ny, 1), _int("nu", nu, 1)
     qv = _vec("q", q, ny, positive=True)
     alpha, rho = _num("alpha", alpha, positive=True), _num("rho", rho, positive=True)
+    with np.errstate(over="ignore", under="ignore"):
+        w = alpha ** np.arange(Hp) * max(qv)
+    if not np.all(np.isfinite(w)) or (min(qv) * float(np.min(alpha ** np.arange(Hp)))) == 0.0:
+        raise ValueError(f"alpha^(Hp-1) q leaves the range of floating point: alpha {alpha:g} with Hp {Hp} "
+                         f"weighs the end of the horizon {Hp - 1} powers of alpha from its start; "
+                         "lower alpha or Hp")
     Q = np.kron(np.diag(alpha ** np.arange(Hp)), np.diag(qv))
     return Q, rho * np.eye(Hu * nu)
 
