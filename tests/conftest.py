@@ -1,5 +1,6 @@
 """Shared helpers of the tests that run rtctl as a process."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -44,3 +45,24 @@ def signal_after(proc: subprocess.Popen, out: Path, seconds: float, sig=signal.S
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def read_or_empty(path: Path) -> str:
+    """The text of ``path``, or "" while it does not exist (yet, or any more)."""
+    try:
+        return path.read_text()
+    except (FileNotFoundError, ProcessLookupError):   # a file not written yet; a process gone
+        return ""
+
+
+@contextlib.contextmanager
+def small_tmpfs(mnt: Path, size: str = "256k"):
+    """A tmpfs of ``size`` mounted at ``mnt`` (created) for a disk that fills; needs root."""
+    mnt.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, f"the disk-full cases mount a tmpfs (needs root): {proc.stderr}"
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)

@@ -15,18 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import signal_after, start_run, wait_for
+from conftest import read_or_empty, signal_after, start_run, wait_for
 from rtctl.record import read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
-
-
-def _safe_read(path: Path) -> str:
-    try:
-        return path.read_text()
-    except OSError:             # a process that ended meanwhile
-        return ""
 
 
 def experiment(tmp_path: Path, extra: str = "", duration: str = "hold") -> Path:
@@ -117,8 +110,8 @@ def test_status_of_a_running_daemon(tmp_path):
         names = {Path(t, "comm").read_text().strip() for t in Path(f"/proc/{proc.pid}/task").iterdir()}
         assert {"rtctl-loop", "rtctl-status", "rtctl-supervis"} <= names, names
         writers = [p for p in Path("/proc").glob("[0-9]*")
-                   if (p / "stat").exists() and f" {proc.pid} " in _safe_read(p / "stat")
-                   and _safe_read(p / "comm").strip() == "rtctl-writer"]
+                   if (p / "stat").exists() and f" {proc.pid} " in read_or_empty(p / "stat")
+                   and read_or_empty(p / "comm").strip() == "rtctl-writer"]
         assert writers, "no rtctl-writer child process"
         # The design ran in a child: the daemon never mapped scipy (~120 MB locked otherwise).
         maps = Path(f"/proc/{proc.pid}/maps").read_text()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from conftest import small_tmpfs, wait_for
 from hal.faults import FAULT_KINDS
 from rtctl.record import STATE_CODES, read_run_data
 
@@ -82,15 +83,6 @@ def stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
-
-
-def wait_for(pred, timeout=30.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def socket_of(out: Path) -> str | None:
@@ -235,12 +227,7 @@ def run_stall(tmp: Path, env: dict) -> None:
 
 
 def run_disk_full(tmp: Path, env: dict) -> None:
-    mnt = tmp / "disk"
-    mnt.mkdir()
-    m = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True,
-                       text=True)
-    assert m.returncode == 0, f"the disk-full row mounts a tmpfs (needs root): {m.stderr}"
-    try:
+    with small_tmpfs(tmp / "disk") as mnt:
         # data.tdms on the full disk, the rest of the run folder beside it, so the summary (and
         # the final commands) can still be written: tests/test_run.py fills the whole folder.
         out = tmp / "disk-full"
@@ -261,8 +248,6 @@ def run_disk_full(tmp: Path, env: dict) -> None:
         if "No space left on device" not in proc.stdout:
             row["ok"], row["why"] = False, row["why"] + ["no 'No space left on device' in the output"]
         add("disk full", "sim, fast, data.tdms on a 256 KiB tmpfs", "record_error", row)
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 # --- on the simulated card -------------------------------------------------------------

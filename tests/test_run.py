@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hal.physics import KGF_CM2, P_ATM
-from conftest import signal_after, start_run
+from conftest import read_or_empty, signal_after, small_tmpfs, start_run
 from rtctl.record import STATE_CODES, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,9 +137,9 @@ def test_kill_9_during_a_real_time_run_loses_no_row_already_recorded(tmp_path):
                              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "status_socket" not in _read(out / "events.jsonl"):
+        while time.monotonic() < deadline and "status_socket" not in read_or_empty(out / "events.jsonl"):
             time.sleep(0.05)
-        sock = next(json.loads(line)["path"] for line in _read(out / "events.jsonl").splitlines()
+        sock = next(json.loads(line)["path"] for line in read_or_empty(out / "events.jsonl").splitlines()
                     if '"status_socket"' in line)
         time.sleep(1.5)
         q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", sock, "--json"],
@@ -166,25 +166,11 @@ def test_kill_9_during_a_real_time_run_loses_no_row_already_recorded(tmp_path):
     assert (np.diff(data["tick"]) >= 1).all()        # complete rows, in order (overruns skip ticks)
 
 
-def _read(path: Path) -> str:
-    try:
-        return path.read_text()
-    except FileNotFoundError:
-        return ""
-
-
 @pytest.fixture
 def small_disk(tmp_path):
     """A 256 KiB tmpfs: the run's data fills it within a few seconds."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, f"the disk-full test mounts a tmpfs (needs root): {proc.stderr}"
-    try:
+    with small_tmpfs(tmp_path / "disk") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_a_full_disk_while_recording_vents_and_ends_with_a_clear_error(tmp_path, small_disk):
