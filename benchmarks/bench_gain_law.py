@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from rtctl.mpc import PA_PER_KGF_CM2 as P
-from rtctl.gainlaw import GainLaw
-from rtctl.mpc import design_mpc, first_order_ss
+from rtctl.control.mpc import PA_PER_KGF_CM2 as P
+from rtctl.control.gainlaw import GainLaw
+from rtctl.control.mpc import design_mpc, first_order_ss
 
 try:
     import daqp

@@ -75,7 +75,7 @@ import numpy as np
 import yaml
 
 from rtctl.experiment import default_paths
-from rtctl.record import read_run_data
+from rtctl.runtime.record import read_run_data
 
 APT_LINE = "apt-get install -y rt-tests"
 QUANTILES = (50.0, 90.0, 99.0, 99.9)

@@ -4,9 +4,9 @@
     python benchmarks/bench_tick.py --check         # exit 1 if a target is missed
     python benchmarks/bench_tick.py --json out.json --ticks 20000 --rounds 10
 
-What it times is the real tick, ``rtctl.loop.Loop._tick``, of a loop built as ``rtctl run``
+What it times is the real tick, ``rtctl.runtime.loop.Loop._tick``, of a loop built as ``rtctl run``
 builds it (``rtctl.assemble``: backend, safety, MPC controller; a real
-``rtctl.record.Recorder`` with its writer process, in a temp dir), for rig configs derived
+``rtctl.runtime.record.Recorder`` with its writer process, in a temp dir), for rig configs derived
 from ``config/sim.yaml`` with 2, 8 and 16 chambers (copies of its upper chamber, distinct
 sensor/output channels, sides alternating upper/lower) and an experiment that holds the
 work point and then steps the setpoint 4.6 / 4.2 / 4.4 kgf/cm^2 gauge. The sim runs in fast
@@ -49,9 +49,9 @@ sys.path.insert(0, str(ROOT))
 from rtctl.assemble import backend_for, controller_for, safety_for  # noqa: E402
 from rtctl.config import load_rig  # noqa: E402
 from rtctl.experiment import load_experiment  # noqa: E402
-from rtctl.loop import Loop, LoopSettings  # noqa: E402
+from rtctl.runtime.loop import Loop, LoopSettings  # noqa: E402
 from rtctl.plant import plan  # noqa: E402
-from rtctl.record import Recorder  # noqa: E402
+from rtctl.runtime.record import Recorder  # noqa: E402
 
 SIM_YAML = ROOT / "config" / "sim.yaml"
 TARGET_P50_2_US = 20.0

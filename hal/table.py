@@ -1,7 +1,7 @@
 """Time tables from CSV files: ``t_s,value`` rows, as a spreadsheet or a logger writes them.
 
 One reader for every table a rig or an experiment gives as a file (the recorded piston
-velocity of ``hal.motion``, the setpoint segments of ``rtctl.profile``), so that every such
+velocity of ``hal.motion``, the setpoint segments of ``rtctl.control.profile``), so that every such
 file accepts the same things (a header row, blank lines, a spreadsheet's byte-order mark,
 quoted cells) and every bad one gets the same kind of message: the file, the row and what
 is expected.

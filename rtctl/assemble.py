@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from hal.interface import Backend
 from rtctl.config import RigConfig
-from rtctl.control import Controller, OpenLoop
+from rtctl.control.pressure import Controller, OpenLoop
 from rtctl.experiment import LoadedExperiment
 from rtctl.plant import ChamberPlan, io_config, make_backend
-from rtctl.safety import Safety, SafetyLimits
+from rtctl.runtime.safety import Safety, SafetyLimits
 
 __all__ = ["backend_for", "safety_for", "controller_for"]
 

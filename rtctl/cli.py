@@ -115,13 +115,13 @@ def cmd_vent(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from rtctl.report import export_main
+    from rtctl.analysis.report import export_main
 
     return export_main(args.run, args.csv)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from rtctl.report import plot_runs
+    from rtctl.analysis.report import plot_runs
 
     out = args.out or str(Path(args.runs[0]) / ("plot.png" if len(args.runs) == 1 else "overlay.png"))
     print(plot_runs(args.runs, out))
@@ -152,13 +152,13 @@ def cmd_simcard(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from rtctl.status import status_main
+    from rtctl.runtime.status import status_main
 
     return status_main(args)
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from rtctl.identify import identify_main
+    from rtctl.analysis.identify import identify_main
 
     return identify_main(args.run, args.json)
 
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_simcard)
 
     c = sub.add_parser("status", help="state, pressures, faults and timing of a running rtctl, from its socket")
-    from rtctl.status import add_arguments  # standard library only: cheap to import
+    from rtctl.runtime.status import add_arguments  # standard library only: cheap to import
 
     add_arguments(c)
     c.set_defaults(func=cmd_status)

@@ -21,18 +21,10 @@ import yaml
 from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, Tag, ValidationError,
                       ValidationInfo)
 
+from rtctl.errors import ConfigError
 from rtctl.units import P_ATM, parse_pressure, parse_pressure_delta
 
 __all__ = ["ConfigError", "RigConfig", "load_rig", "load_yaml", "validate", "check_file"]
-
-
-class ConfigError(Exception):
-    """Bad input. ``str()`` is the one line shown to the user (exit status 2)."""
-
-    def __init__(self, file: str | Path, path: str, message: str, line: int | None = None):
-        self.file, self.path, self.message, self.line = str(file), path, message, line
-        where = f"{self.file}:{line}" if line else self.file
-        super().__init__(f"{where}: {path}: {message}" if path else f"{where}: {message}")
 
 
 # --------------------------------------------------------------------------- field types

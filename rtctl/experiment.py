@@ -1,6 +1,6 @@
 """Experiment files: what to run against a rig config, validated as strictly as the rig.
 
-An experiment names its setpoint profile per chamber (segments, see ``rtctl.profile``),
+An experiment names its setpoint profile per chamber (segments, see ``rtctl.control.profile``),
 optional MPC and model overrides, and, on the sim only, piston motion and scheduled
 faults. Everything is parsed into typed objects before the rig is touched.
 """
@@ -19,7 +19,7 @@ from hal.motion import Chirp, Held, Motion, Sinusoid, load_velocity_csv
 from rtctl.config import (ChamberModelCfg, ConfigError, Delta, NonNegative, Positive, Pressure, RigConfig, Strict,
                           _fmt, _semantics, line_of, load_rig, load_yaml, validate)
 from rtctl.plant import chamber_models
-from rtctl.profile import Profile, Segment, load_setpoint_csv
+from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
 
 __all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve"]

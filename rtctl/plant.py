@@ -7,7 +7,6 @@ Not real-time: runs once, before the loop starts. Everything that can be precomp
 from __future__ import annotations
 
 import multiprocessing as mp
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,8 +17,9 @@ from hal.physics import KGF_CM2, L_PER_S_BAR, ChamberGeometry, Gas, Orifice, Pro
 from hal.rig import SimChamber, SimRig
 from hal.sim import SimBackend, SimOptions
 from rtctl.config import ConfigError, FirstOrderModel, RigConfig, SimCfg, StateSpaceModel
-from rtctl.linearize import ChamberModel, linearize_chamber
-from rtctl.mpc import MpcDesign, design_mpc, first_order_ss
+from rtctl.control.linearize import ChamberModel, linearize_chamber
+from rtctl.control.pressure import ChamberPlan
+from rtctl.control.mpc import MpcDesign, design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "chamber_models", "plan",
            "plan_isolated", "io_config", "sim_rig", "make_backend"]
@@ -47,18 +47,6 @@ def geometry_of(cfg: RigConfig, name: str) -> ChamberGeometry:
     volume = ch.volume_l * 1e-3
     return ChamberGeometry(area_m2=volume / (ch.half_length_mm * 1e-3), volume_m3=volume,
                            side=+1 if ch.side == "upper" else -1)
-
-
-@dataclass(frozen=True)
-class ChamberPlan:
-    """One chamber ready to control: its linear model, MPC design and limits (SI)."""
-
-    name: str
-    model: ChamberModel
-    A: np.ndarray  # continuous-time model, input V about u0, output Pa about work point
-    B: np.ndarray
-    C: np.ndarray
-    design: MpcDesign
 
 
 def _model_of(cfg: RigConfig, name: str) -> tuple[ChamberModel, np.ndarray, np.ndarray, np.ndarray]:

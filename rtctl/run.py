@@ -5,7 +5,7 @@ The run folder ``runs/<UTC timestamp>-<experiment>/`` (or ``--out DIR``) holds:
 ``resolved.json`` (the config and experiment as run, SI), ``gains.json``, ``run.json``
 (versions, host, backend), ``events.jsonl`` and ``summary.json``.
 
-Not real-time: this is the set-up and tear-down around ``rtctl.loop``; it runs on the
+Not real-time: this is the set-up and tear-down around ``rtctl.runtime.loop``; it runs on the
 main thread, which handles the signals, while the loop thread runs the tick.
 """
 
@@ -28,18 +28,19 @@ from pathlib import Path
 import numpy as np
 
 from hal.interface import BackendError
-from rtctl import __version__, log
+from rtctl import __version__
+from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
 from rtctl.assemble import backend_for, controller_for, safety_for
 from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
-from rtctl.loop import Loop, LoopSettings
-from rtctl.metrics import chamber_metrics
-from rtctl.notify import Notifier, NotifyThread
+from rtctl.runtime.loop import Loop, LoopSettings
+from rtctl.analysis.metrics import chamber_metrics
+from rtctl.runtime.notify import Notifier, NotifyThread
 from rtctl.plant import gains_json, plan_isolated
-from rtctl.record import Recorder, read_run_data
-from rtctl.safety import Safety
-from rtctl.status import StatusError, StatusServer, loop_snapshot, server_path
-from rtctl.timing import name_thread
+from rtctl.runtime.record import Recorder, read_run_data
+from rtctl.runtime.safety import Safety
+from rtctl.runtime.status import StatusError, StatusServer, loop_snapshot, server_path
+from rtctl.runtime.timing import name_thread
 
 __all__ = ["RunRequest", "prepare", "execute"]
 
@@ -243,7 +244,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
             print(f"rtctl: {run_dir / 'summary.json'}: cannot write: {exc.strerror or exc}", file=sys.stderr)
         if recorder.written:
             try:
-                from rtctl.report import plot_runs
+                from rtctl.analysis.report import plot_runs
 
                 plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere)
             except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal

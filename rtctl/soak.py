@@ -10,7 +10,7 @@ Exit status: 0 it held up; 1 a fault, a lost row, RSS growth above the limit or 
 that did not end as asked; 2 bad input (one line). The daemon is never left running.
 
 Not real-time: a supervisor of a subprocess. Standard library only at import (cheap for
-the CLI's parser); the run data is read with ``rtctl.record`` at the end.
+the CLI's parser); the run data is read with ``rtctl.runtime.record`` at the end.
 """
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ def soak_main(args: argparse.Namespace) -> int:
 def _watch(proc: subprocess.Popen, out: Path, soak_s: float, every_s: float, report: dict) -> int:
     """While the daemon runs: status queries and the two RSS samples. Returns 2 if it refused
     its input, else 0 (failures go into the report)."""
-    from rtctl.status import StatusError, query
+    from rtctl.runtime.status import StatusError, query
 
     fail = report["failures"].append
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -281,7 +281,7 @@ def _read_results(out: Path, report: dict) -> None:
             fail(f"{s['rows_dropped']} rows dropped by the recorder")
     tdms = out / "data.tdms"
     try:
-        from rtctl.record import STATE_CODES, read_run_data
+        from rtctl.runtime.record import STATE_CODES, read_run_data
 
         d = read_run_data(tdms)
         report["file_bytes"] = tdms.stat().st_size

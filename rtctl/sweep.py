@@ -29,7 +29,7 @@ lies on the plateau, a few Pa deep. With ``--preview full`` (the setpoint known 
 Hp, the paper's Eq. 37) large alphas swing the law ahead of a step, each Hp has a minimum,
 and it moves to smaller alpha as Hp grows, as the paper's Fig. 8 says.
 
-The run of one point is the same tick as ``rtctl run --sim --fast`` (``rtctl.loop.Loop``
+The run of one point is the same tick as ``rtctl run --sim --fast`` (``rtctl.runtime.loop.Loop``
 with the controller and safety of ``rtctl.run``), with an in-memory collector in place of
 the TDMS recorder. Not real-time: a batch tool.
 """
@@ -224,7 +224,7 @@ class _Collector:
     error = None
 
     def __init__(self, chambers, rows: int) -> None:
-        from rtctl.record import columns_for
+        from rtctl.runtime.record import columns_for
 
         cols = columns_for(chambers)
         self._src = [cols.index("tick"), cols.index("state")]
@@ -245,7 +245,7 @@ class _Collector:
     def norms(self, every: int) -> list[float]:
         """||p - r||_2 of each chamber over the rows of every ``every``-th tick while the loop
         was starting or running (Pa). Not real-time safe (after the run)."""
-        from rtctl.record import STATE_CODES
+        from rtctl.runtime.record import STATE_CODES
 
         buf, w, n, running = self._buf, self.width, (self.width - 2) // 2, STATE_CODES["running"]
         sums = [0.0] * n
@@ -293,7 +293,7 @@ def run_point(rig: RigConfig, data: dict, node, exp_path: str | Path, Hp: int, H
 
 def _run(exp, plans: dict, names: list, duration_s: float, row: dict) -> None:
     from rtctl.assemble import backend_for, controller_for, safety_for
-    from rtctl.loop import Loop, LoopSettings
+    from rtctl.runtime.loop import Loop, LoopSettings
 
     cfg = exp.rig
     row["stable"] = stable = all(plans[n].design.stable for n in names)

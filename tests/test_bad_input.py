@@ -155,7 +155,7 @@ def test_a_good_setpoint_csv_is_followed(tmp_path):
                                     b"1.0,\"4.6 kgf/cm2 gauge\"\n1.5,4.6 kgf/cm2 gauge\n")
     out = tmp_path / "out"
     assert main(["run", "--sim", "--fast", "--experiment", str(exp), "--out", str(out)]) == 0
-    from rtctl.record import read_run_data
+    from rtctl.runtime.record import read_run_data
     data = read_run_data(out / "data.tdms")
     t, sp = data["t_s"], data["upper.setpoint_pa"]
     kgf, atm = 98066.5, 101325.0

@@ -122,7 +122,7 @@ def test_kill_9_then_rtctl_vent_leaves_the_card_at_the_safe_commands(tmp_path, s
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
     # The data written so far still opens (at most the last 0.1 s lost).
-    from rtctl.record import read_run_data
+    from rtctl.runtime.record import read_run_data
     rows = len(read_run_data(out / "data.tdms")["t_s"])
     assert rows >= 100      # 2 s at 100 Hz, less the 0.1 s block being filled
     # The card held the last commands after the process died: the pressure is still up.

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from conftest import read_or_empty, signal_after, start_run, wait_for
-from rtctl.record import read_run_data
+from rtctl.runtime.record import read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"

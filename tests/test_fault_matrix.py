@@ -26,7 +26,7 @@ import numpy as np
 
 from conftest import small_tmpfs, wait_for
 from hal.faults import FAULT_KINDS
-from rtctl.record import STATE_CODES, read_run_data
+from rtctl.runtime.record import STATE_CODES, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -94,7 +94,7 @@ def socket_of(out: Path) -> str | None:
 
 
 def status_tick(sock: str) -> dict:
-    from rtctl.status import query
+    from rtctl.runtime.status import query
 
     return query(sock, timeout=5.0)
 

@@ -15,7 +15,7 @@ import pytest
 
 from hal.faults import FAULT_KINDS
 from hal.physics import KGF_CM2, P_ATM
-from rtctl.record import STATE_CODES, read_run_data
+from rtctl.runtime.record import STATE_CODES, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"

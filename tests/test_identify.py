@@ -26,7 +26,7 @@ def step_run(tmp_path_factory):
 
 
 def test_an_open_loop_run_follows_the_commands(step_run):
-    from rtctl.record import read_run_data
+    from rtctl.runtime.record import read_run_data
     d = read_run_data(step_run / "data.tdms")
     s = json.loads((step_run / "summary.json").read_text())
     assert s["open_loop"] is True and s["end_reason"] == "completed"

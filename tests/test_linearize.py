@@ -1,4 +1,4 @@
-"""Tests for rtctl.linearize (the paper's Eqs. 14-18 and Sec. 5.4)."""
+"""Tests for rtctl.control.linearize (the paper's Eqs. 14-18 and Sec. 5.4)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from hal.physics import (
     phi,
     pressure_rate,
 )
-from rtctl.linearize import ChamberModel, linearize_chamber, work_point_input
+from rtctl.control.linearize import ChamberModel, linearize_chamber, work_point_input
 
 P0 = 4.4 * KGF_CM2 + P_ATM  # the paper's work point, 4.4 kgf/cm^2 gauge
 

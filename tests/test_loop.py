@@ -1,4 +1,4 @@
-"""rtctl.loop.Loop on the sim: order of the tick, counts, overruns without bursts, an
+"""rtctl.runtime.loop.Loop on the sim: order of the tick, counts, overruns without bursts, an
 exception inside the tick still ends vented."""
 
 import time
@@ -6,11 +6,11 @@ from pathlib import Path
 
 
 from rtctl.config import load_rig
-from rtctl.control import Controller
+from rtctl.control.pressure import Controller
 from rtctl.experiment import load_experiment
-from rtctl.loop import Loop, LoopSettings
+from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.plant import io_config, make_backend, plan
-from rtctl.safety import Safety, SafetyLimits
+from rtctl.runtime.safety import Safety, SafetyLimits
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -177,7 +177,7 @@ def test_other_threads_may_break_in_only_while_the_loop_waits(tmp_path):
     thread may force the lock away mid-tick); restored when the run ends."""
     import sys
 
-    from rtctl.loop import SWITCH_TICK_S, SWITCH_WAIT_S
+    from rtctl.runtime.loop import SWITCH_TICK_S, SWITCH_WAIT_S
 
     for fast in (False, True):      # on demand: the loop sleeps; fast sim: the read is the wait
         seen = {"read": set(), "write": set()}

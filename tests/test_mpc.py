@@ -1,4 +1,4 @@
-"""Tests of rtctl.mpc: what a user of the pressure loop notices.
+"""Tests of rtctl.control.mpc: what a user of the pressure loop notices.
 
 Reference numbers are computed here (by hand or with an independent formula), never copied
 from the module's output. Paper: K = 2.22 (kgf/cm^2)/V, T = 0.7191 s, Ts = 0.05 s,
@@ -14,8 +14,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from rtctl.gainlaw import CommandHorizon, GainLaw
-from rtctl.mpc import (
+from rtctl.control.gainlaw import CommandHorizon, GainLaw
+from rtctl.control.mpc import (
     PA_PER_KGF_CM2, augment_input_delay, c2d_zoh,
     closed_loop_poles, design_mpc, first_order_ss, mpc_gain, prediction_matrices,
     weight_matrices,
@@ -396,8 +396,8 @@ def test_every_public_argument_is_documented():
     import inspect
     import re
 
-    import rtctl.gainlaw as gainlaw
-    import rtctl.mpc as mpc
+    import rtctl.control.gainlaw as gainlaw
+    import rtctl.control.mpc as mpc
     for mod, name in [(m, n) for m in (mpc, gainlaw) for n in m.__all__]:
         obj = getattr(mod, name)
         if not callable(obj) or name == "MpcDesign":

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from rtctl.notify import Notifier, NotifyThread, status_line
+from rtctl.runtime.notify import Notifier, NotifyThread, status_line
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.record import columns_for, read_run_data
+from rtctl.runtime.record import columns_for, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,7 +12,7 @@ import pytest
 
 from hal.physics import KGF_CM2, P_ATM
 from conftest import read_or_empty, signal_after, small_tmpfs, start_run
-from rtctl.record import STATE_CODES, read_run_data
+from rtctl.runtime.record import STATE_CODES, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"

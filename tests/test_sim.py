@@ -2,7 +2,7 @@
 
 Expectations are computed here from the paper's equations and the config's numbers, not
 copied from the code's output: the physics tests integrate ``hal.rig`` and compare it with
-``rtctl.linearize`` (an independent, analytic route) or with closed forms written out below.
+``rtctl.control.linearize`` (an independent, analytic route) or with closed forms written out below.
 """
 
 from __future__ import annotations

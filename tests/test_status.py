@@ -13,9 +13,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from rtctl.status import (StatusError, StatusServer, StatusUnavailable, add_arguments, default_socket,
+from rtctl.runtime.status import (StatusError, StatusServer, StatusUnavailable, add_arguments, default_socket,
                           format_status, histogram_summary, loop_snapshot, query, server_path, status_main)
-from rtctl.timing import Histogram
+from rtctl.runtime.timing import Histogram
 
 SNAP = {"state": "running", "fault": None, "t_s": 1.5, "tick": 1500,
         "pressures_pa": {"upper": 533000.0, "lower": math.nan}, "setpoints_pa": {"upper": 533000.0, "lower": 533000.0},

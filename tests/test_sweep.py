@@ -13,7 +13,7 @@ import pytest
 
 from rtctl import sweep
 from rtctl.config import ConfigError
-from rtctl.record import STATE_CODES, read_run_data
+from rtctl.runtime.record import STATE_CODES, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"

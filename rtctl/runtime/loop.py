@@ -18,10 +18,10 @@ import threading
 from dataclasses import dataclass
 
 from hal.interface import Backend, BackendError, LateSample
-from rtctl.control import Controller
-from rtctl.record import STATE_CODES, Recorder
-from rtctl.safety import Safety
-from rtctl.timing import Histogram, RealtimeReport, make_realtime, name_thread, now, release_realtime, wait_until
+from rtctl.control.pressure import Controller
+from rtctl.runtime.record import STATE_CODES, Recorder
+from rtctl.runtime.safety import Safety
+from rtctl.runtime.timing import Histogram, RealtimeReport, make_realtime, name_thread, now, release_realtime, wait_until
 
 __all__ = ["LoopSettings", "Loop"]
 

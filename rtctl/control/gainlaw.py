@@ -1,6 +1,6 @@
 """The MPC law at run time (paper Eqs. 37-44): the command horizon and the gain law.
 
-Split from :mod:`rtctl.mpc`, which designs the gain (numpy/scipy, once, before the loop):
+Split from :mod:`rtctl.control.mpc`, which designs the gain (numpy/scipy, once, before the loop):
 this module is what runs every MPC step. It works on plain Python floats (numpy costs more
 than it saves at this size, see NOTES.md), and :meth:`CommandHorizon.push` and
 :meth:`GainLaw.step` are real-time safe.
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from rtctl.mpc import MpcDesign, _int, _vec
+from rtctl.control.mpc import MpcDesign, _int, _vec
 
 __all__ = ["CommandHorizon", "GainLaw"]
 

@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Callable, Mapping
 
-from rtctl.timing import name_thread
+from rtctl.runtime.timing import name_thread
 
 __all__ = ["Notifier", "NotifyThread", "status_line"]
 

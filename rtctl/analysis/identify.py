@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import curve_fit
 
-from rtctl.config import ConfigError
-from rtctl.report import load_run
+from rtctl.errors import ConfigError
+from rtctl.analysis.report import load_run
 
 __all__ = ["find_steps", "fit_step", "identify", "identify_main"]
 

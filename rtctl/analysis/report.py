@@ -13,8 +13,8 @@ from typing import Sequence, TextIO
 
 import numpy as np
 
-from rtctl.config import ConfigError
-from rtctl.record import GROUP, STATE_CODES, columns_for, read_run_data
+from rtctl.errors import ConfigError
+from rtctl.runtime.record import GROUP, STATE_CODES, columns_for, read_run_data
 
 __all__ = ["load_run", "export_csv", "plot_runs"]
 

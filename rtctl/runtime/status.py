@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from rtctl.timing import name_thread
+from rtctl.runtime.timing import name_thread
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
            "server_path", "default_socket", "query", "format_status", "status_main", "add_arguments"]
@@ -49,7 +49,7 @@ class StatusUnavailable(StatusError):
 
 # --------------------------------------------------------------------------- snapshot
 def histogram_summary(h, chunk: int = 256) -> dict[str, float | int | None]:
-    """p50/p99/p999/max (us) and count of a :class:`rtctl.timing.Histogram`.
+    """p50/p99/p999/max (us) and count of a :class:`rtctl.runtime.timing.Histogram`.
 
     Same values as ``Histogram.percentile``, in small steps: ``sum`` over ``chunk`` bins at
     a time (a few microseconds of C each), and only up to the largest value seen, so that
@@ -82,7 +82,7 @@ def histogram_summary(h, chunk: int = 256) -> dict[str, float | int | None]:
 
 
 def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
-    """The snapshot function for :class:`StatusServer` over a :class:`rtctl.loop.Loop`.
+    """The snapshot function for :class:`StatusServer` over a :class:`rtctl.runtime.loop.Loop`.
 
     Reads the loop's public counters, ``safety.state``/``fault``, ``last_sample``,
     ``controller.names``/``setpoint_pa``, ``backend.last_commands()`` and the two

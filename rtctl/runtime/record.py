@@ -33,7 +33,7 @@ import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
 from nptdms.log import log_manager as _nptdms_log
 
-from rtctl.timing import name_thread
+from rtctl.runtime.timing import name_thread
 
 __all__ = ["Recorder", "columns_for", "read_run_data", "GROUP", "STATE_CODES"]
 

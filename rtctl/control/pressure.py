@@ -9,20 +9,36 @@ hardware (ros2_control): it maps a Sample to valve commands.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
-from hal.interface import Sample
-from rtctl.gainlaw import GainLaw
-from rtctl.plant import ChamberPlan
-from rtctl.profile import Profile
+import numpy as np
 
-__all__ = ["Controller", "OpenLoop", "velocity_feedforward"]
+from hal.interface import Sample
+from rtctl.control.gainlaw import GainLaw
+from rtctl.control.linearize import ChamberModel
+from rtctl.control.mpc import MpcDesign
+from rtctl.control.profile import Profile
+
+__all__ = ["ChamberPlan", "Controller", "OpenLoop", "velocity_feedforward"]
+
+
+@dataclass(frozen=True)
+class ChamberPlan:
+    """One chamber ready to control: its linear model, MPC design and limits (SI)."""
+
+    name: str
+    model: ChamberModel
+    A: np.ndarray  # continuous-time model, input V about u0, output Pa about work point
+    B: np.ndarray
+    C: np.ndarray
+    design: MpcDesign
 
 
 def velocity_feedforward(gain_v_per_m_s: float, v_m_s: float) -> float:
     """Sec. 5.4: du_ff = (T/K) n p0 (dV/dt)/V = gain * v, cancelling the volume-change term.
 
-    ``gain`` (V per m/s, signed per chamber) comes from ``rtctl.linearize``; a non-finite
+    ``gain`` (V per m/s, signed per chamber) comes from ``rtctl.control.linearize``; a non-finite
     velocity (sensor not wired or dropped out) gives no feed-forward. Real-time safe.
     """
     return gain_v_per_m_s * v_m_s if v_m_s == v_m_s and abs(v_m_s) != math.inf else 0.0

@@ -4,7 +4,7 @@ Everything is in deviation variables around the work point: x = p - p0 (Pa),
 u = volts - u0 (V). The design functions (numpy/scipy) run once, before the loop starts
 (the daemon runs them in a child process, so that it never maps scipy);
 the per-MPC-step, real-time part that applies the gain (Eqs. 37-44) is
-:mod:`rtctl.gainlaw`.
+:mod:`rtctl.control.gainlaw`.
 """
 
 from __future__ import annotations
