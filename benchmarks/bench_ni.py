@@ -39,7 +39,7 @@ from nidaqmx.stream_writers import AnalogMultiChannelWriter
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from hal.interface import IoConfig, PressureChannel, PressureScaling, ValveChannel, VelocityChannel  # noqa: E402
+from hal.interface import IoConfig, PressureChannel, PressureScaling, SensorChannel, ValveChannel  # noqa: E402
 from hal.ni import NiBackend, NiOptions  # noqa: E402
 
 DEVICE = "Dev1"
@@ -51,7 +51,7 @@ def make_io(heartbeat: bool) -> IoConfig:
         pressures=(PressureChannel("upper", "ai0", SCALING), PressureChannel("lower", "ai1", SCALING)),
         valves=(ValveChannel("upper", "ao0", 0.0, 10.0, 0.0, 5.0), ValveChannel("lower", "ao1", 0.0, 10.0, 0.0, 5.0)),
         rate_hz=1000.0,
-        velocity=VelocityChannel("ai2", gain_m_s_per_v=0.1),
+        velocity=SensorChannel("ai2", gain_per_v=0.1),
         heartbeat_line=f"{DEVICE}/port0/line0" if heartbeat else None,
     )
 

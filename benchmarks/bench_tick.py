@@ -74,6 +74,9 @@ def rig_yaml(n: int, workdir: Path) -> Path:
         data["chambers"][f"c{i:02d}"] = ch
     if data.get("velocity"):
         data["velocity"]["channel"] = f"ai{n}"
+    for key in ("strut", "payload_velocity", "payload_accel", "base_accel", "stroke"):   # chambers only
+        data.pop(key, None)
+    data["limits"].pop("max_stroke_mm", None)
     path = workdir / f"rig{n}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path

@@ -39,34 +39,56 @@ mpc:                       # Sec. 5.1: the paper's choice
   H: 1.0                   # model-error correction gain (Eq. 38)
   preview_steps: 1         # setpoint lookahead (Eq. 37), MPC steps; Hp = the full window
 
+# The strut's geometry (as config/sim.yaml, which explains how f_n = 2.04 Hz follows): bore
+# 50 cm2, rod 25 cm2, 1.106 L per chamber with its reservoir. Measure your strut's and put
+# them here: the outer loop's force split and air-spring pressures use them.
 chambers:
   upper:
-    side: upper            # volume grows with stroke
+    side: upper            # above the piston, around the rod: shrinks as the strut extends
     volume_l: 1.106
-    half_length_mm: 19.0
+    area_cm2: 25.0         # bore minus rod
     work_point: 4.4 kgf/cm2 gauge
     model: {source: physics}
     limits_v: [0.0, 10.0]
     sensor: {channel: ai0, range_v: [0.0, 10.0], pressure_range: [0 kPa abs, 1000 kPa abs]}
     output: {channel: ao0, safe_v: 0.0, rest_v: 5.0}
   lower:
-    side: lower            # volume shrinks with stroke
+    side: lower            # under the piston, carries the payload: grows as the strut extends
     volume_l: 1.106
-    half_length_mm: 19.0
+    area_cm2: 50.0
     work_point: 4.4 kgf/cm2 gauge
     model: {source: physics}
     limits_v: [0.0, 10.0]
     sensor: {channel: ai1, range_v: [0.0, 10.0], pressure_range: [0 kPa abs, 1000 kPa abs]}
     output: {channel: ao1, safe_v: 0.0, rest_v: 5.0}
 
-velocity:
+strut:                     # the payload on the strut (Fig. 1)
+  payload_kg: 110.0        # the work points must carry it: rtctl check says what they carry
+  damping_n_s_per_m: 141.0 # the oil damper, orifices open (zeta 0.05 with Eq. 4's k)
+  stroke_limit_mm: 20.0    # the mechanical end stops
+
+velocity:                  # the stroke rate ds/dt, for the velocity compensation of Sec. 5.4
   channel: ai2
   gain_m_s_per_v: 0.05     # 0.5 m/s full scale at 10 V
   compensation: true       # velocity feed-forward (Sec. 5.4)
 
+payload_velocity:          # geophone on the payload (with its amplifier): the outer loop's feedback
+  channel: ai3
+  gain_m_s_per_v: 0.025
+# payload_accel: {channel: ai3, gain_m_s2_per_v: 0.5}   # or an accelerometer (isolation.sensor)
+
+base_accel:                # accelerometer on the base: for rtctl transmissibility
+  channel: ai4
+  gain_m_s2_per_v: 0.5
+
+stroke:                    # LVDT across the strut: payload minus base
+  channel: ai5
+  gain_mm_per_v: 2.5
+
 limits:
   max_pressure: 5.8 kgf/cm2 gauge
   min_pressure: -0.2 kgf/cm2 gauge   # a little below atmosphere: noise at rest must not trip it
+  max_stroke_mm: 15.0      # vent beyond this (armed once the payload has been lifted inside it)
 
 ni:
   device: PXI1Slot2        # as NI MAX names the card

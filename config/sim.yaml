@@ -1,6 +1,8 @@
 # rtctl rig config: the simulated rig, what `rtctl run --sim` uses.
-# Its physics are the paper's rig as reconstructed in NOTES.md, so each chamber
-# linearises to K = 2.22 kgf/cm^2/V, T = 0.7191 s at 4.4 kgf/cm^2 gauge.
+# Its chambers are the paper's as reconstructed in NOTES.md, so each linearises to
+# K = 2.22 kgf/cm^2/V, T = 0.7191 s at 4.4 kgf/cm^2 gauge. A 110 kg payload sits on the
+# strut (see `strut:`); it rides free when an experiment gives `isolation:` or `excitation:`,
+# and the piston is clamped (or driven by `motion:`) otherwise.
 # Pressures carry unit and reference ("abs" or "gauge"); other keys name their unit.
 kind: rig
 name: sim-isolator
@@ -37,34 +39,65 @@ mpc:                       # Sec. 5.1: the paper's choice
   H: 1.0                   # model-error correction gain (Eq. 38)
   preview_steps: 1         # setpoint lookahead (Eq. 37), MPC steps; Hp = the full window
 
+# The strut's geometry. Bore 80 mm (50 cm^2) under the piston; the rod (56 mm, 25 cm^2)
+# takes half of the upper side. Each chamber holds 1.106 L with its reservoir, so its
+# effective length l0 = V / A is 221 mm (lower) and 442 mm (upper). At the work point both
+# chambers hold 4.4 kgf/cm2 gauge, and Eq. 3 in gauge pressure carries
+#   m g = 4.4 kgf/cm2 x (50 - 25) cm2 = 110 kgf: the payload of strut.payload_kg.
+# Eq. 4 at mid-stroke: k = n p0 (A_lower / l_lower + A_upper / l_upper)
+#   = 1.2 x 532,818 Pa x (50e-4 / 0.2212 + 25e-4 / 0.4424) m = 18,066 N/m, so
+#   f_n = sqrt(k / m) / (2 pi) = sqrt(18,066 / 110) / (2 pi) = 2.04 Hz,
+# where pneumatic isolators have it (1-5 Hz). A lower f_n needs more volume per area (a
+# bigger reservoir), which also slows the chamber; a higher one outruns the MPC (README).
 chambers:
   upper:
-    side: upper            # volume grows with stroke
+    side: upper            # above the piston, around the rod: shrinks as the strut extends
     volume_l: 1.106
-    half_length_mm: 19.0
+    area_cm2: 25.0         # bore minus rod
     work_point: 4.4 kgf/cm2 gauge
     model: {source: physics}
     limits_v: [0.0, 10.0]
     sensor: {channel: ai0, range_v: [0.0, 10.0], pressure_range: [0 kPa abs, 1000 kPa abs]}
     output: {channel: ao0, safe_v: 0.0, rest_v: 5.0}
   lower:
-    side: lower            # volume shrinks with stroke
+    side: lower            # under the piston, carries the payload: grows as the strut extends
     volume_l: 1.106
-    half_length_mm: 19.0
+    area_cm2: 50.0
     work_point: 4.4 kgf/cm2 gauge
     model: {source: physics}
     limits_v: [0.0, 10.0]
     sensor: {channel: ai1, range_v: [0.0, 10.0], pressure_range: [0 kPa abs, 1000 kPa abs]}
     output: {channel: ao1, safe_v: 0.0, rest_v: 5.0}
 
-velocity:
+strut:                     # the payload on the strut (Fig. 1)
+  payload_kg: 110.0        # what the work points carry (above); rtctl check holds them to it
+  # The oil damper (the upper, oil-filled chambers of Fig. 1, orifices open):
+  #   zeta = c / (2 sqrt(k m)) = 141 / (2 sqrt(18,066 x 110)) = 0.05.
+  # The chambers' bleed adds its own loss: the passive strut measures zeta of about 0.08.
+  damping_n_s_per_m: 141.0
+  stroke_limit_mm: 20.0    # the mechanical end stops, at +/- 20 mm
+
+velocity:                  # the stroke rate ds/dt, for the velocity compensation of Sec. 5.4
   channel: ai2
   gain_m_s_per_v: 0.05     # 0.5 m/s full scale at 10 V
   compensation: true       # velocity feed-forward (Sec. 5.4)
 
+payload_velocity:          # geophone on the payload: the outer loop's rate feedback
+  channel: ai3
+  gain_m_s_per_v: 0.025    # 40 V per m/s (with its amplifier): 0.25 m/s full scale
+
+base_accel:                # accelerometer on the base: for the transmissibility
+  channel: ai4
+  gain_m_s2_per_v: 0.5     # 2 V per m/s^2: 5 m/s^2 full scale
+
+stroke:                    # LVDT across the strut: payload minus base
+  channel: ai5
+  gain_mm_per_v: 2.5       # +/- 25 mm over +/- 10 V
+
 limits:
   max_pressure: 5.8 kgf/cm2 gauge
   min_pressure: -0.2 kgf/cm2 gauge   # a little below atmosphere: noise at rest must not trip it
+  max_stroke_mm: 15.0      # vent beyond this, before the end stops
 
 safety:                    # a bench PC shares its cores; config/rig.yaml keeps the strict defaults
   overrun_consecutive: 20
@@ -73,6 +106,7 @@ safety:                    # a bench PC shares its cores; config/rig.yaml keeps 
 sim:
   step_s: 0.0005           # internal integration step
   valve_time_constant_s: 0.005
-  noise_pa: 150.0          # sensor noise, 1 sigma
+  noise_pa: 150.0          # pressure sensor noise, 1 sigma
+  sensor_noise: {payload_velocity_m_s: 2.0e-5, base_accel_m_s2: 2.0e-3, stroke_mm: 0.002}
   quantise: true           # 12-bit over the sensor range, as the PXI-6070E gives
   seed: 1

@@ -2,14 +2,16 @@
 
 Each kind is named and documented in ``FAULT_KINDS``; a ``Fault`` is active from ``at_s``
 for ``duration_s`` (``None``: until the end) on one chamber (``None``: all chambers, for
-kinds that concern a chamber). Times are experiment (simulated) seconds.
+kinds that concern a chamber) or, for the sensor kinds, on one of the strut's other
+sensors (``sensor``: a role of ``hal.interface.SENSOR_ROLES``, e.g. ``payload_velocity``;
+its parameter is then in that sensor's SI unit). Times are experiment (simulated) seconds.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["FAULT_KINDS", "Fault"]
+__all__ = ["FAULT_KINDS", "SENSOR_KINDS", "Fault"]
 
 #: kind -> (what it does, the parameter it takes or None)
 FAULT_KINDS: dict[str, tuple[str, str | None]] = {
@@ -25,6 +27,8 @@ FAULT_KINDS: dict[str, tuple[str, str | None]] = {
 }
 
 _CHAMBER_KINDS = {"sensor_dropout", "sensor_stuck", "sensor_spike", "sensor_drift", "valve_stuck"}
+#: Kinds that can hit one of the strut's other sensors instead of a pressure sensor.
+SENSOR_KINDS = ("sensor_dropout", "sensor_stuck", "sensor_spike", "sensor_drift")
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,7 @@ class Fault:
     duration_s: float | None = None
     chamber: str | None = None
     param: float | None = None
+    sensor: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in FAULT_KINDS:
@@ -53,10 +58,16 @@ class Fault:
             raise ValueError(f"fault {self.kind} needs {needs}")
         if self.chamber is not None and self.kind not in _CHAMBER_KINDS:
             raise ValueError(f"fault {self.kind} concerns the whole rig, not a chamber")
+        if self.sensor is not None:
+            if self.kind not in SENSOR_KINDS:
+                raise ValueError(f"fault {self.kind} cannot hit a sensor; sensor faults: {', '.join(SENSOR_KINDS)}")
+            if self.chamber is not None:
+                raise ValueError(f"fault {self.kind}: give a chamber (its pressure sensor) or a sensor, not both")
 
     @property
     def concerns_chamber(self) -> bool:
-        return self.kind in _CHAMBER_KINDS
+        """A fault of a chamber's pressure sensor or valve (not of another sensor)."""
+        return self.kind in _CHAMBER_KINDS and self.sensor is None
 
     def active(self, t: float) -> bool:
         """True while the fault is in force at experiment time ``t``. Real-time safe."""

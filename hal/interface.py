@@ -8,8 +8,8 @@ Lifecycle::
     open() -> start() -> read()/write() ... -> stop() -> close()
                    vent() is allowed in every state after open(), from any thread.
 
-Units: pressures in Pa absolute, velocity in m/s, position in m, valve commands in volts,
-time in seconds. ``hal`` imports nothing from ``rtctl``.
+Units: pressures in Pa absolute, velocities in m/s, accelerations in m/s^2, the stroke in m,
+valve commands in volts, time in seconds. ``hal`` imports nothing from ``rtctl``.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ __all__ = [
     "PressureScaling",
     "PressureChannel",
     "ValveChannel",
-    "VelocityChannel",
+    "SensorChannel",
+    "SENSOR_ROLES",
     "IoConfig",
     "Sample",
     "ChannelInfo",
@@ -130,14 +131,37 @@ class ValveChannel:
 
 
 @dataclass(frozen=True)
-class VelocityChannel:
-    """Piston velocity (and optionally position) sensor: ``x = offset + gain * v``."""
+class SensorChannel:
+    """A linear sensor on one analog input: ``value = offset + gain_per_v * volts``.
+
+    ``value`` is in the SI unit of the sensor's role (:data:`SENSOR_ROLES`); ``min_v`` and
+    ``max_v`` are the sensor's valid output range (a reading at either end is saturated).
+    """
 
     physical: str
-    gain_m_s_per_v: float
-    offset_m_s: float = 0.0
+    gain_per_v: float
+    offset: float = 0.0
     min_v: float = -10.0
     max_v: float = 10.0
+
+    def to_si(self, volts: float) -> float:
+        """Volts to the sensor's SI value. Real-time safe."""
+        return self.offset + self.gain_per_v * volts
+
+    def to_volts(self, value: float) -> float:
+        """The sensor's SI value to the volts it would give. Real-time safe."""
+        return (value - self.offset) / self.gain_per_v
+
+
+#: The strut's sensors besides the pressures, in the order backends scan them:
+#: role -> (Sample attribute, SI unit, what it measures).
+SENSOR_ROLES: dict[str, tuple[str, str, str]] = {
+    "velocity": ("velocity_m_s", "m/s", "stroke rate ds/dt, the piston's velocity relative to the base (Sec. 5.4)"),
+    "payload_velocity": ("payload_velocity_m_s", "m/s", "the payload's absolute velocity (geophone)"),
+    "payload_accel": ("payload_accel_m_s2", "m/s^2", "the payload's acceleration (accelerometer)"),
+    "base_accel": ("base_accel_m_s2", "m/s^2", "the base's acceleration (accelerometer)"),
+    "stroke": ("stroke_m", "m", "the stroke, payload minus base displacement (LVDT)"),
+}
 
 
 @dataclass(frozen=True)
@@ -145,20 +169,28 @@ class IoConfig:
     """What a backend must know about the wiring and the loop, whichever backend it is.
 
     ``timing`` is ``"hardware"`` (the card's sample clock paces the loop) or
-    ``"on_demand"`` (software-timed; the loop paces itself).
+    ``"on_demand"`` (software-timed; the loop paces itself). Each sensor of
+    :data:`SENSOR_ROLES` is optional (None: not wired).
     """
 
     pressures: tuple[PressureChannel, ...]
     valves: tuple[ValveChannel, ...]
     rate_hz: float
     timing: Literal["hardware", "on_demand"] = "on_demand"
-    velocity: VelocityChannel | None = None
-    position: VelocityChannel | None = None
+    velocity: SensorChannel | None = None
+    payload_velocity: SensorChannel | None = None
+    payload_accel: SensorChannel | None = None
+    base_accel: SensorChannel | None = None
+    stroke: SensorChannel | None = None
     heartbeat_line: str | None = None
 
     @property
     def chambers(self) -> tuple[str, ...]:
         return tuple(p.chamber for p in self.pressures)
+
+    def sensors(self) -> list[tuple[str, SensorChannel]]:
+        """The wired sensors besides the pressures, (role, channel), in :data:`SENSOR_ROLES` order."""
+        return [(role, ch) for role in SENSOR_ROLES if (ch := getattr(self, role)) is not None]
 
 
 # --------------------------------------------------------------------------- sample
@@ -167,20 +199,25 @@ class Sample:
     """One scan of the sensors. Backends allocate one and refill it on every read.
 
     ``t_s`` is the backend's timestamp of the scan (seconds, monotonic; simulated time on
-    the sim in fast mode). ``velocity_m_s``/``position_m`` are NaN where not wired.
+    the sim in fast mode). Each sensor of :data:`SENSOR_ROLES` has its attribute, NaN where
+    not wired.
     """
 
     t_s: float = 0.0
     pressures_pa: list[float] = field(default_factory=list)
     velocity_m_s: float = math.nan
-    position_m: float = math.nan
+    payload_velocity_m_s: float = math.nan
+    payload_accel_m_s2: float = math.nan
+    base_accel_m_s2: float = math.nan
+    stroke_m: float = math.nan
 
 
 @dataclass(frozen=True)
 class ChannelInfo:
     """One channel the backend drives or reads: its role, name and physical address."""
 
-    role: Literal["pressure", "valve", "velocity", "position", "heartbeat"]
+    role: Literal["pressure", "valve", "velocity", "payload_velocity", "payload_accel", "base_accel", "stroke",
+                  "heartbeat"]
     name: str
     physical: str
 

@@ -1,6 +1,7 @@
 """The NI-DAQmx backend: an E-series card (PXI-6070E) through the official ``nidaqmx`` package.
 
-Tasks: one AI task (pressures, then velocity and position if wired), one AO task (valves),
+Tasks: one AI task (pressures, then the other sensors that are wired, in
+``hal.interface.SENSOR_ROLES`` order), one AO task (valves),
 and, when ``IoConfig.heartbeat_line`` is set, one DO task whose line toggles on every
 successful ``write()`` (for an external watchdog relay; E-series cards have no DAQmx
 watchdog). The loop path uses the stream classes (``read_one_sample``/``write_one_sample``,
@@ -41,6 +42,7 @@ from nidaqmx.stream_readers import AnalogMultiChannelReader
 from nidaqmx.stream_writers import AnalogMultiChannelWriter, DigitalSingleChannelWriter
 
 from .interface import (
+    SENSOR_ROLES,
     Backend,
     BackendError,
     ChannelError,
@@ -162,10 +164,9 @@ class NiBackend(Backend):
         dev = options.device
         full = lambda p: p if "/" in p else f"{dev}/{p}"  # noqa: E731
         self._ai_roles: list[tuple[str, str, str]] = [("pressure", p.chamber, full(p.physical)) for p in io.pressures]
-        if io.velocity is not None:
-            self._ai_roles.append(("velocity", "velocity", full(io.velocity.physical)))
-        if io.position is not None:
-            self._ai_roles.append(("position", "position", full(io.position.physical)))
+        self._ai_roles += [(role, role, full(ch.physical)) for role, ch in io.sensors()]
+        # Per other sensor, in scan order: (Sample attribute, offset, gain)
+        self._sensor_scale = [(SENSOR_ROLES[role][0], ch.offset, ch.gain_per_v) for role, ch in io.sensors()]
         odd = len(self._ai_roles) % 2 == 1
         pad = options.ai_pad_channel if self.hardware_timed and odd else None
         self._ai_pad = full(pad) if pad else None
@@ -314,12 +315,9 @@ class NiBackend(Backend):
         for i, (offset, gain) in enumerate(self._scale):
             p[i] = offset + gain * v[i]
         i = self._n_p
-        io = self.io
-        if io.velocity is not None:
-            s.velocity_m_s = io.velocity.offset_m_s + io.velocity.gain_m_s_per_v * v[i]
+        for attr, offset, gain in self._sensor_scale:
+            setattr(s, attr, offset + gain * v[i])
             i += 1
-        if io.position is not None:
-            s.position_m = io.position.offset_m_s + io.position.gain_m_s_per_v * v[i]
         s.t_s = time.monotonic() - self._t0
         return s
 

@@ -35,7 +35,9 @@ __all__ = [
     "ChamberGeometry",
     "pressure_rate",
     "net_mass_flow",
+    "sealed_pressure",
     "spring_pressures",
+    "pneumatic_force",
     "spring_force",
     "spring_stiffness",
     "RigParameters",
@@ -318,16 +320,20 @@ class Gas:
 
 @dataclass(frozen=True, slots=True)
 class ChamberGeometry:
-    """One chamber of the actuator.
+    """One air chamber of the strut.
+
+    The stroke ``s`` is the strut's extension, payload minus base displacement (m, up
+    positive, 0 at the work point). The lower chamber, under the piston, carries the payload
+    and grows as the strut extends; the upper chamber, above it (around the rod), shrinks.
 
     Parameters
     ----------
     area_m2 : float
-        Piston area on this side, m^2.
+        Piston area on this side, m^2 (the upper side is the bore minus the rod).
     volume_m3 : float
-        Volume at stroke s = 0, m^3.
+        Volume at stroke s = 0, m^3 (cylinder plus any reservoir on that side).
     side : int
-        +1 for the upper chamber (volume grows with stroke s), -1 for the lower (shrinks).
+        +1 for the lower chamber (volume grows with s), -1 for the upper (shrinks).
     """
 
     area_m2: float
@@ -337,11 +343,11 @@ class ChamberGeometry:
     def __post_init__(self) -> None:
         _check(self.area_m2 > 0.0, f"area_m2 must be > 0, got {self.area_m2!r}")
         _check(self.volume_m3 > 0.0, f"volume_m3 must be > 0, got {self.volume_m3!r}")
-        _check(self.side in (1, -1), f"side must be +1 (upper) or -1 (lower), got {self.side!r}")
+        _check(self.side in (1, -1), f"side must be +1 (lower) or -1 (upper), got {self.side!r}")
 
     @property
     def half_length_m(self) -> float:
-        """Chamber length at s = 0, l0 = V / A, m (the paper's l_u0 / l_d0)."""
+        """Effective chamber length at s = 0, l0 = V / A, m (the paper's l_u0 / l_d0)."""
         return self.volume_m3 / self.area_m2
 
     def volume(self, s: float) -> float:
@@ -349,7 +355,7 @@ class ChamberGeometry:
         return self.volume_m3 + self.side * self.area_m2 * s
 
     def volume_rate(self, v: float) -> float:
-        """dV/dt, m^3/s, for piston velocity ``v`` = ds/dt (m/s). Real-time safe."""
+        """dV/dt, m^3/s, for stroke rate ``v`` = ds/dt (m/s). Real-time safe."""
         return self.side * self.area_m2 * v
 
 
@@ -357,8 +363,8 @@ def pressure_rate(p: float, q: float, V: float, dV_dt: float, n: float, R: float
     """Chamber pressure derivative, Eqs. 12-13: ``dp/dt = n R T q / V - n p (dV/dt) / V``.
 
     With the chamber's actual dV/dt this one form covers both chambers: Eq. 13's '+' sign
-    for the lower chamber is this '-' with ``dV_d/dt = -A_d v``
-    (:meth:`ChamberGeometry.volume_rate`).
+    for the lower chamber is this '-' with ``dV_d/dt = -A_d v``, v the paper's piston
+    velocity toward the lower chamber (here ``-ds/dt``, :meth:`ChamberGeometry.volume_rate`).
 
     Parameters
     ----------
@@ -398,15 +404,28 @@ def net_mass_flow(
     return q
 
 
+def sealed_pressure(s: float, p0: float, geometry: ChamberGeometry, n: float) -> float:
+    """Pressure of a sealed chamber at stroke ``s``: Eq. 1, ``P V^n = P0 V0^n``, Pa absolute.
+
+    ``p0`` is the pressure at s = 0 (Pa abs); ``geometry`` gives V(s); ``n`` the polytropic
+    coefficient. Eq. 2 is this for each chamber of the strut. Real-time safe.
+    """
+    return p0 * (geometry.volume_m3 / geometry.volume(s)) ** n
+
+
 def spring_pressures(
     s: float, p_u0: float, p_d0: float, l_u0: float, l_d0: float, n: float
 ) -> tuple[float, float]:
     """Chamber pressures at stroke ``s``, Eq. 2 (from PV^n = const, Eq. 1).
 
+    The paper's s moves the piston toward the lower chamber; here ``s`` is the strut's
+    extension (payload minus base, see :class:`ChamberGeometry`), so the paper's s is -s:
+    ``P_u = P_u0 (l_u0 / (l_u0 - s))^n``, ``P_d = P_d0 (l_d0 / (l_d0 + s))^n``.
+
     Parameters
     ----------
     s : float
-        Piston stroke from the initial position, m (the upper chamber lengthens).
+        Stroke (extension) from the initial position, m (the lower chamber lengthens).
     p_u0, p_d0 : float
         Upper and lower chamber pressures at s = 0, Pa absolute.
     l_u0, l_d0 : float
@@ -419,29 +438,45 @@ def spring_pressures(
     (P_u, P_d) : tuple of float
         Pa absolute.
     """
-    return p_u0 * (l_u0 / (l_u0 + s)) ** n, p_d0 * (l_d0 / (l_d0 - s)) ** n
+    return p_u0 * (l_u0 / (l_u0 - s)) ** n, p_d0 * (l_d0 / (l_d0 + s)) ** n
+
+
+def pneumatic_force(p_u: float, p_d: float, A_u: float, A_d: float, p_a: float = 0.0) -> float:
+    """Force of the air on the piston, Eq. 3: ``F = P_d A_d - P_u A_u``, N, up on the payload.
+
+    With a rod (``A_u < A_d``) the rod's end sits in the atmosphere, which pushes it down
+    with ``p_a (A_d - A_u)``; so the force is Eq. 3 in gauge pressures,
+    ``(P_d - p_a) A_d - (P_u - p_a) A_u``. The paper writes absolute pressures, which is the
+    same for equal areas; give ``p_a`` = 0 for its literal form. Pressures in Pa absolute,
+    areas in m^2. Real-time safe.
+    """
+    return (p_d - p_a) * A_d - (p_u - p_a) * A_u
 
 
 def spring_force(
-    s: float, p_u0: float, p_d0: float, l_u0: float, l_d0: float, A_u: float, A_d: float, n: float
+    s: float, p_u0: float, p_d0: float, l_u0: float, l_d0: float, A_u: float, A_d: float, n: float,
+    p_a: float = 0.0,
 ) -> float:
-    """Load force of the pneumatic spring, Eq. 3: ``F = P_d A_d - P_u A_u``, N.
+    """Load force of the pneumatic spring at stroke ``s``, Eq. 3 with Eq. 2's pressures, N.
 
-    Arguments as :func:`spring_pressures`, plus ``A_u``, ``A_d``: piston areas, m^2.
+    Arguments as :func:`spring_pressures`, plus ``A_u``, ``A_d``: piston areas, m^2, and
+    ``p_a`` as :func:`pneumatic_force`.
     """
     p_u, p_d = spring_pressures(s, p_u0, p_d0, l_u0, l_d0, n)
-    return p_d * A_d - p_u * A_u
+    return pneumatic_force(p_u, p_d, A_u, A_d, p_a)
 
 
 def spring_stiffness(
     s: float, p_u0: float, p_d0: float, l_u0: float, l_d0: float, A_u: float, A_d: float, n: float
 ) -> float:
-    """Stiffness ``k = dF/ds = P_d A_d n / l_d + P_u A_u n / l_u``, Eq. 4, N/m.
+    """Stiffness ``k = -dF/ds = P_d A_d n / l_d + P_u A_u n / l_u``, Eq. 4, N/m.
 
-    ``l_d = l_d0 - s``, ``l_u = l_u0 + s``. Arguments as :func:`spring_force`.
+    ``l_d = l_d0 + s``, ``l_u = l_u0 - s`` (``s`` the extension: the paper's ``l_d0 - s`` and
+    ``l_u0 + s`` with its s = -s). The force falls as the strut extends, so k > 0.
+    Arguments as :func:`spring_force`.
     """
     p_u, p_d = spring_pressures(s, p_u0, p_d0, l_u0, l_d0, n)
-    return n * (p_d * A_d / (l_d0 - s) + p_u * A_u / (l_u0 + s))
+    return n * (p_d * A_d / (l_d0 + s) + p_u * A_u / (l_u0 - s))
 
 
 @dataclass(frozen=True, slots=True)
@@ -466,12 +501,12 @@ def default_rig() -> RigParameters:
     bleed = Orifice(C=sonic_conductance(0.533), b=0.45)
     volume = 1.106e-3
     # The paper gives no piston area. Fig. 3 (k(4 mm)/k(0) = 1.17) at n = 1.2 needs a
-    # half-length l0 = V/A of about 19 mm, so A = V / 0.019 m (about 58 cm^2).
+    # half-length l0 = V/A of about 19 mm, so A = V / 0.019 m (about 582 cm^2).
     area = volume / 0.019
     return RigParameters(
         gas=gas,
         valve=valve,
         bleed=bleed,
-        upper=ChamberGeometry(area_m2=area, volume_m3=volume, side=+1),
-        lower=ChamberGeometry(area_m2=area, volume_m3=volume, side=-1),
+        upper=ChamberGeometry(area_m2=area, volume_m3=volume, side=-1),
+        lower=ChamberGeometry(area_m2=area, volume_m3=volume, side=+1),
     )

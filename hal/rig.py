@@ -1,10 +1,19 @@
-"""The simulated rig's physics: the nonlinear chambers of one piston, integrated in time.
+"""The simulated rig's physics: the nonlinear chambers of one strut, integrated in time.
 
 State per chamber: pressure ``p`` (Pa abs) and the valve spool's effective command
-(first-order lag behind the written command). The piston follows a ``Motion``. The
-equations are ``hal.physics``' (Eqs. 5-13); this module only integrates them (explicit
-Euler at a fixed internal step, stable and accurate for the chambers' 0.1-1 s time
-constants at steps up to a few ms).
+(first-order lag behind the written command). The stroke ``s`` (the strut's extension,
+payload minus base, ``hal.physics``) comes one of three ways:
+
+- held (the piston clamped, as for the paper's pressure-tracking tests);
+- prescribed by a ``Motion`` (Fig. 15: the piston driven through a stroke);
+- free: a payload sits on the strut (``hal.strut``) and the base moves under it
+  (``hal.excitation``); the chambers' pressures push the payload, the payload's motion
+  changes the chambers' volumes: Eqs. 3 and 12-13 coupled both ways.
+
+The equations are ``hal.physics``' and ``hal.strut``'s; this module only integrates them:
+explicit Euler for the chambers (stable and accurate for their 0.1-1 s time constants at
+steps up to a few ms), semi-implicit Euler for the payload (stable for the end stops'
+contact at the default 0.5 ms step).
 """
 
 from __future__ import annotations
@@ -12,10 +21,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from hal.excitation import BaseMotion
 from hal.motion import Held, Motion
 from hal.physics import ChamberGeometry, Gas, Orifice, ProportionalValve, pressure_rate
+from hal.strut import StrutMechanics, end_stop_force
 
-__all__ = ["SimChamber", "SimRig"]
+__all__ = ["SimChamber", "SimRig", "CardPlant"]
 
 
 @dataclass(frozen=True)
@@ -31,7 +42,7 @@ class SimChamber:
 
 
 class SimRig:
-    """Integrates the chambers of one piston from ``t`` to ``t + dt``.
+    """Integrates the chambers (and, when free, the payload) of one strut from ``t`` to ``t + dt``.
 
     Parameters
     ----------
@@ -43,19 +54,33 @@ class SimRig:
         Internal integration step, s.
     valve_time_constant_s : float
         First-order lag of each valve spool behind its command, s (0: none).
-    motion : Motion
-        The piston's stroke and velocity over time.
+    motion : Motion, optional
+        A prescribed stroke over time. Without it (and without ``strut``) the piston is held.
+    strut : StrutMechanics, optional
+        A payload free on the strut; needs one lower (side +1) and one upper (side -1)
+        chamber. Not with ``motion``.
+    base : BaseMotion, optional
+        The base's motion under a free payload (None: the base is still).
     """
 
     def __init__(self, chambers, gas: Gas, *, step_s: float, valve_time_constant_s: float,
-                 motion: Motion | None = None) -> None:
+                 motion: Motion | None = None, strut: StrutMechanics | None = None,
+                 base: BaseMotion | None = None) -> None:
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0 s, got {step_s!r}")
         self.chambers = tuple(chambers)
+        if strut is not None:
+            if motion is not None:
+                raise ValueError("a free payload (strut) and a prescribed motion exclude each other")
+            sides = sorted(c.geometry.side for c in self.chambers)
+            if sides != [-1, 1]:
+                raise ValueError("a free payload needs exactly one lower and one upper chamber, got sides "
+                                 f"{[c.geometry.side for c in self.chambers]}")
         self.gas = gas
         self.step_s = step_s
         self.tau_v = valve_time_constant_s
         self.motion = motion or Held()
+        self.strut, self.base = strut, base
         n = len(self.chambers)
         self.t = 0.0
         self.supply_pa = gas.p_s
@@ -64,11 +89,30 @@ class SimRig:
         self.u_spool = list(self.u_cmd)
         #: None, or the volts a stuck valve holds whatever it is commanded.
         self.stuck_v: list[float | None] = [None] * n
-        self.s_m, self.v_m_s = self.motion.state(0.0)
+        # The payload (free strut): displacement, velocity, acceleration, up positive.
+        self.x_m = self.xd_m_s = self.xdd_m_s2 = 0.0
+        # The base: displacement, velocity, acceleration.
+        self.w_m = self.wd_m_s = self.wdd_m_s2 = 0.0
+        if strut is not None:
+            self.s_m, self.v_m_s = 0.0, 0.0
+            if base is not None:
+                self.w_m, self.wd_m_s, self.wdd_m_s2 = base.state(0.0)
+                self.x_m = self.w_m
+        else:
+            self.s_m, self.v_m_s = self.motion.state(0.0)
+            self.x_m, self.xd_m_s = self.s_m, self.v_m_s       # the base is still
+
+    @property
+    def free(self) -> bool:
+        """True when a payload rides on the strut (its motion is computed, not prescribed)."""
+        return self.strut is not None
 
     def advance(self, dt: float) -> None:
         """Integrate ``dt`` seconds in steps of at most ``step_s``. Real-time safe."""
         if dt <= 0.0:
+            return
+        if self.strut is not None:
+            self._advance_free(dt)
             return
         steps = max(1, math.ceil(dt / self.step_s - 1e-9))
         h = dt / steps
@@ -92,6 +136,76 @@ class SimRig:
             t += h
         self.t = t
         self.s_m, self.v_m_s = motion.state(t)
+        self.x_m, self.xd_m_s = self.s_m, self.v_m_s
+
+    def sensor_value(self, role: str) -> float:
+        """The true value a sensor of ``role`` (``hal.interface.SENSOR_ROLES``) sees now, SI.
+
+        Real-time safe.
+        """
+        if role == "velocity":
+            return self.v_m_s
+        if role == "stroke":
+            return self.s_m
+        if role == "payload_velocity":
+            return self.xd_m_s
+        if role == "payload_accel":
+            return self.xdd_m_s2
+        if role == "base_accel":
+            return self.wdd_m_s2
+        raise ValueError(f"no sensor role {role!r}")
+
+    def _advance_free(self, dt: float) -> None:
+        """:meth:`advance` with the payload free on the strut. Real-time safe.
+
+        Per step: the base's state, the stroke and its rate, each chamber's pressure
+        (Eqs. 5-13 at the volume the stroke gives), then the payload (``hal.strut``:
+        Eq. 3 in gauge, oil damping, end stops, weight).
+        """
+        steps = max(1, math.ceil(dt / self.step_s - 1e-9))
+        h = dt / steps
+        lag = 1.0 - math.exp(-h / self.tau_v) if self.tau_v > 0 else 1.0
+        p_a, T, n, R = self.gas.p_a, self.gas.T, self.gas.n, self.gas.R
+        p_s = self.supply_pa
+        p, u_cmd, u_sp, stuck = self.p, self.u_cmd, self.u_spool, self.stuck_v
+        mech, base = self.strut, self.base
+        m, c, g = mech.payload_kg, mech.damping_n_s_per_m, mech.g
+        lim, k_stop, c_stop = mech.stroke_limit_m, mech.stop_stiffness_n_per_m, mech.stop_damping_n_s_per_m
+        x, xd, t = self.x_m, self.xd_m_s, self.t
+        w = wd = wdd = 0.0
+        xdd = self.xdd_m_s2
+        for _ in range(steps):
+            if base is not None:
+                w, wd, wdd = base.state(t)
+            s, v = x - w, xd - wd
+            f = 0.0
+            for i, ch in enumerate(self.chambers):
+                target = u_cmd[i] if stuck[i] is None else stuck[i]
+                u = u_sp[i] = u_sp[i] + (target - u_sp[i]) * lag
+                q = ch.valve.mass_flow(u, p[i], p_s, p_a, T)
+                if ch.bleed is not None:
+                    q += ch.bleed.mass_flow(p[i], p_a, T)
+                geo = ch.geometry
+                f += geo.side * (p[i] - p_a) * geo.area_m2          # Eq. 3 in gauge (hal.physics)
+                dp = pressure_rate(p[i], q, geo.volume(s), geo.volume_rate(v), n, R, T)
+                p[i] = max(p[i] + h * dp, 1.0)
+            f += end_stop_force(s, v, lim, k_stop, c_stop) - c * v
+            xdd = f / m - g
+            xd += h * xdd
+            x += h * xd
+            t += h
+        if base is not None:
+            w, wd, wdd = base.state(t)
+        self.t, self.x_m, self.xd_m_s, self.xdd_m_s2 = t, x, xd, xdd
+        self.w_m, self.wd_m_s, self.wdd_m_s2 = w, wd, wdd
+        self.s_m, self.v_m_s = x - w, xd - wd
+
+    def displace(self, s_m: float) -> None:
+        """Move a free payload to stroke ``s_m`` at rest (before a free-oscillation test). Not real-time."""
+        if self.strut is None:
+            raise ValueError("displace() needs a free payload (strut)")
+        self.x_m, self.xd_m_s = self.w_m + s_m, self.wd_m_s
+        self.s_m, self.v_m_s = s_m, 0.0
 
 
 def _card_index(physical: str) -> int:
@@ -107,24 +221,29 @@ class CardPlant:
     """A ``SimRig`` behind a simulated card's channels (``hal.simcard.AnalogPlant``).
 
     The channel map (``hal.interface.IoConfig``) says which AI input carries which chamber's
-    pressure sensor (volts through its scaling) and the piston velocity, and which AO output
-    drives which valve. Sensor noise (``noise_pa``, 1 sigma, seeded) is added here; the card
-    quantises.
+    pressure sensor (volts through its scaling) and which the other sensors (stroke rate,
+    payload velocity or acceleration, base acceleration, stroke), and which AO output drives
+    which valve. Sensor noise (``noise_pa`` for the pressures, ``sensor_noise`` by role, 1
+    sigma, seeded) is added here; the card quantises. ``faults`` (``hal.faults.Fault`` with a
+    ``sensor``) act on the strut's other sensors as on a card: a dropout reads the input's
+    rail (a broken wire), a stuck sensor its frozen volts, a spike or drift its offset.
     """
 
-    def __init__(self, rig: SimRig, io, *, noise_pa: float = 0.0, seed: int = 1) -> None:
+    def __init__(self, rig: SimRig, io, *, noise_pa: float = 0.0, seed: int = 1,
+                 sensor_noise: dict[str, float] | None = None, faults=()) -> None:
         import random
 
         self.rig = rig
-        self._ai: dict[int, tuple[str, object]] = {}
+        self._ai: dict[int, tuple[str, object, float]] = {}
         names = [c.name for c in rig.chambers]
         for ch in io.pressures:
-            self._ai[_card_index(ch.physical)] = ("p", (names.index(ch.chamber), ch.scaling))
-        if io.velocity is not None:
-            self._ai[_card_index(io.velocity.physical)] = ("v", io.velocity)
+            self._ai[_card_index(ch.physical)] = ("p", (names.index(ch.chamber), ch.scaling), noise_pa)
+        for role, ch in io.sensors():
+            self._ai[_card_index(ch.physical)] = (role, ch, (sensor_noise or {}).get(role, 0.0))
         self._ao = {_card_index(v.physical): names.index(v.chamber) for v in io.valves}
         self._rng = random.Random(seed)
-        self._noise = noise_pa
+        self._faults = tuple(f for f in faults if f.sensor is not None)
+        self._frozen = [math.nan] * len(self._faults)
 
     def advance(self, dt_s: float) -> None:
         self.rig.advance(dt_s)
@@ -133,12 +252,28 @@ class CardPlant:
         role = self._ai.get(channel)
         if role is None:
             return 0.0
-        kind, what = role
+        kind, what, noise = role
         if kind == "p":
             i, scaling = what
-            p = self.rig.p[i] + (self._rng.gauss(0.0, self._noise) if self._noise else 0.0)
-            return scaling.to_volts(p)
-        return (self.rig.v_m_s - what.offset_m_s) / what.gain_m_s_per_v
+            return scaling.to_volts(self.rig.p[i] + (self._rng.gauss(0.0, noise) if noise else 0.0))
+        v = what.to_volts(self.rig.sensor_value(kind) + (self._rng.gauss(0.0, noise) if noise else 0.0))
+        t = self.rig.t
+        for k, f in enumerate(self._faults):
+            if f.sensor != kind:
+                continue
+            if not f.active(t):
+                self._frozen[k] = math.nan
+            elif f.kind == "sensor_dropout":
+                v = math.inf                       # the card reads its rail
+            elif f.kind == "sensor_stuck":
+                if self._frozen[k] != self._frozen[k]:
+                    self._frozen[k] = v
+                v = self._frozen[k]
+            elif f.kind == "sensor_spike":
+                v += f.param / what.gain_per_v
+            elif f.kind == "sensor_drift":
+                v += f.param * (t - f.at_s) / what.gain_per_v
+        return v
 
     def set_ao(self, channel: int, volts: float) -> None:
         i = self._ao.get(channel)

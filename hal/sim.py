@@ -1,8 +1,10 @@
 """The simulated rig behind the backend interface (``rtctl run --sim``).
 
-What a read returns is what the PXI-6070E would give: the true chamber pressure as the
-sensor's volts, plus noise, any injected sensor fault, clipped to the sensor range and
-quantised to 12 bits, then scaled back to Pa with the same scaling the NI backend uses.
+What a read returns is what the PXI-6070E would give: the true chamber pressure (and each
+other sensor's true value: stroke rate, payload velocity and acceleration, base
+acceleration, stroke) as the sensor's volts, plus noise, any injected sensor fault, clipped
+to the sensor range and quantised to 12 bits, then scaled back to SI with the same scaling
+the NI backend uses.
 
 Two clocks: paced (``fast=False``) integrates the physics over the wall time elapsed
 since the last read, and the loop paces itself; fast (``fast=True``) advances simulated
@@ -21,7 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from hal.faults import Fault
-from hal.interface import (Backend, ChannelInfo, IoConfig, ReadFault, Sample, WriteFault)
+from hal.interface import SENSOR_ROLES, Backend, ChannelInfo, IoConfig, ReadFault, Sample, WriteFault
 from hal.rig import SimRig
 
 __all__ = ["SimOptions", "SimBackend"]
@@ -31,7 +33,11 @@ _NOISE_BLOCK = 4096
 
 @dataclass(frozen=True)
 class SimOptions:
-    """How the sim behaves as a card: clock, sensor noise, quantisation, faults."""
+    """How the sim behaves as a card: clock, sensor noise, quantisation, faults.
+
+    ``noise_pa`` is the pressure sensors' noise (1 sigma, Pa); ``sensor_noise`` that of the
+    other sensors, by role (``hal.interface.SENSOR_ROLES``), 1 sigma in the role's SI unit.
+    """
 
     fast: bool = False
     noise_pa: float = 0.0
@@ -39,6 +45,7 @@ class SimOptions:
     adc_bits: int = 12
     seed: int = 1
     faults: tuple[Fault, ...] = ()
+    sensor_noise: tuple[tuple[str, float], ...] = ()
 
 
 def _quantise(v: float, lo: float, hi: float, lsb: float) -> float:
@@ -78,17 +85,27 @@ class SimBackend(Backend):
         # quantise=False turns off the rounding only: the input range still clips, as on a card
         div = float(2 ** options.adc_bits) if options.quantise else math.inf
         self._lsb = [(c.scaling.max_v - c.scaling.min_v) / div for c in io.pressures]
-        vel = io.velocity
-        self._vel_lsb = (vel.max_v - vel.min_v) / div if vel else 0.0
+        noise = dict(options.sensor_noise)
+        unknown = set(noise) - set(SENSOR_ROLES)
+        if unknown:
+            raise ValueError(f"sensor_noise names no sensor role: {sorted(unknown)}; roles: {list(SENSOR_ROLES)}")
+        # Per wired sensor: (role, Sample attribute, channel, noise volts, LSB volts)
+        self._sensors = [(role, SENSOR_ROLES[role][0], ch, noise.get(role, 0.0) / abs(ch.gain_per_v),
+                          (ch.max_v - ch.min_v) / div) for role, ch in io.sensors()]
         self._index = {name: i for i, name in enumerate(names)}
         self._faults = tuple(options.faults)
+        wired = [role for role, _ in io.sensors()]
         for f in self._faults:
             if f.chamber is not None and f.chamber not in self._index:
                 raise ValueError(f"fault {f.kind} at {f.at_s:g} s names chamber {f.chamber!r}; "
                                  f"the rig's chambers are {names}")
+            if f.sensor is not None and f.sensor not in wired:
+                raise ValueError(f"fault {f.kind} at {f.at_s:g} s names sensor {f.sensor!r}; "
+                                 f"the rig's sensors are {wired}")
         self._fired: set = set()  # one-shot faults already fired: k or (k, chamber)
         # frozen reading of each sensor_stuck fault k on chamber i, Pa (NaN: not frozen yet)
         self._stuck_pa = [[math.nan] * n for _ in self._faults]
+        self._stuck_si = [math.nan] * len(self._faults)   # frozen reading of a strut sensor's stuck fault
         self._state = "closed"
         self._t0 = 0.0
         self._reads = 0
@@ -154,12 +171,13 @@ class SimBackend(Backend):
                 v = self._sensor_faults(i, t, v)
             v = _quantise(v, sc.min_v, sc.max_v, self._lsb[i])
             s.pressures_pa[i] = sc.to_pa(v)
-        vel = self.io.velocity
-        if vel is not None:
-            v = (rig.v_m_s - vel.offset_m_s) / vel.gain_m_s_per_v
-            v = _quantise(v, vel.min_v, vel.max_v, self._vel_lsb)
-            s.velocity_m_s = vel.offset_m_s + vel.gain_m_s_per_v * v
-        s.position_m = rig.s_m if self.io.position is not None else math.nan
+        for role, attr, ch, noise_v, lsb in self._sensors:
+            v = ch.to_volts(rig.sensor_value(role))
+            if noise_v > 0.0:
+                v += noise_v * self._noise_sample()
+            if self._faults:
+                v = self._strut_sensor_faults(role, ch, t, v)
+            setattr(s, attr, ch.to_si(_quantise(v, ch.min_v, ch.max_v, lsb)))
         s.t_s = t
         return s
 
@@ -199,10 +217,7 @@ class SimBackend(Backend):
     def channels(self) -> list[ChannelInfo]:
         out = [ChannelInfo("pressure", c.chamber, c.physical) for c in self.io.pressures]
         out += [ChannelInfo("valve", v.chamber, v.physical) for v in self.io.valves]
-        if self.io.velocity is not None:
-            out.append(ChannelInfo("velocity", "piston", self.io.velocity.physical))
-        if self.io.position is not None:
-            out.append(ChannelInfo("position", "piston", self.io.position.physical))
+        out += [ChannelInfo(role, role, ch.physical) for role, ch in self.io.sensors()]  # type: ignore[arg-type]
         return out
 
     # ------------------------------------------------------------------ faults
@@ -259,4 +274,28 @@ class SimBackend(Backend):
                 v += f.param / sc.gain_pa_per_v
             elif f.kind == "sensor_drift":
                 v += f.param * (t - f.at_s) / sc.gain_pa_per_v
+        return v
+
+    def _strut_sensor_faults(self, role: str, ch, t: float, v: float) -> float:
+        """Transform one strut sensor's volts by its active faults (``Fault.sensor``). Real-time safe."""
+        for k, f in enumerate(self._faults):
+            if f.sensor != role:
+                continue
+            if not f.active(t):
+                self._stuck_si[k] = math.nan
+                continue
+            if f.kind == "sensor_dropout":
+                v = math.nan
+            elif f.kind == "sensor_stuck":
+                if self._stuck_si[k] != self._stuck_si[k]:
+                    self._stuck_si[k] = ch.to_si(v)
+                v = ch.to_volts(self._stuck_si[k])
+            elif f.kind == "sensor_spike":
+                if f.duration_s is None:
+                    if (k, role) in self._fired:
+                        continue
+                    self._fired.add((k, role))
+                v += f.param / ch.gain_per_v
+            elif f.kind == "sensor_drift":
+                v += f.param * (t - f.at_s) / ch.gain_per_v
         return v

@@ -6,35 +6,66 @@ the same tick as a run. Not real-time: runs once, before the loop.
 
 from __future__ import annotations
 
+import dataclasses
+
 from hal.interface import Backend
 from rtctl.config import RigConfig
+from rtctl.control.isolation import IsolationGains, StrutChamber, StrutIsolation
 from rtctl.control.pressure import Controller, OpenLoop
 from rtctl.experiment import LoadedExperiment
-from rtctl.plant import ChamberPlan, io_config, make_backend
+from rtctl.plant import ChamberPlan, geometry_of, io_config, make_backend
 from rtctl.runtime.safety import Safety, SafetyLimits
 
-__all__ = ["backend_for", "safety_for", "controller_for"]
+__all__ = ["backend_for", "safety_for", "outer_loop_for", "controller_for"]
 
 
 def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: bool) -> Backend:
-    """The rig's backend, not yet opened; on the sim, with the experiment's motion, faults and
-    start (each chamber at its work point, holding u0, for ``start_at: work_point``)."""
+    """The rig's backend, not yet opened; on the sim, with the experiment's motion (or free
+    payload and base excitation), faults and start (each chamber at its work point, holding
+    u0, for ``start_at: work_point``)."""
     cfg, names = exp.rig, list(exp.rig.chambers)
     at_wp = cfg.backend == "sim" and exp.spec.start_at == "work_point"
-    return make_backend(cfg, fast=fast, motion=exp.motion, faults=exp.faults,
+    return make_backend(cfg, fast=fast, motion=None if exp.free else exp.motion, faults=exp.faults,
                         p_init_pa=[plans[n].model.work_point_pa for n in names] if at_wp else None,
-                        u_init_v=[plans[n].model.u0_v for n in names] if at_wp else None)
+                        u_init_v=[plans[n].model.u0_v for n in names] if at_wp else None,
+                        free=exp.free and cfg.backend == "sim", base=exp.base)
 
 
-def safety_for(cfg: RigConfig) -> Safety:
-    """The per-tick checks with the config's limits."""
+def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safety:
+    """The per-tick checks with the config's limits; with an active outer loop, also the
+    watch on its payload sensor (a failure degrades the run, it does not end it)."""
     sc, names = cfg.safety, list(cfg.chambers)
+    lim = cfg.limits
     return Safety(io_config(cfg), SafetyLimits(
-        max_pa=cfg.limits.max_pressure, min_pa=cfg.limits.min_pressure, max_rate_pa_per_s=sc.max_rate_pa_per_s,
+        max_pa=lim.max_pressure, min_pa=lim.min_pressure, max_rate_pa_per_s=sc.max_rate_pa_per_s,
         stuck_time_s=sc.stuck_time_s, stuck_valve_move_v=sc.stuck_valve_move_v,
         overrun_consecutive=sc.overrun_consecutive, overrun_window_ticks=sc.overrun_window_ticks,
         overrun_window_max=sc.overrun_window_max, tracking_error_pa=sc.tracking_error,
-        tracking_time_s=sc.tracking_time_s), command_limits=[cfg.chambers[n].limits_v for n in names])
+        tracking_time_s=sc.tracking_time_s,
+        max_stroke_m=lim.max_stroke_mm * 1e-3 if lim.max_stroke_mm is not None else None,
+        payload_sensor=isolation.sensor if isolation is not None and isolation.active else None,
+        payload_stuck_time_s=sc.payload_stuck_time_s, payload_stuck_stroke_m=sc.payload_stuck_stroke_mm * 1e-3),
+        command_limits=[cfg.chambers[n].limits_v for n in names])
+
+
+def outer_loop_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> StrutIsolation | None:
+    """The cascade's outer loop of the strut, or None when the experiment's profiles give the setpoints."""
+    if exp.isolation is None:
+        return None
+    cfg, names = exp.rig, list(exp.rig.chambers)
+    lo, hi = exp.setpoint_range_pa
+
+    def chamber(side: str) -> StrutChamber:
+        name = next(n for n in names if cfg.chambers[n].side == side)
+        model = plans[name].model
+        return StrutChamber(index=names.index(name), geometry=geometry_of(cfg, name), p0_pa=model.work_point_pa,
+                            lo_pa=lo, hi_pa=hi, K_pa_per_v=model.K_pa_per_v, T_s=model.T_s)
+
+    gains = exp.isolation
+    lower, upper = chamber("lower"), chamber("upper")
+    if not (lower.T_s == lower.T_s and upper.T_s == upper.T_s):   # a state-space model has no single T
+        gains = dataclasses.replace(gains, force_feedforward=False)
+    return StrutIsolation(lower, upper, gains, n=cfg.gas.n, dt=1.0 / cfg.loop.rate_hz, n_chambers=len(names))
 
 
 def controller_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> Controller | OpenLoop:
@@ -42,9 +73,10 @@ def controller_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> Cont
     cfg, names = exp.rig, list(exp.rig.chambers)
     period = 1.0 / cfg.loop.rate_hz
     limits = [cfg.chambers[n].limits_v for n in names]
-    profiles = [exp.profiles[n] for n in names]
+    profiles = [exp.profiles.get(n) for n in names]
     if exp.open_loop:
         return OpenLoop(names, profiles, limits, loop_period_s=period)
     return Controller([plans[n] for n in names], profiles, limits, ticks_per_mpc=round(cfg.mpc.period_s / period),
                       loop_period_s=period, H=cfg.mpc.H, du_max=cfg.mpc.max_move_v,
-                      velocity_compensation=exp.velocity_compensation, preview_steps=cfg.mpc.preview_steps)
+                      velocity_compensation=exp.velocity_compensation, preview_steps=cfg.mpc.preview_steps,
+                      outer=outer_loop_for(exp, plans))

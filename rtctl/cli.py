@@ -128,25 +128,47 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_transmissibility(args: argparse.Namespace) -> int:
+    from rtctl.analysis.transmissibility import transmissibility_main
+
+    return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution)
+
+
 def cmd_simcard(args: argparse.Namespace) -> int:
     """A simulated PXI-6070E on loopback with the config's chambers behind its channels."""
     from hal.rig import CardPlant
     from hal.simcard_server import run_simcard
     from rtctl.config import SimCfg, load_rig
-    from rtctl.experiment import default_paths
-    from rtctl.plant import chamber_models, io_config, sim_rig
+    from rtctl.experiment import default_paths, load_experiment
+    from rtctl.plant import chamber_models, io_config, sensor_noise_of, sim_rig
 
     cfg = load_rig(args.config or default_paths()[0])
     sim = cfg.sim or SimCfg()
     device = cfg.ni.device if cfg.ni else "Dev1"
-    io = io_config(cfg.model_copy(update={"backend": "sim"}))  # channel names without the device
+    as_sim = cfg.model_copy(update={"backend": "sim", "sim": sim,
+                                    "loop": cfg.loop.model_copy(update={"timing": "on_demand"})})
+    as_sim._path = cfg.path
+    io = io_config(as_sim)  # channel names without the device
     models = chamber_models(cfg) if args.start_at == "work_point" else None
     names = list(cfg.chambers)
+    base, free, faults = None, False, ()
+    if args.excitation:
+        # The card plays the shaker: the experiment's base motion under a payload free on the strut,
+        # and its faults of the strut's sensors.
+        exp = load_experiment(args.excitation, as_sim)
+        if not exp.free:
+            raise BadInput(f"{args.excitation}: gives no excitation (the card's base motion)")
+        base, free, faults = exp.base, True, exp.faults
 
     def plant():
+        # A free payload starts held at its work point (valves at u0), as the sim's runs do;
+        # otherwise the card holds the safe commands, as a real card does after a vent.
+        hold = models is not None and free
         rig = sim_rig(cfg, p_init_pa=[models[n].work_point_pa for n in names] if models else None,
-                      u_init_v=[cfg.chambers[n].output.safe_v for n in names])
-        return CardPlant(rig, io, noise_pa=sim.noise_pa, seed=sim.seed)
+                      u_init_v=[models[n].u0_v if hold else cfg.chambers[n].output.safe_v for n in names],
+                      free=free, base=base)
+        return CardPlant(rig, io, noise_pa=sim.noise_pa, seed=sim.seed, sensor_noise=sensor_noise_of(cfg),
+                         faults=faults)
 
     return run_simcard(args.port, plant, device=device)
 
@@ -216,12 +238,24 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="FILE", help="PNG file (default: RUN/plot.png)")
     c.set_defaults(func=cmd_plot)
 
+    c = sub.add_parser("transmissibility", help="payload over base acceleration of runs, measured and "
+                                                "predicted: a table, the peaks, a plot")
+    c.add_argument("runs", metavar="RUN", nargs="+")
+    c.add_argument("--json", action="store_true", help="print the curves and peaks as JSON")
+    c.add_argument("--out", metavar="FILE", help="PNG file (default: RUN/transmissibility.png)")
+    c.add_argument("--resolution", type=float, metavar="HZ",
+                   help="frequency resolution of the H1 estimate (default: at least 8 averages)")
+    c.set_defaults(func=cmd_transmissibility)
+
     c = sub.add_parser("simcard", help="serve a simulated PXI-6070E (NI gRPC device protocol) on loopback")
     c.add_argument("--config", metavar="FILE", help="rig config whose chambers sit behind the card "
                                                      "(default: the built-in sim)")
     c.add_argument("--port", type=int, default=31763, help="TCP port on 127.0.0.1 (0: any free)")
     c.add_argument("--start-at", choices=("atmosphere", "work_point"), default="atmosphere",
                    help="the chambers' pressure when the card starts")
+    c.add_argument("--excitation", metavar="EXPERIMENT",
+                   help="an experiment whose excitation the card plays: the base moves under a payload "
+                        "free on the strut (the config's strut block); its faults of the strut's sensors too")
     c.set_defaults(func=cmd_simcard)
 
     c = sub.add_parser("status", help="state, pressures, faults and timing of a running rtctl, from its socket")

@@ -12,6 +12,7 @@ Physics is SI inside the code; in the file each value names its unit in its key
 
 from __future__ import annotations
 
+import re
 import types
 import typing
 from pathlib import Path
@@ -21,6 +22,7 @@ import yaml
 from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, Tag, ValidationError,
                       ValidationInfo)
 
+from hal.physics import pneumatic_force
 from rtctl.errors import ConfigError
 from rtctl.units import P_ATM, parse_pressure, parse_pressure_delta
 
@@ -153,7 +155,10 @@ class Output(Strict):
 class Chamber(Strict):
     side: Literal["upper", "lower"]
     volume_l: Positive
-    half_length_mm: Positive
+    # The piston area on this side (the upper side: the bore minus the rod), or the chamber's
+    # effective length l0 = V / A (the paper's l_u0, l_d0): give exactly one.
+    area_cm2: Positive | None = None
+    half_length_mm: Positive | None = None
     work_point: Pressure
     model: ChamberModelCfg = PhysicsModel(source="physics")
     limits_v: Pair = (0.0, 10.0)
@@ -169,9 +174,49 @@ class Velocity(Strict):
     compensation: bool = True
 
 
+class Geophone(Strict):
+    """The payload's absolute velocity: ``v = offset + gain * volts``."""
+
+    channel: str
+    gain_m_s_per_v: float
+    offset_m_s: float = 0.0
+    range_v: Pair = (-10.0, 10.0)
+
+
+class Accelerometer(Strict):
+    """An acceleration: ``a = offset + gain * volts``."""
+
+    channel: str
+    gain_m_s2_per_v: float
+    offset_m_s2: float = 0.0
+    range_v: Pair = (-10.0, 10.0)
+
+
+class Lvdt(Strict):
+    """The stroke, payload minus base displacement: ``s = offset + gain * volts``."""
+
+    channel: str
+    gain_mm_per_v: float
+    offset_mm: float = 0.0
+    range_v: Pair = (-10.0, 10.0)
+
+
+class Strut(Strict):
+    """The isolator's mechanics (Fig. 1): the payload it carries, the oil damper, the end stops."""
+
+    payload_kg: Positive
+    damping_n_s_per_m: NonNegative            # the oil damper across the strut (orifices open)
+    stroke_limit_mm: Positive                 # the mechanical end stops at +/- this stroke
+    end_stop_stiffness_n_per_m: Positive = 2.0e6   # the sim's contact at an end stop
+    end_stop_damping_n_s_per_m: NonNegative = 2.0e3
+    gravity_m_s2: Positive = 9.80665
+    balance_tolerance: Annotated[float, Field(gt=0, le=0.5)] = 0.02   # of the weight, see rtctl check
+
+
 class Limits(Strict):
     max_pressure: Pressure
     min_pressure: Pressure
+    max_stroke_mm: Positive | None = None     # beyond it (either way) the run vents: inside the end stops
 
 
 class SafetyCfg(Strict):
@@ -188,6 +233,10 @@ class SafetyCfg(Strict):
     vent_until: Pressure = P_ATM + 0.1 * 98066.5
     vent_timeout_s: Positive = 10.0
     stall_timeout_s: Positive = 0.2
+    # The outer loop's payload sensor is stuck if its reading stays bit-identical this long while
+    # the stroke moves more than payload_stuck_stroke_mm: the run then goes on degraded.
+    payload_stuck_time_s: Positive = 0.5
+    payload_stuck_stroke_mm: Positive = 0.05
 
 
 class Grpc(Strict):
@@ -207,10 +256,21 @@ class Ni(Strict):
     grpc: Grpc | None = None
 
 
+class SensorNoise(Strict):
+    """The sim's noise on the strut's other sensors, 1 sigma, in each key's unit."""
+
+    velocity_m_s: NonNegative = 0.0
+    payload_velocity_m_s: NonNegative = 2.0e-5
+    payload_accel_m_s2: NonNegative = 2.0e-3
+    base_accel_m_s2: NonNegative = 2.0e-3
+    stroke_mm: NonNegative = 0.002
+
+
 class SimCfg(Strict):
     step_s: Positive = 0.0005
     valve_time_constant_s: NonNegative = 0.005
     noise_pa: NonNegative = 150.0
+    sensor_noise: SensorNoise = SensorNoise()
     quantise: bool = True
     seed: int = 1
 
@@ -225,7 +285,12 @@ class RigConfig(Strict):
     bleed: Bleed | None = None
     mpc: Mpc
     chambers: Annotated[dict[str, Chamber], Field(min_length=1)]
-    velocity: Velocity | None = None
+    strut: Strut | None = None
+    velocity: Velocity | None = None            # the stroke rate ds/dt, for Sec. 5.4's compensation
+    payload_velocity: Geophone | None = None
+    payload_accel: Accelerometer | None = None
+    base_accel: Accelerometer | None = None
+    stroke: Lvdt | None = None
     limits: Limits
     safety: SafetyCfg = SafetyCfg()
     sim: SimCfg | None = None
@@ -239,8 +304,48 @@ class RigConfig(Strict):
 
 
 # --------------------------------------------------------------------------- loading
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` reading numbers as engineers write them.
+
+    PyYAML follows YAML 1.1, whose floats need a dot: ``5e-2`` and ``1e6`` would be strings
+    (and then "not a valid number"). This loader also resolves YAML 1.2's floats
+    (``5e-2``, ``1E6``, ``-2.5e+3``, ``.5``) as numbers, in every file rtctl reads.
+    """
+
+
+_Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_FLOAT_12 = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
+for _first in "-+0123456789.":
+    _Loader.yaml_implicit_resolvers.setdefault(_first, []).insert(0, ("tag:yaml.org,2002:float", _FLOAT_12))
+
+
+def _duplicates(node: yaml.Node | None, path: tuple = ()) -> tuple[tuple, int, int] | None:
+    """The first key given twice in one mapping: (key path, first line, second line)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict = {}
+        for k, v in node.value:
+            key = k.value if isinstance(k, yaml.ScalarNode) else None
+            if key is not None and key in seen:
+                return path + (key,), seen[key], k.start_mark.line + 1
+            if key is not None:
+                seen[key] = k.start_mark.line + 1
+            found = _duplicates(v, path + ((key if key is not None else "?"),))
+            if found:
+                return found
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            found = _duplicates(v, path + (i,))
+            if found:
+                return found
+    return None
+
+
 def load_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
-    """Read a YAML file safely; returns (data, node tree for line numbers). Raises ConfigError."""
+    """Read a YAML file safely; returns (data, node tree for line numbers). Raises ConfigError.
+
+    A key given twice in one mapping is refused (YAML would keep the last silently), and
+    numbers in scientific notation (``5e-2``) are numbers (see :class:`_Loader`).
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -255,13 +360,19 @@ def load_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
     if not text.strip():
         raise ConfigError(path, "", "is empty; expected YAML keys (see config/ for examples)")
     try:
-        data = yaml.safe_load(text)
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=_Loader)
+        twice = _duplicates(node)
+        if twice is None:
+            data = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(path, "", f"not valid YAML: {problem}",
                           line=mark.line + 1 if mark else None) from None
+    if twice is not None:
+        loc, first, second = twice
+        raise ConfigError(path, _fmt(loc), f"given twice, at lines {first} and {second}; give each key once "
+                                           f"(YAML would silently keep the last)", line=second)
     return data, node
 
 
@@ -457,13 +568,26 @@ def _semantics(cfg: RigConfig, fail) -> None:
                 fail(base + ("model", "B"), f"must be {n} x 1 (one valve input)")
             if len(C) != 1 or len(C[0]) != n:
                 fail(base + ("model", "C"), f"must be 1 x {n} (one pressure output)")
+        if (ch.area_cm2 is None) == (ch.half_length_mm is None):
+            fail(base + ("area_cm2",), "give the piston area (area_cm2) or the chamber's length l0 = V/A "
+                                       "(half_length_mm), exactly one of the two")
         for key, chan in (("sensor", ch.sensor.channel), ("output", ch.output.channel)):
             if chan in channels:
                 fail(base + (key, "channel"), f"channel {chan!r} is already used by {_fmt(channels[chan])}")
             channels[chan] = base + (key, "channel")
-    if cfg.velocity is not None and cfg.velocity.channel in channels:
-        fail(("velocity", "channel"), f"channel {cfg.velocity.channel!r} is already used by "
-                                      f"{_fmt(channels[cfg.velocity.channel])}")
+    for role in SENSOR_KEYS:
+        sensor = getattr(cfg, role)
+        if sensor is None:
+            continue
+        if sensor.channel in channels:
+            fail((role, "channel"), f"channel {sensor.channel!r} is already used by {_fmt(channels[sensor.channel])}")
+        channels[sensor.channel] = (role, "channel")
+        gain_key = next(k for k in type(sensor).model_fields if k.startswith("gain_"))
+        if getattr(sensor, gain_key) == 0.0:
+            fail((role, gain_key), "must not be 0 (the sensor's volts would say nothing)")
+        if sensor.range_v[0] >= sensor.range_v[1]:
+            fail((role, "range_v"), "must be [min, max] with min < max")
+    _strut_semantics(cfg, fail)
     if cfg.ni is not None and cfg.ni.ai_pad_channel is not None and cfg.ni.ai_pad_channel in channels:
         fail(("ni", "ai_pad_channel"), f"channel {cfg.ni.ai_pad_channel!r} is already used by "
                                        f"{_fmt(channels[cfg.ni.ai_pad_channel])}; give a free AI input")
@@ -471,6 +595,47 @@ def _semantics(cfg: RigConfig, fail) -> None:
         fail(("ni",), "required when backend is 'ni' (device, and optionally grpc)")
     if cfg.backend == "sim" and cfg.loop.timing == "hardware":
         fail(("loop", "timing"), "must be 'on_demand' for the sim backend ('hardware' needs a card)")
+
+
+#: The rig config's keys of the strut's sensors other than the pressures (hal.interface.SENSOR_ROLES).
+SENSOR_KEYS = ("velocity", "payload_velocity", "payload_accel", "base_accel", "stroke")
+
+
+def chamber_area_m2(ch: Chamber) -> float:
+    """The piston area of a chamber, m^2: ``area_cm2``, or V / l0 from ``half_length_mm``."""
+    if ch.area_cm2 is not None:
+        return ch.area_cm2 * 1e-4
+    return ch.volume_l * 1e-3 / (ch.half_length_mm * 1e-3)
+
+
+def _strut_semantics(cfg: RigConfig, fail) -> None:
+    """The strut's checks: two chambers, the payload carried at the work point, the stroke limits."""
+    st, lim = cfg.strut, cfg.limits
+    if lim.max_stroke_mm is not None and cfg.stroke is None:
+        fail(("limits", "max_stroke_mm"), "needs a stroke sensor (stroke: {channel, gain_mm_per_v})")
+    if st is None:
+        return
+    sides = sorted(ch.side for ch in cfg.chambers.values())
+    if sides != ["lower", "upper"]:
+        fail(("strut",), f"a strut has one lower and one upper chamber; chambers' sides: {sides}")
+    lower = next(c for c in cfg.chambers.values() if c.side == "lower")
+    upper = next(c for c in cfg.chambers.values() if c.side == "upper")
+    a_l, a_u = chamber_area_m2(lower), chamber_area_m2(upper)
+    lengths = {n: c.volume_l * 1e-3 / chamber_area_m2(c) * 1e3 for n, c in cfg.chambers.items()}
+    shortest = min(lengths, key=lengths.get)
+    if st.stroke_limit_mm >= 0.5 * lengths[shortest]:
+        fail(("strut", "stroke_limit_mm"), f"must stay below half the shortest chamber length l0 = V/A "
+                                          f"({shortest}: {lengths[shortest]:.1f} mm), got {st.stroke_limit_mm:g}")
+    if lim.max_stroke_mm is not None and lim.max_stroke_mm >= st.stroke_limit_mm:
+        fail(("limits", "max_stroke_mm"), f"must be below strut.stroke_limit_mm ({st.stroke_limit_mm:g} mm, "
+                                          f"the end stops), got {lim.max_stroke_mm:g}")
+    p_a = cfg.gas.atmosphere
+    carried = pneumatic_force(upper.work_point, lower.work_point, a_u, a_l, p_a) / st.gravity_m_s2
+    if abs(carried - st.payload_kg) > st.balance_tolerance * st.payload_kg:
+        fail(("strut", "payload_kg"),
+             f"the work points carry {carried:.2f} kg at mid-stroke (Eq. 3: (p_lower - p_a) A_lower - "
+             f"(p_upper - p_a) A_upper = m g), not {st.payload_kg:g} kg; change the payload, the areas or "
+             f"the work points (tolerance {st.balance_tolerance:.0%})")
 
 
 def load_rig(path: str | Path) -> RigConfig:

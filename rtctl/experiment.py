@@ -8,17 +8,24 @@ faults. Everything is parsed into typed objects before the rig is touched.
 from __future__ import annotations
 
 import importlib.resources
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
+import numpy as np
 from pydantic import Discriminator, Field, Tag
 
-from hal.faults import FAULT_KINDS, Fault
+from hal import excitation as ex
+from hal.excitation import BaseMotion
+from hal.faults import FAULT_KINDS, SENSOR_KINDS, Fault
 from hal.motion import Chirp, Held, Motion, Sinusoid, load_velocity_csv
-from rtctl.config import (ChamberModelCfg, ConfigError, Delta, NonNegative, Positive, Pressure, RigConfig, Strict,
-                          _fmt, _semantics, line_of, load_rig, load_yaml, validate)
-from rtctl.plant import chamber_models
+from hal.strut import strut_stiffness
+from rtctl.config import (ChamberModelCfg, ConfigError, Delta, NonNegative, Pair, Positive, Pressure, PressurePair,
+                          RigConfig,
+                          Strict, _fmt, _semantics, line_of, load_rig, load_yaml, validate)
+from rtctl.control.isolation import IsolationGains
+from rtctl.plant import chamber_models, geometry_of
 from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
 
@@ -159,6 +166,82 @@ MotionCfg = Annotated[Union[HeldMotion, SineMotion, ChirpMotion, RecordedMotion]
 
 FAULT_PARAM_KEYS = {"magnitude": "sensor_spike", "rate_pa_per_s": "sensor_drift", "block_s": "read_block",
                     "value_v": "valve_stuck", "ramp_s": "supply_loss"}
+#: The parameters of the sensor kinds when they hit one of the strut's sensors (SI of that sensor).
+SENSOR_PARAM_KEYS = {"offset": "sensor_spike", "rate_per_s": "sensor_drift"}
+
+
+# --------------------------------------------------------------------------- excitation (sim)
+class _Ex(Strict):
+    start_s: NonNegative = 0.0
+
+
+class SineEx(_Ex):
+    kind: Literal["sine"]
+    amplitude_m_s2: Positive
+    frequency_hz: Positive
+    duration_s: Positive
+    ramp_s: Positive = 1.0
+
+
+class SteppedSineEx(_Ex):
+    kind: Literal["stepped_sine"]
+    amplitude_m_s2: Positive
+    frequencies_hz: Annotated[list[Positive], Field(min_length=1)] | None = None
+    range_hz: Pair | None = None          # with points: log-spaced from range_hz[0] to range_hz[1]
+    points: Annotated[int, Field(ge=2, le=500)] | None = None
+    dwell_s: Positive
+    ramp_s: Positive = 0.5
+
+
+class SweptSineEx(_Ex):
+    kind: Literal["swept_sine"]
+    amplitude_m_s2: Positive
+    f0_hz: Positive
+    f1_hz: Positive
+    duration_s: Positive
+    sweep: Literal["log", "linear"] = "log"
+    ramp_s: Positive = 1.0
+
+
+class RandomEx(_Ex):
+    kind: Literal["random"]
+    rms_m_s2: Positive
+    band_hz: Pair
+    duration_s: Positive
+    seed: int = 1
+    ramp_s: Positive = 2.0
+
+
+class CsvEx(_Ex):
+    kind: Literal["csv"]
+    file: str                             # rows of t_s,a_m_s2 (the base's acceleration)
+    highpass_hz: Positive = 0.2
+    ramp_s: Positive = 1.0
+
+
+class StillEx(Strict):
+    kind: Literal["still"]
+
+
+ExcitationCfg = Annotated[Union[SineEx, SteppedSineEx, SweptSineEx, RandomEx, CsvEx, StillEx],
+                          Field(discriminator="kind")]
+
+
+class IsolationCfg(Strict):
+    """The outer loop's gains (Sec. 3's rate feedback), see ``rtctl.control.isolation``."""
+
+    skyhook_n_s_per_m: NonNegative | None = None        # c_sky, or:
+    skyhook_damping_ratio: NonNegative | None = None    # c_sky = 2 zeta sqrt(k m), k from Eq. 4
+    relative_damping_n_s_per_m: NonNegative = 0.0
+    position_n_per_m: NonNegative = 0.0
+    highpass_hz: Positive = 0.05
+    sensor: Literal["payload_velocity", "payload_accel"] | None = None   # default: the one wired
+    accel_integrator_hz: Positive = 0.1
+    force_feedforward: bool = True
+    feedforward_lowpass_hz: Positive = 50.0
+    pressure_margin: Delta = 0.3 * 98066.5               # setpoints stay this far inside limits.*_pressure
+    setpoint_range: PressurePair | None = None           # or: the setpoints' range, inside the limits
+    dropout_ramp_s: Positive = 1.0
 
 
 class FaultCfg(Strict):
@@ -171,6 +254,9 @@ class FaultCfg(Strict):
     block_s: Positive | None = None
     value_v: float | None = None
     ramp_s: NonNegative | None = None
+    sensor: Literal["velocity", "payload_velocity", "payload_accel", "base_accel", "stroke"] | None = None
+    offset: float | None = None           # sensor_spike on a strut sensor, its SI unit
+    rate_per_s: float | None = None       # sensor_drift on a strut sensor, its SI unit per s
 
 
 class MpcOverride(Strict):
@@ -205,6 +291,10 @@ class Experiment(Strict):
     velocity_compensation: bool | None = None
     chambers: dict[str, ChamberOverride] = {}
     motion: MotionCfg | None = None
+    # The cascade: the outer loop's gains ('off': the passive strut); on the sim, the base's motion
+    # under the payload, which then rides free on the strut.
+    isolation: IsolationCfg | Literal["off", False] | None = None
+    excitation: ExcitationCfg | None = None
     faults: list[FaultCfg] = []
 
 
@@ -222,6 +312,10 @@ class LoadedExperiment:
     duration_s: float | None    # None: run until stopped
     velocity_compensation: bool
     open_loop: bool = False     # profiles are valve commands (V), not setpoints
+    free: bool = False          # on the sim: the payload rides on the strut (mechanics computed)
+    base: BaseMotion | None = None                # on the sim: the base's motion under a free payload
+    isolation: IsolationGains | None = None       # the cascade's outer loop (None: setpoints from profiles)
+    setpoint_range_pa: tuple[float, float] | None = None   # the outer loop's setpoints' range, Pa abs
 
 
 def _shipped() -> Path:
@@ -312,12 +406,20 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         raise ConfigError(path, _fmt(loc), msg, line=line_of(node, loc))
 
     names = list(rig.chambers)
-    if (spec.setpoints is None) == (spec.commands is None):
-        fail(("setpoints",), "give either setpoints (closed loop) or commands (open loop), not "
-                             + ("both" if spec.setpoints else "neither"))
+    cascade = spec.isolation is not None or (spec.excitation is not None and spec.commands is None)
+    if cascade:
+        if spec.setpoints is not None:
+            fail(("setpoints",), "with a payload on the strut the outer loop gives the setpoints: give "
+                                 "isolation (its gains, or 'off' for the passive strut), or commands for "
+                                 "open-loop valves; a held pressure would leave the payload without stiffness")
+        if spec.commands is not None:
+            fail(("commands",), "isolation runs the closed loop; give it or commands, not both")
+    elif (spec.setpoints is None) == (spec.commands is None):
+        fail(("setpoints",), "give either setpoints (closed loop), commands (open loop) or isolation "
+                             "(the cascade), not " + ("both" if spec.setpoints else "neither"))
     open_loop = spec.commands is not None
     key_name = "commands" if open_loop else "setpoints"
-    given = spec.commands if open_loop else spec.setpoints
+    given = (spec.commands if open_loop else spec.setpoints) or {}
     for name in list(given) + list(spec.chambers):
         if name != "all" and name not in rig.chambers:
             where = key_name if name in given else "chambers"
@@ -341,7 +443,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     _semantics(merged, fail_merged)
     profiles = {}
     plans = None
-    for name in names:
+    for name in names if not cascade else ():
         items = given.get(name, given.get("all"))
         if items is None:
             fail((key_name,), f"no profile for chamber {name!r}: give one per chamber, or 'all'")
@@ -354,7 +456,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         else:
             profiles[name] = _profile(path, lambda loc, msg: fail(("setpoints", key) + loc[2:], msg), name, items,
                                       merged)
-    sim_only = [k for k in ("motion", "faults") if getattr(spec, k)]
+    sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k)]
     if rig.backend != "sim" and sim_only:
         fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}")
     motion: Motion = Held()
@@ -371,7 +473,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         except (OSError, ValueError) as exc:
             fail(("motion", "file"), str(exc))
     if m is not None and not isinstance(m, RecordedMotion):
-        half = min(c.half_length_mm for c in rig.chambers.values())
+        half = min(geometry_of(rig, n).half_length_m for n in names) * 1e3
         amp = getattr(m, "amplitude_mm", abs(getattr(m, "stroke_mm", 0.0)))
         if amp >= 0.5 * half:
             fail(("motion",), f"stroke {amp:g} mm must stay below half the chamber half-length ({half / 2:g} mm)")
@@ -379,8 +481,15 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     for i, f in enumerate(spec.faults):
         if f.chamber is not None and f.chamber not in rig.chambers:
             fail(("faults", i, "chamber"), f"no such chamber; chambers: {', '.join(names)}")
-        given = {k: getattr(f, k) for k in FAULT_PARAM_KEYS if getattr(f, k) is not None}
-        wanted = [k for k, kind in FAULT_PARAM_KEYS.items() if kind == f.kind]
+        if f.sensor is not None:
+            if f.kind not in SENSOR_KINDS:
+                fail(("faults", i, "sensor"), f"fault kind {f.kind!r} cannot hit a sensor; sensor kinds: "
+                                              f"{', '.join(SENSOR_KINDS)}")
+            if getattr(rig, f.sensor) is None:
+                fail(("faults", i, "sensor"), f"rig config {rig.path} has no {f.sensor} sensor")
+        keys = SENSOR_PARAM_KEYS if f.sensor is not None else FAULT_PARAM_KEYS
+        given = {k: getattr(f, k) for k in (*FAULT_PARAM_KEYS, *SENSOR_PARAM_KEYS) if getattr(f, k) is not None}
+        wanted = [k for k, kind in keys.items() if kind == f.kind]
         for k in given:
             if k not in wanted:
                 fail(("faults", i, k), f"not a parameter of fault kind {f.kind!r}"
@@ -388,23 +497,124 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         if wanted and wanted[0] not in given:
             fail(("faults", i), f"fault kind {f.kind!r} needs {wanted[0]} ({FAULT_KINDS[f.kind][0]})")
         try:
-            faults.append(Fault(f.kind, f.at_s, f.duration_s, f.chamber, given.get(wanted[0]) if wanted else None))
+            faults.append(Fault(f.kind, f.at_s, f.duration_s, f.chamber, given.get(wanted[0]) if wanted else None,
+                                sensor=f.sensor))
         except ValueError as exc:
             fail(("faults", i), str(exc))
+    free = spec.excitation is not None or (cascade and rig.backend == "sim")
+    base, gains, window = None, None, None
+    if spec.excitation is not None or cascade:
+        base = _excitation(spec, merged, path, fail)
+        if cascade:
+            gains, window = _isolation(spec, merged, fail)
     if spec.duration_s == "hold":
         duration = None
     elif spec.duration_s is not None:
         duration = float(spec.duration_s)
+    elif cascade or not profiles:
+        if base is None:
+            fail(("duration_s",), "the outer loop runs until its duration: give duration_s (seconds, or 'hold')")
+        duration = base.end_s
     else:
         duration = max(p.duration_s for p in profiles.values())
         if duration <= 0:
             fail(("duration_s",), "the profiles are empty; give duration_s (seconds, or 'hold')")
     vc = spec.velocity_compensation
+    if cascade and vc:
+        fail(("velocity_compensation",), "the cascade keeps the air spring that Sec. 5.4's compensation would "
+                                         "cancel: leave it out (it is off with isolation)")
     vel_comp = (rig.velocity is not None and rig.velocity.compensation) if vc is None else vc
     if vel_comp and rig.velocity is None:
         fail(("velocity_compensation",), f"needs a velocity sensor; rig config {rig.path} has no 'velocity'")
     return LoadedExperiment(str(path), spec, merged, profiles, motion, tuple(faults), duration,
-                            vel_comp and not open_loop, open_loop)
+                            vel_comp and not open_loop and not cascade, open_loop, free=free, base=base,
+                            isolation=gains, setpoint_range_pa=window)
+
+
+def _excitation(spec: Experiment, rig: RigConfig, path: Path, fail) -> BaseMotion | None:
+    """The base's motion under a free payload (None: still), built and checked before the run."""
+    e = spec.excitation
+    if spec.motion is not None and (e is not None or spec.isolation is not None):
+        fail(("motion",), "motion prescribes the stroke; with a payload on the strut (excitation, isolation) "
+                          "the stroke follows from the mechanics: give one or the other")
+    if rig.backend == "sim" and rig.strut is None:
+        fail(("excitation",) if e is not None else ("isolation",),
+             f"a payload on the strut needs the rig's strut block (payload_kg, damping, stroke limit); "
+             f"rig config {rig.path} has none")
+    if e is None or isinstance(e, StillEx):
+        return None
+    step = (rig.sim.step_s if rig.sim else 5e-4)
+    try:
+        if isinstance(e, SineEx):
+            return ex.sine(e.amplitude_m_s2, e.frequency_hz, e.duration_s, start_s=e.start_s, ramp_s=e.ramp_s,
+                           step_s=step)
+        if isinstance(e, SteppedSineEx):
+            if (e.frequencies_hz is None) == (e.range_hz is None):
+                fail(("excitation", "frequencies_hz"), "give frequencies_hz (a list), or range_hz [low, high] "
+                                                       "with points (log-spaced), exactly one")
+            if e.range_hz is not None and (e.points is None or not 0 < e.range_hz[0] < e.range_hz[1]):
+                fail(("excitation", "range_hz"), "must be [low, high] with 0 < low < high, and needs points")
+            freqs = e.frequencies_hz or list(np.geomspace(e.range_hz[0], e.range_hz[1], e.points))
+            return ex.stepped_sine(e.amplitude_m_s2, freqs, e.dwell_s, start_s=e.start_s, ramp_s=e.ramp_s,
+                                   step_s=step)
+        if isinstance(e, SweptSineEx):
+            return ex.swept_sine(e.amplitude_m_s2, e.f0_hz, e.f1_hz, e.duration_s, log=e.sweep == "log",
+                                 start_s=e.start_s, ramp_s=e.ramp_s, step_s=step)
+        if isinstance(e, RandomEx):
+            return ex.band_random(e.rms_m_s2, e.band_hz, e.duration_s, seed=e.seed, start_s=e.start_s,
+                                  ramp_s=e.ramp_s, step_s=step)
+        return ex.load_acceleration_csv(path.parent / e.file, highpass_hz=e.highpass_hz, start_s=e.start_s,
+                                        ramp_s=e.ramp_s, step_s=step)
+    except ValueError as exc:
+        fail(("excitation", "file") if isinstance(e, CsvEx) else ("excitation",), str(exc))
+
+
+def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, tuple[float, float]]:
+    """The outer loop's gains in SI and its setpoints' range (Pa abs), checked against the rig."""
+    iso = spec.isolation
+    loc = ("isolation",)
+    if rig.strut is None:
+        fail(loc, f"the outer loop needs the rig's strut block (areas, payload); rig config {rig.path} has none")
+    if rig.stroke is None:
+        fail(loc, f"the outer loop needs a stroke sensor (stroke: an LVDT), for the air spring's pressures; "
+                  f"rig config {rig.path} has none")
+    if not isinstance(iso, IsolationCfg):
+        margin = 0.3 * 98066.5
+        return IsolationGains(active=False), (rig.limits.min_pressure + margin, rig.limits.max_pressure - margin)
+    if (iso.skyhook_n_s_per_m is None) == (iso.skyhook_damping_ratio is None):
+        fail(loc + ("skyhook_n_s_per_m",), "give skyhook_n_s_per_m (N s/m) or skyhook_damping_ratio "
+                                           "(of the strut at its work point), exactly one")
+    sensor = iso.sensor or ("payload_velocity" if rig.payload_velocity is not None else "payload_accel")
+    if getattr(rig, sensor) is None:
+        fail(loc + ("sensor",), f"rig config {rig.path} has no {sensor} sensor (a geophone: payload_velocity, "
+                                f"or an accelerometer: payload_accel)")
+    c_sky = iso.skyhook_n_s_per_m
+    if c_sky is None:
+        names = list(rig.chambers)
+        lo = next(n for n in names if rig.chambers[n].side == "lower")
+        up = next(n for n in names if rig.chambers[n].side == "upper")
+        k = strut_stiffness(rig.chambers[lo].work_point, rig.chambers[up].work_point, geometry_of(rig, lo),
+                            geometry_of(rig, up), rig.gas.n)
+        c_sky = 2.0 * iso.skyhook_damping_ratio * math.sqrt(k * rig.strut.payload_kg)
+    lim = rig.limits
+    span = lim.max_pressure - lim.min_pressure
+    if not 0 <= iso.pressure_margin < 0.5 * span:
+        fail(loc + ("pressure_margin",), f"must leave room between the limits ({span / 1e3:.0f} kPa apart), "
+                                         f"got {iso.pressure_margin / 1e3:g} kPa")
+    if iso.setpoint_range is not None:
+        lo, hi = iso.setpoint_range
+        if not lim.min_pressure < lo < hi < lim.max_pressure:
+            fail(loc + ("setpoint_range",), f"must be [low, high] inside the rig's limits ({lim.min_pressure / 1e3:.1f} "
+                                            f".. {lim.max_pressure / 1e3:.1f} kPa abs)")
+        wp = [c.work_point for c in rig.chambers.values()]
+        if not all(lo < w < hi for w in wp):
+            fail(loc + ("setpoint_range",), "must hold every chamber's work point")
+    return IsolationGains(active=True, skyhook_n_s_per_m=c_sky, relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
+                          position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz, sensor=sensor,
+                          integrator_hz=iso.accel_integrator_hz, force_feedforward=iso.force_feedforward,
+                          feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
+                          dropout_ramp_s=iso.dropout_ramp_s), \
+        (iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin))
 
 
 def load_experiment(path: str | Path, rig: RigConfig | None = None) -> LoadedExperiment:

@@ -11,18 +11,20 @@ import multiprocessing as mp
 import numpy as np
 
 from hal.faults import Fault
-from hal.interface import Backend, IoConfig, PressureChannel, PressureScaling, ValveChannel, VelocityChannel
+from hal.excitation import BaseMotion
+from hal.interface import Backend, IoConfig, PressureChannel, PressureScaling, SensorChannel, ValveChannel
 from hal.motion import Motion
 from hal.physics import KGF_CM2, L_PER_S_BAR, ChamberGeometry, Gas, Orifice, ProportionalValve
 from hal.rig import SimChamber, SimRig
 from hal.sim import SimBackend, SimOptions
-from rtctl.config import ConfigError, FirstOrderModel, RigConfig, SimCfg, StateSpaceModel
+from hal.strut import StrutMechanics
+from rtctl.config import SENSOR_KEYS, ConfigError, FirstOrderModel, RigConfig, SimCfg, StateSpaceModel, chamber_area_m2
 from rtctl.control.linearize import ChamberModel, linearize_chamber
 from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import MpcDesign, design_mpc, first_order_ss
 
-__all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "chamber_models", "plan",
-           "plan_isolated", "io_config", "sim_rig", "make_backend"]
+__all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
+           "plan", "plan_isolated", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -43,10 +45,20 @@ def bleed_of(cfg: RigConfig) -> Orifice | None:
 
 
 def geometry_of(cfg: RigConfig, name: str) -> ChamberGeometry:
+    """A chamber's geometry; the lower chamber grows as the strut extends (``hal.physics``)."""
     ch = cfg.chambers[name]
-    volume = ch.volume_l * 1e-3
-    return ChamberGeometry(area_m2=volume / (ch.half_length_mm * 1e-3), volume_m3=volume,
-                           side=+1 if ch.side == "upper" else -1)
+    return ChamberGeometry(area_m2=chamber_area_m2(ch), volume_m3=ch.volume_l * 1e-3,
+                           side=+1 if ch.side == "lower" else -1)
+
+
+def strut_of(cfg: RigConfig) -> StrutMechanics | None:
+    """The strut's mechanics (payload, oil damper, end stops), or None if the config has none."""
+    st = cfg.strut
+    if st is None:
+        return None
+    return StrutMechanics(payload_kg=st.payload_kg, damping_n_s_per_m=st.damping_n_s_per_m,
+                          stroke_limit_m=st.stroke_limit_mm * 1e-3, stop_stiffness_n_per_m=st.end_stop_stiffness_n_per_m,
+                          stop_damping_n_s_per_m=st.end_stop_damping_n_s_per_m, g=st.gravity_m_s2)
 
 
 def _model_of(cfg: RigConfig, name: str) -> tuple[ChamberModel, np.ndarray, np.ndarray, np.ndarray]:
@@ -158,19 +170,35 @@ def io_config(cfg: RigConfig) -> IoConfig:
         lo, hi = cfg.valve.range_v
         valves.append(ValveChannel(name, prefix + ch.output.channel, min_v=lo, max_v=hi,
                                    safe_v=ch.output.safe_v, rest_v=ch.output.rest_v))
-    vel = None
-    if cfg.velocity is not None:
-        v = cfg.velocity
-        vel = VelocityChannel(prefix + v.channel, gain_m_s_per_v=v.gain_m_s_per_v, offset_m_s=v.offset_m_s,
-                              min_v=v.range_v[0], max_v=v.range_v[1])
+    sensors = {}
+    for role in SENSOR_KEYS:
+        c = getattr(cfg, role)
+        if c is None:
+            continue
+        gain_key = next(k for k in type(c).model_fields if k.startswith("gain_"))
+        offset_key = next(k for k in type(c).model_fields if k.startswith("offset_"))
+        scale = 1e-3 if gain_key.startswith("gain_mm") else 1.0      # the LVDT's keys are in mm
+        sensors[role] = SensorChannel(prefix + c.channel, gain_per_v=getattr(c, gain_key) * scale,
+                                      offset=getattr(c, offset_key) * scale, min_v=c.range_v[0], max_v=c.range_v[1])
     return IoConfig(pressures=tuple(pressures), valves=tuple(valves), rate_hz=cfg.loop.rate_hz,
-                    timing=cfg.loop.timing, velocity=vel,
+                    timing=cfg.loop.timing, **sensors,
                     heartbeat_line=(prefix + cfg.ni.heartbeat_line) if cfg.ni and cfg.ni.heartbeat_line else None)
 
 
-def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init_v=None) -> SimRig:
+def sensor_noise_of(cfg: RigConfig) -> dict[str, float]:
+    """The sim's noise on the strut's other sensors, by role, 1 sigma in SI."""
+    n = (cfg.sim or SimCfg()).sensor_noise
+    return {"velocity": n.velocity_m_s, "payload_velocity": n.payload_velocity_m_s,
+            "payload_accel": n.payload_accel_m_s2, "base_accel": n.base_accel_m_s2, "stroke": n.stroke_mm * 1e-3}
+
+
+def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init_v=None, *,
+            free: bool = False, base: BaseMotion | None = None) -> SimRig:
     """The simulated rig of a config. Chambers start at ``p_init_pa`` (default: atmosphere)
-    with their valves at ``u_init_v`` (default: rest); each a float or one per chamber."""
+    with their valves at ``u_init_v`` (default: rest); each a float or one per chamber.
+
+    ``free``: the payload rides on the strut (the config's ``strut``), the base moving by
+    ``base`` (None: still); otherwise the stroke is held, or follows ``motion``."""
     gas, valve, bleed = gas_of(cfg), valve_of(cfg), bleed_of(cfg)
     names = list(cfg.chambers)
     per = lambda x, default: ([default(n) for n in names] if x is None else
@@ -179,25 +207,32 @@ def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init
     u0 = per(u_init_v, lambda n: cfg.chambers[n].output.rest_v)
     chambers = [SimChamber(n, geometry_of(cfg, n), valve, bleed, p0[i], u0[i]) for i, n in enumerate(names)]
     sim = cfg.sim or SimCfg()
-    return SimRig(chambers, gas, step_s=sim.step_s, valve_time_constant_s=sim.valve_time_constant_s, motion=motion)
+    strut = strut_of(cfg) if free else None
+    if free and strut is None:
+        raise ValueError(f"{cfg.path}: a free payload needs the rig config's strut block")
+    return SimRig(chambers, gas, step_s=sim.step_s, valve_time_constant_s=sim.valve_time_constant_s, motion=motion,
+                  strut=strut, base=base)
 
 
 def make_backend(cfg: RigConfig, *, fast: bool = False, motion: Motion | None = None,
-                 faults: tuple[Fault, ...] = (), p_init_pa=None, u_init_v=None, reclaim: bool = False) -> Backend:
-    """The backend the config names, not yet opened. ``motion``, ``faults`` and the initial
-    state (see :func:`sim_rig`) concern the sim only; ``reclaim`` (NI over gRPC) takes over
-    the sessions a crashed run left on the device server (``rtctl vent`` after a crash)."""
+                 faults: tuple[Fault, ...] = (), p_init_pa=None, u_init_v=None, reclaim: bool = False,
+                 free: bool = False, base: BaseMotion | None = None) -> Backend:
+    """The backend the config names, not yet opened. ``motion``, ``faults``, the initial
+    state, ``free`` and ``base`` (see :func:`sim_rig`) concern the sim only; ``reclaim`` (NI
+    over gRPC) takes over the sessions a crashed run left on the device server
+    (``rtctl vent`` after a crash)."""
     io = io_config(cfg)
     if cfg.backend == "sim":
         sim = cfg.sim or SimCfg()
-        opts = SimOptions(fast=fast, noise_pa=sim.noise_pa, quantise=sim.quantise, seed=sim.seed, faults=faults)
-        return SimBackend(io, sim_rig(cfg, motion, p_init_pa, u_init_v), opts)
+        opts = SimOptions(fast=fast, noise_pa=sim.noise_pa, quantise=sim.quantise, seed=sim.seed, faults=faults,
+                          sensor_noise=tuple(sensor_noise_of(cfg).items()))
+        return SimBackend(io, sim_rig(cfg, motion, p_init_pa, u_init_v, free=free, base=base), opts)
     from hal.ni import NiBackend, NiOptions  # imports nidaqmx: only when asked for
 
     ni = cfg.ni
     # One AI range for the task: the narrowest that holds every sensor's output range.
-    lows = [p.scaling.min_v for p in io.pressures] + ([io.velocity.min_v] if io.velocity else [])
-    highs = [p.scaling.max_v for p in io.pressures] + ([io.velocity.max_v] if io.velocity else [])
+    lows = [p.scaling.min_v for p in io.pressures] + [ch.min_v for _, ch in io.sensors()]
+    highs = [p.scaling.max_v for p in io.pressures] + [ch.max_v for _, ch in io.sensors()]
     return NiBackend(io, NiOptions(device=ni.device, product_type=ni.product_type,
                                    ai_min_v=min(lows), ai_max_v=max(highs),
                                    terminal_config=ni.terminal_config, timeout_s=ni.timeout_s,
@@ -221,3 +256,38 @@ def gains_json(plans) -> dict:
             "stable": bool(d.stable),
         }
     return out
+
+
+def cascade_params(cfg: RigConfig, plans: dict[str, ChamberPlan], *, isolation=None, open_loop: bool = False) -> dict:
+    """What :func:`rtctl.analysis.cascade.predict` needs of a run, as plain JSON (``cascade.json``).
+
+    ``cfg`` is the rig as run (with the experiment's overrides), ``isolation`` the outer
+    loop's :class:`rtctl.control.isolation.IsolationGains` (None: setpoints from profiles, or
+    ``open_loop``: the valves held). Raises ValueError if the rig has no strut.
+    """
+    import dataclasses
+
+    st = cfg.strut
+    if st is None:
+        raise ValueError(f"{cfg.path}: no strut block: nothing to predict")
+    names = list(cfg.chambers)
+    m = lambda a: [[float(x) for x in row] for row in np.atleast_2d(a)]
+    chambers = {}
+    for i, name in enumerate(names):
+        geo, p = geometry_of(cfg, name), plans[name]
+        d = p.design
+        chambers[name] = {"index": i, "side": geo.side, "area_m2": geo.area_m2, "volume_m3": geo.volume_m3,
+                          "p0_pa": p.model.work_point_pa, "K_pa_per_v": p.model.K_pa_per_v, "T_s": p.model.T_s,
+                          "u0_v": p.model.u0_v,
+                          "design": {"A": m(d.A), "B": m(d.B), "C": m(d.C), "km": m(d.km), "Psi": m(d.Psi),
+                                     "Upsilon": m(d.Upsilon)}}
+    sim = cfg.sim if cfg.backend == "sim" else None
+    return {"strut": {"payload_kg": st.payload_kg, "damping_n_s_per_m": st.damping_n_s_per_m,
+                      "gravity_m_s2": st.gravity_m_s2},
+            "gas": {"n": cfg.gas.n, "p_a_pa": cfg.gas.atmosphere},
+            "loop_rate_hz": cfg.loop.rate_hz,
+            # the sim's spool lag; a rig's valve is not modelled (0) unless the config says
+            "valve_time_constant_s": sim.valve_time_constant_s if sim else 0.0,
+            "mpc": None if open_loop else {"period_s": cfg.mpc.period_s, "H": cfg.mpc.H},
+            "isolation": dataclasses.asdict(isolation) if isolation is not None else None,
+            "chambers": chambers}

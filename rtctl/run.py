@@ -36,8 +36,8 @@ from rtctl.experiment import LoadedExperiment, default_experiment, default_paths
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.analysis.metrics import chamber_metrics
 from rtctl.runtime.notify import Notifier, NotifyThread
-from rtctl.plant import gains_json, plan_isolated
-from rtctl.runtime.record import Recorder, read_run_data
+from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
+from rtctl.runtime.record import Recorder, controlled, read_run_data, strut_columns
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, loop_snapshot, server_path
 from rtctl.runtime.timing import name_thread
@@ -45,6 +45,7 @@ from rtctl.runtime.timing import name_thread
 __all__ = ["RunRequest", "prepare", "execute"]
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT = 0, 2, 3
+FAST_STALL_S = 10.0   # the supervisor's stall timeout on simulated time (see _run)
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,9 @@ def _describe_run(prep: Prepared, run_dir: Path, started, backend_name: str) -> 
     _write_json(run_dir / "resolved.json", {"rig": cfg.model_dump(), "experiment": exp.spec.model_dump(warnings=False),
                                              "duration_s": prep.duration_s})
     _write_json(run_dir / "gains.json", gains_json(prep.plans))
+    if cfg.strut is not None and (exp.isolation is not None or exp.free):
+        _write_json(run_dir / "cascade.json", cascade_params(cfg, prep.plans, isolation=exp.isolation,
+                                                             open_loop=exp.open_loop))
     _write_json(run_dir / "run.json", {"versions": _versions(), "host": platform.node(),
                                         "platform": platform.platform(), "backend": backend_name,
                                         "rig_config": str(prep.rig_path), "experiment": str(prep.exp_path),
@@ -217,14 +221,14 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     names = list(cfg.chambers)
     period = 1.0 / cfg.loop.rate_hz
     sc = cfg.safety
-    safety = safety_for(cfg)
+    safety = safety_for(cfg, exp.isolation)
     ctl = controller_for(exp, prep.plans)
     _keep_off_the_loop_cpu(cfg.loop.cpu if not req.fast else None, ev)
     try:
         recorder = Recorder(run_dir / "data.tdms", names, block_rows=max(1, int(round(0.1 / period))),
                             properties={"experiment": exp.spec.name, "rig": cfg.name, "backend": backend_name,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
-                            wait_when_full=req.fast)
+                            wait_when_full=req.fast, extra=strut_columns(io_config(cfg), getattr(ctl, "outer", None)))
     except OSError as exc:
         backend.close()
         log.events_to(None)
@@ -290,7 +294,9 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     for sig in (signal.SIGTERM, signal.SIGINT):
         handled[sig] = signal.signal(sig, on_signal)
     thread = threading.Thread(target=loop.run, name="rtctl-loop", daemon=True)
-    supervisor = Supervisor(loop, sc.stall_timeout_s, on_stall)
+    # On simulated time (--fast) the loop has no deadline and waits for the TDMS writer when it runs
+    # ahead of it: on a loaded machine that can take longer than a real-time stall timeout.
+    supervisor = Supervisor(loop, max(sc.stall_timeout_s, FAST_STALL_S) if req.fast else sc.stall_timeout_s, on_stall)
     ev.info("start", state=safety.state)
     try:
         if status is not None:  # the helpers first: the loop's first ticks meet no thread start-up
@@ -403,14 +409,16 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
         data = read_run_data(run_dir / "data.tdms") if recorder.written else {}
     except Exception as exc:  # the file is there for the user to inspect; the summary says why
         data, faults = {}, faults + [{"t_s": None, "kind": "record_error", "cause": f"cannot reread data: {exc}"}]
-    if data and len(data.get("t_s", [])) > 1 and not exp.open_loop:
+    running = controlled(data["state"]) if data and "state" in data else None
+    if running is not None and running.sum() > 1 and not exp.open_loop:
         t = data["t_s"]
-        running = data["state"] <= 1
         for n in names:
-            prof = exp.profiles[n]
-            chambers[n] = chamber_metrics(t[running], data[f"{n}.setpoint_pa"][running],
-                                          data[f"{n}.pressure_pa"][running], prof.segment_bounds(),
-                                          preview_s=prep.cfg.mpc.Hp * prep.cfg.mpc.period_s)
+            prof = exp.profiles.get(n)
+            sp = data[f"{n}.setpoint_pa"][running]
+            # The cascade's setpoints come from the outer loop: one segment, its tracking errors
+            bounds = prof.segment_bounds() if prof is not None else [(0.0, math.inf, "cascade", float(sp[0]))]
+            chambers[n] = chamber_metrics(t[running], sp, data[f"{n}.pressure_pa"][running], bounds,
+                                          preview_s=prep.cfg.mpc.Hp * prep.cfg.mpc.period_s if prof else 0.0)
     timing = {"rate_hz": prep.cfg.loop.rate_hz, "sched": loop.rt.sched, "ticks": loop.ticks_run,
               "missed_ticks": loop.missed_ticks, "overruns": loop.overruns, "late_samples": loop.late_samples,
               "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
@@ -422,7 +430,29 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
             "vent_confirmed": loop.vent_confirmed, "faults": faults,
             "transitions": [{"t_s": x.t_s, "from": x.from_state, "to": x.to_state, "cause": x.cause}
                             for x in safety.transitions],
-            "final_commands_v": loop.backend.last_commands(), "timing": timing, "chambers": chambers}
+            "final_commands_v": loop.backend.last_commands(), "timing": timing, "chambers": chambers,
+            "isolation": _isolation_summary(prep, run_dir, loop, safety) if data else None}
+
+
+def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety) -> dict | None:
+    """The cascade's block of summary.json: the outer loop's counts and, where the run was
+    excited and recorded the base, the measured and predicted transmissibility peaks and the
+    RMS accelerations (``rtctl.analysis.transmissibility``). None for a run without a strut."""
+    exp = prep.exp
+    outer = getattr(loop.controller, "outer", None)
+    if outer is None and not exp.free:
+        return None
+    out: dict = {"outer_loop": None if outer is None else {
+        "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": outer.ticks,
+        "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
+        "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
+    try:
+        from rtctl.analysis.transmissibility import summary_block
+
+        out.update(summary_block(run_dir))
+    except ConfigError as exc:            # nothing to estimate (no base sensor, too short): say why
+        out["transmissibility_error"] = exc.message
+    return out
 
 
 def _print_summary(s: dict, run_dir: Path) -> None:

@@ -281,14 +281,14 @@ def _read_results(out: Path, report: dict) -> None:
             fail(f"{s['rows_dropped']} rows dropped by the recorder")
     tdms = out / "data.tdms"
     try:
-        from rtctl.runtime.record import STATE_CODES, read_run_data
+        from rtctl.runtime.record import ending, read_run_data
 
         d = read_run_data(tdms)
         report["file_bytes"] = tdms.stat().st_size
         report["rows_file"] = len(d.get("t_s", []))
         # The rows the vent wrote after the loop's last tick (the stopping tick's own row,
         # already marked venting, is one of the ticks run).
-        venting = d["state"] >= STATE_CODES["venting"] if report["rows_file"] else []
+        venting = ending(d["state"]) if report["rows_file"] else []
         report["vent_rows"] = max(0, int(sum(venting)) - 1)
     except Exception as exc:  # a file that does not open is a soak failure, reported
         fail(f"{tdms}: cannot read: {exc}")

@@ -45,7 +45,7 @@ def test_linearize_json_gives_the_papers_model(tmp_path):
     proc = rtctl("linearize", str(SIM), "--json", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)["chambers"]
-    for name, sign in (("upper", 1), ("lower", -1)):
+    for name, sign in (("upper", -1), ("lower", 1)):   # the lower chamber grows as the strut extends
         m = out[name]
         assert set(m) == {"u0", "K", "T", "velocity_gain", "work_point_pa"}
         assert m["K"] / KGF_CM2 == pytest.approx(2.22, rel=0.01)
@@ -83,6 +83,9 @@ def test_an_unreachable_work_point_is_one_line_exit_2(tmp_path):
                         "    sensor: {channel: ai0",
                         "    work_point: 5.95 kgf/cm2 gauge\n    model: {source: physics}\n    limits_v: [0.0, 10.0]\n"
                         "    sensor: {channel: ai0", 1)
+    # the lower chamber carries the 110 kg payload still (50 x 5.175 - 25 x 5.95 = 110 kgf): only
+    # the upper's work point is wrong
+    text = text.replace("    area_cm2: 50.0\n    work_point: 4.4 kgf/cm2 gauge", "    area_cm2: 50.0\n    work_point: 5.175 kgf/cm2 gauge")
     path = tmp_path / "rig.yaml"
     path.write_text(text)
     proc = rtctl("gains", str(path))

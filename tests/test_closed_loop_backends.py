@@ -61,7 +61,11 @@ RATE = 100  # Hz: each gRPC call to the Python card costs 0.3-1 ms on these shar
 def loosened(text: str) -> str:
     """The loop rate for the card, and overrun limits that a loaded 2-core CI box can meet."""
     text = re.sub(r"  rate_hz: 1000.*", f"  rate_hz: {RATE}", text)
-    return text + "\nsafety: {overrun_consecutive: 50, overrun_window_max: 500}\n"
+    text = re.sub(r"\n  overrun_consecutive: .*\n  overrun_window_max: .*\n", "\n", text)   # sim.yaml's own
+    loose = "  overrun_consecutive: 50\n  overrun_window_max: 500\n"
+    if "\nsafety:" in text:                   # a key given twice is refused: add to the block
+        return re.sub(r"\nsafety:[^\n]*\n", lambda m: m.group(0) + loose, text, count=1)
+    return text + "\nsafety:\n" + loose
 
 
 def rig_on_card(tmp_path: Path, port: int) -> Path:

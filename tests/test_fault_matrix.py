@@ -5,7 +5,13 @@ Rows: every fault kind the sim injects (``hal.faults.FAULT_KINDS``, on the fast 
 SIGTERM and SIGINT (real time), a loop stall (a real-time read blocking longer than
 ``safety.stall_timeout_s``), a full disk (a 256 KiB tmpfs: needs root, as CI runs), and on
 the simulated PXI-6070E (``rtctl simcard``, the NI backend at 100 Hz): SIGKILL then
-``rtctl vent``, and the card disappearing mid-run (its process killed).
+``rtctl vent``, and the card disappearing mid-run (its process killed). The cascade's own,
+on the fast sim and on the card: the stroke beyond its limit (a resonant shake of the
+passive strut: a latched fault), the outer loop's payload sensor failing (NaN, stuck, at
+its range's end: the run goes on ``degraded``), and the force demand saturating (counted).
+
+The table is written to ``benchmarks/FAULT_MATRIX.md`` only when ``RTCTL_WRITE_FAULT_MATRIX=1``
+is set, so that a test run leaves the tree clean.
 
 Per row: detection (ticks from the fault's start to the trip), time to vent (ticks from
 the trip to the first recorded row with every valve at its ``safe_v``), the final valve
@@ -26,7 +32,7 @@ import numpy as np
 
 from conftest import small_tmpfs, wait_for
 from hal.faults import FAULT_KINDS
-from rtctl.runtime.record import STATE_CODES, read_run_data
+from rtctl.runtime.record import STATE_CODES, ending, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -34,6 +40,7 @@ RIG = ROOT / "config" / "rig.yaml"
 TABLE = ROOT / "benchmarks" / "FAULT_MATRIX.md"
 SAFE, REST = [0.0, 0.0], [5.0, 5.0]     # safe_v and rest_v of both chambers, sim.yaml and rig.yaml
 VENTING = STATE_CODES["venting"]
+DEGRADED = STATE_CODES["degraded"]
 
 BASE = f"""kind: experiment
 rig: {SIM}
@@ -117,7 +124,7 @@ def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detec
     state, tick = d["state"], d["tick"].astype(int)
     cmd = np.array([d["upper.command_v"], d["lower.command_v"]])
     fault = s["faults"][0] if s["faults"] else None
-    venting = np.nonzero(state >= VENTING)[0]
+    venting = np.nonzero(ending(state))[0]
     failures = []
     # The tick of the trip: the first row marked venting (the tripping tick records its row),
     # but a read fault's tick has no row (the vent's first row is the next tick), and a stall
@@ -250,9 +257,137 @@ def run_disk_full(tmp: Path, env: dict) -> None:
         add("disk full", "sim, fast, data.tdms on a 256 KiB tmpfs", "record_error", row)
 
 
+# --- the cascade ------------------------------------------------------------------------
+# The strut's own: a shake of the passive strut at its resonance (0.6 m/s^2 at 1.95 Hz grows
+# the stroke past limits.max_stroke_mm, 15 mm); the outer loop on random excitation with its
+# payload sensor failing at 8 s; the outer loop with its setpoints held to a narrow window
+# (isolation.setpoint_range 4.35 .. 4.45 kgf/cm2 gauge: +/- 37 N of force about the air
+# spring's) shaken twice as hard, so the demand exceeds what the chambers may give. The strut
+# as configured has far more force than its stroke limit lets the skyhook ask for (about
+# k x 15 mm = 270 N against 1,600 N up and 2,400 N down).
+RESONANT = "excitation: {{kind: sine, amplitude_m_s2: {amp}, frequency_hz: 1.95, duration_s: 30, start_s: 0.5}}\n"
+SHAKE = "excitation: {{kind: random, rms_m_s2: {rms}, band_hz: [0.5, 20], duration_s: {dur}, start_s: 0.5}}\n"
+ACTIVE = "isolation: {skyhook_damping_ratio: 0.3}\n"
+NARROW = ("isolation: {skyhook_damping_ratio: 0.3, "
+          "setpoint_range: [4.35 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n")
+CASCADE_SENSOR_CASES = {   # case -> (fault line, at_s, the cause's words, most ticks from start to degraded)
+    "payload sensor dropout": ("{kind: sensor_dropout, sensor: payload_velocity, at_s: 8.0}", 8.0, "reading is nan", 1),
+    "payload sensor stuck": ("{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 8.0, "unchanged", 700),
+    "payload sensor out of range": ("{kind: sensor_spike, sensor: payload_velocity, at_s: 8.0, duration_s: 2.0, "
+                                    "offset: 1.0}", 8.0, "range limit", 1),
+}
+
+
+def cascade_experiment(tmp: Path, name: str, body: str, faults: str = "", duration: float = 16,
+                       rig: Path = SIM) -> Path:
+    path = tmp / f"{name}.yaml"
+    path.write_text(f"kind: experiment\nrig: {rig}\nname: {name}\nduration_s: {duration}\n" + body
+                    + (f"faults:\n  - {faults}\n" if faults else ""))
+    return path
+
+
+def first_row(d: dict, mask: np.ndarray) -> int | None:
+    idx = np.nonzero(mask)[0]
+    return int(d["tick"][idx[0]]) if len(idx) else None
+
+
+def first_beyond(d: dict, limit: float = 0.015) -> int | None:
+    """The first controlled row beyond the stroke limit after the stroke was inside it (a run on
+    the card starts with the payload on its end stop: the limit arms once it is lifted)."""
+    inside = np.nonzero(np.abs(d["stroke_m"]) <= limit)[0]
+    if not len(inside):
+        return None
+    later = np.arange(len(d["t_s"])) > inside[0]
+    return first_row(d, later & (np.abs(d["stroke_m"]) > limit) & ~ending(d["state"]))
+
+
+def stuck_since(d: dict, name: str = "payload_velocity_m_s") -> int | None:
+    """The tick from which a sensor's reading stayed bit-identical up to the degradation."""
+    x, deg = d[name], np.nonzero(d["state"] == DEGRADED)[0]
+    if not len(deg):
+        return None
+    i = deg[0]
+    while i > 0 and x[i - 1] == x[deg[0]]:
+        i -= 1
+    return int(d["tick"][i])
+
+
+def degraded_row(out: Path, s: dict, start_tick: int, max_detect: int, words: str, exit_code: int,
+                 note: str) -> dict:
+    """A run that should go on degraded: its detection, the force ramped down, the run complete."""
+    d = read_run_data(out / "data.tdms")
+    why = []
+    deg = s.get("isolation", {}).get("outer_loop", {}) or {}
+    at = first_row(d, d["state"] == DEGRADED)
+    detect = None if at is None else at - start_tick
+    if exit_code != 0 or s["end_reason"] != "completed" or s["faults"]:
+        why.append(f"exit {exit_code}, end {s['end_reason']}, faults {s['faults']}")
+    if deg.get("state") != "dropped" or not deg.get("dropped") or words not in deg["dropped"]["cause"]:
+        why.append(f"outer loop {deg}")
+    if detect is None or not 0 <= detect <= max_detect:
+        why.append(f"degraded after {detect} ticks, want 0..{max_detect}")
+    if not any(t["to"] == "degraded" for t in s["transitions"]):
+        why.append("no transition to degraded")
+    events = (out / "events.jsonl").read_text()
+    if '"to": "degraded"' not in events:
+        why.append("no degraded state event in events.jsonl")
+    rate = s["timing"]["rate_hz"]
+    if at is not None:     # the force ramps to nothing within dropout_ramp_s (1 s) and stays there
+        after = d["tick"] >= at + int(1.1 * rate)
+        if not (np.abs(d["force_n"][after & (d["state"] == DEGRADED)]) < 1e-6).all():
+            why.append("the force did not ramp to zero")
+    rows_ok = len(d["t_s"]) == s["rows"]
+    if not rows_ok:
+        why.append(f"rows {len(d['t_s'])} in the file, {s['rows']} in the summary")
+    return {"got": f"degraded: {deg.get('dropped', {}).get('cause', '?') if deg.get('dropped') else '?'}",
+            "exit": exit_code, "detect": detect, "vent": None, "final": s["final_commands_v"],
+            "final_state": s["final_state"], "rows": f"{len(d['t_s'])} / {s['rows']}", "ok": not why,
+            "why": why, "rate": rate, "note": note}
+
+
+def run_cascade_sim(tmp: Path, env: dict) -> None:
+    # the stroke beyond its limit: a latched fault, vented
+    out = tmp / "stroke"
+    exp = cascade_experiment(tmp, "stroke", "isolation: off\n" + RESONANT.format(amp=0.6), duration=30)
+    proc = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(out), env=env, timeout=120)
+    d = read_run_data(out / "data.tdms")
+    row = measure(out, start_tick=first_beyond(d), kind_re="stroke", max_detect=1, exit_code=proc.returncode,
+                  want_exit=3, note="passive strut, 0.6 m/s^2 at 1.95 Hz; detection from the first row beyond 15 mm")
+    add("stroke beyond its limit", "sim, fast", "stroke", row)
+    # the payload sensor fails: degraded, the run goes on
+    for case, (line, at_s, words, max_detect) in CASCADE_SENSOR_CASES.items():
+        out = tmp / case.replace(" ", "-")
+        exp = cascade_experiment(tmp, case.replace(" ", "-"), ACTIVE + SHAKE.format(rms=0.2, dur=15), line)
+        proc = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(out), env=env, timeout=120)
+        s = json.loads((out / "summary.json").read_text())
+        add(case, "sim, fast", "degraded, run goes on",
+            degraded_row(out, s, int(round(at_s * 1000)), max_detect, words, proc.returncode,
+                         "the force ramps to zero over dropout_ramp_s (1 s): the passive strut goes on"))
+    # the force demand saturating: counted
+    out = tmp / "saturation"
+    exp = cascade_experiment(tmp, "saturation", NARROW + SHAKE.format(rms=0.4, dur=15))
+    proc = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(out), env=env, timeout=120)
+    add("force saturation", "sim, fast", "counted, no trip", saturation_row(out, proc.returncode))
+
+
+def saturation_row(out: Path, exit_code: int) -> dict:
+    s = json.loads((out / "summary.json").read_text())
+    row = measure(out, start_tick=None, kind_re=None, max_detect=0, exit_code=exit_code, want_exit=0)
+    sat = (s.get("isolation") or {}).get("outer_loop", {}).get("force_saturated_ticks", 0)
+    d = read_run_data(out / "data.tdms")
+    running = ~ending(d["state"])
+    clipped = int(np.sum(np.abs(d["force_demand_n"] - d["force_n"])[running] > 1e-3))
+    row["got"] = f"{sat} ticks saturated"
+    row["note"] = (f"setpoints held to 4.35 .. 4.45 kgf/cm2 gauge, 0.4 m/s^2 random: {sat} ticks counted, "
+                   f"{clipped} rows with the force limited")
+    if not (sat > 0 and abs(sat - clipped) <= 2 and s["end_reason"] == "completed"):
+        row["ok"], row["why"] = False, row["why"] + [f"saturated {sat}, clipped rows {clipped}, {s['end_reason']}"]
+    return row
+
+
 # --- on the simulated card -------------------------------------------------------------
-def start_card() -> tuple[subprocess.Popen, int]:
-    proc = popen("simcard", "--config", str(RIG), "--port", "0")
+def start_card(*extra: str) -> tuple[subprocess.Popen, int]:
+    proc = popen("simcard", "--config", str(RIG), "--port", "0", *extra)
     line = proc.stdout.readline()
     m = re.search(r"127\.0\.0\.1:(\d+)", line)
     if not m:
@@ -354,6 +489,46 @@ def run_card_gone(tmp: Path, env: dict) -> None:
     add("backend disappears", "NI backend on simcard, 100 Hz", "read_fault, vent attempted", row)
 
 
+def run_cascade_card(tmp: Path, env: dict) -> None:
+    """The cascade's rows on the card (NI backend, 100 Hz): the card plays the shaker
+    (``rtctl simcard --excitation``) and the sensor's fault; the run's experiment has neither."""
+    cases = [
+        ("stroke beyond its limit", "isolation: off\n", RESONANT.format(amp=0.6), "", 30),
+        ("payload sensor stuck", ACTIVE, SHAKE.format(rms=0.2, dur=20),
+         "{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 16),
+        ("force saturation", NARROW, SHAKE.format(rms=0.4, dur=20), "", 16),
+    ]
+    for case, run_body, card_body, fault, duration in cases:
+        name = "card-" + case.replace(" ", "-")
+        card_exp = cascade_experiment(tmp, name + "-shaker", "isolation: off\n" + card_body, fault,
+                                      duration=duration, rig=RIG)
+        card, port = start_card("--start-at", "work_point", "--excitation", str(card_exp))
+        try:
+            cfg = rig_on_card(tmp, port)
+            exp = cascade_experiment(tmp, name, run_body, duration=duration, rig=cfg)
+            out = tmp / name
+            proc = rtctl("run", "--config", str(cfg), "--experiment", str(exp), "--out", str(out), env=env,
+                         timeout=180)
+        finally:
+            stop(card)
+        mode = "NI backend on simcard, 100 Hz"
+        if case.startswith("stroke"):
+            d = read_run_data(out / "data.tdms")
+            row = measure(out, start_tick=first_beyond(d), kind_re="stroke", max_detect=1, exit_code=proc.returncode,
+                          want_exit=3, note="the card shakes the passive strut at resonance; it starts with the "
+                                            "payload on its end stop (the limit arms once it is lifted)")
+            add(case, mode, "stroke", row)
+        elif case.startswith("payload"):
+            s = json.loads((out / "summary.json").read_text())
+            since = stuck_since(read_run_data(out / "data.tdms"))   # the card's 8 s are its own clock's
+            add(case, mode, "degraded, run goes on",
+                degraded_row(out, s, since if since is not None else -1, 70, "unchanged", proc.returncode,
+                             "the card freezes the geophone's volts at its 8 s; detection from the first "
+                             "frozen reading"))
+        else:
+            add(case, mode, "counted, no trip", saturation_row(out, proc.returncode))
+
+
 # --------------------------------------------------------------------------- the table
 def fmt(v) -> str:
     if v is None:
@@ -383,7 +558,8 @@ def write_table(seconds: float) -> None:
         lines.append(f"| {r['case']} | {r['mode']} | {r['expected']} | {r['got']} ({r['final_state']}) | "
                      f"{r['exit']} | {fmt(r['detect'])} | {fmt(r['vent'])} | {fmt(r['final'])} | {r['rows']} | "
                      f"{'pass' if r['ok'] else 'FAIL: ' + '; '.join(r['why'])} | {r['note']} |")
-    TABLE.write_text("\n".join(lines) + "\n")
+    if os.environ.get("RTCTL_WRITE_FAULT_MATRIX") == "1":   # only when asked: a test run leaves the tree clean
+        TABLE.write_text("\n".join(lines) + "\n")
 
 
 def test_fault_matrix(tmp_path):
@@ -399,7 +575,9 @@ def test_fault_matrix(tmp_path):
     run_disk_full(tmp_path, env)
     run_kill9_vent(tmp_path, env)
     run_card_gone(tmp_path, env)
+    run_cascade_sim(tmp_path, env)
+    run_cascade_card(tmp_path, env)
     write_table(time.monotonic() - t0)
-    bad = [(r["case"], r["why"]) for r in ROWS if not r["ok"]]
+    bad = [(r["case"], r["mode"], r["why"], r["note"]) for r in ROWS if not r["ok"]]
     assert not bad, bad
-    assert len(ROWS) == len(FAULT_KINDS) + 6
+    assert len(ROWS) == len(FAULT_KINDS) + 6 + 2 + len(CASCADE_SENSOR_CASES) + 3

@@ -118,10 +118,11 @@ def test_velocity_gain_sign_and_magnitude(rig, upper):
     # du_ff = (T/K) n p0 (dV/dt)/V with T/K = V/k1 = V/(n R T g): gain = p0 A / (R T g)
     g, _ = hand_g_f(rig, upper.u0_v)
     by_hand = P0 * rig.upper.area_m2 / (R_AIR * rig.gas.T * g)
-    assert upper.velocity_gain_v_per_m_s > 0.0
-    assert upper.velocity_gain_v_per_m_s == pytest.approx(by_hand, rel=1e-9)
+    # the upper chamber shrinks as the strut extends (ds/dt > 0): its valve must let air out
+    assert upper.velocity_gain_v_per_m_s < 0.0
+    assert -upper.velocity_gain_v_per_m_s == pytest.approx(by_hand, rel=1e-9)
     # (0.7187 s / 217.6 kPa/V) * 1.2 * 532.8 kPa / 19 mm
-    assert upper.velocity_gain_v_per_m_s == pytest.approx(111.1, rel=1e-3)
+    assert -upper.velocity_gain_v_per_m_s == pytest.approx(111.1, rel=1e-3)
 
 
 @pytest.mark.parametrize("side", ["upper", "lower"])

@@ -34,7 +34,7 @@ from hal.interface import (
     PressureScaling,
     ReadFault,
     ValveChannel,
-    VelocityChannel,
+    SensorChannel,
     WriteFault,
 )
 from hal.ni import NiBackend, NiOptions
@@ -93,7 +93,7 @@ def make_io(timing: str = "on_demand", rate_hz: float = 1000.0, *, heartbeat: bo
         ),
         rate_hz=rate_hz,
         timing=timing,  # type: ignore[arg-type]
-        velocity=VelocityChannel("ai2", gain_m_s_per_v=VEL_GAIN),
+        velocity=SensorChannel("ai2", gain_per_v=VEL_GAIN),
         heartbeat_line=f"{DEVICE}/port0/line0" if heartbeat else None,
     )
 
@@ -229,7 +229,7 @@ def test_read_returns_pa_scaled_from_the_plant_volts(make_backend, plant):
     assert s.pressures_pa == pytest.approx([250e3, 420e3], abs=SCALING.gain_pa_per_v * LSB_AI)
     assert all(type(p) is float for p in s.pressures_pa)
     assert s.velocity_m_s == pytest.approx(VEL_GAIN * VEL_VOLTS, abs=VEL_GAIN * LSB_AI)
-    assert math.isnan(s.position_m)
+    assert math.isnan(s.stroke_m) and math.isnan(s.payload_velocity_m_s)
     assert b.read() is s  # one Sample, refilled
     assert 0.0 <= s.t_s < 60.0  # seconds since start(), like the sim backend
 

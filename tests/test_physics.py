@@ -211,13 +211,14 @@ def test_gas_and_geometry_reject_bad_parameters():
 
 # --------------------------------------------------------------------------- Eqs. 12-13
 def test_chamber_geometry_volume_and_rate():
-    up = ChamberGeometry(area_m2=2e-3, volume_m3=4e-5, side=+1)
-    lo = ChamberGeometry(area_m2=2e-3, volume_m3=4e-5, side=-1)
+    # s is the strut's extension: the lower chamber (side +1) grows, the upper (-1) shrinks
+    lo = ChamberGeometry(area_m2=2e-3, volume_m3=4e-5, side=+1)
+    up = ChamberGeometry(area_m2=2e-3, volume_m3=4e-5, side=-1)
     assert up.half_length_m == pytest.approx(0.02)
-    assert up.volume(0.005) == pytest.approx(5e-5)
-    assert lo.volume(0.005) == pytest.approx(3e-5)
-    assert up.volume_rate(0.1) == pytest.approx(2e-4)
-    assert lo.volume_rate(0.1) == pytest.approx(-2e-4)
+    assert lo.volume(0.005) == pytest.approx(5e-5)
+    assert up.volume(0.005) == pytest.approx(3e-5)
+    assert lo.volume_rate(0.1) == pytest.approx(2e-4)
+    assert up.volume_rate(0.1) == pytest.approx(-2e-4)
 
 
 def test_pressure_rate_sign_under_piston_motion():
@@ -227,8 +228,8 @@ def test_pressure_rate_sign_under_piston_motion():
     up = pressure_rate(p, 0.0, V, rig.upper.volume_rate(v), n, R, Tg)
     lo = pressure_rate(p, 0.0, V, rig.lower.volume_rate(v), n, R, Tg)
     expected = n * p * rig.upper.area_m2 * v / V
-    assert up == pytest.approx(-expected, rel=1e-12)  # upper chamber expands: pressure falls
-    assert lo == pytest.approx(+expected, rel=1e-12)  # Eq. 13's '+' for the lower chamber
+    assert up == pytest.approx(+expected, rel=1e-12)  # the strut extends: the upper chamber is compressed
+    assert lo == pytest.approx(-expected, rel=1e-12)  # the lower expands: its pressure falls
 
 
 def test_pressure_rate_from_flow():
@@ -239,10 +240,10 @@ def test_pressure_rate_from_flow():
 # --------------------------------------------------------------------------- Eqs. 1-4
 def test_spring_pressures_follow_pv_n():
     n, l0, p0 = 1.2, 0.019, 5.3e5
-    pu, pd = spring_pressures(0.004, p0, p0, l0, l0, n)
-    assert pu * (l0 + 0.004) ** n == pytest.approx(p0 * l0**n, rel=1e-12)
-    assert pd * (l0 - 0.004) ** n == pytest.approx(p0 * l0**n, rel=1e-12)
-    assert pu < p0 < pd
+    pu, pd = spring_pressures(0.004, p0, p0, l0, l0, n)   # extended by 4 mm
+    assert pu * (l0 - 0.004) ** n == pytest.approx(p0 * l0**n, rel=1e-12)
+    assert pd * (l0 + 0.004) ** n == pytest.approx(p0 * l0**n, rel=1e-12)
+    assert pd < p0 < pu
     assert spring_pressures(0.0, p0, 4e5, l0, 0.02, n) == (p0, 4e5)
 
 
@@ -268,7 +269,8 @@ def test_stiffness_is_derivative_of_force():
     for s in (-0.006, 0.0, 0.003, 0.008):
         h = 1e-6
         fd = (spring_force(s + h, *args) - spring_force(s - h, *args)) / (2 * h)
-        assert spring_stiffness(s, *args) == pytest.approx(fd, rel=1e-7)
+        assert spring_stiffness(s, *args) == pytest.approx(-fd, rel=1e-7)   # k = -dF/ds: restoring
+        assert spring_stiffness(s, *args) > 0
 
 
 def test_spring_force_is_eq3():
@@ -287,7 +289,7 @@ def test_default_rig_matches_notes():
     assert rig.valve.C_leak == pytest.approx(1e-10)
     assert (rig.valve.u_min, rig.valve.u_centre, rig.valve.u_max) == (0.0, 5.0, 10.0)
     assert rig.bleed.C == pytest.approx(0.533e-8) and rig.bleed.b == 0.45
-    for ch, side in ((rig.upper, 1), (rig.lower, -1)):
+    for ch, side in ((rig.upper, -1), (rig.lower, 1)):
         assert ch.volume_m3 == pytest.approx(1.106e-3)
         assert ch.half_length_m == pytest.approx(0.019, rel=1e-12)
         assert ch.side == side

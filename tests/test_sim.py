@@ -23,7 +23,7 @@ from hal.motion import Sinusoid
 from hal.physics import KGF_CM2, P_ATM
 from hal.rig import SimRig
 from hal.sim import SimBackend, SimOptions
-from rtctl.config import load_rig
+from rtctl.config import chamber_area_m2, load_rig
 from rtctl.plant import chamber_models, io_config, make_backend, sim_rig
 
 SIM_YAML = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
@@ -172,23 +172,24 @@ def test_zero_volts_vents_to_atmosphere(cfg):
 
 
 def test_piston_motion_moves_the_chambers_in_opposite_directions(cfg, model):
-    """Eqs. 12-13: the upper volume grows with stroke s, so its pressure falls; the lower rises."""
+    """Eqs. 12-13: as the strut extends (s > 0) the lower volume grows, so its pressure falls;
+    the upper shrinks and its pressure rises."""
     amp, f = 1e-3, 20.0  # fast against T = 0.72 s: almost no mass flows in a quarter period
     rig = settled_rig(cfg, model.u0_v, motion=Sinusoid(amplitude_m=amp, frequency_hz=f))
     ts, (pu, pd) = trace(rig, 1.0 / f, dt=1e-4)
     k = min(range(len(ts)), key=lambda j: abs(ts[j] - 0.25 / f))  # s = +amp
-    area = cfg.chambers["upper"].volume_l * 1e-3 / (cfg.chambers["upper"].half_length_mm * 1e-3)
+    a_u, a_d = chamber_area_m2(cfg.chambers["upper"]), chamber_area_m2(cfg.chambers["lower"])
     V = cfg.chambers["upper"].volume_l * 1e-3
     n = cfg.gas.n
-    expected_u = P0 * (V / (V + area * amp)) ** n - P0  # p V^n = const (Eq. 1)
-    expected_d = P0 * (V / (V - area * amp)) ** n - P0
-    assert expected_u < 0 < expected_d
+    expected_u = P0 * (V / (V - a_u * amp)) ** n - P0  # p V^n = const (Eq. 1)
+    expected_d = P0 * (V / (V + a_d * amp)) ** n - P0
+    assert expected_d < 0 < expected_u
     assert pu[k] - P0 == pytest.approx(expected_u, rel=0.1)
     assert pd[k] - P0 == pytest.approx(expected_d, rel=0.1)
     s = [amp * math.sin(2 * math.pi * f * t) for t in ts]
     cov_u = sum(a * (p - P0) for a, p in zip(s, pu))
     cov_d = sum(a * (p - P0) for a, p in zip(s, pd))
-    assert cov_u < 0 < cov_d
+    assert cov_d < 0 < cov_u
 
 
 def test_velocity_channel_reads_the_piston_velocity(cfg, model):
@@ -201,7 +202,7 @@ def test_velocity_channel_reads_the_piston_velocity(cfg, model):
             s = b.read()
             true_v = amp * 2 * math.pi * f * math.cos(2 * math.pi * f * s.t_s)
             assert abs(s.velocity_m_s - true_v) <= 0.5 * lsb + 1e-12
-        assert math.isnan(s.position_m)  # not wired in sim.yaml
+        assert s.stroke_m == pytest.approx(amp * math.sin(2 * math.pi * f * s.t_s), abs=2.5e-3 * 20 / 4096)
 
 
 # ======================================================================= reads
@@ -399,7 +400,9 @@ def test_sim_backend_implements_the_interface(cfg):
     assert isinstance(b, Backend)
     roles = [(c.role, c.name, c.physical) for c in b.channels()]
     assert roles == [("pressure", "upper", "ai0"), ("pressure", "lower", "ai1"),
-                     ("valve", "upper", "ao0"), ("valve", "lower", "ao1"), ("velocity", "piston", "ai2")]
+                     ("valve", "upper", "ao0"), ("valve", "lower", "ao1"), ("velocity", "velocity", "ai2"),
+                     ("payload_velocity", "payload_velocity", "ai3"), ("base_accel", "base_accel", "ai4"),
+                     ("stroke", "stroke", "ai5")]
 
 
 def test_rig_and_channel_map_must_agree(cfg):
@@ -652,6 +655,9 @@ def cfg16(tmp_path_factory):
         ch["output"]["channel"] = f"ao{i}"
         data["chambers"][f"c{i:02d}"] = ch
     data["velocity"]["channel"] = "ai16"
+    for key in ("strut", "payload_velocity", "base_accel", "stroke"):   # a strut has two chambers
+        data.pop(key, None)
+    data["limits"].pop("max_stroke_mm", None)
     path = tmp_path_factory.mktemp("rig16") / "rig16.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return load_rig(path)

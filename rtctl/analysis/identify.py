@@ -24,6 +24,7 @@ from scipy.optimize import curve_fit
 
 from rtctl.errors import ConfigError
 from rtctl.analysis.report import load_run
+from rtctl.runtime.record import controlled
 
 __all__ = ["find_steps", "fit_step", "identify", "identify_main"]
 
@@ -68,12 +69,12 @@ def identify(run: str | Path) -> dict:
                                    "the plant's; record one with an experiment that gives `commands:` (e.g. "
                                    "config/experiments/identify_step.yaml)")
     t = data["t_s"]
-    controlled = data["state"] <= 1
+    in_control = controlled(data["state"])
     names = [k[: -len(".command_v")] for k in data if k.endswith(".command_v")]
     out = {"run": str(run), "mpc_period_s": period, "chambers": {}}
     for n in names:
-        u, p = data[f"{n}.command_v"][controlled], data[f"{n}.pressure_pa"][controlled]
-        tt = t[controlled]
+        u, p = data[f"{n}.command_v"][in_control], data[f"{n}.pressure_pa"][in_control]
+        tt = t[in_control]
         steps = find_steps(u)
         if not steps:
             raise ConfigError(run, "", f"chamber {n}: no valve-command step in the run; record an open-loop step "

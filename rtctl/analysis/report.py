@@ -14,7 +14,7 @@ from typing import Sequence, TextIO
 import numpy as np
 
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import GROUP, STATE_CODES, columns_for, read_run_data
+from rtctl.runtime.record import GROUP, STRUT_COLUMNS, columns_for, controlled, ending, read_run_data
 
 __all__ = ["load_run", "export_csv", "plot_runs"]
 
@@ -52,7 +52,7 @@ def _chambers(data: dict) -> list[str]:
 def export_csv(run: str | Path, out: TextIO) -> int:
     """Write the run's data as CSV with a header row; returns the number of rows."""
     _, data = load_run(run)
-    cols = [c for c in columns_for(_chambers(data)) if c in data]
+    cols = [c for c in columns_for(_chambers(data), STRUT_COLUMNS) if c in data]
     n = len(data["t_s"])
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(cols)
@@ -97,7 +97,7 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
             ax.text(0.5, 0.5, "simulated time (--fast): no wake latency", transform=ax.transAxes,
                     ha="center", va="center")
         ax.set_ylabel("wake latency\nus")
-        ctl = d["state"] <= STATE_CODES["running"]
+        ctl = controlled(d["state"])
         if ctl.any():  # zoom on the controlled part; the vent's fall to atmosphere would hide it
             for ax, c in zip(axes, chambers):
                 both = np.concatenate([d[f"{c}.pressure_pa"][ctl], d[f"{c}.setpoint_pa"][ctl]])
@@ -107,7 +107,7 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
                     pad = max(0.05, 0.1 * (hi - lo))
                     y0, y1 = ax.get_ylim() if k else (np.inf, -np.inf)
                     ax.set_ylim(min(y0, lo - pad), max(y1, hi + pad))
-        vent = np.nonzero(d["state"] >= STATE_CODES["venting"])[0]
+        vent = np.nonzero(ending(d["state"]))[0]
         if len(vent):
             for a in axes:
                 a.axvspan(t[vent[0]], t[-1], color="0.9", zorder=0)

@@ -14,7 +14,7 @@ import numpy as np
 
 from rtctl.control.mpc import MpcDesign, _int, _vec
 
-__all__ = ["CommandHorizon", "GainLaw"]
+__all__ = ["CommandHorizon", "GainLaw", "gain_law_response"]
 
 
 class CommandHorizon:
@@ -45,6 +45,18 @@ class CommandHorizon:
     def fill(self, r):
         """Hold r(k+1) = ... = r(k+Hp) = r (float, or ny floats). Not real-time safe."""
         self.values[:] = _vec("r", r, self.ny) * self.Hp
+        self.n_changes, self.change_index = 0, 0
+
+    def hold(self, r):
+        """Hold r(k+1) = ... = r(k+Hp) = r (a float; ny = 1): no preview. Real-time safe.
+
+        For a setpoint whose future is unknown (the outer loop's), the horizon holds its
+        present value (Eq. 37 with the command generator's input frozen).
+        """
+        v = self.values
+        r = float(r)
+        for j in range(len(v)):
+            v[j] = r
         self.n_changes, self.change_index = 0, 0
 
     def recount(self):
@@ -293,3 +305,44 @@ class GainLaw:
         up[0] = u
         xm[0] = a * x + b * u
         return u + u0
+
+
+def gain_law_response(A, B, C, km, Psi, Upsilon, H, z):
+    """The unconstrained SISO gain law as two transfer functions, ``u = Cr(z) r - Cy(z) y``.
+
+    Eq. 40 with a held horizon (``Gamma(k) = r(k) 1``, no preview) and the internal model
+    ``x_m(k+1) = A x_m + B u(k)``, deviations about the work point. With
+    ``L = km 1 H C - km Psi`` and ``a = 1 - km Upsilon`` (Eq. 33 erratum), the law's state
+    ``[x_m; u(k-1)]`` evolves by ``[[A + B L, B a], [L, a]]`` driven by
+    ``[B; 1] (sum(km) r - sum(km) H y)``, and ``u`` is ``[L, a]`` of it plus that drive.
+
+    Parameters
+    ----------
+    A, B, C : array_like
+        The design's DISCRETE model (nx x nx, nx x 1, 1 x nx).
+    km : array_like
+        First row of the gain, Eq. 31 (1 x Hp).
+    Psi, Upsilon : array_like
+        Prediction matrices of Eq. 25 (Hp x nx, Hp x 1).
+    H : float
+        Model-error correction gain (Eq. 38).
+    z : array_like of complex
+        Points of the z-plane (``exp(j w Ts)`` for a frequency response).
+
+    Returns
+    -------
+    (Cr, Cy) : ndarrays of complex, V per Pa. Not real-time (numpy, for analysis).
+    """
+    A, B, C = (np.atleast_2d(np.asarray(x, float)) for x in (A, B, C))
+    km = np.atleast_2d(np.asarray(km, float))
+    ksum = float(km.sum())
+    L = ksum * H * C - km @ np.atleast_2d(np.asarray(Psi, float)).reshape(km.shape[1], -1)   # 1 x nx
+    a = 1.0 - float((km @ np.asarray(Upsilon, float).reshape(-1, 1))[0, 0])
+    nx = A.shape[0]
+    Phi = np.block([[A + B @ L, B * a], [L, np.array([[a]])]])
+    G = np.vstack([B, [[1.0]]])
+    Lo = np.hstack([L, [[a]]])
+    z = np.atleast_1d(np.asarray(z, complex))
+    eye = np.eye(nx + 1)
+    resp = np.array([1.0 + (Lo @ np.linalg.solve(zk * eye - Phi, G))[0, 0] for zk in z])
+    return ksum * resp, ksum * H * resp

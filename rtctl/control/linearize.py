@@ -110,7 +110,7 @@ def linearize_chamber(
     ChamberModel
         ``K = -k1/k2`` and ``T = -V/k2`` (Eqs. 17-18). The velocity feed-forward that
         cancels Eq. 15's ``-n p (dV/dt) / V`` is ``du = (T/K) n p0 (dV/dt) / V``, so its
-        gain per m/s of ds/dt is ``side (T/K) n p0 A / V``: positive for the upper chamber.
+        gain per m/s of ds/dt is ``side (T/K) n p0 A / V``: positive for the lower chamber (it grows as the strut extends).
 
     Raises
     ------

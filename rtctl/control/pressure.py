@@ -2,8 +2,10 @@
 
 Every loop tick: velocity feed-forward (Sec. 5.4) on the measured piston velocity. Every
 N ticks (N = MPC period / loop period): one MPC step per chamber (Eqs. 37-40), its
-setpoint preview taken from the experiment's profile. The controller never touches
-hardware (ros2_control): it maps a Sample to valve commands.
+setpoint preview taken from the experiment's profile. In the cascade, the outer loop
+(:mod:`rtctl.control.isolation`) gives the setpoints instead, every tick, and a force
+feed-forward; the MPC then holds the present setpoint over its horizon (no preview). The
+controller never touches hardware (ros2_control): it maps a Sample to valve commands.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 
 from hal.interface import Sample
 from rtctl.control.gainlaw import GainLaw
+from rtctl.control.isolation import StrutIsolation
 from rtctl.control.linearize import ChamberModel
 from rtctl.control.mpc import MpcDesign
 from rtctl.control.profile import Profile
@@ -57,14 +60,16 @@ class Controller:
     H : model error correction gain (Eq. 38)
     du_max : optional move-rate limit per MPC step, V
     velocity_compensation : add the Sec. 5.4 feed-forward
+    outer : the cascade's outer loop, which then gives the setpoints (``profiles`` unused)
     """
 
-    def __init__(self, plans: Sequence[ChamberPlan], profiles: Sequence[Profile],
+    def __init__(self, plans: Sequence[ChamberPlan], profiles: Sequence[Profile | None],
                  limits_v: Sequence[tuple[float, float]], *, ticks_per_mpc: int, loop_period_s: float,
                  H: float, du_max: float | None, velocity_compensation: bool,
-                 preview_steps: int | None = None) -> None:
+                 preview_steps: int | None = None, outer: StrutIsolation | None = None) -> None:
         self.names = [p.name for p in plans]
         self.profiles = list(profiles)
+        self.outer = outer
         self.N = int(ticks_per_mpc)
         self.dt = float(loop_period_s)
         self.Ts = self.N * self.dt
@@ -86,11 +91,18 @@ class Controller:
 
     def start(self, sample: Sample, applied_v: Sequence[float]) -> None:
         """Initialise every law at rest at the applied command, and fill Gamma(0). Not real-time."""
+        outer = self.outer
+        if outer is not None:
+            outer.start(sample)
         for i, (law, hz, prof) in enumerate(zip(self.laws, self.horizons, self.profiles)):
             law.reset(applied_v[i], sample.pressures_pa[i])
-            self._preview(hz, prof, 0)
+            if outer is None:
+                self._preview(hz, prof, 0)
+                self.setpoint_pa[i] = prof.value(0.0)
+            else:
+                self.setpoint_pa[i] = outer.setpoint_pa[i]
+                hz.hold(self.setpoint_pa[i])
             self.u_mpc[i] = float(applied_v[i])
-            self.setpoint_pa[i] = prof.value(0.0)
         self.mpc_steps = 0
 
     def _preview(self, hz, prof: Profile, m: int) -> None:
@@ -118,15 +130,22 @@ class Controller:
         m = tick // self.N
         v = sample.velocity_m_s
         p = sample.pressures_pa
+        outer = self.outer
+        if outer is not None:
+            outer.update(sample)                                  # the cascade's outer loop first
         for i, law in enumerate(self.laws):
             prof = self.profiles[i]
-            self.setpoint_pa[i] = prof.value(t)
+            sp = self.setpoint_pa[i] = prof.value(t) if outer is None else outer.setpoint_pa[i]
             if mpc_now:
                 hz = self.horizons[i]
-                if m:
+                if outer is not None:
+                    hz.hold(sp)                                   # no preview of a feedback setpoint
+                elif m:
                     self._preview(hz, prof, m)
                 self.u_mpc[i] = law.step(p[i], hz)
             ff = velocity_feedforward(self.vel_gain[i], v)
+            if outer is not None:
+                ff += outer.ff_v[i]
             lo, hi = self.limits[i]
             u = self.u_mpc[i] + ff
             self.u_ff[i] = ff

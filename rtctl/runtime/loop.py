@@ -70,7 +70,15 @@ class Loop:
         self._hw = backend.hardware_timed
         self.vent_confirmed = False
         self.last_sample = None
-        self._row = [0.0] * (5 + 4 * self.n)
+        # Columns after the chambers' (the strut's sensors, the outer loop's force), from the recorder:
+        # (True: an attribute of the outer loop, False: of the sample, name)
+        outer = getattr(controller, "outer", None)
+        extra = list(getattr(recorder, "columns", ()))[5 + 4 * self.n:]   # a recorder without columns: none
+        self._extra = [(c.startswith("force"), c) for c in extra]
+        if outer is None and any(o for o, _ in self._extra):
+            raise ValueError("the recorder has force columns but the controller has no outer loop")
+        self._outer = outer
+        self._row = [0.0] * (5 + 4 * self.n + len(self._extra))
         self._t_prev = math.nan
         self._gap = 0
         self._applied = [0.0] * self.n   # the commands last written, as the rig holds them
@@ -93,6 +101,10 @@ class Loop:
         for i in range(self.n):
             b = 5 + 4 * i
             r[b], r[b + 1], r[b + 2], r[b + 3] = c.setpoint_pa[i], sample.pressures_pa[i], commands[i], c.u_ff[i]
+        j = 5 + 4 * self.n
+        for of_outer, name in self._extra:
+            r[j] = getattr(self._outer if of_outer else sample, name)
+            j += 1
         self.recorder.record(r)
 
     def _tick(self, k: int, latency_us: float) -> bool:
@@ -141,6 +153,8 @@ class Loop:
             self.controller.start(sample, self._applied)
         if not safety.check_sample(k, sample, self._applied):
             return False
+        if safety.degraded is not None and self._outer is not None and self._outer.state == "active":
+            self._outer.drop(safety.degraded.cause)     # the cascade goes on with the passive strut
         if self.recorder is not None and self.recorder.error is not None:
             safety.trip(sample.t_s, k, "record_error", self.recorder.error)
             return False

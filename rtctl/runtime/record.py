@@ -33,16 +33,28 @@ import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
 from nptdms.log import log_manager as _nptdms_log
 
+from hal.interface import SENSOR_ROLES
 from rtctl.runtime.timing import name_thread
 
-__all__ = ["Recorder", "columns_for", "read_run_data", "GROUP", "STATE_CODES"]
+__all__ = ["Recorder", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data", "GROUP", "STATE_CODES", "controlled", "ending"]
 
 GROUP = "ticks"
 # npTDMS warns (on stderr, its own handler) about a cut-short last segment; read_run_data
 # handles that.
 _nptdms_log.set_level(logging.ERROR)
-#: Safety state as recorded (the ``state`` channel).
-STATE_CODES = {"starting": 0, "running": 1, "venting": 2, "vented": 3, "fault": 4}
+#: Safety state as recorded (the ``state`` channel). ``degraded`` came later: its code is 5, so
+#: that older files read the same; use :func:`controlled` and :func:`ending`, not comparisons.
+STATE_CODES = {"starting": 0, "running": 1, "venting": 2, "vented": 3, "fault": 4, "degraded": 5}
+
+
+def controlled(state):
+    """True where the controller had the rig (starting, running, degraded): an array of codes."""
+    return (state <= STATE_CODES["running"]) | (state == STATE_CODES["degraded"])
+
+
+def ending(state):
+    """True where the run was venting or had ended (venting, vented, fault): an array of codes."""
+    return (state >= STATE_CODES["venting"]) & (state != STATE_CODES["degraded"])
 _INT_COLUMNS = ("tick", "state")
 
 # Shared memory: a header of int64 slots, the error text, then the blocks of float64 rows.
@@ -51,12 +63,25 @@ _HEADER = 4
 _TEXT = 512                                          # bytes of error text
 
 
-def columns_for(chambers: Sequence[str]) -> list[str]:
-    """The recorded channels, in order: per tick, then per chamber."""
+#: Columns recorded after the chambers' when the rig has them: the strut's other sensors
+#: (``hal.interface.SENSOR_ROLES``' Sample attributes) and the outer loop's force.
+STRUT_COLUMNS = ("payload_velocity_m_s", "payload_accel_m_s2", "base_accel_m_s2", "stroke_m",
+                 "force_demand_n", "force_n")
+
+
+def strut_columns(io, outer=None) -> list[str]:
+    """The STRUT_COLUMNS a run records: each wired sensor's (``hal.interface.IoConfig``), and
+    the force with an outer loop."""
+    wired = {SENSOR_ROLES[role][0] for role, _ in io.sensors()}
+    return [c for c in STRUT_COLUMNS if c in wired or (outer is not None and c.startswith("force"))]
+
+
+def columns_for(chambers: Sequence[str], extra: Sequence[str] = ()) -> list[str]:
+    """The recorded channels, in order: per tick, per chamber, then ``extra`` (of STRUT_COLUMNS)."""
     cols = ["t_s", "tick", "state", "velocity_m_s", "latency_us"]
     for c in chambers:
         cols += [f"{c}.setpoint_pa", f"{c}.pressure_pa", f"{c}.command_v", f"{c}.feedforward_v"]
-    return cols
+    return cols + [c for c in STRUT_COLUMNS if c in extra]
 
 
 class Recorder:
@@ -66,6 +91,7 @@ class Recorder:
     ----------
     path : the .tdms file to create
     chambers : chamber names (column groups)
+    extra : the columns of STRUT_COLUMNS to record after the chambers'
     block_rows : rows per segment (0.1 s at the loop rate)
     properties : written once as the file's root properties (run metadata)
     pool : blocks in the shared memory (3.2 s at 1 kHz)
@@ -75,9 +101,10 @@ class Recorder:
     """
 
     def __init__(self, path: str | Path, chambers: Sequence[str], *, block_rows: int,
-                 properties: dict | None = None, pool: int = 32, wait_when_full: bool = False) -> None:
+                 properties: dict | None = None, pool: int = 32, wait_when_full: bool = False,
+                 extra: Sequence[str] = ()) -> None:
         self.path = Path(path)
-        self.columns = columns_for(chambers)
+        self.columns = columns_for(chambers, extra)
         self.width = len(self.columns)
         self.block_rows = int(block_rows)
         self.pool = int(pool)

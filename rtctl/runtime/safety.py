@@ -3,10 +3,15 @@
 States (LinuxCNC estop_latch style: default to safe, latch, re-arm only by a new start)::
 
     starting --first good ticks--> running --fault or end--> venting --> vented
-                                                                    \\-> fault  (vent not confirmed)
+                                      |                 /            \\-> fault  (vent not confirmed)
+                                      v                /
+                                  degraded ----------'
 
-A fault is latched: once tripped, ``fault`` keeps its first kind and cause until a new
-``Safety`` is made for a new run. Every transition is kept with its time and cause.
+``degraded``: the cascade's outer loop lost its payload sensor (NaN, at its range's end, or
+stuck while the stroke moves). The run goes on with the passive strut; like a fault, the
+degradation latches with its first cause. A fault is latched: once tripped, ``fault``
+keeps its first kind and cause until a new ``Safety`` is made for a new run. Every
+transition is kept with its time and cause.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from hal.interface import IoConfig, Sample
+from hal.interface import SENSOR_ROLES, IoConfig, Sample
 
 __all__ = ["SafetyLimits", "Safety", "Transition", "FaultRecord"]
 
@@ -35,6 +40,10 @@ class SafetyLimits:
     tracking_error_pa: float = float("inf")
     tracking_time_s: float = 3.0
     good_ticks_to_run: int = 3
+    max_stroke_m: float | None = None          # |stroke| beyond this trips 'stroke' (needs the LVDT)
+    payload_sensor: str | None = None          # the outer loop's sensor role, watched while it runs
+    payload_stuck_time_s: float = 0.5
+    payload_stuck_stroke_m: float = 5e-5
 
 
 @dataclass(frozen=True)
@@ -71,6 +80,7 @@ class Safety:
         self.names = list(io.chambers)
         self.state = "starting"
         self.fault: FaultRecord | None = None
+        self.degraded: FaultRecord | None = None   # the outer loop's lost sensor (the run goes on)
         self.transitions: list[Transition] = []
         self._ch = [_Chamber() for _ in self.names]
         self._good = 0
@@ -83,6 +93,17 @@ class Safety:
         self._period = 1.0 / io.rate_hz
         self._slack = [4.0 * (hi - lo) / 4096.0 for lo, hi in self._ranges]   # 4 LSB of a 12-bit card
         self._command_limits = list(command_limits) if command_limits else list(self._valve_ranges)
+        st = io.stroke
+        self._stroke_range = (st.to_si(st.min_v), st.to_si(st.max_v)) if st is not None else None
+        ps = getattr(io, limits.payload_sensor) if limits.payload_sensor else None
+        self._payload = None
+        if ps is not None:
+            lo_hi = sorted((ps.to_si(ps.min_v), ps.to_si(ps.max_v)))
+            self._payload = (SENSOR_ROLES[limits.payload_sensor][0], limits.payload_sensor, lo_hi[0], lo_hi[1])
+        self._payload_last = math.nan
+        self._payload_since = 0.0
+        self._stroke_armed = False
+        self._stroke_lo = self._stroke_hi = math.nan
 
     # ------------------------------------------------------------------ state machine
     def _go(self, t: float, to: str, cause: str) -> None:
@@ -93,13 +114,21 @@ class Safety:
         """Latch a fault (the first one wins) and go to venting. Not real-time safe (allocates)."""
         if self.fault is None:
             self.fault = FaultRecord(t, tick, kind, cause)
-        if self.state in ("starting", "running"):
+        if self.state in ("starting", "running", "degraded"):
             self._go(t, "venting", f"fault: {kind}: {cause}")
 
     def end(self, t: float, cause: str) -> None:
         """Normal end (completed, or a signal): go to venting."""
-        if self.state in ("starting", "running"):
+        if self.state in ("starting", "running", "degraded"):
             self._go(t, "venting", cause)
+
+    def degrade(self, t: float, tick: int, kind: str, cause: str) -> None:
+        """The outer loop lost its sensor: latch it and go to ``degraded`` (the run goes on).
+        Not real-time safe (allocates; called once)."""
+        if self.degraded is None:
+            self.degraded = FaultRecord(t, tick, kind, cause)
+        if self.state in ("starting", "running"):
+            self._go(t, "degraded", f"{kind}: {cause}")
 
     def vent_done(self, t: float, confirmed: bool, cause: str) -> None:
         """The vent finished: ``vented`` when the pressures were seen low, else ``fault``."""
@@ -108,7 +137,7 @@ class Safety:
 
     @property
     def ok(self) -> bool:
-        return self.fault is None and self.state in ("starting", "running")
+        return self.fault is None and self.state in ("starting", "running", "degraded")
 
     # ------------------------------------------------------------------ checks
     def check_sample(self, tick: int, s: Sample, applied_v: Sequence[float]) -> bool:
@@ -151,12 +180,62 @@ class Safety:
                               f"{name}: reading unchanged at {p:.0f} Pa abs for {t - c.changed_t:.2f} s while "
                               f"the valve moved {c.u_hi - c.u_lo:.2f} V")
                     return False
+        if self._stroke_range is not None and not self._check_stroke(tick, t, s.stroke_m):
+            return False
+        if self._payload is not None and self.degraded is None:
+            self._check_payload_sensor(tick, t, getattr(s, self._payload[0]), s.stroke_m)
         self._t_prev = t
         if self.state == "starting":
             self._good += 1
             if self._good >= lim.good_ticks_to_run:
                 self._go(t, "running", f"{self._good} good ticks")
         return True
+
+    def _check_stroke(self, tick: int, t: float, x: float) -> bool:
+        """The LVDT: a number, inside its range, and the stroke inside ``max_stroke_m``.
+
+        The stroke limit arms once the stroke has been inside it: a rig starts with its
+        payload on an end stop (chambers vented) and the run must lift it first."""
+        lo, hi = self._stroke_range
+        if x != x or x in (math.inf, -math.inf):
+            self.trip(t, tick, "sensor_invalid", f"stroke: reading is {x}")
+            return False
+        if x <= lo or x >= hi:
+            self.trip(t, tick, "sensor_range", f"stroke: reading {x * 1e3:.2f} mm is at the sensor's range limit "
+                                               f"({lo * 1e3:.2f} .. {hi * 1e3:.2f} mm)")
+            return False
+        m = self.lim.max_stroke_m
+        if m is not None:
+            if abs(x) <= m:
+                self._stroke_armed = True     # a payload lifted off its end stop at the start arms it here
+            elif self._stroke_armed:
+                self.trip(t, tick, "stroke", f"stroke {x * 1e3:+.2f} mm beyond the limit of +/- {m * 1e3:.2f} mm")
+                return False
+        return True
+
+    def _check_payload_sensor(self, tick: int, t: float, x: float, stroke: float) -> None:
+        """The outer loop's sensor: NaN, at its range's end, or stuck while the stroke moves
+        degrade the run (:meth:`degrade`). Real-time safe until it degrades."""
+        _, role, lo, hi = self._payload
+        if x != x or x in (math.inf, -math.inf):
+            self.degrade(t, tick, "payload_sensor", f"{role}: reading is {x}")
+            return
+        if x <= lo or x >= hi:
+            self.degrade(t, tick, "payload_sensor", f"{role}: reading {x:.4g} at the sensor's range limit "
+                                                    f"({lo:.4g} .. {hi:.4g})")
+            return
+        if x != self._payload_last:
+            self._payload_last, self._payload_since = x, t
+            self._stroke_lo = self._stroke_hi = stroke
+            return
+        if stroke == stroke:
+            self._stroke_lo = stroke if not stroke >= self._stroke_lo else self._stroke_lo
+            self._stroke_hi = stroke if not stroke <= self._stroke_hi else self._stroke_hi
+        moved = self._stroke_hi - self._stroke_lo
+        if t - self._payload_since >= self.lim.payload_stuck_time_s and moved >= self.lim.payload_stuck_stroke_m:
+            self.degrade(t, tick, "payload_sensor", f"{role}: reading unchanged at {x:.4g} for "
+                                                    f"{t - self._payload_since:.2f} s while the stroke moved "
+                                                    f"{moved * 1e3:.2f} mm")
 
     def check_commands(self, tick: int, t: float, commands_v: Sequence[float]) -> bool:
         """Every command finite and inside its valve's range; False (and tripped) otherwise."""

@@ -98,9 +98,17 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
         except Exception:  # the backend's own problem; the status still answers
             commands = [math.nan] * len(names)
         pressures = list(sample.pressures_pa) if sample is not None else [math.nan] * len(names)
+        d, outer = safety.degraded, getattr(ctl, "outer", None)
+        strut = None if outer is None else {
+            "outer_loop": outer.state, "force_demand_n": outer.force_demand_n, "force_n": outer.force_n,
+            "force_saturated_ticks": outer.saturated_ticks,
+            "stroke_m": sample.stroke_m if sample is not None else math.nan,
+            "payload_velocity_m_s": sample.payload_velocity_m_s if sample is not None else math.nan}
         return {
             "state": safety.state,
             "fault": None if f is None else {"kind": f.kind, "cause": f.cause, "t_s": f.t_s, "tick": f.tick},
+            "degraded": None if d is None else {"kind": d.kind, "cause": d.cause, "t_s": d.t_s, "tick": d.tick},
+            "isolation": strut,
             "t_s": loop.tick * loop.period,
             "tick": loop.tick,
             "pressures_pa": dict(zip(names, pressures)),
@@ -486,6 +494,16 @@ def format_status(s: dict) -> str:
     f = s.get("fault")
     lines.append("fault: none" if not f else
                  f"fault: {f.get('kind')}: {f.get('cause')} (at {_f(f.get('t_s'), '.3f')} s)")
+    d = s.get("degraded")
+    if d:
+        lines.append(f"degraded: {d.get('kind')}: {d.get('cause')} (at {_f(d.get('t_s'), '.3f')} s); "
+                     f"the outer loop is out, the passive strut goes on")
+    iso = s.get("isolation")
+    if iso:
+        stroke = iso.get("stroke_m")
+        lines.append(f"isolation: outer loop {iso.get('outer_loop')}   force {_f(iso.get('force_n'), '.1f')} N "
+                     f"(demand {_f(iso.get('force_demand_n'), '.1f')} N, saturated {iso.get('force_saturated_ticks')} "
+                     f"ticks)   stroke {_f(None if stroke is None else stroke * 1e3, '.2f')} mm")
     p, sp, u = s.get("pressures_pa") or {}, s.get("setpoints_pa") or {}, s.get("commands_v") or {}
     kpa = lambda v: None if v is None else v / 1e3
     lines.append(f"{'chamber':<10} {'pressure kPa abs':>17} {'setpoint kPa abs':>17} {'command V':>10}")

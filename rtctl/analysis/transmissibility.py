@@ -1,0 +1,327 @@
+"""``rtctl transmissibility``: the payload's acceleration over the base's, measured from a run,
+beside what the linearised cascade predicts.
+
+Estimates, by the run's excitation (its ``resolved.json``):
+
+- random, swept sine, a recorded base acceleration, or none known (a rig shaken from
+  outside): the H1 estimate ``T = G_xy / G_xx`` (x the base, y the payload) with
+  ``scipy.signal.csd`` and ``scipy.signal.welch`` (Hann, 50 % overlap), and the coherence
+  ``|G_xy|^2 / (G_xx G_yy)`` (``scipy.signal.coherence``);
+- a single or stepped sine: per tone, the complex amplitudes of base and payload by a
+  least-squares fit of sine, cosine and mean over whole cycles of the dwell after the strut
+  has settled; their ratio is T. Its "coherence" is the share of the payload's variance in
+  the dwell that the fitted tone explains (1: a clean sinusoidal response).
+
+The payload signal is its accelerometer when recorded, else the geophone's velocity, with
+``T = j w G_xv / G_xx``. The data are first put on a uniform grid at the loop rate (a
+missed tick leaves a gap in real time). The prediction is
+:func:`rtctl.analysis.cascade.predict` of the run's ``cascade.json``.
+
+Not real-time: reads a finished run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from rtctl.analysis.cascade import peak, predict
+from rtctl.analysis.report import load_run
+from rtctl.errors import ConfigError
+from rtctl.runtime.record import controlled
+
+__all__ = ["h1", "demodulate", "segment_length", "estimate", "summary_block", "transmissibility_json",
+           "format_table", "plot", "transmissibility_main"]
+
+SETTLE_S = 3.0                # the strut's transient (1 / (zeta w_n) is about 1 s) before a tone is read
+
+
+def _resolved(run: Path) -> dict:
+    try:
+        return json.loads((run / "resolved.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _excitation(run: Path) -> dict | None:
+    exp = _resolved(run).get("experiment") or {}
+    return exp.get("excitation")
+
+
+def _tones(ex: dict) -> list[tuple[float, float, float]]:
+    """(frequency, t0, t1) of each tone's steady part, from the experiment's excitation."""
+    from hal.excitation import tone_schedule
+
+    if ex["kind"] == "sine":
+        ramp = min(ex.get("ramp_s", 1.0), ex["duration_s"] / 4)
+        return [(ex["frequency_hz"], ex["start_s"] + ramp, ex["start_s"] + ex["duration_s"] - ramp)]
+    freqs = ex.get("frequencies_hz") or list(np.geomspace(ex["range_hz"][0], ex["range_hz"][1], ex["points"]))
+    return [(t.frequency_hz, t.t0_s, t.t1_s)
+            for t in tone_schedule(freqs, ex["dwell_s"], ex.get("ramp_s", 0.5), ex.get("start_s", 0.0))]
+
+
+def _window(ex: dict | None, t: np.ndarray) -> tuple[float, float]:
+    """The part of the run to analyse: the excitation's steady part, else the whole run."""
+    if ex is None or ex["kind"] == "still":
+        return float(t[0]) + SETTLE_S, float(t[-1])
+    start, ramp = ex.get("start_s", 0.0), ex.get("ramp_s", 0.0)
+    dur = ex.get("duration_s")
+    end = start + dur if dur is not None else float(t[-1])
+    return start + ramp + SETTLE_S, min(end - ramp, float(t[-1]))
+
+
+def _band(ex: dict | None, fs: float) -> tuple[float, float]:
+    if ex is not None and ex["kind"] == "random":
+        return tuple(ex["band_hz"])
+    if ex is not None and ex["kind"] == "swept_sine":
+        return tuple(sorted((ex["f0_hz"], ex["f1_hz"])))
+    if ex is not None and ex["kind"] == "csv":
+        return ex.get("highpass_hz", 0.2) * 2.0, min(50.0, fs / 4.0)
+    return 0.3, min(50.0, fs / 4.0)
+
+
+def h1(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The H1 estimate of y over x and its coherence: (frequency Hz, T, coherence).
+
+    ``T = G_xy / G_xx`` (``scipy.signal.csd`` over ``scipy.signal.welch``, Hann windows of
+    ``nperseg`` samples, half overlapping), coherence ``|G_xy|^2 / (G_xx G_yy)``.
+    """
+    from scipy import signal
+
+    f, Pxy = signal.csd(x, y, fs=fs, nperseg=nperseg)
+    _, Pxx = signal.welch(x, fs=fs, nperseg=nperseg)
+    _, coh = signal.coherence(x, y, fs=fs, nperseg=nperseg)
+    return f, Pxy / Pxx, coh
+
+
+def demodulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, f: float) -> tuple[complex, float] | None:
+    """y over x at one frequency ``f`` (Hz) from a least-squares fit of sine, cosine and mean
+    over the whole cycles in ``t``; and the share of y's variance the tone explains. None if
+    fewer than two cycles or 20 samples."""
+    cycles = math.floor((t[-1] - t[0]) * f) if len(t) > 1 else 0
+    m = t < t[0] + cycles / f
+    if cycles < 2 or m.sum() < 20:
+        return None
+    tt = t[m]
+    basis = np.column_stack([np.sin(2 * np.pi * f * tt), np.cos(2 * np.pi * f * tt), np.ones(len(tt))])
+    cx, *_ = np.linalg.lstsq(basis, x[m], rcond=None)
+    cy, *_ = np.linalg.lstsq(basis, y[m], rcond=None)
+    X, Y = cx[0] + 1j * cx[1], cy[0] + 1j * cy[1]     # a sin + b cos = Im((a + j b) exp(j w t))
+    yv = y[m] - y[m].mean()
+    explained = 1.0 - float(np.sum((yv - basis[:, :2] @ cy[:2]) ** 2) / max(np.sum(yv ** 2), 1e-300))
+    return Y / X, explained
+
+
+def segment_length(n: int, fs: float, resolution_hz: float | None = None) -> int:
+    """Samples per H1 segment: ``fs / resolution``, or the largest power of two that leaves at
+    least 8 half-overlapping averages (at most 2^15)."""
+    if resolution_hz:
+        return min(n, int(round(fs / resolution_hz)))
+    return min(n, int(2 ** math.floor(math.log2(max(64.0, min(n / 4.5, 2 ** 15))))))
+
+
+def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tuple[float, float] | None = None
+             ) -> dict:
+    """The measured transmissibility of one run.
+
+    Returns {"run", "kind", "method", "frequency_hz", "T" (complex), "coherence", "band_hz",
+    "payload_signal", "window_s", "fs_hz", "base", "payload"} (the last two the uniform
+    signals analysed, m/s^2, and for a geophone m/s). Raises ConfigError (one line) when the
+    run lacks what it needs.
+    """
+    run = Path(run)
+    _, data = load_run(run)
+    if "base_accel_m_s2" not in data:
+        raise ConfigError(run, "", "no base acceleration recorded (base_accel): the transmissibility needs it")
+    if "payload_accel_m_s2" in data:
+        y_name, velocity = "payload_accel_m_s2", False
+    elif "payload_velocity_m_s" in data:
+        y_name, velocity = "payload_velocity_m_s", True
+    else:
+        raise ConfigError(run, "", "no payload sensor recorded (payload_accel or payload_velocity)")
+    t = data["t_s"]
+    keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
+    if keep.sum() < 100:
+        raise ConfigError(run, "", "fewer than 100 controlled rows with finite base and payload readings")
+    t, x, y = t[keep], data["base_accel_m_s2"][keep], data[y_name][keep]
+    ex = _excitation(run)
+    t0, t1 = _window(ex, t)
+    dt = float(np.median(np.diff(t)))
+    fs = 1.0 / dt
+    grid = np.arange(max(t0, t[0]), min(t1, t[-1]), dt)
+    if len(grid) < int(4 * fs):
+        raise ConfigError(run, "", f"the excited part of the run ({t0:.1f} .. {t1:.1f} s) is shorter than 4 s")
+    xs, ys = np.interp(grid, t, x), np.interp(grid, t, y)
+    lo, hi = band_hz or _band(ex, fs)
+    out = {"run": str(run), "kind": ex["kind"] if ex else "unknown", "payload_signal": y_name,
+           "window_s": [float(grid[0]), float(grid[-1])], "fs_hz": fs, "band_hz": [lo, hi], "base": xs, "payload": ys}
+    if ex is not None and ex["kind"] in ("sine", "stepped_sine"):
+        freqs, T, coh = [], [], []
+        for f, a, b in _tones(ex):
+            a = a + min(max(SETTLE_S, 3.0 / f), 0.5 * (b - a))      # after the strut's transient
+            m = (grid >= a) & (grid < b)
+            got = demodulate(grid[m], xs[m], ys[m], f) if m.sum() else None
+            if got is not None:
+                freqs.append(f)
+                T.append(got[0])
+                coh.append(got[1])
+        if not freqs:
+            raise ConfigError(run, "", "no tone of the sine excitation lasted two cycles after settling")
+        out.update(method="demodulation", frequency_hz=np.array(freqs), T=np.array(T), coherence=np.array(coh))
+        out["band_hz"] = [min(freqs), max(freqs)] if band_hz is None else list(band_hz)
+    else:
+        nper = segment_length(len(grid), fs, resolution_hz)
+        f, T, coh = h1(xs, ys, fs, nper)
+        sel = (f >= lo) & (f <= hi)
+        if not sel.any():
+            raise ConfigError(run, "", f"no frequency of the estimate ({fs / nper:.3g} Hz apart) inside "
+                                       f"{lo:g} .. {hi:g} Hz; give a finer --resolution")
+        out.update(method="H1", frequency_hz=f[sel], T=T[sel], coherence=coh[sel], nperseg=nper)
+    if velocity:
+        out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
+    return out
+
+
+def _predicted(run: Path, f: np.ndarray) -> np.ndarray | None:
+    try:
+        params = json.loads((run / "cascade.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return predict(params, f)
+
+
+def _predicted_peak(run: Path, band: Sequence[float]) -> dict | None:
+    f = np.geomspace(band[0], band[1], 4000)
+    T = _predicted(run, f)
+    return None if T is None else peak(f, T)
+
+
+def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], velocity: bool) -> float:
+    """RMS of a signal inside ``band`` (Hz) from its Welch PSD; a velocity is differentiated (j w)."""
+    from scipy import signal
+
+    nper = min(len(sig), 4096)
+    f, P = signal.welch(sig, fs=fs, nperseg=nper)
+    if velocity:
+        P = P * (2 * np.pi * f) ** 2
+    sel = (f >= band[0]) & (f <= band[1])
+    return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
+
+
+def summary_block(run: Path) -> dict:
+    """The ``isolation`` block's measured part for ``summary.json``: peaks and RMS accelerations."""
+    e = estimate(run)
+    band = e["band_hz"]
+    return {"kind": e["kind"], "method": e["method"], "window_s": e["window_s"],
+            "peak": peak(e["frequency_hz"], e["T"]), "predicted_peak": _predicted_peak(Path(run), band),
+            "base_accel_rms_m_s2": _band_rms(e["base"], e["fs_hz"], band, False),
+            "payload_accel_rms_m_s2": _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s")),
+            "band_hz": list(band)}
+
+
+def transmissibility_json(estimates: Sequence[dict]) -> dict:
+    """The ``--json`` document: exactly the keys the command promises."""
+    runs = []
+    for e in estimates:
+        T = e["T"]
+        runs.append({"run": e["run"], "frequency_hz": [float(x) for x in e["frequency_hz"]],
+                     "magnitude_db": [float(x) for x in 20 * np.log10(np.abs(T))],
+                     "phase_deg": [float(x) for x in np.degrees(np.angle(T))],
+                     "coherence": [float(x) for x in e["coherence"]],
+                     "peak": peak(e["frequency_hz"], T),
+                     "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"])})
+    return {"runs": runs}
+
+
+def _rows_to_show(f: np.ndarray, per_decade: int = 40) -> np.ndarray:
+    """Indices of about ``per_decade`` log-spaced rows (all of them for a short table)."""
+    if len(f) <= 60:
+        return np.arange(len(f))
+    want = np.geomspace(f[0], f[-1], int(per_decade * math.log10(f[-1] / f[0])) + 1)
+    return np.unique(np.searchsorted(f, want).clip(0, len(f) - 1))
+
+
+def format_table(e: dict, doc: dict) -> str:
+    """The human table of one run: frequency, |T| dB, phase, coherence, predicted dB; the peaks."""
+    f, T, coh = e["frequency_hz"], e["T"], e["coherence"]
+    pred = _predicted(Path(e["run"]), f)
+    lines = [f"{e['run']}: {e['kind']} excitation, {e['method']}, {e['payload_signal']} over base_accel_m_s2, "
+             f"{e['window_s'][0]:.1f} .. {e['window_s'][1]:.1f} s",
+             f"{'f Hz':>8} {'|T| dB':>8} {'phase deg':>10} {'coherence':>10} {'predicted dB':>13}"]
+    for i in _rows_to_show(f):
+        p = f"{20 * np.log10(abs(pred[i])):13.2f}" if pred is not None else f"{'-':>13}"
+        lines.append(f"{f[i]:8.3f} {20 * np.log10(abs(T[i])):8.2f} {np.degrees(np.angle(T[i])):10.1f} "
+                     f"{coh[i]:10.3f} {p}")
+    pk, pp = doc["peak"], doc["predicted_peak"]
+    lines.append(f"peak: {pk['magnitude_db']:+.2f} dB at {pk['frequency_hz']:.3f} Hz; predicted: "
+                 + (f"{pp['magnitude_db']:+.2f} dB at {pp['frequency_hz']:.3f} Hz" if pp else
+                    "- (the run has no cascade.json)"))
+    return "\n".join(lines)
+
+
+def plot(estimates: Sequence[dict], out: str | Path) -> Path:
+    """|T| in dB and phase against log frequency, measured (solid) and predicted (dashed), and
+    the coherence, the runs overlaid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_m, ax_p, ax_c) = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True,
+                                           gridspec_kw={"height_ratios": [3, 1.5, 1]})
+    for k, e in enumerate(estimates):
+        color, f, T = f"C{k}", e["frequency_hz"], e["T"]
+        run = Path(e["run"])
+        label = (json.loads((run / "summary.json").read_text()).get("experiment", run.name)
+                 if (run / "summary.json").is_file() else run.name)
+        style = dict(marker="o", ms=3, lw=1.0) if e["method"] == "demodulation" else dict(lw=1.0)
+        ax_m.semilogx(f, 20 * np.log10(np.abs(T)), color=color, label=f"{label}: measured", **style)
+        ax_p.semilogx(f, np.degrees(np.angle(T)), color=color, **style)
+        ax_c.semilogx(f, e["coherence"], color=color, **style)
+        fp = np.geomspace(e["band_hz"][0], e["band_hz"][1], 800)
+        Tp = _predicted(run, fp)
+        if Tp is not None:
+            ax_m.semilogx(fp, 20 * np.log10(np.abs(Tp)), color=color, ls="--", lw=1.0, label=f"{label}: predicted")
+            ax_p.semilogx(fp, np.degrees(np.angle(Tp)), color=color, ls="--", lw=0.8)
+    ax_m.axhline(0.0, color="0.5", lw=0.6)
+    ax_m.set_ylabel("|T| payload / base, dB")
+    ax_p.set_ylabel("phase, deg")
+    ax_c.set_ylabel("coherence")
+    ax_c.set_ylim(0, 1.05)
+    ax_c.set_xlabel("frequency, Hz")
+    for a in (ax_m, ax_p, ax_c):
+        a.grid(True, which="both", lw=0.3)
+    ax_m.legend(fontsize=8, loc="lower left")
+    fig.suptitle("rtctl transmissibility: payload over base acceleration")
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def transmissibility_main(runs: Sequence[str], *, as_json: bool = False, out: str | None = None,
+                          resolution_hz: float | None = None) -> int:
+    """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ]``."""
+    if resolution_hz is not None and not (resolution_hz > 0 and math.isfinite(resolution_hz)):
+        raise ConfigError("rtctl transmissibility", "--resolution", f"must be a positive number of Hz, "
+                                                                     f"got {resolution_hz}")
+    estimates = [estimate(r, resolution_hz=resolution_hz) for r in runs]
+    doc = transmissibility_json(estimates)
+    path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
+                                                  else "transmissibility-overlay.png")
+    plot(estimates, path)
+    if as_json:
+        json.dump(doc, sys.stdout)
+        print()
+    else:
+        for e, d in zip(estimates, doc["runs"]):
+            print(format_table(e, d))
+            print()
+        print(f"plot: {path}")
+    return 0
