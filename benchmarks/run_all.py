@@ -5,7 +5,7 @@
     python benchmarks/run_all.py --only tick gain_law --out /tmp/r.md --logs /tmp/logs
 
 Runs each script as a subprocess, one after the other (never two at once: they would time
-each other), with ``--json`` where the script has it (bench_tick, bench_loop) and otherwise
+each other), with ``--json`` where the script has it (bench_tick, bench_cascade, bench_loop) and otherwise
 parsing its printed table (bench_gain_law, bench_sim, bench_ni, bench_sweep). The loop
 benchmark runs four times: 1 kHz and 2 kHz, idle and with ``--hog``. Each figure is written
 with its anchor (what it is compared with in the same run) and the ratio, and PASS/FAIL per
@@ -222,6 +222,32 @@ def sim(quick: bool) -> Result:
     return r
 
 
+def cascade(quick: bool, work: Path) -> Result:
+    js = work / "cascade.json"
+    r = run("cascade", ["benchmarks/bench_cascade.py", "--json", str(js),
+                        *(["--ticks", "5000", "--rounds", "5"] if quick else [])], 600)
+    if not js.exists():
+        r.error(f"no --json output (exit {r.rc}): {r.err.strip()[-200:]}")
+        return r
+    j = json.loads(js.read_text())
+    c, checks = j["cases"], {x["check"]: x for x in j["checks"]}
+    added = next(x for name, x in checks.items() if name.startswith("outer loop adds"))
+    mech = next(x for name, x in checks.items() if name.startswith("sim with mechanics"))
+    r.add("tick with the outer loop, 2 chambers, free payload (p50 / p99 us)",
+          f"{c['cascade tick']['p50']:.2f} / {c['cascade tick']['p99']:.2f}",
+          f"inner-only tick {c['inner-only tick']['p50']:.2f} us", f"+{j['added_us']:.2f} us "
+          f"({j['added_orifice_calls']:.1f} orifice calls of {c['orifice call']['p50']:.3f} us)",
+          f"<= 3 us added: {_pf(added['pass'])}")
+    r.add("outer loop update alone (p50 us)", f"{c['outer loop update']['p50']:.2f}",
+          f"orifice call {c['orifice call']['p50']:.3f} us",
+          f"{c['outer loop update']['p50'] / c['orifice call']['p50']:.1f}x", "info")
+    r.add("sim with mechanics, 2 chambers: ticks/s (read+write p50 us)",
+          f"{j['mechanics_ticks_per_s']:,.0f} ({c['sim with mechanics']['p50']:.2f} us)",
+          f"piston clamped {j['clamped_ticks_per_s']:,.0f} ticks/s",
+          f"{j['mechanics_ticks_per_s'] / j['clamped_ticks_per_s']:.2f}x", f">= 30,000 ticks/s: {_pf(mech['pass'])}")
+    return r
+
+
 def ni(quick: bool) -> Result:
     r = run("NI backend", ["benchmarks/bench_ni.py", *(["--rounds", "5"] if quick else [])], 900)
     rows = {}
@@ -351,7 +377,7 @@ def markdown(results: list[Result], mach: dict, quick: bool, started: str, total
     return "\n".join(out) + "\n"
 
 
-ALL = ("gain_law", "tick", "sim", "ni", "loop", "sweep")
+ALL = ("gain_law", "tick", "sim", "cascade", "ni", "loop", "sweep")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -379,6 +405,8 @@ def main(argv: list[str] | None = None) -> int:
                 results.append(tick(args.quick, work))
             elif what == "sim":
                 results.append(sim(args.quick))
+            elif what == "cascade":
+                results.append(cascade(args.quick, work))
             elif what == "ni":
                 results.append(ni(args.quick))
             elif what == "loop":

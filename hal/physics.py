@@ -36,6 +36,7 @@ __all__ = [
     "pressure_rate",
     "net_mass_flow",
     "sealed_pressure",
+    "sealed_pressure_at",
     "spring_pressures",
     "pneumatic_force",
     "spring_force",
@@ -410,7 +411,16 @@ def sealed_pressure(s: float, p0: float, geometry: ChamberGeometry, n: float) ->
     ``p0`` is the pressure at s = 0 (Pa abs); ``geometry`` gives V(s); ``n`` the polytropic
     coefficient. Eq. 2 is this for each chamber of the strut. Real-time safe.
     """
-    return p0 * (geometry.volume_m3 / geometry.volume(s)) ** n
+    return sealed_pressure_at(s, p0, geometry.volume_m3, geometry.side * geometry.area_m2, n)
+
+
+def sealed_pressure_at(s: float, p0: float, V0: float, dV_ds: float, n: float) -> float:
+    """:func:`sealed_pressure` from the numbers: ``p0 (V0 / (V0 + dV_ds s))^n``, Pa abs.
+
+    ``V0`` the volume at s = 0 (m^3), ``dV_ds`` = side x area (m^2). For a loop that
+    precomputes them. Real-time safe.
+    """
+    return p0 * (V0 / (V0 + dV_ds * s)) ** n
 
 
 def spring_pressures(

@@ -201,10 +201,16 @@ class SimRig:
         self.s_m, self.v_m_s = x - w, xd - wd
 
     def displace(self, s_m: float) -> None:
-        """Move a free payload to stroke ``s_m`` at rest (before a free-oscillation test). Not real-time."""
+        """Push a free payload to stroke ``s_m`` and hold it there at rest, as if pushed fast:
+        the chambers sealed meanwhile (Eq. 1, :func:`hal.physics.sealed_pressure`). For a
+        free-oscillation test: let go and it rings at the strut's natural frequency. Not real-time."""
         if self.strut is None:
             raise ValueError("displace() needs a free payload (strut)")
-        self.x_m, self.xd_m_s = self.w_m + s_m, self.wd_m_s
+        ds = s_m - self.s_m
+        for i, ch in enumerate(self.chambers):
+            geo = ch.geometry
+            self.p[i] = self.p[i] * (geo.volume(self.s_m) / geo.volume(s_m)) ** self.gas.n
+        self.x_m, self.xd_m_s = self.x_m + ds, self.wd_m_s
         self.s_m, self.v_m_s = s_m, 0.0
 
 

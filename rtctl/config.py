@@ -470,7 +470,16 @@ def _describe(err: dict, schema: type[BaseModel]) -> tuple[tuple, str]:
         msg = str(err["ctx"]["error"]) if "ctx" in err else err["msg"]
         return loc, msg
     if kind in ("union_tag_invalid", "union_tag_not_found"):
-        return loc + ("source",), "must be one of: physics, first_order, state_space"
+        # a tagged union (model.source, motion.kind, excitation.kind): name the tag's key and its values
+        ctx = err.get("ctx") or {}
+        key = ctx.get("discriminator", "'source'").strip("'")
+        tags = ctx.get("expected_tags")
+        if tags is None:
+            union = _model_at(schema, raw)
+            members = typing.get_args(union) if typing.get_origin(union) in (Union, types.UnionType) else ()
+            tags = ", ".join(str(a) for m in members if isinstance(m, type) and key in getattr(m, "model_fields", {})
+                             for a in typing.get_args(m.model_fields[key].annotation))
+        return loc + (key,), f"must be one of: {tags.replace(chr(39), '')}"
     if kind == "one_key_of":
         return loc, err["msg"]
     msg = err["msg"][0].lower() + err["msg"][1:]
@@ -478,7 +487,15 @@ def _describe(err: dict, schema: type[BaseModel]) -> tuple[tuple, str]:
 
 
 def _fmt(loc: tuple) -> str:
-    return ".".join(f"[{k}]" if isinstance(k, int) else str(k) for k in loc).replace(".[", "[")
+    """A key path as the user reads it: ``mpc.Hp``, ``faults[0].kind``; a key that is not plain
+    printable text (a newline, a space, an empty key) is quoted, so the message stays one line."""
+    def key(k) -> str:
+        if isinstance(k, int):
+            return f"[{k}]"
+        k = str(k)
+        return k if k and k.isprintable() and not any(c.isspace() for c in k) else repr(k)
+
+    return ".".join(key(k) for k in loc).replace(".[", "[")
 
 
 def validate(data: Any, schema: type[BaseModel], file: str | Path, node: yaml.Node | None,

@@ -21,7 +21,7 @@ from hal.strut import StrutMechanics
 from rtctl.config import SENSOR_KEYS, ConfigError, FirstOrderModel, RigConfig, SimCfg, StateSpaceModel, chamber_area_m2
 from rtctl.control.linearize import ChamberModel, linearize_chamber
 from rtctl.control.pressure import ChamberPlan
-from rtctl.control.mpc import MpcDesign, design_mpc, first_order_ss
+from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
            "plan", "plan_isolated", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]

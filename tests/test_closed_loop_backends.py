@@ -37,10 +37,9 @@ def rtctl(*args, **kw):
     return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, **kw)
 
 
-@pytest.fixture
-def simcard(tmp_path):
+def card(*extra: str):
     """``rtctl simcard`` on a free loopback port; yields the port; always stopped."""
-    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "simcard", "--config", str(RIG), "--port", "0"],
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "simcard", "--config", str(RIG), "--port", "0", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -53,6 +52,11 @@ def simcard(tmp_path):
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+@pytest.fixture
+def simcard(tmp_path):
+    yield from card()
 
 
 RATE = 100  # Hz: each gRPC call to the Python card costs 0.3-1 ms on these shared machines
@@ -171,3 +175,32 @@ def test_a_wrong_device_product_or_channel_on_the_card_is_one_line_exit_2(tmp_pa
     for w in words:
         assert w in lines[0], lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_the_cascade_isolates_on_the_card_through_nidaqmx(tmp_path):
+    """The outer loop at 100 Hz on the NI backend: the card plays the shaker (random, 0.5-20 Hz)
+    under the payload and serves the strut's sensors; the run completes and isolates."""
+    shaker = tmp_path / "shaker.yaml"
+    shaker.write_text(f"kind: experiment\nrig: {RIG}\nname: shaker\nisolation: off\n"
+                      "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 40, start_s: 0.5}\n")
+    gen = card("--start-at", "work_point", "--excitation", str(shaker))
+    port = next(gen)
+    try:
+        cfg = rig_on_card(tmp_path, port)
+        exp = tmp_path / "active.yaml"
+        exp.write_text(f"kind: experiment\nrig: {cfg}\nname: card-active\nduration_s: 30\n"
+                       "isolation: {skyhook_damping_ratio: 0.3}\n")
+        out = tmp_path / "run"
+        proc = rtctl("run", "--config", str(cfg), "--experiment", str(exp), "--out", str(out), timeout=180)
+    finally:
+        gen.close()
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["backend"] == "ni" and s["end_reason"] == "completed" and s["faults"] == []
+    assert s["timing"]["rate_hz"] == RATE
+    iso = s["isolation"]
+    assert iso["outer_loop"]["state"] == "active" and iso["kind"] == "unknown" and iso["method"] == "H1"
+    # skyhook at zeta 0.3: a few dB at most where the passive strut has +15 dB (tests/test_cascade.py)
+    assert iso["peak"]["magnitude_db"] < 6.0, iso["peak"]
+    assert abs(iso["peak"]["magnitude_db"] - iso["predicted_peak"]["magnitude_db"]) <= 3.0, iso
+    assert iso["base_accel_rms_m_s2"] == pytest.approx(0.2, rel=0.25)

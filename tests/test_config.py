@@ -1,5 +1,6 @@
 """Rig config validation: every class of bad input gives one line, the key path, exit 2."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -125,3 +126,87 @@ def test_check_as_a_process_prints_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [f"rtctl: {path}:{line_no(path.read_text(), 'rho:')}: "
                                                 "mpc.rho: must be a finite number, got nan"]
+
+
+# --------------------------------------------------------------------------- YAML as engineers write it
+def test_a_key_given_twice_is_refused_naming_it_and_both_lines(tmp_path, capsys):
+    text = edited("  period_s: 0.05 ", "  period_s: 0.05\n  period_s: 0.1 ")
+    path = write(tmp_path, text)
+    status, err = check(capsys, path)
+    first, second = line_no(text, "period_s: 0.05"), line_no(text, "period_s: 0.1")
+    assert status == 2 and len(err.splitlines()) == 1
+    assert err == (f"rtctl: {path}:{second}: mpc.period_s: given twice, at lines {first} and {second}; give each "
+                   "key once (YAML would silently keep the last)")
+
+
+def test_a_key_given_twice_anywhere_is_refused(tmp_path, capsys):
+    # deep in a flow mapping, and at the top level (a whole section twice)
+    text = edited("output: {channel: ao0, safe_v: 0.0, rest_v: 5.0}", "output: {channel: ao0, safe_v: 0.0, safe_v: 1.0}")
+    status, err = check(capsys, write(tmp_path, text))
+    assert status == 2 and "chambers.upper.output.safe_v: given twice" in err
+    status, err = check(capsys, write(tmp_path, SIM.read_text() + "\nmpc: {Hp: 12, Hu: 3, alpha: 2.0}\n"))
+    assert status == 2 and " mpc: given twice, at lines " in err
+
+
+def test_experiments_refuse_a_key_given_twice_too(tmp_path, capsys):
+    path = write(tmp_path, f"kind: experiment\nrig: {SIM}\nname: x\nduration_s: 4\nduration_s: 8\n"
+                           "setpoints:\n  all:\n    - hold: {duration_s: 1}\n", "exp.yaml")
+    status = main(["check", str(path)])
+    err = capsys.readouterr().err
+    assert status == 2 and f"{path}:5: duration_s: given twice, at lines 4 and 5" in err
+
+
+@pytest.mark.parametrize("old,new,get,want", [
+    ("  period_s: 0.05 ", "  period_s: 5e-2 ", lambda c: c.mpc.period_s, 0.05),
+    ("  step_s: 0.0005 ", "  step_s: 5E-4 ", lambda c: c.sim.step_s, 5e-4),
+    ("  rate_hz: 1000 ", "  rate_hz: 1e3 ", lambda c: c.loop.rate_hz, 1000.0),
+    ("  damping_n_s_per_m: 141.0", "  damping_n_s_per_m: 1.41e+2", lambda c: c.strut.damping_n_s_per_m, 141.0),
+    ("limits_v: [0.0, 10.0]\n    sensor: {channel: ai0", "limits_v: [0.0, 1e1]\n    sensor: {channel: ai0",
+     lambda c: c.chambers["upper"].limits_v[1], 10.0),
+    ("  noise_pa: 150.0 ", "  noise_pa: 1.5e2 ", lambda c: c.sim.noise_pa, 150.0),
+])
+def test_scientific_notation_is_a_number_everywhere(tmp_path, old, new, get, want):
+    cfg = load_rig(write(tmp_path, edited(old, new)))
+    assert get(cfg) == pytest.approx(want) and isinstance(get(cfg), float)
+
+
+def test_scientific_notation_in_an_experiment(tmp_path):
+    from rtctl.experiment import load_experiment
+
+    path = write(tmp_path, f"kind: experiment\nrig: {SIM}\nname: x\nisolation: {{skyhook_n_s_per_m: 8.5e2}}\n"
+                           "excitation: {kind: random, rms_m_s2: 2e-1, band_hz: [5e-1, 2e1], duration_s: 1e1}\n",
+                 "exp.yaml")
+    e = load_experiment(path)
+    assert e.isolation.skyhook_n_s_per_m == 850.0 and e.duration_s == pytest.approx(10.0)
+    assert e.base.acceleration_rms() == pytest.approx(0.2, rel=0.15)
+
+
+# --------------------------------------------------------------------------- the strut
+STRUT_CASES = {
+    "payload the work points do not carry": ("  payload_kg: 110.0", "  payload_kg: 120.0", "strut.payload_kg",
+                                             "the work points carry 110.00 kg at mid-stroke"),
+    "stroke limit beyond the end stops": ("  max_stroke_mm: 15.0", "  max_stroke_mm: 25.0", "limits.max_stroke_mm",
+                                          "must be below strut.stroke_limit_mm (20 mm"),
+    "end stops beyond the chamber": ("  stroke_limit_mm: 20.0", "  stroke_limit_mm: 150.0", "strut.stroke_limit_mm",
+                                     "half the shortest chamber length"),
+    "area and length both": ("    area_cm2: 50.0\n", "    area_cm2: 50.0\n    half_length_mm: 19.0\n",
+                             "chambers.lower.area_cm2", "exactly one of the two"),
+    "a sensor's gain of 0": ("  gain_mm_per_v: 2.5", "  gain_mm_per_v: 0", "stroke.gain_mm_per_v", "must not be 0"),
+    "a sensor on a used channel": ("  channel: ai5", "  channel: ai4", "stroke.channel", "already used by base_accel"),
+}
+
+
+@pytest.mark.parametrize("case", list(STRUT_CASES))
+def test_the_struts_errors_are_one_line_with_the_key_path(tmp_path, capsys, case):
+    old, new, keypath, words = STRUT_CASES[case]
+    status, err = check(capsys, write(tmp_path, edited(old, new)))
+    assert status == 2 and len(err.splitlines()) == 1, err
+    assert f" {keypath}: " in err and words in err, err
+
+
+def test_max_stroke_needs_the_lvdt(tmp_path, capsys):
+    text = re.sub(r"stroke:  .*\n  channel: ai5\n  gain_mm_per_v: 2.5\n", "", SIM.read_text())
+    text = re.sub(r"\nstroke:[^\n]*\n  channel: ai5\n  gain_mm_per_v: 2.5[^\n]*\n", "\n", text)
+    assert "channel: ai5" not in text
+    status, err = check(capsys, write(tmp_path, text))
+    assert status == 2 and "limits.max_stroke_mm: needs a stroke sensor" in err

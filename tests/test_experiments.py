@@ -69,3 +69,71 @@ def test_a_longer_horizon_lowers_the_overshoot(runs):
             o16 = runs["fig09_hp16"]["chambers"][chamber]["segments"][step]["overshoot_pct"]
             assert o16 < o12, (chamber, step, o12, o16)
             assert o12 < 5.0 and o16 < 5.0
+
+
+# --------------------------------------------------------------------------- the cascade's keys
+SIM = ROOT / "config" / "sim.yaml"
+RIG = ROOT / "config" / "rig.yaml"
+SHAKE = "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 10}\n"
+
+# body -> (key path, words of the message); each against the sim unless it says rig:
+BAD_CASCADE = {
+    "setpoints with isolation": ("isolation: off\n" + SHAKE + "setpoints:\n  all:\n    - hold: {duration_s: 1}\n",
+                                 "setpoints", "the outer loop gives the setpoints"),
+    "setpoints under a free payload": (SHAKE + "setpoints:\n  all:\n    - hold: {duration_s: 1}\n", "setpoints",
+                                       "a held pressure would leave the payload without stiffness"),
+    "both skyhook keys": ("isolation: {skyhook_n_s_per_m: 800, skyhook_damping_ratio: 0.3}\n" + SHAKE,
+                          "isolation.skyhook_n_s_per_m", "exactly one"),
+    "no skyhook gain": ("isolation: {highpass_hz: 0.1}\n" + SHAKE, "isolation.skyhook_n_s_per_m", "exactly one"),
+    "motion and excitation": ("isolation: off\n" + SHAKE + "motion: {kind: sinusoid, amplitude_mm: 1, frequency_hz: 1}\n",
+                              "motion", "give one or the other"),
+    "velocity compensation in the cascade": ("isolation: off\nvelocity_compensation: true\n" + SHAKE,
+                                             "velocity_compensation", "would cancel"),
+    "an accelerometer the rig has not": ("isolation: {skyhook_damping_ratio: 0.3, sensor: payload_accel}\n" + SHAKE,
+                                         "isolation.sensor", "has no payload_accel sensor"),
+    "a setpoint range outside the limits": ("isolation: {skyhook_damping_ratio: 0.3, setpoint_range: "
+                                            "[3 kgf/cm2 gauge, 6.5 kgf/cm2 gauge]}\n" + SHAKE,
+                                            "isolation.setpoint_range", "inside the rig's limits"),
+    "a setpoint range without the work point": ("isolation: {skyhook_damping_ratio: 0.3, setpoint_range: "
+                                                "[1 kgf/cm2 gauge, 3 kgf/cm2 gauge]}\n" + SHAKE,
+                                                "isolation.setpoint_range", "hold every chamber's work point"),
+    "a stepped sine with both lists": ("isolation: off\nexcitation: {kind: stepped_sine, amplitude_m_s2: 0.2, "
+                                       "frequencies_hz: [1, 2], range_hz: [1, 2], points: 3, dwell_s: 5}\n",
+                                       "excitation.frequencies_hz", "exactly one"),
+    "a bad random band": ("isolation: off\nexcitation: {kind: random, rms_m_s2: 0.2, band_hz: [20, 5], duration_s: 4}\n",
+                          "excitation", "band_hz must be [low, high]"),
+    "an unknown excitation kind": ("isolation: off\nexcitation: {kind: shock}\n", "excitation.kind", "sine"),
+    "a fault on a sensor the rig has not": ("isolation: off\n" + SHAKE + "faults:\n  - {kind: sensor_stuck, "
+                                            "sensor: payload_accel, at_s: 1}\n", "faults[0].sensor",
+                                            "has no payload_accel sensor"),
+    "a sensor fault with a pressure's parameter": ("isolation: off\n" + SHAKE + "faults:\n  - {kind: sensor_spike, "
+                                                   "sensor: stroke, at_s: 1, magnitude: 0.1 kgf/cm2}\n",
+                                                   "faults[0].magnitude", "it takes offset"),
+    "no duration on a rig": ("rig: RIG\nisolation: {skyhook_damping_ratio: 0.3}\n", "duration_s",
+                             "the outer loop runs until its duration"),
+    "an excitation on a rig": ("rig: RIG\nduration_s: 5\nisolation: off\n" + SHAKE, "excitation",
+                               "only for the sim backend"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_CASCADE))
+def test_the_cascades_bad_experiments_are_one_line_exit_2(tmp_path, case):
+    body, keypath, words = BAD_CASCADE[case]
+    rig = RIG if body.startswith("rig: RIG") else SIM
+    body = body.replace("rig: RIG\n", "")
+    path = tmp_path / "exp.yaml"
+    path.write_text(f"kind: experiment\nrig: {rig}\nname: bad\n" + body)
+    proc = rtctl("check", str(path), cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert f" {keypath}: " in proc.stderr and words in proc.stderr, proc.stderr
+
+
+def test_isolation_off_reads_as_yaml_off_and_as_a_string(tmp_path):
+    from rtctl.experiment import load_experiment
+
+    for off in ("off", "'off'", "false"):
+        path = tmp_path / "exp.yaml"
+        path.write_text(f"kind: experiment\nrig: {SIM}\nname: p\nisolation: {off}\n" + SHAKE)
+        e = load_experiment(path)
+        assert e.isolation is not None and not e.isolation.active and e.free and e.duration_s == pytest.approx(10.0)

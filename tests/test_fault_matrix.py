@@ -298,7 +298,7 @@ def first_beyond(d: dict, limit: float = 0.015) -> int | None:
     if not len(inside):
         return None
     later = np.arange(len(d["t_s"])) > inside[0]
-    return first_row(d, later & (np.abs(d["stroke_m"]) > limit) & ~ending(d["state"]))
+    return first_row(d, later & (np.abs(d["stroke_m"]) > limit))    # the tripping tick's row says venting
 
 
 def stuck_since(d: dict, name: str = "payload_velocity_m_s") -> int | None:
@@ -542,7 +542,7 @@ def write_table(seconds: float) -> None:
     lines = [
         "# Fault matrix",
         "",
-        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `python -m pytest "
+        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `RTCTL_WRITE_FAULT_MATRIX=1 python -m pytest "
         f"tests/test_fault_matrix.py` (as root, for the tmpfs) in {seconds:.0f} s on {os.uname().nodename}.",
         "",
         "Detection: ticks from the fault's start to the trip. Vent: ticks from the trip to the first "

@@ -212,6 +212,30 @@ def test_odd_hardware_timed_scan_refused_then_padded(make_backend, card, plant):
     assert [c.role for c in b.channels()].count("pressure") == 2 and len(b.channels()) == 6
 
 
+def test_the_struts_sensors_are_scanned_and_scaled_in_their_roles(make_backend, card, plant):
+    """Geophone, base accelerometer and LVDT on ai3..ai5: each reading lands in its Sample field,
+    through its own gain and offset, in the order of hal.interface.SENSOR_ROLES."""
+    volts = {3: 1.5, 4: -2.0, 5: 4.0}
+    plant.ai_volts = lambda ch, base=plant.ai_volts: volts.get(ch, base(ch))
+    io = make_io()
+    io = IoConfig(pressures=io.pressures, valves=io.valves, rate_hz=io.rate_hz, velocity=io.velocity,
+                  payload_velocity=SensorChannel("ai3", gain_per_v=0.025),
+                  base_accel=SensorChannel("ai4", gain_per_v=0.5, offset=0.1),
+                  stroke=SensorChannel("ai5", gain_per_v=2.5e-3, offset=-1e-3))
+    b = make_backend(io)
+    b.open()
+    assert card.task_info("rtctl-ai")["channels"] == [f"{DEVICE}/ai{i}" for i in range(6)]
+    assert [(c.role, c.physical) for c in b.channels()][2:6] == [
+        ("velocity", f"{DEVICE}/ai2"), ("payload_velocity", f"{DEVICE}/ai3"), ("base_accel", f"{DEVICE}/ai4"),
+        ("stroke", f"{DEVICE}/ai5")]
+    b.start()
+    s = b.read()
+    assert s.payload_velocity_m_s == pytest.approx(0.025 * 1.5, abs=0.025 * LSB_AI)
+    assert s.base_accel_m_s2 == pytest.approx(0.1 + 0.5 * -2.0, abs=0.5 * LSB_AI)
+    assert s.stroke_m == pytest.approx(-1e-3 + 2.5e-3 * 4.0, abs=2.5e-3 * LSB_AI)
+    assert math.isnan(s.payload_accel_m_s2)                          # not wired
+
+
 def test_terminal_config_and_range_reach_the_card(make_backend, card):
     b = make_backend(terminal_config="DIFF", ai_min_v=-5.0, ai_max_v=5.0)
     b.open()

@@ -682,3 +682,44 @@ def test_sixteen_chambers_each_respond_to_their_own_valve_only(cfg16, model):
         for j in range(16):
             if j != i:
                 assert [p[j] for p in true] == [p[j] for p in base_true]
+
+
+# ======================================================================= the strut's other sensors
+def test_the_struts_sensors_get_noise_and_the_cards_12_bits(cfg):
+    io = io_config(cfg)
+    ch = io.payload_velocity
+    lsb = (ch.max_v - ch.min_v) / 4096 * ch.gain_per_v
+    b = SimBackend(io, sim_rig(cfg, p_init_pa=P0), SimOptions(fast=True, quantise=True, seed=3,
+                                                              sensor_noise=(("payload_velocity", 1e-3),)))
+    with b:
+        b.start()
+        vals = [b.read().payload_velocity_m_s for _ in range(4000)]
+    assert statistics.pstdev(vals) == pytest.approx(1e-3, rel=0.1)
+    assert statistics.fmean(vals) == pytest.approx(0.0, abs=2e-4)          # the piston is clamped: v = 0
+    codes = [(v - ch.to_si(ch.min_v)) / lsb for v in vals]
+    assert all(abs(c - round(c)) < 1e-6 for c in codes)                    # on the 12-bit grid
+    with pytest.raises(ValueError, match="names no sensor role"):
+        SimBackend(io, sim_rig(cfg, p_init_pa=P0), SimOptions(sensor_noise=(("geophone", 1e-3),)))
+
+
+def test_faults_of_the_struts_sensors(cfg):
+    io = io_config(cfg)
+    faults = [Fault("sensor_dropout", 0.01, 0.01, sensor="payload_velocity"),
+              Fault("sensor_spike", 0.03, 0.01, param=1.0, sensor="payload_velocity"),
+              Fault("sensor_stuck", 0.05, sensor="stroke")]
+    b = SimBackend(io, sim_rig(cfg, p_init_pa=P0), SimOptions(fast=True, quantise=True, faults=tuple(faults),
+                                                              sensor_noise=(("stroke", 1e-4),)))
+    rows = []
+    with b:
+        b.start()
+        for _ in range(80):
+            s = b.read()
+            rows.append((s.t_s, s.payload_velocity_m_s, s.stroke_m))
+    at = lambda t0, t1: [r for r in rows if t0 <= r[0] < t1]
+    assert all(math.isnan(v) for _, v, _ in at(0.01, 0.02))
+    top = io.payload_velocity.to_si(io.payload_velocity.max_v)
+    assert all(v == pytest.approx(top) for _, v, _ in at(0.03, 0.04))        # 1 m/s: at the card's rail
+    stuck = {x for _, _, x in at(0.05, 0.08)}
+    assert len(stuck) == 1 and len({x for _, _, x in at(0.0, 0.05)}) > 5     # noisy, then frozen
+    with pytest.raises(ValueError, match="names sensor 'payload_accel'"):
+        SimBackend(io, sim_rig(cfg, p_init_pa=P0), SimOptions(faults=(Fault("sensor_stuck", 0.0, sensor="payload_accel"),)))

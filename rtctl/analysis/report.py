@@ -71,9 +71,12 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
 
     loaded = [(Path(r), *load_run(r)) for r in runs]
     chambers = _chambers(loaded[0][2])
-    nrows = len(chambers) + 2
+    # a run on the strut: its stroke, and the outer loop's force, in a panel each
+    strut = [c for c in ("stroke_m", "force_n") if any(c in d and np.isfinite(d[c]).any() for _, _, d in loaded)]
+    nrows = len(chambers) + 2 + len(strut)
     fig, axes = plt.subplots(nrows, 1, figsize=(10, 2.4 * nrows), sharex=True, squeeze=False)
     axes = axes[:, 0]
+    extra = dict(zip(strut, axes[len(chambers): len(chambers) + len(strut)]))   # before commands and latency
     for k, (path, summary, d) in enumerate(loaded):
         label = summary.get("experiment", path.name) if len(loaded) > 1 else None
         t = d["t_s"]
@@ -84,6 +87,11 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
             ax.plot(t, (d[f"{c}.setpoint_pa"] - p_atm) / KGF_CM2, color=color if label else "k", lw=0.8,
                     ls="--", label=f"{label}: setpoint" if label else "setpoint")
             ax.set_ylabel(f"{c}\nkgf/cm² gauge")
+        for col, ax in extra.items():
+            if col in d:
+                scale, unit = (1e3, "stroke\nmm") if col == "stroke_m" else (1.0, "outer loop's\nforce, N")
+                ax.plot(t, d[col] * scale, lw=0.8, color=color, label=label)
+                ax.set_ylabel(unit)
         ax = axes[-2]
         for j, c in enumerate(chambers):
             ax.plot(t, d[f"{c}.command_v"], lw=0.8, color=color, ls=["-", ":", "-.", "--"][j % 4],

@@ -38,7 +38,9 @@ from rtctl.runtime.record import controlled
 __all__ = ["h1", "demodulate", "segment_length", "estimate", "summary_block", "transmissibility_json",
            "format_table", "plot", "transmissibility_main"]
 
-SETTLE_S = 3.0                # the strut's transient (1 / (zeta w_n) is about 1 s) before a tone is read
+# Skipped after the excitation fades in, and at each tone's start: the strut's own transient
+# (1 / (zeta w_n) is 1-2 s at f_n 2 Hz, zeta 0.05-0.08) dies out first.
+SETTLE_S = 5.0
 
 
 def _resolved(run: Path) -> dict:
@@ -89,13 +91,14 @@ def h1(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarra
     """The H1 estimate of y over x and its coherence: (frequency Hz, T, coherence).
 
     ``T = G_xy / G_xx`` (``scipy.signal.csd`` over ``scipy.signal.welch``, Hann windows of
-    ``nperseg`` samples, half overlapping), coherence ``|G_xy|^2 / (G_xx G_yy)``.
+    ``nperseg`` samples overlapping by three quarters), coherence ``|G_xy|^2 / (G_xx G_yy)``.
     """
     from scipy import signal
 
-    f, Pxy = signal.csd(x, y, fs=fs, nperseg=nperseg)
-    _, Pxx = signal.welch(x, fs=fs, nperseg=nperseg)
-    _, coh = signal.coherence(x, y, fs=fs, nperseg=nperseg)
+    kw = dict(fs=fs, nperseg=nperseg, noverlap=3 * nperseg // 4)
+    f, Pxy = signal.csd(x, y, **kw)
+    _, Pxx = signal.welch(x, **kw)
+    _, coh = signal.coherence(x, y, **kw)
     return f, Pxy / Pxx, coh
 
 
@@ -119,7 +122,7 @@ def demodulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, f: float) -> tuple[c
 
 def segment_length(n: int, fs: float, resolution_hz: float | None = None) -> int:
     """Samples per H1 segment: ``fs / resolution``, or the largest power of two that leaves at
-    least 8 half-overlapping averages (at most 2^15)."""
+    least 8 averages even at half overlap (at most 2^15)."""
     if resolution_hz:
         return min(n, int(round(fs / resolution_hz)))
     return min(n, int(2 ** math.floor(math.log2(max(64.0, min(n / 4.5, 2 ** 15))))))

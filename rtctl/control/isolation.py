@@ -45,7 +45,7 @@ from typing import Literal
 import numpy as np
 
 from hal.interface import Sample
-from hal.physics import ChamberGeometry, sealed_pressure
+from hal.physics import ChamberGeometry
 
 __all__ = ["IsolationGains", "StrutChamber", "Highpass", "LeakyIntegrator", "Lowpass", "rate_feedback",
            "force_range", "split_force", "force_feedforward", "StrutIsolation"]
@@ -211,16 +211,25 @@ def split_force(F: float, lower: StrutChamber, upper: StrutChamber, base_l: floa
     Pa abs, Pa abs, N: the force the setpoints add to the UNCLAMPED base pressures' (Eq. 3),
     so a clamped spring counts as saturation too. Real-time safe.
     """
-    a_l, a_u = lower.geometry.area_m2, upper.geometry.area_m2
-    bl = _clamp(base_l, lower.lo_pa, lower.hi_pa)
-    bu = _clamp(base_u, upper.lo_pa, upper.hi_pa)
-    f_min, f_max = force_range(lower, upper, bl, bu)
-    f = _clamp(F - (a_l * (bl - base_l) - a_u * (bu - base_u)), f_min, f_max)   # less what the clamp gave
+    return _split(F, lower.geometry.area_m2, upper.geometry.area_m2, lower.lo_pa, lower.hi_pa, upper.lo_pa,
+                  upper.hi_pa, base_l, base_u)
+
+
+def _split(F: float, a_l: float, a_u: float, lo_l: float, hi_l: float, lo_u: float, hi_u: float, base_l: float,
+           base_u: float) -> tuple[float, float, float]:
+    """:func:`split_force` on plain numbers (the outer loop's tick calls this). Real-time safe."""
+    bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l
+    bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
+    f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u)                      # force_range
+    f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u)
+    f = F - (a_l * (bl - base_l) - a_u * (bu - base_u))               # less what the clamps gave
+    f = f_min if f < f_min else f_max if f > f_max else f
     want_l = bl + 0.5 * f / a_l
-    p_l = _clamp(want_l, lower.lo_pa, lower.hi_pa)
-    want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u     # the lower's excess to the upper
-    p_u = _clamp(want_u, upper.lo_pa, upper.hi_pa)
-    p_l = _clamp(p_l + (p_u - want_u) * a_u / a_l, lower.lo_pa, lower.hi_pa)  # and back, if the upper is full
+    p_l = lo_l if want_l < lo_l else hi_l if want_l > hi_l else want_l
+    want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u          # the lower's excess to the upper
+    p_u = lo_u if want_u < lo_u else hi_u if want_u > hi_u else want_u
+    x = p_l + (p_u - want_u) * a_u / a_l                              # and back, if the upper is full
+    p_l = lo_l if x < lo_l else hi_l if x > hi_l else x
     return p_l, p_u, a_l * (p_l - base_l) - a_u * (p_u - base_u)
 
 
@@ -273,7 +282,15 @@ class StrutIsolation:
         self._s_prev = math.nan
         self._frozen_n = 0.0
         self._ramp_left = self._ramp_total = 0
-
+        self._geophone = gains.sensor == "payload_velocity"
+        # The tick's constants, as plain floats (attribute lookups cost more than the arithmetic).
+        gl, gu = lower.geometry, upper.geometry
+        self._k = (lower.index, upper.index, lower.p0_pa, gl.volume_m3, gl.side * gl.area_m2,
+                   upper.p0_pa, gu.volume_m3, gu.side * gu.area_m2, gl.area_m2, gu.area_m2,
+                   lower.lo_pa, lower.hi_pa, upper.lo_pa, upper.hi_pa,
+                   lower.T_s / lower.K_pa_per_v / dt if gains.force_feedforward else 0.0,
+                   upper.T_s / upper.K_pa_per_v / dt if gains.force_feedforward else 0.0,
+                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
     def start(self, sample: Sample) -> None:
         """Initialise the filters at rest on the first sample. Not real-time."""
         v = sample.payload_velocity_m_s if self.gains.sensor == "payload_velocity" else 0.0
@@ -304,41 +321,75 @@ class StrutIsolation:
         return self.highpass.step(v) if v == v else math.nan
 
     def update(self, sample: Sample) -> None:
-        """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``). Real-time safe."""
-        lo, up, g = self.lower, self.upper, self.gains
+        """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``). Real-time safe.
+
+        Eq. 2 at the measured stroke (:func:`hal.physics.sealed_pressure_at`), the force
+        demand (:func:`rate_feedback`), its split (:func:`split_force`) and the feed-forward
+        (:func:`force_feedforward`, low-passed): written out here with their constants
+        precomputed, as the gain law's SISO path is (each call costs a tenth of a microsecond,
+        and the tick has 3 us for all of it); tests/test_isolation.py checks this against
+        those functions.
+        """
+        (i_l, i_u, p0_l, v0_l, dv_l, p0_u, v0_u, dv_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, ffk_l, ffk_u,
+         c_sky, c_rel, k_pos) = self._k
+        n, dt = self.n, self.dt
         s = sample.stroke_m
+        s_prev = self._s_prev
         if s != s:                          # a failed LVDT trips the safety block; keep NaN out regardless
-            s = self._s_prev if self._s_prev == self._s_prev else 0.0
-        base_l = sealed_pressure(s, lo.p0_pa, lo.geometry, self.n)      # Eq. 2 at the measured stroke
-        base_u = sealed_pressure(s, up.p0_pa, up.geometry, self.n)
+            s = s_prev if s_prev == s_prev else 0.0
+        base_l = p0_l * (v0_l / (v0_l + dv_l * s)) ** n                 # Eq. 2 at the measured stroke
+        base_u = p0_u * (v0_u / (v0_u + dv_u * s)) ** n
         ds = sample.velocity_m_s
         if ds != ds:                                                   # no stroke-rate sensor: the LVDT's
-            ds = (s - self._s_prev) / self.dt if self._s_prev == self._s_prev else 0.0
+            ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
         self._s_prev = s
-        if self.state == "active":
-            v = self._payload_velocity(sample)
+        state = self.state
+        if state == "active":
+            if self._geophone:              # the high-pass of _payload_velocity, inline (the common path)
+                v = sample.payload_velocity_m_s
+                hp = self.highpass
+                v = hp.y = hp.a * (hp.y + v - hp.x)
+                hp.x = sample.payload_velocity_m_s
+            else:
+                v = self._payload_velocity(sample)
             if v != v:                      # the safety block degrades first; this keeps NaN out regardless
                 self.drop("payload sensor reading is NaN")
                 F = self._frozen_n
             else:
-                F = rate_feedback(v, ds, s, g.skyhook_n_s_per_m, g.relative_damping_n_s_per_m, g.position_n_per_m)
-        elif self.state == "dropped":
+                F = -c_sky * v - c_rel * ds - k_pos * s                # rate_feedback
+        elif state == "dropped":
             F = self._frozen_n * self._ramp_left / self._ramp_total
             if self._ramp_left:
                 self._ramp_left -= 1
         else:
             F = 0.0
         self.force_demand_n = F
-        p_l, p_u, given = split_force(F, lo, up, base_l, base_u)
+        # split_force (_split), written out
+        bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l
+        bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
+        f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u)
+        f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u)
+        f = F - (a_l * (bl - base_l) - a_u * (bu - base_u))
+        f = f_min if f < f_min else f_max if f > f_max else f
+        want_l = bl + 0.5 * f / a_l
+        p_l = lo_l if want_l < lo_l else hi_l if want_l > hi_l else want_l
+        want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u
+        p_u = lo_u if want_u < lo_u else hi_u if want_u > hi_u else want_u
+        if p_u != want_u:
+            x = p_l + (p_u - want_u) * a_u / a_l
+            p_l = lo_l if x < lo_l else hi_l if x > hi_l else x
+        given = a_l * (p_l - base_l) - a_u * (p_u - base_u)
         self.force_n = given
-        if abs(given - F) > 1e-6 * (1.0 + abs(F)):
+        if given - F > 1e-6 * (1.0 + abs(F)) or F - given > 1e-6 * (1.0 + abs(F)):
             self.saturated_ticks += 1
         self.ticks += 1
-        sp, ff = self.setpoint_pa, self.ff_v
-        sp[lo.index], sp[up.index] = p_l, p_u
-        for j, (ch, p, base) in enumerate(((lo, p_l, base_l), (up, p_u, base_u))):
-            dp = p - base                                             # the force part of the setpoint
-            rate = (dp - self._dp_prev[j]) / self.dt
-            self._dp_prev[j] = dp
-            ff[ch.index] = (self.ff_filter[j].step(force_feedforward(ch.T_s, ch.K_pa_per_v, rate))
-                            if g.force_feedforward else 0.0)
+        sp, ff, prev = self.setpoint_pa, self.ff_v, self._dp_prev
+        sp[i_l] = p_l
+        sp[i_u] = p_u
+        dp_l, dp_u = p_l - base_l, p_u - base_u                        # the force parts of the setpoints
+        if ffk_l or ffk_u:                  # force_feedforward: (T/K) d(dp)/dt, low-passed
+            f_l, f_u = self.ff_filter
+            f_l.y += f_l.b * (ffk_l * (dp_l - prev[0]) - f_l.y)
+            f_u.y += f_u.b * (ffk_u * (dp_u - prev[1]) - f_u.y)
+            ff[i_l], ff[i_u] = f_l.y, f_u.y
+        prev[0], prev[1] = dp_l, dp_u

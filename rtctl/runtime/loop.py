@@ -101,10 +101,11 @@ class Loop:
         for i in range(self.n):
             b = 5 + 4 * i
             r[b], r[b + 1], r[b + 2], r[b + 3] = c.setpoint_pa[i], sample.pressures_pa[i], commands[i], c.u_ff[i]
-        j = 5 + 4 * self.n
-        for of_outer, name in self._extra:
-            r[j] = getattr(self._outer if of_outer else sample, name)
-            j += 1
+        if self._extra:
+            j, outer = 5 + 4 * self.n, self._outer
+            for of_outer, name in self._extra:
+                r[j] = getattr(outer if of_outer else sample, name)
+                j += 1
         self.recorder.record(r)
 
     def _tick(self, k: int, latency_us: float) -> bool:

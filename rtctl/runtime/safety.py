@@ -96,10 +96,11 @@ class Safety:
         st = io.stroke
         self._stroke_range = (st.to_si(st.min_v), st.to_si(st.max_v)) if st is not None else None
         ps = getattr(io, limits.payload_sensor) if limits.payload_sensor else None
-        self._payload = None
+        self._payload = None        # the outer loop's sensor: its Sample attribute, role, range (SI)
         if ps is not None:
             lo_hi = sorted((ps.to_si(ps.min_v), ps.to_si(ps.max_v)))
-            self._payload = (SENSOR_ROLES[limits.payload_sensor][0], limits.payload_sensor, lo_hi[0], lo_hi[1])
+            self._payload = SENSOR_ROLES[limits.payload_sensor][0]
+            self._payload_role, self._payload_lo, self._payload_hi = limits.payload_sensor, lo_hi[0], lo_hi[1]
         self._payload_last = math.nan
         self._payload_since = 0.0
         self._stroke_armed = False
@@ -183,7 +184,12 @@ class Safety:
         if self._stroke_range is not None and not self._check_stroke(tick, t, s.stroke_m):
             return False
         if self._payload is not None and self.degraded is None:
-            self._check_payload_sensor(tick, t, getattr(s, self._payload[0]), s.stroke_m)
+            x = getattr(s, self._payload)
+            if x != self._payload_last and self._payload_lo < x < self._payload_hi:   # a new, valid reading
+                self._payload_last, self._payload_since = x, t
+                self._stroke_lo = self._stroke_hi = s.stroke_m
+            else:                                                   # NaN, at its rail, or unchanged
+                self._check_payload_sensor(tick, t, x, s.stroke_m)
         self._t_prev = t
         if self.state == "starting":
             self._good += 1
@@ -216,7 +222,7 @@ class Safety:
     def _check_payload_sensor(self, tick: int, t: float, x: float, stroke: float) -> None:
         """The outer loop's sensor: NaN, at its range's end, or stuck while the stroke moves
         degrade the run (:meth:`degrade`). Real-time safe until it degrades."""
-        _, role, lo, hi = self._payload
+        role, lo, hi = self._payload_role, self._payload_lo, self._payload_hi
         if x != x or x in (math.inf, -math.inf):
             self.degrade(t, tick, "payload_sensor", f"{role}: reading is {x}")
             return

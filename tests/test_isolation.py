@@ -1,0 +1,210 @@
+"""The outer loop (rtctl.control.isolation): the force to pressure split, the rate feedback, its
+filters, the feed-forward, the dropout ramp. Unit level; the runs are in tests/test_cascade.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hal.interface import Sample
+from hal.physics import KGF_CM2, P_ATM, ChamberGeometry, sealed_pressure
+from rtctl.control.isolation import (Highpass, IsolationGains, LeakyIntegrator, Lowpass, StrutChamber,
+                                     StrutIsolation, force_feedforward, force_range, rate_feedback, split_force)
+
+P0 = 4.4 * KGF_CM2 + P_ATM
+LO, HI = P_ATM + 0.1 * KGF_CM2, P_ATM + 5.5 * KGF_CM2
+K, T = 217_628.0, 0.7187
+DT = 1e-3
+
+
+def chambers(lo=LO, hi=HI):
+    lower = StrutChamber(1, ChamberGeometry(50e-4, 1.106e-3, +1), P0, lo, hi, K, T)
+    upper = StrutChamber(0, ChamberGeometry(25e-4, 1.106e-3, -1), P0, lo, hi, K, T)
+    return lower, upper
+
+
+# --------------------------------------------------------------------------- the split
+# (F, base_l, base_u, limits) -> what the chambers must do
+SPLIT = [
+    # inside the limits: +F/(2 A_l) on the lower, -F/(2 A_u) on the upper, all of F given
+    (200.0, P0, P0, (LO, HI)),
+    (-350.0, P0, P0, (LO, HI)),
+    # the lower is near its top: its excess goes to the upper
+    (400.0, HI - 0.02 * KGF_CM2, P0, (LO, HI)),
+    # beyond what both can give: limited, both at their limits
+    (1e5, P0, P0, (LO, HI)),
+    (-1e5, P0, P0, (LO, HI)),
+]
+
+
+@pytest.mark.parametrize("F,base_l,base_u,limits", SPLIT)
+def test_split_force_gives_the_force_within_the_limits(F, base_l, base_u, limits):
+    lower, upper = chambers(*limits)
+    p_l, p_u, given = split_force(F, lower, upper, base_l, base_u)
+    a_l, a_u = 50e-4, 25e-4
+    assert LO <= p_l <= HI and LO <= p_u <= HI
+    assert given == pytest.approx(a_l * (p_l - base_l) - a_u * (p_u - base_u), abs=1e-9)   # Eq. 3
+    f_min, f_max = force_range(lower, upper, base_l, base_u)
+    assert given == pytest.approx(min(max(F, f_min), f_max), abs=1e-6)
+    if f_min <= F <= f_max and LO < base_l + F / (2 * a_l) < HI:
+        assert p_l - base_l == pytest.approx(F / (2 * a_l))
+        assert p_u - base_u == pytest.approx(-F / (2 * a_u))
+    if F > f_max:
+        assert p_l == pytest.approx(HI) and p_u == pytest.approx(LO)
+    if F < f_min:
+        assert p_l == pytest.approx(LO) and p_u == pytest.approx(HI)
+
+
+def test_split_keeps_the_sum_of_the_pressures_for_equal_areas():
+    lower = StrutChamber(1, ChamberGeometry(40e-4, 1e-3, +1), P0, LO, HI, K, T)
+    upper = StrutChamber(0, ChamberGeometry(40e-4, 1e-3, -1), P0, LO, HI, K, T)
+    p_l, p_u, _ = split_force(300.0, lower, upper, P0, P0)
+    assert p_l + p_u == pytest.approx(2 * P0)      # the mean pressure, and the stiffness, stay put
+
+
+def test_the_force_range_is_eq3_at_the_limits():
+    lower, upper = chambers()
+    f_min, f_max = force_range(lower, upper, P0, P0)
+    assert f_max == pytest.approx(50e-4 * (HI - P0) + 25e-4 * (P0 - LO))
+    assert f_min == pytest.approx(50e-4 * (LO - P0) + 25e-4 * (P0 - HI))
+
+
+def test_rate_feedback_is_skyhook_plus_the_optional_terms():
+    assert rate_feedback(0.01, 0.0, 0.0, 800.0, 0.0, 0.0) == pytest.approx(-8.0)
+    assert rate_feedback(0.0, 0.02, 0.003, 0.0, 100.0, 1000.0) == pytest.approx(-2.0 - 3.0)
+
+
+def test_force_feedforward_inverts_the_first_order_chamber():
+    assert force_feedforward(T, K, 1000.0) == pytest.approx(T / K * 1000.0)
+
+
+# --------------------------------------------------------------------------- the filters
+@pytest.mark.parametrize("make", [lambda: Highpass(0.5, DT), lambda: LeakyIntegrator(0.2, DT),
+                                  lambda: Lowpass(30.0, DT)])
+@pytest.mark.parametrize("f", [0.3, 2.0, 15.0])
+def test_each_filters_response_is_what_its_step_does(make, f):
+    """The prediction uses each filter's ``response``: it must be what ``step`` does to a sine."""
+    flt = make()
+    t = np.arange(0, 40.0, DT)
+    y = np.array([flt.step(math.sin(2 * math.pi * f * x)) for x in t])
+    m = t > 25.0                                       # the transient gone
+    basis = np.column_stack([np.sin(2 * np.pi * f * t[m]), np.cos(2 * np.pi * f * t[m])])
+    c, *_ = np.linalg.lstsq(basis, y[m], rcond=None)
+    got = c[0] + 1j * c[1]
+    assert got == pytest.approx(complex(make().response(np.array([f]))[0]), rel=1e-3)
+
+
+def test_the_highpass_removes_an_offset_and_the_integrator_does_not_wind_up():
+    hp, li = Highpass(0.05, DT), LeakyIntegrator(0.1, DT)
+    for _ in range(200_000):                           # 200 s of a constant offset
+        y, v = hp.step(0.01), li.step(0.05)
+    assert abs(y) < 1e-6
+    assert v == pytest.approx(0.05 / (2 * math.pi * 0.1), rel=1e-3)   # a gain of 1 / w_c, bounded
+
+
+# --------------------------------------------------------------------------- the loop
+def sample(stroke=0.0, v=0.0, a=math.nan, ds=0.0) -> Sample:
+    return Sample(t_s=0.0, pressures_pa=[P0, P0], velocity_m_s=ds, payload_velocity_m_s=v, payload_accel_m_s2=a,
+                  stroke_m=stroke)
+
+
+def test_off_the_setpoints_are_the_sealed_air_springs():
+    lower, upper = chambers()
+    iso = StrutIsolation(lower, upper, IsolationGains(active=False), n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample())
+    for s in (0.0, 0.004, -0.006):
+        iso.update(sample(stroke=s, v=0.3))           # the payload moves: no force, the spring only
+        assert iso.setpoint_pa[1] == pytest.approx(sealed_pressure(s, P0, lower.geometry, 1.2))
+        assert iso.setpoint_pa[0] == pytest.approx(sealed_pressure(s, P0, upper.geometry, 1.2))
+        assert iso.force_n == 0.0
+    assert iso.state == "off"
+
+
+def test_active_the_force_is_minus_c_sky_v_and_drops_to_zero_over_the_ramp():
+    lower, upper = chambers()
+    g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, highpass_hz=1e-6, force_feedforward=False,
+                       dropout_ramp_s=0.5)
+    iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample(v=0.0))
+    iso.update(sample(v=0.02))
+    assert iso.force_demand_n == pytest.approx(-20.0, rel=1e-4)
+    assert iso.setpoint_pa[1] - P0 == pytest.approx(-20.0 / (2 * 50e-4), rel=1e-4)
+    assert iso.setpoint_pa[0] - P0 == pytest.approx(20.0 / (2 * 25e-4), rel=1e-4)
+    iso.drop("payload_velocity: reading is nan")
+    forces = []
+    for _ in range(600):
+        iso.update(sample(v=math.nan))
+        forces.append(iso.force_n)
+    assert iso.state == "dropped" and iso.drop_cause.startswith("payload_velocity")
+    assert forces[0] == pytest.approx(-20.0, rel=0.01)
+    assert abs(forces[249]) == pytest.approx(10.0, rel=0.02)          # half way down the 0.5 s ramp
+    assert forces[510:] == [0.0] * 90                                 # then none: the passive strut
+    assert all(x == x for x in iso.setpoint_pa)                       # NaN never reaches the MPC
+
+
+def test_a_nan_velocity_drops_the_loop_even_before_the_safety_block_does():
+    lower, upper = chambers()
+    iso = StrutIsolation(lower, upper, IsolationGains(active=True, skyhook_n_s_per_m=500.0), n=1.2, dt=DT,
+                         n_chambers=2)
+    iso.start(sample())
+    iso.update(sample(v=math.nan))
+    assert iso.state == "dropped" and all(x == x for x in iso.setpoint_pa + iso.ff_v)
+
+
+def test_the_accelerometer_path_integrates_then_high_passes():
+    lower, upper = chambers()
+    g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, sensor="payload_accel", integrator_hz=0.1,
+                       highpass_hz=0.05, force_feedforward=False)
+    iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample(a=0.0))
+    f = 2.0
+    t = np.arange(0, 10.0, DT)
+    forces = []
+    for x in t:          # a = d/dt (0.01 sin w t): the payload's velocity is 0.01 sin w t
+        iso.update(sample(a=0.01 * 2 * math.pi * f * math.cos(2 * math.pi * f * x)))
+        forces.append(iso.force_demand_n)
+    m = t > 5.0
+    amp = np.hypot(*np.linalg.lstsq(np.column_stack([np.sin(2 * np.pi * f * t[m]), np.cos(2 * np.pi * f * t[m])]),
+                                    np.array(forces)[m], rcond=None)[0])
+    assert amp == pytest.approx(1000.0 * 0.01, rel=0.03)
+
+
+def test_the_feedforward_follows_the_force_part_of_the_setpoint():
+    lower, upper = chambers()
+    g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, highpass_hz=1e-6, feedforward_lowpass_hz=1e6)
+    iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample())
+    iso.update(sample(v=0.001))                       # a step of 1 N down in one tick
+    dp_l = -1.0 / (2 * 50e-4)
+    assert iso.ff_v[1] == pytest.approx(T / K * dp_l / DT, rel=1e-3)
+    iso.update(sample(v=0.001))
+    assert iso.ff_v[1] == pytest.approx(0.0, abs=1e-6)                # no change, no feed-forward
+
+
+def test_the_ticks_written_out_laws_are_the_reference_functions():
+    """update() writes out sealed_pressure, rate_feedback, split_force and the feed-forward for
+    speed: over random strokes, velocities and limits it must give what they give."""
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        lo = P_ATM + rng.uniform(0.0, 4.0) * KGF_CM2
+        hi = lo + rng.uniform(0.2, 2.0) * KGF_CM2
+        lower, upper = chambers(lo, hi)
+        g = IsolationGains(active=True, skyhook_n_s_per_m=rng.uniform(0, 5000), highpass_hz=1e-9,
+                           relative_damping_n_s_per_m=rng.uniform(0, 500), position_n_per_m=rng.uniform(0, 5000),
+                           feedforward_lowpass_hz=1e9)
+        iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+        iso.start(sample())
+        s, v, ds = rng.uniform(-0.015, 0.015), rng.uniform(-0.3, 0.3), rng.uniform(-0.1, 0.1)
+        iso.update(sample(stroke=s, v=v, ds=ds))
+        base_l, base_u = (sealed_pressure(s, P0, c.geometry, 1.2) for c in (lower, upper))
+        F = rate_feedback(v, ds, s, g.skyhook_n_s_per_m, g.relative_damping_n_s_per_m, g.position_n_per_m)
+        p_l, p_u, given = split_force(F, lower, upper, base_l, base_u)
+        assert iso.force_demand_n == pytest.approx(F, rel=1e-6, abs=1e-9), trial
+        assert (iso.setpoint_pa[1], iso.setpoint_pa[0], iso.force_n) == pytest.approx((p_l, p_u, given), rel=1e-9)
+        base0 = [sealed_pressure(0.0, P0, c.geometry, 1.2) for c in (lower, upper)]
+        p0_l, p0_u, _ = split_force(0.0, lower, upper, *base0)
+        dp0 = (p0_l - base0[0], p0_u - base0[1])              # the force parts at start()
+        assert iso.ff_v[1] == pytest.approx(force_feedforward(T, K, ((p_l - base_l) - dp0[0]) / DT), rel=1e-6, abs=1e-9)
+        assert iso.ff_v[0] == pytest.approx(force_feedforward(T, K, ((p_u - base_u) - dp0[1]) / DT), rel=1e-6, abs=1e-9)
