@@ -40,7 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_tick import helpers_off_loop_cpu, machine, pin_loop_cpu, stats_us  # noqa: E402
+from bench_tick import helpers_off_loop_cpu, machine, pin_loop_cpu, stats_us, time_read_write, time_ticks  # noqa: E402
 from hal.physics import orifice_mass_flow  # noqa: E402
 from rtctl.assemble import backend_for, controller_for, safety_for  # noqa: E402
 from rtctl.config import load_rig  # noqa: E402
@@ -91,19 +91,7 @@ class TickCase:
             self.recorder.close()
 
     def ticks(self, count: int, keep: bool) -> None:
-        tick, loop, safety, clock = self.loop._tick, self.loop, self.safety, time.perf_counter_ns
-        out = [0] * count
-        k = self.k
-        for i in range(count):
-            t0 = clock()
-            ok = tick(k, 0.0)
-            out[i] = clock() - t0
-            if not ok:
-                raise RuntimeError(f"{self.name}: the tick ended the run at tick {k}: {safety.state} {safety.fault}")
-            safety.note_on_time()
-            k += 1
-            loop.tick = k
-        self.k = k
+        out, self.k = time_ticks(self.loop, self.k, count, self.name)
         if keep:
             self.ns += out
 
@@ -135,13 +123,7 @@ class SimCase:
         self.ns: list[int] = []
 
     def run(self, count: int, keep: bool) -> None:
-        read, write, cmd, clock = self.backend.read, self.backend.write, self.cmd, time.perf_counter_ns
-        out = [0] * count
-        for i in range(count):
-            t0 = clock()
-            read()
-            write(cmd)
-            out[i] = clock() - t0
+        out = time_read_write(self.backend, self.cmd, count)
         if keep:
             self.ns += out
 

@@ -141,20 +141,7 @@ class Case:
 
     def ticks(self, count: int, keep: bool) -> None:
         """``count`` ticks of the loop, each timed; the loop's own bookkeeping between them."""
-        tick, loop, safety, clock = self.loop._tick, self.loop, self.safety, time.perf_counter_ns
-        out = [0] * count
-        k = self.k
-        for i in range(count):
-            t0 = clock()
-            ok = tick(k, 0.0)
-            out[i] = clock() - t0
-            if not ok:
-                raise RuntimeError(f"{self.n} chambers: the tick ended the run at tick {k}: "
-                                   f"{safety.state} {safety.fault}")
-            safety.note_on_time()
-            k += 1
-            loop.tick = k
-        self.k = k
+        out, self.k = time_ticks(self.loop, self.k, count, f"{self.n} chambers")
         if keep:
             self.tick_ns += out
             every = getattr(self.loop.controller, "N", 50)
@@ -162,15 +149,40 @@ class Case:
             self.round_p50.append(sorted(out)[count // 2] / 1e3)
 
     def sim_rw(self, count: int, keep: bool) -> None:
-        read, write, cmd, clock = self.anchor.read, self.anchor.write, self.cmd, time.perf_counter_ns
-        out = [0] * count
-        for i in range(count):
-            t0 = clock()
-            read()
-            write(cmd)
-            out[i] = clock() - t0
+        out = time_read_write(self.anchor, self.cmd, count)
         if keep:
             self.sim_ns += out
+
+
+def time_read_write(backend, commands, count: int) -> list[int]:
+    """``count`` pairs of the backend's ``read()`` and ``write(commands)``, each pair timed (ns)."""
+    read, write, clock = backend.read, backend.write, time.perf_counter_ns
+    out = [0] * count
+    for i in range(count):
+        t0 = clock()
+        read()
+        write(commands)
+        out[i] = clock() - t0
+    return out
+
+
+def time_ticks(loop: Loop, k: int, count: int, what: str) -> tuple[list[int], int]:
+    """``count`` ticks of ``loop`` from tick ``k``, each timed alone (ns), and the next tick.
+
+    Between ticks, the loop's own bookkeeping (the tick counter, an on-time deadline); a tick
+    that ends the run raises RuntimeError naming ``what``."""
+    tick, safety, clock = loop._tick, loop.safety, time.perf_counter_ns
+    out = [0] * count
+    for i in range(count):
+        t0 = clock()
+        ok = tick(k, 0.0)
+        out[i] = clock() - t0
+        if not ok:
+            raise RuntimeError(f"{what}: the tick ended the run at tick {k}: {safety.state} {safety.fault}")
+        safety.note_on_time()
+        k += 1
+        loop.tick = k
+    return out, k
 
 
 def helpers_off_loop_cpu() -> int | None:

@@ -108,11 +108,14 @@ class SimRig:
         return self.strut is not None
 
     def advance(self, dt: float) -> None:
-        """Integrate ``dt`` seconds in steps of at most ``step_s``. Real-time safe."""
+        """Integrate ``dt`` seconds in steps of at most ``step_s``. Real-time safe.
+
+        Per step: the stroke and its rate (the motion's, or, with the payload free, the
+        payload's against the base's state), each chamber's pressure (Eqs. 5-13 at the volume
+        the stroke gives), then a free payload (``hal.strut``: Eq. 3 in gauge, oil damping,
+        end stops, weight).
+        """
         if dt <= 0.0:
-            return
-        if self.strut is not None:
-            self._advance_free(dt)
             return
         steps = max(1, math.ceil(dt / self.step_s - 1e-9))
         h = dt / steps
@@ -120,10 +123,21 @@ class SimRig:
         p_a, T, n, R = self.gas.p_a, self.gas.T, self.gas.n, self.gas.R
         p_s = self.supply_pa
         p, u_cmd, u_sp, stuck = self.p, self.u_cmd, self.u_spool, self.stuck_v
-        motion = self.motion
-        t = self.t
+        mech, base, motion = self.strut, self.base, self.motion
+        free = mech is not None
+        if free:
+            m, c, g = mech.payload_kg, mech.damping_n_s_per_m, mech.g
+            lim, k_stop, c_stop = mech.stroke_limit_m, mech.stop_stiffness_n_per_m, mech.stop_damping_n_s_per_m
+        x, xd, xdd, t = self.x_m, self.xd_m_s, self.xdd_m_s2, self.t
+        w = wd = 0.0
         for _ in range(steps):
-            s, v = motion.state(t)
+            if not free:
+                s, v = motion.state(t)
+            else:
+                if base is not None:
+                    w, wd, _ = base.state(t)
+                s, v = x - w, xd - wd
+            f = 0.0
             for i, ch in enumerate(self.chambers):
                 target = u_cmd[i] if stuck[i] is None else stuck[i]
                 u = u_sp[i] = u_sp[i] + (target - u_sp[i]) * lag
@@ -131,12 +145,24 @@ class SimRig:
                 if ch.bleed is not None:
                     q += ch.bleed.mass_flow(p[i], p_a, T)
                 geo = ch.geometry
+                f += geo.side * (p[i] - p_a) * geo.area_m2          # Eq. 3 in gauge (hal.physics)
                 dp = pressure_rate(p[i], q, geo.volume(s), geo.volume_rate(v), n, R, T)
                 p[i] = max(p[i] + h * dp, 1.0)
+            if free:
+                f += end_stop_force(s, v, lim, k_stop, c_stop) - c * v
+                xdd = f / m - g
+                xd += h * xdd
+                x += h * xd
             t += h
         self.t = t
-        self.s_m, self.v_m_s = motion.state(t)
-        self.x_m, self.xd_m_s = self.s_m, self.v_m_s
+        if not free:
+            self.s_m, self.v_m_s = motion.state(t)
+            self.x_m, self.xd_m_s = self.s_m, self.v_m_s          # the base is still
+            return
+        w, wd, wdd = base.state(t) if base is not None else (0.0, 0.0, 0.0)
+        self.x_m, self.xd_m_s, self.xdd_m_s2 = x, xd, xdd
+        self.w_m, self.wd_m_s, self.wdd_m_s2 = w, wd, wdd
+        self.s_m, self.v_m_s = x - w, xd - wd
 
     def sensor_value(self, role: str) -> float:
         """The true value a sensor of ``role`` (``hal.interface.SENSOR_ROLES``) sees now, SI.
@@ -154,51 +180,6 @@ class SimRig:
         if role == "base_accel":
             return self.wdd_m_s2
         raise ValueError(f"no sensor role {role!r}")
-
-    def _advance_free(self, dt: float) -> None:
-        """:meth:`advance` with the payload free on the strut. Real-time safe.
-
-        Per step: the base's state, the stroke and its rate, each chamber's pressure
-        (Eqs. 5-13 at the volume the stroke gives), then the payload (``hal.strut``:
-        Eq. 3 in gauge, oil damping, end stops, weight).
-        """
-        steps = max(1, math.ceil(dt / self.step_s - 1e-9))
-        h = dt / steps
-        lag = 1.0 - math.exp(-h / self.tau_v) if self.tau_v > 0 else 1.0
-        p_a, T, n, R = self.gas.p_a, self.gas.T, self.gas.n, self.gas.R
-        p_s = self.supply_pa
-        p, u_cmd, u_sp, stuck = self.p, self.u_cmd, self.u_spool, self.stuck_v
-        mech, base = self.strut, self.base
-        m, c, g = mech.payload_kg, mech.damping_n_s_per_m, mech.g
-        lim, k_stop, c_stop = mech.stroke_limit_m, mech.stop_stiffness_n_per_m, mech.stop_damping_n_s_per_m
-        x, xd, t = self.x_m, self.xd_m_s, self.t
-        w = wd = wdd = 0.0
-        xdd = self.xdd_m_s2
-        for _ in range(steps):
-            if base is not None:
-                w, wd, wdd = base.state(t)
-            s, v = x - w, xd - wd
-            f = 0.0
-            for i, ch in enumerate(self.chambers):
-                target = u_cmd[i] if stuck[i] is None else stuck[i]
-                u = u_sp[i] = u_sp[i] + (target - u_sp[i]) * lag
-                q = ch.valve.mass_flow(u, p[i], p_s, p_a, T)
-                if ch.bleed is not None:
-                    q += ch.bleed.mass_flow(p[i], p_a, T)
-                geo = ch.geometry
-                f += geo.side * (p[i] - p_a) * geo.area_m2          # Eq. 3 in gauge (hal.physics)
-                dp = pressure_rate(p[i], q, geo.volume(s), geo.volume_rate(v), n, R, T)
-                p[i] = max(p[i] + h * dp, 1.0)
-            f += end_stop_force(s, v, lim, k_stop, c_stop) - c * v
-            xdd = f / m - g
-            xd += h * xdd
-            x += h * xd
-            t += h
-        if base is not None:
-            w, wd, wdd = base.state(t)
-        self.t, self.x_m, self.xd_m_s, self.xdd_m_s2 = t, x, xd, xdd
-        self.w_m, self.wd_m_s, self.wdd_m_s2 = w, wd, wdd
-        self.s_m, self.v_m_s = x - w, xd - wd
 
     def displace(self, s_m: float) -> None:
         """Push a free payload to stroke ``s_m`` and hold it there at rest, as if pushed fast:

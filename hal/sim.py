@@ -259,21 +259,7 @@ class SimBackend(Backend):
                 if f.kind == "sensor_stuck":
                     self._stuck_pa[k][i] = math.nan
                 continue
-            if f.kind == "sensor_dropout":
-                v = math.nan
-            elif f.kind == "sensor_stuck":
-                stuck = self._stuck_pa[k]
-                if stuck[i] != stuck[i]:
-                    stuck[i] = sc.to_pa(v)
-                v = sc.to_volts(stuck[i])
-            elif f.kind == "sensor_spike":
-                if f.duration_s is None:
-                    if (k, i) in self._fired:
-                        continue
-                    self._fired.add((k, i))
-                v += f.param / sc.gain_pa_per_v
-            elif f.kind == "sensor_drift":
-                v += f.param * (t - f.at_s) / sc.gain_pa_per_v
+            v = self._fault_volts(k, f, t, v, i, self._stuck_pa[k], i, sc.to_pa, sc.to_volts, sc.gain_pa_per_v)
         return v
 
     def _strut_sensor_faults(self, role: str, ch, t: float, v: float) -> float:
@@ -284,18 +270,28 @@ class SimBackend(Backend):
             if not f.active(t):
                 self._stuck_si[k] = math.nan
                 continue
-            if f.kind == "sensor_dropout":
-                v = math.nan
-            elif f.kind == "sensor_stuck":
-                if self._stuck_si[k] != self._stuck_si[k]:
-                    self._stuck_si[k] = ch.to_si(v)
-                v = ch.to_volts(self._stuck_si[k])
-            elif f.kind == "sensor_spike":
-                if f.duration_s is None:
-                    if (k, role) in self._fired:
-                        continue
-                    self._fired.add((k, role))
-                v += f.param / ch.gain_per_v
-            elif f.kind == "sensor_drift":
-                v += f.param * (t - f.at_s) / ch.gain_per_v
+            v = self._fault_volts(k, f, t, v, role, self._stuck_si, k, ch.to_si, ch.to_volts, ch.gain_per_v)
+        return v
+
+    def _fault_volts(self, k: int, f: Fault, t: float, v: float, key, stuck: list, j: int, to_si, to_volts,
+                     gain: float) -> float:
+        """One active sensor fault ``f`` (the k-th) on a reading of ``v`` volts: a dropout reads
+        NaN, a stuck sensor its value frozen in ``stuck[j]`` (SI), a spike or a drift adds its
+        parameter (SI, through ``gain`` per volt). ``key`` tells a one-sample spike's sensor
+        apart. Real-time safe."""
+        kind = f.kind
+        if kind == "sensor_dropout":
+            return math.nan
+        if kind == "sensor_stuck":
+            if stuck[j] != stuck[j]:
+                stuck[j] = to_si(v)
+            return to_volts(stuck[j])
+        if kind == "sensor_spike":
+            if f.duration_s is None:
+                if (k, key) in self._fired:
+                    return v
+                self._fired.add((k, key))
+            return v + f.param / gain
+        if kind == "sensor_drift":
+            return v + f.param * (t - f.at_s) / gain
         return v

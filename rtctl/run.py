@@ -443,7 +443,7 @@ def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety
     if outer is None and not exp.free:
         return None
     out: dict = {"outer_loop": None if outer is None else {
-        "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": outer.ticks,
+        "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
         "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
         "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
     try:

@@ -110,6 +110,8 @@ class Highpass:
     """First-order high-pass, backward Euler: ``y_k = a (y_{k-1} + x_k - x_{k-1})``,
     ``a = 1 / (1 + w_c dt)``; continuous ``s / (s + w_c)``. :meth:`step` is real-time safe."""
 
+    __slots__ = ("a", "b", "d", "dt", "x", "y")
+
     def __init__(self, corner_hz: float, dt: float) -> None:
         self.a = 1.0 / (1.0 + 2.0 * math.pi * corner_hz * dt)
         self.dt = dt
@@ -135,6 +137,8 @@ class LeakyIntegrator:
     Euler of ``1 / (s + w_c)``: an integrator above the corner, a gain of ``1/w_c`` below, so
     an accelerometer's offset does not wind up. :meth:`step` is real-time safe."""
 
+    __slots__ = ("a", "b", "d", "dt", "x", "y")
+
     def __init__(self, corner_hz: float, dt: float) -> None:
         self.d = 1.0 / (1.0 + 2.0 * math.pi * corner_hz * dt)
         self.dt = dt
@@ -155,6 +159,8 @@ class LeakyIntegrator:
 class Lowpass:
     """First-order low-pass, ``y_k = y_{k-1} + b (x_k - y_{k-1})``, ``b = 1 - exp(-w_c dt)``.
     :meth:`step` is real-time safe."""
+
+    __slots__ = ("a", "b", "d", "dt", "x", "y")
 
     def __init__(self, corner_hz: float, dt: float) -> None:
         self.b = 1.0 - math.exp(-2.0 * math.pi * corner_hz * dt) if corner_hz > 0 else 1.0
@@ -277,29 +283,26 @@ class StrutIsolation:
         self.force_demand_n = 0.0
         self.force_n = 0.0
         self.saturated_ticks = 0
-        self.ticks = 0
-        self._dp_prev = [0.0, 0.0]
-        self._s_prev = math.nan
         self._frozen_n = 0.0
         self._ramp_left = self._ramp_total = 0
         self._geophone = gains.sensor == "payload_velocity"
         # The tick's constants, as plain floats (attribute lookups cost more than the arithmetic).
         gl, gu = lower.geometry, upper.geometry
-        self._k = (lower.index, upper.index, lower.p0_pa, gl.volume_m3, gl.side * gl.area_m2,
-                   upper.p0_pa, gu.volume_m3, gu.side * gu.area_m2, gl.area_m2, gu.area_m2,
+        self._k = (lower.index, upper.index, lower.p0_pa, gl.side * gl.area_m2 / gl.volume_m3,
+                   upper.p0_pa, gu.side * gu.area_m2 / gu.volume_m3, gl.area_m2, gu.area_m2,
                    lower.lo_pa, lower.hi_pa, upper.lo_pa, upper.hi_pa,
                    lower.T_s / lower.K_pa_per_v / dt if gains.force_feedforward else 0.0,
                    upper.T_s / upper.K_pa_per_v / dt if gains.force_feedforward else 0.0,
-                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
+                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m,
+                   self.highpass.a, self.ff_filter[0].b, self.ff_filter[1].b)
+        # The tick's state, one flat list: stroke before, the high-pass's input and output, the
+        # feed-forward low-passes' outputs, the force parts of the setpoints before.
+        self._x = [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     def start(self, sample: Sample) -> None:
         """Initialise the filters at rest on the first sample. Not real-time."""
         v = sample.payload_velocity_m_s if self.gains.sensor == "payload_velocity" else 0.0
-        self.highpass.reset(v if v == v else 0.0)
         self.integrator.reset()
-        for f in self.ff_filter:
-            f.reset()
-        self._dp_prev = [0.0, 0.0]
-        self._s_prev = sample.stroke_m
+        self._x[:] = [sample.stroke_m, v if v == v else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         self.update(sample)
 
     def drop(self, cause: str) -> None:
@@ -312,13 +315,12 @@ class StrutIsolation:
         self._ramp_total = self._ramp_left = max(1, int(round(self.gains.dropout_ramp_s / self.dt)))
 
     def _payload_velocity(self, sample: Sample) -> float:
-        g = self.gains
-        if g.sensor == "payload_velocity":
-            v = sample.payload_velocity_m_s
-        else:
-            a = sample.payload_accel_m_s2
-            v = self.integrator.step(a) if a == a else math.nan
-        return self.highpass.step(v) if v == v else math.nan
+        """The payload's velocity before the high-pass: the geophone's, or the accelerometer's
+        through the leaky integrator. Real-time safe."""
+        if self._geophone:
+            return sample.payload_velocity_m_s
+        a = sample.payload_accel_m_s2
+        return self.integrator.step(a) if a == a else math.nan
 
     def update(self, sample: Sample) -> None:
         """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``). Real-time safe.
@@ -330,32 +332,29 @@ class StrutIsolation:
         and the tick has 3 us for all of it); tests/test_isolation.py checks this against
         those functions.
         """
-        (i_l, i_u, p0_l, v0_l, dv_l, p0_u, v0_u, dv_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, ffk_l, ffk_u,
-         c_sky, c_rel, k_pos) = self._k
-        n, dt = self.n, self.dt
+        (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, ffk_l, ffk_u,
+         c_sky, c_rel, k_pos, hp_a, b_l, b_u) = self._k
+        x = self._x
+        n = self.n
         s = sample.stroke_m
-        s_prev = self._s_prev
+        s_prev = x[0]
         if s != s:                          # a failed LVDT trips the safety block; keep NaN out regardless
             s = s_prev if s_prev == s_prev else 0.0
-        base_l = p0_l * (v0_l / (v0_l + dv_l * s)) ** n                 # Eq. 2 at the measured stroke
-        base_u = p0_u * (v0_u / (v0_u + dv_u * s)) ** n
+        base_l = p0_l * (1.0 + e_l * s) ** -n                          # Eq. 2 at the measured stroke:
+        base_u = p0_u * (1.0 + e_u * s) ** -n                          # p0 (V0 / (V0 + side A s))^n
         ds = sample.velocity_m_s
         if ds != ds:                                                   # no stroke-rate sensor: the LVDT's
-            ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
-        self._s_prev = s
+            ds = (s - s_prev) / self.dt if s_prev == s_prev else 0.0
+        x[0] = s
         state = self.state
         if state == "active":
-            if self._geophone:              # the high-pass of _payload_velocity, inline (the common path)
-                v = sample.payload_velocity_m_s
-                hp = self.highpass
-                v = hp.y = hp.a * (hp.y + v - hp.x)
-                hp.x = sample.payload_velocity_m_s
-            else:
-                v = self._payload_velocity(sample)
+            v_raw = sample.payload_velocity_m_s if self._geophone else self._payload_velocity(sample)
+            v = hp_a * (x[2] + v_raw - x[1])                           # Highpass.step, written out
             if v != v:                      # the safety block degrades first; this keeps NaN out regardless
                 self.drop("payload sensor reading is NaN")
                 F = self._frozen_n
             else:
+                x[1], x[2] = v_raw, v
                 F = -c_sky * v - c_rel * ds - k_pos * s                # rate_feedback
         elif state == "dropped":
             F = self._frozen_n * self._ramp_left / self._ramp_total
@@ -364,32 +363,37 @@ class StrutIsolation:
         else:
             F = 0.0
         self.force_demand_n = F
-        # split_force (_split), written out
-        bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l
-        bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
-        f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u)
-        f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u)
-        f = F - (a_l * (bl - base_l) - a_u * (bu - base_u))
-        f = f_min if f < f_min else f_max if f > f_max else f
-        want_l = bl + 0.5 * f / a_l
-        p_l = lo_l if want_l < lo_l else hi_l if want_l > hi_l else want_l
-        want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u
-        p_u = lo_u if want_u < lo_u else hi_u if want_u > hi_u else want_u
-        if p_u != want_u:
-            x = p_l + (p_u - want_u) * a_u / a_l
-            p_l = lo_l if x < lo_l else hi_l if x > hi_l else x
-        given = a_l * (p_l - base_l) - a_u * (p_u - base_u)
+        # split_force (_split), written out; first its usual case, nothing at a limit (then the
+        # lower takes +F/2A, the upper -F/2A and all of F is given: the general path's result)
+        p_l = base_l + 0.5 * F / a_l
+        p_u = base_u - 0.5 * F / a_u
+        if not (lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u):
+            bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l
+            bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
+            f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u)
+            f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u)
+            f = F - (a_l * (bl - base_l) - a_u * (bu - base_u))
+            f = f_min if f < f_min else f_max if f > f_max else f
+            want_l = bl + 0.5 * f / a_l
+            p_l = lo_l if want_l < lo_l else hi_l if want_l > hi_l else want_l
+            want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u
+            p_u = lo_u if want_u < lo_u else hi_u if want_u > hi_u else want_u
+            if p_u != want_u:
+                y = p_l + (p_u - want_u) * a_u / a_l
+                p_l = lo_l if y < lo_l else hi_l if y > hi_l else y
+            given = a_l * (p_l - base_l) - a_u * (p_u - base_u)
+            d = given - F
+            if d * d > 1e-12 * (1.0 + F * F):                          # limited: counted
+                self.saturated_ticks += 1
+        else:
+            given = F
         self.force_n = given
-        if given - F > 1e-6 * (1.0 + abs(F)) or F - given > 1e-6 * (1.0 + abs(F)):
-            self.saturated_ticks += 1
-        self.ticks += 1
-        sp, ff, prev = self.setpoint_pa, self.ff_v, self._dp_prev
+        sp = self.setpoint_pa
         sp[i_l] = p_l
         sp[i_u] = p_u
         dp_l, dp_u = p_l - base_l, p_u - base_u                        # the force parts of the setpoints
-        if ffk_l or ffk_u:                  # force_feedforward: (T/K) d(dp)/dt, low-passed
-            f_l, f_u = self.ff_filter
-            f_l.y += f_l.b * (ffk_l * (dp_l - prev[0]) - f_l.y)
-            f_u.y += f_u.b * (ffk_u * (dp_u - prev[1]) - f_u.y)
-            ff[i_l], ff[i_u] = f_l.y, f_u.y
-        prev[0], prev[1] = dp_l, dp_u
+        if ffk_l or ffk_u:                  # force_feedforward: (T/K) d(dp)/dt, Lowpass.step written out
+            ff = self.ff_v
+            ff[i_l] = x[3] = x[3] + b_l * (ffk_l * (dp_l - x[5]) - x[3])
+            ff[i_u] = x[4] = x[4] + b_u * (ffk_u * (dp_u - x[6]) - x[4])
+        x[5], x[6] = dp_l, dp_u
