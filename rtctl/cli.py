@@ -38,9 +38,15 @@ def cmd_check(args: argparse.Namespace) -> int:
         e = load_experiment(args.file, rig)
         length = "until stopped" if e.duration_s is None else f"{e.duration_s:g} s"
         extras = [f"{len(e.faults)} fault(s)"] if e.faults else []
-        extras += ["piston motion"] if e.spec.motion else []
+        extras += ["piston motion"] if e.spec.motion and not e.free else []
+        extras += [f"{e.base.kind} base excitation"] if e.base is not None else []
+        if e.isolation is not None:
+            what = (f"the cascade, skyhook {e.isolation.skyhook_n_s_per_m:.0f} N s/m" if e.isolation.active
+                    else "the passive strut (isolation off)")
+        else:
+            what = f"{len(e.profiles)} chamber profile(s)"
         print(f"{args.file}: experiment '{e.spec.name}' OK against rig config {e.rig.path} "
-              f"({length}, {len(e.profiles)} chamber profile(s){', ' if extras else ''}{', '.join(extras)})")
+              f"({length}, {what}{', ' if extras else ''}{', '.join(extras)})")
         return EXIT_OK
     print(check_file(args.file))
     return EXIT_OK
