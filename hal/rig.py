@@ -231,6 +231,7 @@ class CardPlant:
         self._rng = random.Random(seed)
         self._faults = tuple(f for f in faults if f.sensor is not None)
         self._frozen = [math.nan] * len(self._faults)
+        self._fired: set[int] = set()           # one-sample spikes already given
 
     def advance(self, dt_s: float) -> None:
         self.rig.advance(dt_s)
@@ -257,6 +258,10 @@ class CardPlant:
                     self._frozen[k] = v
                 v = self._frozen[k]
             elif f.kind == "sensor_spike":
+                if f.duration_s is None:        # one sample, as hal.faults says
+                    if k in self._fired:
+                        continue
+                    self._fired.add(k)
                 v += f.param / what.gain_per_v
             elif f.kind == "sensor_drift":
                 v += f.param * (t - f.at_s) / what.gain_per_v

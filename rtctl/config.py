@@ -13,6 +13,7 @@ Physics is SI inside the code; in the file each value names its unit in its key
 from __future__ import annotations
 
 import re
+import reprlib
 import types
 import typing
 from pathlib import Path
@@ -319,22 +320,29 @@ for _first in "-+0123456789.":
     _Loader.yaml_implicit_resolvers.setdefault(_first, []).insert(0, ("tag:yaml.org,2002:float", _FLOAT_12))
 
 
-def _duplicates(node: yaml.Node | None, path: tuple = ()) -> tuple[tuple, int, int] | None:
-    """The first key given twice in one mapping: (key path, first line, second line)."""
+def _duplicates(node: yaml.Node | None, path: tuple = (), seen: set | None = None) -> tuple[tuple, int, int] | None:
+    """The first key given twice in one mapping: (key path, first line, second line).
+
+    Each node is looked at once: an alias points at a node already seen (a recursive alias,
+    or a 'billion laughs' of nested ones, would otherwise never end)."""
+    seen = set() if seen is None else seen
+    if node is None or id(node) in seen:
+        return None
+    seen.add(id(node))
     if isinstance(node, yaml.MappingNode):
-        seen: dict = {}
+        keys: dict = {}
         for k, v in node.value:
             key = k.value if isinstance(k, yaml.ScalarNode) else None
-            if key is not None and key in seen:
-                return path + (key,), seen[key], k.start_mark.line + 1
+            if key is not None and key in keys:
+                return path + (key,), keys[key], k.start_mark.line + 1
             if key is not None:
-                seen[key] = k.start_mark.line + 1
-            found = _duplicates(v, path + ((key if key is not None else "?"),))
+                keys[key] = k.start_mark.line + 1
+            found = _duplicates(v, path + ((key if key is not None else "?"),), seen)
             if found:
                 return found
     elif isinstance(node, yaml.SequenceNode):
         for i, v in enumerate(node.value):
-            found = _duplicates(v, path + (i,))
+            found = _duplicates(v, path + (i,), seen)
             if found:
                 return found
     return None
@@ -465,7 +473,7 @@ def _describe(err: dict, schema: type[BaseModel]) -> tuple[tuple, str]:
     if kind == "missing":
         return loc, "required key is missing"
     if kind == "finite_number":
-        return loc, f"must be a finite number, got {got!r}"
+        return loc, f"must be a finite number, got {_short(got)}"
     if kind == "value_error":
         msg = str(err["ctx"]["error"]) if "ctx" in err else err["msg"]
         return loc, msg
@@ -483,7 +491,17 @@ def _describe(err: dict, schema: type[BaseModel]) -> tuple[tuple, str]:
     if kind == "one_key_of":
         return loc, err["msg"]
     msg = err["msg"][0].lower() + err["msg"][1:]
-    return loc, f"{msg}, got {got!r}" if kind != "model_type" else f"{msg}"
+    return loc, f"{msg}, got {_short(got)}" if kind != "model_type" else f"{msg}"
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 2, 4, 4, 60, 60
+
+
+def _short(value: Any) -> str:
+    """A value for a one-line message: its repr, cut short (a list of a million rows, or an
+    alias nested a thousand times, stays one readable line)."""
+    return _REPR.repr(value)
 
 
 def _fmt(loc: tuple) -> str:

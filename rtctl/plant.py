@@ -24,7 +24,7 @@ from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
+           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -124,11 +124,19 @@ def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
     (ConfigError). Falls back to :func:`plan` where fork is unavailable. Not real-time:
     call before any thread starts.
     """
+    return in_child(plan, cfg, name="rtctl-design", what="the MPC design process")
+
+
+def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process"):
+    """``fn(*args)`` in a forked child process, its result back (pickled): for work that needs
+    scipy, which the daemon must not map (see :func:`plan_isolated`). A ConfigError raised
+    there is raised here; anything else as RuntimeError naming ``what``. Runs ``fn`` here
+    where fork is unavailable. Not real-time: call with no other thread running."""
     if "fork" not in mp.get_all_start_methods():
-        return plan(cfg)
+        return fn(*args)
     ctx = mp.get_context("fork")
     inbox, outbox = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_plan_child, args=(cfg, outbox), name="rtctl-design", daemon=True)
+    child = ctx.Process(target=_child, args=(fn, args, outbox), name=name, daemon=True)
     child.start()
     outbox.close()
     try:
@@ -142,12 +150,12 @@ def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
         return value
     if kind == "config":
         raise ConfigError(*value)
-    raise RuntimeError(f"the MPC design process failed: {value or f'exit status {child.exitcode}'}")
+    raise RuntimeError(f"{what} failed: {value or f'exit status {child.exitcode}'}")
 
 
-def _plan_child(cfg: RigConfig, outbox) -> None:
+def _child(fn, args, outbox) -> None:
     try:
-        result = ("ok", plan(cfg))
+        result = ("ok", fn(*args))
     except ConfigError as exc:
         result = ("config", (exc.file, exc.path, exc.message, exc.line))
     except BaseException as exc:  # reported by the parent, which has the user's terminal

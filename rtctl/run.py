@@ -36,7 +36,7 @@ from rtctl.experiment import LoadedExperiment, default_experiment, default_paths
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.analysis.metrics import chamber_metrics
 from rtctl.runtime.notify import Notifier, NotifyThread
-from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
+from rtctl.plant import cascade_params, gains_json, in_child, io_config, plan_isolated
 from rtctl.runtime.record import Recorder, controlled, read_run_data, strut_columns
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, loop_snapshot, server_path
@@ -431,13 +431,15 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
             "transitions": [{"t_s": x.t_s, "from": x.from_state, "to": x.to_state, "cause": x.cause}
                             for x in safety.transitions],
             "final_commands_v": loop.backend.last_commands(), "timing": timing, "chambers": chambers,
-            "isolation": _isolation_summary(prep, run_dir, loop, safety) if data else None}
+            "isolation": _isolation_summary(prep, run_dir, loop, safety, estimate=not stalled) if data else None}
 
 
-def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety) -> dict | None:
+def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety, estimate: bool = True) -> dict | None:
     """The cascade's block of summary.json: the outer loop's counts and, where the run was
     excited and recorded the base, the measured and predicted transmissibility peaks and the
-    RMS accelerations (``rtctl.analysis.transmissibility``). None for a run without a strut."""
+    RMS accelerations (``rtctl.analysis.transmissibility``, in a forked child: the daemon,
+    whose memory is locked, never maps scipy). None for a run without a strut; no estimate
+    after a stall (other threads may hold locks: no fork then)."""
     exp = prep.exp
     outer = getattr(loop.controller, "outer", None)
     if outer is None and not exp.free:
@@ -446,13 +448,22 @@ def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety
         "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
         "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
         "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
+    if not estimate:
+        out["transmissibility_error"] = "not estimated: the loop stalled"
+        return out
     try:
-        from rtctl.analysis.transmissibility import summary_block
-
-        out.update(summary_block(run_dir))
+        out.update(in_child(_summary_block, run_dir, name="rtctl-analysis", what="the transmissibility estimate"))
     except ConfigError as exc:            # nothing to estimate (no base sensor, too short): say why
         out["transmissibility_error"] = exc.message
+    except RuntimeError as exc:
+        out["transmissibility_error"] = str(exc)
     return out
+
+
+def _summary_block(run_dir: Path) -> dict:
+    from rtctl.analysis.transmissibility import summary_block   # scipy: in the child only
+
+    return summary_block(run_dir)
 
 
 def _print_summary(s: dict, run_dir: Path) -> None:

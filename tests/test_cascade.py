@@ -227,7 +227,7 @@ def test_an_accelerometer_on_the_payload_does_as_well_as_the_geophone(tmp_path, 
 
 
 def test_the_air_spring_holds_a_heavier_payload_where_eq4_says(tmp_path):
-    """The passive cascade keeps Eq. 4's stiffness at DC: 1.5 kg more sags k / (1.5 g) = 0.81 mm."""
+    """The passive cascade keeps Eq. 4's stiffness at DC: 1.5 kg more sags 1.5 g / k = 0.81 mm."""
     rig = tmp_path / "rig-heavy.yaml"
     rig.write_text(SIM.read_text().replace("  payload_kg: 110.0", "  payload_kg: 111.5"))
     exp = experiment(tmp_path, "heavy", "duration_s: 20\nisolation: off\nexcitation: {kind: still}\n", rig=rig)

@@ -210,3 +210,10 @@ def test_max_stroke_needs_the_lvdt(tmp_path, capsys):
     assert "channel: ai5" not in text
     status, err = check(capsys, write(tmp_path, text))
     assert status == 2 and "limits.max_stroke_mm: needs a stroke sensor" in err
+
+
+@pytest.mark.parametrize("body", ["a: &x [*x]\n",                                   # an alias inside itself
+                                  "loop: {rate_hz: &a [x, x, x, x, x, x, x, x]}\nname: [*a, *a, *a, *a, *a, *a]\n"])
+def test_aliases_that_recurse_or_multiply_are_one_line(tmp_path, capsys, body):
+    status, err = check(capsys, write(tmp_path, "kind: rig\n" + body))
+    assert status == 2 and len(err.splitlines()) == 1 and len(err) < 400, err

@@ -261,15 +261,18 @@ def run_disk_full(tmp: Path, env: dict) -> None:
 # The strut's own: a shake of the passive strut at its resonance (0.6 m/s^2 at 1.95 Hz grows
 # the stroke past limits.max_stroke_mm, 15 mm); the outer loop on random excitation with its
 # payload sensor failing at 8 s; the outer loop with its setpoints held to a narrow window
-# (isolation.setpoint_range 4.35 .. 4.45 kgf/cm2 gauge: +/- 37 N of force about the air
-# spring's) shaken twice as hard, so the demand exceeds what the chambers may give. The strut
-# as configured has far more force than its stroke limit lets the skyhook ask for (about
-# k x 15 mm = 270 N against 1,600 N up and 2,400 N down).
+# (isolation.setpoint_range 4.2 .. 4.45 kgf/cm2 gauge: 74 N up and 110 N down about the air
+# spring's) shaken three times as hard, so the demand exceeds what the chambers may give. The
+# strut as configured has far more force than its stroke limit lets the skyhook ask for
+# (about k x 15 mm = 270 N against 1,600 N up and 2,400 N down). The window lifts the payload
+# more gently than it brakes it: on the card the run starts with the payload on its end stop
+# (rtctl vents when it opens the card), and a window as strong up as down overshoots past
+# the stroke limit when it lifts the payload off (seen: a 'stroke' trip 1.5 s in).
 RESONANT = "excitation: {{kind: sine, amplitude_m_s2: {amp}, frequency_hz: 1.95, duration_s: 30, start_s: 0.5}}\n"
 SHAKE = "excitation: {{kind: random, rms_m_s2: {rms}, band_hz: [0.5, 20], duration_s: {dur}, start_s: 0.5}}\n"
 ACTIVE = "isolation: {skyhook_damping_ratio: 0.3}\n"
 NARROW = ("isolation: {skyhook_damping_ratio: 0.3, "
-          "setpoint_range: [4.35 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n")
+          "setpoint_range: [4.2 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n")
 CASCADE_SENSOR_CASES = {   # case -> (fault line, at_s, the cause's words, most ticks from start to degraded)
     "payload sensor dropout": ("{kind: sensor_dropout, sensor: payload_velocity, at_s: 8.0}", 8.0, "reading is nan", 1),
     "payload sensor stuck": ("{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 8.0, "unchanged", 700),
@@ -365,7 +368,7 @@ def run_cascade_sim(tmp: Path, env: dict) -> None:
                          "the force ramps to zero over dropout_ramp_s (1 s): the passive strut goes on"))
     # the force demand saturating: counted
     out = tmp / "saturation"
-    exp = cascade_experiment(tmp, "saturation", NARROW + SHAKE.format(rms=0.4, dur=15))
+    exp = cascade_experiment(tmp, "saturation", NARROW + SHAKE.format(rms=0.6, dur=15))
     proc = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(out), env=env, timeout=120)
     add("force saturation", "sim, fast", "counted, no trip", saturation_row(out, proc.returncode))
 
@@ -378,7 +381,7 @@ def saturation_row(out: Path, exit_code: int) -> dict:
     running = ~ending(d["state"])
     clipped = int(np.sum(np.abs(d["force_demand_n"] - d["force_n"])[running] > 1e-3))
     row["got"] = f"{sat} ticks saturated"
-    row["note"] = (f"setpoints held to 4.35 .. 4.45 kgf/cm2 gauge, 0.4 m/s^2 random: {sat} ticks counted, "
+    row["note"] = (f"setpoints held to 4.2 .. 4.45 kgf/cm2 gauge, 0.6 m/s^2 random: {sat} ticks counted, "
                    f"{clipped} rows with the force limited")
     if not (sat > 0 and abs(sat - clipped) <= 2 and s["end_reason"] == "completed"):
         row["ok"], row["why"] = False, row["why"] + [f"saturated {sat}, clipped rows {clipped}, {s['end_reason']}"]
@@ -496,7 +499,7 @@ def run_cascade_card(tmp: Path, env: dict) -> None:
         ("stroke beyond its limit", "isolation: off\n", RESONANT.format(amp=0.6), "", 30),
         ("payload sensor stuck", ACTIVE, SHAKE.format(rms=0.2, dur=20),
          "{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 16),
-        ("force saturation", NARROW, SHAKE.format(rms=0.4, dur=20), "", 16),
+        ("force saturation", NARROW, SHAKE.format(rms=0.6, dur=20), "", 16),
     ]
     for case, run_body, card_body, fault, duration in cases:
         name = "card-" + case.replace(" ", "-")

@@ -214,6 +214,27 @@ def test_no_ping_once_faulted_and_stopping_sent_once(abstract_socket, fake_loop)
     assert (seq + drain(s, 0.1)).count(b"STOPPING=1") == 1
 
 
+@pytest.mark.parametrize("first", ["running", "degraded"])
+def test_a_degraded_run_stays_healthy_for_systemd(path_socket, fake_loop, first):
+    """A run that lost the outer loop's payload sensor goes on: READY (even if it degrades while
+    still starting), pings while it ticks, no STOPPING; systemd's watchdog must not kill it."""
+    address, s = path_socket
+    t = _thread(address, fake_loop)
+    try:
+        fake_loop.advance()
+        fake_loop.safety.state = first
+        got = drain(s, 0.4)
+        fake_loop.safety.state = "degraded"
+        got += drain(s, 0.6)
+        assert got.count(b"READY=1") == 1 and b"STOPPING=1" not in got, got
+        after = got[got.index(b"READY=1"):]
+        assert after.count(b"WATCHDOG=1") >= 5, got
+        assert any(g.startswith(b"STATUS=degraded") for g in got), got
+    finally:
+        t.stop()
+    assert drain(s, 0.1).count(b"STOPPING=1") == 1
+
+
 def test_a_fault_before_running_never_says_ready(path_socket, fake_loop):
     address, s = path_socket
     t = _thread(address, fake_loop)

@@ -61,7 +61,8 @@ def test_demodulation_recovers_amplitude_and_phase_of_a_tone():
     T = one_dof(2.0)
     x = 0.3 * np.sin(2 * np.pi * 2.0 * t)
     y = np.abs(T) * 0.3 * np.sin(2 * np.pi * 2.0 * t + np.angle(T)) + 0.01
-    got, explained = demodulate(t, x, y, 2.0)
+    got, explained, X = demodulate(t, x, y, 2.0)
+    assert abs(X) == pytest.approx(0.3, rel=1e-6)                     # the base's own amplitude
     assert abs(got) == pytest.approx(abs(T), rel=1e-6)
     assert np.angle(got) == pytest.approx(np.angle(T), abs=1e-6)
     assert explained == pytest.approx(1.0, abs=1e-9)
@@ -140,6 +141,22 @@ def test_a_stepped_sine_is_demodulated_tone_by_tone(tmp_path):
     assert np.all(e["coherence"] > 0.99)
 
 
+def test_short_dwells_are_read_too_and_a_single_sine_summarises_without_nan(tmp_path):
+    from rtctl.analysis.transmissibility import summary_block
+
+    freqs = [1.0, 2.0, 4.0, 8.0]
+    base = stepped_sine(0.2, freqs, 6.0, ramp_s=0.5, step_s=1.0 / FS)
+    t = np.arange(0.0, base.end_s, 1.0 / FS)
+    x = np.array([base.state(v)[2] for v in t])
+    ex = {"kind": "stepped_sine", "amplitude_m_s2": 0.2, "frequencies_hz": freqs, "dwell_s": 6.0, "ramp_s": 0.5,
+          "start_s": 0.0}
+    run = write_run(tmp_path / "short", t, {"base_accel_m_s2": x, "payload_accel_m_s2": respond(x)}, ex)
+    assert list(estimate(run)["frequency_hz"]) == freqs            # the first tone is not cut off
+    b = summary_block(run)
+    assert b["base_accel_rms_m_s2"] == pytest.approx(0.2 / np.sqrt(2), rel=0.01)
+    assert json.dumps(b, allow_nan=False)                           # strict JSON: no NaN
+
+
 # --------------------------------------------------------------------------- the command
 def rtctl(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
@@ -180,3 +197,5 @@ def test_bad_runs_get_one_line_and_exit_2(random_run, tmp_path, what):
     assert ("not a run folder" if what == "not a folder" else "no base acceleration") in proc.stderr
     proc = rtctl("transmissibility", str(random_run), "--resolution", "-1")
     assert proc.returncode == 2 and "--resolution" in proc.stderr
+    proc = rtctl("transmissibility", str(random_run), "--resolution", "0.001")   # one segment: refused
+    assert proc.returncode == 2 and "for two averages" in proc.stderr and len(proc.stderr.splitlines()) == 1

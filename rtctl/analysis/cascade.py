@@ -44,6 +44,10 @@ def predict(params: dict, f_hz) -> np.ndarray:
     n_gas = gas["n"]
     dt = 1.0 / params["loop_rate_hz"]
     chambers = sorted(params["chambers"].values(), key=lambda c: c["index"])
+    for c in chambers:
+        if not (c["K_pa_per_v"] == c["K_pa_per_v"] and c["T_s"] == c["T_s"]):
+            raise ValueError("the prediction needs each chamber's first-order model (K, T); "
+                             "a state-space model has none")
     iso = params.get("isolation")
     mpc = params.get("mpc")                     # None: open loop (the valves held)
     Hv = 1.0 / (1.0 + jw * params.get("valve_time_constant_s", 0.0))

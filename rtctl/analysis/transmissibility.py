@@ -68,9 +68,13 @@ def _tones(ex: dict) -> list[tuple[float, float, float]]:
 
 
 def _window(ex: dict | None, t: np.ndarray) -> tuple[float, float]:
-    """The part of the run to analyse: the excitation's steady part, else the whole run."""
+    """The part of the run to analyse: the excitation's steady part, else the whole run. For a
+    sine or stepped sine the whole excitation (each tone then skips its own settling)."""
     if ex is None or ex["kind"] == "still":
         return float(t[0]) + SETTLE_S, float(t[-1])
+    if ex["kind"] in ("sine", "stepped_sine"):
+        tones = _tones(ex)
+        return tones[0][1], min(tones[-1][2], float(t[-1]))
     start, ramp = ex.get("start_s", 0.0), ex.get("ramp_s", 0.0)
     dur = ex.get("duration_s")
     end = start + dur if dur is not None else float(t[-1])
@@ -102,10 +106,10 @@ def h1(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarra
     return f, Pxy / Pxx, coh
 
 
-def demodulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, f: float) -> tuple[complex, float] | None:
+def demodulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, f: float) -> tuple[complex, float, complex] | None:
     """y over x at one frequency ``f`` (Hz) from a least-squares fit of sine, cosine and mean
-    over the whole cycles in ``t``; and the share of y's variance the tone explains. None if
-    fewer than two cycles or 20 samples."""
+    over the whole cycles in ``t``; the share of y's variance the tone explains; and x's own
+    complex amplitude. None if fewer than two cycles or 20 samples."""
     cycles = math.floor((t[-1] - t[0]) * f) if len(t) > 1 else 0
     m = t < t[0] + cycles / f
     if cycles < 2 or m.sum() < 20:
@@ -117,7 +121,7 @@ def demodulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, f: float) -> tuple[c
     X, Y = cx[0] + 1j * cx[1], cy[0] + 1j * cy[1]     # a sin + b cos = Im((a + j b) exp(j w t))
     yv = y[m] - y[m].mean()
     explained = 1.0 - float(np.sum((yv - basis[:, :2] @ cy[:2]) ** 2) / max(np.sum(yv ** 2), 1e-300))
-    return Y / X, explained
+    return Y / X, explained, X
 
 
 def segment_length(n: int, fs: float, resolution_hz: float | None = None) -> int:
@@ -164,7 +168,7 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
     out = {"run": str(run), "kind": ex["kind"] if ex else "unknown", "payload_signal": y_name,
            "window_s": [float(grid[0]), float(grid[-1])], "fs_hz": fs, "band_hz": [lo, hi], "base": xs, "payload": ys}
     if ex is not None and ex["kind"] in ("sine", "stepped_sine"):
-        freqs, T, coh = [], [], []
+        freqs, T, coh, amp = [], [], [], []
         for f, a, b in _tones(ex):
             a = a + min(max(SETTLE_S, 3.0 / f), 0.5 * (b - a))      # after the strut's transient
             m = (grid >= a) & (grid < b)
@@ -173,12 +177,18 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
                 freqs.append(f)
                 T.append(got[0])
                 coh.append(got[1])
+                amp.append(got[2])
         if not freqs:
             raise ConfigError(run, "", "no tone of the sine excitation lasted two cycles after settling")
-        out.update(method="demodulation", frequency_hz=np.array(freqs), T=np.array(T), coherence=np.array(coh))
+        out.update(method="demodulation", frequency_hz=np.array(freqs), T=np.array(T), coherence=np.array(coh),
+                   tone_base=np.array(amp))
         out["band_hz"] = [min(freqs), max(freqs)] if band_hz is None else list(band_hz)
     else:
         nper = segment_length(len(grid), fs, resolution_hz)
+        if resolution_hz and len(grid) < 2 * nper:     # one segment: a coherence of 1, whatever the data
+            raise ConfigError("rtctl transmissibility", "--resolution",
+                              f"{resolution_hz:g} Hz needs {2 * nper / fs:.0f} s of excitation for two averages; "
+                              f"{run} has {len(grid) / fs:.0f} s: give at least {2 * fs / len(grid):.3g} Hz")
         f, T, coh = h1(xs, ys, fs, nper)
         sel = (f >= lo) & (f <= hi)
         if not sel.any():
@@ -191,11 +201,14 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
 
 
 def _predicted(run: Path, f: np.ndarray) -> np.ndarray | None:
+    """The linearised cascade's curve at ``f``; None without cascade.json or where the run's
+    chambers have no first-order model (a state-space one has no single K and T)."""
     try:
         params = json.loads((run / "cascade.json").read_text())
-    except (OSError, ValueError):
+        T = predict(params, f)
+    except (OSError, ValueError, KeyError, TypeError):
         return None
-    return predict(params, f)
+    return T if np.all(np.isfinite(T)) else None
 
 
 def _predicted_peak(run: Path, band: Sequence[float]) -> dict | None:
@@ -216,14 +229,27 @@ def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], velocity: bool)
     return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
 
 
+def _number(x):
+    """A float for JSON: None where it is not finite (strict JSON has no NaN)."""
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
 def summary_block(run: Path) -> dict:
-    """The ``isolation`` block's measured part for ``summary.json``: peaks and RMS accelerations."""
+    """The ``isolation`` block's measured part for ``summary.json``: peaks and RMS accelerations
+    (in the band, from the PSD; for tones, of their fitted amplitudes)."""
     e = estimate(run)
     band = e["band_hz"]
+    if e["method"] == "demodulation":
+        base_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"]) ** 2 / 2.0)))
+        payload_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"] * e["T"]) ** 2 / 2.0)))
+    else:
+        base_rms = _band_rms(e["base"], e["fs_hz"], band, False)
+        payload_rms = _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s"))
+    pk, pp = peak(e["frequency_hz"], e["T"]), _predicted_peak(Path(run), band)
     return {"kind": e["kind"], "method": e["method"], "window_s": e["window_s"],
-            "peak": peak(e["frequency_hz"], e["T"]), "predicted_peak": _predicted_peak(Path(run), band),
-            "base_accel_rms_m_s2": _band_rms(e["base"], e["fs_hz"], band, False),
-            "payload_accel_rms_m_s2": _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s")),
+            "peak": {k: _number(v) for k, v in pk.items()},
+            "predicted_peak": None if pp is None else {k: _number(v) for k, v in pp.items()},
+            "base_accel_rms_m_s2": _number(base_rms), "payload_accel_rms_m_s2": _number(payload_rms),
             "band_hz": list(band)}
 
 

@@ -45,7 +45,7 @@ from typing import Literal
 import numpy as np
 
 from hal.interface import Sample
-from hal.physics import ChamberGeometry
+from hal.physics import ChamberGeometry, sealed_pressure
 
 __all__ = ["IsolationGains", "StrutChamber", "Highpass", "LeakyIntegrator", "Lowpass", "rate_feedback",
            "force_range", "split_force", "force_feedforward", "StrutIsolation"]
@@ -299,11 +299,16 @@ class StrutIsolation:
         # feed-forward low-passes' outputs, the force parts of the setpoints before.
         self._x = [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     def start(self, sample: Sample) -> None:
-        """Initialise the filters at rest on the first sample. Not real-time."""
+        """Initialise the filters at rest on the first sample, and the setpoints at the passive
+        strut's pressures there (the tick's :meth:`update` then runs as on every tick). Not real-time."""
         v = sample.payload_velocity_m_s if self.gains.sensor == "payload_velocity" else 0.0
+        s = sample.stroke_m if sample.stroke_m == sample.stroke_m else 0.0
         self.integrator.reset()
-        self._x[:] = [sample.stroke_m, v if v == v else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        self.update(sample)
+        lo, up = self.lower, self.upper
+        base_l, base_u = (sealed_pressure(s, c.p0_pa, c.geometry, self.n) for c in (lo, up))
+        p_l, p_u, _ = split_force(0.0, lo, up, base_l, base_u)
+        self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
+        self._x[:] = [s, v if v == v else 0.0, 0.0, 0.0, 0.0, p_l - base_l, p_u - base_u]
 
     def drop(self, cause: str) -> None:
         """The payload sensor failed: freeze the last force and ramp it to zero. Not real-time

@@ -155,16 +155,21 @@ def status_line(loop) -> str:
     return "  ".join(parts)
 
 
+#: The safety states in which the loop is controlling the rig: READY, then WATCHDOG pings.
+HEALTHY = ("running", "degraded")
+
+
 class NotifyThread(threading.Thread):
     """Tells systemd about the loop: READY, STATUS, WATCHDOG, STOPPING.
 
-    - ``READY=1`` once, when the loop's safety state first is ``running`` (its first good
-      ticks), followed by a ``STATUS=`` line; then ``STATUS=`` every ``status_period_s``.
+    - ``READY=1`` once, when the loop's safety state first is ``running`` or ``degraded``
+      (:data:`HEALTHY`; its first good ticks), followed by a ``STATUS=`` line; then
+      ``STATUS=`` every ``status_period_s``.
     - ``WATCHDOG=1`` every :meth:`Notifier.watchdog_interval` seconds, only while the loop
       is healthy: its ``tick`` advanced within the last poll (and since the last ping) and
-      the state is ``running``.
+      the state is one of :data:`HEALTHY`.
       A stalled or faulted loop gets no ping, and systemd kills it (ExecStopPost= vents).
-    - ``STOPPING=1`` once, when the state leaves ``running`` (the vent then runs under
+    - ``STOPPING=1`` once, when the state leaves :data:`HEALTHY` (the vent then runs under
       ``TimeoutStopSec=``, not the watchdog) or when :meth:`stop` is called.
 
     ``loop`` needs ``tick`` and ``safety.state`` (and, for the default status text,
@@ -212,13 +217,16 @@ class NotifyThread(threading.Thread):
         next_ping = next_status = math.inf
         while not self._quit.wait(self.poll_s):
             state = loop.safety.state
+            # 'degraded' (the outer loop lost its payload sensor) is a run going on: as healthy
+            # as 'running' for systemd, or its watchdog would kill and vent a run meant to go on
+            healthy = state in HEALTHY
             now = time.monotonic()
             # Healthy means the tick moved within the last poll, not merely since the last
             # ping: a loop that stalled just after a ping gets no further ping.
             tick_now = loop.tick
             progressing, polled_tick = tick_now != polled_tick, tick_now
             if not self.readied:
-                if state == "running":
+                if healthy:
                     self.readied = True
                     n.ready()
                     self._status()
@@ -229,12 +237,12 @@ class NotifyThread(threading.Thread):
                     self._stopping()  # ended before it ever ran (a fault at start)
                     break
                 continue
-            if state != "running" and not self.stopped_sent:
+            if not healthy and not self.stopped_sent:
                 self._stopping()
                 self._status()
                 next_status = now + self.status_period_s
             if now >= next_ping:
-                if state == "running" and progressing and tick_now != last_tick:
+                if healthy and progressing and tick_now != last_tick:
                     n.watchdog()
                     self.pings += 1
                     last_tick = tick_now

@@ -94,13 +94,17 @@ class Safety:
         self._slack = [4.0 * (hi - lo) / 4096.0 for lo, hi in self._ranges]   # 4 LSB of a 12-bit card
         self._command_limits = list(command_limits) if command_limits else list(self._valve_ranges)
         st = io.stroke
-        self._stroke_range = (st.to_si(st.min_v), st.to_si(st.max_v)) if st is not None else None
+        self._stroke_range = tuple(sorted((st.to_si(st.min_v), st.to_si(st.max_v)))) if st is not None else None
         ps = getattr(io, limits.payload_sensor) if limits.payload_sensor else None
         self._payload = None        # the outer loop's sensor: its Sample attribute, role, range (SI)
         if ps is not None:
             lo_hi = sorted((ps.to_si(ps.min_v), ps.to_si(ps.max_v)))
+            # A 12-bit card's top code is full scale less one LSB: a sensor at its rail reads
+            # there, so 'at the range's end' allows 2 LSB (as the pressures' rate check does)
+            slack = 2.0 * abs(ps.gain_per_v) * (ps.max_v - ps.min_v) / 4096.0
             self._payload = SENSOR_ROLES[limits.payload_sensor][0]
-            self._payload_role, self._payload_lo, self._payload_hi = limits.payload_sensor, lo_hi[0], lo_hi[1]
+            self._payload_role = limits.payload_sensor
+            self._payload_lo, self._payload_hi = lo_hi[0] + slack, lo_hi[1] - slack
         self._payload_last = math.nan
         self._payload_since = 0.0
         self._stroke_armed = False
