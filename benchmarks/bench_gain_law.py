@@ -1,4 +1,4 @@
-"""Cost of one MPC step per chamber: the precomputed GainLaw against a warm-started DAQP QP.
+"""Cost of one MPC step per chamber: the precomputed GainLaw, the QpLaw (DAQP warm), DAQP from scratch.
 
 Run ``python benchmarks/bench_gain_law.py`` (add ``--check`` to exit 1 when a target is
 missed). All cases run in the same process, interleaved batch by batch, so machine noise
@@ -8,8 +8,12 @@ per-step time, including the loop and the CommandHorizon push.
 
 Design: the paper's (Ts 0.05 s, Hp 16, Hu 3, q 1.5 per (kgf/cm^2)^2, alpha 2, rho 1),
 model K = 2.22 (kgf/cm^2)/V, T = 0.7191 s, valve 0-10 V around u0 = 6.02 V.
-Targets: held and stepped setpoints < 1 us, moving setpoint < 2 us, DAQP >= 6x the
-moving-setpoint law.
+Targets: held and stepped setpoints < 1 us, moving setpoint < 2 us; the constrained law
+(``mpc.solver: qp``, rtctl.control.qplaw) p99 <= 20 us per step. The QP cases (g, q, s) run
+the same closed loop on the first-order model, each step timed alone: the GainLaw as the
+anchor, the QpLaw as the loop runs it (DAQP set up once, warm-started from the last active
+set), and the QpLaw with DAQP set up from scratch every step (``daqp.solve``); the setpoint
+moves across the top of the QP's output band, so part of the steps have a limit active.
 """
 
 from __future__ import annotations
@@ -27,13 +31,12 @@ from rtctl.control.mpc import PA_PER_KGF_CM2 as P
 from rtctl.control.gainlaw import GainLaw
 from rtctl.control.mpc import design_mpc, first_order_ss
 
-try:
-    import daqp
-except ImportError as exc:  # optional: pip install -e '.[bench]'
-    daqp, DAQP_ERROR = None, exc
+import daqp
+
+from rtctl.control.qplaw import QpLaw, QpSettings
 
 TARGETS_US = {"a": 1.0, "b": 1.0, "c": 2.0}
-DAQP_MIN_RATIO = 6.0
+QP_P99_MAX_US = 20.0         # issue 12: the QP step per chamber, p99
 Y0, U0, U_MIN, U_MAX = 101325.0 + 4.4 * P, 6.02, 0.0, 10.0
 
 
@@ -84,58 +87,51 @@ def empty_case(design, batch):
     return run
 
 
-def daqp_case(design, batch, solve_only=False):
-    """The same problem as a QP per step, warm-started DAQP (daqp.Model keeps the active set).
+class ScratchModel:
+    """DAQP without a kept workspace: each solve sets the problem up from scratch
+    (``daqp.solve``: the factorisation and a cold active set every step), on the arrays the
+    QpLaw hands its own model. What the warm start and the setup-once save."""
 
-    min 1/2 dU' (Theta'Q Theta + R) dU - (Theta'Q (Gamma - Y_f'))' dU,
-    u_min - u0 <= u(k-1) + cumsum(dU) <= u_max - u0.
-    """
-    d, Hp = design, design.Hp
-    TQ = d.Theta.T @ d.Q
-    Hqp = np.ascontiguousarray(TQ @ d.Theta + d.R)
-    L = np.tril(np.ones((d.Hu, d.Hu)))
-    law_ref = GainLaw(d, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0)
-    n = 64 * Hp
-    r = setpoints("c", n + batch, Hp)
-    y = [Y0 + 200.0 * math.sin(0.37 * k) for k in range(n + batch)]
-    hz = law_ref.new_horizon(r[0])
-    a, b, c = float(d.A[0, 0]), float(d.B[0, 0]), float(d.C[0, 0])
-    Psi, Ups, ones = d.Psi[:, 0].copy(), d.Upsilon[:, 0].copy(), np.ones(Hp)
-    gam, f = np.empty(Hp), np.empty(d.Hu)
-    lo, hi = np.full(d.Hu, U_MIN - U0), np.full(d.Hu, U_MAX - U0)
-    model = daqp.Model()
-    model.setup(Hqp, np.zeros(d.Hu), L, hi.copy(), lo.copy())
-    st = {"k": 0, "x": 0.0, "u": 0.0}
+    def __init__(self, law) -> None:
+        m = law._model
+        self.H, self.A, self.sense, self.it = law._Hq, law._A_qp, law._sense, int(m.settings["iter_limit"])
+        self.settings = m.settings
+        self.f = self.bu = self.bl = None
 
-    def run():
-        k0, xm, up = st["k"], st["x"], st["u"]
-        for k in range(k0, k0 + batch):
+    def update(self, f=None, bupper=None, blower=None, sense=None):
+        if f is not None:
+            self.f, self.bu, self.bl = f, bupper, blower
+
+    def solve(self):
+        return daqp.solve(self.H, self.f, self.A, self.bu, self.bl, self.sense, iter_limit=self.it)
+
+
+def qp_cases(design, steps):
+    """Closed-loop runs, one MPC step at a time, of the first-order model under three laws on
+    the same trajectory: the GainLaw (anchor), the QpLaw (DAQP set up once, warm-started)
+    and the QpLaw with DAQP set up from scratch each step. The setpoint moves (0.7 Hz,
+    +/- 0.3 kgf/cm^2) across the top of the QP's output band (the work point + 0.2
+    kgf/cm^2), so part of the steps have a limit active. Each step timed alone."""
+    a, b = float(design.A[0, 0]), float(design.B[0, 0])
+    band = QpSettings(y_min_pa=Y0 - 1.0 * P, y_max_pa=Y0 + 0.2 * P)
+    laws = {"g": GainLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0),
+            "q": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band),
+            "s": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band)}
+    laws["s"]._model = ScratchModel(laws["s"])
+    r = setpoints("c", steps, design.Hp)
+    out = {k: np.empty(steps) for k in laws}
+    state = {k: {"y": Y0, "hz": law.new_horizon(r[0])} for k, law in laws.items()}
+    for k in range(steps):
+        for name, law in laws.items():
+            st = state[name]
+            hz, y = st["hz"], st["y"] + 150.0 * math.sin(0.37 * k)    # sensor noise, same for all
             hz.push(r[k])
-            if not solve_only:
-                gam[:] = hz.values
-                e = (y[k] - Y0) - c * xm
-                f[:] = TQ @ (Psi * xm + Ups * up + e * ones - (gam - Y0))   # -Theta'Q(...)
-            model.update(f=f, bupper=hi - up, blower=lo - up)
-            dU = model.solve()[0]
-            if not solve_only:
-                up = up + dU[0]
-                xm = a * xm + b * up
-        st.update(k=(k0 + batch) % n, x=xm, u=up)
-    return run, st, (y, r, law_ref, hz)
-
-
-def check_same_problem(design):
-    """DAQP's first move equals the law's while no limit is active (sanity of the QP)."""
-    run, st, (y, r, law, hz) = daqp_case(design, 1)
-    hz2 = law.new_horizon(r[0])
-    worst = 0.0
-    for _ in range(200):
-        k = st["k"]
-        hz2.push(r[k])
-        u_law = law.step(y[k], hz2)
-        run()
-        worst = max(worst, abs((st["u"] + U0) - u_law))
-    return worst
+            t0 = time.perf_counter_ns()
+            u = law.step(y, hz)
+            out[name][k] = (time.perf_counter_ns() - t0) / 1000.0
+            st["y"] = Y0 + a * (st["y"] - Y0) + b * (u - U0)
+    q = laws["q"]
+    return out, {"constrained": q.constrained / max(1, q.steps), "fallbacks": q.fallbacks + laws["s"].fallbacks}
 
 
 def measure(cases, batches, rounds_per_group=50):
@@ -162,47 +158,47 @@ def main(argv=None):
     ap.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
     ap.add_argument("--batches", type=int, default=2000, help="batches per case")
     ap.add_argument("--batch", type=int, default=100, help="MPC steps per batch")
+    ap.add_argument("--qp-steps", type=int, default=20000, help="closed-loop MPC steps of the QP cases")
     args = ap.parse_args(argv)
     d, B = make_design(), args.batch
     cases = {"a": (law_case(d, "a", B)[0], B), "b": (law_case(d, "b", B)[0], B),
              "c": (law_case(d, "c", B)[0], B), "loop": (empty_case(d, B), B)}
-    if daqp is not None:
-        cases["d"] = (daqp_case(d, B)[0], B)
-        cases["d_solve"] = (daqp_case(d, B, solve_only=True)[0], B)
-        worst = check_same_problem(d)
     res = measure(cases, args.batches)
+    gc.collect()
+    gc.disable()
+    try:
+        qp_cases(d, 500)                                   # warm-up
+        qp, qinfo = qp_cases(d, args.qp_steps)
+    finally:
+        gc.enable()
     labels = {"a": "(a) GainLaw, held setpoint", "b": "(b) GainLaw, step in horizon",
-              "c": "(c) GainLaw, moving setpoint", "d": "(d) DAQP warm QP, full step",
-              "d_solve": "    DAQP update+solve only", "loop": "    empty loop (overhead)"}
+              "c": "(c) GainLaw, moving setpoint", "loop": "    empty loop (overhead)",
+              "g": "(g) GainLaw, closed loop", "q": "(q) QpLaw, DAQP warm", "s": "(s) QpLaw, DAQP from scratch"}
     print(f"python {platform.python_version()}, {platform.machine()}, numpy {np.__version__}, "
-          f"daqp {'absent' if daqp is None else 'present'}; {args.batches} batches x {B} "
-          f"steps, gc disabled while timing")
+          f"daqp {getattr(daqp, '__version__', 'present')}; {args.batches} batches x {B} steps (a-c: per-step "
+          f"mean of each batch); g, q, s: {args.qp_steps} closed-loop steps each timed alone; gc disabled while timing")
     print(f"{'case':32s} {'median us':>10s} {'p99 us':>9s} {'spread':>7s} {'target':>8s}")
     failures, noisy = [], False
-    med = {k: float(np.median(v)) for k, v in res.items()}
-    for name in ["a", "b", "c", "d", "d_solve", "loop"]:
-        if name not in res:
-            continue
-        v = res[name]
+    med = {k: float(np.median(v)) for k, v in (res | qp).items()}
+    for name in ["a", "b", "c", "loop", "g", "q", "s"]:
+        v = res[name] if name in res else qp[name]
         groups = np.median(v[: len(v) // 10 * 10].reshape(10, -1), axis=1)
         spread = (groups.max() - groups.min()) / med[name]
-        noisy |= spread > 0.15 or np.percentile(v, 99) > 3 * med[name]
+        p99 = float(np.percentile(v, 99))
+        if name in res:
+            noisy |= spread > 0.15 or p99 > 3 * med[name]
         tgt = TARGETS_US.get(name)
         ok = "" if tgt is None else ("< %.1f ok" % tgt if med[name] < tgt else "MISSED")
         if tgt is not None and med[name] >= tgt:
             failures.append(f"{labels[name].strip()}: {med[name]:.2f} us >= {tgt} us")
-        print(f"{labels[name]:32s} {med[name]:10.3f} {np.percentile(v, 99):9.3f} "
-              f"{spread:7.1%} {ok:>8s}")
-    if daqp is None:
-        print(f"(d) skipped: daqp is not importable ({DAQP_ERROR}); pip install daqp")
-    else:
-        print("ratios DAQP/law (full step): " + ", ".join(
-            f"/{k} {med['d'] / med[k]:.1f}x" for k in "abc")
-            + f"; solve-only/{'c'} {med['d_solve'] / med['c']:.1f}x")
-        print(f"same problem: |u_DAQP - u_law| <= {worst:.1e} V over 200 unconstrained steps")
-        if med["d"] / med["c"] < DAQP_MIN_RATIO:
-            failures.append(f"DAQP only {med['d'] / med['c']:.1f}x the law (c), "
-                            f"target >= {DAQP_MIN_RATIO}x")
+        if name == "q":
+            ok = f"p99<={QP_P99_MAX_US:g} " + ("ok" if p99 <= QP_P99_MAX_US else "MISSED")
+            if p99 > QP_P99_MAX_US:
+                failures.append(f"QpLaw step p99 {p99:.1f} us > {QP_P99_MAX_US:g} us")
+        print(f"{labels[name]:32s} {med[name]:10.3f} {p99:9.3f} {spread:7.1%} {ok:>8s}")
+    print(f"QP: a limit active in {qinfo['constrained']:.0%} of the steps, {qinfo['fallbacks']} fallbacks; "
+          f"ratios (p50): warm QP / gain law (g) {med['q'] / med['g']:.1f}x, from scratch / warm "
+          f"{med['s'] / med['q']:.2f}x")
     print("machine: " + ("NOISY (batch-median spread > 15 % or p99 > 3x median); rerun "
                          "on a quiet machine before trusting targets" if noisy else "quiet"))
     for msg in failures:

@@ -2,7 +2,8 @@
 
 Run ``python benchmarks/bench_loop.py`` (30 s at 1 kHz, SCHED_FIFO 80; ``--hog`` adds a CPU
 hog pinned to the other core; ``--check`` exits 1 when a target is missed; ``--json FILE``
-keeps every number; ``--trace`` says why late ticks were late). Needs ``cyclictest`` (Debian:
+keeps every number; ``--trace`` says why late ticks were late; ``--chambers N`` runs N copies of
+the sim's upper chamber without the strut, ``--stagger`` with mpc.stagger on). Needs ``cyclictest`` (Debian:
 ``apt-get install -y rt-tests``; exit 2 without it) and the right to use SCHED_FIFO and
 mlockall (root, or rtprio/memlock limits).
 
@@ -34,8 +35,14 @@ from the ``latency_us`` channel of data.tdms (every tick; the summary's
 1 us bins (values truncated, as cyclictest does) and read the same way: a percentile is
 the bin's middle, the max is exact.
 
-Targets (the issue): rtctl's p99 no worse than cyclictest's (ratio <= 1.0), and no missed
-tick on an idle machine. A run that ends on a fault fails too (the measurement stops
+Targets (issues 4 and 11): rtctl's p99 no worse than cyclictest's (ratio <= 1.0), and no
+more missed ticks than the periods cyclictest skipped in the same run (ratio <= 1.0; "no
+missed tick" cannot be met on a host that stops the vCPU: cyclictest misses too). Like with
+like: a cyclictest cycle woken L late skips floor(L / period) deadlines and counts one late
+cycle, rtctl counts the same deadlines as missed ticks; so missed ticks are set against the
+skipped periods, and rtctl's overruns (one per late wake-up) against the late cycles, shown
+beside it.
+A run that ends on a fault fails too (the measurement stops
 there). The script also says how loaded the machine was during each part (busy cores, CPU
 pressure) and whether another process ran a real-time thread meanwhile, and counts the
 cyclictest cycles woken a full period late: ticks that no loop at that priority could have
@@ -74,11 +81,18 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rtctl.experiment import default_paths
-from rtctl.runtime.record import read_run_data
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))          # the checkout's rtctl, not an installed copy, here
+os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])  # and in children
+
+from rtctl.experiment import default_paths  # noqa: E402
+from rtctl.runtime.record import read_run_data  # noqa: E402
+
+from rigs import replicate_chambers  # noqa: E402  (benchmarks/rigs.py, beside this script)
 
 APT_LINE = "apt-get install -y rt-tests"
 QUANTILES = (50.0, 90.0, 99.0, 99.9)
+MISSED_RATIO_MAX = 1.0       # rtctl's missed ticks over cyclictest's period-late cycles, same run
 HIST_MAX_US = 20000           # cyclictest -h; rtctl's Histogram has the same range
 RATIO_MAX = 1.0
 SCHED_NAMES = {0: "SCHED_OTHER", 1: "SCHED_FIFO", 2: "SCHED_RR", 3: "SCHED_BATCH", 5: "SCHED_IDLE"}
@@ -165,9 +179,14 @@ def experiment_yaml(name: str, seconds: float) -> dict:
 
 
 def rig_yaml(rate_hz: float, priority: int, cpu: int | None, max_rate: float | None,
-             spin_us: float | None = None) -> dict:
-    """config/sim.yaml with the loop's rate, priority (and CPU, spin) set."""
+             spin_us: float | None = None, chambers: int | None = None, stagger: bool = False) -> dict:
+    """config/sim.yaml with the loop's rate, priority (and CPU, spin) set; with ``chambers``,
+    that many copies of its upper chamber and no strut (:func:`rigs.replicate_chambers`)."""
     rig = yaml.safe_load(default_paths()[0].read_text())
+    if chambers is not None:
+        rig = replicate_chambers(rig, chambers, stagger)
+    elif stagger:
+        rig["mpc"]["stagger"] = True
     rig["name"] = "sim-isolator-bench"
     rig["loop"] = {**rig.get("loop", {}), "rate_hz": rate_hz, "priority": priority}
     if cpu is not None:
@@ -730,6 +749,17 @@ def row(label: str, d: dict) -> str:
             + f" {_fmt(d.get('max')):>8}")
 
 
+def periods_lost(hist: np.ndarray, max_us: float, period_us: int) -> int:
+    """The deadlines cyclictest skipped: a cycle woken L us late skips floor(L / period) of them
+    (its ``while (tsgreater(&now, &next))``). From the 1 us histogram; the overflow bin counts
+    at the max."""
+    i = np.arange(hist.size)
+    lost = (i // period_us) * hist
+    if hist[-1]:
+        lost[-1] = hist[-1] * int(max_us // period_us)
+    return int(lost.sum())
+
+
 def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     """Both distributions, rtctl's counters, the ratio, and the checks (what, ok, detail, counted)."""
     summ = [r.get("summary") or {} for r in runs]
@@ -738,7 +768,8 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
         "rtctl": describe(hist_of(lat), float(lat.max()) if lat.size else 0.0),
         "cyclictest": describe(ct["hist"], ct["max_us"]),
         "full_period_late": {"rtctl_ticks": int((lat >= interval_us).sum()),
-                             "cyclictest_cycles": int(ct["hist"][min(interval_us, HIST_MAX_US):].sum())},
+                             "cyclictest_cycles": int(ct["hist"][min(interval_us, HIST_MAX_US):].sum()),
+                             "cyclictest_periods": periods_lost(ct["hist"], ct["max_us"], interval_us)},
         "missed_ticks": sum(s.get("missed_ticks", 0) for s in summ),
         "missed_at_start": sum(g["missed"] for r in runs for g in r.get("gaps", []) if g["after_tick"] == 0),
         "overruns": sum(s.get("overruns", 0) for s in summ),
@@ -751,12 +782,25 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     faults = [f"{r['label']}: {f['kind']}: {f['cause']} (at {_fmt(f['t_s'], '.3f')} s)"
               for r in runs for f in r.get("faults", [])]
     completed = bool(runs) and all(r.get("end_reason") == "completed" for r in runs)
-    missed = res["missed_ticks"]
+    missed, overruns = res["missed_ticks"], res["overruns"]
+    ct_late = res["full_period_late"]["cyclictest_cycles"]
+    ct_lost = res["full_period_late"]["cyclictest_periods"]
+    # Like with like. cyclictest, woken L late, skips the floor(L / period) deadlines already
+    # past and counts ONE late cycle; rtctl counts those skipped deadlines as missed ticks. So
+    # missed ticks are judged against the periods cyclictest skipped, and overruns (re-alignments,
+    # one per late wake-up) against its period-late cycles. (Comparing missed ticks with late
+    # cycles, as before, charged rtctl with every 1.4 ms host stall 2-3 times at 2 kHz and once
+    # at 1 kHz: most of "2 kHz loses more than cyclictest".)
+    res["missed_ratio"] = mr = missed / ct_lost if ct_lost else (0.0 if missed == 0 else math.inf)
+    res["overrun_ratio"] = missed and (overruns / ct_late if ct_late else math.inf) or 0.0
     checks = [(f"rtctl p99 / cyclictest p99 <= {RATIO_MAX:.1f}", bool(ratio <= RATIO_MAX),
                f"{ratio:.2f} ({_fmt(rt_p99)} / {_fmt(ct_p99)} us)", True),
-              ("no missed tick (idle machine)", missed == 0,
-               f"{missed} missed in {res['overruns']} overrun(s), {res['missed_at_start']} of them right after "
-               f"tick 0 (start-up)" + ("; with --hog: not checked" if args.hog else ""), not args.hog),
+              # A host that stops the vCPU makes any loop miss ticks: cyclictest's cycles woken a
+              # full period late, in the same interleaved run, are what no loop could have kept.
+              (f"missed ticks / periods cyclictest skipped <= {MISSED_RATIO_MAX:.1f}", bool(mr <= MISSED_RATIO_MAX),
+               f"{mr:.2f} ({missed} missed in {overruns} overrun(s), {res['missed_at_start']} of them right "
+               f"after tick 0; cyclictest skipped {ct_lost} periods in {ct_late} cycles a period late; "
+               f"overruns / late cycles {res['overrun_ratio']:.2f})", True),
               ("rtctl runs completed without a fault", completed and not faults,
                "; ".join(faults) or "completed", True)]
     expect = {"rtctl": 0.8 + args.hog, "cyclictest": 0.25 + args.hog}
@@ -797,7 +841,9 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
              if len(halves) > 1 else f"AB: rtctl {args.seconds:g} s, then cyclictest {args.seconds:g} s")
     print(f"settings: {args.rate:g} Hz (interval {args.interval_us} us), priority {args.priority}, "
           f"cpu {'any' if args.cpu is None else args.cpu}, {order}; hog: {args.hog_what or 'none'}; "
-          f"PM QoS (/dev/cpu_dma_latency 0): {args.pm_qos}"
+          f"PM QoS (/dev/cpu_dma_latency 0): {args.pm_qos}; chambers "
+          f"{'2 and the strut (config/sim.yaml)' if args.chambers is None else f'{args.chambers}, no strut'}"
+          f"{', mpc.stagger on' if args.stagger else ''}"
           + (f"; safety.max_rate_pa_per_s overridden to {args.max_rate:g}" if args.max_rate else "")
           + (f"; rtctl helper threads on CPU {args.helpers_cpu}" if args.helpers_cpu is not None else "")
           + (f"; rtctl helper threads at nice {args.helpers_nice}" if args.helpers_nice is not None else ""))
@@ -878,6 +924,9 @@ def parse_args(argv):
     ap.add_argument("--cpu", type=int, default=None, help="pin rtctl's loop thread and cyclictest to this CPU")
     ap.add_argument("--spin-us", type=float, default=None, metavar="US",
                     help="rtctl's loop.spin_us (default: config/sim.yaml's); the period or more: never sleep")
+    ap.add_argument("--chambers", type=int, default=None, metavar="N",
+                    help="N copies of the sim's upper chamber, no strut (default: config/sim.yaml as shipped, 2 chambers and the strut)")
+    ap.add_argument("--stagger", action="store_true", help="mpc.stagger on (each chamber's MPC step on its own tick)")
     ap.add_argument("--hog", action="store_true",
                     help="a CPU hog during both, pinned to the other core (the last CPU other than --cpu, or than 0)")
     ap.add_argument("--order", choices=("aba", "ab"), default="aba",
@@ -939,7 +988,8 @@ def main(argv=None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_loop_"))
     work.mkdir(parents=True, exist_ok=True)
     rig = work / "rig.yaml"
-    rig.write_text(yaml.safe_dump(rig_yaml(args.rate, args.priority, args.cpu, args.max_rate, args.spin_us), sort_keys=False))
+    rig.write_text(yaml.safe_dump(rig_yaml(args.rate, args.priority, args.cpu, args.max_rate, args.spin_us,
+                                              args.chambers, args.stagger), sort_keys=False))
 
     children, runs, ct = Children(), [], None
     monitor = Monitor(lambda: [p.pid for _, p in children.procs])

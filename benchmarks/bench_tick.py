@@ -23,9 +23,16 @@ does). In the same run, interleaved round by round with the ticks so drift hits 
 ``loop own`` is tick minus sim r+w (medians): what rtctl adds. The MPC runs every 50 ticks,
 so p99 shows the MPC ticks and p50 the others.
 
+With ``mpc.stagger`` on (the counts of ``--staggered``, also timed), each chamber's MPC step
+has its own tick of the 50-tick period; the "costliest" tick of the period is the highest
+p50 over the period's 50 tick positions.
+
 Targets: 2 chambers p50 <= 20 us; 16 chambers p50 <= 200 us (sim integration included);
 ratio p50(16) / p50(2) <= 8, i.e. no worse than linear in the chambers, "within noise"
-meaning up to 8 x (1 + the rounds' spread of those medians, capped at 10 %).
+meaning up to 8 x (1 + the rounds' spread of those medians, capped at 10 %); 16 chambers
+staggered: the costliest tick of the period <= 1.3 x the plain tick (p50); 2 chambers
+staggered: the costliest tick no slower than unstaggered (within noise); 16 chambers
+staggered with ``mpc.solver: qp`` (``--qp``): the costliest tick <= 1.5 x the plain tick.
 """
 
 from __future__ import annotations
@@ -52,32 +59,23 @@ from rtctl.experiment import load_experiment  # noqa: E402
 from rtctl.runtime.loop import Loop, LoopSettings  # noqa: E402
 from rtctl.plant import plan  # noqa: E402
 from rtctl.runtime.record import Recorder  # noqa: E402
+from rigs import replicate_chambers  # noqa: E402  (benchmarks/rigs.py, beside this script)
 
 SIM_YAML = ROOT / "config" / "sim.yaml"
 TARGET_P50_2_US = 20.0
 TARGET_P50_16_US = 200.0
 RATIO_MAX = 8.0
 NOISE_CAP = 0.10
+COSTLIEST_MAX = 1.3          # staggered, 16 chambers: the costliest tick of the MPC period over the plain tick
+QP_COSTLIEST_MAX = 1.5       # the same with mpc.solver qp (issue 12)
 
 
-def rig_yaml(n: int, workdir: Path) -> Path:
-    """``config/sim.yaml`` with ``n`` copies of its upper chamber: channels ai{i}/ao{i}, sides alternating."""
-    data = yaml.safe_load(SIM_YAML.read_text())
-    template = data["chambers"]["upper"]
-    data["name"] = f"sim-isolator-{n}ch"
-    data["chambers"] = {}
-    for i in range(n):
-        ch = yaml.safe_load(yaml.safe_dump(template))
-        ch["side"] = "upper" if i % 2 == 0 else "lower"
-        ch["sensor"]["channel"] = f"ai{i}"
-        ch["output"]["channel"] = f"ao{i}"
-        data["chambers"][f"c{i:02d}"] = ch
-    if data.get("velocity"):
-        data["velocity"]["channel"] = f"ai{n}"
-    for key in ("strut", "payload_velocity", "payload_accel", "base_accel", "stroke"):   # chambers only
-        data.pop(key, None)
-    data["limits"].pop("max_stroke_mm", None)
-    path = workdir / f"rig{n}.yaml"
+def rig_yaml(n: int, workdir: Path, stagger: bool = False, solver: str = "gain") -> Path:
+    """``config/sim.yaml`` with ``n`` copies of its upper chamber (:func:`rigs.replicate_chambers`),
+    ``mpc.stagger`` and ``mpc.solver`` as given."""
+    data = replicate_chambers(yaml.safe_load(SIM_YAML.read_text()), n, stagger)
+    data["mpc"]["solver"] = solver
+    path = workdir / f"rig{n}{'s' if stagger else ''}{'q' if solver == 'qp' else ''}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
@@ -92,7 +90,7 @@ def experiment_yaml(seconds: float, rig: Path, workdir: Path, n: int) -> Path:
     data = {"kind": "experiment", "name": f"bench-tick-{n}ch", "description": "bench_tick: hold, then steps",
             "rig": rig.name, "duration_s": round(seconds, 6), "end": "vent", "start_at": "work_point",
             "setpoints": {"all": segs}}
-    path = workdir / f"exp{n}.yaml"
+    path = workdir / f"exp{rig.stem}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
@@ -100,9 +98,11 @@ def experiment_yaml(seconds: float, rig: Path, workdir: Path, n: int) -> Path:
 class Case:
     """One chamber count: the loop (its tick timed), and a second sim backend for the anchor."""
 
-    def __init__(self, n: int, workdir: Path, seconds: float) -> None:
-        self.n = n
-        rig_path = rig_yaml(n, workdir)
+    def __init__(self, n: int, workdir: Path, seconds: float, stagger: bool = False, solver: str = "gain") -> None:
+        self.n, self.stagger = n, stagger
+        self.label = f"{n}{' stag' if stagger else ''}{' qp' if solver == 'qp' else ''}"
+        self.solver = solver
+        rig_path = rig_yaml(n, workdir, stagger, solver)
         cfg = load_rig(rig_path)
         exp = load_experiment(experiment_yaml(seconds, rig_path, workdir, n), cfg)
         plans = plan(exp.rig)
@@ -110,7 +110,7 @@ class Case:
         period = 1.0 / exp.rig.loop.rate_hz
         self.backend = backend_for(exp, plans, fast=True)
         self.anchor = backend_for(exp, plans, fast=True)
-        self.recorder = Recorder(workdir / f"data{n}.tdms", names, block_rows=max(1, round(0.1 / period)),
+        self.recorder = Recorder(workdir / f"data{rig_path.stem}.tdms", names, block_rows=max(1, round(0.1 / period)),
                                  properties={"experiment": exp.spec.name, "rig": cfg.name}, wait_when_full=True)
         sc = exp.rig.safety
         self.safety = safety_for(exp.rig)
@@ -121,7 +121,9 @@ class Case:
         self.cmd: list[float] = []
         self.tick_ns: list[int] = []
         self.sim_ns: list[int] = []
-        self.mpc_ns: list[int] = []       # the ticks that run the MPC step
+        self.mpc_ns: list[int] = []       # the ticks that run an MPC step
+        self.plain_ns: list[int] = []     # the ticks that run none
+        self.phase_ns: dict[int, list[int]] = {}   # by tick of the MPC period (k mod N)
         self.round_p50: list[float] = []
 
     def open(self) -> None:
@@ -141,11 +143,15 @@ class Case:
 
     def ticks(self, count: int, keep: bool) -> None:
         """``count`` ticks of the loop, each timed; the loop's own bookkeeping between them."""
-        out, self.k = time_ticks(self.loop, self.k, count, f"{self.n} chambers")
+        out, self.k = time_ticks(self.loop, self.k, count, f"{self.label} chambers")
         if keep:
             self.tick_ns += out
-            every = getattr(self.loop.controller, "N", 50)
-            self.mpc_ns += [out[i] for i in range(count) if (self.k - count + i) % every == 0]
+            ctl = self.loop.controller
+            every, steps = ctl.N, set(ctl.phase)          # the ticks of the period with a step
+            for i in range(count):
+                ph = (self.k - count + i) % every
+                (self.mpc_ns if ph in steps else self.plain_ns).append(out[i])
+                self.phase_ns.setdefault(ph, []).append(out[i])
             self.round_p50.append(sorted(out)[count // 2] / 1e3)
 
     def sim_rw(self, count: int, keep: bool) -> None:
@@ -250,6 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if a target is missed")
     ap.add_argument("--chambers", type=int, nargs="+", default=[2, 8, 16])
+    ap.add_argument("--staggered", type=int, nargs="*", default=[2, 16], metavar="N",
+                    help="chamber counts also timed with mpc.stagger on (default 2 16)")
+    ap.add_argument("--qp", type=int, nargs="*", default=[16], metavar="N",
+                    help="chamber counts also timed with mpc.solver qp and mpc.stagger on (default 16)")
     ap.add_argument("--ticks", type=int, default=10_000, help="timed ticks per chamber count (default 10000)")
     ap.add_argument("--rounds", type=int, default=10, help="rounds the ticks are split into, interleaved")
     ap.add_argument("--warmup", type=int, default=500, help="untimed ticks first (tick 0 starts the controller)")
@@ -267,12 +277,15 @@ def main(argv: list[str] | None = None) -> int:
           f"{per_round * args.rounds} ticks per size in {args.rounds} interleaved rounds after {args.warmup} "
           f"warm-up ticks; gc frozen and disabled")
     cases: list[Case] = []
-    res: dict = {}
+    res: dict = {}                # by chamber count, mpc.stagger off (the default)
+    res_st: dict = {}             # the same, stagger on
+    res_qp: dict = {}             # stagger on, mpc.solver qp
     with tempfile.TemporaryDirectory(prefix="bench_tick_") as tmp:
         try:
             loop_cpu = helpers_off_loop_cpu()       # the writer processes inherit the other CPUs
-            for n in args.chambers:
-                c = Case(n, Path(tmp), seconds)
+            for n, st, sv in ([(n, False, "gain") for n in args.chambers] + [(n, True, "gain") for n in args.staggered]
+                              + [(n, True, "qp") for n in args.qp]):
+                c = Case(n, Path(tmp), seconds, stagger=st, solver=sv)
                 cases.append(c)
                 c.open()
             pin = pin_loop_cpu(loop_cpu)
@@ -296,9 +309,13 @@ def main(argv: list[str] | None = None) -> int:
                 gc.enable()
                 gc.unfreeze()
             for c in cases:
-                res[c.n] = {"tick": stats_us(c.tick_ns), "mpc_tick": stats_us(c.mpc_ns), "sim_rw": stats_us(c.sim_ns),
-                            "round_p50": c.round_p50, "state": c.safety.state,
-                            "rows_recorded": c.recorder.rows + c.recorder._n, "dropped": c.recorder.dropped}
+                phases = {ph: stats_us(v)["p50"] for ph, v in c.phase_ns.items()}
+                worst = max(phases, key=phases.get)
+                (res_qp if c.solver == "qp" else res_st if c.stagger else res)[c.n] = {
+                    "tick": stats_us(c.tick_ns), "mpc_tick": stats_us(c.mpc_ns), "plain_tick": stats_us(c.plain_ns),
+                    "costliest_phase": worst, "costliest_p50": phases[worst], "sim_rw": stats_us(c.sim_ns),
+                    "round_p50": c.round_p50, "state": c.safety.state, "stagger": c.stagger,
+                    "rows_recorded": c.recorder.rows + c.recorder._n, "dropped": c.recorder.dropped}
         finally:
             for c in cases:
                 c.close()
@@ -306,27 +323,34 @@ def main(argv: list[str] | None = None) -> int:
     base = res.get(2) or res[min(res)]
     print()
     head = (f"{'chambers':>8} {'tick p50':>9} {'tick p99':>9} {'tick mean':>9} {'sim r+w p50':>11} "
-            f"{'sim r+w p99':>11} {'MPC tick':>9} {'loop own':>9} {'x empty':>8} {'ratio/2':>8} {'own /2':>7} {'spread':>7}")
+            f"{'sim r+w p99':>11} {'MPC tick':>9} {'loop own':>9} {'x empty':>8} {'ratio/2':>8} {'own /2':>7} {'spread':>7}"
+            f" {'plain':>8} {'costliest':>9} {'/plain':>6}")
     print(head + "   (us)")
     print("-" * len(head))
-    for n, r in res.items():
+    for n, r in [*res.items(), *((f"{n} stag", r) for n, r in res_st.items()),
+                 *((f"{n} qp", r) for n, r in res_qp.items())]:
         t, s = r["tick"], r["sim_rw"]
         own = t["p50"] - s["p50"]
         rp = r["round_p50"]
         r["own_p50"] = own
         r["ratio_to_2"] = t["p50"] / base["tick"]["p50"]
         r["own_ratio_to_2"] = own / (base["tick"]["p50"] - base["sim_rw"]["p50"])
+        r["costliest_to_plain"] = r["costliest_p50"] / r["plain_tick"]["p50"]
         r["x_empty"] = t["p50"] / emp["p50"] if emp["p50"] else float("nan")
         r["spread"] = (max(rp) - min(rp)) / statistics.median(rp)
         print(f"{n:>8} {t['p50']:>9.2f} {t['p99']:>9.2f} {t['mean']:>9.2f} {s['p50']:>11.2f} {s['p99']:>11.2f} "
               f"{r['mpc_tick']['p50']:>9.2f} {own:>9.2f} {r['x_empty']:>8.0f} {r['ratio_to_2']:>8.2f} {r['own_ratio_to_2']:>7.2f} "
-              f"{r['spread']:>6.1%}")
+              f"{r['spread']:>6.1%} {r['plain_tick']['p50']:>8.2f} {r['costliest_p50']:>9.2f} "
+              f"{r['costliest_to_plain']:>5.2f}x")
     print(f"{'empty':>8} {emp['p50']:>9.3f} {emp['p99']:>9.3f} {emp['mean']:>9.3f}   (perf_counter_ns pair)")
     print()
     print("loop own = tick p50 - sim r+w p50 (rtctl's checks, control and recording); ratio/2 = tick p50 over")
     print("2 chambers'; own /2 likewise for loop own; spread = (max - min) / median of the rounds' p50;")
-    print("MPC tick = p50 of the ticks that run the MPC step (every 50th at 1 kHz).")
-    for n, r in res.items():
+    print("MPC tick = p50 of the ticks that run an MPC step (every 50th at 1 kHz; staggered: the")
+    print("chambers' own ticks); plain = p50 of the others; costliest = the highest p50 of a tick of the")
+    print("MPC period (k mod 50), over plain. 'stag': mpc.stagger on, the chambers' steps spread over the period;")
+    print("'qp': stagger on and mpc.solver qp (each chamber's step a DAQP solve).")
+    for n, r in [*res.items(), *res_st.items(), *res_qp.items()]:
         if r["state"] != "running" or r["dropped"]:
             print(f"WARNING: {n} chambers ended in state {r['state']}, {r['dropped']} rows dropped")
 
@@ -344,6 +368,22 @@ def main(argv: list[str] | None = None) -> int:
         limit = RATIO_MAX * (1 + tol)
         checks.append((f"ratio p50(16)/p50(2) <= {RATIO_MAX:g} (no worse than linear)", ratio <= limit,
                        f"{ratio:.2f} (limit {limit:.2f} with {tol:.1%} noise)"))
+    if 16 in res_st:
+        v = res_st[16]["costliest_to_plain"]
+        checks.append((f"16 chambers staggered: costliest tick of the MPC period <= {COSTLIEST_MAX:g} x the plain tick (p50)",
+                       v <= COSTLIEST_MAX, f"{v:.2f}x ({res_st[16]['costliest_p50']:.2f} against "
+                                           f"{res_st[16]['plain_tick']['p50']:.2f} us; unstaggered "
+                                           f"{res[16]['costliest_to_plain']:.2f}x)" if 16 in res else f"{v:.2f}x"))
+    if 2 in res_st and 2 in res:
+        a, b = res_st[2]["costliest_p50"], res[2]["costliest_p50"]
+        tol = min(NOISE_CAP, max(res[2]["spread"], res_st[2]["spread"]))
+        checks.append(("2 chambers staggered: costliest tick no slower than unstaggered (p50, within noise)",
+                       a <= b * (1 + tol), f"{a:.2f} against {b:.2f} us ({tol:.1%} noise)"))
+    if 16 in res_qp:
+        v = res_qp[16]["costliest_to_plain"]
+        checks.append((f"16 chambers staggered, mpc.solver qp: costliest tick of the MPC period <= {QP_COSTLIEST_MAX:g} x "
+                       "the plain tick (p50)", v <= QP_COSTLIEST_MAX,
+                       f"{v:.2f}x ({res_qp[16]['costliest_p50']:.2f} against {res_qp[16]['plain_tick']['p50']:.2f} us)"))
     for name, ok, detail in checks:
         print(f"target: {name}: {detail}  {'PASS' if ok else 'FAIL'}")
     failed = [c for c in checks if not c[1]]
@@ -351,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         out = {"machine": mach, "settings": vars(args) | {"per_round": per_round}, "empty": emp,
                "chambers": {str(n): r for n, r in res.items()},
+               "staggered": {str(n): r for n, r in res_st.items()},
+               "qp": {str(n): r for n, r in res_qp.items()},
                "checks": [{"check": c[0], "pass": c[1], "detail": c[2]} for c in checks]}
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
     return 1 if (args.check and failed) else 0

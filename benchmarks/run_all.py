@@ -87,8 +87,11 @@ def run(name: str, argv: list[str], timeout_s: float) -> Result:
     print(f"== {name}: {' '.join(argv)}", flush=True)
     t0 = time.monotonic()
     # Its own process group, so that a timeout ends the script's children too (rtctl, workers).
+    # The checkout's rtctl and hal first, for the script and every process it starts: an
+    # installed (older) copy must not be what is measured.
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     p = subprocess.Popen([PY, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                         start_new_session=True)
+                         start_new_session=True, env=env)
     try:
         r.out, r.err = p.communicate(timeout=timeout_s)
         r.rc = p.returncode
@@ -145,7 +148,8 @@ def gain_law(quick: bool) -> Result:
         r.error(f"no table in the output (exit {r.rc}): {r.err.strip()[-200:]}")
         return r
     empty = rows.get("empty loop (overhead)", (float("nan"),))[0]
-    c = rows.get("(c) GainLaw, moving setpoint", (float("nan"),))[0]
+    g = rows.get("(g) GainLaw, closed loop", (float("nan"),))[0]
+    q = rows.get("(q) QpLaw, DAQP warm", (float("nan"),))[0]
     targets = {"(a)": 1.0, "(b)": 1.0, "(c)": 2.0}
     for label, (med, p99) in rows.items():
         if label.startswith("empty"):
@@ -153,13 +157,21 @@ def gain_law(quick: bool) -> Result:
         key = label[:3]
         if key in targets:
             verdict = f"< {targets[key]:g} us: {_pf(med < targets[key])}"
-        elif key == "(d)":
-            verdict = f">= 6x (c): {_pf(med / c >= 6.0)}"
+        elif key == "(q)":
+            verdict = f"p99 <= 20 us: {_pf(p99 <= 20.0)}"     # issue 12
         else:
             verdict = "info"
-        anchor, ratio = (f"(c) {c:.3f} us", f"{med / c:.1f}x (c)") if key == "(d)" or "solve" in label else \
-            (f"empty loop {empty:.3f} us", f"{med / empty:.0f}x")
+        if key == "(q)":
+            anchor, ratio = f"(g) gain law {g:.3f} us", f"{med / g:.1f}x (g)"
+        elif key == "(s)":
+            anchor, ratio = f"(q) warm QP {q:.3f} us", f"{med / q:.2f}x (q)"
+        else:
+            anchor, ratio = f"empty loop {empty:.3f} us", f"{med / empty:.0f}x"
         r.add(f"MPC step per chamber: {label} (p50 / p99 us)", f"{med:.3f} / {p99:.3f}", anchor, ratio, verdict)
+    share = next((ln for ln in r.out.splitlines() if ln.startswith("QP: a limit active")), "")
+    if share:
+        r.add("QP cases: steps with a limit active", share.split(",")[0].replace("QP: a limit active in ", ""),
+              "-", "-", "info")
     noisy = next((ln for ln in r.out.splitlines() if ln.startswith("machine:")), "")
     if "NOISY" in noisy:
         r.add("gain law machine check", "NOISY", "-", "-", "info: rerun on a quiet machine")
@@ -191,6 +203,15 @@ def tick(quick: bool, work: Path) -> Result:
               f"2 ch {ch['2']['own_p50']:.2f} us" if "2" in ch else "-", f"{x['own_ratio_to_2']:.2f}x 2 ch")
         r.add(f"tick that runs the MPC step, {n} chambers (p50 us)", f"{x['mpc_tick']['p50']:.2f}",
               f"full tick p50 {t['p50']:.2f} us", f"{x['mpc_tick']['p50'] / t['p50']:.2f}x")
+    for n, x in j.get("staggered", {}).items():
+        c = next((c for name, c in checks.items() if name.startswith(f"{n} chambers staggered")), None)
+        plain = ch.get(n, {})
+        r.add(f"costliest tick of the MPC period, {n} chambers, mpc.stagger on (p50 us)",
+              f"{x['costliest_p50']:.2f} (tick {x['costliest_phase']} of 50)",
+              f"plain tick {x['plain_tick']['p50']:.2f} us; unstaggered costliest "
+              f"{plain['costliest_p50']:.2f} us" if plain else f"plain tick {x['plain_tick']['p50']:.2f} us",
+              f"{x['costliest_to_plain']:.2f}x plain" + (f" ({plain['costliest_to_plain']:.2f}x unstaggered)" if plain else ""),
+              "info" if c is None else f"{c['check'].split(': ', 1)[-1]}: {_pf(c['pass'])}")
     ratio = next((c for name, c in checks.items() if name.startswith("ratio")), None)
     if ratio is not None:
         r.add("tick p50 ratio 16 / 2 chambers", ratio["detail"], f"linear: {16 / 2:g}x", ratio["detail"].split()[0],
@@ -299,17 +320,22 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
           f"{_f(ct.get('max'), '.0f')} us",
           f"p99 {_f(res.get('ratio_p99'))}x",
           f"<= 1.0: {_pf(ratio_c['pass'])}" if ratio_c else "-")
-    missed_c = next((c for c in checks if c["check"].startswith("no missed tick")), None)
+    missed_c = next((c for c in checks if c["check"].startswith("missed ticks /")), None)
     host = next((c["detail"] for c in checks if c["check"].startswith("host idle")), "stolen: none")
     steal, _, causes = host.partition("; causes of the missed ticks (trace): ")
-    # The issue's missed-tick target is for 1 kHz on an idle machine; 2 kHz and --hog are shown.
-    judged = missed_c is not None and missed_c["counted"] and rate == 1000
+    # The issue's target (11): no more missed ticks than the periods cyclictest skipped, at
+    # 1 kHz idle; the other rates and --hog are shown against the same ratio.
+    judged = missed_c is not None and rate == 1000 and not hog
+    mr = res.get("missed_ratio")
     r.add(f"missed ticks {label} (overruns)", f"{res['missed_ticks']} ({res['overruns']})",
-          f"cyclictest cycles a period late: {res['full_period_late']['cyclictest_cycles']}; "
+          f"cyclictest skipped {res['full_period_late'].get('cyclictest_periods', '-')} periods in "
+          f"{res['full_period_late']['cyclictest_cycles']} cycles a period late "
+          f"(overruns / late cycles {_f(res.get('overrun_ratio'))}); "
           f"vCPU time the host {steal.replace('stolen: ', 'stole: ')}"
-          + (f"; missed ticks by cause (ftrace): {causes}" if causes else ""), "-",
-          f"0 on idle: {_pf(missed_c['pass'])}" if judged else
-          "info (not a target)" if hog else "info (the target is at 1 kHz)")
+          + (f"; missed ticks by cause (ftrace): {causes}" if causes else ""),
+          "-" if mr is None else f"{mr:.2f}x cyclictest",
+          f"<= 1.0: {_pf(missed_c['pass'])}" if judged else
+          f"info (<= 1.0: {_pf(missed_c['pass'])}; the target is 1 kHz idle)" if missed_c else "-")
     fault_c = next((c for c in checks if c["check"].startswith("rtctl runs completed")), None)
     if fault_c:
         r.add(f"no fault {label}", fault_c["detail"][:80], "-", "-", _pf(fault_c["pass"]))

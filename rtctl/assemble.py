@@ -12,11 +12,13 @@ from hal.interface import Backend
 from rtctl.config import RigConfig
 from rtctl.control.isolation import IsolationGains, StrutChamber, StrutIsolation
 from rtctl.control.pressure import Controller, OpenLoop
+from rtctl.control.qplaw import QpSettings
 from rtctl.experiment import LoadedExperiment
 from rtctl.plant import ChamberPlan, geometry_of, io_config, make_backend
 from rtctl.runtime.safety import Safety, SafetyLimits
+from rtctl.runtime.timing import Histogram
 
-__all__ = ["backend_for", "safety_for", "outer_loop_for", "controller_for"]
+__all__ = ["backend_for", "safety_for", "outer_loop_for", "controller_for", "qp_for"]
 
 
 def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: bool) -> Backend:
@@ -79,4 +81,16 @@ def controller_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> Cont
     return Controller([plans[n] for n in names], profiles, limits, ticks_per_mpc=round(cfg.mpc.period_s / period),
                       loop_period_s=period, H=cfg.mpc.H, du_max=cfg.mpc.max_move_v,
                       velocity_compensation=exp.velocity_compensation, preview_steps=cfg.mpc.preview_steps,
-                      outer=outer_loop_for(exp, plans))
+                      outer=outer_loop_for(exp, plans), stagger=cfg.mpc.stagger, **qp_for(cfg))
+
+
+def qp_for(cfg: RigConfig) -> dict:
+    """The constrained law's settings (``mpc.solver: qp``) and its two timers (DAQP's solve
+    time in 0.01 us bins, the whole step's in 0.1 us), as Controller keywords; none for the
+    gain law."""
+    m, lim = cfg.mpc, cfg.limits
+    if m.solver != "qp":
+        return {}
+    return {"qp": QpSettings(y_min_pa=lim.min_pressure, y_max_pa=lim.max_pressure - m.qp.pressure_margin,
+                             slack_weight=m.qp.slack_weight, max_iterations=m.qp.max_iterations),
+            "qp_timers": (Histogram(max_us=200, resolution_us=0.01), Histogram(max_us=2000, resolution_us=0.1))}

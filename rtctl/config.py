@@ -92,6 +92,20 @@ class Bleed(Strict):
     critical_ratio: Annotated[float, Field(ge=0.0, lt=1.0)]
 
 
+class QpCfg(Strict):
+    """``mpc.solver: qp``: Eq. 28 solved with the limits inside (DAQP), ``rtctl.control.qplaw``."""
+
+    # The predicted pressures are kept within [limits.min_pressure, limits.max_pressure - this]
+    # over the horizon (soft: never infeasible), so the safety block's limit is not reached.
+    pressure_margin: Delta = 0.1 * 98066.5
+    # The output limits' slack costs this many times a tracking error of the same size at the
+    # horizon's heaviest weight (alpha^(Hp-1) q): dimensionless, the higher the harder the limit.
+    slack_weight: Positive = 1.0e4
+    # DAQP's cap per step; a step that reaches it applies the gain law's command. A warm-started
+    # step takes 1-5 here; DAQP's last iteration confirms the optimum, so 1 fails every step.
+    max_iterations: Annotated[int, Field(ge=1)] = 100
+
+
 class Mpc(Strict):
     period_s: Positive = 0.05
     Hp: Annotated[int, Field(ge=1)]
@@ -105,6 +119,13 @@ class Mpc(Strict):
     # the full window; with alpha > 1 the far weights then make the law swing the wrong way
     # before a step (README). 1 anticipates a step by one MPC period: least tracking error.
     preview_steps: Annotated[int, Field(ge=0)] = 1
+    # Spread the chambers' MPC steps over the ticks of the MPC period (chamber i at tick
+    # i N / n of it), so that no tick carries every chamber's step; each keeps its period.
+    stagger: bool = False
+    # gain: the paper's law, the unconstrained optimum (Eq. 30) rate-limited and clipped.
+    # qp: Eq. 28 solved every MPC step with the valve, move and pressure limits inside (DAQP).
+    solver: Literal["gain", "qp"] = "gain"
+    qp: QpCfg = QpCfg()
 
 
 class PhysicsModel(Strict):
@@ -553,6 +574,21 @@ def _semantics(cfg: RigConfig, fail) -> None:
         fail(("mpc", "Hu"), f"must be <= mpc.Hp ({m.Hp}), got {m.Hu}")
     if m.preview_steps > m.Hp:
         fail(("mpc", "preview_steps"), f"must be <= mpc.Hp ({m.Hp}), got {m.preview_steps}")
+    if m.solver == "qp":
+        top = cfg.limits.max_pressure - m.qp.pressure_margin
+        if m.qp.pressure_margin < 0:
+            fail(("mpc", "qp", "pressure_margin"), "must be >= 0 (a pressure difference, e.g. 0.1 kgf/cm2)")
+        if top <= cfg.limits.min_pressure:
+            fail(("mpc", "qp", "pressure_margin"), "must leave room between limits.min_pressure and "
+                                                   "limits.max_pressure minus the margin")
+        for name, ch in cfg.chambers.items():
+            if not ch.work_point < top:
+                fail(("mpc", "qp", "pressure_margin"), f"puts limits.max_pressure minus the margin at or below "
+                                                       f"chambers.{name}.work_point")
+        from rtctl.control.qplaw import daqp_missing      # cheap: numpy is imported already
+        missing = daqp_missing()
+        if missing:
+            fail(("mpc", "solver"), missing)
     ratio = m.period_s * loop.rate_hz
     if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
         fail(("mpc", "period_s"),

@@ -259,6 +259,12 @@ class FaultCfg(Strict):
     rate_per_s: float | None = None       # sensor_drift on a strut sensor, its SI unit per s
 
 
+class QpOverride(Strict):
+    pressure_margin: Delta | None = None
+    slack_weight: Positive | None = None
+    max_iterations: Annotated[int, Field(ge=1)] | None = None
+
+
 class MpcOverride(Strict):
     period_s: Positive | None = None
     Hp: Annotated[int, Field(ge=1)] | None = None
@@ -269,6 +275,9 @@ class MpcOverride(Strict):
     H: NonNegative | None = None
     max_move_v: Positive | None = None
     preview_steps: Annotated[int, Field(ge=0)] | None = None
+    stagger: bool | None = None
+    solver: Literal["gain", "qp"] | None = None
+    qp: QpOverride | None = None
 
 
 class ChamberOverride(Strict):
@@ -319,12 +328,14 @@ class LoadedExperiment:
 
 
 def _shipped() -> Path:
-    """Where the shipped configs are: the installed ``rtctl.defaults`` (``config/`` of the
-    source, mapped by pyproject.toml), or ``config/`` itself when run from a checkout."""
-    try:
-        return Path(str(importlib.resources.files("rtctl.defaults")))
-    except ModuleNotFoundError:
-        return Path(__file__).resolve().parents[1] / "config"
+    """Where the shipped configs are: ``config/`` beside this package when it runs from a
+    checkout (first: an editable install of another checkout maps ``rtctl.defaults`` to that
+    one's), else the installed ``rtctl.defaults`` (``config/`` of the source, mapped by
+    pyproject.toml)."""
+    here = Path(__file__).resolve().parents[1] / "config"
+    if (here / "sim.yaml").is_file():
+        return here
+    return Path(str(importlib.resources.files("rtctl.defaults")))
 
 
 def default_paths() -> tuple[Path, Path]:
@@ -425,7 +436,10 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
             where = key_name if name in given else "chambers"
             fail((where, name), f"no such chamber in rig config {rig.path}; chambers: {', '.join(names)} (or 'all')")
     # Overrides, then the rig's own cross-key checks again on the result.
-    mpc = rig.mpc.model_copy(update={k: v for k, v in spec.mpc.model_dump().items() if v is not None})
+    mpc = rig.mpc.model_copy(update={k: v for k, v in spec.mpc.model_dump().items() if v is not None and k != "qp"})
+    if spec.mpc.qp is not None:            # key by key: the rig's other QP settings stay
+        mpc = mpc.model_copy(update={"qp": rig.mpc.qp.model_copy(
+            update={k: v for k, v in spec.mpc.qp.model_dump().items() if v is not None})})
     chambers = {n: (c.model_copy(update={"model": spec.chambers[n].model})
                     if n in spec.chambers and spec.chambers[n].model is not None else c)
                 for n, c in rig.chambers.items()}

@@ -32,6 +32,7 @@ from rtctl import __version__
 from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
 from rtctl.assemble import backend_for, controller_for, safety_for
+from rtctl.control.qplaw import fallback_cause
 from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.analysis.metrics import chamber_metrics
@@ -346,10 +347,11 @@ def _keep_off_the_loop_cpu(cpu: int | None, ev) -> None:
 
 def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bool | None) -> None:
     """Main thread: log state changes and progress while the loop runs (never per tick)."""
-    seen, last_progress = 0, time.monotonic()
+    seen, fb, last_progress = 0, 0, time.monotonic()
     tty = sys.stderr.isatty() if progress is None else progress
     while not loop.done.wait(0.1 if tty else 0.25):
         seen = _log_transitions(safety, ev, seen)
+        fb = _log_qp_fallbacks(loop, ev, fb)
         now = time.monotonic()
         if tty:
             _progress_bar(loop, duration_s)
@@ -362,6 +364,24 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
     if tty:
         sys.stderr.write("\n")
     _log_transitions(safety, ev, seen)
+    _log_qp_fallbacks(loop, ev, fb)
+
+
+def _log_qp_fallbacks(loop: Loop, ev, seen: int) -> int:
+    """One ``qp_fallback`` event per MPC step the QP did not solve (the gain law's command
+    was applied instead): its time, chamber and cause; the first ``QP_FALLBACKS_KEPT``, then
+    one event saying the rest are only counted."""
+    c = loop.controller
+    n = c.qp_fallbacks_n             # first: the loop adds entries meanwhile
+    for j in range(seen, n):
+        flag = c.qp_fallback_flag[j]
+        ev.warning("qp_fallback", t_s=round(c.qp_fallback_tick[j] * loop.period, 4),
+                   chamber=c.names[c.qp_fallback_chamber[j]], exit=flag, cause=fallback_cause(flag),
+                   applied="the gain law's clipped command")
+    if n == c.QP_FALLBACKS_KEPT and seen < n:
+        ev.warning("qp_fallbacks_not_logged", cause=f"{n} fallbacks logged: any more are only counted "
+                                                  "(summary.json qp.fallbacks)")
+    return n
 
 
 def _pa(x: float) -> int | None:
@@ -421,7 +441,7 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
                                           preview_s=prep.cfg.mpc.Hp * prep.cfg.mpc.period_s if prof else 0.0)
     timing = {"rate_hz": prep.cfg.loop.rate_hz, "sched": loop.rt.sched, "ticks": loop.ticks_run,
               "missed_ticks": loop.missed_ticks, "overruns": loop.overruns, "late_samples": loop.late_samples,
-              "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
+              **loop.controller.mpc_counts(), "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
               "realtime_notes": list(loop.rt.notes)}
     return {"experiment": exp.spec.name, "backend": backend_name, "started_utc": started.isoformat(),
             "rig": prep.cfg.name, "duration_s": prep.duration_s, "open_loop": exp.open_loop,
@@ -431,6 +451,7 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
             "transitions": [{"t_s": x.t_s, "from": x.from_state, "to": x.to_state, "cause": x.cause}
                             for x in safety.transitions],
             "final_commands_v": loop.backend.last_commands(), "timing": timing, "chambers": chambers,
+            "qp": loop.controller.qp_counts(),
             "isolation": _isolation_summary(prep, run_dir, loop, safety, estimate=not stalled) if data else None}
 
 
@@ -476,9 +497,21 @@ def _print_summary(s: dict, run_dir: Path) -> None:
     w = tm["wake_latency_us"]
     print(f"timing: {tm['ticks']} ticks at {tm['rate_hz']:g} Hz ({tm['sched']}), {tm['missed_ticks']} missed, "
           f"{tm['overruns']} overruns; wake latency p50/p99/max {w['p50']:.0f}/{w['p99']:.0f}/{w['max']:.0f} us")
+    if tm.get("mpc_steps_due"):
+        print(f"MPC steps: {tm['mpc_steps']} of {tm['mpc_steps_due']} due, {tm['mpc_steps_late']} late")
+    qp = s.get("qp")
+    if qp:
+        sv, st = qp["solve_us"] or {}, qp["step_us"] or {}
+        print(f"QP (DAQP): {qp['steps']} steps, {qp['constrained_steps']} with a limit active, {qp['fallbacks']} "
+              f"fallbacks to the gain law; solve p50/p99 {sv.get('p50', 0):.2f}/{sv.get('p99', 0):.2f} us, "
+              f"step p50/p99 {st.get('p50', 0):.1f}/{st.get('p99', 0):.1f} us; largest slack "
+              f"{qp['max_slack_pa']:.0f} Pa")
     if s["chambers"]:
-        print(f"{'chamber':<10} {'overshoot %':>12} {'settling s':>11} {'ss error Pa':>12} {'rms error Pa':>13}")
+        print(f"{'chamber':<10} {'overshoot %':>12} {'settling s':>11} {'ss error Pa':>12} {'rms error Pa':>13} "
+              f"{'peak kPa abs':>13}")
         fmt = lambda v, f: ("-" if v is None else format(v, f))
         for n, m in s["chambers"].items():
+            pk = m.get("peak_pa")
             print(f"{n:<10} {fmt(m['overshoot_pct'], '12.2f')} {fmt(m['settling_time_s'], '11.3f')} "
-                  f"{fmt(m['steady_state_error_pa'], '12.1f')} {fmt(m['rms_error_pa'], '13.1f')}")
+                  f"{fmt(m['steady_state_error_pa'], '12.1f')} {fmt(m['rms_error_pa'], '13.1f')} "
+                  f"{fmt(None if pk is None else pk / 1e3, '13.1f')}")

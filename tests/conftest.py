@@ -8,6 +8,11 @@ import sys
 import time
 from pathlib import Path
 
+CHECKOUT = Path(__file__).resolve().parents[1]
+# The processes the tests start (python -m rtctl, the rtctl script) import this checkout's
+# code too, ahead of any installed copy: an edit is tested without a reinstall.
+os.environ["PYTHONPATH"] = os.pathsep.join([str(CHECKOUT), *filter(None, [os.environ.get("PYTHONPATH")])])
+
 
 def wait_for(pred, timeout: float = 30.0) -> bool:
     """Poll ``pred`` until true or the timeout; generous, for loaded 2-core machines."""

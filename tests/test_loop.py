@@ -52,7 +52,9 @@ def test_a_fast_run_ticks_exactly_its_duration_and_ends_vented(tmp_path):
     assert loop.end_reason == "completed"
     assert loop.ticks_run == 1501               # ticks 0..1500; the last one ends the run
     assert loop.missed_ticks == 0 and loop.overruns == 0
-    assert loop.controller.mpc_steps == 30      # every 50 ticks: 0, 50, ..., 1450
+    assert loop.controller.mpc_steps == 60      # every 50 ticks: 0, 50, ..., 1450, both chambers
+    assert loop.controller.mpc_counts() == {"mpc_steps": 60, "mpc_steps_due": 60, "mpc_steps_late": 0,
+                                            "mpc_periods_skipped": 0}
     assert loop.safety.state == "vented" and backend.last_commands() == [5.0, 5.0]
 
 
@@ -104,12 +106,13 @@ def test_an_exception_inside_the_tick_still_ends_vented_with_its_cause(tmp_path)
 def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path):
     """Real time: one tick takes 25 periods. The loop must skip those ticks, not run them
     back to back, and it must not trip on a single overrun."""
-    stamps = []
+    stamps, slow = [], []
 
     class Slow(Controller):
         def compute(self, tick, sample):
             stamps.append((tick, time.monotonic()))
-            if tick == 200:
+            if tick >= 200 and not slow:        # the first tick from 200 on (an overrun may skip 200)
+                slow.append(tick)
                 time.sleep(0.025)
             return super().compute(tick, sample)
 
@@ -117,12 +120,10 @@ def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path):
     loop.run()
     assert loop.end_reason == "completed"
     assert loop.overruns >= 1 and loop.missed_ticks >= 4       # 25 ms at 200 Hz: ~5 ticks
-    ticks = [k for k, _ in stamps]
-    after = ticks[ticks.index(200) + 1]
-    assert after >= 204                                        # re-aligned: the missed ticks skipped
-    t200 = dict(stamps)[200]
-    t_after = dict(stamps)[after]
-    assert t_after - t200 >= 0.025                             # ...and not run back to back
+    ticks, k0 = [k for k, _ in stamps], slow[0]
+    after = ticks[ticks.index(k0) + 1]
+    assert after >= k0 + 4                                     # re-aligned: the missed ticks skipped
+    assert dict(stamps)[after] - dict(stamps)[k0] >= 0.025     # ...and not run back to back
 
 
 def test_a_loop_that_resumes_after_the_supervisor_vented_writes_nothing_more(tmp_path):

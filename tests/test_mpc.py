@@ -22,7 +22,6 @@ from rtctl.control.mpc import (
 )
 
 P = PA_PER_KGF_CM2
-assert P == 9.80665 * 1e4        # 1 kgf/cm^2 = g0 * 1 kg / 1 cm^2
 K_PAPER, T_PAPER, TS = 2.22, 0.7191, 0.05
 Y0 = 101325.0 + 4.4 * P          # work point, Pa absolute
 U0 = 6.02                        # work point, V
@@ -122,6 +121,10 @@ def test_prediction_matches_simulation_mimo():
         Y.append(C @ x)
     np.testing.assert_allclose(Psi @ x0 + Ups @ u_prev + Theta @ dU.ravel(),
                                np.concatenate(Y), rtol=1e-12, atol=1e-12)
+
+
+def test_the_pressure_unit_is_one_kgf_per_cm2():
+    assert PA_PER_KGF_CM2 == pytest.approx(9.80665 / 1e-4, rel=1e-15)   # g0 * 1 kg / 1 cm^2
 
 
 def test_weight_matrices_eq36():
@@ -237,7 +240,8 @@ def test_fast_path_equals_full_dot_product():
     d = paper_design()
     fast, slow = make_law(d, u_min=0.0, u_max=10.0), make_law(d, u_min=0.0, u_max=10.0,
                                                               fast_path=False)
-    assert fast.step != slow.step
+    # The bound methods differ on every instance; the functions behind them tell the paths apart
+    assert fast.step.__func__ is GainLaw._step_siso and slow.step.__func__ is GainLaw.step
     r = [Y0] * 40 + [Y0 + 0.3 * P] * 40 + [Y0 + 0.3 * P + 2e3 * math.sin(0.3 * k)
                                            for k in range(60)] + [Y0 - 0.2 * P] * 40
     rng = np.random.default_rng(3)

@@ -249,12 +249,15 @@ def test_loop_snapshot_has_the_documented_keys():
     loop = SimpleNamespace(
         safety=SimpleNamespace(state="running", fault=SimpleNamespace(kind="k", cause="c", t_s=0.5, tick=500),
                                degraded=None),
-        controller=SimpleNamespace(names=names, setpoint_pa=[533000.0, 534000.0]),
+        controller=SimpleNamespace(names=names, setpoint_pa=[533000.0, 534000.0],
+                                   mpc_counts=lambda: {"mpc_steps": 60, "mpc_steps_due": 61, "mpc_steps_late": 3},
+                                   qp_counts=lambda timings=True: {"steps": 60, "constrained_steps": 7, "fallbacks": 1,
+                                                                   "max_slack_pa": 12.4, "solve_us": None}),
         last_sample=SimpleNamespace(pressures_pa=[532000.0, 533500.0]),
         backend=SimpleNamespace(last_commands=lambda: [6.1, 5.9]),
         tick=1500, period=0.001, missed_ticks=2, overruns=1, late_samples=0, wake=wake, compute=compute)
     snap = loop_snapshot(loop, experiment="default", backend="sim")()
-    assert set(snap) == {"state", "fault", "degraded", "isolation", "t_s", "tick", "pressures_pa", "setpoints_pa",
+    assert set(snap) == {"state", "fault", "degraded", "isolation", "qp", "t_s", "tick", "pressures_pa", "setpoints_pa",
                          "commands_v", "late_ticks", "missed_ticks", "overruns", "late_samples", "timing",
                          "experiment", "backend"}
     assert snap["degraded"] is None and snap["isolation"] is None     # no outer loop in this run
@@ -264,8 +267,13 @@ def test_loop_snapshot_has_the_documented_keys():
     assert snap["t_s"] == pytest.approx(1.5) and snap["late_ticks"] == 2
     assert snap["timing"]["wake_latency_us"]["max"] == 40.0
     assert set(snap["timing"]["compute_us"]) == {"count", "p50", "p99", "p999", "max"}
-    loop.last_sample = None                       # before the first read
-    assert loop_snapshot(loop, experiment="e", backend="b")()["pressures_pa"]["upper"] != 0
+    assert (snap["timing"]["mpc_steps"], snap["timing"]["mpc_steps_due"], snap["timing"]["mpc_steps_late"]) == (60, 61, 3)
+    assert "MPC steps 60 of 61 due   late 3" in format_status(snap)
+    assert "QP steps 60   limit active 7   fallbacks 1   largest slack 12 Pa" in format_status(snap)
+    assert "QP steps" not in format_status(snap | {"qp": None})      # the gain law: no QP line
+    loop.last_sample = None                       # before the first read: no pressure, not a number
+    before = loop_snapshot(loop, experiment="e", backend="b")()["pressures_pa"]
+    assert all(isinstance(v, float) and math.isnan(v) for v in before.values()) and set(before) == set(names)
 
 
 def test_server_path_prefers_systemds_runtime_directory(tmp_path):

@@ -206,8 +206,7 @@ def test_rtctl_sweep_from_the_cli():
     from rtctl.cli import build_parser
 
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    if "sweep" not in sub.choices:
-        pytest.skip("rtctl sweep is not wired into rtctl/cli.py yet")
+    assert "sweep" in sub.choices, "rtctl sweep is not a command of rtctl/cli.py"
     proc = subprocess.run([sys.executable, "-m", "rtctl", "sweep", "--hp", "0"], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.strip() == "rtctl: rtctl sweep: --hp: must be >= 1, got 0"
 

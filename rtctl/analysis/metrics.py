@@ -98,5 +98,6 @@ def chamber_metrics(t: np.ndarray, sp: np.ndarray, p: np.ndarray, bounds: list[t
         "steady_state_error_pa": last["steady_state_error_pa"] if last else None,
         "rms_error_pa": float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
         "iae_pa_s": float(np.sum(np.abs(e)) * dt) if len(e) else None,
+        "peak_pa": float(np.max(p[finite])) if finite.any() else None,    # the highest pressure, Pa abs
         "segments": segs,
     }

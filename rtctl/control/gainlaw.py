@@ -212,6 +212,22 @@ class GainLaw:
         self._up[:] = [float(v) for v in u]
         self._u[:] = [float(v) + w for v, w in zip(u, self.u0)]
 
+    def advance(self, periods):
+        """Move the internal model on by ``periods`` MPC periods with the command applied,
+        ``x_m <- A x_m + B u(k-1)`` each: a step that was not run (the loop missed its tick)
+        left the valve at u(k-1), and the model must keep the plant's time. Real-time safe."""
+        A, B, up, nx, nu = self._A, self._B, self._up, self.nx, self.nu
+        for _ in range(periods):
+            xm, xn = self._xm, self._xn
+            for s in range(nx):
+                As, Bs, acc = A[s], B[s], 0.0
+                for t in range(nx):
+                    acc += As[t] * xm[t]
+                for j in range(nu):
+                    acc += Bs[j] * up[j]
+                xn[s] = acc
+            self._xm, self._xn = xn, xm
+
     def step(self, y_measured_pa, horizon):
         """One MPC step, Eq. 40 with Eq. 38. Real-time safe.
 
@@ -271,15 +287,7 @@ class GainLaw:
             u = hi[j] if u > hi[j] else lo[j] if u < lo[j] else u
             up[j] = u
             uabs[j] = u + u0[j]
-        xn, A, B = self._xn, self._A, self._B
-        for s in range(nx):
-            As, Bs, acc = A[s], B[s], 0.0
-            for t in range(nx):
-                acc += As[t] * xm[t]
-            for j in range(nu):
-                acc += Bs[j] * up[j]
-            xn[s] = acc
-        self._xm, self._xn = xn, xm
+        self.advance(1)                 # x_m(k+1) = A x_m + B u(k), the applied u
         return uabs[0] if nu == 1 else uabs
 
     def _step_siso(self, y_measured_pa, horizon):

@@ -1,9 +1,14 @@
 """The controller: the paper's inner loop for every chamber, one tick at a time.
 
 Every loop tick: velocity feed-forward (Sec. 5.4) on the measured piston velocity. Every
-N ticks (N = MPC period / loop period): one MPC step per chamber (Eqs. 37-40), its
-setpoint preview taken from the experiment's profile. In the cascade, the outer loop
-(:mod:`rtctl.control.isolation`) gives the setpoints instead, every tick, and a force
+MPC period (N loop ticks): one MPC step per chamber (Eqs. 37-40), its setpoint preview
+taken from the experiment's profile. The steps are scheduled by time, not by the tick's
+number alone: each chamber's step m is due at tick m N + its phase, and runs at the first
+tick at or after that (a late scan, a block, a missed tick make it late, never lost); for
+each period that passed without a step, the chamber's internal model moves on with the
+command the valve held (:meth:`GainLaw.advance`). With ``stagger``, the chambers' phases
+spread over the period, so that no tick carries every chamber's step. In the cascade, the
+outer loop (:mod:`rtctl.control.isolation`) gives the setpoints instead, every tick, and a force
 feed-forward; the MPC then holds the present setpoint over its horizon (no preview). The
 controller never touches hardware (ros2_control): it maps a Sample to valve commands.
 """
@@ -22,6 +27,7 @@ from rtctl.control.isolation import StrutIsolation
 from rtctl.control.linearize import ChamberModel
 from rtctl.control.mpc import MpcDesign
 from rtctl.control.profile import Profile
+from rtctl.control.qplaw import QpLaw, QpSettings, fallback_cause
 
 __all__ = ["ChamberPlan", "Controller", "OpenLoop", "velocity_feedforward"]
 
@@ -61,12 +67,21 @@ class Controller:
     du_max : optional move-rate limit per MPC step, V
     velocity_compensation : add the Sec. 5.4 feed-forward
     outer : the cascade's outer loop, which then gives the setpoints (``profiles`` unused)
+    stagger : spread the chambers' MPC steps over the N ticks of the period (chamber i's
+        phase ``i N // n`` ticks); each keeps its exact period
+    qp : with :class:`QpSettings`, every chamber's law is the constrained :class:`QpLaw`
+        (``mpc.solver: qp``), else the paper's :class:`GainLaw`
+    qp_timers : (solve, step) histograms (``add(us)``) for the QP's solve and step times
     """
+
+    #: fallbacks kept with their tick and cause (all are counted); beyond, only counted
+    QP_FALLBACKS_KEPT = 1000
 
     def __init__(self, plans: Sequence[ChamberPlan], profiles: Sequence[Profile | None],
                  limits_v: Sequence[tuple[float, float]], *, ticks_per_mpc: int, loop_period_s: float,
                  H: float, du_max: float | None, velocity_compensation: bool,
-                 preview_steps: int | None = None, outer: StrutIsolation | None = None) -> None:
+                 preview_steps: int | None = None, outer: StrutIsolation | None = None,
+                 stagger: bool = False, qp: QpSettings | None = None, qp_timers=(None, None)) -> None:
         self.names = [p.name for p in plans]
         self.profiles = list(profiles)
         self.outer = outer
@@ -74,8 +89,21 @@ class Controller:
         self.dt = float(loop_period_s)
         self.Ts = self.N * self.dt
         self.limits = [tuple(map(float, lim)) for lim in limits_v]
-        self.laws = [GainLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi,
-                             H=H, du_max=du_max) for p, (lo, hi) in zip(plans, self.limits)]
+        if qp is None:
+            self.laws = [GainLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi,
+                                 H=H, du_max=du_max) for p, (lo, hi) in zip(plans, self.limits)]
+        else:
+            self.laws = [QpLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi,
+                               H=H, du_max=du_max, qp=qp, solve_timer=qp_timers[0], step_timer=qp_timers[1])
+                         for p, (lo, hi) in zip(plans, self.limits)]
+        self.solver = "gain" if qp is None else "qp"
+        self.qp_timers = qp_timers
+        #: the QP's fallbacks to the gain law, the first QP_FALLBACKS_KEPT of them (all are
+        #: counted by the laws): tick, chamber index and DAQP exit flag, preallocated; entry j
+        #: is valid once qp_fallbacks_n > j (the main thread logs them as they come)
+        kept = self.QP_FALLBACKS_KEPT if qp is not None else 0
+        self.qp_fallback_tick, self.qp_fallback_chamber, self.qp_fallback_flag = [0] * kept, [0] * kept, [0] * kept
+        self.qp_fallbacks_n = 0
         self.horizons = [law.new_horizon() for law in self.laws]
         self.Hp = plans[0].design.Hp if plans else 0
         #: MPC steps of setpoint lookahead, 0..Hp (Eq. 37 sees r up to k+P, held beyond).
@@ -87,7 +115,51 @@ class Controller:
         self.u_mpc = [0.0] * n
         self.u_ff = [0.0] * n
         self.commands_v = [0.0] * n
-        self.mpc_steps = 0
+        #: each chamber's phase in ticks: its step m is due at tick m N + phase
+        self.phase = [(i * self.N) // n if stagger and n else 0 for i in range(n)]
+        self._next = list(self.phase)            # the tick of each chamber's next due step
+        self._m = [0] * n                        # the index of that step
+        self.mpc_steps = 0                       # steps run (chambers summed)
+        self.mpc_steps_late = 0                  # of those, run after their due tick
+        self.mpc_periods_skipped = 0             # periods that passed with no step (the model advanced)
+        self.last_tick = -1                      # the last tick computed
+
+    def mpc_steps_due(self, tick: int | None = None) -> int:
+        """MPC steps due up to and including ``tick`` (default: the last tick computed),
+        chambers summed: one per chamber per MPC period. Not real-time."""
+        tick = self.last_tick if tick is None else tick
+        return sum((tick - ph) // self.N + 1 for ph in self.phase if tick >= ph)
+
+    def mpc_counts(self) -> dict:
+        """``mpc_steps`` (run), ``mpc_steps_due`` (due by the last tick computed),
+        ``mpc_steps_late`` (run after their due tick) and ``mpc_periods_skipped`` (due steps
+        that a later one replaced: the loop missed a whole period; the model advanced over
+        it), chambers summed, for the summary and the status. ``mpc_steps +
+        mpc_periods_skipped == mpc_steps_due``. Not real-time."""
+        return {"mpc_steps": self.mpc_steps, "mpc_steps_due": self.mpc_steps_due(),
+                "mpc_steps_late": self.mpc_steps_late, "mpc_periods_skipped": self.mpc_periods_skipped}
+
+    def qp_counts(self, timings: bool = True) -> dict | None:
+        """The constrained law's figures for the summary and the status (None with the gain
+        law): steps solved, fallbacks to the gain law (and by cause), steps with a limit
+        active, the largest slack of the output band (Pa), the most iterations of a step,
+        and (``timings``) the solve / step time histograms' summaries (us; these scan the
+        histograms, so the status server leaves them out). Not real-time."""
+        if self.solver != "qp":
+            return None
+        laws = self.laws
+        causes: dict[str, int] = {}
+        for law in laws:
+            for flag, count in list(law.fallbacks_by_flag.items()):
+                key = fallback_cause(flag)
+                causes[key] = causes.get(key, 0) + count
+        solve, step = self.qp_timers
+        return {"steps": sum(law.steps for law in laws), "fallbacks": sum(law.fallbacks for law in laws),
+                "fallback_causes": causes, "constrained_steps": sum(law.constrained for law in laws),
+                "max_slack_pa": max((law.max_slack_pa for law in laws), default=0.0),
+                "max_iterations": max((law.max_iterations_used for law in laws), default=0),
+                "solve_us": solve.summary() if solve is not None and timings else None,
+                "step_us": step.summary() if step is not None and timings else None}
 
     def start(self, sample: Sample, applied_v: Sequence[float]) -> None:
         """Initialise every law at rest at the applied command, and fill Gamma(0). Not real-time."""
@@ -103,46 +175,50 @@ class Controller:
                 self.setpoint_pa[i] = outer.setpoint_pa[i]
                 hz.hold(self.setpoint_pa[i])
             self.u_mpc[i] = float(applied_v[i])
-        self.mpc_steps = 0
+        self._next = list(self.phase)
+        self._m = [0] * len(self.laws)
+        self.mpc_steps = self.mpc_steps_late = self.mpc_periods_skipped = 0
+        self.last_tick = -1
 
-    def _preview(self, hz, prof: Profile, m: int) -> None:
-        """Gamma(m) = [r(m+1) .. r(m+P), r(m+P) ...] over Hp MPC steps (Eq. 37). Real-time safe.
+    def _preview(self, hz, prof: Profile, m: int, t0: float = 0.0, shift: bool = True) -> None:
+        """Gamma(m) = [r(m+1) .. r(m+P), r(m+P) ...] over Hp MPC steps (Eq. 37), the steps at
+        ``t0 + m Ts`` (``t0``: the chamber's phase, s). Real-time safe.
 
-        With the full preview (P = Hp) this is the paper's shift register: one new value
-        per step. A shorter lookahead is rebuilt in place (P profile values per step).
+        With the full preview (P = Hp) and the previous step just before (``shift``), this is
+        the paper's shift register: one new value per step. Otherwise the window is rebuilt in
+        place (P profile values).
         """
         Ts, P = self.Ts, self.P
-        if P == self.Hp and m:
-            hz.push(prof.value((m + P) * Ts))                # r(k+Hp) shifted in
+        if P == self.Hp and m and shift:
+            hz.push(prof.value(t0 + (m + P) * Ts))           # r(k+Hp) shifted in
             return
         v = hz.values
-        r = prof.value(m * Ts)
+        r = prof.value(t0 + m * Ts)
         for j in range(self.Hp):
             if j < P:
-                r = prof.value((m + j + 1) * Ts)
+                r = prof.value(t0 + (m + j + 1) * Ts)
             v[j] = r
         hz.recount()
 
     def compute(self, tick: int, sample: Sample) -> list[float]:
-        """Valve commands for this tick (a list owned by the controller). Real-time safe."""
+        """Valve commands for this tick (a list owned by the controller). Real-time safe.
+
+        ``tick`` counts loop periods from the start (the loop's clock, late ticks included):
+        a chamber whose next step is due at or before it steps now.
+        """
+        self.last_tick = tick
         t = tick * self.dt
-        mpc_now = tick % self.N == 0
-        m = tick // self.N
         v = sample.velocity_m_s
         p = sample.pressures_pa
         outer = self.outer
         if outer is not None:
             outer.update(sample)                                  # the cascade's outer loop first
+        nxt = self._next
         for i, law in enumerate(self.laws):
             prof = self.profiles[i]
             sp = self.setpoint_pa[i] = prof.value(t) if outer is None else outer.setpoint_pa[i]
-            if mpc_now:
-                hz = self.horizons[i]
-                if outer is not None:
-                    hz.hold(sp)                                   # no preview of a feedback setpoint
-                elif m:
-                    self._preview(hz, prof, m)
-                self.u_mpc[i] = law.step(p[i], hz)
+            if tick >= nxt[i]:                                    # this chamber's MPC step is due
+                self._mpc_step(i, law, tick, p[i], sp, prof)
             ff = velocity_feedforward(self.vel_gain[i], v)
             if outer is not None:
                 ff += outer.ff_v[i]
@@ -150,9 +226,32 @@ class Controller:
             u = self.u_mpc[i] + ff
             self.u_ff[i] = ff
             self.commands_v[i] = lo if u < lo else hi if u > hi else u
-        if mpc_now:
-            self.mpc_steps += 1
         return self.commands_v
+
+    def _mpc_step(self, i: int, law: GainLaw, tick: int, y: float, sp: float, prof) -> None:
+        """Chamber i's due MPC step at ``tick``: the latest due one, the model first moved on
+        over any period that passed without a step. Real-time safe."""
+        N, ph = self.N, self.phase[i]
+        m = (tick - ph) // N                                      # the latest step due by now
+        skipped = m - self._m[i]
+        if skipped:                                               # periods with no step: the valve
+            law.advance(skipped)                                  # held its command meanwhile
+            self.mpc_periods_skipped += skipped
+        hz = self.horizons[i]
+        if self.outer is not None:
+            hz.hold(sp)                                           # no preview of a feedback setpoint
+        elif m:
+            self._preview(hz, prof, m, ph * self.dt, shift=not skipped)
+        self.u_mpc[i] = law.step(y, hz)
+        if self.solver == "qp" and law.last_fallback and self.qp_fallbacks_n < self.QP_FALLBACKS_KEPT:
+            j = self.qp_fallbacks_n
+            self.qp_fallback_tick[j], self.qp_fallback_chamber[j], self.qp_fallback_flag[j] = tick, i, law.last_exit
+            self.qp_fallbacks_n = j + 1                           # last: the entry is complete
+        self.mpc_steps += 1
+        if tick > m * N + ph:
+            self.mpc_steps_late += 1
+        self._m[i] = m + 1
+        self._next[i] = (m + 1) * N + ph
 
 
 class OpenLoop:
@@ -172,7 +271,22 @@ class OpenLoop:
         self.u_mpc = [0.0] * n
         self.u_ff = [0.0] * n
         self.commands_v = [0.0] * n
-        self.mpc_steps = 0
+        self.mpc_steps = self.mpc_steps_late = self.mpc_periods_skipped = 0   # no MPC
+
+    def mpc_steps_due(self, tick: int | None = None) -> int:
+        """No MPC step is ever due (the same face as :class:`Controller`)."""
+        return 0
+
+    solver = None
+    qp_fallbacks_n = QP_FALLBACKS_KEPT = 0
+
+    def qp_counts(self, timings: bool = True) -> None:
+        """None: the open loop runs no MPC."""
+        return None
+
+    def mpc_counts(self) -> dict:
+        """All zero: the open loop runs no MPC."""
+        return {"mpc_steps": 0, "mpc_steps_due": 0, "mpc_steps_late": 0, "mpc_periods_skipped": 0}
 
     def start(self, sample: Sample, applied_v: Sequence[float]) -> None:
         """Nothing to initialise. Not real-time."""

@@ -109,6 +109,7 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
             "fault": None if f is None else {"kind": f.kind, "cause": f.cause, "t_s": f.t_s, "tick": f.tick},
             "degraded": None if d is None else {"kind": d.kind, "cause": d.cause, "t_s": d.t_s, "tick": d.tick},
             "isolation": strut,
+            "qp": ctl.qp_counts(timings=False),            # None with the gain law
             "t_s": loop.tick * loop.period,
             "tick": loop.tick,
             "pressures_pa": dict(zip(names, pressures)),
@@ -119,7 +120,7 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
             "overruns": loop.overruns,
             "late_samples": loop.late_samples,
             "timing": {"wake_latency_us": histogram_summary(loop.wake),
-                       "compute_us": histogram_summary(loop.compute)},
+                       "compute_us": histogram_summary(loop.compute), **ctl.mpc_counts()},
             "experiment": experiment,
             "backend": backend,
         }
@@ -512,6 +513,12 @@ def format_status(s: dict) -> str:
     lines.append(f"late ticks {s.get('late_ticks')}   overruns {s.get('overruns')}   "
                  f"late samples {s.get('late_samples')}")
     t = s.get("timing") or {}
+    if t.get("mpc_steps_due"):
+        lines.append(f"MPC steps {t.get('mpc_steps')} of {t.get('mpc_steps_due')} due   late {t.get('mpc_steps_late')}")
+    qp = s.get("qp")
+    if qp:
+        lines.append(f"QP steps {qp.get('steps')}   limit active {qp.get('constrained_steps')}   "
+                     f"fallbacks {qp.get('fallbacks')}   largest slack {_f(qp.get('max_slack_pa'), '.0f')} Pa")
     lines.append(f"{'timing us':<14} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>9}")
     for label, key in (("wake latency", "wake_latency_us"), ("compute", "compute_us")):
         h = t.get(key) or {}

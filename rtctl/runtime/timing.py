@@ -17,18 +17,21 @@ now = time.monotonic
 
 
 class Histogram:
-    """Durations in microseconds, 1 us bins up to ``max_us``; exact max; allocation-free add."""
+    """Durations in microseconds, bins of ``resolution_us`` (1 us) up to ``max_us``; exact
+    max; allocation-free add."""
 
-    def __init__(self, max_us: int = 20000) -> None:
-        self.bins = [0] * (max_us + 1)
+    def __init__(self, max_us: int = 20000, resolution_us: float = 1.0) -> None:
+        self.res = float(resolution_us)
+        self.nbins = int(round(max_us / self.res))
+        self.bins = [0] * (self.nbins + 1)
         self.max_us = max_us
         self.count = 0
         self.max = 0.0
 
     def add(self, us: float) -> None:
         """Count one duration (us). Real-time safe."""
-        i = int(us) if us > 0 else 0
-        self.bins[i if i < self.max_us else self.max_us] += 1
+        i = int(us / self.res) if us > 0 else 0
+        self.bins[i if i < self.nbins else self.nbins] += 1
         self.count += 1
         if us > self.max:
             self.max = us
@@ -41,7 +44,7 @@ class Histogram:
         for i, c in enumerate(self.bins):
             seen += c
             if seen >= need and c:
-                return self.max if i == self.max_us else min(float(i) + 0.5, self.max)
+                return self.max if i == self.nbins else min((i + 0.5) * self.res, self.max)
         return self.max
 
     def summary(self) -> dict[str, float]:

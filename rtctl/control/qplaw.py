@@ -1,0 +1,279 @@
+"""The constrained MPC law (``mpc.solver: qp``): Eq. 28 solved with the limits inside, by DAQP.
+
+The paper's law (:class:`rtctl.control.gainlaw.GainLaw`) is the unconstrained optimum of
+Eq. 28 (Eq. 30's gain), then rate-limited and clipped: cheap, and wrong exactly when a limit
+binds, since the clipped first move is not the constrained optimum and nothing in it knows
+the pressure limits. :class:`QpLaw` solves, every MPC step, over the Hu moves dU::
+
+    minimise   (T - Theta dU)' Q (T - Theta dU) + dU' R dU          (Eq. 28)
+    T        = Gamma(k) - Y0 - Y_f'                                   (Eq. 38's free response)
+    subject to u_min <= u(k-1) + du(k) + ... + du(k+j) <= u_max      (j < Hu: the valve's range)
+               |du(k+j)| <= du_max                                    (mpc.max_move_v)
+               y_min - s <= Y0 + Y_f' + Theta dU <= y_max + s         (every step of Hp; soft: s >= 0)
+
+with the same model, model-error correction (Eqs. 38-44), horizon (preview) and, in the
+controller, velocity feed-forward as the gain law. With no limit active it is the gain law
+exactly (the same optimum). The output limits are soft: a slack ``s`` whose cost is
+``slack_weight`` times a tracking error of the same size at the horizon's heaviest weight
+(``alpha**(Hp-1) q``), so the problem is always feasible (the input limits hold at du = 0,
+since u(k-1) is within them).
+
+DAQP (a dual active-set solver for small dense QPs, https://darnstrom.github.io/daqp/) is
+set up once, before the loop: the Hessian ``Theta' Q Theta + R`` and the constraint matrix
+never change, so its factorisation is reused and every step only updates the linear term
+and the bounds; each solve starts from the previous step's active set (warm start), with an
+iteration cap. A step that fails (or hits the cap) falls back to the gain law's clipped
+command for that step; the fallbacks are counted (and the controller logs them).
+
+Real-time: the step works in arrays allocated once (numpy ``out=``); what it allocates is
+DAQP's (its solution and dual vectors, returned by the binding).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl.control.gainlaw import GainLaw
+from rtctl.control.mpc import MpcDesign, _vec
+
+__all__ = ["QpSettings", "QpLaw", "DAQP_EXIT", "daqp_missing", "fallback_cause"]
+
+#: DAQP's exit flags (daqp/include/constants.h): > 0 solved, < 0 failed.
+DAQP_EXIT = {1: "optimal", 2: "soft_optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+             -4: "iteration_limit", -5: "nonconvex", -6: "initial_infeasible", -7: "time_limit",
+             -8: "unsupported"}
+#: the cause of a fallback that never reached DAQP: the reading was not a number
+NOT_FINITE = 0
+
+
+def fallback_cause(flag: int) -> str:
+    """The name of a fallback's cause: DAQP's exit, or ``not_finite`` (flag 0)."""
+    return "not_finite" if flag == NOT_FINITE else DAQP_EXIT.get(flag, f"exit_{flag}")
+_INF = 1e30           # DAQP's infinity
+_SOFT = 8             # DAQP's sense flag of a soft constraint
+_NOW = time.perf_counter_ns
+_count_nonzero = np.count_nonzero
+_max = np.maximum.reduce          # without ndarray.max's Python wrapper
+
+
+def daqp_missing() -> str | None:
+    """None if the ``daqp`` package imports, else one line saying how to install it."""
+    try:
+        import daqp  # noqa: F401
+    except ImportError as exc:
+        return f"mpc.solver: qp needs the daqp package, which is not installed ({exc}): pip install daqp"
+    return None
+
+
+@dataclass(frozen=True)
+class QpSettings:
+    """What the QP adds to the gain law's settings (SI).
+
+    y_min_pa, y_max_pa : the band the predicted pressures must keep (Pa, absolute; soft)
+    slack_weight : the slack's cost over a tracking error of the same size at the
+        horizon's heaviest weight (dimensionless, > 0)
+    max_iterations : DAQP's iteration cap per step (>= 1)
+    """
+
+    y_min_pa: float
+    y_max_pa: float
+    slack_weight: float = 1.0e4
+    max_iterations: int = 100
+
+
+class QpLaw(GainLaw):
+    """One loop's constrained MPC step (Eq. 28 with the limits), the :class:`GainLaw`'s face.
+
+    Parameters as :class:`GainLaw`, plus ``qp`` (:class:`QpSettings`), and ``solve_timer`` /
+    ``step_timer``: objects with ``add(us)`` that receive each step's solve time (DAQP's own
+    clock) and the whole step's (wall, from the reading to the command), or None.
+
+    After each :meth:`step`: ``last_exit`` (DAQP's exit flag; 0 for a fallback that did not
+    reach DAQP), ``last_fallback`` (bool), ``last_slack_pa`` (the largest predicted excursion
+    beyond the output band, Pa), ``last_active`` (whether any constraint is active); counts
+    ``steps``, ``fallbacks``, ``constrained``; ``max_slack_pa``, ``max_iterations_used``.
+    """
+
+    def __init__(self, design: MpcDesign, *, u0, y0, u_min, u_max, qp: QpSettings, H=1.0, du_max=None,
+                 solve_timer=None, step_timer=None, fast_path=True):
+        super().__init__(design, u0=u0, y0=y0, u_min=u_min, u_max=u_max, H=H, du_max=du_max,
+                         fast_path=fast_path)
+        import daqp   # here: the gain law never maps it
+
+        self._fallback_step = self.step       # the gain law's step (its SISO fast path if it has one)
+        self.step = self._step_qp
+        d, nu, ny, Hp, Hu = design, self.nu, self.ny, design.Hp, design.Hu
+        if not (qp.y_min_pa < qp.y_max_pa):
+            raise ValueError(f"the output band must have y_min < y_max, got {qp.y_min_pa!r}, {qp.y_max_pa!r}")
+        if not (qp.slack_weight > 0 and math.isfinite(qp.slack_weight)):
+            raise ValueError(f"slack_weight must be a finite number > 0, got {qp.slack_weight!r}")
+        self.qp, self.solve_timer, self.step_timer = qp, solve_timer, step_timer
+        n, nx, Hpy = Hu * nu, self.nx, Hp * ny
+        Theta, Q, R = (np.asarray(x, float) for x in (d.Theta, d.Q, d.R))
+        self._Hq = Theta.T @ Q @ Theta + R                       # Eq. 28's Hessian (/2)
+        E = Theta.T @ Q                                          # f = -E T
+        model = daqp.Model()
+        # A soft row's slack s (Pa) costs s^2 / (2 rho) in DAQP's objective, which is Eq. 28's
+        # cost / 2; rho per row (Model.soft_weights, in the row's own units: measured, DAQP
+        # normalises rows internally and rescales these weights with them). slack_weight x the
+        # heaviest tracking weight: rho = 1 / (slack_weight q_max).
+        self._rho_soft = 1.0 / (qp.slack_weight * float(np.max(np.diag(Q))))
+        self._c = c = 1.0                                       # output rows in Pa, unscaled
+        Lc = np.kron(np.tril(np.ones((Hu, Hu))), np.eye(nu))    # u(k+j) - u(k-1), j < Hu
+        self._A_qp = A = np.vstack([Lc, c * Theta])             # the constraint rows (fixed)
+        m = n + A.shape[0]                                      # DAQP: n simple bounds, then A's rows
+        # Everything a step hands DAQP is linear in z = [x_m; u(k-1); y - y_m; 1; Gamma] (deviations
+        # but Gamma, absolute), so one product G z fills it: buf = [bupper (m) | blower (m) | f (n)].
+        #   free response, Eq. 38:  Y = Y0 + Psi x_m + Upsilon u(k-1) + 1 (x) H (y - y_m) = M z
+        #   f = -Theta' Q (Gamma - Y) = E M z - E Gamma
+        #   valve rows: u_min - u0 - u(k-1) <= Lc dU <= u_max - u0 - u(k-1)
+        #   output rows (soft): y_min - Y <= Theta dU <= y_max - Y
+        #   move bounds: |du| <= du_max (constants)
+        Hv = np.array(_vec("H", H, ny))
+        iu, ie, i1, ig = nx, nx + nu, nx + nu + ny, nx + nu + ny + 1
+        nz = ig + Hpy
+        M = np.zeros((Hpy, nz))
+        M[:, :iu], M[:, iu:ie], M[:, ie:i1] = d.Psi, d.Upsilon, np.kron(np.ones((Hp, 1)), np.diag(Hv))
+        M[:, i1] = np.tile(self.y0, Hp)
+        # The band limits the best estimate of the pressures, y_m + (y - y_m): the whole model
+        # error, whatever H (with H < 1 the tracking keeps only part of it; the band must not).
+        Mb = M.copy()
+        Mb[:, ie:i1] = np.kron(np.ones((Hp, 1)), np.eye(ny))
+        G = np.zeros((2 * m + n, nz))
+        dmax = np.tile([min(x, _INF) for x in self._dmax], Hu)
+        G[:n, i1], G[m:m + n, i1] = dmax, -dmax                              # move bounds
+        U = np.kron(np.ones((Hu, 1)), np.eye(nu))                            # u(k-1) on every valve row
+        G[n:2 * n, iu:ie], G[n:2 * n, i1] = -U, np.tile(self._hi, Hu)
+        G[m + n:m + 2 * n, iu:ie], G[m + n:m + 2 * n, i1] = -U, np.tile(self._lo, Hu)
+        G[2 * n:m] = -c * Mb
+        G[2 * n:m, i1] += c * qp.y_max_pa
+        G[m + 2 * n:2 * m] = -c * Mb
+        G[m + 2 * n:2 * m, i1] += c * qp.y_min_pa
+        G[2 * m:] = E @ M
+        G[2 * m:, ig:] = -E
+        self._G = np.ascontiguousarray(G)
+        self._z = np.zeros(nz)
+        self._z[i1] = 1.0
+        self._iu, self._ie, self._ig = iu, ie, ig
+        self._buf = np.zeros(2 * m + n)
+        self._bu, self._bl, self._f = self._buf[:m], self._buf[m:2 * m], self._buf[2 * m:]
+        self._bu_y, self._bl_y = self._bu[2 * n:], self._bl[2 * n:]
+        self._sense = np.zeros(m, dtype=np.int32)
+        self._sense[2 * n:] = _SOFT                                          # the output rows
+        self._soft0 = 2 * n                                                  # the first output row in lam
+        self._cTheta = np.ascontiguousarray(c * Theta)
+        self._pred, self._Y, self._Y2 = np.zeros(Hpy), np.zeros(Hpy), np.zeros(Hpy)
+        self._siso = nx == nu == 1
+        self._a, self._b = float(self._A[0][0]), float(self._B[0][0])
+        np.dot(self._G, self._z, out=self._buf)                              # a valid problem for setup
+        exitflag, _ = model.setup(self._Hq, self._f, A, self._bu, self._bl, self._sense)
+        if exitflag < 0:
+            raise ValueError(f"DAQP could not set up the QP of this design (exit {exitflag}: "
+                             f"{DAQP_EXIT.get(exitflag, 'unknown')}): the weights q, alpha, rho are too far apart")
+        rho = np.full(m, self._rho_soft)                         # (only the soft rows use theirs)
+        model.soft_weights(rho_l=rho, rho_u=rho)
+        model.settings = {"iter_limit": int(qp.max_iterations)}
+        self._model = model
+        self.steps = self.fallbacks = self.constrained = 0
+        #: fallbacks by DAQP exit flag (NOT_FINITE for a reading that was not a number); the
+        #: keys are the few flags of DAQP_EXIT, so it stops growing at once
+        self.fallbacks_by_flag: dict[int, int] = {}
+        self.max_slack_pa, self.max_iterations_used = 0.0, 0
+        self.last_exit, self.last_fallback, self.last_slack_pa, self.last_active = 0, False, 0.0, False
+        self.last_iterations, self.last_dU = 0, None
+
+    def _step_qp(self, y_measured_pa, horizon):
+        """One constrained MPC step (Eq. 28 with the limits), or the gain law's on a failed
+        solve. Same contract as :meth:`GainLaw.step`. Real-time safe but for DAQP's own
+        result arrays."""
+        t0 = _NOW()
+        nu, ny = self.nu, self.ny
+        xm, up, C, y0, z = self._xm, self._up, self._C, self.y0, self._z
+        nx, iu, ie = self.nx, self._iu, self._ie
+        for s in range(nx):
+            z[s] = xm[s]
+        for j in range(nu):
+            z[iu + j] = up[j]
+        bad = False
+        for o in range(ny):                                    # e = y - y_m (Eq. 43 sign erratum)
+            acc = (y_measured_pa if ny == 1 else y_measured_pa[o]) - y0[o]
+            Co = C[o]
+            for s in range(nx):
+                acc -= Co[s] * xm[s]
+            z[ie + o] = acc
+            bad = bad or acc - acc != 0.0                      # NaN or inf
+        if bad:                                                # a NaN reading: the gain law's step
+            return self._fall_back(y_measured_pa, horizon, NOT_FINITE, t0)  # propagates it as ever
+        v, ig = horizon.values, self._ig
+        for i in range(len(v)):                                # Gamma(k), Eq. 37 (no temporary)
+            z[ig + i] = v[i]
+        np.dot(self._G, z, out=self._buf)                      # bounds and f, all at once (see __init__)
+        model = self._model
+        model.update(f=self._f, bupper=self._bu, blower=self._bl)
+        x, _, flag, info = model.solve()
+        if self.solve_timer is not None:
+            self.solve_timer.add(info["solve_time"] * 1e6)
+        self.last_iterations = it = info["iterations"]
+        if it > self.max_iterations_used:
+            self.max_iterations_used = it
+        if flag < 0 or x[0] != x[0]:                           # (a solved QP of finite data is finite)
+            model.update(sense=self._sense)                    # forget the failed active set
+            return self._fall_back(y_measured_pa, horizon, flag, t0)
+        self.last_exit, self.last_fallback, self.last_dU = flag, False, x
+        lam = info["lam"]
+        active = bool(_count_nonzero(lam))
+        self.last_active = active
+        self.steps += 1
+        if active:
+            self.constrained += 1
+        sl = 0.0
+        if active and _count_nonzero(lam[self._soft0:]):       # an output row is active: its slack
+            pred, Y = self._pred, self._Y                      # (an inactive soft row has none)
+            np.dot(self._cTheta, x, out=pred)
+            np.subtract(pred, self._bu_y, out=Y)               # above the band (scaled)...
+            np.subtract(self._bl_y, pred, out=self._Y2)        # ...below it
+            np.maximum(Y, self._Y2, out=Y)
+            sl = _max(Y)
+            sl = sl / self._c if sl > 0.0 else 0.0
+        self.last_slack_pa = sl
+        if sl > self.max_slack_pa:
+            self.max_slack_pa = sl
+        lo, hi, dmax, uabs, u0 = self._lo, self._hi, self._dmax, self._u, self.u0
+        for j in range(nu):                                    # the hard limits exactly (DAQP's primal_tol)
+            dj, dm = float(x[j]), dmax[j]
+            u = up[j] + (dm if dj > dm else -dm if dj < -dm else dj)
+            u = hi[j] if u > hi[j] else lo[j] if u < lo[j] else u
+            up[j] = u
+            uabs[j] = u + u0[j]
+        if self._siso:                                         # x_m(k+1) = A x_m + B u(k)
+            xm[0] = self._a * xm[0] + self._b * up[0]
+        else:
+            self.advance(1)
+        if self.step_timer is not None:
+            self.step_timer.add((_NOW() - t0) * 1e-3)
+        return uabs[0] if nu == 1 else uabs
+
+    def reset(self, u_applied_volts, y_pa):
+        """As :meth:`GainLaw.reset`, with u(k-1) brought inside the valve limits: the QP's
+        valve rows hold at du = 0 only from inside (the gain law clips its first command the
+        same way). Not real-time safe."""
+        super().reset(u_applied_volts, y_pa)
+        for j in range(self.nu):
+            self._up[j] = min(max(self._up[j], self._lo[j]), self._hi[j])
+            self._u[j] = self._up[j] + self.u0[j]
+
+    def _fall_back(self, y_measured_pa, horizon, flag, t0):
+        """This step is the gain law's (the clipped unconstrained optimum), counted by cause."""
+        self.steps += 1
+        self.fallbacks += 1
+        self.fallbacks_by_flag[flag] = self.fallbacks_by_flag.get(flag, 0) + 1
+        self.last_exit, self.last_fallback, self.last_active, self.last_slack_pa = flag, True, False, 0.0
+        self.last_dU = None
+        u = self._fallback_step(y_measured_pa, horizon)
+        if self.step_timer is not None:
+            self.step_timer.add((_NOW() - t0) * 1e-3)
+        return u

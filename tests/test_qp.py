@@ -1,0 +1,357 @@
+"""The constrained MPC law (issue 12, ``mpc.solver: qp``): Eq. 28 solved by DAQP with the valve,
+move and pressure limits inside.
+
+- with no limit active it is the paper's gain law, step for step (one fast-sim run, both laws
+  computed from the same state at every MPC step);
+- on a saturated run every constraint holds on every step: the valve range, the move limit,
+  and the predicted pressures within the band plus the slack the law reports;
+- a solver that fails (the iteration cap) falls back to the gain law's command, is counted in
+  summary.json and written to events.jsonl;
+- ``limit_qp.yaml`` and its full-preview twin run to the end below limits.max_pressure, where
+  the gain law with the full preview trips.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtctl.assemble import backend_for, controller_for, safety_for
+from rtctl.config import load_rig
+from rtctl.control.gainlaw import GainLaw
+from rtctl.control.qplaw import QpLaw
+from rtctl.experiment import load_experiment
+from rtctl.plant import plan
+from rtctl.runtime.loop import Loop, LoopSettings
+from rtctl.runtime.record import read_run_data
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+EXPS = ROOT / "config" / "experiments"
+P = 98066.5
+
+
+def loop_for(tmp_path: Path, body: str, duration: float) -> Loop:
+    """A fast-sim loop of config/sim.yaml with the experiment ``body`` (no recorder)."""
+    exp_path = tmp_path / "exp.yaml"
+    exp_path.write_text(f"kind: experiment\nname: qp-test\nrig: {SIM}\nduration_s: {duration}\nstart_at: work_point\n"
+                        + body)
+    exp = load_experiment(exp_path, load_rig(SIM))
+    plans = plan(exp.rig)
+    sc = exp.rig.safety
+    loop = Loop(backend_for(exp, plans, fast=True), controller_for(exp, plans), safety_for(exp.rig), None,
+                LoopSettings(rate_hz=exp.rig.loop.rate_hz, duration_s=duration, vent_until_pa=sc.vent_until,
+                             vent_timeout_s=2.0))
+    loop.backend.open()
+    return loop
+
+
+def snapshot(law: GainLaw):
+    return list(law._xm), list(law._up), list(law._u)
+
+
+def restore(law: GainLaw, snap) -> None:
+    law._xm[:], law._up[:], law._u[:] = (list(x) for x in snap)
+
+
+def shadowed(law: QpLaw, rows: list):
+    """Wrap ``law.step``: at every MPC step, the gain law's command from the same state first
+    (state restored), then the QP's; both kept in ``rows``."""
+    qp_step = law.step
+
+    def step(y, horizon):
+        snap = snapshot(law)
+        u_gain = GainLaw.step(law, y, horizon)          # the paper's law, general path
+        restore(law, snap)
+        u0_prev = snap[1][0] + law.u0[0]
+        u_qp = qp_step(y, horizon)
+        rows.append((u_gain, u_qp, law.last_active, law.last_fallback, u0_prev, law.last_slack_pa,
+                     snap, y, list(horizon.values), None if law.last_dU is None else np.array(law.last_dU)))
+        return u_qp
+
+    law.step = step
+
+
+STEPS_SMALL = """mpc: {solver: qp}
+setpoints:
+  all:
+    - hold: {duration_s: 1}
+    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 2}
+    - step: {to: 4.3 kgf/cm2 gauge, duration_s: 2}
+"""
+
+
+def test_with_no_limit_active_the_qp_is_the_gain_law_on_every_step(tmp_path):
+    loop = loop_for(tmp_path, STEPS_SMALL, 5.0)
+    ctl = loop.controller
+    assert ctl.solver == "qp" and all(isinstance(law, QpLaw) for law in ctl.laws)
+    rows = {i: [] for i in range(len(ctl.laws))}
+    for i, law in enumerate(ctl.laws):
+        shadowed(law, rows[i])
+    loop.run()
+    assert loop.end_reason == "completed"
+    for i, r in rows.items():
+        assert len(r) == 100                               # 5 s of 50 ms steps
+        assert not any(x[2] for x in r), "a limit was active: the run must stay inside every limit"
+        assert not any(x[3] for x in r)                    # no fallback
+        diff = max(abs(x[0] - x[1]) for x in r)
+        assert diff <= 1e-6, f"chamber {i}: QP and gain law differ by {diff:.3g} V"
+    # ...and the commands moved: a run that held still would pass trivially
+    assert max(x[1] for x in rows[0]) - min(x[1] for x in rows[0]) > 0.05
+
+
+SATURATED = """mpc: {solver: qp, preview_steps: 16, max_move_v: 1.5}
+setpoints:
+  all:
+    - hold: {duration_s: 1}
+    - step: {to: 5.7 kgf/cm2 gauge, duration_s: 3}
+    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 3}
+    - step: {to: 5.6 kgf/cm2 gauge, duration_s: 3}
+"""
+
+
+def test_on_a_saturated_run_every_constraint_holds_on_every_step(tmp_path):
+    """Every step's solution (all Hu moves, not only the applied one, which the law clips
+    anyway) keeps the valve range and the move limit, and its predicted pressures, rebuilt
+    here from the design, stay within the band plus the reported slack, and that slack is
+    small: the band really holds. The band binds on many steps."""
+    loop = loop_for(tmp_path, SATURATED, 10.0)
+    ctl = loop.controller
+    rows = {i: [] for i in range(len(ctl.laws))}
+    for i, law in enumerate(ctl.laws):
+        shadowed(law, rows[i])
+    peaks = [0.0, 0.0]
+    orig_read = loop.backend.read
+
+    def read():
+        s = orig_read()
+        for i, p in enumerate(s.pressures_pa):
+            peaks[i] = max(peaks[i], p)
+        return s
+
+    loop.backend.read = read
+    loop.run()
+    assert loop.end_reason == "completed" and loop.safety.fault is None
+    lim = load_rig(SIM).limits
+    band_top = lim.max_pressure - 0.1 * P                  # mpc.qp.pressure_margin's default
+    at_band = 0
+    for i, law in enumerate(ctl.laws):
+        lo, hi = ctl.limits[i]
+        d = law.design
+        for u_gain, u_qp, act, fb, u_prev, slack, snap, y, gamma, dU in rows[i]:
+            assert not fb
+            xm, up = np.array(snap[0]), np.array(snap[1])
+            e = y - law.y0[0] - float(d.C[0] @ xm)          # the band takes the whole model error
+            pred = law.y0[0] + d.Psi @ xm + d.Upsilon @ up + e + d.Theta @ dU
+            assert slack < 50.0                                          # Pa: a hard band in effect
+            assert pred.max() <= band_top + slack + 1.0, (pred.max() - band_top, slack)
+            assert pred.min() >= lim.min_pressure - slack - 1.0
+            at_band += pred.max() > band_top - 100.0
+            cum = up[0] + np.cumsum(dU) + law.u0[0]                      # u over the Hu moves
+            assert np.all(cum >= lo - 1e-6) and np.all(cum <= hi + 1e-6)
+            assert np.all(np.abs(dU) <= 1.5 + 1e-6)                      # mpc.max_move_v
+    assert at_band > 20                                    # the pressure band really bound
+    assert max(peaks) < lim.max_pressure                   # and the rig never reached the safety limit
+    # The gain law, from the same states, would have commanded otherwise
+    assert max(abs(x[0] - x[1]) for r in rows.values() for x in r) > 0.1
+    assert isinstance(ctl.qp_counts()["constrained_steps"], int)       # a JSON number, not a numpy one
+
+
+def mimo_design():
+    """Two valves, two outputs, two MPC periods of dead time (nx 6): the layouts that the
+    first-order chambers never exercise."""
+    from rtctl.control.mpc import design_mpc
+
+    A = np.array([[-1.0, 0.3], [0.2, -2.0]])
+    B = np.array([[1e4, 2e3], [1e3, 8e3]])
+    return design_mpc(A, B, np.eye(2), Ts=0.05, Hp=8, Hu=3, q=[1e-9, 2e-9], alpha=1.5, rho=1.0, dead_time_steps=2)
+
+
+def test_mimo_with_dead_time_equals_the_gain_law_unconstrained_and_keeps_tight_limits():
+    from rtctl.control.qplaw import QpSettings
+
+    d = mimo_design()
+    assert d.A.shape == (6, 6) and d.B.shape[1] == 2 and d.C.shape[0] == 2
+    kw = dict(u0=[5.0, 4.0], y0=[3e5, 2.5e5], H=[1.0, 0.5])
+    rng = np.random.default_rng(1)
+    q = QpLaw(d, u_min=[-1e3, -1e3], u_max=[1e3, 1e3], qp=QpSettings(-1e9, 1e9), **kw)
+    g = GainLaw(d, u_min=[-1e3, -1e3], u_max=[1e3, 1e3], fast_path=False, **kw)
+    hq, hg = q.new_horizon(), g.new_horizon()
+    for _ in range(30):
+        y = [3e5 + rng.normal() * 2e3, 2.5e5 + rng.normal() * 2e3]
+        r = [3e5 + rng.normal() * 5e3, 2.5e5 + rng.normal() * 5e3]
+        hq.push(r)
+        hg.push(r)
+        uq, ug = list(q.step(y, hq)), list(g.step(y, hg))
+        assert not q.last_active and not q.last_fallback
+        assert max(abs(a - b) for a, b in zip(uq, ug)) < 1e-6
+    lo, hi, dm, band = [4.0, 3.0], [6.0, 5.0], [0.3, 0.2], (2.9e5, 3.05e5)
+    q = QpLaw(d, u_min=lo, u_max=hi, du_max=dm, qp=QpSettings(*band), **kw)
+    hq, active = q.new_horizon(), 0
+    for k in range(40):
+        y = [3e5 + rng.normal() * 3e3, 2.5e5 + rng.normal() * 3e3]
+        hq.push([3.2e5, 2.7e5] if k % 20 < 10 else [2.8e5, 2.3e5])
+        xm, up = np.array(q._xm), np.array(q._up)
+        q.step(y, hq)
+        assert not q.last_fallback
+        active += q.last_active
+        dU = np.asarray(q.last_dU)
+        cum = np.tile(up, d.Hu) + np.kron(np.tril(np.ones((3, 3))), np.eye(2)) @ dU + np.tile(kw["u0"], 3)
+        assert np.all(cum <= np.tile(hi, 3) + 1e-6) and np.all(cum >= np.tile(lo, 3) - 1e-6)
+        assert np.all(np.abs(dU) <= np.tile(dm, 3) + 1e-6)
+        e = np.array(y) - np.array(kw["y0"]) - d.C @ xm
+        Y = np.tile(kw["y0"], d.Hp) + d.Psi @ xm + d.Upsilon @ up + np.tile(e, d.Hp) + d.Theta @ dU
+        excess = max((Y - band[1]).max(), (band[0] - Y).max(), 0.0)
+        assert excess == pytest.approx(q.last_slack_pa, rel=1e-3, abs=1e-3)
+    assert active > 10
+
+
+def test_a_nan_reading_falls_back_and_a_failed_solve_does_not_spoil_the_next():
+    from rtctl.control.mpc import design_mpc, first_order_ss
+    from rtctl.control.qplaw import QpSettings
+
+    A, B, C = first_order_ss(2.22 * P, 0.7191)
+    d = design_mpc(A, B, C, Ts=0.05, Hp=16, Hu=3, q=1.5 / P**2, alpha=2.0, rho=1.0)
+    y0 = 101325.0 + 4.4 * P
+    mk = lambda: QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=QpSettings(y0 - P, y0 + 0.2 * P))
+    law = mk()
+    hz = law.new_horizon(y0 + 0.5 * P)
+    assert math.isnan(law.step(math.nan, hz)) and law.last_fallback and law.fallbacks_by_flag == {0: 1}
+    # one step capped at 1 iteration (fails), then the cap back: the next steps are a fresh law's
+    a, b = float(d.A[0, 0]), float(d.B[0, 0])
+    law, ref = mk(), mk()
+    hz, hr, y, yr = law.new_horizon(y0 + 0.5 * P), ref.new_horizon(y0 + 0.5 * P), y0, y0
+    law._model.settings = {"iter_limit": 1}
+    u = law.step(y, hz)
+    assert law.last_fallback and law.last_exit == -4
+    u_ref_gain = GainLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0).step(y, hr)
+    assert u == pytest.approx(u_ref_gain, abs=1e-9)          # the fallback is the gain law's command
+    law._model.settings = {"iter_limit": 100}
+    ref._xm[:], ref._up[:] = law._xm, law._up                # the same state from here on
+    hr = ref.new_horizon(y0 + 0.5 * P)
+    for _ in range(50):
+        y = y0 + a * (y - y0) + b * (u - 6.0)
+        u, ur = law.step(y, hz), ref.step(y, hr)
+        assert not law.last_fallback and u == pytest.approx(ur, abs=1e-9)
+
+
+def run_cli(exp: Path, out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rtctl", "run", "--sim", "--fast", "--experiment", str(exp),
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+
+
+def test_a_failed_solve_falls_back_to_the_gain_law_counted_and_logged(tmp_path):
+    """The iteration cap at 1: no step can finish, each falls back. With the full preview the
+    gain law trips the pressure limit: the fallback run trips exactly as the gain law run does."""
+    text = (EXPS / "limit_qp_full_preview.yaml").read_text()
+    exp = tmp_path / "capped.yaml"
+    exp.write_text(text.replace("  solver: qp\n", "  solver: qp\n  qp: {max_iterations: 1}\n")
+                   .replace("name: limit-qp-full-preview", "name: capped") + f"rig: {SIM}\n")
+    gain = tmp_path / "gain.yaml"
+    gain.write_text((EXPS / "limit_gain_full_preview.yaml").read_text() + f"rig: {SIM}\n")
+    p1, p0 = run_cli(exp, tmp_path / "capped"), run_cli(gain, tmp_path / "gain")
+    s1 = json.loads((tmp_path / "capped" / "summary.json").read_text())
+    s0 = json.loads((tmp_path / "gain" / "summary.json").read_text())
+    assert s0["qp"] is None
+    qp = s1["qp"]
+    assert qp["fallbacks"] == qp["steps"] == s1["timing"]["mpc_steps"] > 0
+    assert qp["fallback_causes"] == {"iteration_limit": qp["fallbacks"]}
+    assert all(type(qp[k]) is int for k in ("steps", "fallbacks", "constrained_steps", "max_iterations"))
+    events = [json.loads(ln) for ln in (tmp_path / "capped" / "events.jsonl").read_text().splitlines()]
+    fb = [e for e in events if e["event"] == "qp_fallback"]
+    assert len(fb) == qp["fallbacks"] and {e["chamber"] for e in fb} == {"upper", "lower"}
+    assert fb[0]["cause"] == "iteration_limit" and fb[0]["level"] == "warning"
+    assert f"{qp['fallbacks']} fallbacks to the gain law" in p1.stdout
+    # the fallback is the gain law's command: the same trip, at the same tick
+    assert p0.returncode == p1.returncode == 3                 # a run that ended on a fault
+    assert [f["kind"] for f in s1["faults"]] == [f["kind"] for f in s0["faults"]] == ["over_pressure"]
+    assert s1["faults"][0]["t_s"] == pytest.approx(s0["faults"][0]["t_s"], abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["limit_qp", "limit_qp_full_preview"])
+def test_limit_qp_runs_to_the_end_below_the_pressure_limit(tmp_path, name):
+    out = tmp_path / name
+    proc = run_cli(EXPS / f"{name}.yaml", out)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["end_reason"] == "completed" and not s["faults"]
+    d = read_run_data(out / "data.tdms")
+    lim = load_rig(SIM).limits
+    for n in ("upper", "lower"):
+        assert np.nanmax(d[f"{n}.pressure_pa"]) < lim.max_pressure
+    qp = s["qp"]
+    assert qp["fallbacks"] == 0 and qp["steps"] == s["timing"]["mpc_steps"]
+    assert 0 < qp["constrained_steps"] < qp["steps"]        # the valve saturates in the big steps
+    for key in ("solve_us", "step_us"):
+        assert 0 < qp[key]["p50"] <= qp[key]["p99"] and math.isfinite(qp[key]["p99"])
+
+
+def test_the_gain_law_with_the_full_preview_trips_where_the_qp_does_not(tmp_path):
+    proc = run_cli(EXPS / "limit_gain_full_preview.yaml", tmp_path / "g")
+    assert proc.returncode == 3                                  # ended on a fault
+    s = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert s["faults"][0]["kind"] == "over_pressure"
+
+
+def test_check_refuses_qp_without_daqp(tmp_path):
+    """Without the package (hidden from the import), one line naming the key and the install."""
+    exp = tmp_path / "e.yaml"
+    exp.write_text((EXPS / "limit_qp.yaml").read_text() + f"rig: {SIM}\n")
+    hide = tmp_path / "hide"
+    hide.mkdir()
+    (hide / "daqp.py").write_text("raise ImportError('No module named daqp')\n")
+    env = {**__import__("os").environ}
+    env["PYTHONPATH"] = f"{hide}:{env.get('PYTHONPATH', '')}"
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
+    assert "mpc.solver" in lines[0] and "pip install daqp" in lines[0]
+    ok = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
+                        timeout=120)
+    assert ok.returncode == 0, ok.stderr
+
+
+@pytest.mark.parametrize("body, where", [
+    ("mpc: {solver: qpp}", "mpc.solver"),
+    ("mpc: {solver: qp, qp: {max_iterations: 0}}", "mpc.qp.max_iterations"),
+    ("mpc: {solver: qp, qp: {pressure_margin: 2 kgf/cm2}}", "mpc.qp.pressure_margin"),
+    ("mpc: {solver: qp, qp: {slack_weight: -1}}", "mpc.qp.slack_weight"),
+])
+def test_bad_qp_settings_are_one_line_naming_the_key(tmp_path, body, where):
+    exp = tmp_path / "e.yaml"
+    exp.write_text(f"kind: experiment\nname: e\nrig: {SIM}\n{body}\nsetpoints:\n  all:\n"
+                   "    - hold: {duration_s: 1}\n")
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and where in proc.stderr, proc.stderr
+
+
+def test_the_slack_weight_decides_how_hard_the_pressure_band_is():
+    """A setpoint 0.5 kgf/cm2 above the work point, the band's top 0.2 above it. With the
+    default weight the pressure stops at the band (the slack a few Pa); with a weight of 1e-6
+    the band hardly costs anything and the law tracks the setpoint through it."""
+    from rtctl.control.mpc import design_mpc, first_order_ss
+    from rtctl.control.qplaw import QpSettings
+
+    A, B, C = first_order_ss(2.22 * P, 0.7191)
+    d = design_mpc(A, B, C, Ts=0.05, Hp=16, Hu=3, q=1.5 / P**2, alpha=2.0, rho=1.0)
+    y0 = 101325.0 + 4.4 * P
+    a, b = float(d.A[0, 0]), float(d.B[0, 0])
+    final = {}
+    for w in (1.0e4, 1.0e-6):
+        law = QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, H=1.0,
+                    qp=QpSettings(y_min_pa=y0 - P, y_max_pa=y0 + 0.2 * P, slack_weight=w))
+        hz, y = law.new_horizon(y0 + 0.5 * P), y0
+        for _ in range(200):
+            u = law.step(y, hz)
+            y = y0 + a * (y - y0) + b * (u - 6.0)
+        final[w] = (y - y0) / P, law.last_slack_pa
+    assert final[1.0e4][0] == pytest.approx(0.2, abs=0.002) and final[1.0e4][1] < 50.0
+    assert final[1.0e-6][0] == pytest.approx(0.5, abs=0.01) and final[1.0e-6][1] > 0.25 * P
