@@ -733,6 +733,7 @@ def check_file(path: str | Path) -> str:
     """Validate a file; returns a one-line description of what it is. Raises ConfigError."""
     cfg = load_rig(path)
     return (f"{path}: rig config '{cfg.name}' OK (backend {cfg.backend}, "
-            f"{len(cfg.chambers)} chamber(s), loop {cfg.loop.rate_hz:g} Hz, MPC {cfg.mpc.period_s:g} s)")
+            f"{len(cfg.chambers)} chamber(s), loop {cfg.loop.rate_hz:g} Hz, MPC {cfg.mpc.period_s:g} s"
+            + (", solver qp (DAQP)" if cfg.mpc.solver == "qp" else "") + ")")
 
 

@@ -189,7 +189,8 @@ def test_mimo_with_dead_time_equals_the_gain_law_unconstrained_and_keeps_tight_l
         uq, ug = list(q.step(y, hq)), list(g.step(y, hg))
         assert not q.last_active and not q.last_fallback
         assert max(abs(a - b) for a, b in zip(uq, ug)) < 1e-6
-    lo, hi, dm, band = [4.0, 3.0], [6.0, 5.0], [0.3, 0.2], (2.9e5, 3.05e5)
+    # output 1 (work point 3e5) is driven up into the band's top, output 2 (2.5e5) down into its bottom
+    lo, hi, dm, band = [4.0, 3.0], [6.0, 5.0], [0.3, 0.2], (2.4e5, 3.05e5)
     q = QpLaw(d, u_min=lo, u_max=hi, du_max=dm, qp=QpSettings(*band), **kw)
     hq, active = q.new_horizon(), 0
     for k in range(40):
@@ -205,6 +206,9 @@ def test_mimo_with_dead_time_equals_the_gain_law_unconstrained_and_keeps_tight_l
         assert np.all(np.abs(dU) <= np.tile(dm, 3) + 1e-6)
         e = np.array(y) - np.array(kw["y0"]) - d.C @ xm
         Y = np.tile(kw["y0"], d.Hp) + d.Psi @ xm + d.Upsilon @ up + np.tile(e, d.Hp) + d.Theta @ dU
+        reach = np.any(d.Theta != 0, axis=1)        # the dead time's first rows: no move reaches them
+        assert reach.sum() == (d.Hp - 2) * 2 and np.array_equal(np.flatnonzero(reach), q._rows)
+        Y = Y[reach]
         excess = max((Y - band[1]).max(), (band[0] - Y).max(), 0.0)
         assert excess == pytest.approx(q.last_slack_pa, rel=1e-3, abs=1e-3)
     assert active > 10
@@ -224,7 +228,7 @@ def test_a_nan_reading_falls_back_and_a_failed_solve_does_not_spoil_the_next():
     # one step capped at 1 iteration (fails), then the cap back: the next steps are a fresh law's
     a, b = float(d.A[0, 0]), float(d.B[0, 0])
     law, ref = mk(), mk()
-    hz, hr, y, yr = law.new_horizon(y0 + 0.5 * P), ref.new_horizon(y0 + 0.5 * P), y0, y0
+    hz, hr, y = law.new_horizon(y0 + 0.5 * P), ref.new_horizon(y0 + 0.5 * P), y0
     law._model.settings = {"iter_limit": 1}
     u = law.step(y, hz)
     assert law.last_fallback and law.last_exit == -4

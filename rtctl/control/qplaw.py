@@ -9,7 +9,8 @@ the pressure limits. :class:`QpLaw` solves, every MPC step, over the Hu moves dU
     T        = Gamma(k) - Y0 - Y_f'                                   (Eq. 38's free response)
     subject to u_min <= u(k-1) + du(k) + ... + du(k+j) <= u_max      (j < Hu: the valve's range)
                |du(k+j)| <= du_max                                    (mpc.max_move_v)
-               y_min - s <= Y0 + Y_f' + Theta dU <= y_max + s         (every step of Hp; soft: s >= 0)
+               y_min - s <= Y0 + Y_f' + Theta dU <= y_max + s         (the steps of Hp the moves reach;
+                                                                      soft: s >= 0)
 
 with the same model, model-error correction (Eqs. 38-44), horizon (preview) and, in the
 controller, velocity feed-forward as the gain law. With no limit active it is the gain law
@@ -26,7 +27,8 @@ iteration cap. A step that fails (or hits the cap) falls back to the gain law's 
 command for that step; the fallbacks are counted (and the controller logs them).
 
 Real-time: the step works in arrays allocated once (numpy ``out=``); what it allocates is
-DAQP's (its solution and dual vectors, returned by the binding).
+DAQP's (its solution and dual vectors, returned by the binding) and a few numpy scalars.
+The slack it reports is the one DAQP's multipliers give, s = rho |lambda| on the soft rows.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ _INF = 1e30           # DAQP's infinity
 _SOFT = 8             # DAQP's sense flag of a soft constraint
 _NOW = time.perf_counter_ns
 _count_nonzero = np.count_nonzero
-_max = np.maximum.reduce          # without ndarray.max's Python wrapper
+_max, _min = np.maximum.reduce, np.minimum.reduce    # without ndarray.max's Python wrapper
 
 
 def daqp_missing() -> str | None:
@@ -122,9 +124,12 @@ class QpLaw(GainLaw):
         # normalises rows internally and rescales these weights with them). slack_weight x the
         # heaviest tracking weight: rho = 1 / (slack_weight q_max).
         self._rho_soft = 1.0 / (qp.slack_weight * float(np.max(np.diag(Q))))
-        self._c = c = 1.0                                       # output rows in Pa, unscaled
         Lc = np.kron(np.tril(np.ones((Hu, Hu))), np.eye(nu))    # u(k+j) - u(k-1), j < Hu
-        self._A_qp = A = np.vstack([Lc, c * Theta])             # the constraint rows (fixed)
+        # The output rows the moves reach: with a dead time of d periods the first d steps'
+        # rows of Theta are zero (nothing done now changes them), so they cannot be limited.
+        kept = np.flatnonzero(np.any(Theta != 0.0, axis=1))
+        self._rows = kept
+        self._A_qp = A = np.vstack([Lc, Theta[kept]])       # the constraint rows (fixed)
         m = n + A.shape[0]                                      # DAQP: n simple bounds, then A's rows
         # Everything a step hands DAQP is linear in z = [x_m; u(k-1); y - y_m; 1; Gamma] (deviations
         # but Gamma, absolute), so one product G z fills it: buf = [bupper (m) | blower (m) | f (n)].
@@ -149,10 +154,10 @@ class QpLaw(GainLaw):
         U = np.kron(np.ones((Hu, 1)), np.eye(nu))                            # u(k-1) on every valve row
         G[n:2 * n, iu:ie], G[n:2 * n, i1] = -U, np.tile(self._hi, Hu)
         G[m + n:m + 2 * n, iu:ie], G[m + n:m + 2 * n, i1] = -U, np.tile(self._lo, Hu)
-        G[2 * n:m] = -c * Mb
-        G[2 * n:m, i1] += c * qp.y_max_pa
-        G[m + 2 * n:2 * m] = -c * Mb
-        G[m + 2 * n:2 * m, i1] += c * qp.y_min_pa
+        G[2 * n:m] = -Mb[kept]
+        G[2 * n:m, i1] += qp.y_max_pa
+        G[m + 2 * n:2 * m] = -Mb[kept]
+        G[m + 2 * n:2 * m, i1] += qp.y_min_pa
         G[2 * m:] = E @ M
         G[2 * m:, ig:] = -E
         self._G = np.ascontiguousarray(G)
@@ -165,8 +170,6 @@ class QpLaw(GainLaw):
         self._sense = np.zeros(m, dtype=np.int32)
         self._sense[2 * n:] = _SOFT                                          # the output rows
         self._soft0 = 2 * n                                                  # the first output row in lam
-        self._cTheta = np.ascontiguousarray(c * Theta)
-        self._pred, self._Y, self._Y2 = np.zeros(Hpy), np.zeros(Hpy), np.zeros(Hpy)
         self._siso = nx == nu == 1
         self._a, self._b = float(self._A[0][0]), float(self._B[0][0])
         np.dot(self._G, self._z, out=self._buf)                              # a valid problem for setup
@@ -231,14 +234,12 @@ class QpLaw(GainLaw):
         if active:
             self.constrained += 1
         sl = 0.0
-        if active and _count_nonzero(lam[self._soft0:]):       # an output row is active: its slack
-            pred, Y = self._pred, self._Y                      # (an inactive soft row has none)
-            np.dot(self._cTheta, x, out=pred)
-            np.subtract(pred, self._bu_y, out=Y)               # above the band (scaled)...
-            np.subtract(self._bl_y, pred, out=self._Y2)        # ...below it
-            np.maximum(Y, self._Y2, out=Y)
-            sl = _max(Y)
-            sl = sl / self._c if sl > 0.0 else 0.0
+        if active:                                             # the output band's slack, from the
+            ls = lam[self._soft0:]                             # multipliers: a soft row's quadratic
+            hi_, lo_ = float(_max(ls)), -float(_min(ls))       # cost s^2 / (2 rho) makes s = rho |lambda|
+            sl = self._rho_soft * (hi_ if hi_ > lo_ else lo_)  # (KKT; tests/test_qp.py checks it against
+            if sl < 0.0:                                       # the predicted excursion)
+                sl = 0.0
         self.last_slack_pa = sl
         if sl > self.max_slack_pa:
             self.max_slack_pa = sl
