@@ -193,7 +193,7 @@ def tick(quick: bool, work: Path) -> Result:
         t, s = x["tick"], x["sim_rw"]
         verdict = "info"
         for name, c in checks.items():
-            if name.startswith(f"{n} chambers"):
+            if name.startswith(f"{n} chambers tick"):
                 verdict = f"{name.split('tick ', 1)[-1].split(' (')[0]}: {_pf(c['pass'])}"
         r.add(f"full tick (Loop._tick), {n} chambers (p50 / p99 us)", f"{t['p50']:.2f} / {t['p99']:.2f}",
               f"sim read+write {s['p50']:.2f} us; 2 ch {ch['2']['tick']['p50']:.2f} us" if "2" in ch else
@@ -212,6 +212,15 @@ def tick(quick: bool, work: Path) -> Result:
               f"{plain['costliest_p50']:.2f} us" if plain else f"plain tick {x['plain_tick']['p50']:.2f} us",
               f"{x['costliest_to_plain']:.2f}x plain" + (f" ({plain['costliest_to_plain']:.2f}x unstaggered)" if plain else ""),
               "info" if c is None else f"{c['check'].split(': ', 1)[-1]}: {_pf(c['pass'])}")
+    for n, x in j.get("qp", {}).items():
+        c = next((c for name, c in checks.items() if name.startswith(f"{n} chambers staggered, mpc.solver qp")), None)
+        st = j.get("staggered", {}).get(n)
+        r.add(f"costliest tick of the MPC period, {n} chambers, stagger on, mpc.solver qp (p50 us)",
+              f"{x['costliest_p50']:.2f} (tick {x['costliest_phase']} of 50)",
+              f"plain tick {x['plain_tick']['p50']:.2f} us" + (f"; gain law staggered {st['costliest_p50']:.2f} us"
+                                                               if st else ""),
+              f"{x['costliest_to_plain']:.2f}x plain",
+              "info" if c is None else f"<= 1.5x plain: {_pf(c['pass'])}")
     ratio = next((c for name, c in checks.items() if name.startswith("ratio")), None)
     if ratio is not None:
         r.add("tick p50 ratio 16 / 2 chambers", ratio["detail"], f"linear: {16 / 2:g}x", ratio["detail"].split()[0],

@@ -25,6 +25,7 @@ import logging
 import multiprocessing as mp
 import signal
 import struct
+import time
 from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Sequence
@@ -58,8 +59,12 @@ def ending(state):
 _INT_COLUMNS = ("tick", "state")
 
 # Shared memory: a header of int64 slots, the error text, then the blocks of float64 rows.
-_ERROR, _WRITTEN, _FILLING, _FILLED = 0, 1, 2, 3      # header slots
-_HEADER = 4
+# The header ends in the ring by which the writer gives blocks back: it writes the block's
+# index at ring[returned % pool], then counts it in _RETURNED; the loop reads the count and
+# the ring without a system call (a pipe's poll and read cost the hand-over tick ~60 us here).
+_ERROR, _WRITTEN, _FILLING, _FILLED, _RETURNED = 0, 1, 2, 3, 4      # header slots
+_RING0, _RING_MAX = 5, 256                           # the ring: slots 5 .. 5 + pool - 1
+_HEADER = _RING0 + _RING_MAX
 _TEXT = 512                                          # bytes of error text
 
 
@@ -108,6 +113,8 @@ class Recorder:
         self.width = len(self.columns)
         self.block_rows = int(block_rows)
         self.pool = int(pool)
+        if not 1 <= self.pool <= _RING_MAX:
+            raise ValueError(f"pool must be 1..{_RING_MAX} blocks, got {pool!r}")
         self.wait_when_full = wait_when_full
         open(self.path, "wb").close()            # fail here, in one line, if it cannot be created
         size = 8 * _HEADER + _TEXT + 8 * self.pool * self.block_rows * self.width
@@ -119,14 +126,13 @@ class Recorder:
         self._head[_FILLING] = -1
         ctx = mp.get_context("spawn")            # a clean interpreter: no inherited threads or locks
         self._to_writer, writer_end = ctx.Pipe(duplex=False)[::-1]
-        self._from_writer, back_end = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_writer_main, name="rtctl-recorder", daemon=False, args=(
             self._shm.name, str(self.path), self.columns, self.block_rows, self.pool,
-            {k: str(v) for k, v in (properties or {}).items()}, writer_end, back_end))
+            {k: str(v) for k, v in (properties or {}).items()}, writer_end))
         self._proc.start()
         writer_end.close()
-        back_end.close()
         self._free = list(range(self.pool - 1, -1, -1))
+        self._seen = 0                 # blocks read back from the ring
         self._block = -1
         self._n = 0                    # rows in the current block
         self._base = 0
@@ -174,19 +180,25 @@ class Recorder:
         self._head[_FILLED] = 0
         self._take()
 
+    def _reclaim(self) -> None:
+        """The blocks the writer gave back since the last call, from the ring. Real-time safe."""
+        head, pool, seen = self._head, self.pool, self._seen
+        returned = head[_RETURNED]
+        while seen < returned:
+            self._free.append(head[_RING0 + seen % pool])
+            seen += 1
+        self._seen = seen
+
     def _take(self) -> bool:
-        """A free block for the next rows: blocks the writer gave back, without waiting."""
-        try:
-            while self._from_writer.poll():
-                self._free.append(struct.unpack("q", self._from_writer.recv_bytes())[0])
-        except (EOFError, OSError):
-            pass
+        """A free block for the next rows: blocks the writer gave back, without waiting
+        (``wait_when_full``: up to 30 s for the writer, while it lives)."""
+        self._reclaim()
         if not self._free and self.wait_when_full and not self._head[_ERROR]:
-            try:
-                if self._from_writer.poll(30.0):
-                    self._free.append(struct.unpack("q", self._from_writer.recv_bytes())[0])
-            except (EOFError, OSError):
-                pass
+            deadline = time.monotonic() + 30.0
+            while (self._head[_RETURNED] == self._seen and not self._head[_ERROR]
+                   and time.monotonic() < deadline and self._proc.is_alive()):
+                time.sleep(0.0002)
+            self._reclaim()
         if not self._free:
             return False
         self._block = self._free.pop()
@@ -214,8 +226,7 @@ class Recorder:
             self._set_error(f"recording to {self.path} failed: the writer process ended with {self._proc.exitcode}")
         self._final_error, self._final_written = self.error, self.written
         self._closed = True
-        for c in (self._to_writer, self._from_writer):
-            c.close()
+        self._to_writer.close()
         self._head.release()
         self._rows.release()
         self._shm.close()
@@ -232,19 +243,19 @@ def _put_error(buf, text: str) -> None:
 
 
 def _writer_main(shm_name: str, path: str, columns: list[str], block_rows: int, pool: int, props: dict,
-                 inbox, outbox) -> None:
+                 inbox) -> None:
     """The writer process: blocks in, TDMS segments out, until told to stop or orphaned."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C and SIGTERM are for rtctl, which then
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # closes us; a dead rtctl shows as end of pipe
     name_thread("rtctl-writer")
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
-        _write_blocks(shm, path, columns, block_rows, inbox, outbox, props)
+        _write_blocks(shm, path, columns, block_rows, pool, inbox, props)
     finally:
         shm.close()
 
 
-def _write_blocks(shm, path, columns, block_rows, inbox, outbox, props) -> None:
+def _write_blocks(shm, path, columns, block_rows, pool, inbox, props) -> None:
     width = len(columns)
     head = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
     rows = np.ndarray((len(shm.buf) - 8 * _HEADER - _TEXT) // 8, dtype=np.float64, buffer=shm.buf,
@@ -255,7 +266,7 @@ def _write_blocks(shm, path, columns, block_rows, inbox, outbox, props) -> None:
         _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
         return
     try:
-        _serve(fh, shm, path, columns, block_rows, inbox, outbox, props, head, rows, width)
+        _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, width)
     finally:
         try:
             fh.close()
@@ -263,7 +274,7 @@ def _write_blocks(shm, path, columns, block_rows, inbox, outbox, props) -> None:
             pass
 
 
-def _serve(fh, shm, path, columns, block_rows, inbox, outbox, props, head, rows, width) -> None:
+def _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, width) -> None:
     """Write each block handed over as a segment; give the block back; stop on -1 or EOF."""
     first = True
     failed = False
@@ -299,10 +310,9 @@ def _serve(fh, shm, path, columns, block_rows, inbox, outbox, props, head, rows,
         if block < 0:
             break
         write(block, n)
-        try:
-            outbox.send_bytes(struct.pack("q", block))
-        except (OSError, ValueError):
-            pass
+        r = int(head[_RETURNED])                 # give the block back: the ring entry first,
+        head[_RING0 + r % pool] = block          # then the count that publishes it
+        head[_RETURNED] = r + 1
     if first and not failed:                # no rows at all: still a valid, empty file
         try:
             writer.write_segment([RootObject(props), GroupObject(GROUP)])
