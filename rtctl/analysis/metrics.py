@@ -36,7 +36,9 @@ def segment_metrics(t: np.ndarray, sp: np.ndarray, p: np.ndarray, t0: float, t1:
     ``preview_s``: the tail that anticipates the next segment (excluded from overshoot,
     settling and steady-state error).
     """
-    m = (t >= t0) & (t < t1) & np.isfinite(p)
+    i0, i1 = np.searchsorted(t, (t0, t1))                 # t ascends: the segment's rows, in O(log n)
+    t, sp, p = t[i0:i1], sp[i0:i1], p[i0:i1]                # (a run of hours has thousands of segments)
+    m = np.isfinite(p)
     out = {"kind": kind, "t0_s": float(t0), "t1_s": float(t1), "overshoot_pct": None, "settling_time_s": None,
            "steady_state_error_pa": None, "rms_error_pa": None, "iae_pa_s": None}
     if m.sum() < 2:
@@ -76,6 +78,9 @@ def chamber_metrics(t: np.ndarray, sp: np.ndarray, p: np.ndarray, bounds: list[t
     over the steps; the steady-state error is the last segment's.
     """
     segs = []
+    if len(t) > 1 and not np.all(np.diff(t) >= 0):          # segment_metrics slices by time
+        order = np.argsort(t, kind="stable")
+        t, sp, p = t[order], sp[order], p[order]
     end_s = float(t[-1]) if end_s is None and len(t) else end_s
     for j, (t0, t1, kind, start) in enumerate(bounds):
         if end_s is not None and t0 >= end_s:
