@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hal.physics import KGF_CM2, P_ATM, orifice_mass_flow  # noqa: E402
-from bench_tick import rig_yaml  # noqa: E402  (the same N-chamber configs as the tick benchmark)
+from bench_tick import rig_yaml, time_read_write  # noqa: E402  (the same N-chamber configs and timing as the tick benchmark)
 from rtctl.config import load_rig  # noqa: E402
 from rtctl.plant import chamber_models, make_backend  # noqa: E402
 
@@ -102,15 +102,8 @@ def orifice_loop(count: int) -> float:
 
 
 def per_call_us(backend, commands, count: int) -> tuple[float, float]:
-    """Median and p99 of one read+write, microseconds."""
-    read, write, clock = backend.read, backend.write, time.perf_counter_ns
-    out = [0] * count
-    for k in range(count):
-        t0 = clock()
-        read()
-        write(commands)
-        out[k] = clock() - t0
-    out.sort()
+    """Median and p99 of one read+write, microseconds (timed by bench_tick's time_read_write)."""
+    out = sorted(time_read_write(backend, commands, count))
     return out[count // 2] / 1e3, out[min(count - 1, int(0.99 * count))] / 1e3
 
 

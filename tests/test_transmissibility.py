@@ -124,16 +124,21 @@ def test_without_an_accelerometer_the_geophone_is_differentiated(random_run, tmp
     del d
 
 
+def stepped_run(folder, amplitude, freqs, *, dwell_s, ramp_s):
+    """A recorded stepped sine of the base, the payload the analytic 1-DOF's response to it."""
+    base = stepped_sine(amplitude, freqs, dwell_s, ramp_s=ramp_s, step_s=1.0 / FS)
+    t = np.arange(0.0, base.end_s, 1.0 / FS)
+    x = np.array([base.state(v)[2] for v in t])
+    ex = {"kind": "stepped_sine", "amplitude_m_s2": amplitude, "frequencies_hz": freqs, "dwell_s": dwell_s,
+          "ramp_s": ramp_s, "start_s": 0.0}
+    return write_run(folder, t, {"base_accel_m_s2": x, "payload_accel_m_s2": respond(x)}, ex)
+
+
 def test_a_stepped_sine_is_demodulated_tone_by_tone(tmp_path):
     # a slow fade-in and a long dwell: the strut (time constant 2 m / c = 1.6 s) has settled
     # when each tone is read (5 s after its fade-in)
     freqs = [0.8, 1.6, 2.0, 2.4, 5.0, 12.0]
-    base = stepped_sine(0.3, freqs, 16.0, ramp_s=2.0, step_s=1.0 / FS)
-    t = np.arange(0.0, base.end_s, 1.0 / FS)
-    x = np.array([base.state(v)[2] for v in t])
-    ex = {"kind": "stepped_sine", "amplitude_m_s2": 0.3, "frequencies_hz": freqs, "dwell_s": 16.0, "ramp_s": 2.0,
-          "start_s": 0.0}
-    run = write_run(tmp_path / "stepped", t, {"base_accel_m_s2": x, "payload_accel_m_s2": respond(x)}, ex)
+    run = stepped_run(tmp_path / "stepped", 0.3, freqs, dwell_s=16.0, ramp_s=2.0)
     e = estimate(run)
     assert e["method"] == "demodulation" and list(e["frequency_hz"]) == freqs
     assert 20 * np.log10(np.abs(e["T"] / one_dof(freqs))) == pytest.approx(np.zeros(len(freqs)), abs=0.2)
@@ -145,12 +150,7 @@ def test_short_dwells_are_read_too_and_a_single_sine_summarises_without_nan(tmp_
     from rtctl.analysis.transmissibility import summary_block
 
     freqs = [1.0, 2.0, 4.0, 8.0]
-    base = stepped_sine(0.2, freqs, 6.0, ramp_s=0.5, step_s=1.0 / FS)
-    t = np.arange(0.0, base.end_s, 1.0 / FS)
-    x = np.array([base.state(v)[2] for v in t])
-    ex = {"kind": "stepped_sine", "amplitude_m_s2": 0.2, "frequencies_hz": freqs, "dwell_s": 6.0, "ramp_s": 0.5,
-          "start_s": 0.0}
-    run = write_run(tmp_path / "short", t, {"base_accel_m_s2": x, "payload_accel_m_s2": respond(x)}, ex)
+    run = stepped_run(tmp_path / "short", 0.2, freqs, dwell_s=6.0, ramp_s=0.5)
     assert list(estimate(run)["frequency_hz"]) == freqs            # the first tone is not cut off
     b = summary_block(run)
     assert b["base_accel_rms_m_s2"] == pytest.approx(0.2 / np.sqrt(2), rel=0.01)
