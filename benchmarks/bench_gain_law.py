@@ -9,16 +9,19 @@ per-step time, including the loop and the CommandHorizon push.
 Design: the paper's (Ts 0.05 s, Hp 16, Hu 3, q 1.5 per (kgf/cm^2)^2, alpha 2, rho 1),
 model K = 2.22 (kgf/cm^2)/V, T = 0.7191 s, valve 0-10 V around u0 = 6.02 V.
 Targets: held and stepped setpoints < 1 us, moving setpoint < 2 us; the constrained law
-(``mpc.solver: qp``, rtctl.control.qplaw) p99 <= 20 us per step. The QP cases (g, q, s) run
-the same closed loop on the first-order model, each step timed alone: the GainLaw as the
+(``mpc.solver: qp``, rtctl.control.qplaw) p99 <= 20 us per step. The QP cases (g, q, w, s)
+run the same closed loop on the first-order model, each step timed alone: the GainLaw as the
 anchor, the QpLaw as the loop runs it (DAQP set up once, warm-started from the last active
-set), and the QpLaw with DAQP set up from scratch every step (``daqp.solve``); the setpoint
-moves across the top of the QP's output band, so part of the steps have a limit active.
+set, its two C calls made directly: rtctl.control.daqpcall), the same through the daqp
+binding's ``Model.update`` / ``Model.solve`` (what the direct calls save), and the QpLaw
+with DAQP set up from scratch every step (``daqp.solve``); the setpoint moves across the top
+of the QP's output band, so part of the steps have a limit active.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import gc
 import math
 import platform
@@ -116,7 +119,8 @@ def qp_cases(design, steps):
     band = QpSettings(y_min_pa=Y0 - 1.0 * P, y_max_pa=Y0 + 0.2 * P)
     laws = {"g": GainLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0),
             "q": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band),
-            "s": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band)}
+            "w": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band, daqp_direct=False),
+            "s": QpLaw(design, u0=U0, y0=Y0, u_min=U_MIN, u_max=U_MAX, H=1.0, qp=band, daqp_direct=False)}
     laws["s"]._model = ScratchModel(laws["s"])
     r = setpoints("c", steps, design.Hp)
     out = {k: np.empty(steps) for k in laws}
@@ -131,7 +135,9 @@ def qp_cases(design, steps):
             out[name][k] = (time.perf_counter_ns() - t0) / 1000.0
             st["y"] = Y0 + a * (st["y"] - Y0) + b * (u - U0)
     q = laws["q"]
-    return out, {"constrained": q.constrained / max(1, q.steps), "fallbacks": q.fallbacks + laws["s"].fallbacks}
+    assert q.daqp_calls == "direct", q.daqp_calls_reason
+    return out, {"constrained": q.constrained / max(1, q.steps),
+                 "fallbacks": q.fallbacks + laws["w"].fallbacks + laws["s"].fallbacks}
 
 
 def measure(cases, batches, rounds_per_group=50):
@@ -173,14 +179,15 @@ def main(argv=None):
         gc.enable()
     labels = {"a": "(a) GainLaw, held setpoint", "b": "(b) GainLaw, step in horizon",
               "c": "(c) GainLaw, moving setpoint", "loop": "    empty loop (overhead)",
-              "g": "(g) GainLaw, closed loop", "q": "(q) QpLaw, DAQP warm", "s": "(s) QpLaw, DAQP from scratch"}
+              "g": "(g) GainLaw, closed loop", "q": "(q) QpLaw, DAQP warm", "w": "(w) QpLaw, warm, binding's calls",
+              "s": "(s) QpLaw, DAQP from scratch"}
     print(f"python {platform.python_version()}, {platform.machine()}, numpy {np.__version__}, "
-          f"daqp {getattr(daqp, '__version__', 'present')}; {args.batches} batches x {B} steps (a-c: per-step "
-          f"mean of each batch); g, q, s: {args.qp_steps} closed-loop steps each timed alone; gc disabled while timing")
+          f"daqp {importlib.metadata.version('daqp')}; {args.batches} batches x {B} steps (a-c: per-step "
+          f"mean of each batch); g, q, w, s: {args.qp_steps} closed-loop steps each timed alone; gc disabled while timing")
     print(f"{'case':32s} {'median us':>10s} {'p99 us':>9s} {'spread':>7s} {'target':>8s}")
     failures, noisy = [], False
     med = {k: float(np.median(v)) for k, v in (res | qp).items()}
-    for name in ["a", "b", "c", "loop", "g", "q", "s"]:
+    for name in ["a", "b", "c", "loop", "g", "q", "w", "s"]:
         v = res[name] if name in res else qp[name]
         groups = np.median(v[: len(v) // 10 * 10].reshape(10, -1), axis=1)
         spread = (groups.max() - groups.min()) / med[name]
@@ -197,8 +204,8 @@ def main(argv=None):
                 failures.append(f"QpLaw step p99 {p99:.1f} us > {QP_P99_MAX_US:g} us")
         print(f"{labels[name]:32s} {med[name]:10.3f} {p99:9.3f} {spread:7.1%} {ok:>8s}")
     print(f"QP: a limit active in {qinfo['constrained']:.0%} of the steps, {qinfo['fallbacks']} fallbacks; "
-          f"ratios (p50): warm QP / gain law (g) {med['q'] / med['g']:.1f}x, from scratch / warm "
-          f"{med['s'] / med['q']:.2f}x")
+          f"ratios (p50): warm QP / gain law (g) {med['q'] / med['g']:.1f}x, binding's calls / direct "
+          f"{med['w'] / med['q']:.2f}x, from scratch / warm {med['s'] / med['q']:.2f}x")
     print("machine: " + ("NOISY (batch-median spread > 15 % or p99 > 3x median); rerun "
                          "on a quiet machine before trusting targets" if noisy else "quiet"))
     for msg in failures:

@@ -32,7 +32,7 @@ from rtctl import __version__
 from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
 from rtctl.assemble import backend_for, controller_for, safety_for
-from rtctl.control.qplaw import fallback_cause
+from rtctl.control.qplaw import QpLaw, fallback_cause
 from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.analysis.metrics import chamber_metrics
@@ -299,6 +299,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     # ahead of it: on a loaded machine that can take longer than a real-time stall timeout.
     supervisor = Supervisor(loop, max(sc.stall_timeout_s, FAST_STALL_S) if req.fast else sc.stall_timeout_s, on_stall)
     ev.info("start", state=safety.state)
+    slow = [law.daqp_calls_reason for law in getattr(loop.controller, "laws", ())
+            if isinstance(law, QpLaw) and law.daqp_calls != "direct"]
+    if slow:  # the QP through the binding's calls: slower, and the binding releases the GIL mid-tick
+        ev.warning("daqp_calls", calls="binding", cause=slow[0])
     try:
         if status is not None:  # the helpers first: the loop's first ticks meet no thread start-up
             status.start()

@@ -243,6 +243,90 @@ def test_a_nan_reading_falls_back_and_a_failed_solve_does_not_spoil_the_next():
         assert not law.last_fallback and u == pytest.approx(ur, abs=1e-9)
 
 
+def band_run(laws, steps=1500):
+    """Each law in closed loop with the first-order model, the setpoint swinging (0.7 Hz,
+    +/- 0.3 kgf/cm2) across the top of the band: per law, per step (u, active, slack)."""
+    d = laws[0].design
+    a, b, y0 = float(d.A[0, 0]), float(d.B[0, 0]), laws[0].y0[0]
+    out = []
+    for law in laws:
+        hz, y, rows = law.new_horizon(y0), y0, []
+        for k in range(steps):
+            hz.push(y0 + 0.3 * P * math.sin(2 * math.pi * 0.7 * 0.05 * k))
+            u = law.step(y + 150.0 * math.sin(0.37 * k), hz)
+            rows.append((u, law.last_active, law.last_slack_pa))
+            y = y0 + a * (y - y0) + b * (u - 6.0)
+        out.append(rows)
+    return out
+
+
+def first_order_qp(**kw) -> QpLaw:
+    from rtctl.control.mpc import design_mpc, first_order_ss
+    from rtctl.control.qplaw import QpSettings
+
+    A, B, C = first_order_ss(2.22 * P, 0.7191)
+    d = design_mpc(A, B, C, Ts=0.05, Hp=16, Hu=3, q=1.5 / P**2, alpha=2.0, rho=1.0)
+    y0 = 101325.0 + 4.4 * P
+    return QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=QpSettings(y0 - P, y0 + 0.2 * P, slack_weight=30.0),
+                 **kw)
+
+
+def test_daqps_c_calls_made_directly_are_the_bindings_step_for_step():
+    """The direct calls (rtctl.control.daqpcall, the default) and the binding's Model.update /
+    Model.solve give the same command on every step, and the same slack: DAQP's own
+    (direct) against rho |lambda| (binding), with the band soft enough to be exceeded."""
+    direct, binding = first_order_qp(), first_order_qp(daqp_direct=False)
+    assert (direct.daqp_calls, binding.daqp_calls) == ("direct", "binding")
+    rd, rb = band_run([direct, binding])
+    assert [r[0] for r in rd] == pytest.approx([r[0] for r in rb], abs=1e-12)
+    assert [r[1] for r in rd] == [r[1] for r in rb]
+    assert [r[2] for r in rd] == pytest.approx([r[2] for r in rb], rel=1e-6, abs=1e-6)
+    assert sum(r[1] for r in rd) > 300 and sum(r[2] > 100.0 for r in rd) > 50   # the band bound, and gave way
+    assert direct.fallbacks == binding.fallbacks == 0
+
+
+def test_a_daqp_whose_layout_is_not_the_known_one_keeps_the_bindings_calls(monkeypatch):
+    """The layout check refuses a Model that does not point at the arrays it is given, and a
+    law whose check fails runs on the binding's calls, saying why."""
+    import daqp
+
+    from rtctl.control import daqpcall, qplaw
+
+    law, direct = first_order_qp(), first_order_qp()
+    m = daqp.Model()
+    f, bu, bl = law._f.copy(), law._bu.copy(), law._bl.copy()
+    m.setup(law._Hq, f, law._A_qp, bu, bl, law._sense.copy())       # a copy of sense: not the array given
+    with pytest.raises(daqpcall.NotAttached, match="no DAQPProblem"):
+        daqpcall.attach(m, f=f, bupper=bu, blower=bl, sense=law._sense)
+
+    def refuse(*a, **kw):
+        raise daqpcall.NotAttached("layout unknown (test)")
+    monkeypatch.setattr(qplaw, "attach", refuse)
+    fell_back = first_order_qp()
+    assert fell_back.daqp_calls == "binding" and fell_back.daqp_calls_reason == "layout unknown (test)"
+    assert direct.daqp_calls == "direct"                              # (made before the patch)
+    rf, rd = band_run([fell_back, direct], steps=300)
+    assert [r[0] for r in rf] == pytest.approx([r[0] for r in rd], abs=1e-12)
+
+
+def test_a_run_on_the_bindings_calls_says_so_in_its_events_and_summary(tmp_path):
+    """The same refusal in a whole run (the daemon's process): a warning at start with the
+    cause, ``daqp_calls: binding`` in summary.json, and the run otherwise the same."""
+    out = tmp_path / "b"
+    code = ("import sys, rtctl.control.qplaw as q, rtctl.control.daqpcall as dc\n"
+            "def refuse(*a, **k):\n    raise dc.NotAttached('layout unknown (test)')\n"
+            "q.attach = refuse\n"
+            "from rtctl.cli import main\n"
+            f"sys.exit(main(['run', '--sim', '--fast', '--experiment', {str(EXPS / 'limit_qp.yaml')!r}, '--out', {str(out)!r}]))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    events = [json.loads(ln) for ln in (out / "events.jsonl").read_text().splitlines()]
+    warn = [e for e in events if e["event"] == "daqp_calls"]
+    assert len(warn) == 1 and warn[0]["calls"] == "binding" and warn[0]["cause"] == "layout unknown (test)"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["qp"]["daqp_calls"] == "binding" and s["qp"]["fallbacks"] == 0 and s["end_reason"] == "completed"
+
+
 def run_cli(exp: Path, out: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rtctl", "run", "--sim", "--fast", "--experiment", str(exp),
                            "--out", str(out)], capture_output=True, text=True, timeout=300)
@@ -289,6 +373,7 @@ def test_limit_qp_runs_to_the_end_below_the_pressure_limit(tmp_path, name):
         assert np.nanmax(d[f"{n}.pressure_pa"]) < lim.max_pressure
     qp = s["qp"]
     assert qp["fallbacks"] == 0 and qp["steps"] == s["timing"]["mpc_steps"]
+    assert qp["daqp_calls"] == "direct"                     # DAQP's C calls, not the binding's wrappers
     assert 0 < qp["constrained_steps"] < qp["steps"]        # the valve saturates in the big steps
     for key in ("solve_us", "step_us"):
         assert 0 < qp[key]["p50"] <= qp[key]["p99"] and math.isfinite(qp[key]["p99"])

@@ -143,7 +143,7 @@ class Controller:
         """The constrained law's figures for the summary and the status (None with the gain
         law): steps solved, fallbacks to the gain law (and by cause), steps with a limit
         active, the largest slack of the output band (Pa), the most iterations of a step,
-        and (``timings``) the solve / step time histograms' summaries (us; these scan the
+        how DAQP is called (``direct`` or ``binding``, :mod:`rtctl.control.daqpcall`), and (``timings``) the solve / step time histograms' summaries (us; these scan the
         histograms, so the status server leaves them out). Not real-time."""
         if self.solver != "qp":
             return None
@@ -158,6 +158,7 @@ class Controller:
                 "fallback_causes": causes, "constrained_steps": sum(law.constrained for law in laws),
                 "max_slack_pa": max((law.max_slack_pa for law in laws), default=0.0),
                 "max_iterations": max((law.max_iterations_used for law in laws), default=0),
+                "daqp_calls": ",".join(sorted({law.daqp_calls for law in laws})),
                 "solve_us": solve.summary() if solve is not None and timings else None,
                 "step_us": step.summary() if step is not None and timings else None}
 

@@ -26,8 +26,9 @@ and the bounds; each solve starts from the previous step's active set (warm star
 iteration cap. A step that fails (or hits the cap) falls back to the gain law's clipped
 command for that step; the fallbacks are counted (and the controller logs them).
 
-Real-time: the step works in arrays allocated once (numpy ``out=``); what it allocates is
-DAQP's (its solution and dual vectors, returned by the binding) and a few numpy scalars.
+Real-time: the step works in arrays allocated once (numpy ``out=``), and DAQP writes its
+solution and multipliers into arrays allocated once too (rtctl.control.daqpcall); what is
+left is a few Python floats.
 The slack it reports is the one DAQP's multipliers give, s = rho |lambda| on the soft rows.
 """
 
@@ -39,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtctl.control.daqpcall import UPDATE_D, UPDATE_SENSE as _UPDATE_SENSE, UPDATE_V, NotAttached, attach
 from rtctl.control.gainlaw import GainLaw
 from rtctl.control.mpc import MpcDesign, _vec
 
@@ -58,6 +60,7 @@ def fallback_cause(flag: int) -> str:
 _INF = 1e30           # DAQP's infinity
 _SOFT = 8             # DAQP's sense flag of a soft constraint
 _NOW = time.perf_counter_ns
+_UPDATE_VD = UPDATE_V | UPDATE_D      # a step changes f and the bounds
 _count_nonzero = np.count_nonzero
 _max, _min = np.maximum.reduce, np.minimum.reduce    # without ndarray.max's Python wrapper
 
@@ -97,11 +100,18 @@ class QpLaw(GainLaw):
     After each :meth:`step`: ``last_exit`` (DAQP's exit flag; 0 for a fallback that did not
     reach DAQP), ``last_fallback`` (bool), ``last_slack_pa`` (the largest predicted excursion
     beyond the output band, Pa), ``last_active`` (whether any constraint is active); counts
-    ``steps``, ``fallbacks``, ``constrained``; ``max_slack_pa``, ``max_iterations_used``.
+    ``steps``, ``fallbacks``, ``constrained``; ``max_slack_pa``, ``max_iterations_used``;
+    ``last_dU``, the moves solved (an array the next step overwrites; copy it to keep it).
+
+    ``daqp_direct`` (default True): make DAQP's two per-step calls on the binding's
+    workspace directly (:mod:`rtctl.control.daqpcall`: no allocation, the GIL kept);
+    ``daqp_calls`` says what the law uses, ``"direct"`` or ``"binding"`` (the binding's
+    ``Model.update`` / ``Model.solve``, when the layout check fails: ``daqp_calls_reason``).
+    Both make the same C calls on the same workspace.
     """
 
     def __init__(self, design: MpcDesign, *, u0, y0, u_min, u_max, qp: QpSettings, H=1.0, du_max=None,
-                 solve_timer=None, step_timer=None, fast_path=True):
+                 solve_timer=None, step_timer=None, fast_path=True, daqp_direct=True):
         super().__init__(design, u0=u0, y0=y0, u_min=u_min, u_max=u_max, H=H, du_max=du_max,
                          fast_path=fast_path)
         import daqp   # here: the gain law never maps it
@@ -163,6 +173,7 @@ class QpLaw(GainLaw):
         self._G = np.ascontiguousarray(G)
         self._z = np.zeros(nz)
         self._z[i1] = 1.0
+        self._zmv = memoryview(self._z)
         self._iu, self._ie, self._ig = iu, ie, ig
         self._buf = np.zeros(2 * m + n)
         self._bu, self._bl, self._f = self._buf[:m], self._buf[m:2 * m], self._buf[2 * m:]
@@ -181,6 +192,16 @@ class QpLaw(GainLaw):
         model.soft_weights(rho_l=rho, rho_u=rho)
         model.settings = {"iter_limit": int(qp.max_iterations)}
         self._model = model
+        # DAQP's two C calls made on the binding's workspace, without its per-call wrapping
+        # (rtctl.control.daqpcall); the binding's own calls if its layout is not the known one.
+        self._direct, self.daqp_calls, self.daqp_calls_reason = None, "binding", "not asked"
+        if daqp_direct:
+            try:
+                self._direct = attach(model, f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense)
+                self._res, self._xmv = self._direct.res, memoryview(self._direct.x)
+                self.daqp_calls, self.daqp_calls_reason = "direct", ""
+            except NotAttached as exc:
+                self.daqp_calls_reason = str(exc)
         self.steps = self.fallbacks = self.constrained = 0
         #: fallbacks by DAQP exit flag (NOT_FINITE for a reading that was not a number); the
         #: keys are the few flags of DAQP_EXIT, so it stops growing at once
@@ -195,8 +216,8 @@ class QpLaw(GainLaw):
         result arrays."""
         t0 = _NOW()
         nu, ny = self.nu, self.ny
-        xm, up, C, y0, z = self._xm, self._up, self._C, self.y0, self._z
-        nx, iu, ie = self.nx, self._iu, self._ie
+        xm, up, C, y0, z = self._xm, self._up, self._C, self.y0, self._zmv   # z: a memoryview,
+        nx, iu, ie = self.nx, self._iu, self._ie                             # floats in, no numpy scalar
         for s in range(nx):
             z[s] = xm[s]
         for j in range(nu):
@@ -214,38 +235,41 @@ class QpLaw(GainLaw):
         v, ig = horizon.values, self._ig
         for i in range(len(v)):                                # Gamma(k), Eq. 37 (no temporary)
             z[ig + i] = v[i]
-        np.dot(self._G, z, out=self._buf)                      # bounds and f, all at once (see __init__)
-        model = self._model
-        model.update(f=self._f, bupper=self._bu, blower=self._bl)
-        x, _, flag, info = model.solve()
+        np.dot(self._G, self._z, out=self._buf)                # bounds and f, all at once (see __init__)
+        direct = self._direct
+        if direct is not None:                                 # DAQP reads them where they are
+            direct.update(_UPDATE_VD)
+            flag = direct.solve()
+            res = self._res
+            x, it, solve_s = self._xmv, res.iter, res.solve_time
+        else:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+            xa, _, flag, info = self._model.solve()
+            x, it, solve_s = memoryview(xa), info["iterations"], info["solve_time"]
         if self.solve_timer is not None:
-            self.solve_timer.add(info["solve_time"] * 1e6)
-        self.last_iterations = it = info["iterations"]
+            self.solve_timer.add(solve_s * 1e6)
+        self.last_iterations = it
         if it > self.max_iterations_used:
             self.max_iterations_used = it
         if flag < 0 or x[0] != x[0]:                           # (a solved QP of finite data is finite)
-            model.update(sense=self._sense)                    # forget the failed active set
+            self._forget_active_set()
             return self._fall_back(y_measured_pa, horizon, flag, t0)
-        self.last_exit, self.last_fallback, self.last_dU = flag, False, x
-        lam = info["lam"]
+        lam = direct.lam if direct is not None else info["lam"]
+        self.last_exit, self.last_fallback = flag, False
+        self.last_dU = direct.x if direct is not None else xa
         active = bool(_count_nonzero(lam))
         self.last_active = active
         self.steps += 1
-        if active:
-            self.constrained += 1
         sl = 0.0
-        if active:                                             # the output band's slack, from the
-            ls = lam[self._soft0:]                             # multipliers: a soft row's quadratic
-            hi_, lo_ = float(_max(ls)), -float(_min(ls))       # cost s^2 / (2 rho) makes s = rho |lambda|
-            sl = self._rho_soft * (hi_ if hi_ > lo_ else lo_)  # (KKT; tests/test_qp.py checks it against
-            if sl < 0.0:                                       # the predicted excursion)
-                sl = 0.0
+        if active:                                             # the output band's slack (Pa)
+            self.constrained += 1
+            sl = res.soft_slack if direct is not None else self._slack_from(lam)
         self.last_slack_pa = sl
         if sl > self.max_slack_pa:
             self.max_slack_pa = sl
         lo, hi, dmax, uabs, u0 = self._lo, self._hi, self._dmax, self._u, self.u0
         for j in range(nu):                                    # the hard limits exactly (DAQP's primal_tol)
-            dj, dm = float(x[j]), dmax[j]
+            dj, dm = x[j], dmax[j]
             u = up[j] + (dm if dj > dm else -dm if dj < -dm else dj)
             u = hi[j] if u > hi[j] else lo[j] if u < lo[j] else u
             up[j] = u
@@ -266,6 +290,24 @@ class QpLaw(GainLaw):
         for j in range(self.nu):
             self._up[j] = min(max(self._up[j], self._lo[j]), self._hi[j])
             self._u[j] = self._up[j] + self.u0[j]
+
+    def _slack_from(self, lam):
+        """The largest predicted excursion beyond the output band (Pa), from the soft rows'
+        multipliers: a soft row's quadratic cost s^2 / (2 rho) makes s = rho |lambda| (KKT).
+        DAQP reports the same figure (``DAQPResult.soft_slack``, unscaled), which the direct
+        calls read; the binding's ``solve`` does not return it. tests/test_qp.py checks both
+        against the excursion rebuilt from the design."""
+        ls = lam[self._soft0:]
+        hi, lo = float(_max(ls)), -float(_min(ls))
+        return max(0.0, self._rho_soft * (hi if hi > lo else lo))
+
+    def _forget_active_set(self):
+        """After a failed solve: start the next one from no active constraint (the sense
+        flags as set up: the output rows soft, nothing active)."""
+        if self._direct is not None:
+            self._direct.update(_UPDATE_SENSE)
+        else:
+            self._model.update(sense=self._sense)
 
     def _fall_back(self, y_measured_pa, horizon, flag, t0):
         """This step is the gain law's (the clipped unconstrained optimum), counted by cause."""
