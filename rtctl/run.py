@@ -430,7 +430,8 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
     end_reason = "fault" if (safety.fault or stalled) else (loop.end_reason or "signal")
     chambers = {}
     try:
-        data = read_run_data(run_dir / "data.tdms") if recorder.written else {}
+        wanted = ["t_s", "state", *(f"{n}.{c}" for n in names for c in ("setpoint_pa", "pressure_pa"))]
+        data = read_run_data(run_dir / "data.tdms", wanted) if recorder.written else {}
     except Exception as exc:  # the file is there for the user to inspect; the summary says why
         data, faults = {}, faults + [{"t_s": None, "kind": "record_error", "cause": f"cannot reread data: {exc}"}]
     running = controlled(data["state"]) if data and "state" in data else None

@@ -208,3 +208,36 @@ def test_other_threads_may_break_in_only_while_the_loop_waits(tmp_path):
         assert us(seen["write"]) == us([SWITCH_TICK_S]), (fast, seen)
         assert us(seen["read"]) == us([SWITCH_WAIT_S if fast else SWITCH_TICK_S]), (fast, seen)
         assert sys.getswitchinterval() == before
+
+
+def _locked_kb() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmLck:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmLck in /proc/self/status")
+
+
+def test_the_memory_lock_is_held_while_the_loop_runs_and_given_back_when_it_ends(tmp_path):
+    """mlockall for the loop, munlockall after its vent: the summary that follows reads the
+    run's data back, and must not grow locked memory by the size of the run."""
+    import dataclasses
+
+    loop, backend = build(tmp_path, duration=0.2)
+    loop.s = dataclasses.replace(loop.s, lock_memory=True)
+    during = []
+    read = backend.read
+
+    def sampled():
+        if not during:
+            during.append(_locked_kb())
+        return read()
+
+    backend.read = sampled
+    assert _locked_kb() == 0
+    loop.run()
+    assert loop.end_reason == "completed"
+    if any("mlockall not permitted" in n for n in loop.rt.notes):   # without the right: said, not locked
+        assert during == [0]
+    else:
+        assert during[0] > 10_000                  # kB: the interpreter, numpy, the sim, all locked
+    assert _locked_kb() == 0                       # and given back

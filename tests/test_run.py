@@ -74,6 +74,25 @@ def test_default_run_completes_and_leaves_the_folder(default_run):
         ("starting", "running"), ("running", "venting"), ("venting", "vented")]
 
 
+def test_reading_some_channels_back_gives_exactly_those_of_the_full_read(default_run, tmp_path):
+    """What the summary reads at the end of a run (only the channels it needs, from disk on
+    request), also from a file cut short mid-segment as a kill -9 leaves it."""
+    _, out = default_run
+    full = read_run_data(out / "data.tdms")
+    names = ["t_s", "state", "upper.pressure_pa", "lower.setpoint_pa", "no.such_channel"]
+    some = read_run_data(out / "data.tdms", names)
+    assert list(some) == names[:4]
+    for n in names[:4]:
+        np.testing.assert_array_equal(some[n], full[n])
+    raw = (out / "data.tdms").read_bytes()
+    cut = tmp_path / "cut.tdms"
+    cut.write_bytes(raw[: len(raw) - 5000])
+    a, b = read_run_data(cut), read_run_data(cut, names)
+    assert 0 < len(b["t_s"]) == len(a["t_s"]) < len(full["t_s"])
+    for n in names[:4]:
+        np.testing.assert_array_equal(b[n], a[n])
+
+
 def test_default_run_tracks_the_steps_like_the_paper(default_run):
     _, out = default_run
     s = json.loads((out / "summary.json").read_text())

@@ -320,15 +320,25 @@ def _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, w
             _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
 
 
-def read_run_data(path: str | Path) -> dict[str, np.ndarray]:
-    """Every recorded channel of a run's TDMS file as arrays (the file opened by npTDMS).
+def read_run_data(path: str | Path, channels: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """The recorded channels of a run's TDMS file as arrays (the file opened by npTDMS):
+    every one, or only ``channels`` (those of them the file has), which reads only their
+    data from disk: the summary at the end of a long run needs 2 + 2 per chamber of them.
 
     A file cut short (a kill -9, a full disk) can end in a partial segment whose channels
-    hold different lengths: only the complete rows are returned.
+    hold different lengths: only the complete rows (every channel's, read or not) are returned.
     """
-    f = TdmsFile.read(str(path))
-    if GROUP not in [g.name for g in f.groups()]:
-        return {}
-    data = {ch.name: ch[:] for ch in f[GROUP].channels()}
+    if channels is None:
+        f = TdmsFile.read(str(path))
+        if GROUP not in [g.name for g in f.groups()]:
+            return {}
+        data = {ch.name: ch[:] for ch in f[GROUP].channels()}
+    else:
+        with TdmsFile.open(str(path)) as f:       # metadata only; each channel read on request
+            if GROUP not in [g.name for g in f.groups()]:
+                return {}
+            lengths = {ch.name: len(ch) for ch in f[GROUP].channels()}   # from the metadata
+            n = min(lengths.values(), default=0)                          # the rows every channel has
+            return {name: f[GROUP][name][:n] for name in channels if name in lengths}
     n = min((len(v) for v in data.values()), default=0)
     return {k: v[:n] for k, v in data.items()}

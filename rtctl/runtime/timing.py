@@ -159,7 +159,13 @@ def _hold_cpu_dma_latency(notes: list[str]) -> int | None:
 
 
 def release_realtime(rep: "RealtimeReport") -> None:
-    """Give back what :func:`make_realtime` holds (the PM QoS request). Idempotent."""
+    """Give back what :func:`make_realtime` holds: the PM QoS request, and the memory lock
+    (``munlockall``: what follows the loop, the summary reading the run's data back, must
+    not grow locked memory by the size of the run). The lock is the process's: one loop per
+    process. Idempotent."""
+    if rep.memory_locked:
+        _c().munlockall()
+        rep.memory_locked = False
     if rep.dma_latency_fd is not None:
         try:
             os.close(rep.dma_latency_fd)
