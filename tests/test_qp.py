@@ -245,7 +245,8 @@ def test_a_nan_reading_falls_back_and_a_failed_solve_does_not_spoil_the_next():
 
 def band_run(laws, steps=1500):
     """Each law in closed loop with the first-order model, the setpoint swinging (0.7 Hz,
-    +/- 0.3 kgf/cm2) across the top of the band: per law, per step (u, active, slack)."""
+    +/- 0.3 kgf/cm2) across the top of the band: per law, per step (u, active, slack,
+    DAQP's iterations)."""
     d = laws[0].design
     a, b, y0 = float(d.A[0, 0]), float(d.B[0, 0]), laws[0].y0[0]
     out = []
@@ -254,35 +255,51 @@ def band_run(laws, steps=1500):
         for k in range(steps):
             hz.push(y0 + 0.3 * P * math.sin(2 * math.pi * 0.7 * 0.05 * k))
             u = law.step(y + 150.0 * math.sin(0.37 * k), hz)
-            rows.append((u, law.last_active, law.last_slack_pa))
+            rows.append((u, law.last_active, law.last_slack_pa, law.last_iterations))
             y = y0 + a * (y - y0) + b * (u - 6.0)
         out.append(rows)
     return out
 
 
-def first_order_qp(**kw) -> QpLaw:
+def first_order_qp(max_iterations=100, **kw) -> QpLaw:
     from rtctl.control.mpc import design_mpc, first_order_ss
     from rtctl.control.qplaw import QpSettings
 
     A, B, C = first_order_ss(2.22 * P, 0.7191)
     d = design_mpc(A, B, C, Ts=0.05, Hp=16, Hu=3, q=1.5 / P**2, alpha=2.0, rho=1.0)
     y0 = 101325.0 + 4.4 * P
-    return QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=QpSettings(y0 - P, y0 + 0.2 * P, slack_weight=30.0),
-                 **kw)
+    band = QpSettings(y0 - P, y0 + 0.2 * P, slack_weight=30.0, max_iterations=max_iterations)
+    return QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=band, **kw)
 
 
 def test_daqps_c_calls_made_directly_are_the_bindings_step_for_step():
     """The direct calls (rtctl.control.daqpcall, the default) and the binding's Model.update /
-    Model.solve give the same command on every step, and the same slack: DAQP's own
-    (direct) against rho |lambda| (binding), with the band soft enough to be exceeded."""
+    Model.solve give the same command on every step, from the same active sets (the same
+    iterations: the layout check's solve leaves nothing behind), and the same slack: DAQP's
+    own (direct) against rho |lambda| (binding), with the band soft enough to be exceeded."""
     direct, binding = first_order_qp(), first_order_qp(daqp_direct=False)
     assert (direct.daqp_calls, binding.daqp_calls) == ("direct", "binding")
     rd, rb = band_run([direct, binding])
     assert [r[0] for r in rd] == pytest.approx([r[0] for r in rb], abs=1e-12)
     assert [r[1] for r in rd] == [r[1] for r in rb]
+    assert [r[3] for r in rd] == [r[3] for r in rb] and max(r[3] for r in rd) > 1
     assert [r[2] for r in rd] == pytest.approx([r[2] for r in rb], rel=1e-6, abs=1e-6)
     assert sum(r[1] for r in rd) > 300 and sum(r[2] > 100.0 for r in rd) > 50   # the band bound, and gave way
     assert direct.fallbacks == binding.fallbacks == 0
+
+
+@pytest.mark.parametrize("cap", [1, 3])
+def test_a_low_iteration_cap_still_gets_the_direct_calls_and_binds_the_same(cap):
+    """The layout check solves before the cap is set (the check's problem may need more
+    iterations than the cap allows); the cap then holds on the direct calls as on the
+    binding's: the same steps fall back."""
+    direct, binding = first_order_qp(max_iterations=cap), first_order_qp(max_iterations=cap, daqp_direct=False)
+    assert direct.daqp_calls == "direct", direct.daqp_calls_reason
+    assert direct._model.settings["iter_limit"] == cap
+    rd, rb = band_run([direct, binding], steps=400)
+    assert [r[0] for r in rd] == pytest.approx([r[0] for r in rb], abs=1e-12)
+    assert direct.fallbacks == binding.fallbacks > 0 and direct.fallbacks_by_flag == binding.fallbacks_by_flag
+    assert max(r[3] for r in rd) <= cap
 
 
 def test_a_daqp_whose_layout_is_not_the_known_one_keeps_the_bindings_calls(monkeypatch):
@@ -297,7 +314,12 @@ def test_a_daqp_whose_layout_is_not_the_known_one_keeps_the_bindings_calls(monke
     f, bu, bl = law._f.copy(), law._bu.copy(), law._bl.copy()
     m.setup(law._Hq, f, law._A_qp, bu, bl, law._sense.copy())       # a copy of sense: not the array given
     with pytest.raises(daqpcall.NotAttached, match="no DAQPProblem"):
-        daqpcall.attach(m, f=f, bupper=bu, blower=bl, sense=law._sense)
+        daqpcall.attach(m, f=f, bupper=bu, blower=bl, sense=law._sense, simple_bounds=law._f.size)
+    monkeypatch.setattr(daqpcall, "KNOWN_VERSIONS", frozenset({"0.0.1"}))      # a release not read
+    with pytest.raises(daqpcall.NotAttached, match="checked for 0.0.1 only"):
+        daqpcall.attach(law._model, f=law._f, bupper=law._bu, blower=law._bl, sense=law._sense,
+                        simple_bounds=law._f.size)
+    monkeypatch.undo()
 
     def refuse(*a, **kw):
         raise daqpcall.NotAttached("layout unknown (test)")

@@ -190,18 +190,23 @@ class QpLaw(GainLaw):
                              f"{DAQP_EXIT.get(exitflag, 'unknown')}): the weights q, alpha, rho are too far apart")
         rho = np.full(m, self._rho_soft)                         # (only the soft rows use theirs)
         model.soft_weights(rho_l=rho, rho_u=rho)
-        model.settings = {"iter_limit": int(qp.max_iterations)}
         self._model = model
         # DAQP's two C calls made on the binding's workspace, without its per-call wrapping
         # (rtctl.control.daqpcall); the binding's own calls if its layout is not the known one.
+        # Checked by a solve of the problem as set up, so before the iteration cap.
         self._direct, self.daqp_calls, self.daqp_calls_reason = None, "binding", "not asked"
         if daqp_direct:
             try:
-                self._direct = attach(model, f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense)
-                self._res, self._xmv = self._direct.res, memoryview(self._direct.x)
+                direct = attach(model, f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense,
+                                simple_bounds=n)
+                sl, sl_ref = direct.res.soft_slack, self._slack_from(direct.lam)
+                if not math.isclose(sl, sl_ref, rel_tol=1e-6, abs_tol=1e-6):
+                    raise NotAttached(f"DAQP's soft_slack {sl!r} is not rho |lambda| {sl_ref!r}")
+                self._direct, self._res, self._xmv = direct, direct.res, memoryview(direct.x)
                 self.daqp_calls, self.daqp_calls_reason = "direct", ""
             except NotAttached as exc:
                 self.daqp_calls_reason = str(exc)
+        model.settings = {"iter_limit": int(qp.max_iterations)}
         self.steps = self.fallbacks = self.constrained = 0
         #: fallbacks by DAQP exit flag (NOT_FINITE for a reading that was not a number); the
         #: keys are the few flags of DAQP_EXIT, so it stops growing at once
@@ -238,12 +243,16 @@ class QpLaw(GainLaw):
         np.dot(self._G, self._z, out=self._buf)                # bounds and f, all at once (see __init__)
         direct = self._direct
         if direct is not None:                                 # DAQP reads them where they are
-            direct.update(_UPDATE_VD)
+            flag = direct.update(_UPDATE_VD)                   # < 0: data refused, not re-formed
+            if flag < 0:
+                return self._fall_back(y_measured_pa, horizon, flag, t0)
             flag = direct.solve()
             res = self._res
             x, it, solve_s = self._xmv, res.iter, res.solve_time
         else:
-            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+            flag = self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+            if flag < 0:
+                return self._fall_back(y_measured_pa, horizon, flag, t0)
             xa, _, flag, info = self._model.solve()
             x, it, solve_s = memoryview(xa), info["iterations"], info["solve_time"]
         if self.solve_timer is not None:
