@@ -760,6 +760,17 @@ def periods_lost(hist: np.ndarray, max_us: float, period_us: int) -> int:
     return int(lost.sum())
 
 
+def periods_lost_with_work(hist: np.ndarray, max_us: float, period_us: int, work_us: float) -> int:
+    """The deadlines a loop woken as cyclictest was, that then works ``work_us`` (rtctl's tick
+    compute p50), would have passed before it finished: floor((L + work) / period) per cycle,
+    as rtctl counts its missed ticks (from the end of the tick, not its start). Shown beside
+    :func:`periods_lost`, not a target: it says how many of rtctl's missed ticks are wakes
+    late by less than a period that its own tick then carried over the next deadline."""
+    i = np.arange(hist.size, dtype=float)
+    i[-1] = max(i[-1], max_us)
+    return int(((np.floor((i + work_us) / period_us)) * hist).sum())
+
+
 def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     """Both distributions, rtctl's counters, the ratio, and the checks (what, ok, detail, counted)."""
     summ = [r.get("summary") or {} for r in runs]
@@ -777,6 +788,11 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
         "sched": [s.get("sched") for s in summ],
         "cyclictest_sched": ct.get("fifo_live"),
     }
+    work = [((s.get("compute_us") or {}).get("p50"), s.get("ticks") or 0) for s in summ]
+    work = [(w, n) for w, n in work if w is not None and n]
+    res["compute_p50_us"] = c = sum(w * n for w, n in work) / sum(n for _, n in work) if work else 0.0
+    res["full_period_late"]["cyclictest_periods_with_tick"] = periods_lost_with_work(
+        ct["hist"], ct["max_us"], interval_us, c)
     rt_p99, ct_p99 = res["rtctl"].get("p99"), res["cyclictest"].get("p99")
     res["ratio_p99"] = ratio = rt_p99 / ct_p99 if rt_p99 is not None and ct_p99 else math.nan
     faults = [f"{r['label']}: {f['kind']}: {f['cause']} (at {_fmt(f['t_s'], '.3f')} s)"
@@ -879,6 +895,9 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
     print(f"ratio rtctl p99 / cyclictest p99: {res['ratio_p99']:.2f}")
     print(f"woken a full period ({args.interval_us} us) late or more: rtctl {fp['rtctl_ticks']} ticks, cyclictest "
           f"{fp['cyclictest_cycles']} cycles (for cyclictest: ticks that any loop at this priority would miss here)")
+    print(f"periods cyclictest skipped: {fp['cyclictest_periods']}; with rtctl's tick (compute p50 "
+          f"{res['compute_p50_us']:.0f} us) added to each of its wakes: {fp['cyclictest_periods_with_tick']} "
+          f"(a wake late by less than a period that the tick then carries past the next deadline)")
     print()
     for r in runs:
         s, c = r.get("summary") or {}, (r.get("summary") or {}).get("compute_us") or {}

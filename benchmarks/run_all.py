@@ -163,7 +163,7 @@ def gain_law(quick: bool) -> Result:
             verdict = "info"
         if key == "(q)":
             anchor, ratio = f"(g) gain law {g:.3f} us", f"{med / g:.1f}x (g)"
-        elif key == "(s)":
+        elif key in ("(s)", "(w)"):
             anchor, ratio = f"(q) warm QP {q:.3f} us", f"{med / q:.2f}x (q)"
         else:
             anchor, ratio = f"empty loop {empty:.3f} us", f"{med / empty:.0f}x"
