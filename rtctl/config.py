@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, Tag, ValidationError,
+from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, Tag, ValidationError, create_model,
                       ValidationInfo)
 
 from hal.physics import pneumatic_force
@@ -60,6 +60,35 @@ PressurePair = Annotated[tuple[Pressure, Pressure], BeforeValidator(_list_to_tup
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+def override_of(base: type[Strict]) -> type[Strict]:
+    """A model with every field of ``base``, each optional (None: keep the rig's value), with
+    the same types and constraints; a field that is itself a section is overridden key by
+    key (its own ``override_of``). An experiment's override of a rig section, declared once,
+    with the section: a field added to the rig is overridable at once. See :func:`overridden`."""
+    fields = {}
+    for name, f in base.model_fields.items():
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, Strict):
+            ann = override_of(ann)
+        elif f.metadata:                                  # Field(ge=...) and the like
+            ann = Annotated[(ann, *f.metadata)]
+        fields[name] = (ann | None, None)
+    return create_model(f"{base.__name__}Override", __base__=Strict, __doc__=f"{base.__name__}, every key optional.",
+                        **fields)
+
+
+def overridden(section: Strict, override: Strict) -> Strict:
+    """``section`` with the keys ``override`` gives (not None) replaced, sections key by key.
+    Not validated again here: the caller runs the rig's cross-key checks on the result."""
+    update = {}
+    for name in type(override).model_fields:
+        value = getattr(override, name)
+        if value is not None:
+            current = getattr(section, name)
+            update[name] = overridden(current, value) if isinstance(current, Strict) else value
+    return section.model_copy(update=update)
 
 
 # --------------------------------------------------------------------------- schema

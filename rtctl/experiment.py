@@ -21,9 +21,9 @@ from hal.excitation import BaseMotion
 from hal.faults import FAULT_KINDS, SENSOR_KINDS, Fault
 from hal.motion import Chirp, Held, Motion, Sinusoid, load_velocity_csv
 from hal.strut import strut_stiffness
-from rtctl.config import (ChamberModelCfg, ConfigError, Delta, NonNegative, Pair, Positive, Pressure, PressurePair,
-                          RigConfig,
-                          Strict, _fmt, _semantics, line_of, load_rig, load_yaml, validate)
+from rtctl.config import (ChamberModelCfg, ConfigError, Delta, Mpc, NonNegative, Pair, Positive, Pressure, PressurePair,
+                          RigConfig, Strict, _fmt, _semantics, line_of, load_rig, load_yaml, overridden, override_of,
+                          validate)
 from rtctl.control.isolation import IsolationGains
 from rtctl.plant import chamber_models, geometry_of
 from rtctl.control.profile import Profile, Segment, load_setpoint_csv
@@ -259,25 +259,8 @@ class FaultCfg(Strict):
     rate_per_s: float | None = None       # sensor_drift on a strut sensor, its SI unit per s
 
 
-class QpOverride(Strict):
-    pressure_margin: Delta | None = None
-    slack_weight: Positive | None = None
-    max_iterations: Annotated[int, Field(ge=1)] | None = None
-
-
-class MpcOverride(Strict):
-    period_s: Positive | None = None
-    Hp: Annotated[int, Field(ge=1)] | None = None
-    Hu: Annotated[int, Field(ge=1)] | None = None
-    q: Positive | None = None
-    alpha: Positive | None = None
-    rho: Positive | None = None
-    H: NonNegative | None = None
-    max_move_v: Positive | None = None
-    preview_steps: Annotated[int, Field(ge=0)] | None = None
-    stagger: bool | None = None
-    solver: Literal["gain", "qp"] | None = None
-    qp: QpOverride | None = None
+#: the experiment's ``mpc:`` (and ``mpc.qp:``): every key of the rig's, optional
+MpcOverride = override_of(Mpc)
 
 
 class ChamberOverride(Strict):
@@ -436,10 +419,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
             where = key_name if name in given else "chambers"
             fail((where, name), f"no such chamber in rig config {rig.path}; chambers: {', '.join(names)} (or 'all')")
     # Overrides, then the rig's own cross-key checks again on the result.
-    mpc = rig.mpc.model_copy(update={k: v for k, v in spec.mpc.model_dump().items() if v is not None and k != "qp"})
-    if spec.mpc.qp is not None:            # key by key: the rig's other QP settings stay
-        mpc = mpc.model_copy(update={"qp": rig.mpc.qp.model_copy(
-            update={k: v for k, v in spec.mpc.qp.model_dump().items() if v is not None})})
+    mpc = overridden(rig.mpc, spec.mpc)    # key by key: mpc.qp's other settings stay the rig's
     chambers = {n: (c.model_copy(update={"model": spec.chambers[n].model})
                     if n in spec.chambers and spec.chambers[n].model is not None else c)
                 for n, c in rig.chambers.items()}

@@ -137,3 +137,26 @@ def test_isolation_off_reads_as_yaml_off_and_as_a_string(tmp_path):
         path.write_text(f"kind: experiment\nrig: {SIM}\nname: p\nisolation: {off}\n" + SHAKE)
         e = load_experiment(path)
         assert e.isolation is not None and not e.isolation.active and e.free and e.duration_s == pytest.approx(10.0)
+
+
+def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path):
+    """``mpc:`` in an experiment takes every key of the rig's ``mpc:`` (one declaration, made
+    from the rig's), nested ``qp:`` key by key: the keys not given stay the rig's; a bad value
+    is refused as in the rig config."""
+    from rtctl.config import Mpc, load_rig
+    from rtctl.experiment import MpcOverride, load_experiment
+
+    sim = ROOT / "config" / "sim.yaml"
+    assert set(MpcOverride.model_fields) == set(Mpc.model_fields)
+    rig = load_rig(sim)
+    exp = tmp_path / "e.yaml"
+    exp.write_text(f"kind: experiment\nname: o\nrig: {sim}\nduration_s: 1\n"
+                   "mpc: {Hp: 12, stagger: true, qp: {slack_weight: 50.0}}\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
+    m = load_experiment(exp, rig).rig.mpc
+    assert (m.Hp, m.stagger, m.qp.slack_weight) == (12, True, 50.0)
+    assert (m.Hu, m.alpha, m.solver) == (rig.mpc.Hu, rig.mpc.alpha, rig.mpc.solver)
+    assert (m.qp.pressure_margin, m.qp.max_iterations) == (rig.mpc.qp.pressure_margin, rig.mpc.qp.max_iterations)
+    exp.write_text(exp.read_text().replace("slack_weight: 50.0", "slack_weight: -1.0"))
+    proc = rtctl("check", str(exp))
+    assert proc.returncode == 2 and "mpc.qp.slack_weight" in proc.stderr and "Traceback" not in proc.stderr
