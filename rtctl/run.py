@@ -242,18 +242,29 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
 
     def finish(stalled: str | None = None) -> int:
         recorder.close()
-        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled)
+        # The file read back once, for the summary's metrics and the plot: the channels they
+        # use (a long run's file is parsed once, not twice, before the daemon may exit).
+        data, read_error = {}, None
+        if recorder.written:
+            try:
+                from rtctl.analysis.report import plot_channels
+
+                data = read_run_data(run_dir / "data.tdms", plot_channels(run_dir))
+            except Exception as exc:  # the file is there for the user to inspect; the summary says why
+                read_error = f"cannot reread data: {exc}"
+        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data, read_error)
         try:
             _write_json(run_dir / "summary.json", summary)
         except OSError as exc:  # the disk that stopped the recorder: say so, the summary is printed below
             print(f"rtctl: {run_dir / 'summary.json'}: cannot write: {exc.strerror or exc}", file=sys.stderr)
-        if recorder.written:
+        if data:
             try:
                 from rtctl.analysis.report import plot_runs
 
-                plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere)
+                plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere, loaded=[(summary, data)])
             except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
                 ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
+        del data
         ev.info("stop", end_reason=summary["end_reason"], final_state=summary["final_state"],
                 rows=summary["rows"], run_dir=str(run_dir))
         log.events_to(None)
@@ -422,18 +433,17 @@ def _progress_bar(loop: Loop, duration_s: float | None) -> None:
 
 
 def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Loop, safety: Safety,
-             recorder: Recorder, stalled: str | None) -> dict:
+             recorder: Recorder, stalled: str | None, data: dict, read_error: str | None) -> dict:
+    """summary.json: counts, timing, faults, and the tracking metrics from ``data`` (the run's
+    channels as read back; ``read_error`` if that failed)."""
     exp, names = prep.exp, list(prep.cfg.chambers)
     faults = [{"t_s": f.t_s, "kind": f.kind, "cause": f.cause} for f in ([safety.fault] if safety.fault else [])]
     if recorder.error and not any(f["kind"] == "record_error" for f in faults):
         faults.append({"t_s": loop.tick * loop.period, "kind": "record_error", "cause": recorder.error})
     end_reason = "fault" if (safety.fault or stalled) else (loop.end_reason or "signal")
     chambers = {}
-    try:
-        wanted = ["t_s", "state", *(f"{n}.{c}" for n in names for c in ("setpoint_pa", "pressure_pa"))]
-        data = read_run_data(run_dir / "data.tdms", wanted) if recorder.written else {}
-    except Exception as exc:  # the file is there for the user to inspect; the summary says why
-        data, faults = {}, faults + [{"t_s": None, "kind": "record_error", "cause": f"cannot reread data: {exc}"}]
+    if read_error:
+        faults.append({"t_s": None, "kind": "record_error", "cause": read_error})
     running = controlled(data["state"]) if data and "state" in data else None
     if running is not None and running.sum() > 1 and not exp.open_loop:
         t = data["t_s"]

@@ -74,3 +74,25 @@ def test_bad_run_folders_are_one_line_exit_2(tmp_path, runs):
             assert proc.returncode == 2, (cmd, proc.stdout[-300:], proc.stderr[-1000:])
             assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
             assert words in proc.stderr
+
+
+def test_a_long_run_is_plotted_from_an_envelope_that_keeps_every_spike():
+    """The plot of an hour at 1 kHz draws PLOT_POINTS points per line, not 3.6 million, and
+    still shows a one-tick spike and a gap (NaN) where every n-th row would miss them."""
+    import numpy as np
+
+    from rtctl.analysis.report import PLOT_POINTS, envelope
+
+    n = 3_600_000
+    t = np.arange(n) * 1e-3
+    y = np.sin(t)
+    y[1_234_567] = 50.0                       # one tick's latency spike
+    y[2_000_000:2_010_000] = np.nan           # 10 s unrecorded
+    te, ye = envelope(t, y)
+    assert len(te) == len(ye) <= PLOT_POINTS
+    assert np.nanmax(ye) == 50.0 and np.nanmin(ye) == pytest.approx(-1.0, abs=1e-6)
+    gap = (te >= 2000.5) & (te < 2009.5)
+    assert gap.any() and np.isnan(ye[gap]).all()
+    assert np.all(np.diff(te) >= 0)
+    short_t, short_y = t[:100], y[:100]
+    assert envelope(short_t, short_y)[1] is short_y          # a short run is drawn as it is

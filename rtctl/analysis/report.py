@@ -21,8 +21,9 @@ __all__ = ["load_run", "export_csv", "plot_runs"]
 KGF_CM2 = 98066.5
 
 
-def load_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
-    """A run folder's summary and data. Raises ConfigError (one line) if it is not one."""
+def load_run(run: str | Path, channels: Sequence[str] | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """A run folder's summary and data (every channel, or only ``channels``: see
+    :func:`read_run_data`). Raises ConfigError (one line) if it is not one."""
     run = Path(run)
     if not run.is_dir():
         raise ConfigError(run, "", "not a run folder (" + ("a file, not a directory" if run.exists()
@@ -37,7 +38,7 @@ def load_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
         except (OSError, ValueError) as exc:
             raise ConfigError(run / "summary.json", "", f"unreadable: {exc}") from None
     try:
-        data = read_run_data(data_path)
+        data = read_run_data(data_path, channels)
     except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
         raise ConfigError(data_path, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
     if not data or "t_s" not in data:
@@ -62,14 +63,59 @@ def export_csv(run: str | Path, out: TextIO) -> int:
     return n
 
 
-def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0) -> Path:
-    """Setpoint and pressure per chamber, valve commands and tick latency, runs overlaid."""
+#: the most points a plotted line keeps: twice the buckets of :func:`envelope` (the figure is
+#: 1100 px wide, so a bucket is still well under a pixel)
+PLOT_POINTS = 8000
+
+
+def envelope(t: np.ndarray, y: np.ndarray, points: int = PLOT_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` reduced to at most ``points`` points that draw the same line at plot
+    resolution: each of ``points / 2`` equal runs of rows becomes its min and its max (NaN
+    ignored, a bucket all NaN stays NaN: a gap), at the bucket's first time. Every spike
+    survives (a latency peak, an overshoot), where taking every n-th row would drop it.
+    ``(t, y)`` unchanged when already short enough."""
+    n = len(y)
+    if n <= points:
+        return t, y
+    starts = np.linspace(0, n, points // 2, endpoint=False).astype(np.intp)
+    with np.errstate(invalid="ignore"):
+        lo, hi = np.fmin.reduceat(y, starts), np.fmax.reduceat(y, starts)
+    return np.repeat(t[starts], 2), np.column_stack([lo, hi]).ravel()
+
+
+def plot_channels(run: str | Path) -> list[str]:
+    """The channels of the run's data.tdms that :func:`plot_runs` draws (and the summary's
+    metrics use): t_s, state, latency, each chamber's pressure, setpoint and command, the
+    stroke and the outer loop's force. From the file's metadata."""
+    from nptdms import TdmsFile
+
+    with TdmsFile.open(str(Path(run) / "data.tdms")) as f:
+        names = [ch.name for ch in f[GROUP].channels()] if GROUP in [g.name for g in f.groups()] else []
+    keep = ("t_s", "state", "latency_us", "stroke_m", "force_n")
+    return [n for n in names if n in keep or n.endswith((".pressure_pa", ".setpoint_pa", ".command_v"))]
+
+
+def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0,
+              loaded: Sequence[tuple[dict, dict]] | None = None) -> Path:
+    """Setpoint and pressure per chamber, valve commands and tick latency, runs overlaid.
+    A long run is drawn from its :func:`envelope` (a bounded number of points per line).
+    ``loaded``: each run's (summary, data) already in memory (at least :func:`plot_channels`),
+    instead of reading them again."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    loaded = [(Path(r), *load_run(r)) for r in runs]
+    if loaded is not None:
+        loaded = [(Path(r), summary, data) for r, (summary, data) in zip(runs, loaded)]
+    else:
+        loaded = []
+        for r in runs:
+            try:
+                chans = plot_channels(r)
+            except Exception:  # not a run folder, or not TDMS: load_run says which, in one line
+                chans = None
+            loaded.append((Path(r), *load_run(r, chans or None)))
     chambers = _chambers(loaded[0][2])
     # a run on the strut: its stroke, and the outer loop's force, in a panel each
     strut = [c for c in ("stroke_m", "force_n") if any(c in d and np.isfinite(d[c]).any() for _, _, d in loaded)]
@@ -82,25 +128,25 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
         t = d["t_s"]
         color = f"C{k}"
         for ax, c in zip(axes, chambers):
-            ax.plot(t, (d[f"{c}.pressure_pa"] - p_atm) / KGF_CM2, color=color, lw=1.0,
+            ax.plot(*envelope(t, (d[f"{c}.pressure_pa"] - p_atm) / KGF_CM2), color=color, lw=1.0,
                     label=f"{label}: pressure" if label else "pressure")
-            ax.plot(t, (d[f"{c}.setpoint_pa"] - p_atm) / KGF_CM2, color=color if label else "k", lw=0.8,
+            ax.plot(*envelope(t, (d[f"{c}.setpoint_pa"] - p_atm) / KGF_CM2), color=color if label else "k", lw=0.8,
                     ls="--", label=f"{label}: setpoint" if label else "setpoint")
             ax.set_ylabel(f"{c}\nkgf/cm² gauge")
         for col, ax in extra.items():
             if col in d:
                 scale, unit = (1e3, "stroke\nmm") if col == "stroke_m" else (1.0, "outer loop's\nforce, N")
-                ax.plot(t, d[col] * scale, lw=0.8, color=color, label=label)
+                ax.plot(*envelope(t, d[col] * scale), lw=0.8, color=color, label=label)
                 ax.set_ylabel(unit)
         ax = axes[-2]
         for j, c in enumerate(chambers):
-            ax.plot(t, d[f"{c}.command_v"], lw=0.8, color=color, ls=["-", ":", "-.", "--"][j % 4],
+            ax.plot(*envelope(t, d[f"{c}.command_v"]), lw=0.8, color=color, ls=["-", ":", "-.", "--"][j % 4],
                     label=f"{label + ': ' if label else ''}{c}")
         ax.set_ylabel("valve command\nV")
         ax = axes[-1]
         lat = d["latency_us"]
         if np.isfinite(lat).any():
-            ax.plot(t, lat, lw=0.5, color=color, label=label)
+            ax.plot(*envelope(t, lat), lw=0.5, color=color, label=label)
         else:
             ax.text(0.5, 0.5, "simulated time (--fast): no wake latency", transform=ax.transAxes,
                     ha="center", va="center")
