@@ -101,9 +101,11 @@ class ScratchModel:
         self.settings = m.settings
         self.f = self.bu = self.bl = None
 
-    def update(self, f=None, bupper=None, blower=None, sense=None):
+    def update(self, f=None, bupper=None, blower=None, sense=None) -> int:
+        """As Model.update: 0, the data taken (kept for the next solve's setup)."""
         if f is not None:
             self.f, self.bu, self.bl = f, bupper, blower
+        return 0
 
     def solve(self):
         return daqp.solve(self.H, self.f, self.A, self.bu, self.bl, self.sense, iter_limit=self.it)
