@@ -217,8 +217,9 @@ class QpLaw(GainLaw):
 
     def _step_qp(self, y_measured_pa, horizon):
         """One constrained MPC step (Eq. 28 with the limits), or the gain law's on a failed
-        solve. Same contract as :meth:`GainLaw.step`. Real-time safe but for DAQP's own
-        result arrays."""
+        solve. Same contract as :meth:`GainLaw.step`. Real-time safe: no array is allocated
+        on the direct calls (DAQP writes into arrays allocated once); on the binding's calls,
+        the binding allocates its result arrays and a dict."""
         t0 = _NOW()
         nu, ny = self.nu, self.ny
         xm, up, C, y0, z = self._xm, self._up, self._C, self.y0, self._zmv   # z: a memoryview,
