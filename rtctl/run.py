@@ -247,9 +247,9 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         data, read_error = {}, None
         if recorder.written:
             try:
-                from rtctl.analysis.report import plot_channels
+                from rtctl.analysis.report import plot_channel
 
-                data = read_run_data(run_dir / "data.tdms", plot_channels(run_dir))
+                data = read_run_data(run_dir / "data.tdms", plot_channel)
             except Exception as exc:  # the file is there for the user to inspect; the summary says why
                 read_error = f"cannot reread data: {exc}"
         summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data, read_error)
@@ -264,7 +264,6 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                 plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere, loaded=[(summary, data)])
             except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
                 ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
-        del data
         ev.info("stop", end_reason=summary["end_reason"], final_state=summary["final_state"],
                 rows=summary["rows"], run_dir=str(run_dir))
         log.events_to(None)

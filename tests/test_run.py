@@ -80,14 +80,14 @@ def test_reading_some_channels_back_gives_exactly_those_of_the_full_read(default
     _, out = default_run
     full = read_run_data(out / "data.tdms")
     names = ["t_s", "state", "upper.pressure_pa", "lower.setpoint_pa", "no.such_channel"]
-    some = read_run_data(out / "data.tdms", names)
-    assert list(some) == names[:4]
+    some = read_run_data(out / "data.tdms", names.__contains__)
+    assert sorted(some) == sorted(names[:4])
     for n in names[:4]:
         np.testing.assert_array_equal(some[n], full[n])
     raw = (out / "data.tdms").read_bytes()
     cut = tmp_path / "cut.tdms"
     cut.write_bytes(raw[: len(raw) - 5000])
-    a, b = read_run_data(cut), read_run_data(cut, names)
+    a, b = read_run_data(cut), read_run_data(cut, names.__contains__)
     assert 0 < len(b["t_s"]) == len(a["t_s"]) < len(full["t_s"])
     for n in names[:4]:
         np.testing.assert_array_equal(b[n], a[n])

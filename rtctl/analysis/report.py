@@ -21,8 +21,8 @@ __all__ = ["load_run", "export_csv", "plot_runs"]
 KGF_CM2 = 98066.5
 
 
-def load_run(run: str | Path, channels: Sequence[str] | None = None) -> tuple[dict, dict[str, np.ndarray]]:
-    """A run folder's summary and data (every channel, or only ``channels``: see
+def load_run(run: str | Path, keep=None) -> tuple[dict, dict[str, np.ndarray]]:
+    """A run folder's summary and data (every channel, or those ``keep`` accepts: see
     :func:`read_run_data`). Raises ConfigError (one line) if it is not one."""
     run = Path(run)
     if not run.is_dir():
@@ -38,7 +38,7 @@ def load_run(run: str | Path, channels: Sequence[str] | None = None) -> tuple[di
         except (OSError, ValueError) as exc:
             raise ConfigError(run / "summary.json", "", f"unreadable: {exc}") from None
     try:
-        data = read_run_data(data_path, channels)
+        data = read_run_data(data_path, keep)
     except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
         raise ConfigError(data_path, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
     if not data or "t_s" not in data:
@@ -83,23 +83,19 @@ def envelope(t: np.ndarray, y: np.ndarray, points: int = PLOT_POINTS) -> tuple[n
     return np.repeat(t[starts], 2), np.column_stack([lo, hi]).ravel()
 
 
-def plot_channels(run: str | Path) -> list[str]:
-    """The channels of the run's data.tdms that :func:`plot_runs` draws (and the summary's
-    metrics use): t_s, state, latency, each chamber's pressure, setpoint and command, the
-    stroke and the outer loop's force. From the file's metadata."""
-    from nptdms import TdmsFile
-
-    with TdmsFile.open(str(Path(run) / "data.tdms")) as f:
-        names = [ch.name for ch in f[GROUP].channels()] if GROUP in [g.name for g in f.groups()] else []
-    keep = ("t_s", "state", "latency_us", "stroke_m", "force_n")
-    return [n for n in names if n in keep or n.endswith((".pressure_pa", ".setpoint_pa", ".command_v"))]
+def plot_channel(name: str) -> bool:
+    """Whether :func:`plot_runs` draws the channel (the summary's metrics use a part of
+    them): t_s, state, latency, each chamber's pressure, setpoint and command, the stroke and
+    the outer loop's force. A ``keep`` for :func:`read_run_data`."""
+    return name in ("t_s", "state", "latency_us", "stroke_m", "force_n") or \
+        name.endswith((".pressure_pa", ".setpoint_pa", ".command_v"))
 
 
 def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0,
               loaded: Sequence[tuple[dict, dict]] | None = None) -> Path:
     """Setpoint and pressure per chamber, valve commands and tick latency, runs overlaid.
     A long run is drawn from its :func:`envelope` (a bounded number of points per line).
-    ``loaded``: each run's (summary, data) already in memory (at least :func:`plot_channels`),
+    ``loaded``: each run's (summary, data) already in memory (at least the :func:`plot_channel` ones),
     instead of reading them again."""
     import matplotlib
 
@@ -109,13 +105,7 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
     if loaded is not None:
         loaded = [(Path(r), summary, data) for r, (summary, data) in zip(runs, loaded)]
     else:
-        loaded = []
-        for r in runs:
-            try:
-                chans = plot_channels(r)
-            except Exception:  # not a run folder, or not TDMS: load_run says which, in one line
-                chans = None
-            loaded.append((Path(r), *load_run(r, chans or None)))
+        loaded = [(Path(r), *load_run(r, plot_channel)) for r in runs]
     chambers = _chambers(loaded[0][2])
     # a run on the strut: its stroke, and the outer loop's force, in a panel each
     strut = [c for c in ("stroke_m", "force_n") if any(c in d and np.isfinite(d[c]).any() for _, _, d in loaded)]

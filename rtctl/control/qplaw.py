@@ -249,13 +249,13 @@ class QpLaw(GainLaw):
                 return self._fall_back(y_measured_pa, horizon, flag, t0)
             flag = direct.solve()
             res = self._res
-            x, it, solve_s = self._xmv, res.iter, res.solve_time
+            x, dU, lam, it, solve_s = self._xmv, direct.x, direct.lam, res.iter, res.solve_time
         else:
             flag = self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             if flag < 0:
                 return self._fall_back(y_measured_pa, horizon, flag, t0)
-            xa, _, flag, info = self._model.solve()
-            x, it, solve_s = memoryview(xa), info["iterations"], info["solve_time"]
+            dU, _, flag, info = self._model.solve()
+            x, lam, it, solve_s = memoryview(dU), info["lam"], info["iterations"], info["solve_time"]
         if self.solve_timer is not None:
             self.solve_timer.add(solve_s * 1e6)
         self.last_iterations = it
@@ -264,9 +264,7 @@ class QpLaw(GainLaw):
         if flag < 0 or x[0] != x[0]:                           # (a solved QP of finite data is finite)
             self._forget_active_set()
             return self._fall_back(y_measured_pa, horizon, flag, t0)
-        lam = direct.lam if direct is not None else info["lam"]
-        self.last_exit, self.last_fallback = flag, False
-        self.last_dU = direct.x if direct is not None else xa
+        self.last_exit, self.last_fallback, self.last_dU = flag, False, dU
         active = bool(_count_nonzero(lam))
         self.last_active = active
         self.steps += 1

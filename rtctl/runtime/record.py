@@ -28,7 +28,7 @@ import struct
 import time
 from multiprocessing import shared_memory
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
@@ -320,15 +320,16 @@ def _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, w
             _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
 
 
-def read_run_data(path: str | Path, channels: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+def read_run_data(path: str | Path, keep: Callable[[str], bool] | None = None) -> dict[str, np.ndarray]:
     """The recorded channels of a run's TDMS file as arrays (the file opened by npTDMS):
-    every one, or only ``channels`` (those of them the file has), which reads only their
-    data from disk: the summary at the end of a long run needs 2 + 2 per chamber of them.
+    every one, or those whose name ``keep`` accepts, reading only their data (the memory of
+    a long run's read-back is that of the channels used; the file's metadata is parsed once
+    either way).
 
     A file cut short (a kill -9, a full disk) can end in a partial segment whose channels
     hold different lengths: only the complete rows (every channel's, read or not) are returned.
     """
-    if channels is None:
+    if keep is None:
         f = TdmsFile.read(str(path))
         if GROUP not in [g.name for g in f.groups()]:
             return {}
@@ -337,8 +338,8 @@ def read_run_data(path: str | Path, channels: Sequence[str] | None = None) -> di
         with TdmsFile.open(str(path)) as f:       # metadata only; each channel read on request
             if GROUP not in [g.name for g in f.groups()]:
                 return {}
-            lengths = {ch.name: len(ch) for ch in f[GROUP].channels()}   # from the metadata
-            n = min(lengths.values(), default=0)                          # the rows every channel has
-            return {name: f[GROUP][name][:n] for name in channels if name in lengths}
+            chans = f[GROUP].channels()
+            n = min((len(ch) for ch in chans), default=0)                 # the rows every channel has
+            return {ch.name: ch[:n] for ch in chans if keep(ch.name)}
     n = min((len(v) for v in data.values()), default=0)
     return {k: v[:n] for k, v in data.items()}
