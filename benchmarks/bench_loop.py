@@ -39,9 +39,10 @@ Targets (issues 4 and 11): rtctl's p99 no worse than cyclictest's (ratio <= 1.0)
 more missed ticks than the periods cyclictest skipped in the same run (ratio <= 1.0; "no
 missed tick" cannot be met on a host that stops the vCPU: cyclictest misses too). Like with
 like: a cyclictest cycle woken L late skips floor(L / period) deadlines and counts one late
-cycle, rtctl counts the same deadlines as missed ticks; so missed ticks are set against the
-skipped periods, and rtctl's overruns (one per late wake-up) against the late cycles, shown
-beside it.
+cycle. rtctl's loop skips the same deadlines (those a whole period past when it comes to
+them; a tick that ends after the next deadline only delays the next tick) and counts them as
+missed ticks; so missed ticks are set against the skipped periods, and rtctl's overruns
+against the late cycles, shown beside it.
 A run that ends on a fault fails too (the measurement stops
 there). The script also says how loaded the machine was during each part (busy cores, CPU
 pressure) and whether another process ran a real-time thread meanwhile, and counts the
@@ -698,8 +699,8 @@ def read_rtctl(run_dir: Path) -> dict:
 
 # --------------------------------------------------------------------------- (b) cyclictest
 def run_cyclictest(children: Children, work: Path, interval_us: int, priority: int, seconds: float,
-                   cpu: int | None, default_system: bool) -> dict:
-    hist_file, json_file = work / "cyclictest.hist", work / "cyclictest.json"
+                   cpu: int | None, default_system: bool, label: str = "c1") -> dict:
+    hist_file, json_file, stdout = (work / f"cyclictest-{label}.{x}" for x in ("hist", "json", "stdout"))
     loops = max(1, int(round(seconds * 1e6 / interval_us)))
     argv = ["cyclictest", "-i", str(interval_us), "-p", str(priority), "-t", "1", "-m", "-q",
             "-h", str(HIST_MAX_US), f"--histfile={hist_file}", f"--json={json_file}", "-l", str(loops)]
@@ -707,8 +708,8 @@ def run_cyclictest(children: Children, work: Path, interval_us: int, priority: i
         argv += ["-a", str(cpu)]
     if default_system:
         argv.append("--default-system")
-    out = {"argv": argv}
-    with open(work / "cyclictest.stdout", "w") as so:
+    out = {"label": label, "argv": argv}
+    with open(stdout, "w") as so:
         t0, c0 = time.monotonic(), Monitor.cpu_times()
         proc = children.start("cyclictest", argv, stdout=so, stderr=subprocess.STDOUT)
         fifo = None
@@ -735,8 +736,18 @@ def run_cyclictest(children: Children, work: Path, interval_us: int, priority: i
             hist[min(int(b), HIST_MAX_US)] += int(c)
     hist[HIST_MAX_US] += overflows
     out["hist"], out["max_us"], out["overflows"] = hist, max_us, overflows
-    out["stdout"] = _read(str(work / "cyclictest.stdout"))[-400:]
+    out["stdout"] = _read(str(stdout))[-400:]
     return out
+
+
+def merge_cyclictest(parts: list[dict]) -> dict:
+    """The rounds' cyclictest runs as one: histograms summed, the worst max; ``parts`` kept
+    (each with its own machine load and histogram, for the per-round lines)."""
+    return {"hist": sum(c["hist"] for c in parts), "max_us": max(c["max_us"] for c in parts),
+            "overflows": sum(c["overflows"] for c in parts),
+            "fifo_live": parts[0].get("fifo_live") if all(c.get("fifo_live") for c in parts) else None,
+            "rc": next((c.get("rc") for c in parts if c.get("rc")), parts[0].get("rc")),
+            "wall_s": round(sum(c.get("wall_s", 0.0) for c in parts), 3), "parts": parts}
 
 
 # --------------------------------------------------------------------------- report
@@ -760,15 +771,18 @@ def periods_lost(hist: np.ndarray, max_us: float, period_us: int) -> int:
     return int(lost.sum())
 
 
-def periods_lost_with_work(hist: np.ndarray, max_us: float, period_us: int, work_us: float) -> int:
-    """The deadlines a loop woken as cyclictest was, that then works ``work_us`` (rtctl's tick
-    compute p50), would have passed before it finished: floor((L + work) / period) per cycle,
-    as rtctl counts its missed ticks (from the end of the tick, not its start). Shown beside
-    :func:`periods_lost`, not a target: it says how many of rtctl's missed ticks are wakes
-    late by less than a period that its own tick then carried over the next deadline."""
-    i = np.arange(hist.size, dtype=float)
-    i[-1] = max(i[-1], max_us)
-    return int(((np.floor((i + work_us) / period_us)) * hist).sum())
+def _ct_label(c: dict) -> str:
+    return "cyclictest" if c.get("label", "c1") == "c1" else f"cyclictest {c['label']}"
+
+
+def per_round(runs: list[dict], ct: dict, interval_us: int) -> list[dict]:
+    """Each round's rtctl missed ticks (its two halves) against the periods its cyclictest skipped."""
+    out = []
+    for i, c in enumerate(ct["parts"]):
+        mine = runs[2 * i:2 * i + 2] if len(runs) >= 2 * len(ct["parts"]) else runs[i:i + 1]
+        out.append({"round": i + 1, "missed_ticks": sum((r.get("summary") or {}).get("missed_ticks", 0) for r in mine),
+                    "cyclictest_periods": periods_lost(c["hist"], c["max_us"], interval_us)})
+    return out
 
 
 def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
@@ -787,12 +801,11 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
         "late_samples": sum(s.get("late_samples", 0) for s in summ),
         "sched": [s.get("sched") for s in summ],
         "cyclictest_sched": ct.get("fifo_live"),
+        "rounds": per_round(runs, ct, interval_us),
     }
     work = [((s.get("compute_us") or {}).get("p50"), s.get("ticks") or 0) for s in summ]
     work = [(w, n) for w, n in work if w is not None and n]
-    res["compute_p50_us"] = c = sum(w * n for w, n in work) / sum(n for _, n in work) if work else 0.0
-    res["full_period_late"]["cyclictest_periods_with_tick"] = periods_lost_with_work(
-        ct["hist"], ct["max_us"], interval_us, c)
+    res["compute_p50_us"] = sum(w * n for w, n in work) / sum(n for _, n in work) if work else 0.0
     rt_p99, ct_p99 = res["rtctl"].get("p99"), res["cyclictest"].get("p99")
     res["ratio_p99"] = ratio = rt_p99 / ct_p99 if rt_p99 is not None and ct_p99 else math.nan
     faults = [f"{r['label']}: {f['kind']}: {f['cause']} (at {_fmt(f['t_s'], '.3f')} s)"
@@ -802,11 +815,10 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     ct_late = res["full_period_late"]["cyclictest_cycles"]
     ct_lost = res["full_period_late"]["cyclictest_periods"]
     # Like with like. cyclictest, woken L late, skips the floor(L / period) deadlines already
-    # past and counts ONE late cycle; rtctl counts those skipped deadlines as missed ticks. So
-    # missed ticks are judged against the periods cyclictest skipped, and overruns (re-alignments,
-    # one per late wake-up) against its period-late cycles. (Comparing missed ticks with late
-    # cycles, as before, charged rtctl with every 1.4 ms host stall 2-3 times at 2 kHz and once
-    # at 1 kHz: most of "2 kHz loses more than cyclictest".)
+    # past and counts ONE late cycle; rtctl's loop skips the deadlines a whole period past when
+    # it comes to them and counts those as missed ticks. So missed ticks are judged against the
+    # periods cyclictest skipped, and overruns (ticks that ended after the next deadline) against
+    # its period-late cycles.
     res["missed_ratio"] = mr = missed / ct_lost if ct_lost else (0.0 if missed == 0 else math.inf)
     res["overrun_ratio"] = missed and (overruns / ct_late if ct_late else math.inf) or 0.0
     checks = [(f"rtctl p99 / cyclictest p99 <= {RATIO_MAX:.1f}", bool(ratio <= RATIO_MAX),
@@ -821,12 +833,13 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
                "; ".join(faults) or "completed", True)]
     expect = {"rtctl": 0.8 + args.hog, "cyclictest": 0.25 + args.hog}
     loaded = [f"{lbl} {x['machine']['busy_cores']} > {expect[kind]:g}" for kind, lbl, x in
-              [("rtctl", r["label"], r) for r in runs] + [("cyclictest", "cyclictest", ct)]
+              [("rtctl", r["label"], r) for r in runs] + [("cyclictest", _ct_label(c), c) for c in ct["parts"]]
               if x.get("machine", {}).get("busy_cores", 0) > expect[kind]]
     if loaded:
         checks.append(("machine quiet (busy cores as expected)", False,
                        f"other work ran meanwhile ({', '.join(loaded)} cores): numbers not trustworthy", False))
-    stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for lbl, x in [(r["label"], r) for r in runs] + [("cyclictest", ct)]
+    stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for lbl, x in
+              [(r["label"], r) for r in runs] + [(_ct_label(c), c) for c in ct["parts"]]
               if x.get("machine", {}).get("steal_ms", 0) > 0]
     if stolen:
         causes = {}
@@ -855,6 +868,7 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           f"{' '.join(f'{x:.2f}' for x in m['loadavg_before'])}, {m['date_utc']}")
     order = (f"ABA: rtctl {halves[0]:g} s | cyclictest {args.seconds:g} s | rtctl {halves[1]:g} s"
              if len(halves) > 1 else f"AB: rtctl {args.seconds:g} s, then cyclictest {args.seconds:g} s")
+    order += f", {args.rounds} rounds" if args.rounds > 1 else ""
     print(f"settings: {args.rate:g} Hz (interval {args.interval_us} us), priority {args.priority}, "
           f"cpu {'any' if args.cpu is None else args.cpu}, {order}; hog: {args.hog_what or 'none'}; "
           f"PM QoS (/dev/cpu_dma_latency 0): {args.pm_qos}; chambers "
@@ -865,7 +879,7 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           + (f"; rtctl helper threads at nice {args.helpers_nice}" if args.helpers_nice is not None else ""))
     busy = "; ".join(f"{lbl} {x.get('machine', {}).get('busy_cores')} cores, "
                      f"{x.get('machine', {}).get('cpu_pressure_pct')} %, steal {x.get('machine', {}).get('steal_ms')} ms"
-                     for lbl, x in [(r["label"], r) for r in runs] + [("cyclictest", ct)])
+                     for lbl, x in [(r["label"], r) for r in runs] + [(_ct_label(c), c) for c in ct["parts"]])
     foreign = "; ".join(f"pid {k} {v}" for k, v in args.foreign.items()) or "none"
     print(f"machine load during each (busy of {m['cores']} cores, ours included; CPU pressure 'some'; "
           f"vCPU time stolen by the host): {busy}; "
@@ -895,9 +909,11 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
     print(f"ratio rtctl p99 / cyclictest p99: {res['ratio_p99']:.2f}")
     print(f"woken a full period ({args.interval_us} us) late or more: rtctl {fp['rtctl_ticks']} ticks, cyclictest "
           f"{fp['cyclictest_cycles']} cycles (for cyclictest: ticks that any loop at this priority would miss here)")
-    print(f"periods cyclictest skipped: {fp['cyclictest_periods']}; with rtctl's tick (compute p50 "
-          f"{res['compute_p50_us']:.0f} us) added to each of its wakes: {fp['cyclictest_periods_with_tick']} "
-          f"(a wake late by less than a period that the tick then carries past the next deadline)")
+    print(f"periods cyclictest skipped: {fp['cyclictest_periods']}; rtctl's tick compute p50 "
+          f"{res['compute_p50_us']:.0f} us")
+    if len(res["rounds"]) > 1:
+        print("each round, rtctl missed ticks / cyclictest periods skipped: "
+              + ", ".join(f"{x['missed_ticks']}/{x['cyclictest_periods']}" for x in res["rounds"]))
     print()
     for r in runs:
         s, c = r.get("summary") or {}, (r.get("summary") or {}).get("compute_us") or {}
@@ -948,6 +964,8 @@ def parse_args(argv):
     ap.add_argument("--stagger", action="store_true", help="mpc.stagger on (each chamber's MPC step on its own tick)")
     ap.add_argument("--hog", action="store_true",
                     help="a CPU hog during both, pinned to the other core (the last CPU other than --cpu, or than 0)")
+    ap.add_argument("--rounds", type=int, default=1, metavar="N",
+                    help="repeat the interleaved run N times and judge the totals (each round shown)")
     ap.add_argument("--order", choices=("aba", "ab"), default="aba",
                     help="aba: rtctl N/2, cyclictest N, rtctl N/2 (default); ab: rtctl N, then cyclictest N")
     ap.add_argument("--pm-qos", choices=("cyclictest", "both", "none"), default="cyclictest",
@@ -998,6 +1016,8 @@ def main(argv=None) -> int:
             ap.error(f"--trace: {exc}")
     mach = machine_info()
     cores = mach["affinity"]
+    if args.rounds < 1:
+        ap.error(f"--rounds: at least 1, got {args.rounds}")
     args.interval_us = int(round(1e6 / args.rate))
     args.halves = [args.seconds / 2] * 2 if args.order == "aba" else [args.seconds]
     args.hog_cpu = args.hog_what = None
@@ -1021,11 +1041,14 @@ def main(argv=None) -> int:
         if args.hog:
             _, args.hog_what = start_hog(children, args.hog_cpu)
             time.sleep(0.5)
-        runs.append(run_rtctl(children, work, "a1", rig, args.halves[0], **opts))
-        ct = run_cyclictest(children, work, args.interval_us, args.priority, args.seconds, args.cpu,
-                            default_system=args.pm_qos == "none")
-        if len(args.halves) > 1:
-            runs.append(run_rtctl(children, work, "a2", rig, args.halves[1], **opts))
+        cts = []
+        for i in range(args.rounds):
+            runs.append(run_rtctl(children, work, f"a{len(runs) + 1}", rig, args.halves[0], **opts))
+            cts.append(run_cyclictest(children, work, args.interval_us, args.priority, args.seconds, args.cpu,
+                                      default_system=args.pm_qos == "none", label=f"c{i + 1}"))
+            if len(args.halves) > 1:
+                runs.append(run_rtctl(children, work, f"a{len(runs) + 1}", rig, args.halves[1], **opts))
+        ct = merge_cyclictest(cts)
     finally:
         monitor.stop()
         if tracer is not None:
@@ -1046,7 +1069,8 @@ def main(argv=None) -> int:
                "result": {k: v for k, v in res.items() if k != "checks"},
                "checks": [{"check": c[0], "pass": c[1], "detail": c[2], "counted": c[3]} for c in res["checks"]],
                "rtctl_runs": [strip(r) for r in runs],
-               "cyclictest": {k: v for k, v in ct.items() if k != "hist"}, "note": NOTE}
+               "cyclictest": {k: ([{x: y for x, y in c.items() if x != "hist"} for c in v] if k == "parts" else v)
+                              for k, v in ct.items() if k != "hist"}, "note": NOTE}
         Path(args.json).write_text(json.dumps(out, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist")
                                               else str(o)) + "\n")
     failed = [c for c in res["checks"] if c[3] and not c[1]]

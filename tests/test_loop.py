@@ -126,6 +126,31 @@ def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path):
     assert dict(stamps)[after] - dict(stamps)[k0] >= 0.025     # ...and not run back to back
 
 
+def test_a_tick_that_overruns_by_less_than_a_period_delays_the_next_one_without_losing_it(tmp_path):
+    """Real time: one tick takes 1.4 periods. The next deadline has passed by then, but not by
+    a whole period: that tick must run at once, late (an overrun, no missed tick), and the one
+    after it must wait for its own deadline (no burst)."""
+    stamps, slow = [], []
+
+    class Slow(Controller):
+        def compute(self, tick, sample):
+            stamps.append((tick, time.monotonic()))
+            if tick >= 200 and not slow:
+                slow.append(tick)
+                time.sleep(0.007)             # 5 ms period: ends ~2 ms after the next deadline
+            return super().compute(tick, sample)
+
+    loop, _ = build(tmp_path, fast=False, duration=1.5, controller_cls=Slow, rate=200)
+    loop.run()
+    assert loop.end_reason == "completed" and loop.overruns >= 1
+    ticks, at, k0 = [k for k, _ in stamps], dict(stamps), slow[0]
+    i = ticks.index(k0)
+    assert ticks[i + 1:i + 3] == [k0 + 1, k0 + 2]          # the late tick ran, none skipped
+    assert 0.007 <= at[k0 + 1] - at[k0] < 0.010            # at once after the slow one, before k0+2's deadline
+    assert at[k0 + 2] - at[k0 + 1] >= 0.0005               # k0+2 waited for its deadline: no burst
+    assert loop.wake.max >= 1500                           # it started ~2 ms late, and says so
+
+
 def test_a_loop_that_resumes_after_the_supervisor_vented_writes_nothing_more(tmp_path):
     """The supervisor vents a stalled loop; if the blocked read then returns, the loop must
     not drive the valves again (it would undo the vent)."""

@@ -2,11 +2,13 @@
 
 The loop thread does nothing else. It is paced by its own deadlines (CLOCK_MONOTONIC,
 sleep then spin) or, when the backend is hardware-timed, by the backend's blocking read.
-On an overrun it does not burst to catch up: it counts the missed ticks and re-aligns to
-the next deadline. Whatever ends the run (the experiment's end, a signal, a fault), the
-loop then vents: every valve to its safe command until the pressures fall below the vent
-level (or the vent time runs out), then the rest command (only once the vent is
-confirmed; otherwise the valves stay at their safe, exhausting command).
+A tick that ends after the next deadline is an overrun: the next tick then runs at once,
+late. A deadline that is a whole period past when the loop comes to it is a missed tick:
+skipped and counted, as cyclictest skips it, never run in a burst to catch up. Whatever
+ends the run (the experiment's end, a signal, a fault), the loop then vents: every valve
+to its safe command until the pressures fall below the vent level (or the vent time runs
+out), then the rest command (only once the vent is confirmed; otherwise the valves stay at
+their safe, exhausting command).
 """
 
 from __future__ import annotations
@@ -230,15 +232,20 @@ class Loop:
     def _loop(self) -> None:
         b, period, hw = self.backend, self.period, self.backend.hardware_timed
         b.start()
-        k, t0 = 0, now()
+        k, t0, behind = 0, now(), False
         while True:
             if hw:
                 wake = now()
                 latency = math.nan
             else:
-                deadline = t0 + k * period
-                wake = wait_until(deadline, self.s.spin_s, SWITCH_WAIT_S, SWITCH_TICK_S)
-                latency = (wake - deadline) * 1e6
+                wake = wait_until(t0 + k * period, self.s.spin_s, SWITCH_WAIT_S, SWITCH_TICK_S)
+                late = int((wake - t0) / period) - k   # deadlines a whole period past at the wake-up
+                if late >= 1:                          # skipped, as cyclictest skips them: no burst
+                    self.missed_ticks += late
+                    k += late
+                    if not behind and not self._overrun(k, late):   # woken late: an overrun of its own
+                        break
+                latency = (wake - t0 - k * period) * 1e6
                 self.wake.add(latency)
             ok = self._tick(k, latency)
             done = now()
@@ -254,12 +261,11 @@ class Loop:
             if hw:
                 k += self._gap                         # the card's clock moved on: follow it
             else:
-                late = int((done - t0) / period) - k   # ticks whose deadline already passed
-                if late >= 1:
-                    self.overruns += 1
-                    self.missed_ticks += late
-                    k += late                          # re-align: no burst to catch up
-                    if not self.safety.note_overrun(k, k * period, late):
+                # Ended after the next deadline: that tick runs at once, late (or is skipped
+                # when its deadline too is a period past by then).
+                behind = done > t0 + (k + 1) * period
+                if behind:
+                    if not self._overrun(k + 1, 0):
                         break
                 else:
                     self.safety.note_on_time()
@@ -267,6 +273,10 @@ class Loop:
             self.tick = k
         if self.end_reason is None:
             self.end_reason = "fault" if self.safety.fault else "signal"
+
+    def _overrun(self, k: int, missed: int) -> bool:
+        self.overruns += 1
+        return self.safety.note_overrun(k, k * self.period, missed)
 
     # ------------------------------------------------------------------ vent
     def _vent(self) -> None:
