@@ -240,8 +240,20 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
         vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold"))
 
+    def write_summary(summary: dict) -> None:
+        try:
+            _write_json(run_dir / "summary.json", summary)
+        except OSError as exc:  # the disk that stopped the recorder: say so, the summary is printed below
+            print(f"rtctl: {run_dir / 'summary.json'}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+
     def finish(stalled: str | None = None) -> int:
         recorder.close()
+        # First what needs no read-back (end reason, faults, vent, rows, timing): on disk at
+        # once, so that a stop whose read-back outlasts its time (a long service run against
+        # systemd's TimeoutStopSec) still leaves it. Then the metrics, which read the file.
+        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, {}, None)
+        summary["analysis"] = "pending: reading data.tdms back" if recorder.written else "none: no rows recorded"
+        write_summary(summary)
         # The file read back once, for the summary's metrics and the plot: the channels they
         # use (a long run's file is parsed once, not twice, before the daemon may exit).
         data, read_error = {}, None
@@ -252,11 +264,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                 data = read_run_data(run_dir / "data.tdms", plot_channel)
             except Exception as exc:  # the file is there for the user to inspect; the summary says why
                 read_error = f"cannot reread data: {exc}"
-        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data, read_error)
-        try:
-            _write_json(run_dir / "summary.json", summary)
-        except OSError as exc:  # the disk that stopped the recorder: say so, the summary is printed below
-            print(f"rtctl: {run_dir / 'summary.json'}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+            summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data,
+                               read_error)
+            summary["analysis"] = "failed: " + read_error if read_error else "complete"
+            write_summary(summary)
         if data:
             try:
                 from rtctl.analysis.report import plot_runs
