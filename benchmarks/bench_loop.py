@@ -10,7 +10,8 @@ mlockall (root, or rtprio/memlock limits).
 What runs, one after the other, interleaved in halves so that slow drift of the machine
 (other VMs, other jobs) hits both alike (ABA: both have the same mid-point in time)::
 
-    rtctl half 1 (N/2 s) | cyclictest (N s) | rtctl half 2 (N/2 s)      (--order ab: rtctl N, cyclictest N)
+    rtctl half 1 (N/2 s) | cyclictest (N s) | work loop (N s) | rtctl half 2 (N/2 s)
+                                          (--order ab: rtctl N, then the others; --rounds: again)
 
 - rtctl: ``python -m rtctl run --config RIG --experiment EXP --out DIR``: the sim backend,
   real time (paced by the loop's own deadlines, not ``--fast``), with the recorder writing
@@ -21,6 +22,11 @@ What runs, one after the other, interleaved in halves so that slow drift of the 
   ``loop.rate_hz``, ``loop.priority`` (and ``loop.cpu`` with ``--cpu``) set (``rtctl run``
   takes ``--sim`` or ``--config``, not both: a sim rig config is the same backend); EXP holds
   the work point 2 s, then steps the setpoint 4.6 / 4.2 / 4.4 kgf/cm^2 every 3 s.
+- the work loop (``benchmarks/workloop.c``, built with ``cc -O2``; ``--no-workloop``: left
+  out): cyclictest's wake-up with rtctl's spin, rtctl's rule for overruns and missed ticks,
+  and a tick of fixed arithmetic as long as rtctl's tick compute p50 in the half before it.
+  Not a target: the ticks any loop doing rtctl's work misses here. It and cyclictest take
+  turns going first.
 - cyclictest: ``-i 1e6/rate -p PRIO -t 1 -m -q -h 20000 --histfile F -l N*rate`` (and
   ``-a CPU`` with ``--cpu``): one thread, the same number of cycles as rtctl's ticks. By
   default it holds /dev/cpu_dma_latency at 0 while it runs, which rtctl does not: see
@@ -750,6 +756,41 @@ def merge_cyclictest(parts: list[dict]) -> dict:
             "wall_s": round(sum(c.get("wall_s", 0.0) for c in parts), 3), "parts": parts}
 
 
+# --------------------------------------------------------------------------- (c) the C work loop
+def build_workloop(work: Path) -> tuple[Path | None, str]:
+    """benchmarks/workloop.c compiled into the work folder; (None, why) without a C compiler."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None, "no C compiler (cc): the work-loop anchor is left out"
+    exe = work / "workloop"
+    p = subprocess.run([cc, "-O2", "-o", str(exe), str(ROOT / "benchmarks" / "workloop.c")],
+                       capture_output=True, text=True)
+    return (exe, "") if p.returncode == 0 else (None, f"cc failed: {p.stderr.strip()[-200:]}")
+
+
+def run_workloop(children: Children, exe: Path, label: str, interval_us: int, work_us: float, spin_us: float,
+                 priority: int, seconds: float, cpu: int | None) -> dict:
+    """The C loop with rtctl's rule, spin and tick time (``work_us`` of fixed work), ``seconds``."""
+    argv = [str(exe), str(interval_us), f"{work_us:.1f}", f"{spin_us:g}", str(priority), f"{seconds:g}"]
+    if cpu is not None:
+        argv = ["taskset", "-c", str(cpu), *argv]
+    out = {"label": label, "argv": argv}
+    t0, c0 = time.monotonic(), Monitor.cpu_times()
+    proc = children.start(label, argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        text, _ = proc.communicate(timeout=seconds * 2 + 30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        text, _ = proc.communicate()
+    out["machine"] = busy_between(c0, Monitor.cpu_times())
+    out["wall_s"], out["rc"] = round(time.monotonic() - t0, 3), proc.returncode
+    try:
+        out.update(json.loads(text.strip().splitlines()[-1]))
+    except (ValueError, IndexError):
+        out["error"] = text.strip()[-300:]
+    return out
+
+
 # --------------------------------------------------------------------------- report
 def _fmt(x, spec=".1f") -> str:
     return "-" if x is None else format(x, spec)
@@ -783,6 +824,21 @@ def per_round(runs: list[dict], ct: dict, interval_us: int) -> list[dict]:
         out.append({"round": i + 1, "missed_ticks": sum((r.get("summary") or {}).get("missed_ticks", 0) for r in mine),
                     "cyclictest_periods": periods_lost(c["hist"], c["max_us"], interval_us)})
     return out
+
+
+def summarise_workloop(res: dict, wls: list[dict], note: str) -> dict:
+    """The C work loop's counts beside rtctl's: not a target, the host's share. A loop with
+    rtctl's rule, spin and tick time, with no Python, no recorder and no other thread, misses
+    what the host's stops of a working vCPU make any such loop miss here."""
+    ok = [w for w in wls if "missed_ticks" in w]
+    if not ok:
+        return {"note": note or "; ".join(w.get("error", "no output") for w in wls) or "not run"}
+    missed = sum(w["missed_ticks"] for w in ok)
+    return {"runs": [{k: w.get(k) for k in ("label", "ticks", "missed_ticks", "overruns", "work_us_asked",
+                                            "compute_p50_us", "sched_fifo", "machine")} for w in ok],
+            "missed_ticks": missed, "overruns": sum(w["overruns"] for w in ok),
+            "ratio_rtctl": res["missed_ticks"] / missed if missed else (0.0 if res["missed_ticks"] == 0 else math.inf),
+            "note": note}
 
 
 def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
@@ -911,6 +967,15 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           f"{fp['cyclictest_cycles']} cycles (for cyclictest: ticks that any loop at this priority would miss here)")
     print(f"periods cyclictest skipped: {fp['cyclictest_periods']}; rtctl's tick compute p50 "
           f"{res['compute_p50_us']:.0f} us")
+    wl = res.get("workloop") or {}
+    if "runs" in wl:
+        print(f"the C work loop (benchmarks/workloop.c: rtctl's rule and spin, a tick of "
+              f"{', '.join(format(w['work_us_asked'], '.0f') for w in wl['runs'])} us of fixed work, no Python): "
+              f"missed {wl['missed_ticks']} in {wl['overruns']} overrun(s) "
+              f"({', '.join(str(w['label']) + ' ' + str(w['missed_ticks']) for w in wl['runs'])}); rtctl / work loop "
+              f"{wl['ratio_rtctl']:.2f}: the ticks any loop doing rtctl's work missed here")
+    else:
+        print(f"the C work loop: {wl.get('note')}")
     if len(res["rounds"]) > 1:
         print("each round, rtctl missed ticks / cyclictest periods skipped: "
               + ", ".join(f"{x['missed_ticks']}/{x['cyclictest_periods']}" for x in res["rounds"]))
@@ -964,6 +1029,8 @@ def parse_args(argv):
     ap.add_argument("--stagger", action="store_true", help="mpc.stagger on (each chamber's MPC step on its own tick)")
     ap.add_argument("--hog", action="store_true",
                     help="a CPU hog during both, pinned to the other core (the last CPU other than --cpu, or than 0)")
+    ap.add_argument("--no-workloop", action="store_true",
+                    help="leave out the C loop with rtctl's rule and tick time (benchmarks/workloop.c)")
     ap.add_argument("--rounds", type=int, default=1, metavar="N",
                     help="repeat the interleaved run N times and judge the totals (each round shown)")
     ap.add_argument("--order", choices=("aba", "ab"), default="aba",
@@ -1027,10 +1094,12 @@ def main(argv=None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_loop_"))
     work.mkdir(parents=True, exist_ok=True)
     rig = work / "rig.yaml"
-    rig.write_text(yaml.safe_dump(rig_yaml(args.rate, args.priority, args.cpu, args.max_rate, args.spin_us,
-                                              args.chambers, args.stagger), sort_keys=False))
+    rig_cfg = rig_yaml(args.rate, args.priority, args.cpu, args.max_rate, args.spin_us, args.chambers, args.stagger)
+    rig.write_text(yaml.safe_dump(rig_cfg, sort_keys=False))
+    wl_exe, args.workloop_note = build_workloop(work) if not args.no_workloop else (None, "left out (--no-workloop)")
+    spin_us = rig_cfg["loop"].get("spin_us", 200.0)
 
-    children, runs, ct = Children(), [], None
+    children, runs, ct, wls = Children(), [], None, []
     monitor = Monitor(lambda: [p.pid for _, p in children.procs])
     before = wait_quiet(args.wait_quiet, monitor) if args.wait_quiet > 0 else None
     monitor.foreign.clear()
@@ -1044,8 +1113,15 @@ def main(argv=None) -> int:
         cts = []
         for i in range(args.rounds):
             runs.append(run_rtctl(children, work, f"a{len(runs) + 1}", rig, args.halves[0], **opts))
-            cts.append(run_cyclictest(children, work, args.interval_us, args.priority, args.seconds, args.cpu,
-                                      default_system=args.pm_qos == "none", label=f"c{i + 1}"))
+            c50 = ((runs[-1].get("summary") or {}).get("compute_us") or {}).get("p50") or 100.0
+            ct_run = lambda: cts.append(run_cyclictest(children, work, args.interval_us, args.priority, args.seconds,
+                                                       args.cpu, default_system=args.pm_qos == "none",
+                                                       label=f"c{i + 1}"))
+            wl_run = lambda: wls.append(run_workloop(children, wl_exe, f"w{i + 1}", args.interval_us, c50, spin_us,
+                                                     args.priority, args.seconds, args.cpu))
+            # Between rtctl's halves; the two anchors take turns going first.
+            for f in ((ct_run, wl_run) if i % 2 == 0 else (wl_run, ct_run)) if wl_exe else (ct_run,):
+                f()
             if len(args.halves) > 1:
                 runs.append(run_rtctl(children, work, f"a{len(runs) + 1}", rig, args.halves[1], **opts))
         ct = merge_cyclictest(cts)
@@ -1061,6 +1137,7 @@ def main(argv=None) -> int:
     args.foreign = dict(monitor.foreign)
 
     res = summarise(args, runs, ct, args.interval_us)
+    res["workloop"] = summarise_workloop(res, wls, args.workloop_note)
     print_report(args, mach, runs, ct, res, before)
     if args.json:
         strip = lambda r: {k: v for k, v in r.items() if k not in ("latency_us", "tick")}

@@ -306,13 +306,17 @@ def ni(quick: bool) -> Result:
 
 def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
     secs = 10 if quick else 30
+    # The judged run (1 kHz idle) repeats the interleaved run 3 times and is judged on the
+    # totals: one host stall of 1-20 ms decides a single 30 s run either way.
+    rounds = 3 if rate == 1000 and not hog and not quick else 1
     js = work / f"loop-{rate}-{'hog' if hog else 'idle'}.json"
     label = f"loop {rate} Hz {'--hog' if hog else 'idle'}"
     # With ftrace at hand (root, tracefs mounted), the idle runs also say why each missed tick
     # was missed (bench_loop.py --trace): the host's doing (timer, run) or rtctl's (gil, cpu).
     trace = not hog and os.geteuid() == 0 and Path("/sys/kernel/tracing/trace").exists()
     r = run(label, ["benchmarks/bench_loop.py", "--rate", str(rate), "--seconds", str(secs), "--json", str(js),
-                    *(["--hog"] if hog else []), *(["--trace"] if trace else [])], secs * 4 + 180)
+                    "--rounds", str(rounds), *(["--hog"] if hog else []), *(["--trace"] if trace else [])],
+            (secs * 4 + 60) * rounds + 120)
     if not js.exists():
         r.error(f"no --json output (exit {r.rc}): {r.err.strip()[-300:]}")
         return r
@@ -322,6 +326,9 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
     sched = ", ".join(str(s) for s in res.get("sched") or []) or "-"
     checks = j["checks"]
     ratio_c = next((c for c in checks if c["check"].startswith("rtctl p99")), None)
+    each = res.get("rounds") or []
+    if len(each) > 1:
+        label += f", {len(each)} rounds ({', '.join(str(x['missed_ticks']) + '/' + str(x['cyclictest_periods']) for x in each)})"
     r.add(f"wake latency {label}, {secs} s (rtctl p50 / p99 / p99.9 / max us)",
           f"{_f(rt.get('p50'), '.1f')} / {_f(rt.get('p99'), '.1f')} / {_f(rt.get('p99.9'), '.1f')} / "
           f"{_f(rt.get('max'), '.0f')}",
@@ -340,7 +347,10 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
           f"cyclictest skipped {res['full_period_late'].get('cyclictest_periods', '-')} periods in "
           f"{res['full_period_late']['cyclictest_cycles']} cycles a period late "
           f"(overruns / late cycles {_f(res.get('overrun_ratio'))}); "
-          f"vCPU time the host {steal.replace('stolen: ', 'stole: ')}"
+          + (f"the C work loop with rtctl's rule and tick time (benchmarks/workloop.c) missed "
+             f"{res['workloop']['missed_ticks']} in {res['workloop']['overruns']} overruns; "
+             if "runs" in (res.get("workloop") or {}) else "")
+          + f"vCPU time the host {steal.replace('stolen: ', 'stole: ')}"
           + (f"; missed ticks by cause (ftrace): {causes}" if causes else ""),
           "-" if mr is None else f"{mr:.2f}x cyclictest",
           f"<= 1.0: {_pf(missed_c['pass'])}" if judged else
