@@ -15,7 +15,8 @@ What runs, one after the other, interleaved in halves so that slow drift of the 
 
 - rtctl: ``python -m rtctl run --config RIG --experiment EXP --out DIR``: the sim backend,
   real time (paced by the loop's own deadlines, not ``--fast``), with the recorder writing
-  data.tdms, the status socket (queried ``--queries`` times per half with ``rtctl status
+  data.tdms, the status socket (queried ``--queries`` times per half, with the client
+  ``rtctl status`` uses, from this process; ``--query-with process``: ``rtctl status
   --socket PATH --json``; the path comes from the run's events.jsonl) and the systemd
   notify thread (``$NOTIFY_SOCKET`` is a datagram socket this script binds and drains,
   ``$WATCHDOG_USEC`` 2 s) all active, as in the daemon. RIG is config/sim.yaml with
@@ -585,7 +586,7 @@ def _account(ev: list[tuple], ts: np.ndarray, loop: int, own: set, look_from: fl
 # --------------------------------------------------------------------------- (a) rtctl
 def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: float, *, queries: int,
               notify: bool, pm_qos: bool, helpers_cpu: int | None = None, helpers_nice: int | None = None,
-              trace: Ftrace | None = None) -> dict:
+              trace: Ftrace | None = None, query_with: str = "socket") -> dict:
     """One paced ``rtctl run`` of ``seconds`` on the sim; status queried ``queries`` times.
 
     ``helpers_cpu`` / ``helpers_nice``: start the process on that CPU / at that nice value,
@@ -635,7 +636,7 @@ def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: fl
                     time.sleep(min(0.05, max(0.0, at - time.monotonic())))
                 if proc.poll() is not None:
                     break
-                out["queries"].append(query_status(sock, proc.pid))
+                out["queries"].append(query_status(sock, proc.pid, query_with))
         while proc.poll() is None and started is not None and time.monotonic() < started + seconds:
             time.sleep(0.05)
         out["machine"] = busy_between(c0, Monitor.cpu_times())
@@ -665,18 +666,35 @@ def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: fl
     return out
 
 
-def query_status(sock: str, pid: int) -> dict:
-    """``rtctl status --socket PATH --json`` once; also whether a thread of ``pid`` is SCHED_FIFO now."""
+def query_status(sock: str, pid: int, how: str = "socket") -> dict:
+    """One status query; also whether a thread of ``pid`` is SCHED_FIFO now.
+
+    ``socket``: from this process, with the client ``rtctl status`` uses
+    (rtctl.runtime.status.query). ``process``: ``rtctl status --socket PATH --json``, a new
+    Python process, whose start-up (~0.3 s of a core) loads the machine during rtctl's
+    halves only, not during cyclictest's or the work loop's.
+    """
     live = fifo_thread(pid)
     t = time.monotonic()
-    r = subprocess.run([PYTHON, "-m", "rtctl", "status", "--socket", sock, "--json"],
-                       capture_output=True, text=True, timeout=20)
-    q = {"rc": r.returncode, "ms": round((time.monotonic() - t) * 1e3, 1), "fifo_live": live}
-    try:
-        reply = json.loads(r.stdout)
+    if how == "socket":
+        from rtctl.runtime.status import StatusError, query
+        try:
+            reply, rc, err = query(sock, timeout=10.0), 0, ""
+        except StatusError as exc:
+            reply, rc, err = None, 2, str(exc)
+    else:
+        r = subprocess.run([PYTHON, "-m", "rtctl", "status", "--socket", sock, "--json"],
+                           capture_output=True, text=True, timeout=20)
+        rc, err = r.returncode, (r.stderr or r.stdout).strip()
+        try:
+            reply = json.loads(r.stdout)
+        except ValueError:
+            reply = None
+    q = {"rc": rc, "ms": round((time.monotonic() - t) * 1e3, 1), "fifo_live": live}
+    if reply is not None:
         q.update(state=reply.get("state"), tick=reply.get("tick"), late_ticks=reply.get("late_ticks"))
-    except ValueError:
-        q["error"] = (r.stderr or r.stdout).strip()[:200]
+    else:
+        q["error"] = err[:200]
     return q
 
 
@@ -1042,6 +1060,9 @@ def parse_args(argv):
                     help="first wait up to S seconds for an idle machine (3 s under 0.25 busy cores, "
                          "no other real-time process); says whether it got one")
     ap.add_argument("--queries", type=int, default=3, help="rtctl status queries per rtctl run")
+    ap.add_argument("--query-with", choices=("socket", "process"), default="socket",
+                    help="socket: from this process, with the client rtctl status uses (default); process: "
+                         "'rtctl status --json', a Python start-up (~0.3 s of a core) during rtctl's halves only")
     ap.add_argument("--no-notify", action="store_true", help="no $NOTIFY_SOCKET: the notify thread stays off")
     ap.add_argument("--helpers-cpu", type=int, default=None, metavar="CPU",
                     help="start rtctl on this CPU, so its threads other than the loop stay there "
@@ -1105,7 +1126,8 @@ def main(argv=None) -> int:
     monitor.foreign.clear()
     monitor.start()
     opts = dict(queries=args.queries, notify=not args.no_notify, pm_qos=args.pm_qos == "both",
-                helpers_cpu=args.helpers_cpu, helpers_nice=args.helpers_nice, trace=tracer)
+                helpers_cpu=args.helpers_cpu, helpers_nice=args.helpers_nice, trace=tracer,
+                query_with=args.query_with)
     try:
         if args.hog:
             _, args.hog_what = start_hog(children, args.hog_cpu)

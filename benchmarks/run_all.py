@@ -327,9 +327,9 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
     checks = j["checks"]
     ratio_c = next((c for c in checks if c["check"].startswith("rtctl p99")), None)
     each = res.get("rounds") or []
-    if len(each) > 1:
-        label += f", {len(each)} rounds ({', '.join(str(x['missed_ticks']) + '/' + str(x['cyclictest_periods']) for x in each)})"
-    r.add(f"wake latency {label}, {secs} s (rtctl p50 / p99 / p99.9 / max us)",
+    per_round = (f", {len(each)} rounds ({', '.join(str(x['missed_ticks']) + '/' + str(x['cyclictest_periods']) for x in each)})"
+                 if len(each) > 1 else "")
+    r.add(f"wake latency {label}, {secs} s{' x ' + str(len(each)) if len(each) > 1 else ''} (rtctl p50 / p99 / p99.9 / max us)",
           f"{_f(rt.get('p50'), '.1f')} / {_f(rt.get('p99'), '.1f')} / {_f(rt.get('p99.9'), '.1f')} / "
           f"{_f(rt.get('max'), '.0f')}",
           f"cyclictest {_f(ct.get('p50'), '.1f')} / {_f(ct.get('p99'), '.1f')} / {_f(ct.get('p99.9'), '.1f')} / "
@@ -343,7 +343,7 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
     # 1 kHz idle; the other rates and --hog are shown against the same ratio.
     judged = missed_c is not None and rate == 1000 and not hog
     mr = res.get("missed_ratio")
-    r.add(f"missed ticks {label} (overruns)", f"{res['missed_ticks']} ({res['overruns']})",
+    r.add(f"missed ticks {label}{per_round} (overruns)", f"{res['missed_ticks']} ({res['overruns']})",
           f"cyclictest skipped {res['full_period_late'].get('cyclictest_periods', '-')} periods in "
           f"{res['full_period_late']['cyclictest_cycles']} cycles a period late "
           f"(overruns / late cycles {_f(res.get('overrun_ratio'))}); "
