@@ -498,8 +498,11 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
     ts = np.array([e[0] for e in ev])
     causes, holders, rows = {"timer": 0, "cpu": 0, "gil": 0, "irq": 0, "run": 0}, {}, []
     late = np.nonzero(np.isfinite(lat_us) & (lat_us > LATE_US))[0]
+    # The deadline each row's latency counts from: the one the loop waited for, the tick after
+    # the row before (a wake-up a period late then skips to a later tick: the row's number).
+    waited = np.r_[tick[:1], tick[:-1] + 1] if tick.size else tick
     for i in late:
-        D = t0 + int(tick[i]) * period_s
+        D = t0 + int(waited[i]) * period_s
         T, wake = D - spin_s, D + lat_us[i] * 1e-6
         acc, waker, preempted, _ = _account(ev, ts, loop, own, D - period_s, T, wake, "run")
         acc["run"] = max(0.0, acc["run"] - spin_s)   # the spin itself is the normal use of the margin
@@ -519,7 +522,7 @@ def classify_late_ticks(ev: list[tuple], lat_us: np.ndarray, tick: np.ndarray, p
     long_compute = []
     sleeps = np.array([t for t, tid, _, kind, _ in ev if tid == loop and kind == "sys_enter_clock_nanosleep"])
     for i in np.nonzero(np.diff(tick) > 1)[0]:
-        D = t0 + int(tick[i]) * period_s
+        D = t0 + int(waited[i]) * period_s
         start = D + (lat_us[i] * 1e-6 if np.isfinite(lat_us[i]) else 0.0)
         j = np.searchsorted(sleeps, start)
         if j >= sleeps.size:
@@ -657,10 +660,14 @@ def run_rtctl(children: Children, work: Path, label: str, rig: Path, seconds: fl
         if "cause_of" in out["trace"]:            # why each overrun that missed ticks was late
             mc: dict[str, int] = {}
             lc = {c["tick"]: c for c in out["trace"].get("long_compute", [])}
+            half_us = 0.5e6 / cfg["rate_hz"]
             for g in out["gaps"]:
-                wake_c, comp = out["trace"]["cause_of"].get(g["after_tick"]), lc.get(g["after_tick"])
-                c = (f"wake: {wake_c}" if wake_c and (comp is None or comp["compute_us"] < 500) else
-                     f"compute: {comp['cause']}" if comp else "unknown")
+                # A gap follows a tick that ran long (the loop came to the next deadline a period
+                # late), or a wake-up a period late for the tick after it.
+                comp = lc.get(g["after_tick"])
+                wake_c = out["trace"]["cause_of"].get(g["after_tick"] + g["missed"] + 1)
+                c = (f"compute: {comp['cause']}" if comp and comp["compute_us"] >= half_us else
+                     f"wake: {wake_c}" if wake_c else f"compute: {comp['cause']}" if comp else "unknown")
                 mc[c] = mc.get(c, 0) + g["missed"]
             out["trace"]["missed_causes"] = mc
     return out
@@ -787,9 +794,11 @@ def build_workloop(work: Path) -> tuple[Path | None, str]:
 
 
 def run_workloop(children: Children, exe: Path, label: str, interval_us: int, work_us: float, spin_us: float,
-                 priority: int, seconds: float, cpu: int | None) -> dict:
-    """The C loop with rtctl's rule, spin and tick time (``work_us`` of fixed work), ``seconds``."""
-    argv = [str(exe), str(interval_us), f"{work_us:.1f}", f"{spin_us:g}", str(priority), f"{seconds:g}"]
+                 priority: int, seconds: float, cpu: int | None, pm_qos: bool) -> dict:
+    """The C loop with rtctl's rule, spin and tick time (``work_us`` of fixed work), ``seconds``;
+    ``pm_qos``: it holds /dev/cpu_dma_latency at 0 (as rtctl with a priority, cyclictest by default)."""
+    argv = [str(exe), str(interval_us), f"{work_us:.1f}", f"{spin_us:g}", str(priority), f"{seconds:g}",
+            "1" if pm_qos else "0"]
     if cpu is not None:
         argv = ["taskset", "-c", str(cpu), *argv]
     out = {"label": label, "argv": argv}
@@ -868,7 +877,9 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
         "cyclictest": describe(ct["hist"], ct["max_us"]),
         "full_period_late": {"rtctl_ticks": int((lat >= interval_us).sum()),
                              "cyclictest_cycles": int(ct["hist"][min(interval_us, HIST_MAX_US):].sum()),
-                             "cyclictest_periods": periods_lost(ct["hist"], ct["max_us"], interval_us)},
+                             # per round: each overflow bin counts at that round's own max
+                             "cyclictest_periods": sum(periods_lost(c["hist"], c["max_us"], interval_us)
+                                                       for c in ct["parts"])},
         "missed_ticks": sum(s.get("missed_ticks", 0) for s in summ),
         "missed_at_start": sum(g["missed"] for r in runs for g in r.get("gaps", []) if g["after_tick"] == 0),
         "overruns": sum(s.get("overruns", 0) for s in summ),
@@ -914,6 +925,7 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
                        f"other work ran meanwhile ({', '.join(loaded)} cores): numbers not trustworthy", False))
     stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for lbl, x in
               [(r["label"], r) for r in runs] + [(_ct_label(c), c) for c in ct["parts"]]
+              + [(f"work loop {w['label']}", w) for w in (args.workloops or [])]
               if x.get("machine", {}).get("steal_ms", 0) > 0]
     if stolen:
         causes = {}
@@ -940,8 +952,9 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           f"{' PREEMPT_RT' if m['preempt_rt'] else ''}, Python {m['python']}, {m['cpu']}"
           f"{' (hypervisor)' if m['hypervisor'] else ''}, cpuidle {m['cpuidle']}, load avg before "
           f"{' '.join(f'{x:.2f}' for x in m['loadavg_before'])}, {m['date_utc']}")
-    order = (f"ABA: rtctl {halves[0]:g} s | cyclictest {args.seconds:g} s | rtctl {halves[1]:g} s"
-             if len(halves) > 1 else f"AB: rtctl {args.seconds:g} s, then cyclictest {args.seconds:g} s")
+    wl = " and the work loop" if "runs" in (res.get("workloop") or {}) else ""
+    order = (f"ABA: rtctl {halves[0]:g} s | cyclictest{wl} {args.seconds:g} s each | rtctl {halves[1]:g} s"
+             if len(halves) > 1 else f"AB: rtctl {args.seconds:g} s, then cyclictest{wl} {args.seconds:g} s each")
     order += f", {args.rounds} rounds" if args.rounds > 1 else ""
     print(f"settings: {args.rate:g} Hz (interval {args.interval_us} us), priority {args.priority}, "
           f"cpu {'any' if args.cpu is None else args.cpu}, {order}; hog: {args.hog_what or 'none'}; "
@@ -1140,7 +1153,8 @@ def main(argv=None) -> int:
                                                        args.cpu, default_system=args.pm_qos == "none",
                                                        label=f"c{i + 1}"))
             wl_run = lambda: wls.append(run_workloop(children, wl_exe, f"w{i + 1}", args.interval_us, c50, spin_us,
-                                                     args.priority, args.seconds, args.cpu))
+                                                     args.priority, args.seconds, args.cpu,
+                                                     pm_qos=args.pm_qos != "none"))
             # Between rtctl's halves; the two anchors take turns going first.
             for f in ((ct_run, wl_run) if i % 2 == 0 else (wl_run, ct_run)) if wl_exe else (ct_run,):
                 f()
@@ -1158,12 +1172,13 @@ def main(argv=None) -> int:
             shutil.rmtree(work, ignore_errors=True)
     args.foreign = dict(monitor.foreign)
 
+    args.workloops = wls
     res = summarise(args, runs, ct, args.interval_us)
     res["workloop"] = summarise_workloop(res, wls, args.workloop_note)
     print_report(args, mach, runs, ct, res, before)
     if args.json:
         strip = lambda r: {k: v for k, v in r.items() if k not in ("latency_us", "tick")}
-        out = {"machine": mach, "settings": {k: v for k, v in vars(args).items() if k != "foreign"},
+        out = {"machine": mach, "settings": {k: v for k, v in vars(args).items() if k not in ("foreign", "workloops")},
                "before": before, "foreign_realtime": args.foreign,
                "result": {k: v for k, v in res.items() if k != "checks"},
                "checks": [{"check": c[0], "pass": c[1], "detail": c[2], "counted": c[3]} for c in res["checks"]],

@@ -7,10 +7,10 @@
  * missed; a tick that ends after the next deadline is an overrun (the next tick runs at
  * once). The tick is a fixed amount of arithmetic calibrated to take work_us on a warm
  * core, so that a vCPU stop during it makes it longer, as it makes rtctl's tick longer.
- * SCHED_FIFO at the priority given, mlockall, /dev/cpu_dma_latency held at 0 (as rtctl and
- * cyclictest do).
+ * SCHED_FIFO at the priority given, mlockall, and with PM_QOS 1 /dev/cpu_dma_latency held at
+ * 0 (as rtctl does with a priority, and cyclictest by default).
  *
- * usage: workloop INTERVAL_US WORK_US SPIN_US PRIORITY SECONDS   -> one JSON line on stdout
+ * usage: workloop INTERVAL_US WORK_US SPIN_US PRIORITY SECONDS PM_QOS   -> one JSON line on stdout
  * build: cc -O2 -o workloop workloop.c   (bench_loop.py builds it in its work folder)
  */
 #define _GNU_SOURCE
@@ -54,8 +54,8 @@ static double p50(const uint32_t *h, uint64_t count) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 6) {
-        fprintf(stderr, "usage: %s INTERVAL_US WORK_US SPIN_US PRIORITY SECONDS\n", argv[0]);
+    if (argc != 7) {
+        fprintf(stderr, "usage: %s INTERVAL_US WORK_US SPIN_US PRIORITY SECONDS PM_QOS\n", argv[0]);
         return 2;
     }
     const int64_t period = (int64_t)(atof(argv[1]) * 1000.0), spin = (int64_t)(atof(argv[3]) * 1000.0);
@@ -71,7 +71,7 @@ int main(int argc, char **argv) {
         struct sched_param sp = {.sched_priority = prio};
         fifo = sched_setscheduler(0, SCHED_FIFO, &sp) == 0;
     }
-    int qos = open("/dev/cpu_dma_latency", O_WRONLY);
+    int qos = atoi(argv[6]) ? open("/dev/cpu_dma_latency", O_WRONLY) : -1;
     if (qos >= 0) {
         int32_t zero = 0;
         if (write(qos, &zero, sizeof zero) != sizeof zero) {
@@ -88,7 +88,7 @@ int main(int argc, char **argv) {
         if (d < ns_per_step)
             ns_per_step = d;
     }
-    const uint64_t steps = (uint64_t)(work_us * 1000.0 / ns_per_step);
+    const uint64_t steps = ns_per_step > 0 ? (uint64_t)(work_us * 1000.0 / ns_per_step) : 0;
 
     int64_t t0 = now_ns() + period, k = 0, ticks = 0, missed = 0, overruns = 0;
     int behind = 0;
@@ -102,7 +102,9 @@ int main(int argc, char **argv) {
         int64_t wake = now_ns();
         while (wake < deadline)
             wake = now_ns();
-        const int64_t late = (wake - t0) / period - k;      /* deadlines a whole period past */
+        int64_t late = (wake - t0) / period - k;            /* deadlines a whole period past */
+        if (late > total - k)
+            late = total - k;                               /* none counted past the run's end */
         if (late >= 1) {
             missed += late;
             k += late;
@@ -111,7 +113,7 @@ int main(int argc, char **argv) {
             if (k >= total)
                 break;
         }
-        int64_t lat = (wake - (t0 + k * period)) / 1000;
+        int64_t lat = (wake - deadline) / 1000;             /* against the deadline waited for */
         wake_hist[lat < HIST_US ? lat : HIST_US]++;
         work(steps);
         const int64_t done = now_ns();

@@ -126,7 +126,7 @@ def _versions() -> dict:
 
 def _write_json(path: Path, data: dict) -> None:
     """Write whole or not at all (a temporary file renamed over the target)."""
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")   # two writers never share one
     try:
         tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
         os.replace(tmp, path)

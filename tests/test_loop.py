@@ -151,6 +151,30 @@ def test_a_tick_that_overruns_by_less_than_a_period_delays_the_next_one_without_
     assert loop.wake.max >= 1500                           # it started ~2 ms late, and says so
 
 
+def test_wake_ups_a_period_late_in_a_row_trip_the_overrun_limit(tmp_path, monkeypatch):
+    """A host that keeps stopping the vCPU: from tick ~100 on every wake-up comes 5.5 periods
+    late, though each tick is short. Each is an overrun with 5 ticks missed, and in a row
+    they must trip safety.overrun_consecutive (20 in sim.yaml) and end the run vented."""
+    import rtctl.runtime.loop as loop_mod
+
+    real, calls, period = loop_mod.wait_until, [], 1 / 200
+
+    def late_wake(deadline, spin_s, *switch):
+        if switch:                               # the loop's waits; the vent's (no switch args) are left alone
+            calls.append(deadline)
+            if len(calls) > 100:
+                deadline += 5.5 * period
+        return real(deadline, spin_s, *switch)
+
+    monkeypatch.setattr(loop_mod, "wait_until", late_wake)
+    loop, backend = build(tmp_path, fast=False, duration=4.0, rate=200)
+    loop.run()
+    f = loop.safety.fault
+    assert f is not None and f.kind == "overrun" and "20 consecutive overruns" in f.cause, f
+    assert loop.end_reason == "fault" and loop.overruns >= 20 and loop.missed_ticks >= 100
+    assert loop.safety.state in ("vented", "fault") and backend.last_commands() in ([5.0, 5.0], [0.0, 0.0])
+
+
 def test_a_loop_that_resumes_after_the_supervisor_vented_writes_nothing_more(tmp_path):
     """The supervisor vents a stalled loop; if the blocked read then returns, the loop must
     not drive the valves again (it would undo the vent)."""

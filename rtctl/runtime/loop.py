@@ -234,19 +234,22 @@ class Loop:
         b.start()
         k, t0, behind = 0, now(), False
         while True:
+            skipped = 0
             if hw:
                 wake = now()
                 latency = math.nan
             else:
-                wake = wait_until(t0 + k * period, self.s.spin_s, SWITCH_WAIT_S, SWITCH_TICK_S)
-                late = int((wake - t0) / period) - k   # deadlines a whole period past at the wake-up
-                if late >= 1:                          # skipped, as cyclictest skips them: no burst
-                    self.missed_ticks += late
-                    k += late
-                    if not behind and not self._overrun(k, late):   # woken late: an overrun of its own
-                        break
-                latency = (wake - t0 - k * period) * 1e6
+                deadline = t0 + k * period
+                wake = wait_until(deadline, self.s.spin_s, SWITCH_WAIT_S, SWITCH_TICK_S)
+                latency = (wake - deadline) * 1e6     # against the deadline waited for, as cyclictest
                 self.wake.add(latency)
+                skipped = int((wake - t0) / period) - k if k else 0   # deadlines a whole period past
+                if skipped >= 1:                      # skipped, as cyclictest skips them: no burst
+                    self.missed_ticks += skipped
+                    k += skipped
+                    if not behind and not self._overrun(k, skipped):   # woken late: an overrun of its own
+                        self.tick = k
+                        break
             ok = self._tick(k, latency)
             done = now()
             self.compute.add((done - wake) * 1e6)
@@ -266,8 +269,9 @@ class Loop:
                 behind = done > t0 + (k + 1) * period
                 if behind:
                     if not self._overrun(k + 1, 0):
+                        self.tick = k + 1
                         break
-                else:
+                elif not skipped:               # a tick woken a period late is not on time
                     self.safety.note_on_time()
             k += 1
             self.tick = k
