@@ -94,6 +94,7 @@ sys.path.insert(0, str(ROOT))          # the checkout's rtctl, not an installed 
 os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])  # and in children
 
 from rtctl.experiment import default_paths  # noqa: E402
+from rtctl.runtime.status import StatusError, query  # noqa: E402
 from rtctl.runtime.record import read_run_data  # noqa: E402
 
 from rigs import replicate_chambers  # noqa: E402  (benchmarks/rigs.py, beside this script)
@@ -684,7 +685,6 @@ def query_status(sock: str, pid: int, how: str = "socket") -> dict:
     live = fifo_thread(pid)
     t = time.monotonic()
     if how == "socket":
-        from rtctl.runtime.status import StatusError, query
         try:
             reply, rc, err = query(sock, timeout=10.0), 0, ""
         except StatusError as exc:
@@ -839,8 +839,17 @@ def periods_lost(hist: np.ndarray, max_us: float, period_us: int) -> int:
     return int(lost.sum())
 
 
-def _ct_label(c: dict) -> str:
-    return "cyclictest" if c.get("label", "c1") == "c1" else f"cyclictest {c['label']}"
+def _ratio(a: float, b: float) -> float:
+    """a / b; with b = 0: 0 if a is 0 too, else inf."""
+    return a / b if b else (0.0 if a == 0 else math.inf)
+
+
+def labelled_parts(runs: list[dict], ct: dict, wls: list[dict]) -> list[tuple[str, str, dict]]:
+    """(kind, label, result) of every part of the run, for the machine-load checks and lines."""
+    return ([("rtctl", r["label"], r) for r in runs]
+            + [("cyclictest", "cyclictest" if c.get("label", "c1") == "c1" else f"cyclictest {c['label']}", c)
+               for c in ct["parts"]]
+            + [("workloop", f"work loop {w['label']}", w) for w in wls])
 
 
 def per_round(runs: list[dict], ct: dict, interval_us: int) -> list[dict]:
@@ -864,11 +873,11 @@ def summarise_workloop(res: dict, wls: list[dict], note: str) -> dict:
     return {"runs": [{k: w.get(k) for k in ("label", "ticks", "missed_ticks", "overruns", "work_us_asked",
                                             "compute_p50_us", "sched_fifo", "machine")} for w in ok],
             "missed_ticks": missed, "overruns": sum(w["overruns"] for w in ok),
-            "ratio_rtctl": res["missed_ticks"] / missed if missed else (0.0 if res["missed_ticks"] == 0 else math.inf),
+            "ratio_rtctl": _ratio(res["missed_ticks"], missed),
             "note": note}
 
 
-def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
+def summarise(args, runs: list[dict], ct: dict, wls: list[dict], interval_us: int) -> dict:
     """Both distributions, rtctl's counters, the ratio, and the checks (what, ok, detail, counted)."""
     summ = [r.get("summary") or {} for r in runs]
     lat = np.concatenate([r.get("latency_us", np.array([])) for r in runs])
@@ -904,7 +913,7 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     # it comes to them and counts those as missed ticks. So missed ticks are judged against the
     # periods cyclictest skipped, and overruns (ticks that ended after the next deadline) against
     # its period-late cycles.
-    res["missed_ratio"] = mr = missed / ct_lost if ct_lost else (0.0 if missed == 0 else math.inf)
+    res["missed_ratio"] = mr = _ratio(missed, ct_lost)
     res["overrun_ratio"] = missed and (overruns / ct_late if ct_late else math.inf) or 0.0
     checks = [(f"rtctl p99 / cyclictest p99 <= {RATIO_MAX:.1f}", bool(ratio <= RATIO_MAX),
                f"{ratio:.2f} ({_fmt(rt_p99)} / {_fmt(ct_p99)} us)", True),
@@ -916,16 +925,16 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
                f"overruns / late cycles {res['overrun_ratio']:.2f})", True),
               ("rtctl runs completed without a fault", completed and not faults,
                "; ".join(faults) or "completed", True)]
-    expect = {"rtctl": 0.8 + args.hog, "cyclictest": 0.25 + args.hog}
-    loaded = [f"{lbl} {x['machine']['busy_cores']} > {expect[kind]:g}" for kind, lbl, x in
-              [("rtctl", r["label"], r) for r in runs] + [("cyclictest", _ct_label(c), c) for c in ct["parts"]]
+    res["workloop"] = summarise_workloop(res, wls, args.workloop_note)
+    parts = labelled_parts(runs, ct, wls)
+    # busy cores each part makes itself (the work loop: its spin and tick, ~0.3 of a core at 1 kHz)
+    expect = {"rtctl": 0.8 + args.hog, "cyclictest": 0.25 + args.hog, "workloop": 0.5 + args.hog}
+    loaded = [f"{lbl} {x['machine']['busy_cores']} > {expect[kind]:g}" for kind, lbl, x in parts
               if x.get("machine", {}).get("busy_cores", 0) > expect[kind]]
     if loaded:
         checks.append(("machine quiet (busy cores as expected)", False,
                        f"other work ran meanwhile ({', '.join(loaded)} cores): numbers not trustworthy", False))
-    stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for lbl, x in
-              [(r["label"], r) for r in runs] + [(_ct_label(c), c) for c in ct["parts"]]
-              + [(f"work loop {w['label']}", w) for w in (args.workloops or [])]
+    stolen = [f"{lbl} {x['machine']['steal_ms']} ms" for _, lbl, x in parts
               if x.get("machine", {}).get("steal_ms", 0) > 0]
     if stolen:
         causes = {}
@@ -946,7 +955,8 @@ def summarise(args, runs: list[dict], ct: dict, interval_us: int) -> dict:
     return res
 
 
-def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before: dict | None) -> None:
+def print_report(args, mach: dict, runs: list[dict], ct: dict, wls: list[dict], res: dict,
+                 before: dict | None) -> None:
     m, halves = mach, args.halves
     print(f"machine: {m['host']}, {m['cores']} cores (affinity {m['affinity']}), kernel {m['kernel']}"
           f"{' PREEMPT_RT' if m['preempt_rt'] else ''}, Python {m['python']}, {m['cpu']}"
@@ -966,7 +976,7 @@ def print_report(args, mach: dict, runs: list[dict], ct: dict, res: dict, before
           + (f"; rtctl helper threads at nice {args.helpers_nice}" if args.helpers_nice is not None else ""))
     busy = "; ".join(f"{lbl} {x.get('machine', {}).get('busy_cores')} cores, "
                      f"{x.get('machine', {}).get('cpu_pressure_pct')} %, steal {x.get('machine', {}).get('steal_ms')} ms"
-                     for lbl, x in [(r["label"], r) for r in runs] + [(_ct_label(c), c) for c in ct["parts"]])
+                     for _, lbl, x in labelled_parts(runs, ct, wls))
     foreign = "; ".join(f"pid {k} {v}" for k, v in args.foreign.items()) or "none"
     print(f"machine load during each (busy of {m['cores']} cores, ours included; CPU pressure 'some'; "
           f"vCPU time stolen by the host): {busy}; "
@@ -1172,13 +1182,11 @@ def main(argv=None) -> int:
             shutil.rmtree(work, ignore_errors=True)
     args.foreign = dict(monitor.foreign)
 
-    args.workloops = wls
-    res = summarise(args, runs, ct, args.interval_us)
-    res["workloop"] = summarise_workloop(res, wls, args.workloop_note)
-    print_report(args, mach, runs, ct, res, before)
+    res = summarise(args, runs, ct, wls, args.interval_us)
+    print_report(args, mach, runs, ct, wls, res, before)
     if args.json:
         strip = lambda r: {k: v for k, v in r.items() if k not in ("latency_us", "tick")}
-        out = {"machine": mach, "settings": {k: v for k, v in vars(args).items() if k not in ("foreign", "workloops")},
+        out = {"machine": mach, "settings": {k: v for k, v in vars(args).items() if k != "foreign"},
                "before": before, "foreign_realtime": args.foreign,
                "result": {k: v for k, v in res.items() if k != "checks"},
                "checks": [{"check": c[0], "pass": c[1], "detail": c[2], "counted": c[3]} for c in res["checks"]],

@@ -251,8 +251,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         # First what needs no read-back (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop whose read-back outlasts its time (a long service run against
         # systemd's TimeoutStopSec) still leaves it. Then the metrics, which read the file.
-        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, {}, None)
-        summary["analysis"] = "pending: reading data.tdms back" if recorder.written else "none: no rows recorded"
+        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, {}, None,
+                           pending=True)
         write_summary(summary)
         # The file read back once, for the summary's metrics and the plot: the channels they
         # use (a long run's file is parsed once, not twice, before the daemon may exit).
@@ -266,7 +266,6 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                 read_error = f"cannot reread data: {exc}"
             summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data,
                                read_error)
-            summary["analysis"] = "failed: " + read_error if read_error else "complete"
             write_summary(summary)
         if data:
             try:
@@ -443,9 +442,11 @@ def _progress_bar(loop: Loop, duration_s: float | None) -> None:
 
 
 def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Loop, safety: Safety,
-             recorder: Recorder, stalled: str | None, data: dict, read_error: str | None) -> dict:
+             recorder: Recorder, stalled: str | None, data: dict, read_error: str | None,
+             pending: bool = False) -> dict:
     """summary.json: counts, timing, faults, and the tracking metrics from ``data`` (the run's
-    channels as read back; ``read_error`` if that failed)."""
+    channels as read back; ``read_error`` if that failed). ``pending``: written before the
+    read-back, without the metrics; ``analysis`` says which."""
     exp, names = prep.exp, list(prep.cfg.chambers)
     faults = [{"t_s": f.t_s, "kind": f.kind, "cause": f.cause} for f in ([safety.fault] if safety.fault else [])]
     if recorder.error and not any(f["kind"] == "record_error" for f in faults):
@@ -468,10 +469,13 @@ def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Lo
               "missed_ticks": loop.missed_ticks, "overruns": loop.overruns, "late_samples": loop.late_samples,
               **loop.controller.mpc_counts(), "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
               "realtime_notes": list(loop.rt.notes)}
+    analysis = ("none: no rows recorded" if not recorder.written else "pending: reading data.tdms back" if pending
+                else f"failed: {read_error}" if read_error else "complete")
     return {"experiment": exp.spec.name, "backend": backend_name, "started_utc": started.isoformat(),
             "rig": prep.cfg.name, "duration_s": prep.duration_s, "open_loop": exp.open_loop,
             "rows": recorder.written,
             "rows_dropped": recorder.dropped, "end_reason": end_reason, "final_state": safety.state,
+            "analysis": analysis,
             "vent_confirmed": loop.vent_confirmed, "faults": faults,
             "transitions": [{"t_s": x.t_s, "from": x.from_state, "to": x.to_state, "cause": x.cause}
                             for x in safety.transitions],
