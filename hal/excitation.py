@@ -31,7 +31,7 @@ import numpy as np
 
 from hal.table import read_time_table
 
-__all__ = ["BaseMotion", "Tone", "sine", "stepped_sine", "tone_schedule", "swept_sine", "band_random",
+__all__ = ["BaseMotion", "Tone", "sine", "stepped_sine", "tone_schedule", "stepped_frequencies", "excitation_tones", "swept_sine", "band_random",
            "recorded", "load_acceleration_csv"]
 
 
@@ -148,19 +148,37 @@ def sine(amplitude_m_s2: float, frequency_hz: float, duration_s: float, *, start
     """A single sine of acceleration amplitude ``amplitude_m_s2`` at ``frequency_hz``."""
     _check_positive(amplitude_m_s2=amplitude_m_s2, frequency_hz=frequency_hz, duration_s=duration_s)
     ramp = min(ramp_s, duration_s / 4)
-    tone = Tone(frequency_hz, start_s + ramp, start_s + duration_s - ramp)
     return BaseMotion(_tone(amplitude_m_s2, frequency_hz, duration_s, ramp, step_s), step_s, start_s, "sine",
-                      (tone,))
+                      tone_schedule([frequency_hz], duration_s, ramp_s, start_s))
 
 
 def tone_schedule(frequencies_hz, dwell_s: float, ramp_s: float, start_s: float = 0.0) -> tuple[Tone, ...]:
-    """The steady part of each dwell of a stepped sine (one home for the run and the analysis)."""
+    """The steady part of each dwell of a stepped sine, or of a single sine (one frequency,
+    ``dwell_s`` its duration): the one home of the tones for the run and the analysis."""
     tones, t = [], start_s
     ramp = min(ramp_s, dwell_s / 4)
     for f in frequencies_hz:
         tones.append(Tone(float(f), t + ramp, t + dwell_s - ramp))
         t += dwell_s
     return tuple(tones)
+
+
+def stepped_frequencies(frequencies_hz=None, range_hz=None, points: int | None = None) -> list[float]:
+    """A stepped sine's frequencies: the list given, or ``points`` log-spaced over ``range_hz``."""
+    if frequencies_hz:
+        return [float(f) for f in frequencies_hz]
+    return [float(f) for f in np.geomspace(range_hz[0], range_hz[1], points)]
+
+
+def excitation_tones(spec: dict) -> tuple[Tone, ...]:
+    """The tones of a sine or stepped-sine excitation from its settings as the experiment
+    resolves them (``kind``, ``frequency_hz``/``duration_s`` or ``frequencies_hz``/``range_hz``/
+    ``points``/``dwell_s``, ``ramp_s``, ``start_s``), as the run built them."""
+    if spec["kind"] == "sine":
+        return tone_schedule([spec["frequency_hz"]], spec["duration_s"], spec.get("ramp_s", 1.0),
+                             spec.get("start_s", 0.0))
+    freqs = stepped_frequencies(spec.get("frequencies_hz"), spec.get("range_hz"), spec.get("points"))
+    return tone_schedule(freqs, spec["dwell_s"], spec.get("ramp_s", 0.5), spec.get("start_s", 0.0))
 
 
 def stepped_sine(amplitude_m_s2: float, frequencies_hz, dwell_s: float, *, start_s: float = 0.0,

@@ -198,12 +198,17 @@ class IoConfig:
 class Sample:
     """One scan of the sensors. Backends allocate one and refill it on every read.
 
-    ``t_s`` is the backend's timestamp of the scan (seconds, monotonic; simulated time on
-    the sim in fast mode). Each sensor of :data:`SENSOR_ROLES` has its attribute, NaN where
-    not wired.
+    ``scan`` numbers the scan on the backend's clock, counted from the first scan after
+    ``start()`` (0): when ``hardware_timed``, the card's sample clock (a scan after two lost
+    clocks is numbered two more than the one before; the loop takes its tick number from
+    this), else the reads counted. ``t_s`` is the backend's timestamp of the scan, seconds:
+    when hardware-timed, the card's time, ``scan`` periods after the first scan (simulated
+    time on the fast sim); else host monotonic time when the read returned. Each sensor of
+    :data:`SENSOR_ROLES` has its attribute, NaN where not wired.
     """
 
     t_s: float = 0.0
+    scan: int = 0
     pressures_pa: list[float] = field(default_factory=list)
     velocity_m_s: float = math.nan
     payload_velocity_m_s: float = math.nan
@@ -245,15 +250,17 @@ class Backend(abc.ABC):
     def read(self) -> Sample:
         """Read one scan into the backend's own Sample and return it. Real-time safe.
 
-        When ``hardware_timed``, blocks until the next sample clock. Raises ReadFault, or
-        LateSample when the scan's slot was missed.
+        When ``hardware_timed``, blocks until the next sample clock and numbers the scan
+        by the card's clock (``Sample.scan``). Raises ReadFault, or LateSample when the
+        scan's slot was missed (the scans lost then show as a jump in the next ``scan``).
         """
 
     @abc.abstractmethod
     def write(self, commands_v: Sequence[float]) -> None:
         """Write one command per valve, volts, in ``IoConfig.valves`` order. Real-time safe.
 
-        Raises WriteFault.
+        Raises WriteFault, or LateSample when a hardware-timed write came after its clock
+        (the commands were taken and go out a clock later; ``last_commands`` has them).
         """
 
     @abc.abstractmethod

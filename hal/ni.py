@@ -12,6 +12,17 @@ Timing (``IoConfig.timing``): ``"hardware"`` = AI hardware-timed single point at
 period's scan and a missed slot raises ``LateSample``. ``"on_demand"`` = no timing: the
 loop paces itself.
 
+The card's clock (hardware timing). Every scan is numbered by the card's sample clock
+(``Sample.scan``, ``t_s = scan / rate_hz``): an on-time read is the clock after the one
+before (DAQmx reports any read that misses a clock as late), so it counts one on; the first
+read after ``start()`` and the first good read after a late one ask the card how many
+samples it has acquired (``in_stream.total_samp_per_chan_acquired``), so that the clocks
+lost in between show as a jump in ``scan``. That query costs one driver call, only after a
+late read. (If the host stalled again between that read and the query, the count would be
+one clock ahead; the read returns just after its clock, the query follows at once.)
+A late hardware-timed write (-209801) is not a fault either: DAQmx took the sample and puts
+it out at the next clock; ``last_commands`` has it and ``write`` raises ``LateSample``.
+
 Venting: E-series cards HOLD their last AO voltage through a crash, so every valve's
 ``safe_v`` is written explicitly on ``stop()``, ``close()`` (unless at rest after a vent)
 and every ReadFault/WriteFault path; a LateSample does not vent (the loop counts missed
@@ -161,6 +172,7 @@ class NiBackend(Backend):
         self.io = io
         self.options = options
         self.hardware_timed = io.timing == "hardware"
+        self._period = 1.0 / io.rate_hz
         dev = options.device
         full = lambda p: p if "/" in p else f"{dev}/{p}"  # noqa: E731
         self._ai_roles: list[tuple[str, str, str]] = [("pressure", p.chamber, full(p.physical)) for p in io.pressures]
@@ -196,6 +208,9 @@ class NiBackend(Backend):
         self._ao_running = self._ai_running = False
         self._rested = False  # rest() after a vent: a safe final state stop/close keep
         self._t0 = time.monotonic()  # Sample.t_s counts from open(), then from start()
+        # The card's clock: the last scan's number, the card's count at scan 0, and whether
+        # the next good read must ask the card where its clock is (first read, after a late one).
+        self._scan, self._count0, self._resync = -1, 0, True
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -291,15 +306,16 @@ class NiBackend(Backend):
                 raise mapped from err
             self._running = True
             self._t0 = time.monotonic()
+            self._scan, self._resync = -1, True
 
     def read(self) -> Sample:
         """Read one scan into the backend's Sample and return it. Real-time safe.
 
-        ``Sample.t_s`` is host monotonic time since ``start()`` when the read returned.
-
-        Hardware timing: blocks until the next sample clock. Raises LateSample on a missed
-        slot (no vent: the next read is on time again), ReadFault on any other failure
-        (after venting).
+        Hardware timing: blocks until the next sample clock; ``Sample.scan`` is the card's
+        clock since the first scan and ``t_s`` its time (module docstring). Raises
+        LateSample on a missed slot (no vent: the next read is on time again, numbered past
+        the clocks lost), ReadFault on any other failure (after venting). On demand:
+        ``scan`` counts the reads, ``t_s`` is host monotonic time since ``start()``.
         """
         try:
             self._reader.read_one_sample(self._ai_buf, self.options.timeout_s)
@@ -308,7 +324,19 @@ class NiBackend(Backend):
                 raise
             raise ReadFault("NI backend is not open: read() before open() or after close()") from None
         except (daq_errors.Error, daq_errors.DaqWarning) as err:
+            self._resync = True          # a late read: the card's clock moved on without us
             raise self._fault(ReadFault, "read", err) from None
+        s = self._sample
+        if not self.hardware_timed:
+            self._scan += 1
+            s.t_s = time.monotonic() - self._t0
+        elif self._resync:
+            self._card_clock()
+            s.t_s = self._scan * self._period
+        else:
+            self._scan += 1
+            s.t_s = self._scan * self._period
+        s.scan = self._scan
         v = self._ai_buf.tolist()
         s = self._sample
         p = s.pressures_pa
@@ -318,13 +346,29 @@ class NiBackend(Backend):
         for attr, offset, gain in self._sensor_scale:
             setattr(s, attr, offset + gain * v[i])
             i += 1
-        s.t_s = time.monotonic() - self._t0
         return s
+
+    def _card_clock(self) -> None:
+        """Number the scan just read by the card's own count of sample clocks (the first
+        read after start(), or after a late one). One driver call. Raises ReadFault."""
+        try:
+            count = int(self._ai.in_stream.total_samp_per_chan_acquired)
+        except (daq_errors.Error, daq_errors.DaqWarning) as err:
+            raise self._fault(ReadFault, "read of the card's sample count", err) from None
+        if self._scan < 0:
+            self._count0 = count
+        scan = count - self._count0
+        if scan <= self._scan:
+            raise self._fault(ReadFault, "read", ValueError(
+                f"the card's sample count went back: scan {scan} after {self._scan}"))
+        self._scan, self._resync = scan, False
 
     def write(self, commands_v: Sequence[float]) -> None:
         """Write one command per valve (volts, clipped to the valve's range), toggle the
         heartbeat. Real-time safe. Raises WriteFault (after venting), or LateSample (no
-        vent) if the hardware-timed write missed its clock."""
+        vent) if the hardware-timed write missed its clock: the card took the commands
+        (they go out at the next clock), so ``last_commands`` has them and the heartbeat
+        toggles, as for a write on time."""
         buf = self._ao_buf
         if buf is None:
             raise WriteFault("NI backend is not open: write() before open() or after close()")
@@ -338,10 +382,13 @@ class NiBackend(Backend):
                         f"valve {self.io.valves[i].chamber!r} command is {c}"))
                 buf[i] = min(max(c, self._lo[i]), self._hi[i])
             self._rested = False
+            late = None
             try:
                 self._writer.write_one_sample(buf, self.options.timeout_s)
             except (daq_errors.Error, daq_errors.DaqWarning) as err:
-                raise self._fault(WriteFault, "write", err) from None
+                late = self._fault(WriteFault, "write", err)
+                if not isinstance(late, LateSample):
+                    raise late from None
             last = self._last
             for i in range(len(last)):
                 last[i] = float(buf[i])
@@ -351,6 +398,8 @@ class NiBackend(Backend):
                     self._do_writer.write_one_sample_multi_line(self._hb_bufs[self._hb], self.options.timeout_s)
                 except (daq_errors.Error, daq_errors.DaqWarning) as err:
                     raise self._fault(WriteFault, "heartbeat write", err) from None
+            if late is not None:
+                raise late
 
     def vent(self) -> None:
         """Drive every valve to ``safe_v``. Thread-safe; works after any error (falls back

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 from hal.excitation import BaseMotion
 from hal.motion import Held, Motion
 from hal.physics import ChamberGeometry, Gas, Orifice, ProportionalValve, pressure_rate
-from hal.strut import StrutMechanics, end_stop_force
+from hal.strut import StrutMechanics, payload_force
 
-__all__ = ["SimChamber", "SimRig", "CardPlant"]
+__all__ = ["SimChamber", "SensorModel", "SimRig", "CardPlant"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,29 @@ class SimChamber:
     bleed: Orifice | None
     p_init_pa: float
     u_init_v: float
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """What a real sensor adds to the quantity it measures (the sim's truth), SI.
+
+    ``offset``: a constant, in the sensor's unit (a bias; 9.81 m/s^2 for gravity on a
+    DC-coupled accelerometer); ``drift_per_s``: the offset's change per second;
+    ``natural_frequency_hz``/``damping_ratio``: a geophone's own resonance (velocity of the
+    payload only): its proof mass on its spring, ``z'' + 2 zeta w_n z' + w_n^2 z = -x''``, read
+    as ``-z'``, which is the case's velocity through ``s^2 / (s^2 + 2 zeta w_n s + w_n^2)``.
+    """
+
+    offset: float = 0.0
+    drift_per_s: float = 0.0
+    natural_frequency_hz: float | None = None
+    damping_ratio: float = 0.7
+
+    def __post_init__(self) -> None:
+        if self.natural_frequency_hz is not None and not self.natural_frequency_hz > 0:
+            raise ValueError(f"a geophone's natural frequency must be > 0 Hz, got {self.natural_frequency_hz!r}")
+        if not self.damping_ratio > 0:
+            raise ValueError(f"a sensor's damping ratio must be > 0, got {self.damping_ratio!r}")
 
 
 class SimRig:
@@ -61,21 +84,35 @@ class SimRig:
         chamber. Not with ``motion``.
     base : BaseMotion, optional
         The base's motion under a free payload (None: the base is still).
+    sensors : dict of role -> SensorModel, optional
+        What each sensor adds to the truth it measures (:meth:`sensor_value`); a geophone's
+        resonance only for ``payload_velocity``.
     """
 
     def __init__(self, chambers, gas: Gas, *, step_s: float, valve_time_constant_s: float,
                  motion: Motion | None = None, strut: StrutMechanics | None = None,
-                 base: BaseMotion | None = None) -> None:
+                 base: BaseMotion | None = None, sensors: dict[str, SensorModel] | None = None) -> None:
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0 s, got {step_s!r}")
         self.chambers = tuple(chambers)
         if strut is not None:
             if motion is not None:
                 raise ValueError("a free payload (strut) and a prescribed motion exclude each other")
-            sides = sorted(c.geometry.side for c in self.chambers)
-            if sides != [-1, 1]:
-                raise ValueError("a free payload needs exactly one lower and one upper chamber, got sides "
-                                 f"{[c.geometry.side for c in self.chambers]}")
+            sides = [c.geometry.side for c in self.chambers]
+            if sorted(sides) != [-1, 1]:
+                raise ValueError(f"a free payload needs exactly one lower and one upper chamber, got sides {sides}")
+        sides = [c.geometry.side for c in self.chambers]
+        self._lower = sides.index(1) if 1 in sides else None      # the payload's chambers (hal.strut)
+        self._upper = sides.index(-1) if -1 in sides else None
+        self.sensors = dict(sensors or {})
+        for role, m in self.sensors.items():
+            if m.natural_frequency_hz is not None and role != "payload_velocity":
+                raise ValueError(f"only the payload's geophone (payload_velocity) has a natural frequency, not {role}")
+        geo = self.sensors.get("payload_velocity")
+        # The geophone's proof mass, relative to its case: displacement, velocity (reads -velocity).
+        self._geo = (2.0 * geo.damping_ratio * 2.0 * math.pi * geo.natural_frequency_hz,
+                     (2.0 * math.pi * geo.natural_frequency_hz) ** 2) if geo and geo.natural_frequency_hz else None
+        self.geo_z = self.geo_zd = 0.0
         self.gas = gas
         self.step_s = step_s
         self.tau_v = valve_time_constant_s
@@ -126,10 +163,15 @@ class SimRig:
         mech, base, motion = self.strut, self.base, self.motion
         free = mech is not None
         if free:
-            m, c, g = mech.payload_kg, mech.damping_n_s_per_m, mech.g
-            lim, k_stop, c_stop = mech.stroke_limit_m, mech.stop_stiffness_n_per_m, mech.stop_damping_n_s_per_m
+            m = mech.payload_kg
+            il, iu = self._lower, self._upper
+            geo_l, geo_u = self.chambers[il].geometry, self.chambers[iu].geometry
         x, xd, xdd, t = self.x_m, self.xd_m_s, self.xdd_m_s2, self.t
         w = wd = 0.0
+        geophone = self._geo
+        if geophone is not None:
+            c_geo, k_geo = geophone
+            z, zd, case_v = self.geo_z, self.geo_zd, self.xd_m_s
         for _ in range(steps):
             if not free:
                 s, v = motion.state(t)
@@ -137,7 +179,8 @@ class SimRig:
                 if base is not None:
                     w, wd, _ = base.state(t)
                 s, v = x - w, xd - wd
-            f = 0.0
+            if free:                    # the payload's force at the step's start (Eq. 3, damper, stops, weight)
+                xdd = payload_force(p[il], p[iu], geo_l, geo_u, p_a, s, v, mech) / m
             for i, ch in enumerate(self.chambers):
                 target = u_cmd[i] if stuck[i] is None else stuck[i]
                 u = u_sp[i] = u_sp[i] + (target - u_sp[i]) * lag
@@ -145,16 +188,20 @@ class SimRig:
                 if ch.bleed is not None:
                     q += ch.bleed.mass_flow(p[i], p_a, T)
                 geo = ch.geometry
-                f += geo.side * (p[i] - p_a) * geo.area_m2          # Eq. 3 in gauge (hal.physics)
                 dp = pressure_rate(p[i], q, geo.volume(s), geo.volume_rate(v), n, R, T)
                 p[i] = max(p[i] + h * dp, 1.0)
             if free:
-                f += end_stop_force(s, v, lim, k_stop, c_stop) - c * v
-                xdd = f / m - g
                 xd += h * xdd
                 x += h * xd
+            if geophone is not None:   # the proof mass, semi-implicit Euler, driven by the case's velocity change
+                v_case = xd if free else v
+                zd += -(v_case - case_v) - h * (c_geo * zd + k_geo * z)
+                z += h * zd
+                case_v = v_case
             t += h
         self.t = t
+        if geophone is not None:
+            self.geo_z, self.geo_zd = z, zd
         if not free:
             self.s_m, self.v_m_s = motion.state(t)
             self.x_m, self.xd_m_s = self.s_m, self.v_m_s          # the base is still
@@ -165,21 +212,25 @@ class SimRig:
         self.s_m, self.v_m_s = x - w, xd - wd
 
     def sensor_value(self, role: str) -> float:
-        """The true value a sensor of ``role`` (``hal.interface.SENSOR_ROLES``) sees now, SI.
+        """What a sensor of ``role`` (``hal.interface.SENSOR_ROLES``) gives now, SI: the truth,
+        through a geophone's own response, plus the offset and drift of its :class:`SensorModel`.
 
         Real-time safe.
         """
         if role == "velocity":
-            return self.v_m_s
-        if role == "stroke":
-            return self.s_m
-        if role == "payload_velocity":
-            return self.xd_m_s
-        if role == "payload_accel":
-            return self.xdd_m_s2
-        if role == "base_accel":
-            return self.wdd_m_s2
-        raise ValueError(f"no sensor role {role!r}")
+            x = self.v_m_s
+        elif role == "stroke":
+            x = self.s_m
+        elif role == "payload_velocity":
+            x = -self.geo_zd if self._geo is not None else self.xd_m_s
+        elif role == "payload_accel":
+            x = self.xdd_m_s2
+        elif role == "base_accel":
+            x = self.wdd_m_s2
+        else:
+            raise ValueError(f"no sensor role {role!r}")
+        m = self.sensors.get(role)
+        return x if m is None else x + m.offset + m.drift_per_s * self.t
 
     def displace(self, s_m: float) -> None:
         """Push a free payload to stroke ``s_m`` and hold it there at rest, as if pushed fast:

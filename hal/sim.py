@@ -9,7 +9,9 @@ the NI backend uses.
 Two clocks: paced (``fast=False``) integrates the physics over the wall time elapsed
 since the last read, and the loop paces itself; fast (``fast=True``) advances simulated
 time by exactly one loop period per read, so ``hardware_timed`` is True (the read paces
-the loop) and a run is deterministic for a given seed.
+the loop) and a run is deterministic for a given seed. There ``Sample.scan`` is the periods
+of simulated time since the first scan (a read that blocked for 20 ms at 1 kHz numbers the
+next scan 21 on), as the card's clock numbers its scans; paced, it counts the reads.
 """
 
 from __future__ import annotations
@@ -108,6 +110,7 @@ class SimBackend(Backend):
         self._stuck_si = [math.nan] * len(self._faults)   # frozen reading of a strut sensor's stuck fault
         self._state = "closed"
         self._t0 = 0.0
+        self._t_first = 0.0
         self._reads = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -120,6 +123,7 @@ class SimBackend(Backend):
     def start(self) -> None:
         """Start the clock (continuing the rig's time after a stop). Not real-time safe."""
         self._t0 = time.monotonic() - self.rig.t
+        self._t_first = self.rig.t      # the first scan's time: scan 0
         self._reads = 0
         self._state = "running"
 
@@ -160,6 +164,7 @@ class SimBackend(Backend):
         self._reads += 1
         if self._faults:
             t = self._rig_faults(t)
+        s.scan = int(round((t - self._t_first) / self.period_s)) if self.options.fast else self._reads - 1
         opts = self.options
         noise = opts.noise_pa > 0.0
         for i, ch in enumerate(self.io.pressures):

@@ -21,14 +21,24 @@ the next unread tick; if a whole period passed after the unread tick (the read f
 arrived after tick k+1), it returns DAQmx -209800 (ReadNotCompleteBeforeSampClk), or the
 warning +209800 with the newest scan when ``late_as_warning`` (DAQmx's
 ``RealTime.ConvLateErrorsToWarnings``). On-demand tasks (no timing) advance the plant by the
-elapsed card time at each read and apply AO writes at once.
+elapsed card time at each read and apply AO writes at once. ``total_samp_per_chan_acquired``
+(DAQmx_Read_TotalSampPerChanAcquired) of the hardware-timed task is the clock's count of
+ticks; the scan a read returns is that tick's.
+
+Timing faults, on the card's clock (what a stalled host or bus looks like from the card;
+:meth:`SimCard.drop_scans`, :meth:`SimCard.delay_scan`, :meth:`SimCard.late_write`, and
+``rtctl simcard --drop/--delay/--late-write``): the read for a scan held while clocks pass
+(then reported late, as DAQmx does), a scan's data handed over late, a write that reports
+-209801 (its value goes out one clock later). The card keeps its own account of every scan
+it handed over and every late read (:meth:`SimCard.timing_report`), so a test can hold the
+client's tick numbers and counts against the card's.
 
 Codes (real DAQmx values, names as in ``nidaqmx.error_codes``): unknown device -200220
 (InvalidDeviceID), unknown physical channel -200170 (PhysicalChanDoesNotExist), device
 gone mid-run -201003 (DevCannotBeAccessed), channel or AI engine in use -50103
 (PALResourceReserved), range or property value -200077, AO data out of range -200561,
-late read -209800, read timeout -200284, odd HWTSP AI count -200820 (only with
-``even_hwtsp_ai``). Sessions follow grpc-device's session repository: initialising a name
+late read -209800, late write -209801, read timeout -200284, odd HWTSP AI count -200820
+(only with ``even_hwtsp_ai``). Sessions follow grpc-device's session repository: initialising a name
 that exists is gRPC ALREADY_EXISTS, attaching to a missing one FAILED_PRECONDITION (no DAQmx
 status), an empty name always creates a new unnamed session.
 
@@ -76,6 +86,7 @@ INVALID_TASK = DAQmxErrors.INVALID_TASK.value  # -200088
 NO_CHANS = DAQmxErrors.CAN_NOT_PERFORM_OP_WHEN_NO_CHANS_IN_TASK.value  # -200478
 READ_TIMEOUT = DAQmxErrors.SAMPLES_NOT_YET_AVAILABLE.value  # -200284
 LATE_READ = DAQmxErrors.READ_NOT_COMPLETE_BEFORE_SAMP_CLK.value  # -209800
+LATE_WRITE = DAQmxErrors.WRITE_NOT_COMPLETE_BEFORE_SAMP_CLK.value  # -209801
 HWTSP_MULTI_SAMPLE_WRITE = DAQmxErrors.HWTSP_MULTI_SAMPLE_WRITE.value  # -209815
 READ_BUFFER_TOO_SMALL = DAQmxErrors.READ_BUFFER_TOO_SMALL.value  # -200229
 ATTR_NOT_SUPPORTED = DAQmxErrors.ATTR_NOT_SUPPORTED.value  # -200197
@@ -100,6 +111,7 @@ _TEXT = {
     NO_CHANS: "Operation cannot be performed when there are no channels in the task.",
     READ_TIMEOUT: "Some or all of the samples requested have not yet been acquired.",
     LATE_READ: "DAQmx Read did not complete before the arrival of the next sample clock.",
+    LATE_WRITE: "DAQmx Write did not complete before the arrival of the next sample clock.",
     LATE_READ_WARNING: "DAQmx Read did not complete before the arrival of the next sample clock.",
     HWTSP_MULTI_SAMPLE_WRITE: "Hardware-timed single point output supports one sample per write.",
     READ_BUFFER_TOO_SMALL: "Buffer is too small to fit read data.",
@@ -114,6 +126,7 @@ _TEXT = {
 _SYS_MAJOR, _SYS_MINOR, _SYS_UPDATE, _SYS_DEVICES = 0x1272, 0x1923, 0x2F22, 0x193B
 _DEV_PRODUCT_TYPE, _DEV_AI_CHANS, _DEV_AO_CHANS, _DEV_DO_LINES = 0x0631, 0x231E, 0x231F, 0x2320
 _TASK_NAME, _TASK_CHANNELS, _TASK_DEVICES = 0x1276, 0x1273, 0x230E
+_READ_TOTAL_SAMP = 0x192A  # DAQmx_Read_TotalSampPerChanAcquired
 _SIM_DRIVER_VERSION = (24, 5, 0)
 
 _HWTSP = 12522  # AcquisitionType.HW_TIMED_SINGLE_POINT
@@ -300,6 +313,13 @@ class SimCard:
         self._ticks = 0
         self._scan: list[float] = []
         self._pending: dict[int, float] = {}
+        self._pending_late: dict[int, float] = {}   # a late write's values: out one clock later
+        # timing faults, each (kind -> {card tick: parameter}), and the card's own account
+        self._timing: dict[str, dict[int, float]] = {"drop": {}, "delay": {}, "late_write": {}}
+        self._served: list[int] = []                # the tick of every scan a HW read handed over
+        self._late_reads: list[tuple[int, int]] = []   # (tick, clocks missed) of each late read
+        self._late_writes: list[int] = []           # the tick after which each late write came
+        self._reads_on_demand = 0
         self._plant_t = self.clock.now()
         for i in range(_N_AO):
             self.plant.set_ao(i, self._ao[i])
@@ -357,6 +377,52 @@ class SimCard:
         """
         with self._lock:
             self._faults.setdefault((op, task), deque()).extend([code] * count)
+
+    def drop_scans(self, at_tick: int, n: int) -> None:
+        """From the read of scan ``at_tick`` on (the first at or after it), ``n`` sample
+        clocks pass without a read (a host stalled for n periods before it read): the read
+        then comes after them and is late (-209800, or the warning with the newest scan)."""
+        if n < 1 or at_tick < 1:
+            raise ValueError(f"drop_scans needs at_tick >= 1 and n >= 1, got {at_tick}, {n}")
+        with self._lock:
+            self._timing["drop"][int(at_tick)] = int(n)
+
+    def delay_scan(self, at_tick: int, seconds: float) -> None:
+        """The read that hands over scan ``at_tick`` (the first at or after it) returns its
+        data ``seconds`` late (a host or bus stall after the scan was taken). Past the next
+        clock, the read after it is late."""
+        if not seconds > 0 or at_tick < 1:
+            raise ValueError(f"delay_scan needs at_tick >= 1 and seconds > 0, got {at_tick}, {seconds}")
+        with self._lock:
+            self._timing["delay"][int(at_tick)] = float(seconds)
+
+    def late_write(self, at_tick: int) -> None:
+        """The first hardware-timed AO write after scan ``at_tick`` came after its clock: it
+        reports -209801 (WriteNotCompleteBeforeSampClk) and its values go out a clock later."""
+        if at_tick < 1:
+            raise ValueError(f"late_write needs at_tick >= 1, got {at_tick}")
+        with self._lock:
+            self._timing["late_write"][int(at_tick)] = 1.0
+
+    def timing_report(self) -> dict[str, object]:
+        """The card's account of its clock: ``rate_hz``; ``ticks`` (clocks since the HW AI
+        task started); ``scans`` (the tick of every scan a HW read handed over, in order);
+        ``late_reads`` ([tick, clocks missed] of each late read); ``late_writes`` (the tick
+        after which each late write came); ``faults_left`` (timing faults that never fired)."""
+        with self._lock:
+            self._catch_up(self.clock.now())
+            return {"rate_hz": 1.0 / self._period if self._period else None, "ticks": self._ticks,
+                    "scans": list(self._served), "late_reads": [list(x) for x in self._late_reads],
+                    "late_writes": list(self._late_writes),
+                    "faults_left": {k: sorted(v) for k, v in self._timing.items() if v}}
+
+    def _due(self, kind: str, tick: int):
+        """Pop the timing fault of ``kind`` due by ``tick`` (the earliest), or None."""
+        faults = self._timing[kind]
+        if not faults:
+            return None
+        at = min(faults)
+        return faults.pop(at) if at <= tick else None
 
     def task_info(self, name: str) -> dict[str, object]:
         """What the card knows of a task: kind, channels (physical, range, terminal
@@ -441,6 +507,8 @@ class SimCard:
             for index, volts in self._pending.items():
                 self._set_ao(index, volts)
             self._pending.clear()
+            if self._pending_late:                    # a late write goes out at the clock after
+                self._pending, self._pending_late = self._pending_late, self._pending
         self._ticks = due
 
     def _clocked_ao(self, task: _Task) -> bool:
@@ -599,6 +667,9 @@ class SimCard:
             self._clock_task, self._t0, self._period = task.name, now, 1.0 / task.rate
             self._ticks, task.last_read = 0, 0
             self._scan = self._sample(task)
+            self._served.clear()
+            self._late_reads.clear()
+            self._late_writes.clear()
 
     def start(self, task_name: str) -> None:
         with self._lock:
@@ -632,11 +703,16 @@ class SimCard:
                 self._stop(task)
             if self._clocked_ao(task):
                 self._pending.clear()
+                self._pending_late.clear()
             del self._tasks[task_name]
 
     def read_analog(self, task_name: str, n: int, timeout: float, size: int) -> tuple[list[float], int]:
         """One scan (volts, task channel order) and a warning status (0 or positive)."""
+        hold_until = delay = None
         while True:
+            if hold_until is not None:                # a drop: the clocks pass without this read
+                self.clock.sleep_until(hold_until)
+                hold_until = None
             with self._lock:
                 task = self._task(task_name)
                 if task.kind != "ai":
@@ -656,15 +732,27 @@ class SimCard:
                     if not task.running:
                         self._reserve(task)
                     self._advance_plant_to(now)
+                    self._reads_on_demand += 1
                     return self._sample(task), self._check_fault("read", task_name)
                 if not task.running:
                     self._start(task, now)
                 if self._ticks == task.last_read + 1:
+                    drop = self._due("drop", self._ticks)
+                    if drop is not None:
+                        hold_until = self._t0 + (self._ticks + drop) * self._period
+                        continue
                     task.last_read = self._ticks
-                    return list(self._scan), self._check_fault("read", task_name)
+                    scan, status = list(self._scan), self._check_fault("read", task_name)
+                    self._served.append(self._ticks)
+                    delay = self._due("delay", self._ticks)
+                    if delay is None:
+                        return scan, status
+                    until = now + delay
+                    break
                 if self._ticks > task.last_read + 1:
                     missed = self._ticks - task.last_read - 1
                     task.last_read = self._ticks
+                    self._late_reads.append((self._ticks, missed))
                     self._fault("read", task_name)
                     if self.late_as_warning:
                         return list(self._scan), LATE_READ_WARNING
@@ -678,6 +766,8 @@ class SimCard:
                 self.clock.sleep_until(now + timeout)
                 raise DaqmxStatus(READ_TIMEOUT, f"Timeout: {timeout} s", task=task_name)
             self.clock.sleep_until(t_next)
+        self.clock.sleep_until(until)                 # a delayed scan: its data, handed over late
+        return scan, status
 
     def write_analog(self, task_name: str, n: int, auto_start: bool, data: Sequence[float]) -> int:
         with self._lock:
@@ -711,8 +801,12 @@ class SimCard:
                     self._reserve(task)
             status = self._check_fault("write", task_name)
             if task.hwtsp:
+                late = self._clocked_ao(task) and self._due("late_write", self._ticks) is not None
                 for chan, v in zip(task.chans, last):
-                    self._pending[chan.index] = v
+                    (self._pending_late if late else self._pending)[chan.index] = v
+                if late:                              # taken, but out a clock later: say so
+                    self._late_writes.append(self._ticks)
+                    raise DaqmxStatus(LATE_WRITE, "Injected by SimCard.late_write.", task=task_name)
             else:
                 self._advance_plant_to(now)
                 for chan, v in zip(task.chans, last):
@@ -761,6 +855,19 @@ class SimCard:
             if attr not in values:
                 raise DaqmxStatus(ATTR_NOT_SUPPORTED, f"Property: 0x{attr:X}\nDevice: {device}")
             return values[attr]
+
+    def read_attribute(self, task_name: str, attr: int) -> int:
+        """A read (in_stream) attribute: only DAQmx_Read_TotalSampPerChanAcquired, the
+        clock's count for the hardware-timed AI task (the scans read, on demand)."""
+        with self._lock:
+            task = self._task(task_name)
+            if attr != _READ_TOTAL_SAMP or task.kind != "ai":
+                raise DaqmxStatus(ATTR_NOT_SUPPORTED, f"Property: 0x{attr:X}", task=task_name)
+            self._need_device(task_name)
+            if task.hwtsp and task.running:
+                self._catch_up(self.clock.now())
+                return self._ticks
+            return self._reads_on_demand
 
     def task_attribute(self, task_name: str, attr: int) -> str:
         with self._lock:

@@ -14,6 +14,8 @@ warning status on WriteAnalogF64/WriteDigitalLines is dropped by the client).
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
 import sys
 import threading
@@ -53,7 +55,8 @@ class _Servicer(pb_grpc.NiDAQmxServicer):
     WriteAnalogF64, WriteDigitalLines. Queries: GetSystemInfoAttributeUInt32 (driver
     version, three per Task/Device/System object), GetSystemInfoAttributeString (device
     names), GetDeviceAttributeString (product type, channel lists), GetTaskAttributeString
-    (task name, on every Task), GetErrorString (warning text). Anything else answers
+    (task name, on every Task), GetReadAttributeUInt64 (the sample count of the hardware-timed
+    AI task, which the backend reads after a late scan), GetErrorString (warning text). Anything else answers
     UNIMPLEMENTED, which the client reports as "not supported by the NI gRPC Device Server".
     """
 
@@ -147,6 +150,10 @@ class _Servicer(pb_grpc.NiDAQmxServicer):
         value = self._call(context, lambda: self.card.task_attribute(request.task.name, _enum(request, "attribute")))
         return pb.GetTaskAttributeStringResponse(status=0, value=str(value))
 
+    def GetReadAttributeUInt64(self, request, context):
+        value = self._call(context, lambda: self.card.read_attribute(request.task.name, _enum(request, "attribute")))
+        return pb.GetReadAttributeUInt64Response(status=0, value=int(value))
+
     def GetErrorString(self, request, context):
         code = request.error_code
         return pb.GetErrorStringResponse(status=0, error_string=error_text(code))
@@ -203,13 +210,21 @@ def serve(port: int = 0, *, card: SimCard | None = None, host: str = "127.0.0.1"
 
 
 def run_simcard(port: int = DEFAULT_PORT, plant_factory: Callable[[], AnalogPlant] | None = None,
-                *, device: str = "Dev1") -> int:
+                *, device: str = "Dev1", timing_faults: Sequence[tuple[str, int, float]] = (),
+                report: str | None = None, late_as_warning: bool = False) -> int:
     """Serve a simulated card on 127.0.0.1:``port`` until SIGINT/SIGTERM; print the address.
 
     ``plant_factory`` builds the physics behind the channels (default: :class:`NullPlant`).
-    Returns a process exit code.
+    ``timing_faults``: ``(kind, tick, parameter)`` with kind ``drop`` (parameter: clocks),
+    ``delay`` (seconds) or ``late_write`` (see :meth:`SimCard.drop_scans` and friends).
+    ``report``: a JSON file the card's :meth:`SimCard.timing_report` is written to when it
+    stops. Returns a process exit code.
     """
-    card = SimCard(plant_factory() if plant_factory else None, device=device)
+    card = SimCard(plant_factory() if plant_factory else None, device=device, late_as_warning=late_as_warning)
+    inject = {"drop": lambda t, x: card.drop_scans(t, int(x)), "delay": card.delay_scan,
+              "late_write": lambda t, x: card.late_write(t)}
+    for kind, tick, param in timing_faults:
+        inject[kind](tick, param)
     server, bound = serve(port, card=card)
     done = threading.Event()
     previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -221,6 +236,11 @@ def run_simcard(port: int = DEFAULT_PORT, plant_factory: Callable[[], AnalogPlan
         server.stop(grace=0.5)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if report:
+            tmp = f"{report}.tmp"
+            with open(tmp, "w") as fh:
+                json.dump(card.timing_report(), fh)
+            os.replace(tmp, report)
     return 0
 
 

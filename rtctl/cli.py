@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -143,41 +144,39 @@ def cmd_transmissibility(args: argparse.Namespace) -> int:
 
 def cmd_simcard(args: argparse.Namespace) -> int:
     """A simulated PXI-6070E on loopback with the config's chambers behind its channels."""
-    from hal.rig import CardPlant
     from hal.simcard_server import run_simcard
-    from rtctl.config import SimCfg, load_rig
-    from rtctl.experiment import default_paths, load_experiment
-    from rtctl.plant import chamber_models, io_config, sensor_noise_of, sim_rig
+    from rtctl.config import load_rig
+    from rtctl.experiment import default_paths
+    from rtctl.plant import card_plant
 
     cfg = load_rig(args.config or default_paths()[0])
-    sim = cfg.sim or SimCfg()
     device = cfg.ni.device if cfg.ni else "Dev1"
-    as_sim = cfg.model_copy(update={"backend": "sim", "sim": sim,
-                                    "loop": cfg.loop.model_copy(update={"timing": "on_demand"})})
-    as_sim._path = cfg.path
-    io = io_config(as_sim)  # channel names without the device
-    models = chamber_models(cfg) if args.start_at == "work_point" else None
-    names = list(cfg.chambers)
-    base, free, faults = None, False, ()
-    if args.excitation:
-        # The card plays the shaker: the experiment's base motion under a payload free on the strut,
-        # and its faults of the strut's sensors.
-        exp = load_experiment(args.excitation, as_sim)
-        if not exp.free:
-            raise BadInput(f"{args.excitation}: gives no excitation (the card's base motion)")
-        base, free, faults = exp.base, True, exp.faults
+    plant = card_plant(cfg, start_at=args.start_at, excitation=args.excitation)
+    faults = [_timing_fault("--drop", x) for x in args.drop or ()]
+    faults += [_timing_fault("--delay", x) for x in args.delay or ()]
+    faults += [_timing_fault("--late-write", x) for x in args.late_write or ()]
+    return run_simcard(args.port, plant, device=device, timing_faults=faults, report=args.report,
+                       late_as_warning=args.late_as_warning)
 
-    def plant():
-        # A free payload starts held at its work point (valves at u0), as the sim's runs do;
-        # otherwise the card holds the safe commands, as a real card does after a vent.
-        hold = models is not None and free
-        rig = sim_rig(cfg, p_init_pa=[models[n].work_point_pa for n in names] if models else None,
-                      u_init_v=[models[n].u0_v if hold else cfg.chambers[n].output.safe_v for n in names],
-                      free=free, base=base)
-        return CardPlant(rig, io, noise_pa=sim.noise_pa, seed=sim.seed, sensor_noise=sensor_noise_of(cfg),
-                         faults=faults)
 
-    return run_simcard(args.port, plant, device=device)
+_TIMING_FAULTS = {"--drop": ("drop", "TICK:N", "N sample clocks, a whole number >= 1", int),
+                  "--delay": ("delay", "TICK:SECONDS", "SECONDS > 0", float),
+                  "--late-write": ("late_write", "TICK", None, None)}
+
+
+def _timing_fault(flag: str, text: str) -> tuple[str, int, float]:
+    """One ``rtctl simcard`` timing fault, ``(kind, tick, parameter)``. Raises BadInput."""
+    kind, form, what, cast = _TIMING_FAULTS[flag]
+    tick, sep, value = text.partition(":")
+    try:
+        t = int(tick)
+        v = cast(value) if cast else (1.0 if not sep else math.nan)
+    except ValueError:
+        t, v = 0, math.nan
+    if t < 1 or not v > 0 or (cast is int and v != int(v)):
+        allowed = "TICK a whole number >= 1" + (f", {what}" if what else "")
+        raise BadInput(f"rtctl simcard {flag} {text}: expected {form}, {allowed}")
+    return kind, t, float(v)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -263,6 +262,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--excitation", metavar="EXPERIMENT",
                    help="an experiment whose excitation the card plays: the base moves under a payload "
                         "free on the strut (the config's strut block); its faults of the strut's sensors too")
+    c.add_argument("--drop", action="append", metavar="TICK:N",
+                   help="from the read of scan TICK, N sample clocks pass without a read (a stalled host); "
+                        "the read is then late (DAQmx -209800). Repeatable")
+    c.add_argument("--delay", action="append", metavar="TICK:SECONDS",
+                   help="scan TICK's data is handed over SECONDS late; past the next clock, the read "
+                        "after it is late. Repeatable")
+    c.add_argument("--late-write", action="append", metavar="TICK",
+                   help="the first write after scan TICK reports -209801 (late); its value goes out a "
+                        "clock later. Repeatable")
+    c.add_argument("--late-as-warning", action="store_true",
+                   help="report late reads as the warning +209800 with the newest scan "
+                        "(DAQmx RealTime.ConvLateErrorsToWarnings)")
+    c.add_argument("--report", metavar="FILE",
+                   help="on exit, write the card's account of its clock (scans handed over, late "
+                        "reads and writes) to FILE as JSON")
     c.set_defaults(func=cmd_simcard)
 
     c = sub.add_parser("status", help="state, pressures, faults and timing of a running rtctl, from its socket")

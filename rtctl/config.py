@@ -226,12 +226,19 @@ class Velocity(Strict):
 
 
 class Geophone(Strict):
-    """The payload's absolute velocity: ``v = offset + gain * volts``."""
+    """The payload's absolute velocity: ``v = offset + gain * volts``.
+
+    ``natural_frequency_hz``/``damping_ratio``: the geophone's own resonance (its data sheet:
+    1-4.5 Hz, about 0.7 with its shunt); below it the reading falls off and leads. None: a
+    velocity sensor flat to DC. The outer loop compensates it with ``isolation.geophone_extend_to_hz``.
+    """
 
     channel: str
     gain_m_s_per_v: float
     offset_m_s: float = 0.0
     range_v: Pair = (-10.0, 10.0)
+    natural_frequency_hz: Positive | None = None
+    damping_ratio: Positive = 0.7
 
 
 class Accelerometer(Strict):
@@ -317,11 +324,50 @@ class SensorNoise(Strict):
     stroke_mm: NonNegative = 0.002
 
 
+class SimVelocitySensor(Strict):
+    """The sim's stroke-rate sensor: it reads the truth plus ``offset_m_s``."""
+
+    offset_m_s: float = 0.0
+
+
+class SimGeophone(Strict):
+    """The sim's payload geophone: the truth through its own resonance (None: flat), plus ``offset_m_s``."""
+
+    offset_m_s: float = 0.0
+    natural_frequency_hz: Positive | None = None
+    damping_ratio: Positive = 0.7
+
+
+class SimAccelerometer(Strict):
+    """The sim's accelerometer: the truth plus a bias ``offset_m_s2`` (9.81 for gravity on a
+    DC-coupled one) that drifts by ``drift_m_s2_per_s``."""
+
+    offset_m_s2: float = 0.0
+    drift_m_s2_per_s: float = 0.0
+
+
+class SimLvdt(Strict):
+    """The sim's LVDT: the truth plus ``offset_mm``."""
+
+    offset_mm: float = 0.0
+
+
+class SimSensors(Strict):
+    """What the sim's sensors add to what they measure, as real ones do (``hal.rig.SensorModel``)."""
+
+    velocity: SimVelocitySensor = SimVelocitySensor()
+    payload_velocity: SimGeophone = SimGeophone()
+    payload_accel: SimAccelerometer = SimAccelerometer()
+    base_accel: SimAccelerometer = SimAccelerometer()
+    stroke: SimLvdt = SimLvdt()
+
+
 class SimCfg(Strict):
     step_s: Positive = 0.0005
     valve_time_constant_s: NonNegative = 0.005
     noise_pa: NonNegative = 150.0
     sensor_noise: SensorNoise = SensorNoise()
+    sensors: SimSensors = SimSensors()
     quantise: bool = True
     seed: int = 1
 

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-import numpy as np
 from pydantic import Discriminator, Field, Tag
 
 from hal import excitation as ex
@@ -21,8 +20,8 @@ from hal.excitation import BaseMotion
 from hal.faults import FAULT_KINDS, SENSOR_KINDS, Fault
 from hal.motion import Chirp, Held, Motion, Sinusoid, load_velocity_csv
 from hal.strut import strut_stiffness
-from rtctl.config import (ChamberModelCfg, ConfigError, Delta, Mpc, NonNegative, Pair, Positive, Pressure, PressurePair,
-                          RigConfig, Strict, _fmt, _semantics, line_of, load_rig, load_yaml, overridden, override_of,
+from rtctl.config import (ChamberModelCfg, ConfigError, Delta, Geophone, Mpc, NonNegative, Pair, Positive, Pressure, PressurePair,
+                          RigConfig, SimCfg, Strict, _fmt, _semantics, line_of, load_rig, load_yaml, overridden, override_of,
                           validate)
 from rtctl.control.isolation import IsolationGains
 from rtctl.plant import chamber_models, geometry_of
@@ -242,6 +241,9 @@ class IsolationCfg(Strict):
     pressure_margin: Delta = 0.3 * 98066.5               # setpoints stay this far inside limits.*_pressure
     setpoint_range: PressurePair | None = None           # or: the setpoints' range, inside the limits
     dropout_ramp_s: Positive = 1.0
+    # Compensate the geophone's own resonance (the rig's payload_velocity.natural_frequency_hz)
+    # down to this corner (rtctl.control.isolation.GeophoneExtension); None: as it reads.
+    geophone_extend_to_hz: Positive | None = None
 
 
 class FaultCfg(Strict):
@@ -261,6 +263,8 @@ class FaultCfg(Strict):
 
 #: the experiment's ``mpc:`` (and ``mpc.qp:``): every key of the rig's, optional
 MpcOverride = override_of(Mpc)
+GeophoneOverride = override_of(Geophone)
+SimOverride = override_of(SimCfg)
 
 
 class ChamberOverride(Strict):
@@ -280,6 +284,10 @@ class Experiment(Strict):
     setpoints: Annotated[dict[str, Annotated[list[SegmentItem], Field(min_length=1)]], Field(min_length=1)] | None = None
     commands: Annotated[dict[str, Annotated[list[CommandItem], Field(min_length=1)]], Field(min_length=1)] | None = None
     mpc: MpcOverride = MpcOverride()
+    # The rig's geophone as this experiment has it (its natural frequency, damping, ...), and on
+    # the sim what its sensors add (sim.sensors), its noise and seed: key by key, as mpc.
+    payload_velocity: GeophoneOverride | None = None
+    sim: SimOverride | None = None
     velocity_compensation: bool | None = None
     chambers: dict[str, ChamberOverride] = {}
     motion: MotionCfg | None = None
@@ -423,12 +431,21 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     chambers = {n: (c.model_copy(update={"model": spec.chambers[n].model})
                     if n in spec.chambers and spec.chambers[n].model is not None else c)
                 for n, c in rig.chambers.items()}
-    merged = rig.model_copy(update={"mpc": mpc, "chambers": chambers})
+    update = {"mpc": mpc, "chambers": chambers}
+    if spec.payload_velocity is not None:
+        if rig.payload_velocity is None:
+            fail(("payload_velocity",), f"rig config {rig.path} has no payload_velocity sensor (a geophone) to override")
+        update["payload_velocity"] = overridden(rig.payload_velocity, spec.payload_velocity)
+    if spec.sim is not None:
+        if rig.backend != "sim":
+            fail(("sim",), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}")
+        update["sim"] = overridden(rig.sim or SimCfg(), spec.sim)
+    merged = rig.model_copy(update=update)
     merged._path = rig.path
 
     def fail_merged(loc: tuple, msg: str):
         key = loc[0]
-        if key == "mpc" and len(loc) > 1 and getattr(spec.mpc, loc[1]) is not None:
+        if key in ("mpc", "payload_velocity", "sim") and len(loc) > 1 and getattr(getattr(spec, key), loc[1], None) is not None:
             fail(loc, msg)
         if key == "chambers" and len(loc) > 2 and loc[1] in spec.chambers and loc[2] == "model":
             fail(loc, msg)
@@ -548,7 +565,7 @@ def _excitation(spec: Experiment, rig: RigConfig, path: Path, fail) -> BaseMotio
                                                        "with points (log-spaced), exactly one")
             if e.range_hz is not None and (e.points is None or not 0 < e.range_hz[0] < e.range_hz[1]):
                 fail(("excitation", "range_hz"), "must be [low, high] with 0 < low < high, and needs points")
-            freqs = e.frequencies_hz or list(np.geomspace(e.range_hz[0], e.range_hz[1], e.points))
+            freqs = ex.stepped_frequencies(e.frequencies_hz, e.range_hz, e.points)
             return ex.stepped_sine(e.amplitude_m_s2, freqs, e.dwell_s, start_s=e.start_s, ramp_s=e.ramp_s,
                                    step_s=step)
         if isinstance(e, SweptSineEx):
@@ -603,11 +620,23 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
         wp = [c.work_point for c in rig.chambers.values()]
         if not all(lo < w < hi for w in wp):
             fail(loc + ("setpoint_range",), "must hold every chamber's work point")
+    geo = rig.payload_velocity if sensor == "payload_velocity" else None
+    fn = geo.natural_frequency_hz if geo is not None else None
+    if iso.geophone_extend_to_hz is not None:
+        if fn is None:
+            fail(loc + ("geophone_extend_to_hz",), f"compensates the geophone's resonance: give its "
+                                                   f"payload_velocity.natural_frequency_hz in rig config {rig.path}"
+                 + ("" if sensor == "payload_velocity" else " (and isolation.sensor: payload_velocity)"))
+        if not iso.geophone_extend_to_hz < fn:
+            fail(loc + ("geophone_extend_to_hz",), f"must lie below the geophone's natural frequency "
+                                                   f"({fn:g} Hz), got {iso.geophone_extend_to_hz:g} Hz")
     return IsolationGains(active=True, skyhook_n_s_per_m=c_sky, relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
                           position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz, sensor=sensor,
                           integrator_hz=iso.accel_integrator_hz, force_feedforward=iso.force_feedforward,
                           feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
-                          dropout_ramp_s=iso.dropout_ramp_s), \
+                          dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
+                          geophone_damping=geo.damping_ratio if geo is not None else 0.7,
+                          geophone_extend_to_hz=iso.geophone_extend_to_hz), \
         (iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin))
 
 

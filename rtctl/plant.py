@@ -15,7 +15,7 @@ from hal.excitation import BaseMotion
 from hal.interface import Backend, IoConfig, PressureChannel, PressureScaling, SensorChannel, ValveChannel
 from hal.motion import Motion
 from hal.physics import KGF_CM2, L_PER_S_BAR, ChamberGeometry, Gas, Orifice, ProportionalValve
-from hal.rig import SimChamber, SimRig
+from hal.rig import SensorModel, SimChamber, SimRig
 from hal.sim import SimBackend, SimOptions
 from hal.strut import StrutMechanics
 from rtctl.config import SENSOR_KEYS, ConfigError, FirstOrderModel, RigConfig, SimCfg, StateSpaceModel, chamber_area_m2
@@ -23,8 +23,8 @@ from rtctl.control.linearize import ChamberModel, linearize_chamber
 from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
-__all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
+__all__ = ["gains_json", "ChamberPlan", "card_plant", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
+           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -200,6 +200,19 @@ def sensor_noise_of(cfg: RigConfig) -> dict[str, float]:
             "payload_accel": n.payload_accel_m_s2, "base_accel": n.base_accel_m_s2, "stroke": n.stroke_mm * 1e-3}
 
 
+def sensor_models_of(cfg: RigConfig) -> dict[str, SensorModel]:
+    """What the sim's sensors add to the truth (``sim.sensors``), by role, SI."""
+    m = (cfg.sim or SimCfg()).sensors
+    out = {"velocity": SensorModel(offset=m.velocity.offset_m_s),
+           "payload_velocity": SensorModel(offset=m.payload_velocity.offset_m_s,
+                                           natural_frequency_hz=m.payload_velocity.natural_frequency_hz,
+                                           damping_ratio=m.payload_velocity.damping_ratio),
+           "payload_accel": SensorModel(offset=m.payload_accel.offset_m_s2, drift_per_s=m.payload_accel.drift_m_s2_per_s),
+           "base_accel": SensorModel(offset=m.base_accel.offset_m_s2, drift_per_s=m.base_accel.drift_m_s2_per_s),
+           "stroke": SensorModel(offset=m.stroke.offset_mm * 1e-3)}
+    return {role: x for role, x in out.items() if x != SensorModel()}
+
+
 def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init_v=None, *,
             free: bool = False, base: BaseMotion | None = None) -> SimRig:
     """The simulated rig of a config. Chambers start at ``p_init_pa`` (default: atmosphere)
@@ -219,7 +232,46 @@ def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init
     if free and strut is None:
         raise ValueError(f"{cfg.path}: a free payload needs the rig config's strut block")
     return SimRig(chambers, gas, step_s=sim.step_s, valve_time_constant_s=sim.valve_time_constant_s, motion=motion,
-                  strut=strut, base=base)
+                  strut=strut, base=base, sensors=sensor_models_of(cfg))
+
+
+def card_plant(cfg: RigConfig, *, start_at: str = "atmosphere", excitation=None):
+    """What ``rtctl simcard`` puts behind a simulated card's channels: a factory of the
+    config's chambers as a :class:`hal.rig.CardPlant` (its ``sim`` block's noise and seed).
+
+    ``start_at``: ``atmosphere`` or ``work_point``. ``excitation``: an experiment file whose
+    base motion the card plays under a payload free on the strut (and its faults of the
+    strut's sensors). Raises ConfigError. Not real-time."""
+    from hal.rig import CardPlant
+    from rtctl.experiment import load_experiment
+
+    sim = cfg.sim or SimCfg()
+    as_sim = cfg.model_copy(update={"backend": "sim", "sim": sim,
+                                    "loop": cfg.loop.model_copy(update={"timing": "on_demand"})})
+    as_sim._path = cfg.path
+    io = io_config(as_sim)  # channel names without the device
+    models = chamber_models(cfg) if start_at == "work_point" else None
+    names = list(cfg.chambers)
+    base, free, faults = None, False, ()
+    if excitation:
+        # The card plays the shaker: the experiment's base motion under a payload free on the strut,
+        # and its faults of the strut's sensors.
+        exp = load_experiment(excitation, as_sim)
+        if not exp.free:
+            raise ConfigError(excitation, "excitation", "gives no excitation (the card's base motion)")
+        base, free, faults = exp.base, True, exp.faults
+
+    def plant():
+        # A free payload starts held at its work point (valves at u0), as the sim's runs do;
+        # otherwise the card holds the safe commands, as a real card does after a vent.
+        hold = models is not None and free
+        rig = sim_rig(cfg, p_init_pa=[models[n].work_point_pa for n in names] if models else None,
+                      u_init_v=[models[n].u0_v if hold else cfg.chambers[n].output.safe_v for n in names],
+                      free=free, base=base)
+        return CardPlant(rig, io, noise_pa=sim.noise_pa, seed=sim.seed, sensor_noise=sensor_noise_of(cfg),
+                         faults=faults)
+
+    return plant
 
 
 def make_backend(cfg: RigConfig, *, fast: bool = False, motion: Motion | None = None,

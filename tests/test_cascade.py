@@ -208,12 +208,7 @@ def test_the_stroke_beyond_its_limit_is_a_latched_fault_that_vents(tmp_path):
 
 def test_an_accelerometer_on_the_payload_does_as_well_as_the_geophone(tmp_path, shipped):
     _, passive, _ = shipped
-    text = SIM.read_text()
-    text = re.sub(r"payload_velocity:.*\n  channel: ai3\n  gain_m_s_per_v: 0.025.*\n",
-                  "payload_accel:\n  channel: ai3\n  gain_m_s2_per_v: 0.5\n", text)
-    assert "payload_accel:" in text and "payload_velocity:" not in text
-    rig = tmp_path / "rig-accel.yaml"
-    rig.write_text(text)
+    rig = accel_rig(tmp_path)
     exp = experiment(tmp_path, "accel", "isolation: {skyhook_damping_ratio: 0.3, accel_integrator_hz: 0.1}\n"
                      "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 120, start_s: 1, "
                      "ramp_s: 2}\n", rig=rig)
@@ -224,6 +219,69 @@ def test_an_accelerometer_on_the_payload_does_as_well_as_the_geophone(tmp_path, 
     assert passive["peak"]["magnitude_db"] - r["peak"]["magnitude_db"] >= 10.0
     assert abs(r["peak"]["magnitude_db"] - r["predicted_peak"]["magnitude_db"]) <= 3.0
     assert "payload_accel_m_s2" in read_run_data(out / "data.tdms")
+
+
+def test_a_block_in_the_reads_does_not_kick_the_valves(tmp_path):
+    """Issue 18: after a read blocked for 20 and for 60 ms (a stalled host), the outer loop
+    steps its derivatives and filters over the time that passed, so its force feed-forward
+    after each block is no larger than it gets anyway (1.2x the largest of the same run
+    without blocks; dividing the change over the block by one period gave 0.66 and 1.58 V
+    against 0.17 V)."""
+    text = (EXP / "isolation_active.yaml").read_text().replace("rig: ../sim.yaml", f"rig: {SIM}")
+    outs = {}
+    for name, faults in (("clean", ""), ("blocked", "faults:\n  - {kind: read_block, at_s: 10.0, block_s: 0.02}\n"
+                                                     "  - {kind: read_block, at_s: 20.0, block_s: 0.06}\n")):
+        exp = tmp_path / f"{name}.yaml"
+        exp.write_text(text + faults)
+        outs[name] = tmp_path / name
+        proc = run(outs[name], exp, "--fast", "--duration", "30")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((outs["blocked"] / "summary.json").read_text())
+    assert s["timing"]["missed_ticks"] == 20 + 60 and s["timing"]["overruns"] == 2
+    clean, blocked = (read_run_data(outs[n] / "data.tdms") for n in ("clean", "blocked"))
+    ff = lambda d, m: max(np.abs(d["upper.feedforward_v"][m]).max(), np.abs(d["lower.feedforward_v"][m]).max())
+    largest = ff(clean, controlled(clean["state"]))
+    for at, block in ((10.0, 0.02), (20.0, 0.06)):
+        t = blocked["t_s"]
+        after = (t > at) & (t < at + block + 0.5)
+        assert ff(blocked, after) <= 1.2 * largest, (at, ff(blocked, after), largest)
+
+
+def accel_rig(tmp_path: Path, gain_m_s2_per_v: float = 0.5) -> Path:
+    """The sim with an accelerometer on the payload instead of the geophone."""
+    text = re.sub(r"payload_velocity:.*\n  channel: ai3\n  gain_m_s_per_v: 0.025.*\n",
+                  f"payload_accel:\n  channel: ai3\n  gain_m_s2_per_v: {gain_m_s2_per_v}\n", SIM.read_text())
+    assert "payload_accel:" in text and "payload_velocity:" not in text
+    rig = tmp_path / "rig-accel.yaml"
+    rig.write_text(text)
+    return rig
+
+
+@pytest.mark.slow
+def test_an_accelerometers_offset_or_gravity_never_pushes_the_payload(tmp_path):
+    """Issue 18: a DC-coupled accelerometer reads 1 g at rest, and any accelerometer has a
+    bias. With either from the first sample on (the sim's ``sim.sensors``), the run completes,
+    the force demand stays under 5 N in the first second, and the isolation is that of the run
+    without: its transmissibility peak within 1 dB. (Before, the integrator started at zero
+    whatever the first reading: 26 N for 0.05 m/s^2, and for 1 g a 771 N push that vented the
+    run on the stroke limit at 0.13 s.) The accelerometer's range holds 1 g: +/- 20 m/s^2."""
+    rig = accel_rig(tmp_path, gain_m_s2_per_v=2.0)
+    runs, first_s = {}, {}
+    for name, offset in (("none", 0.0), ("bias", 0.05), ("gravity", 9.81)):
+        exp = experiment(tmp_path, name, "isolation: {skyhook_damping_ratio: 0.3}\n"
+                         "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 60, start_s: 1, "
+                         f"ramp_s: 2}}\nsim: {{sensors: {{payload_accel: {{offset_m_s2: {offset}}}}}}}\n", rig=rig)
+        out = tmp_path / name
+        proc = run(out, exp, "--fast", config=rig)
+        assert proc.returncode == 0, (name, proc.stderr[-2000:])
+        s = json.loads((out / "summary.json").read_text())
+        assert s["end_reason"] == "completed" and s["faults"] == [], (name, s["faults"])
+        d = read_run_data(out / "data.tdms")
+        first_s[name] = float(np.abs(d["force_demand_n"][d["t_s"] < 1.0]).max())
+        runs[name] = out
+    assert max(first_s.values()) < 5.0, first_s
+    peaks = {name: r["peak"]["magnitude_db"] for name, r in zip(runs, curves(*runs.values()))}
+    assert abs(peaks["bias"] - peaks["none"]) <= 1.0 and abs(peaks["gravity"] - peaks["none"]) <= 1.0, peaks
 
 
 def test_the_air_spring_holds_a_heavier_payload_where_eq4_says(tmp_path):

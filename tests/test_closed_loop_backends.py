@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hal.physics import KGF_CM2
@@ -81,6 +82,67 @@ def rig_on_card(tmp_path: Path, port: int) -> Path:
     path = tmp_path / "rig-on-card.yaml"
     path.write_text(text)
     return path
+
+
+def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(tmp_path):
+    """Hardware timing on the real clock at 100 Hz: ``rtctl simcard`` drops 3 clocks at scan
+    300, hands scan 500 over 25 ms late and reports the write after scan 700 late, and the
+    test stops the rtctl process twice for 35 ms (SIGSTOP, as a host stalls it). Every row's
+    tick is the card's scan (less the first), the run's missed ticks are the scans the card
+    took and never handed over, and its late samples are the card's late reads and writes:
+    nothing counted twice, no tick ahead of the card. A late write does not end the run."""
+    report = tmp_path / "card.json"
+    gen = card("--start-at", "work_point", "--drop", "300:3", "--delay", "500:0.025", "--late-write", "700",
+               "--report", str(report))
+    port = next(gen)
+    try:
+        cfg = rig_on_card(tmp_path, port)
+        cfg.write_text(cfg.read_text().replace("  timing: on_demand", "  timing: hardware"))
+        exp = tmp_path / "exp.yaml"
+        exp.write_text(EXPERIMENT.replace("start_at: atmosphere\n", "").replace("duration_s: 8", "duration_s: 12"))
+        out = tmp_path / "run"
+        proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment",
+                                 str(exp), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not (out / "data.tdms").exists():
+                time.sleep(0.05)
+            for at in (4.0, 2.0):                  # two stalls of the whole process, 35 ms each
+                time.sleep(at)
+                proc.send_signal(signal.SIGSTOP)
+                time.sleep(0.035)
+                proc.send_signal(signal.SIGCONT)
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    finally:
+        gen.close()                                # SIGTERM: the card writes its report
+    assert proc.returncode == 0, stderr[-2000:]
+    from rtctl.runtime.record import read_run_data
+
+    s = json.loads((out / "summary.json").read_text())
+    card_says = json.loads(report.read_text())
+    assert s["end_reason"] == "completed" and s["faults"] == [], s["faults"]
+    d = read_run_data(out / "data.tdms")
+    scans = card_says["scans"]
+    n = len(d["tick"])
+    assert d["tick"].astype(int).tolist() == [k - scans[0] for k in scans[:n]]      # the card's numbering
+    from rtctl.runtime.record import controlled
+
+    end = int(np.flatnonzero(~controlled(d["state"]))[0])      # the tick that ended the run (then the vent's reads)
+    last = scans[0] + int(d["tick"][end])                     # ...as the card numbers it
+    handed = [k for k in scans if k <= last]
+    t = s["timing"]
+    assert t["missed_ticks"] == last - scans[0] + 1 - len(handed)
+    late = [x for x in card_says["late_reads"] if x[0] <= last]
+    assert t["late_samples"] == len(late) + len(card_says["late_writes"])
+    assert card_says["late_writes"] == [700] and card_says["faults_left"] == {}
+    assert len(late) >= 1 + 1 + 2                            # the drop, the delay, both stops (at least)
+    assert t["missed_ticks"] >= 4 + 2 + 2 * 3                 # drop 3 (+ the late read's), 25 ms, 2 x 35 ms
+    assert t["mpc_steps"] + t["mpc_periods_skipped"] == t["mpc_steps_due"]
 
 
 def step_metrics(out: Path) -> dict:

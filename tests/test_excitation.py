@@ -34,10 +34,27 @@ def test_sine_has_its_acceleration_amplitude_and_starts_and_ends_at_rest():
 
 
 def test_the_three_signals_are_consistent_derivatives_of_each_other():
+    """Guards the base's velocity and acceleration (the strut is driven by them): integrated
+    back (trapezoid, a different operation from the table's central differences), the
+    acceleration gives the velocity and the velocity the displacement; and for a table whose
+    derivatives are known in closed form, they are those."""
     base = band_random(0.3, (0.5, 20.0), 20.0, seed=4)
-    t, w, v, a = sampled(base, 2.0, 18.0)
-    assert np.gradient(w, STEP)[5:-5] == pytest.approx(v[5:-5], abs=2e-3 * np.abs(v).max())
-    assert np.gradient(v, STEP)[5:-5] == pytest.approx(a[5:-5], abs=2e-3 * np.abs(a).max())
+    t, w, v, a = sampled(base, 0.0, 20.0)
+    v_int = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * STEP)])
+    w_int = w[0] + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * STEP)])
+    assert np.abs(v_int - v).max() < 0.01 * np.abs(v).max()
+    assert np.abs(w_int - w).max() < 0.01 * np.abs(w).max()
+    # w = 1 - cos(2 pi f t) over whole periods (at rest at both ends): v and a in closed form
+    from hal.excitation import BaseMotion
+
+    f, n = 3.0, 4001
+    tt = np.arange(n) * STEP                                  # 2 s: six periods
+    table = BaseMotion(1e-3 * (1.0 - np.cos(2 * np.pi * f * tt)), STEP)
+    _, w2, v2, a2 = sampled(table, 0.01, 1.99)
+    x = np.arange(0.01, 1.99, STEP)
+    wf = 2 * np.pi * f
+    assert v2 == pytest.approx(1e-3 * wf * np.sin(wf * x), abs=1e-3 * 1e-3 * wf)
+    assert a2 == pytest.approx(1e-3 * wf ** 2 * np.cos(wf * x), abs=1e-3 * 1e-3 * wf ** 2)
 
 
 def test_stepped_sine_plays_each_frequency_in_its_dwell():

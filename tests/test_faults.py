@@ -69,9 +69,11 @@ def detectable_tick(kind: str, d: dict, at_s: float) -> int:
     p = np.array([d[f"{n}.pressure_pa"] for n in names])
     sp = np.array([d[f"{n}.setpoint_pa"] for n in names])
     u = np.array([d[f"{n}.command_v"] for n in names])
-    if kind in ("read_fault", "write_fault"):
+    if kind == "read_fault":             # no row: the read that fails is the tick at at_s (fast only)
         return int(round(at_s / DT))
-    if kind == "sensor_invalid":
+    if kind == "write_fault":            # the write after the first scan at or after at_s (in real time
+        i = np.nonzero(t >= at_s)[0][0]  # the sim's clock runs up to a tick ahead of the tick count)
+    elif kind == "sensor_invalid":
         i = np.nonzero(~np.isfinite(p).all(axis=0))[0][0]
     elif kind == "sensor_rate":
         i = np.nonzero((np.abs(np.diff(p, axis=1)) > MAX_RATE * DT).any(axis=0))[0][0] + 1

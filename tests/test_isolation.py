@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hal.interface import Sample
-from hal.physics import KGF_CM2, P_ATM, ChamberGeometry, sealed_pressure
+from hal.physics import KGF_CM2, P_ATM, ChamberGeometry, pneumatic_force, sealed_pressure
 from rtctl.control.isolation import (Highpass, IsolationGains, LeakyIntegrator, Lowpass, StrutChamber,
                                      StrutIsolation, force_feedforward, force_range, rate_feedback, split_force)
 
@@ -45,7 +45,9 @@ def test_split_force_gives_the_force_within_the_limits(F, base_l, base_u, limits
     p_l, p_u, given = split_force(F, lower, upper, base_l, base_u)
     a_l, a_u = 50e-4, 25e-4
     assert LO <= p_l <= HI and LO <= p_u <= HI
-    assert given == pytest.approx(a_l * (p_l - base_l) - a_u * (p_u - base_u), abs=1e-9)   # Eq. 3
+    # Eq. 3 (hal.physics.pneumatic_force): the force the setpoints add to the base pressures'
+    assert given == pytest.approx(pneumatic_force(p_u, p_l, a_u, a_l, P_ATM) - pneumatic_force(base_u, base_l, a_u, a_l, P_ATM),
+                                  abs=1e-6)
     f_min, f_max = force_range(lower, upper, base_l, base_u)
     assert given == pytest.approx(min(max(F, f_min), f_max), abs=1e-6)
     if f_min <= F <= f_max and LO < base_l + F / (2 * a_l) < HI:
@@ -88,7 +90,7 @@ def test_each_filters_response_is_what_its_step_does(make, f):
     """The prediction uses each filter's ``response``: it must be what ``step`` does to a sine."""
     flt = make()
     t = np.arange(0, 40.0, DT)
-    y = np.array([flt.step(math.sin(2 * math.pi * f * x)) for x in t])
+    y = np.array([flt.step(math.sin(2 * math.pi * f * x), DT) for x in t])
     m = t > 25.0                                       # the transient gone
     basis = np.column_stack([np.sin(2 * np.pi * f * t[m]), np.cos(2 * np.pi * f * t[m])])
     c, *_ = np.linalg.lstsq(basis, y[m], rcond=None)
@@ -99,7 +101,7 @@ def test_each_filters_response_is_what_its_step_does(make, f):
 def test_the_highpass_removes_an_offset_and_the_integrator_does_not_wind_up():
     hp, li = Highpass(0.05, DT), LeakyIntegrator(0.1, DT)
     for _ in range(200_000):                           # 200 s of a constant offset
-        y, v = hp.step(0.01), li.step(0.05)
+        y, v = hp.step(0.01, DT), li.step(0.05, DT)
     assert abs(y) < 1e-6
     assert v == pytest.approx(0.05 / (2 * math.pi * 0.1), rel=1e-3)   # a gain of 1 / w_c, bounded
 
@@ -115,7 +117,7 @@ def test_off_the_setpoints_are_the_sealed_air_springs():
     iso = StrutIsolation(lower, upper, IsolationGains(active=False), n=1.2, dt=DT, n_chambers=2)
     iso.start(sample())
     for s in (0.0, 0.004, -0.006):
-        iso.update(sample(stroke=s, v=0.3))           # the payload moves: no force, the spring only
+        iso.update(sample(stroke=s, v=0.3), DT)       # the payload moves: no force, the spring only
         assert iso.setpoint_pa[1] == pytest.approx(sealed_pressure(s, P0, lower.geometry, 1.2))
         assert iso.setpoint_pa[0] == pytest.approx(sealed_pressure(s, P0, upper.geometry, 1.2))
         assert iso.force_n == 0.0
@@ -128,14 +130,14 @@ def test_active_the_force_is_minus_c_sky_v_and_drops_to_zero_over_the_ramp():
                        dropout_ramp_s=0.5)
     iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
     iso.start(sample(v=0.0))
-    iso.update(sample(v=0.02))
+    iso.update(sample(v=0.02), DT)
     assert iso.force_demand_n == pytest.approx(-20.0, rel=1e-4)
     assert iso.setpoint_pa[1] - P0 == pytest.approx(-20.0 / (2 * 50e-4), rel=1e-4)
     assert iso.setpoint_pa[0] - P0 == pytest.approx(20.0 / (2 * 25e-4), rel=1e-4)
     iso.drop("payload_velocity: reading is nan")
     forces = []
     for _ in range(600):
-        iso.update(sample(v=math.nan))
+        iso.update(sample(v=math.nan), DT)
         forces.append(iso.force_n)
     assert iso.state == "dropped" and iso.drop_cause.startswith("payload_velocity")
     assert forces[0] == pytest.approx(-20.0, rel=0.01)
@@ -149,26 +151,54 @@ def test_a_nan_velocity_drops_the_loop_even_before_the_safety_block_does():
     iso = StrutIsolation(lower, upper, IsolationGains(active=True, skyhook_n_s_per_m=500.0), n=1.2, dt=DT,
                          n_chambers=2)
     iso.start(sample())
-    iso.update(sample(v=math.nan))
+    iso.update(sample(v=math.nan), DT)
     assert iso.state == "dropped" and all(x == x for x in iso.setpoint_pa + iso.ff_v)
 
 
-def test_the_accelerometer_path_integrates_then_high_passes():
+def fitted(t, y, f):
+    """The complex amplitude of ``y`` at ``f`` (y = Re(c exp(j 2 pi f t))), least squares."""
+    basis = np.column_stack([np.cos(2 * np.pi * f * t), -np.sin(2 * np.pi * f * t)])
+    c, *_ = np.linalg.lstsq(basis, y, rcond=None)
+    return complex(c[0], c[1])
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.05, 9.81], ids=["no offset", "0.05 m/s2", "1 g DC"])
+def test_the_accelerometer_path_is_skyhook_on_the_integrated_velocity_whatever_its_offset(offset):
+    """Guards the accelerometer path's sign, phase and start. The payload moves at
+    v = 0.01 sin(2 pi 2 t); the accelerometer reads its derivative plus a constant ``offset``
+    (a bias, or gravity in a DC-coupled one) from the first sample on. The force demand must
+    be -c_sky v through the filters' own responses (integrator and high-pass: the phase a
+    sign-flipped integrator, which is negative damping, gets wrong by 180 degrees), and the
+    offset must never push the payload: under 0.5 N in the first second and after."""
     lower, upper = chambers()
-    g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, sensor="payload_accel", integrator_hz=0.1,
+    c_sky, f = 1000.0, 2.0
+    g = IsolationGains(active=True, skyhook_n_s_per_m=c_sky, sensor="payload_accel", integrator_hz=0.1,
                        highpass_hz=0.05, force_feedforward=False)
     iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
-    iso.start(sample(a=0.0))
-    f = 2.0
-    t = np.arange(0, 10.0, DT)
+    w = 2 * math.pi * f
+    # v = 0.01 sin(w t) e(t), e fading in over 2 s from rest; a = dv/dt, read with the offset
+    fade = lambda x: 0.5 - 0.5 * math.cos(math.pi * min(x, 2.0) / 2.0)
+    dfade = lambda x: 0.25 * math.pi * math.sin(math.pi * x / 2.0) if x < 2.0 else 0.0
+    accel = lambda x: 0.01 * (w * math.cos(w * x) * fade(x) + math.sin(w * x) * dfade(x)) + offset
+    iso.start(sample(a=accel(0.0)))
+    t = np.arange(DT, 20.0, DT)
     forces = []
-    for x in t:          # a = d/dt (0.01 sin w t): the payload's velocity is 0.01 sin w t
-        iso.update(sample(a=0.01 * 2 * math.pi * f * math.cos(2 * math.pi * f * x)))
+    for x in t:
+        iso.update(sample(a=accel(x)), DT)
         forces.append(iso.force_demand_n)
-    m = t > 5.0
-    amp = np.hypot(*np.linalg.lstsq(np.column_stack([np.sin(2 * np.pi * f * t[m]), np.cos(2 * np.pi * f * t[m])]),
-                                    np.array(forces)[m], rcond=None)[0])
-    assert amp == pytest.approx(1000.0 * 0.01, rel=0.03)
+    forces = np.array(forces)
+    want = -c_sky * complex(iso.highpass.response([f])[0] * iso.integrator.response([f])[0]) * (0.01 * w)
+    got = fitted(t[t > 14.0], forces[t > 14.0], f)
+    assert abs(got - want) < 0.02 * abs(want), (got, want)
+    assert abs(np.angle(got / (-c_sky * -0.01j))) < math.radians(5)     # -c_sky V, V = -0.01j (v = 0.01 sin)
+    # the offset alone (the payload still): no push, from the first tick
+    iso2 = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+    iso2.start(sample(a=offset))
+    still = []
+    for _ in range(10_000):
+        iso2.update(sample(a=offset), DT)
+        still.append(abs(iso2.force_demand_n))
+    assert max(still) < 0.5, max(still)
 
 
 def test_the_feedforward_follows_the_force_part_of_the_setpoint():
@@ -176,35 +206,74 @@ def test_the_feedforward_follows_the_force_part_of_the_setpoint():
     g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, highpass_hz=1e-6, feedforward_lowpass_hz=1e6)
     iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
     iso.start(sample())
-    iso.update(sample(v=0.001))                       # a step of 1 N down in one tick
+    iso.update(sample(v=0.001), DT)                   # a step of 1 N down in one tick
     dp_l = -1.0 / (2 * 50e-4)
     assert iso.ff_v[1] == pytest.approx(T / K * dp_l / DT, rel=1e-3)
-    iso.update(sample(v=0.001))
+    iso.update(sample(v=0.001), DT)
     assert iso.ff_v[1] == pytest.approx(0.0, abs=1e-6)                # no change, no feed-forward
 
 
-def test_the_ticks_written_out_laws_are_the_reference_functions():
-    """update() writes out sealed_pressure, rate_feedback, split_force and the feed-forward for
-    speed: over random strokes, velocities and limits it must give what they give."""
+def test_the_tick_over_many_ticks_and_gaps_is_its_laws_and_filters_composed():
+    """Guards the tick's own arithmetic (Eq. 2 written out, split_force's usual case, the
+    feed-forward's rate over the time that passed) against the reference functions and
+    filter objects stepped on their own, over 3000 ticks of a random trajectory with the
+    filters live and gaps of 1 to 60 periods, at random limits."""
     rng = np.random.default_rng(11)
-    for trial in range(200):
-        lo = P_ATM + rng.uniform(0.0, 4.0) * KGF_CM2
-        hi = lo + rng.uniform(0.2, 2.0) * KGF_CM2
+    for trial in range(5):
+        lo = P_ATM + rng.uniform(0.0, 3.0) * KGF_CM2
+        hi = lo + rng.uniform(1.0, 3.0) * KGF_CM2
         lower, upper = chambers(lo, hi)
-        g = IsolationGains(active=True, skyhook_n_s_per_m=rng.uniform(0, 5000), highpass_hz=1e-9,
+        lower = StrutChamber(1, lower.geometry, min(max(P0, lo + 1e4), hi - 1e4), lo, hi, K, T)
+        upper = StrutChamber(0, upper.geometry, lower.p0_pa, lo, hi, K, T)
+        g = IsolationGains(active=True, skyhook_n_s_per_m=rng.uniform(500, 5000), highpass_hz=0.3,
                            relative_damping_n_s_per_m=rng.uniform(0, 500), position_n_per_m=rng.uniform(0, 5000),
-                           feedforward_lowpass_hz=1e9)
+                           feedforward_lowpass_hz=40.0)
         iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
-        iso.start(sample())
-        s, v, ds = rng.uniform(-0.015, 0.015), rng.uniform(-0.3, 0.3), rng.uniform(-0.1, 0.1)
-        iso.update(sample(stroke=s, v=v, ds=ds))
-        base_l, base_u = (sealed_pressure(s, P0, c.geometry, 1.2) for c in (lower, upper))
-        F = rate_feedback(v, ds, s, g.skyhook_n_s_per_m, g.relative_damping_n_s_per_m, g.position_n_per_m)
-        p_l, p_u, given = split_force(F, lower, upper, base_l, base_u)
-        assert iso.force_demand_n == pytest.approx(F, rel=1e-6, abs=1e-9), trial
-        assert (iso.setpoint_pa[1], iso.setpoint_pa[0], iso.force_n) == pytest.approx((p_l, p_u, given), rel=1e-9)
-        base0 = [sealed_pressure(0.0, P0, c.geometry, 1.2) for c in (lower, upper)]
+        hp, ff_l, ff_u = Highpass(0.3, DT), Lowpass(40.0, DT), Lowpass(40.0, DT)
+        s0 = sample()
+        iso.start(s0)
+        hp.reset(0.0)
+        base0 = [sealed_pressure(0.0, c.p0_pa, c.geometry, 1.2) for c in (lower, upper)]
         p0_l, p0_u, _ = split_force(0.0, lower, upper, *base0)
-        dp0 = (p0_l - base0[0], p0_u - base0[1])              # the force parts at start()
-        assert iso.ff_v[1] == pytest.approx(force_feedforward(T, K, ((p_l - base_l) - dp0[0]) / DT), rel=1e-6, abs=1e-9)
-        assert iso.ff_v[0] == pytest.approx(force_feedforward(T, K, ((p_u - base_u) - dp0[1]) / DT), rel=1e-6, abs=1e-9)
+        dp_prev = (p0_l - base0[0], p0_u - base0[1])
+        sat = 0
+        for k in range(600):
+            dt = DT * (int(rng.integers(2, 61)) if rng.random() < 0.05 else 1)
+            s, v, ds = rng.uniform(-0.012, 0.012), rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1)
+            iso.update(sample(stroke=s, v=v, ds=ds), dt)
+            vh = hp.step(v, dt)
+            base_l, base_u = (sealed_pressure(s, c.p0_pa, c.geometry, 1.2) for c in (lower, upper))
+            F = rate_feedback(vh, ds, s, g.skyhook_n_s_per_m, g.relative_damping_n_s_per_m, g.position_n_per_m)
+            p_l, p_u, given = split_force(F, lower, upper, base_l, base_u)
+            sat += abs(given - F) > 1e-6 * (1 + abs(F))
+            assert iso.force_demand_n == pytest.approx(F, rel=1e-9, abs=1e-9), (trial, k)
+            assert (iso.setpoint_pa[1], iso.setpoint_pa[0], iso.force_n) == pytest.approx((p_l, p_u, given), rel=1e-9)
+            dp = (p_l - base_l, p_u - base_u)
+            want_l = ff_l.step(force_feedforward(T, K, (dp[0] - dp_prev[0]) / dt), dt)
+            want_u = ff_u.step(force_feedforward(T, K, (dp[1] - dp_prev[1]) / dt), dt)
+            dp_prev = dp
+            assert (iso.ff_v[1], iso.ff_v[0]) == pytest.approx((want_l, want_u), rel=1e-9, abs=1e-12), (trial, k)
+        assert iso.saturated_ticks == sat
+
+
+def test_a_gap_moves_the_filters_on_by_the_time_that_passed():
+    """Guards the outer loop on elapsed time: a low-pass stepped once over 20 periods lands
+    where 20 steps with the input held do (exactly, for its exponential step); a setpoint
+    that keeps changing at the same rate gives the same feed-forward after a 60 ms gap as
+    before it (the rate is the change over the time that passed, not over one period)."""
+    lp1, lp20 = Lowpass(5.0, DT), Lowpass(5.0, DT)
+    for _ in range(20):
+        lp1.step(1.0, DT)
+    assert lp20.step(1.0, 20 * DT) == pytest.approx(lp1.y, rel=1e-12)
+    lower, upper = chambers()
+    g = IsolationGains(active=True, skyhook_n_s_per_m=1000.0, highpass_hz=1e-9, feedforward_lowpass_hz=1e6)
+    iso = StrutIsolation(lower, upper, g, n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample())
+    ff = []
+    v = 0.0
+    for k in range(200):
+        dt = 60 * DT if k == 100 else DT
+        v += 1e-4 * dt / DT                     # the payload's velocity ramps: the force demand too
+        iso.update(sample(v=v), dt)
+        ff.append(iso.ff_v[1])
+    assert ff[100] == pytest.approx(ff[99], rel=1e-3) and ff[101] == pytest.approx(ff[99], rel=1e-3)

@@ -50,11 +50,23 @@ def rms_error_after(d: dict, t_from: float) -> dict:
             for n in ("upper", "lower")}
 
 
+def step_ticks(d: dict, chamber: str) -> set[int]:
+    """The ticks where the chamber's command changed: its MPC steps (the piston is held, so
+    the velocity feed-forward is 0 and the command moves only when the MPC steps)."""
+    run = controlled(d["state"])
+    tick, u = d["tick"][run].astype(int), d[f"{chamber}.command_v"][run]
+    return set(tick[1:][np.diff(u) != 0].tolist())
+
+
 def test_a_block_over_a_due_tick_makes_the_step_late_not_lost(tmp_path):
     """The block (5.097..5.102 s) spans the due tick of the step at 5.100 s, during the
-    response to the 5.0 s setpoint step. Before issue 11 that step was lost and the error
-    after the block was three times the fault-free run's."""
-    at, block = 5.097, 0.005
+    response to the 5.0 s setpoint step. Guards two defects: before issue 11 that step was
+    lost (the error after the block was three times the fault-free run's); before issue 18
+    the scan after the block was computed and recorded under a stale tick number (5098, for
+    a scan at 5.102 s), and the late step ran at tick 5103. Now every scan's tick is its
+    time on the (simulated) card's clock, and the late step runs on the first scan after
+    the block, tick 5102 (ticks 5097..5101 missed: the read of 5097 blocked)."""
+    at, block = 5.0965, 0.005                     # fires at the read of 5.097 s (float sums of 1 ms)
     s0, d0 = run(experiment(tmp_path, "clean", STEPS), tmp_path / "clean")
     s1, d1 = run(experiment(tmp_path, "blocked", STEPS + f"faults:\n  - {{kind: read_block, at_s: {at}, "
                                                          f"block_s: {block}}}\n"), tmp_path / "blocked")
@@ -62,9 +74,17 @@ def test_a_block_over_a_due_tick_makes_the_step_late_not_lost(tmp_path):
         assert s["end_reason"] == "completed"
         assert s["timing"]["mpc_steps"] == s["timing"]["mpc_steps_due"] == 2 * 160   # 2 chambers, 8 s / 50 ms
     assert s0["timing"]["mpc_steps_late"] == 0 and s0["timing"]["missed_ticks"] == 0
-    assert s1["timing"]["missed_ticks"] >= 4 and s1["timing"]["mpc_steps_late"] == 2   # each chamber's 5.100 s step
-    late_tick = d1["tick"][(d1["tick"] >= 5100)][0]
-    assert late_tick > 5100                        # the loop never computed tick 5100 itself
+    t1 = s1["timing"]
+    assert t1["missed_ticks"] == 5 and t1["overruns"] == 1 and t1["mpc_steps_late"] == 2   # each chamber's 5.100 s step
+    for d in (d0, d1):                             # every row's tick is its scan's time on the card's clock
+        np.testing.assert_array_equal(d["tick"].astype(int), np.round(d["t_s"] * 1000).astype(int))
+    ticks = d1["tick"].astype(int)
+    assert ticks[ticks >= 5096][:3].tolist() == [5096, 5102, 5103]   # the read of 5097 came back at 5102
+    due = set(range(0, 8001, 50))
+    for n in ("upper", "lower"):
+        steps = step_ticks(d1, n)
+        assert 5102 in steps and steps <= (due - {5100}) | {5102}, (n, sorted(steps - due))
+        assert step_ticks(d0, n) <= due
     e0, e1 = rms_error_after(d0, at + block), rms_error_after(d1, at + block)
     for n in e0:
         assert e1[n] == pytest.approx(e0[n], rel=0.10), (n, e0[n], e1[n])
@@ -81,13 +101,21 @@ def test_rtctl_run_sim_fast_runs_every_due_step(tmp_path):
 
 
 def test_a_block_over_several_periods_advances_the_model_over_them(tmp_path):
-    """A 120 ms block passes two due ticks of each chamber: one step runs (late), the other
-    periods are counted as skipped, and steps + skipped = due."""
-    s, _ = run(experiment(tmp_path, "long", STEPS + "faults:\n  - {kind: read_block, at_s: 3.03, block_s: 0.12}\n"),
+    """A 120 ms block (3.030..3.150 s) passes the due ticks 3050 and 3100 of each chamber: those
+    periods are counted as skipped (the model advanced over them) and the step due at 3150
+    runs on time, on the first scan after the block, which the card's clock numbers 3150;
+    steps + skipped = due."""
+    s, d = run(experiment(tmp_path, "long", STEPS + "faults:\n  - {kind: read_block, at_s: 3.0295, block_s: 0.12}\n"),
                tmp_path / "long")
     t = s["timing"]
-    assert t["mpc_periods_skipped"] == 2 * 2 and t["mpc_steps_late"] == 2
+    assert t["missed_ticks"] == 120 and t["overruns"] == 1       # the read of 3030 came back at 3150
+    assert t["mpc_periods_skipped"] == 2 * 2 and t["mpc_steps_late"] == 0
     assert t["mpc_steps"] + t["mpc_periods_skipped"] == t["mpc_steps_due"] == 2 * 160
+    ticks = d["tick"].astype(int)
+    assert ticks[(ticks > 3030)][0] == 3150
+    for n in ("upper", "lower"):
+        steps = step_ticks(d, n)
+        assert 3150 in steps and not steps & {3050, 3100}, n
 
 
 def test_advance_moves_the_model_as_the_plant_moves_with_the_held_command():
@@ -138,3 +166,27 @@ def test_a_staggered_chamber_is_the_same_loop_shifted_by_its_phase(tmp_path):
     np.testing.assert_allclose(b["lower.command_v"][ib25], a["lower.command_v"][ia], rtol=0, atol=1e-6)
     # ...and not the same as the unshifted one (the test would see a phase it did not get)
     assert np.abs(b["lower.pressure_pa"][ib] - a["lower.pressure_pa"][ia]).max() > 1000.0
+
+
+def test_a_staggered_chambers_first_preview_is_taken_from_its_own_phase():
+    """Guards the staggered start: chamber i's step m runs at m Ts + its phase, so its first
+    window Gamma(0) must hold the setpoints at phase + Ts, phase + 2 Ts, ... (here a ramp
+    from t = 0, where the phase shows), not those of the unstaggered chamber."""
+    from hal.interface import Sample
+    from rtctl.control.linearize import ChamberModel
+    from rtctl.control.pressure import ChamberPlan, Controller
+    from rtctl.control.profile import Profile, Segment
+
+    K, T, y0 = 2.22 * 98066.5, 0.7191, 101325.0 + 4.4 * 98066.5
+    A, B, C = first_order_ss(K, T)
+    d = design_mpc(A, B, C, Ts=0.05, Hp=16, Hu=3, q=1.5 / 98066.5 ** 2, alpha=2.0, rho=1.0)
+    model = ChamberModel(u0_v=6.0, K_pa_per_v=K, T_s=T, velocity_gain_v_per_m_s=0.0, work_point_pa=y0)
+    plans = [ChamberPlan(n, model, A, B, C, d) for n in ("upper", "lower")]
+    ramp = Profile([Segment("ramp", 0.0, 2.0, y0, to=y0 + 1.0e5)], y0)
+    ctl = Controller(plans, [ramp, ramp], [(0.0, 10.0)] * 2, ticks_per_mpc=50, loop_period_s=1e-3, H=1.0,
+                     du_max=None, velocity_compensation=False, preview_steps=16, stagger=True)
+    assert ctl.phase == [0, 25]
+    ctl.start(Sample(t_s=0.0, pressures_pa=[y0, y0]), [6.0, 6.0])
+    for i, phase_s in enumerate((0.0, 0.025)):
+        want = [ramp.value(phase_s + (j + 1) * 0.05) for j in range(16)]
+        assert ctl.horizons[i].values == pytest.approx(want, rel=1e-12), i

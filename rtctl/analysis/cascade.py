@@ -16,7 +16,8 @@ and of each chamber's pressure ``P_i`` (base ``W = 1``, stroke ``S = X - 1``) so
 - the outer loop (``rtctl.control.isolation``), at the loop rate: the setpoint ``R_i = g_i S
   + q_i F`` with the air spring's slope ``g_i = -n p0 side A / V`` (Eq. 2 linearised) and the
   split ``q_i = side / (2 A)``; ``F = -c_sky HP(v) - c_rel j w S - k_pos S``, v from the
-  geophone (``j w X``) or the accelerometer's leaky integrator (``LI (-w^2 X)``), through
+  geophone (``j w X``, times its own response and its extension where the rig gives its
+  natural frequency) or the accelerometer's leaky integrator (``LI (-w^2 X)``), through
   the same discrete filters as the loop (``response`` of each); the force feed-forward
   ``U_ff = (T/K) LP D q_i F``, D the loop's backward difference.
 
@@ -30,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.control.gainlaw import gain_law_response
-from rtctl.control.isolation import Highpass, LeakyIntegrator, Lowpass
+from rtctl.control.isolation import GeophoneExtension, Highpass, LeakyIntegrator, Lowpass, geophone_response
 
 __all__ = ["predict", "peak"]
 
@@ -56,6 +57,12 @@ def predict(params: dict, f_hz) -> np.ndarray:
         hp = Highpass(iso["highpass_hz"], dt).response(f)
         if iso["sensor"] == "payload_velocity":
             v_per_x = jw * hp
+            fn = iso.get("geophone_hz")
+            if fn:                                # the geophone's own response, and its extension
+                v_per_x = v_per_x * geophone_response(f, fn, iso.get("geophone_damping", 0.7))
+                if iso.get("geophone_extend_to_hz"):
+                    v_per_x = v_per_x * GeophoneExtension(fn, iso.get("geophone_damping", 0.7),
+                                                          iso["geophone_extend_to_hz"], dt).response(f)
         else:
             v_per_x = LeakyIntegrator(iso["integrator_hz"], dt).response(f) * (-(w ** 2)) * hp
         active = iso["active"]

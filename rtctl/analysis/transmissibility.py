@@ -57,14 +57,9 @@ def _excitation(run: Path) -> dict | None:
 
 def _tones(ex: dict) -> list[tuple[float, float, float]]:
     """(frequency, t0, t1) of each tone's steady part, from the experiment's excitation."""
-    from hal.excitation import tone_schedule
+    from hal.excitation import excitation_tones
 
-    if ex["kind"] == "sine":
-        ramp = min(ex.get("ramp_s", 1.0), ex["duration_s"] / 4)
-        return [(ex["frequency_hz"], ex["start_s"] + ramp, ex["start_s"] + ex["duration_s"] - ramp)]
-    freqs = ex.get("frequencies_hz") or list(np.geomspace(ex["range_hz"][0], ex["range_hz"][1], ex["points"]))
-    return [(t.frequency_hz, t.t0_s, t.t1_s)
-            for t in tone_schedule(freqs, ex["dwell_s"], ex.get("ramp_s", 0.5), ex.get("start_s", 0.0))]
+    return [(t.frequency_hz, t.t0_s, t.t1_s) for t in excitation_tones(ex)]
 
 
 def _window(ex: dict | None, t: np.ndarray) -> tuple[float, float]:

@@ -24,6 +24,14 @@ Every loop tick (:meth:`StrutIsolation.update`):
    its closed loop lags about 0.09 s; without the feed-forward, skyhook damping of zeta 0.3
    leaves a +10 dB peak at 2.5 Hz, with it +3.4 dB at 1.5 Hz (README, 'Isolating vibration').
 
+Every derivative, filter and integrator steps over the time since the last tick that ran
+(``dt`` of :meth:`StrutIsolation.update`: one period, or several after a missed tick or a
+block), so a gap moves them on by what passed instead of kicking the valves when the loop
+comes back. Every filter starts at rest on its first reading (:meth:`StrutIsolation.start`):
+a sensor's offset, or gravity in a DC-coupled accelerometer, never pushes the payload. A
+geophone whose own natural frequency is given (the rig's ``payload_velocity.natural_frequency_hz``)
+can be compensated down to a stated corner (:class:`GeophoneExtension`).
+
 The inner MPC tracks the setpoints without preview (the future of a feedback setpoint is
 unknown). Velocity compensation (Sec. 5.4) is off in the cascade: it would cancel the air
 spring that step 1 keeps.
@@ -47,8 +55,8 @@ import numpy as np
 from hal.interface import Sample
 from hal.physics import ChamberGeometry, sealed_pressure
 
-__all__ = ["IsolationGains", "StrutChamber", "Highpass", "LeakyIntegrator", "Lowpass", "rate_feedback",
-           "force_range", "split_force", "force_feedforward", "StrutIsolation"]
+__all__ = ["IsolationGains", "StrutChamber", "Highpass", "LeakyIntegrator", "Lowpass", "GeophoneExtension",
+           "geophone_response", "rate_feedback", "force_range", "split_force", "force_feedforward", "StrutIsolation"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +85,15 @@ class IsolationGains:
         Corner of the first-order low-pass on the feed-forward, Hz.
     dropout_ramp_s : float
         After a payload sensor failure, the force ramps to zero over this, s.
+    geophone_hz : float or None
+        The geophone's own natural frequency, Hz, as the rig config states it (None: an
+        ideal velocity sensor, flat to DC). With ``geophone_extend_to_hz``, the loop
+        compensates it (:class:`GeophoneExtension`); without, the feedback sees the geophone's
+        response as it is (:func:`geophone_response`).
+    geophone_damping : float
+        The geophone's damping ratio.
+    geophone_extend_to_hz : float or None
+        The corner the inverse filter extends the geophone down to, Hz (None: no compensation).
     """
 
     active: bool
@@ -89,6 +106,9 @@ class IsolationGains:
     force_feedforward: bool = True
     feedforward_lowpass_hz: float = 50.0
     dropout_ramp_s: float = 1.0
+    geophone_hz: float | None = None
+    geophone_damping: float = 0.7
+    geophone_extend_to_hz: float | None = None
 
 
 @dataclass(frozen=True)
@@ -106,29 +126,40 @@ class StrutChamber:
 
 
 # --------------------------------------------------------------------------- filters
+# Each filter keeps its own state and steps over the time since the tick before (``dt``, a
+# whole number of loop periods: one, or more after a missed tick or a block), so that a gap
+# moves it on by what passed, and nothing kicks when the loop comes back. The coefficients at
+# the loop period are computed once; another ``dt`` recomputes them for that step.
+
+def _zi(f_hz, dt: float) -> np.ndarray:
+    return np.exp(-2j * np.pi * np.asarray(f_hz, float) * dt)
+
+
 class Highpass:
     """First-order high-pass, backward Euler: ``y_k = a (y_{k-1} + x_k - x_{k-1})``,
     ``a = 1 / (1 + w_c dt)``; continuous ``s / (s + w_c)``. :meth:`step` is real-time safe."""
 
-    __slots__ = ("a", "b", "d", "dt", "x", "y")
+    __slots__ = ("w", "dt", "a", "x", "y")
 
     def __init__(self, corner_hz: float, dt: float) -> None:
-        self.a = 1.0 / (1.0 + 2.0 * math.pi * corner_hz * dt)
-        self.dt = dt
+        self.w, self.dt = 2.0 * math.pi * corner_hz, dt
+        self.a = 1.0 / (1.0 + self.w * dt)
         self.x = self.y = 0.0
 
     def reset(self, x: float) -> None:
         """Start at rest on input ``x`` (output 0)."""
         self.x, self.y = x, 0.0
 
-    def step(self, x: float) -> float:
-        self.y = self.a * (self.y + x - self.x)
+    def step(self, x: float, dt: float) -> float:
+        """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
+        a = self.a if dt == self.dt else 1.0 / (1.0 + self.w * dt)
+        self.y = a * (self.y + x - self.x)
         self.x = x
         return self.y
 
-    def response(self, f_hz: np.ndarray) -> np.ndarray:
-        """Frequency response of :meth:`step` at ``f_hz`` (z = exp(j w dt)). Not real-time."""
-        zi = np.exp(-2j * np.pi * np.asarray(f_hz) * self.dt)
+    def response(self, f_hz) -> np.ndarray:
+        """Frequency response of :meth:`step` at the loop period (z = exp(j w dt)). Not real-time."""
+        zi = _zi(f_hz, self.dt)
         return self.a * (1.0 - zi) / (1.0 - self.a * zi)
 
 
@@ -137,22 +168,26 @@ class LeakyIntegrator:
     Euler of ``1 / (s + w_c)``: an integrator above the corner, a gain of ``1/w_c`` below, so
     an accelerometer's offset does not wind up. :meth:`step` is real-time safe."""
 
-    __slots__ = ("a", "b", "d", "dt", "x", "y")
+    __slots__ = ("w", "dt", "d", "y")
 
     def __init__(self, corner_hz: float, dt: float) -> None:
-        self.d = 1.0 / (1.0 + 2.0 * math.pi * corner_hz * dt)
-        self.dt = dt
+        self.w, self.dt = 2.0 * math.pi * corner_hz, dt
+        self.d = 1.0 / (1.0 + self.w * dt)
         self.y = 0.0
 
-    def reset(self, y: float = 0.0) -> None:
-        self.y = y
+    def reset(self, x: float = 0.0) -> None:
+        """Start at rest on input ``x``: at its steady output ``x / w_c``, so that a constant
+        reading (an offset, gravity on a DC-coupled accelerometer) gives no transient."""
+        self.y = x / self.w
 
-    def step(self, x: float) -> float:
-        self.y = (self.y + self.dt * x) * self.d
+    def step(self, x: float, dt: float) -> float:
+        """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
+        d = self.d if dt == self.dt else 1.0 / (1.0 + self.w * dt)
+        self.y = (self.y + dt * x) * d
         return self.y
 
-    def response(self, f_hz: np.ndarray) -> np.ndarray:
-        zi = np.exp(-2j * np.pi * np.asarray(f_hz) * self.dt)
+    def response(self, f_hz) -> np.ndarray:
+        zi = _zi(f_hz, self.dt)
         return self.dt * self.d / (1.0 - self.d * zi)
 
 
@@ -160,23 +195,105 @@ class Lowpass:
     """First-order low-pass, ``y_k = y_{k-1} + b (x_k - y_{k-1})``, ``b = 1 - exp(-w_c dt)``.
     :meth:`step` is real-time safe."""
 
-    __slots__ = ("a", "b", "d", "dt", "x", "y")
+    __slots__ = ("w", "dt", "b", "y")
 
     def __init__(self, corner_hz: float, dt: float) -> None:
-        self.b = 1.0 - math.exp(-2.0 * math.pi * corner_hz * dt) if corner_hz > 0 else 1.0
-        self.dt = dt
+        self.w, self.dt = 2.0 * math.pi * corner_hz, dt
+        self.b = self._b(dt)
         self.y = 0.0
+
+    def _b(self, dt: float) -> float:
+        return 1.0 - math.exp(-self.w * dt) if self.w > 0 else 1.0
 
     def reset(self, y: float = 0.0) -> None:
         self.y = y
 
-    def step(self, x: float) -> float:
-        self.y += self.b * (x - self.y)
+    def step(self, x: float, dt: float) -> float:
+        """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
+        self.y += (self.b if dt == self.dt else self._b(dt)) * (x - self.y)
         return self.y
 
-    def response(self, f_hz: np.ndarray) -> np.ndarray:
-        zi = np.exp(-2j * np.pi * np.asarray(f_hz) * self.dt)
+    def response(self, f_hz) -> np.ndarray:
+        zi = _zi(f_hz, self.dt)
         return self.b / (1.0 - (1.0 - self.b) * zi)
+
+
+def geophone_response(f_hz, natural_frequency_hz: float, damping_ratio: float) -> np.ndarray:
+    """A geophone's output over the velocity of its case: ``s^2 / (s^2 + 2 zeta w_n s + w_n^2)``.
+
+    Its proof mass on a spring of natural frequency ``w_n`` (1-4.5 Hz for the usual ones):
+    flat above ``w_n``, falling 40 dB a decade below it with a phase lead of up to 180 degrees
+    (90 at ``w_n``). Not real-time."""
+    s = 2j * np.pi * np.asarray(f_hz, float)
+    wn = 2.0 * np.pi * natural_frequency_hz
+    return s * s / (s * s + 2.0 * damping_ratio * wn * s + wn * wn)
+
+
+class GeophoneExtension:
+    """The inverse filter that extends a geophone's flat response down to ``extend_to_hz``:
+
+    ``C(s) = (s^2 + 2 zeta_n w_n s + w_n^2) / (s^2 + 2 zeta_c w_c s + w_c^2)``,
+
+    so that the geophone and ``C`` together are a geophone of natural frequency ``w_c``
+    (damping ``zeta_c``, 0.7 by default). Its gain below ``w_c`` is ``(w_n / w_c)^2``: the lower
+    the corner, the more of the geophone's low-frequency noise and offset it lifts (the loop's
+    high-pass takes the offset out). Tustin (bilinear) at the loop period; a step over several
+    periods runs that many, the input taken linearly between the two readings. :meth:`step`
+    is real-time safe.
+    """
+
+    __slots__ = ("dt", "b0", "b1", "b2", "a1", "a2", "dc", "z1", "z2", "x")
+
+    #: A gap longer than this many periods restarts the filter at rest on the new reading.
+    MAX_SUBSTEPS = 2000
+
+    def __init__(self, natural_frequency_hz: float, damping_ratio: float, extend_to_hz: float, dt: float,
+                 extended_damping_ratio: float = 0.7) -> None:
+        if not 0 < extend_to_hz < natural_frequency_hz:
+            raise ValueError(f"the extension's corner ({extend_to_hz} Hz) must lie below the geophone's "
+                             f"natural frequency ({natural_frequency_hz} Hz)")
+        wn, wc, k = 2.0 * math.pi * natural_frequency_hz, 2.0 * math.pi * extend_to_hz, 2.0 / dt
+        num = (1.0, 2.0 * damping_ratio * wn, wn * wn)           # s^2, s, 1
+        den = (1.0, 2.0 * extended_damping_ratio * wc, wc * wc)
+        bz = (num[0] * k * k + num[1] * k + num[2], 2.0 * (num[2] - num[0] * k * k), num[0] * k * k - num[1] * k + num[2])
+        az = (den[0] * k * k + den[1] * k + den[2], 2.0 * (den[2] - den[0] * k * k), den[0] * k * k - den[1] * k + den[2])
+        self.dt = dt
+        self.b0, self.b1, self.b2 = (b / az[0] for b in bz)
+        self.a1, self.a2 = az[1] / az[0], az[2] / az[0]
+        self.dc = num[2] / den[2]
+        self.z1 = self.z2 = self.x = 0.0
+
+    def reset(self, x: float) -> None:
+        """Start at rest on input ``x`` (the output its steady value, ``(w_n/w_c)^2 x``)."""
+        y = self.dc * x
+        self.x = x
+        self.z1 = y - self.b0 * x                           # direct form II transposed at rest
+        self.z2 = self.b2 * x - self.a2 * y
+
+    def _one(self, x: float) -> float:
+        y = self.b0 * x + self.z1
+        self.z1 = self.b1 * x - self.a1 * y + self.z2
+        self.z2 = self.b2 * x - self.a2 * y
+        return y
+
+    def step(self, x: float, dt: float) -> float:
+        """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
+        if dt == self.dt:
+            self.x = x
+            return self._one(x)
+        n = int(round(dt / self.dt))
+        if n > self.MAX_SUBSTEPS:
+            self.reset(x)
+            return self.dc * x
+        x0, y = self.x, 0.0
+        for j in range(1, max(n, 1) + 1):
+            y = self._one(x0 + (x - x0) * j / n)
+        self.x = x
+        return y
+
+    def response(self, f_hz) -> np.ndarray:
+        zi = _zi(f_hz, self.dt)
+        return (self.b0 + self.b1 * zi + self.b2 * zi * zi) / (1.0 + self.a1 * zi + self.a2 * zi * zi)
 
 
 # --------------------------------------------------------------------------- the laws
@@ -271,9 +388,14 @@ class StrutIsolation:
         if lower.geometry.side != 1 or upper.geometry.side != -1:
             raise ValueError("the outer loop needs the lower chamber (side +1) and the upper (side -1)")
         self.lower, self.upper, self.gains, self.n, self.dt = lower, upper, gains, n, dt
+        # The payload velocity's path: the geophone (through its extension), or the
+        # accelerometer through the leaky integrator; then the high-pass. Each filter keeps its state.
         self.highpass = Highpass(gains.highpass_hz, dt)
         self.integrator = LeakyIntegrator(gains.integrator_hz, dt)
-        self.ff_filter = [Lowpass(gains.feedforward_lowpass_hz, dt), Lowpass(gains.feedforward_lowpass_hz, dt)]
+        self.extension = (GeophoneExtension(gains.geophone_hz, gains.geophone_damping, gains.geophone_extend_to_hz, dt)
+                          if gains.geophone_hz and gains.geophone_extend_to_hz else None)
+        self.ff_lower = Lowpass(gains.feedforward_lowpass_hz, dt)
+        self.ff_upper = Lowpass(gains.feedforward_lowpass_hz, dt)
         #: 'active' (rate feedback), 'off' (the passive strut), 'dropped' (a payload sensor failed)
         self.state = "active" if gains.active else "off"
         self.drop_cause: str | None = None
@@ -284,31 +406,43 @@ class StrutIsolation:
         self.force_n = 0.0
         self.saturated_ticks = 0
         self._frozen_n = 0.0
-        self._ramp_left = self._ramp_total = 0
+        self._since_drop_s = 0.0
         self._geophone = gains.sensor == "payload_velocity"
         # The tick's constants, as plain floats (attribute lookups cost more than the arithmetic).
         gl, gu = lower.geometry, upper.geometry
         self._k = (lower.index, upper.index, lower.p0_pa, gl.side * gl.area_m2 / gl.volume_m3,
                    upper.p0_pa, gu.side * gu.area_m2 / gu.volume_m3, gl.area_m2, gu.area_m2,
                    lower.lo_pa, lower.hi_pa, upper.lo_pa, upper.hi_pa,
-                   lower.T_s / lower.K_pa_per_v / dt if gains.force_feedforward else 0.0,
-                   upper.T_s / upper.K_pa_per_v / dt if gains.force_feedforward else 0.0,
-                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m,
-                   self.highpass.a, self.ff_filter[0].b, self.ff_filter[1].b)
-        # The tick's state, one flat list: stroke before, the high-pass's input and output, the
-        # feed-forward low-passes' outputs, the force parts of the setpoints before.
-        self._x = [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+                   lower.T_s / lower.K_pa_per_v if gains.force_feedforward else 0.0,
+                   upper.T_s / upper.K_pa_per_v if gains.force_feedforward else 0.0,
+                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
+        # The tick's state: the stroke before, and the force parts of the setpoints before (Pa).
+        self._s_prev = math.nan
+        self._dp_lower = self._dp_upper = 0.0
+
     def start(self, sample: Sample) -> None:
-        """Initialise the filters at rest on the first sample, and the setpoints at the passive
+        """Initialise at rest on the first sample: every filter at the steady state of its
+        first reading (a sensor's offset, or gravity in a DC-coupled accelerometer, then
+        gives no transient and, high-passed, no force), and the setpoints at the passive
         strut's pressures there (the tick's :meth:`update` then runs as on every tick). Not real-time."""
-        v = sample.payload_velocity_m_s if self.gains.sensor == "payload_velocity" else 0.0
         s = sample.stroke_m if sample.stroke_m == sample.stroke_m else 0.0
-        self.integrator.reset()
+        raw = sample.payload_velocity_m_s if self._geophone else sample.payload_accel_m_s2
+        raw = raw if raw == raw else 0.0
+        if self._geophone:
+            if self.extension is not None:
+                self.extension.reset(raw)
+                raw = self.extension.dc * raw
+        else:
+            self.integrator.reset(raw)
+            raw = self.integrator.y
+        self.highpass.reset(raw)
+        self.ff_lower.reset()
+        self.ff_upper.reset()
         lo, up = self.lower, self.upper
         base_l, base_u = (sealed_pressure(s, c.p0_pa, c.geometry, self.n) for c in (lo, up))
         p_l, p_u, _ = split_force(0.0, lo, up, base_l, base_u)
         self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
-        self._x[:] = [s, v if v == v else 0.0, 0.0, 0.0, 0.0, p_l - base_l, p_u - base_u]
+        self._s_prev, self._dp_lower, self._dp_upper = s, p_l - base_l, p_u - base_u
 
     def drop(self, cause: str) -> None:
         """The payload sensor failed: freeze the last force and ramp it to zero. Not real-time
@@ -317,88 +451,78 @@ class StrutIsolation:
             return
         self.state, self.drop_cause = "dropped", cause
         self._frozen_n = self.force_n
-        self._ramp_total = self._ramp_left = max(1, int(round(self.gains.dropout_ramp_s / self.dt)))
+        self._since_drop_s = 0.0
 
-    def _payload_velocity(self, sample: Sample) -> float:
-        """The payload's velocity before the high-pass: the geophone's, or the accelerometer's
-        through the leaky integrator. Real-time safe."""
+    def _payload_velocity(self, sample: Sample, dt: float) -> float:
+        """The payload's velocity, high-passed: the geophone's (extended, if compensated) or
+        the accelerometer's through the leaky integrator; NaN for a NaN reading (the filters'
+        state left as it was). Real-time safe."""
         if self._geophone:
-            return sample.payload_velocity_m_s
-        a = sample.payload_accel_m_s2
-        return self.integrator.step(a) if a == a else math.nan
+            v = sample.payload_velocity_m_s
+            if v != v:
+                return v
+            if self.extension is not None:
+                v = self.extension.step(v, dt)
+        else:
+            a = sample.payload_accel_m_s2
+            if a != a:
+                return a
+            v = self.integrator.step(a, dt)
+        return self.highpass.step(v, dt)
 
-    def update(self, sample: Sample) -> None:
-        """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``). Real-time safe.
+    def update(self, sample: Sample, dt: float) -> None:
+        """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``), ``dt``
+        seconds after the tick before (a period, or more after a missed tick). Real-time safe.
 
-        Eq. 2 at the measured stroke (:func:`hal.physics.sealed_pressure_at`), the force
-        demand (:func:`rate_feedback`), its split (:func:`split_force`) and the feed-forward
-        (:func:`force_feedforward`, low-passed): written out here with their constants
-        precomputed, as the gain law's SISO path is (each call costs a tenth of a microsecond,
-        and the tick has 3 us for all of it); tests/test_isolation.py checks this against
-        those functions.
+        Eq. 2 at the measured stroke (:func:`hal.physics.sealed_pressure`, written out), the
+        force demand (:func:`rate_feedback`), its split (the usual case, nothing at a limit,
+        first; else :func:`split_force`) and the feed-forward (:func:`force_feedforward` on
+        the force parts' rate of change over ``dt``, low-passed).
         """
-        (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, ffk_l, ffk_u,
-         c_sky, c_rel, k_pos, hp_a, b_l, b_u) = self._k
-        x = self._x
+        (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u,
+         c_sky, c_rel, k_pos) = self._k
         n = self.n
         s = sample.stroke_m
-        s_prev = x[0]
+        s_prev = self._s_prev
         if s != s:                          # a failed LVDT trips the safety block; keep NaN out regardless
             s = s_prev if s_prev == s_prev else 0.0
         base_l = p0_l * (1.0 + e_l * s) ** -n                          # Eq. 2 at the measured stroke:
         base_u = p0_u * (1.0 + e_u * s) ** -n                          # p0 (V0 / (V0 + side A s))^n
         ds = sample.velocity_m_s
         if ds != ds:                                                   # no stroke-rate sensor: the LVDT's
-            ds = (s - s_prev) / self.dt if s_prev == s_prev else 0.0
-        x[0] = s
+            ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
+        self._s_prev = s
         state = self.state
         if state == "active":
-            v_raw = sample.payload_velocity_m_s if self._geophone else self._payload_velocity(sample)
-            v = hp_a * (x[2] + v_raw - x[1])                           # Highpass.step, written out
+            v = self._payload_velocity(sample, dt)
             if v != v:                      # the safety block degrades first; this keeps NaN out regardless
                 self.drop("payload sensor reading is NaN")
                 F = self._frozen_n
             else:
-                x[1], x[2] = v_raw, v
-                F = -c_sky * v - c_rel * ds - k_pos * s                # rate_feedback
+                F = rate_feedback(v, ds, s, c_sky, c_rel, k_pos)
         elif state == "dropped":
-            F = self._frozen_n * self._ramp_left / self._ramp_total
-            if self._ramp_left:
-                self._ramp_left -= 1
+            left = 1.0 - self._since_drop_s / self.gains.dropout_ramp_s
+            F = self._frozen_n * left if left > 0.0 else 0.0
+            self._since_drop_s += dt
         else:
             F = 0.0
         self.force_demand_n = F
-        # split_force (_split), written out; first its usual case, nothing at a limit (then the
-        # lower takes +F/2A, the upper -F/2A and all of F is given: the general path's result)
-        p_l = base_l + 0.5 * F / a_l
+        p_l = base_l + 0.5 * F / a_l                                   # split_force's usual case
         p_u = base_u - 0.5 * F / a_u
-        if not (lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u):
-            bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l
-            bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
-            f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u)
-            f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u)
-            f = F - (a_l * (bl - base_l) - a_u * (bu - base_u))
-            f = f_min if f < f_min else f_max if f > f_max else f
-            want_l = bl + 0.5 * f / a_l
-            p_l = lo_l if want_l < lo_l else hi_l if want_l > hi_l else want_l
-            want_u = bu - 0.5 * f / a_u - (want_l - p_l) * a_l / a_u
-            p_u = lo_u if want_u < lo_u else hi_u if want_u > hi_u else want_u
-            if p_u != want_u:
-                y = p_l + (p_u - want_u) * a_u / a_l
-                p_l = lo_l if y < lo_l else hi_l if y > hi_l else y
-            given = a_l * (p_l - base_l) - a_u * (p_u - base_u)
+        if lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u:
+            given = F
+        else:
+            p_l, p_u, given = _split(F, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
             d = given - F
             if d * d > 1e-12 * (1.0 + F * F):                          # limited: counted
                 self.saturated_ticks += 1
-        else:
-            given = F
         self.force_n = given
         sp = self.setpoint_pa
         sp[i_l] = p_l
         sp[i_u] = p_u
         dp_l, dp_u = p_l - base_l, p_u - base_u                        # the force parts of the setpoints
-        if ffk_l or ffk_u:                  # force_feedforward: (T/K) d(dp)/dt, Lowpass.step written out
+        if tk_l or tk_u:                    # force_feedforward: (T/K) d(dp)/dt over the time that passed
             ff = self.ff_v
-            ff[i_l] = x[3] = x[3] + b_l * (ffk_l * (dp_l - x[5]) - x[3])
-            ff[i_u] = x[4] = x[4] + b_u * (ffk_u * (dp_u - x[6]) - x[4])
-        x[5], x[6] = dp_l, dp_u
+            ff[i_l] = self.ff_lower.step(tk_l * (dp_l - self._dp_lower) / dt, dt)
+            ff[i_u] = self.ff_upper.step(tk_u * (dp_u - self._dp_upper) / dt, dt)
+        self._dp_lower, self._dp_upper = dp_l, dp_u

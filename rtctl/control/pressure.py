@@ -170,7 +170,7 @@ class Controller:
         for i, (law, hz, prof) in enumerate(zip(self.laws, self.horizons, self.profiles)):
             law.reset(applied_v[i], sample.pressures_pa[i])
             if outer is None:
-                self._preview(hz, prof, 0)
+                self._preview(hz, prof, 0, self.phase[i] * self.dt)   # Gamma(0) from the chamber's own phase
                 self.setpoint_pa[i] = prof.value(0.0)
             else:
                 self.setpoint_pa[i] = outer.setpoint_pa[i]
@@ -207,13 +207,14 @@ class Controller:
         ``tick`` counts loop periods from the start (the loop's clock, late ticks included):
         a chamber whose next step is due at or before it steps now.
         """
+        elapsed = (tick - self.last_tick) * self.dt if self.last_tick >= 0 else self.dt   # since the tick before
         self.last_tick = tick
         t = tick * self.dt
         v = sample.velocity_m_s
         p = sample.pressures_pa
         outer = self.outer
         if outer is not None:
-            outer.update(sample)                                  # the cascade's outer loop first
+            outer.update(sample, elapsed)                         # the cascade's outer loop first
         nxt = self._next
         for i, law in enumerate(self.laws):
             prof = self.profiles[i]

@@ -4,7 +4,15 @@ The loop thread does nothing else. It is paced by its own deadlines (CLOCK_MONOT
 sleep then spin) or, when the backend is hardware-timed, by the backend's blocking read.
 A tick that ends after the next deadline is an overrun: the next tick then runs at once,
 late. A deadline that is a whole period past when the loop comes to it is a missed tick:
-skipped and counted, as cyclictest skips it, never run in a burst to catch up. Whatever
+skipped and counted, as cyclictest skips it, never run in a burst to catch up.
+
+Paced by the card (``hardware_timed``), the card's clock numbers the ticks: each scan's
+tick is its ``Sample.scan``, taken before anything is computed, so the MPC schedule, the
+profile's time and the record follow the card. Scans the card took but the loop never got
+(a late read, a stalled host) are missed ticks; the late read and the jump in the scan
+numbers that follows it are one overrun, not two. A late hardware-timed write is counted
+the same way (an overrun, the commands taken a clock late) and trips only through the
+overrun limits, as a late read does. Whatever
 ends the run (the experiment's end, a signal, a fault), the loop then vents: every valve
 to its safe command until the pressures fall below the vent level (or the vent time runs
 out), then the rest command (only once the vent is confirmed; otherwise the valves stay at
@@ -81,8 +89,11 @@ class Loop:
             raise ValueError("the recorder has force columns but the controller has no outer loop")
         self._outer = outer
         self._row = [0.0] * (5 + 4 * self.n + len(self._extra))
-        self._t_prev = math.nan
-        self._gap = 0
+        self._k_prev = -1                # card-paced: the tick of the last scan, and whether a
+        self._late = False               # late read came since (one overrun with the gap it leaves)
+        self._started = False
+        self._t_scan = 0.0
+        self.k = 0                       # the tick that ran last
         self._applied = [0.0] * self.n   # the commands last written, as the rig holds them
         self._stop = threading.Event()
         self.done = threading.Event()
@@ -113,12 +124,18 @@ class Loop:
     def _tick(self, k: int, latency_us: float) -> bool:
         """One control tick: read, check, compute, write, record. False ends the run.
 
-        Real-time safe until something trips. The row recorded holds the commands the rig
-        was left with (those written, or the previous ones when the tick stopped short).
+        ``k`` is the tick the loop's deadlines give; paced by the card, the scan's own
+        number replaces it (``self.k``: the tick that ran). Real-time safe until something
+        trips. The row recorded holds the commands the rig was left with (those written, or
+        the previous ones when the tick stopped short).
         """
         sample = self._read(k)                                            # read
         if sample is None:
             return self.safety.ok       # a late scan (counted) or a read fault (tripped)
+        self.ticks_run += 1
+        if self._hw:
+            k = sample.scan                                               # the card's clock numbers it
+        self.k = k
         go = self._check(k, sample)                                       # check
         if go:
             commands = self.controller.compute(k, sample)                 # compute
@@ -134,9 +151,12 @@ class Loop:
                 sys.setswitchinterval(SWITCH_TICK_S)
             else:
                 sample = self.backend.read()
-        except LateSample:
-            self.late_samples += 1      # a missed slot: counted as an overrun, the tick skipped
-            self.safety.note_overrun(k, k * self.period, 1)
+            self._t_scan = now()        # a tick's compute time counts from here (not the card's wait)
+        except LateSample:              # the card's clock went on: the next scan's number says how far
+            self.late_samples += 1
+            if self._late:              # late again with no scan between: an overrun of its own
+                self._overrun(k, 0)
+            self._late = True
             return None
         except BackendError as exc:
             self._tripped_by(exc, k)
@@ -149,9 +169,10 @@ class Loop:
         b, safety = self.backend, self.safety
         if not safety.ok:               # tripped from another thread (the supervisor): stop here
             return False
-        if b.hardware_timed and not self._on_the_clock(k, sample.t_s):
+        if self._hw and not self._on_the_clock(k, sample.t_s):
             return False
-        if k == 0:
+        if not self._started:           # the first scan (tick 0, unless a late read came first)
+            self._started = True
             self._applied[:] = b.last_commands()
             self.controller.start(sample, self._applied)
         if not safety.check_sample(k, sample, self._applied):
@@ -181,24 +202,29 @@ class Loop:
     def _write(self, k: int, commands) -> bool:
         if not self.safety.ok:          # vented from another thread while this tick computed
             return False
+        go = True
         try:
             self.backend.write(commands)
+        except LateSample:              # taken, out a clock late: counted as a late read is
+            self.late_samples += 1
+            go = self._overrun(k, 0)
         except BackendError as exc:
             return self._tripped_by(exc, k)
         applied = self._applied
         for i, u in enumerate(commands):  # what the rig now holds, without a new list per tick
             applied[i] = u
-        return True
+        return go
 
     def _on_the_clock(self, k: int, t: float) -> bool:
-        """Paced by the backend: scans more than a period apart are missed ticks. Real-time safe."""
-        gap = int(round((t - self._t_prev) / self.period)) - 1 if k else 0
-        self._t_prev = t
-        self._gap = gap if gap > 0 else 0
-        if gap >= 1:
+        """Paced by the card: the scans it took since the last one we got are missed ticks,
+        and they (with any late read that left them) are one overrun. Real-time safe."""
+        gap = k - self._k_prev - 1 if self._k_prev >= 0 else 0
+        late, self._late, self._k_prev = self._late, False, k
+        if gap > 0 or late:
             self.overruns += 1
-            self.missed_ticks += gap
-            return self.safety.note_overrun(k + gap, t, gap)
+            if gap > 0:
+                self.missed_ticks += gap
+            return self.safety.note_overrun(k, t, gap)
         self.safety.note_on_time()
         return True
 
@@ -250,10 +276,13 @@ class Loop:
                     if not behind and not self._overrun(k, skipped):   # woken late: an overrun of its own
                         self.tick = k
                         break
+            ran = self.ticks_run
             ok = self._tick(k, latency)
             done = now()
-            self.compute.add((done - wake) * 1e6)
-            self.ticks_run += 1
+            if self.ticks_run != ran:                  # a scan came (not a late read): its tick's
+                self.compute.add((done - (self._t_scan if hw else wake)) * 1e6)   # time, not the card's wait
+            if hw:
+                k = self.k                             # the card's clock moved on: follow it
             if not ok:
                 self.tick = k + 1               # the vent's rows follow on from the next tick
                 break
@@ -261,9 +290,7 @@ class Loop:
                 # Tick 0 starts the controller (numpy, cold code) and takes most of a period:
                 # the deadlines count from its end (tick 1 half a period later), not an overrun.
                 t0 = done - 0.5 * period
-            if hw:
-                k += self._gap                         # the card's clock moved on: follow it
-            else:
+            if not hw:
                 # Ended after the next deadline: that tick runs at once, late (or is skipped
                 # when its deadline too is a period past by then).
                 behind = done > t0 + (k + 1) * period
@@ -303,13 +330,13 @@ class Loop:
                 wait_until(t0 + j * self.period, self.s.spin_s)
             try:
                 sample = b.read()
-            except BackendError:
+            except Exception:            # a backend error, or a bug: the vent goes on regardless
                 failures += 1
                 if failures >= 10:
                     break
                 continue
             t = sample.t_s
-            self._record(t, k0 + j, math.nan, sample, safe)
+            self._record(t, sample.scan if hw else k0 + j, math.nan, sample, safe)
             p = sample.pressures_pa
             if all(x == x and x <= s.vent_until_pa for x in p):
                 confirmed = True
