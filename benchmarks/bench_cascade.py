@@ -100,10 +100,11 @@ class TickCase:
         if self.outer is None:
             return
         update, sample, clock = self.outer.update, self.loop.last_sample, time.perf_counter_ns
+        dt = self.outer.dt
         out = [0] * count
         for i in range(count):
             t0 = clock()
-            update(sample)
+            update(sample, dt)
             out[i] = clock() - t0
         self.update_ns += out
 

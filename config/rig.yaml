@@ -78,6 +78,8 @@ velocity:                  # the stroke rate ds/dt, for the velocity compensatio
 payload_velocity:          # geophone on the payload (with its amplifier): the outer loop's feedback
   channel: ai3
   gain_m_s_per_v: 0.025
+  # natural_frequency_hz: 4.5   # its own resonance, from its data sheet (with damping_ratio): then
+  # damping_ratio: 0.7          # the isolation experiments must say how to compensate it
 # payload_accel: {channel: ai3, gain_m_s2_per_v: 0.5}   # or an accelerometer (isolation.sensor)
 
 base_accel:                # accelerometer on the base: for rtctl transmissibility

@@ -88,6 +88,8 @@ velocity:                  # the stroke rate ds/dt, for the velocity compensatio
 payload_velocity:          # geophone on the payload: the outer loop's rate feedback
   channel: ai3
   gain_m_s_per_v: 0.025    # 40 V per m/s (with its amplifier): 0.25 m/s full scale
+  natural_frequency_hz: 1.0   # its own resonance (data sheet): below it the reading falls off and
+  damping_ratio: 0.7          # leads; experiments compensate it (isolation.geophone_extend_to_hz)
 
 base_accel:                # accelerometer on the base: for the transmissibility
   channel: ai4
@@ -111,5 +113,9 @@ sim:
   valve_time_constant_s: 0.005
   noise_pa: 150.0          # pressure sensor noise, 1 sigma
   sensor_noise: {payload_velocity_m_s: 2.0e-5, base_accel_m_s2: 2.0e-3, stroke_mm: 0.002}
+  sensors:                 # what the sim's sensors add to the truth, as real ones do
+    payload_velocity: {natural_frequency_hz: 1.0, damping_ratio: 0.7, offset_m_s: 2.0e-4}   # a 1 Hz geophone
+    base_accel: {offset_m_s2: 0.02, drift_m_s2_per_s: 1.0e-5}    # an accelerometer's bias, drifting
+    stroke: {offset_mm: 0.05}                                    # the LVDT's zero
   quantise: true           # 12-bit over the sensor range, as the PXI-6070E gives
   seed: 1

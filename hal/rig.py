@@ -113,6 +113,7 @@ class SimRig:
         self._geo = (2.0 * geo.damping_ratio * 2.0 * math.pi * geo.natural_frequency_hz,
                      (2.0 * math.pi * geo.natural_frequency_hz) ** 2) if geo and geo.natural_frequency_hz else None
         self.geo_z = self.geo_zd = 0.0
+        self._geo_v = math.nan          # the case's velocity the proof mass last saw (set below)
         self.gas = gas
         self.step_s = step_s
         self.tau_v = valve_time_constant_s
@@ -138,6 +139,7 @@ class SimRig:
         else:
             self.s_m, self.v_m_s = self.motion.state(0.0)
             self.x_m, self.xd_m_s = self.s_m, self.v_m_s       # the base is still
+        self._geo_v = self.xd_m_s       # the geophone starts at rest on its case
 
     @property
     def free(self) -> bool:
@@ -171,7 +173,7 @@ class SimRig:
         geophone = self._geo
         if geophone is not None:
             c_geo, k_geo = geophone
-            z, zd, case_v = self.geo_z, self.geo_zd, self.xd_m_s
+            z, zd, case_v = self.geo_z, self.geo_zd, self._geo_v
         for _ in range(steps):
             if not free:
                 s, v = motion.state(t)
@@ -201,7 +203,7 @@ class SimRig:
             t += h
         self.t = t
         if geophone is not None:
-            self.geo_z, self.geo_zd = z, zd
+            self.geo_z, self.geo_zd, self._geo_v = z, zd, case_v
         if not free:
             self.s_m, self.v_m_s = motion.state(t)
             self.x_m, self.xd_m_s = self.s_m, self.v_m_s          # the base is still

@@ -242,8 +242,10 @@ class IsolationCfg(Strict):
     setpoint_range: PressurePair | None = None           # or: the setpoints' range, inside the limits
     dropout_ramp_s: Positive = 1.0
     # Compensate the geophone's own resonance (the rig's payload_velocity.natural_frequency_hz)
-    # down to this corner (rtctl.control.isolation.GeophoneExtension); None: as it reads.
-    geophone_extend_to_hz: Positive | None = None
+    # down to this corner (rtctl.control.isolation.GeophoneExtension); 'none': feed it back as
+    # it reads. Required when the rig gives the resonance: uncompensated, a geophone at or
+    # above the strut's f_n turns the skyhook's damping negative (README, 'Real sensors').
+    geophone_extend_to_hz: Positive | Literal["none"] | None = None
 
 
 class FaultCfg(Strict):
@@ -622,21 +624,26 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
             fail(loc + ("setpoint_range",), "must hold every chamber's work point")
     geo = rig.payload_velocity if sensor == "payload_velocity" else None
     fn = geo.natural_frequency_hz if geo is not None else None
-    if iso.geophone_extend_to_hz is not None:
+    extend = iso.geophone_extend_to_hz
+    if extend is None and fn is not None:
+        fail(loc + ("geophone_extend_to_hz",), f"the geophone's own resonance ({fn:g} Hz, rig config {rig.path}) "
+                                               f"must be compensated: give the corner to extend it down to, below "
+                                               f"{fn:g} Hz (e.g. {fn / 5:.2g}), or 'none' to feed it back as it reads")
+    if extend not in (None, "none"):
         if fn is None:
             fail(loc + ("geophone_extend_to_hz",), f"compensates the geophone's resonance: give its "
                                                    f"payload_velocity.natural_frequency_hz in rig config {rig.path}"
                  + ("" if sensor == "payload_velocity" else " (and isolation.sensor: payload_velocity)"))
-        if not iso.geophone_extend_to_hz < fn:
+        if not extend < fn:
             fail(loc + ("geophone_extend_to_hz",), f"must lie below the geophone's natural frequency "
-                                                   f"({fn:g} Hz), got {iso.geophone_extend_to_hz:g} Hz")
+                                                   f"({fn:g} Hz), got {extend:g} Hz")
     return IsolationGains(active=True, skyhook_n_s_per_m=c_sky, relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
                           position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz, sensor=sensor,
                           integrator_hz=iso.accel_integrator_hz, force_feedforward=iso.force_feedforward,
                           feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
                           dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
                           geophone_damping=geo.damping_ratio if geo is not None else 0.7,
-                          geophone_extend_to_hz=iso.geophone_extend_to_hz), \
+                          geophone_extend_to_hz=None if extend == "none" else extend), \
         (iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin))
 
 

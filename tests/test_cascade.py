@@ -76,12 +76,21 @@ def test_coherence_is_high_within_an_octave_of_the_resonance(shipped):
         assert octave.sum() > 10 and coh[octave].min() >= 0.9, (r["run"], coh[octave].min())
 
 
-def test_predicted_and_measured_peaks_agree(shipped):
+def test_predicted_and_measured_curves_agree(shipped):
+    """The linearised cascade's curve beside the measured one: the peaks within 1 dB and 10 %
+    in frequency (the active peak is only +3-4 dB: a looser bound would pass a curve with
+    half the isolation gone), and the whole curve within 1.5 dB where the coherence is 0.95
+    or more, over 0.5-2 f_n."""
     _, passive, active = shipped
+    f_n = passive["peak"]["frequency_hz"]
     for r in (passive, active):
         m, p = r["peak"], r["predicted_peak"]
-        assert abs(m["magnitude_db"] - p["magnitude_db"]) <= 3.0, (r["run"], m, p)
-        assert abs(m["frequency_hz"] - p["frequency_hz"]) <= 0.15 * p["frequency_hz"], (r["run"], m, p)
+        assert abs(m["magnitude_db"] - p["magnitude_db"]) <= 1.0, (r["run"], m, p)
+        assert abs(m["frequency_hz"] - p["frequency_hz"]) <= 0.10 * p["frequency_hz"], (r["run"], m, p)
+        f, db = np.array(r["frequency_hz"]), np.array(r["magnitude_db"])
+        pred, coh = np.array(r["predicted_db"], dtype=float), np.array(r["coherence"])
+        sel = (f >= 0.5 * f_n) & (f <= 2.0 * f_n) & (coh >= 0.95)
+        assert sel.sum() > 10 and np.abs(db[sel] - pred[sel]).max() <= 1.5, (r["run"], np.abs(db[sel] - pred[sel]).max())
 
 
 def test_the_run_folder_holds_the_cascade(shipped):
@@ -104,13 +113,19 @@ def test_the_run_folder_holds_the_cascade(shipped):
     assert passive["outer_loop"]["state"] == "off"
 
 
+@pytest.mark.slow
 def test_a_real_time_active_run_isolates_as_the_fast_one(shipped, tmp_path):
+    """60 s at 1 kHz in real time: every deadline is accounted for (a tick run or a missed
+    tick: 60,001 of them), the missed ones few, and the isolation that of the fast run."""
     runs, passive, _ = shipped
     out = tmp_path / "realtime"
     proc = run(out, EXP / "isolation_active.yaml", "--duration", "60")
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
-    assert s["backend"] == "sim" and s["timing"]["ticks"] >= 55_000
+    t = s["timing"]
+    assert s["backend"] == "sim" and t["ticks"] + t["missed_ticks"] == 60 * 1000 + 1, t
+    assert t["missed_ticks"] <= 0.02 * 60_000, t
+    assert t["mpc_steps"] + t["mpc_periods_skipped"] == t["mpc_steps_due"], t
     fast = tmp_path / "fast60"
     assert run(fast, EXP / "isolation_active.yaml", "--fast", "--duration", "60").returncode == 0
     rt, ft = curves(out, fast)
@@ -129,7 +144,7 @@ SHAKE = "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_
 
 
 def test_a_failed_payload_sensor_degrades_the_run_which_goes_on(tmp_path):
-    exp = experiment(tmp_path, "dropout", "duration_s: 16\nisolation: {skyhook_damping_ratio: 0.3, dropout_ramp_s: 1.0}\n"
+    exp = experiment(tmp_path, "dropout", "duration_s: 16\nisolation: {skyhook_damping_ratio: 0.3, dropout_ramp_s: 1.0, geophone_extend_to_hz: 0.2}\n"
                      + SHAKE + "faults:\n  - {kind: sensor_dropout, sensor: payload_velocity, at_s: 6.0}\n")
     out = tmp_path / "run"
     proc = run(out, exp, "--fast")
@@ -154,7 +169,7 @@ def test_a_failed_payload_sensor_degrades_the_run_which_goes_on(tmp_path):
 
 
 def test_rtctl_status_shows_the_degraded_state_of_a_running_daemon(tmp_path):
-    exp = experiment(tmp_path, "live", "duration_s: hold\nend: hold\nisolation: {skyhook_damping_ratio: 0.3}\n"
+    exp = experiment(tmp_path, "live", "duration_s: hold\nend: hold\nisolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}\n"
                      "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 30, start_s: 0.5}\n"
                      "faults:\n  - {kind: sensor_stuck, sensor: payload_velocity, at_s: 1.5}\n")
     out = tmp_path / "run"
@@ -249,9 +264,9 @@ def test_a_block_in_the_reads_does_not_kick_the_valves(tmp_path):
 
 def accel_rig(tmp_path: Path, gain_m_s2_per_v: float = 0.5) -> Path:
     """The sim with an accelerometer on the payload instead of the geophone."""
-    text = re.sub(r"payload_velocity:.*\n  channel: ai3\n  gain_m_s_per_v: 0.025.*\n",
-                  f"payload_accel:\n  channel: ai3\n  gain_m_s2_per_v: {gain_m_s2_per_v}\n", SIM.read_text())
-    assert "payload_accel:" in text and "payload_velocity:" not in text
+    text = re.sub(r"\npayload_velocity:.*\n  channel: ai3\n  gain_m_s_per_v: 0.025.*\n(  [a-z_]+: .*\n)*",
+                  f"\npayload_accel:\n  channel: ai3\n  gain_m_s2_per_v: {gain_m_s2_per_v}\n", SIM.read_text())
+    assert "\npayload_accel:" in text and "\npayload_velocity:" not in text
     rig = tmp_path / "rig-accel.yaml"
     rig.write_text(text)
     return rig

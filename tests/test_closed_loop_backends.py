@@ -84,6 +84,7 @@ def rig_on_card(tmp_path: Path, port: int) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(tmp_path):
     """Hardware timing on the real clock at 100 Hz: ``rtctl simcard`` drops 3 clocks at scan
     300, hands scan 500 over 25 ms late and reports the write after scan 700 late, and the
@@ -239,6 +240,7 @@ def test_a_wrong_device_product_or_channel_on_the_card_is_one_line_exit_2(tmp_pa
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_the_cascade_isolates_on_the_card_through_nidaqmx(tmp_path):
     """The outer loop at 100 Hz on the NI backend: the card plays the shaker (random, 0.5-20 Hz)
     under the payload and serves the strut's sensors; the run completes and isolates."""

@@ -173,7 +173,7 @@ def test_scientific_notation_is_a_number_everywhere(tmp_path, old, new, get, wan
 def test_scientific_notation_in_an_experiment(tmp_path):
     from rtctl.experiment import load_experiment
 
-    path = write(tmp_path, f"kind: experiment\nrig: {SIM}\nname: x\nisolation: {{skyhook_n_s_per_m: 8.5e2}}\n"
+    path = write(tmp_path, f"kind: experiment\nrig: {SIM}\nname: x\nisolation: {{skyhook_n_s_per_m: 8.5e2, geophone_extend_to_hz: 0.2}}\n"
                            "excitation: {kind: random, rms_m_s2: 2e-1, band_hz: [5e-1, 2e1], duration_s: 1e1}\n",
                  "exp.yaml")
     e = load_experiment(path)

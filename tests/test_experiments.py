@@ -109,6 +109,15 @@ BAD_CASCADE = {
     "a sensor fault with a pressure's parameter": ("isolation: off\n" + SHAKE + "faults:\n  - {kind: sensor_spike, "
                                                    "sensor: stroke, at_s: 1, magnitude: 0.1 kgf/cm2}\n",
                                                    "faults[0].magnitude", "it takes offset"),
+    "a geophone whose resonance is left uncompensated": ("isolation: {skyhook_damping_ratio: 0.3}\n" + SHAKE,
+                                                         "isolation.geophone_extend_to_hz", "must be compensated"),
+    "a geophone extended above its resonance": ("isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 2}\n"
+                                                + SHAKE, "isolation.geophone_extend_to_hz",
+                                                "below the geophone's natural frequency (1 Hz)"),
+    "a geophone's override that is not a number": ("isolation: off\npayload_velocity: {natural_frequency_hz: fast}\n"
+                                                   + SHAKE, "payload_velocity.natural_frequency_hz", "number"),
+    "the sim's sensors on a rig": ("rig: RIG\nduration_s: 5\nisolation: off\nsim: {sensors: {stroke: {offset_mm: 1}}}\n",
+                                   "sim", "only for the sim backend"),
     "no duration on a rig": ("rig: RIG\nisolation: {skyhook_damping_ratio: 0.3}\n", "duration_s",
                              "the outer loop runs until its duration"),
     "an excitation on a rig": ("rig: RIG\nduration_s: 5\nisolation: off\n" + SHAKE, "excitation",

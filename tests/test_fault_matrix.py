@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import small_tmpfs, wait_for
 from hal.faults import FAULT_KINDS
@@ -270,8 +271,8 @@ def run_disk_full(tmp: Path, env: dict) -> None:
 # the stroke limit when it lifts the payload off (seen: a 'stroke' trip 1.5 s in).
 RESONANT = "excitation: {{kind: sine, amplitude_m_s2: {amp}, frequency_hz: 1.95, duration_s: 30, start_s: 0.5}}\n"
 SHAKE = "excitation: {{kind: random, rms_m_s2: {rms}, band_hz: [0.5, 20], duration_s: {dur}, start_s: 0.5}}\n"
-ACTIVE = "isolation: {skyhook_damping_ratio: 0.3}\n"
-NARROW = ("isolation: {skyhook_damping_ratio: 0.3, "
+ACTIVE = "isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}\n"
+NARROW = ("isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2, "
           "setpoint_range: [4.2 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n")
 CASCADE_SENSOR_CASES = {   # case -> (fault line, at_s, the cause's words, most ticks from start to degraded)
     "payload sensor dropout": ("{kind: sensor_dropout, sensor: payload_velocity, at_s: 8.0}", 8.0, "reading is nan", 1),
@@ -545,7 +546,7 @@ def write_table(seconds: float) -> None:
     lines = [
         "# Fault matrix",
         "",
-        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `RTCTL_WRITE_FAULT_MATRIX=1 python -m pytest "
+        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `RTCTL_WRITE_FAULT_MATRIX=1 python -m pytest -m slow "
         f"tests/test_fault_matrix.py` (as root, for the tmpfs) in {seconds:.0f} s on {os.uname().nodename}.",
         "",
         "Detection: ticks from the fault's start to the trip. Vent: ticks from the trip to the first "
@@ -565,6 +566,7 @@ def write_table(seconds: float) -> None:
         TABLE.write_text("\n".join(lines) + "\n")
 
 
+@pytest.mark.slow
 def test_fault_matrix(tmp_path):
     assert set(SIM_CASES) == set(FAULT_KINDS)
     env = {**os.environ, "RUNTIME_DIRECTORY": str(tmp_path)}   # status sockets of our own

@@ -118,7 +118,8 @@ def test_every_sim_fault_kind_is_covered():
 REAL_TIME = ["sensor_dropout", "sensor_spike", "write_error", "valve_stuck"]
 
 
-@pytest.mark.parametrize("injected, fast", [(k, True) for k in CASES] + [(k, False) for k in REAL_TIME],
+@pytest.mark.parametrize("injected, fast", [(k, True) for k in CASES]
+                         + [pytest.param(k, False, marks=pytest.mark.slow) for k in REAL_TIME],
                          ids=[f"{k}-fast" for k in CASES] + [f"{k}-real-time" for k in REAL_TIME])
 def test_fault_vents_within_two_ticks_of_being_detectable(tmp_path, injected, fast):
     line, expected, chamber = CASES[injected]

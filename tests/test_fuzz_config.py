@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -99,6 +100,7 @@ def test_a_mutated_experiment_is_accepted_or_rejected_in_one_line(tmp_path_facto
         assert "\n" not in text, text
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=mutated(EXP))
 def test_as_a_process_a_mutated_experiment_runs_or_exits_2_without_a_traceback(tmp_path_factory, data):

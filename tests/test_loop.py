@@ -4,6 +4,7 @@ exception inside the tick still ends vented."""
 import time
 from pathlib import Path
 
+import pytest
 
 from rtctl.config import load_rig
 from rtctl.control.pressure import Controller
@@ -103,75 +104,105 @@ def test_an_exception_inside_the_tick_still_ends_vented_with_its_cause(tmp_path)
     assert backend.last_commands() in ([5.0, 5.0], [0.0, 0.0])
 
 
-def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path):
-    """Real time: one tick takes 25 periods. The loop must skip those ticks, not run them
-    back to back, and it must not trip on a single overrun."""
-    stamps, slow = [], []
+class VirtualTime:
+    """The loop's clock, virtual: waiting jumps to the deadline (plus ``late(deadline)``, a
+    host that wakes the loop late), and a tick costs what ``cost(tick)`` says (virtual s).
+    With it the loop's timing rules are checked exactly, independent of the machine."""
 
-    class Slow(Controller):
-        def compute(self, tick, sample):
-            stamps.append((tick, time.monotonic()))
-            if tick >= 200 and not slow:        # the first tick from 200 on (an overrun may skip 200)
-                slow.append(tick)
-                time.sleep(0.025)
-            return super().compute(tick, sample)
+    def __init__(self, cost=lambda k: 1e-4, late=lambda deadline: 0.0):
+        self.t, self.cost, self.late = 1000.0, cost, late
+        self.at: dict[int, float] = {}        # tick -> the virtual time its compute started
 
-    loop, _ = build(tmp_path, fast=False, duration=1.5, controller_cls=Slow, rate=200)
+    def now(self) -> float:
+        return self.t
+
+    def wait_until(self, deadline, spin_s, *switch):
+        if switch:                            # the loop's waits (the vent's have no switch arguments)
+            self.t = max(self.t, deadline + self.late(deadline))
+        else:
+            self.t = max(self.t, deadline)
+        return self.t
+
+    def install(self, monkeypatch):
+        import rtctl.runtime.loop as loop_mod
+
+        monkeypatch.setattr(loop_mod, "now", self.now)
+        monkeypatch.setattr(loop_mod, "wait_until", self.wait_until)
+        clock = self
+
+        class Costly(Controller):
+            def compute(self, tick, sample):
+                clock.at[tick] = clock.t
+                clock.t += clock.cost(tick)
+                return super().compute(tick, sample)
+
+        return Costly
+
+
+class OnDemand:
+    """The fast sim as an on-demand backend: the loop paces itself (on the virtual clock)."""
+
+    def __init__(self, inner):
+        self.inner, self.hardware_timed = inner, False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path, monkeypatch):
+    """Guards the loop's rule for a long tick: tick 200 takes 25 periods (5 ms each). The
+    deadlines 201..224 are a whole period past when the loop comes back: skipped (24 missed
+    ticks, one overrun), not run back to back; tick 225, past by less than a period, runs at
+    once, late, and 226 waits for its own deadline. A single overrun does not trip."""
+    period = 1 / 200
+    clock = VirtualTime(cost=lambda k: 25 * period if k == 200 else 1e-4)
+    loop, _ = build(tmp_path, duration=1.5, controller_cls=clock.install(monkeypatch), backend_wrap=OnDemand, rate=200)
     loop.run()
-    assert loop.end_reason == "completed"
-    assert loop.overruns >= 1 and loop.missed_ticks >= 4       # 25 ms at 200 Hz: ~5 ticks
-    ticks, k0 = [k for k, _ in stamps], slow[0]
-    after = ticks[ticks.index(k0) + 1]
-    assert after >= k0 + 4                                     # re-aligned: the missed ticks skipped
-    assert dict(stamps)[after] - dict(stamps)[k0] >= 0.025     # ...and not run back to back
+    assert loop.end_reason == "completed" and loop.safety.fault is None
+    assert loop.missed_ticks == 24 and loop.overruns == 1
+    ticks = sorted(clock.at)
+    assert ticks[ticks.index(200) + 1] == 225                         # re-aligned: the missed ticks skipped
+    at = clock.at
+    assert at[225] == pytest.approx(at[200] + 25 * period + 1e-4)     # at once after the slow tick...
+    assert at[226] == pytest.approx(at[200] + 26 * period)            # ...and then on its own deadline: no burst
+    assert loop.ticks_run == 301 - 24                                 # ticks 0..300, less the skipped
 
 
-def test_a_tick_that_overruns_by_less_than_a_period_delays_the_next_one_without_losing_it(tmp_path):
-    """Real time: one tick takes 1.4 periods. The next deadline has passed by then, but not by
-    a whole period: that tick must run at once, late (an overrun, no missed tick), and the one
-    after it must wait for its own deadline (no burst)."""
-    stamps, slow = [], []
-
-    class Slow(Controller):
-        def compute(self, tick, sample):
-            stamps.append((tick, time.monotonic()))
-            if tick >= 200 and not slow:
-                slow.append(tick)
-                time.sleep(0.007)             # 5 ms period: ends ~2 ms after the next deadline
-            return super().compute(tick, sample)
-
-    loop, _ = build(tmp_path, fast=False, duration=1.5, controller_cls=Slow, rate=200)
+def test_a_tick_that_overruns_by_less_than_a_period_delays_the_next_one_without_losing_it(tmp_path, monkeypatch):
+    """Guards the late-tick rule: tick 200 takes 1.4 periods. The next deadline has passed by
+    then, but not by a whole period: tick 201 runs at once, late by 0.4 period (an overrun, no
+    missed tick, its wake latency says 2 ms), and 202 waits for its own deadline (no burst)."""
+    period = 1 / 200
+    clock = VirtualTime(cost=lambda k: 1.4 * period if k == 200 else 1e-4)
+    loop, _ = build(tmp_path, duration=1.5, controller_cls=clock.install(monkeypatch), backend_wrap=OnDemand, rate=200)
     loop.run()
-    assert loop.end_reason == "completed" and loop.overruns >= 1
-    ticks, at, k0 = [k for k, _ in stamps], dict(stamps), slow[0]
-    i = ticks.index(k0)
-    assert ticks[i + 1:i + 3] == [k0 + 1, k0 + 2]          # the late tick ran, none skipped
-    assert 0.007 <= at[k0 + 1] - at[k0] < 0.010            # at once after the slow one, before k0+2's deadline
-    assert at[k0 + 2] - at[k0 + 1] >= 0.0005               # k0+2 waited for its deadline: no burst
-    assert loop.wake.max >= 1500                           # it started ~2 ms late, and says so
+    assert loop.end_reason == "completed" and loop.overruns == 1 and loop.missed_ticks == 0
+    at = clock.at
+    assert [k in at for k in (200, 201, 202)] == [True, True, True]    # the late tick ran, none skipped
+    assert at[201] == pytest.approx(at[200] + 1.4 * period)            # at once after the slow one
+    assert at[202] == pytest.approx(at[200] + 2 * period)              # 202 waited for its deadline
+    assert loop.wake.max == pytest.approx(0.4 * period * 1e6, abs=1.0) # 201 started 2 ms late, and says so
 
 
 def test_wake_ups_a_period_late_in_a_row_trip_the_overrun_limit(tmp_path, monkeypatch):
-    """A host that keeps stopping the vCPU: from tick ~100 on every wake-up comes 5.5 periods
+    """A host that keeps stopping the vCPU: from tick 100 on every wake-up comes 5.5 periods
     late, though each tick is short. Each is an overrun with 5 ticks missed, and in a row
     they must trip safety.overrun_consecutive (20 in sim.yaml) and end the run vented."""
-    import rtctl.runtime.loop as loop_mod
+    period, t_late = 1 / 200, []
 
-    real, calls, period = loop_mod.wait_until, [], 1 / 200
+    def late(deadline):
+        if clock.at and max(clock.at) >= 100:
+            t_late.append(deadline)
+            return 5.5 * period
+        return 0.0
 
-    def late_wake(deadline, spin_s, *switch):
-        if switch:                               # the loop's waits; the vent's (no switch args) are left alone
-            calls.append(deadline)
-            if len(calls) > 100:
-                deadline += 5.5 * period
-        return real(deadline, spin_s, *switch)
-
-    monkeypatch.setattr(loop_mod, "wait_until", late_wake)
-    loop, backend = build(tmp_path, fast=False, duration=4.0, rate=200)
+    clock = VirtualTime(late=late)
+    loop, backend = build(tmp_path, duration=4.0, controller_cls=clock.install(monkeypatch), backend_wrap=OnDemand,
+                          rate=200)
     loop.run()
     f = loop.safety.fault
     assert f is not None and f.kind == "overrun" and "20 consecutive overruns" in f.cause, f
-    assert loop.end_reason == "fault" and loop.overruns >= 20 and loop.missed_ticks >= 100
+    assert loop.end_reason == "fault" and loop.overruns == 20 and loop.missed_ticks == 20 * 5
     assert loop.safety.state in ("vented", "fault") and backend.last_commands() in ([5.0, 5.0], [0.0, 0.0])
 
 

@@ -14,6 +14,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -21,10 +22,10 @@ from hal.faults import FAULT_KINDS, Fault
 from hal.interface import Backend, BackendError, IoConfig, PressureScaling, ReadFault, WriteFault
 from hal.motion import Sinusoid
 from hal.physics import KGF_CM2, P_ATM
-from hal.rig import SimRig
+from hal.rig import SensorModel, SimRig
 from hal.sim import SimBackend, SimOptions
 from rtctl.config import chamber_area_m2, load_rig
-from rtctl.plant import chamber_models, io_config, make_backend, sim_rig
+from rtctl.plant import chamber_models, io_config, make_backend, sensor_models_of, sim_rig
 
 SIM_YAML = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 P0 = 4.4 * KGF_CM2 + P_ATM  # the paper's work point, Pa abs
@@ -694,8 +695,9 @@ def test_the_struts_sensors_get_noise_and_the_cards_12_bits(cfg):
     with b:
         b.start()
         vals = [b.read().payload_velocity_m_s for _ in range(4000)]
+    offset = sensor_models_of(cfg)["payload_velocity"].offset                # the sim's geophone's own offset
     assert statistics.pstdev(vals) == pytest.approx(1e-3, rel=0.1)
-    assert statistics.fmean(vals) == pytest.approx(0.0, abs=2e-4)          # the piston is clamped: v = 0
+    assert statistics.fmean(vals) == pytest.approx(offset, abs=1e-4)       # the piston is clamped: v = 0 + offset
     codes = [(v - ch.to_si(ch.min_v)) / lsb for v in vals]
     assert all(abs(c - round(c)) < 1e-6 for c in codes)                    # on the 12-bit grid
     with pytest.raises(ValueError, match="names no sensor role"):
@@ -723,3 +725,31 @@ def test_faults_of_the_struts_sensors(cfg):
     assert len(stuck) == 1 and len({x for _, _, x in at(0.0, 0.05)}) > 5     # noisy, then frozen
     with pytest.raises(ValueError, match="names sensor 'payload_accel'"):
         SimBackend(io, sim_rig(cfg, p_init_pa=P0), SimOptions(faults=(Fault("sensor_stuck", 0.0, sensor="payload_accel"),)))
+
+
+@pytest.mark.parametrize("f_hz", [0.5, 1.0, 3.0])
+def test_the_sims_geophone_reads_the_velocity_through_its_own_resonance(cfg, f_hz):
+    """A 1 Hz geophone (zeta 0.7) on a payload moving at 1 mm/s: its reading is the velocity
+    times s^2 / (s^2 + 2 zeta w_n s + w_n^2), in magnitude and phase (the sim's proof mass,
+    integrated at the rig's step), plus its offset; the accelerometer's bias drifts."""
+    from rtctl.control.isolation import geophone_response
+
+    w = 2 * math.pi * f_hz
+    models = {"payload_velocity": SensorModel(offset=3e-4, natural_frequency_hz=1.0, damping_ratio=0.7),
+              "base_accel": SensorModel(offset=0.05, drift_per_s=1e-3)}
+    rig = sim_rig(cfg, Sinusoid(1e-3 / w, f_hz), p_init_pa=P0)
+    rig = SimRig(rig.chambers, rig.gas, step_s=rig.step_s, valve_time_constant_s=rig.tau_v, motion=rig.motion,
+                 sensors=models)
+    t, y = [], []
+    for k in range(int(30 / 1e-3)):
+        rig.advance(1e-3)
+        t.append(rig.t)
+        y.append(rig.sensor_value("payload_velocity"))
+    t, y = np.array(t), np.array(y)
+    m = t > 20.0                                                       # the proof mass's start has died out
+    basis = np.column_stack([np.cos(w * t[m]), -np.sin(w * t[m]), np.ones(m.sum())])
+    c, *_ = np.linalg.lstsq(basis, y[m], rcond=None)
+    want = complex(geophone_response([f_hz], 1.0, 0.7)[0]) * 1e-3       # v = 1e-3 cos(w t): phasor 1e-3
+    assert abs(complex(c[0], c[1]) - want) < 0.01 * 1e-3, (complex(c[0], c[1]), want)
+    assert c[2] == pytest.approx(3e-4, abs=2e-6)
+    assert rig.sensor_value("base_accel") == pytest.approx(0.05 + 1e-3 * rig.t)   # the base is still: bias only

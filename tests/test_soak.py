@@ -31,6 +31,7 @@ def test_the_generated_experiment_is_valid_and_fills_the_duration(tmp_path):
     assert {"hold", "step", "ramp", "sine"} <= kinds
 
 
+@pytest.mark.slow
 def test_a_half_minute_soak_passes_and_reports_every_key(tmp_path):
     out, report = tmp_path / "run", tmp_path / "report.json"
     proc = soak("--minutes", "0.5", "--out", str(out), "--json", str(report))

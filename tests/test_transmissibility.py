@@ -174,9 +174,10 @@ def test_the_command_prints_a_table_the_json_and_writes_the_plot(random_run, tmp
     doc = json.loads(proc.stdout)
     assert list(doc) == ["runs"] and len(doc["runs"]) == 2
     r = doc["runs"][0]
-    assert list(r) == ["run", "frequency_hz", "magnitude_db", "phase_deg", "coherence", "peak", "predicted_peak"]
+    assert list(r) == ["run", "frequency_hz", "magnitude_db", "phase_deg", "coherence", "predicted_db", "peak",
+                       "predicted_peak"]
     assert r["run"] == str(random_run) and len(r["frequency_hz"]) == len(r["magnitude_db"]) == len(r["coherence"])
-    assert list(r["peak"]) == ["frequency_hz", "magnitude_db"] and r["predicted_peak"] is None
+    assert list(r["peak"]) == ["frequency_hz", "magnitude_db"] and r["predicted_peak"] is None and r["predicted_db"] is None
     f_n = np.sqrt(K_S / M) / (2 * np.pi)
     assert r["peak"]["frequency_hz"] == pytest.approx(f_n, rel=0.05)
     assert r["peak"]["magnitude_db"] == pytest.approx(20 * np.log10(np.abs(one_dof(f_n))), abs=1.0)

@@ -8,11 +8,13 @@ rig: ../sim.yaml
 description: Skyhook damping (zeta 0.3), random base acceleration 0.5-20 Hz.
 isolation:
   # c_sky = 2 zeta sqrt(k m), k of Eq. 4 at the work point (18,066 N/m), m 110 kg: 846 N s/m.
-  # The linear cascade predicts +3.2 dB at 1.55 Hz (the passive strut: +15.7 dB at 1.92 Hz);
-  # zeta 0.5 flattens the peak to +0.9 dB but moves it to 1.07 Hz.
+  # The linear cascade predicts +3.9 dB at 1.45 Hz (the passive strut: +15.7 dB at 1.92 Hz;
+  # an ideal geophone: +3.2 dB at 1.55 Hz); zeta 0.5 flattens the peak to +2.2 dB but moves it
+  # to 0.9 Hz. README, 'Isolating vibration'.
   skyhook_damping_ratio: 0.3
   highpass_hz: 0.05        # on the geophone's velocity: an offset does not push the payload
-  force_feedforward: true  # (T/K) d(dp)/dt at 1 kHz: without it the MPC's lag leaves +11 dB at 2.6 Hz
+  geophone_extend_to_hz: 0.2   # the rig's 1 Hz geophone, extended down to 0.2 Hz (README, 'Real sensors')
+  force_feedforward: true  # (T/K) d(dp)/dt at 1 kHz: without it the MPC's lag leaves +9 dB at 2.6 Hz
 excitation:
   kind: random
   rms_m_s2: 0.2

@@ -13,7 +13,8 @@ Estimates, by the run's excitation (its ``resolved.json``):
   the dwell that the fitted tone explains (1: a clean sinusoidal response).
 
 The payload signal is its accelerometer when recorded, else the geophone's velocity, with
-``T = j w G_xv / G_xx``. The data are first put on a uniform grid at the loop rate (a
+``T = j w G_xv / (G_geo G_xx)``: ``G_geo`` the geophone's own response where the rig config
+gives its natural frequency (a geophone reads the payload's velocity only above it). The data are first put on a uniform grid at the loop rate (a
 missed tick leaves a gap in real time). The prediction is
 :func:`rtctl.analysis.cascade.predict` of the run's ``cascade.json``.
 
@@ -191,8 +192,19 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
                                        f"{lo:g} .. {hi:g} Hz; give a finer --resolution")
         out.update(method="H1", frequency_hz=f[sel], T=T[sel], coherence=coh[sel], nperseg=nper)
     if velocity:
-        out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
+        out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"]) / _geophone(run, out["frequency_hz"])
     return out
+
+
+def _geophone(run: Path, f: np.ndarray) -> np.ndarray | float:
+    """The geophone's own response at ``f``, as the run's rig config states it
+    (``payload_velocity.natural_frequency_hz``, ``damping_ratio``), which the estimate divides
+    out to give the payload's velocity; 1 for a geophone flat to DC."""
+    from rtctl.control.isolation import geophone_response
+
+    geo = (_resolved(run).get("rig") or {}).get("payload_velocity") or {}
+    fn = geo.get("natural_frequency_hz")
+    return geophone_response(f, fn, geo.get("damping_ratio", 0.7)) if fn else 1.0
 
 
 def _predicted(run: Path, f: np.ndarray) -> np.ndarray | None:
@@ -212,14 +224,16 @@ def _predicted_peak(run: Path, band: Sequence[float]) -> dict | None:
     return None if T is None else peak(f, T)
 
 
-def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], velocity: bool) -> float:
-    """RMS of a signal inside ``band`` (Hz) from its Welch PSD; a velocity is differentiated (j w)."""
+def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], velocity: bool, run: Path | None = None) -> float:
+    """RMS of a signal inside ``band`` (Hz) from its Welch PSD; a velocity is differentiated
+    (j w), and a geophone's own response divided out (:func:`_geophone`, of ``run``)."""
     from scipy import signal
 
     nper = min(len(sig), 4096)
     f, P = signal.welch(sig, fs=fs, nperseg=nper)
     if velocity:
-        P = P * (2 * np.pi * f) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            P = P * (2 * np.pi * f) ** 2 / (np.abs(_geophone(run, f)) ** 2 if run is not None else 1.0)
     sel = (f >= band[0]) & (f <= band[1])
     return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
 
@@ -239,7 +253,7 @@ def summary_block(run: Path) -> dict:
         payload_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"] * e["T"]) ** 2 / 2.0)))
     else:
         base_rms = _band_rms(e["base"], e["fs_hz"], band, False)
-        payload_rms = _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s"))
+        payload_rms = _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s"), Path(run))
     pk, pp = peak(e["frequency_hz"], e["T"]), _predicted_peak(Path(run), band)
     return {"kind": e["kind"], "method": e["method"], "window_s": e["window_s"],
             "peak": {k: _number(v) for k, v in pk.items()},
@@ -253,10 +267,12 @@ def transmissibility_json(estimates: Sequence[dict]) -> dict:
     runs = []
     for e in estimates:
         T = e["T"]
+        pred = _predicted(Path(e["run"]), e["frequency_hz"])
         runs.append({"run": e["run"], "frequency_hz": [float(x) for x in e["frequency_hz"]],
                      "magnitude_db": [float(x) for x in 20 * np.log10(np.abs(T))],
                      "phase_deg": [float(x) for x in np.degrees(np.angle(T))],
                      "coherence": [float(x) for x in e["coherence"]],
+                     "predicted_db": None if pred is None else [float(x) for x in 20 * np.log10(np.abs(pred))],
                      "peak": peak(e["frequency_hz"], T),
                      "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"])})
     return {"runs": runs}

@@ -22,7 +22,7 @@ Every loop tick (:meth:`StrutIsolation.update`):
 4. The force feed-forward, :func:`force_feedforward`: ``du = (T/K) d(dp)/dt`` per chamber on
    the force part of its setpoint, at the loop rate, low-passed. The MPC runs every 50 ms and
    its closed loop lags about 0.09 s; without the feed-forward, skyhook damping of zeta 0.3
-   leaves a +10 dB peak at 2.5 Hz, with it +3.4 dB at 1.5 Hz (README, 'Isolating vibration').
+   leaves a +9 dB peak at 2.6 Hz, with it +3.9 dB at 1.5 Hz (README, 'Isolating vibration').
 
 Every derivative, filter and integrator steps over the time since the last tick that ran
 (``dt`` of :meth:`StrutIsolation.update`: one period, or several after a missed tick or a
@@ -278,9 +278,12 @@ class GeophoneExtension:
 
     def step(self, x: float, dt: float) -> float:
         """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
-        if dt == self.dt:
+        if dt == self.dt:                   # _one, written out: the usual tick
             self.x = x
-            return self._one(x)
+            y = self.b0 * x + self.z1
+            self.z1 = self.b1 * x - self.a1 * y + self.z2
+            self.z2 = self.b2 * x - self.a2 * y
+            return y
         n = int(round(dt / self.dt))
         if n > self.MAX_SUBSTEPS:
             self.reset(x)
@@ -453,23 +456,6 @@ class StrutIsolation:
         self._frozen_n = self.force_n
         self._since_drop_s = 0.0
 
-    def _payload_velocity(self, sample: Sample, dt: float) -> float:
-        """The payload's velocity, high-passed: the geophone's (extended, if compensated) or
-        the accelerometer's through the leaky integrator; NaN for a NaN reading (the filters'
-        state left as it was). Real-time safe."""
-        if self._geophone:
-            v = sample.payload_velocity_m_s
-            if v != v:
-                return v
-            if self.extension is not None:
-                v = self.extension.step(v, dt)
-        else:
-            a = sample.payload_accel_m_s2
-            if a != a:
-                return a
-            v = self.integrator.step(a, dt)
-        return self.highpass.step(v, dt)
-
     def update(self, sample: Sample, dt: float) -> None:
         """This tick's setpoints and feed-forward (into ``setpoint_pa`` and ``ff_v``), ``dt``
         seconds after the tick before (a period, or more after a missed tick). Real-time safe.
@@ -494,12 +480,20 @@ class StrutIsolation:
         self._s_prev = s
         state = self.state
         if state == "active":
-            v = self._payload_velocity(sample, dt)
+            if self._geophone:              # the payload's velocity (_payload_velocity, written out)
+                v = sample.payload_velocity_m_s
+                if v == v and self.extension is not None:
+                    v = self.extension.step(v, dt)
+            else:
+                v = sample.payload_accel_m_s2
+                if v == v:
+                    v = self.integrator.step(v, dt)
             if v != v:                      # the safety block degrades first; this keeps NaN out regardless
                 self.drop("payload sensor reading is NaN")
                 F = self._frozen_n
             else:
-                F = rate_feedback(v, ds, s, c_sky, c_rel, k_pos)
+                v = self.highpass.step(v, dt)
+                F = -c_sky * v - c_rel * ds - k_pos * s                # rate_feedback
         elif state == "dropped":
             left = 1.0 - self._since_drop_s / self.gains.dropout_ramp_s
             F = self._frozen_n * left if left > 0.0 else 0.0
