@@ -8,13 +8,17 @@ move and pressure limits inside.
 - a solver that fails (the iteration cap) falls back to the gain law's command, is counted in
   summary.json and written to events.jsonl;
 - ``limit_qp.yaml`` and its full-preview twin run to the end below limits.max_pressure, where
-  the gain law with the full preview trips.
+  the gain law with the full preview trips;
+- a step keeps the interpreter lock from start to end: no other thread runs in the middle
+  of it.
 """
 
 import json
 import math
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -466,3 +470,90 @@ def test_the_slack_weight_decides_how_hard_the_pressure_band_is():
         final[w] = (y - y0) / P, law.last_slack_pa
     assert final[1.0e4][0] == pytest.approx(0.2, abs=0.002) and final[1.0e4][1] < 50.0
     assert final[1.0e-6][0] == pytest.approx(0.5, abs=0.01) and final[1.0e-6][1] > 0.25 * P
+
+
+def turns_taken_during(calls, n: int) -> int:
+    """How many times a second Python thread took the interpreter lock while ``calls()`` ran
+    ``n`` times in this one.
+
+    The switch interval is set far longer than the window (as the loop sets SWITCH_TICK_S,
+    5 ms, for its tick, only longer), so the other thread is never handed the lock at an
+    interval: it gets it only when this thread releases it (a C call that drops the lock,
+    e.g. BLAS in np.dot). It gives it straight back (``time.sleep(0)`` releases it), so a
+    release costs this thread microseconds, not an interval. A count, not a time."""
+    turns, stop = [0], [False]
+
+    def other():
+        while not stop[0]:
+            turns[0] += 1
+            time.sleep(0)
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1000.0)
+    th = threading.Thread(target=other, name="gil-taker", daemon=True)
+    try:
+        th.start()
+        time.sleep(0.02)                    # it runs (this sleep releases the lock), then waits for it
+        before = turns[0]
+        for _ in range(n):
+            calls()
+        return turns[0] - before
+    finally:
+        stop[0] = True
+        th.join(10.0)
+        sys.setswitchinterval(old)
+
+
+def test_a_qp_step_keeps_the_interpreter_lock():
+    """The direct DAQP calls are there so that no status or notify thread runs in the middle of
+    a tick (issue 18: np.dot in the step released the lock, and another thread took it 278
+    times in 20,000 steps). 20,000 steps of a law that hits the band (both DAQP paths, active
+    and not): the other thread never runs. The same harness sees a call that releases the lock:
+    time.sleep(0) every time, np.dot on the step's own arrays (a race the other thread wins
+    only sometimes; hundreds of times in 20,000 here, idle or loaded)."""
+    law = first_order_qp()
+    assert law.daqp_calls == "direct", law.daqp_calls_reason
+    d = law.design
+    a, b, y0 = float(d.A[0, 0]), float(d.B[0, 0]), law.y0[0]
+    hz, y, k, active = law.new_horizon(y0), [y0], [0], [0]
+
+    def step():
+        j = k[0] = k[0] + 1
+        hz.push(y0 + 0.3 * P * math.sin(2 * math.pi * 0.7 * 0.05 * j))
+        u = law.step(y[0] + 150.0 * math.sin(0.37 * j), hz)
+        y[0] = y0 + a * (y[0] - y0) + b * (u - 6.0)
+        active[0] += law.last_active
+
+    n = 20000
+    assert turns_taken_during(step, n) == 0
+    assert law.fallbacks == 0 and n // 4 < active[0] < n              # constrained steps and free ones
+    assert turns_taken_during(lambda: time.sleep(0), 200) >= 150       # the harness sees a release
+    G, z, buf = law._G, law._z, law._buf
+    assert turns_taken_during(lambda: np.dot(G, z, out=buf), n) > 0    # ... and np.dot's
+
+
+def test_a_qp_of_more_than_500_rows_keeps_the_lock_too():
+    """numpy's matmul releases the lock for more than 500 output rows: the law splits G z in
+    blocks of at most GIL_ROWS rows (Hp = 260 here: 2 m + n = 535 rows), which give the same
+    product, and its steps still never let the other thread in."""
+    from rtctl.control import qplaw
+    from rtctl.control.mpc import design_mpc, first_order_ss
+
+    A, B, C = first_order_ss(2.22 * P, 0.7191)
+    d = design_mpc(A, B, C, Ts=0.05, Hp=260, Hu=3, q=1.5 / P**2, alpha=1.0, rho=1.0)
+    y0 = 101325.0 + 4.4 * P
+    law = QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=qplaw.QpSettings(y0 - P, y0 + 0.2 * P))
+    assert law._buf.size == 535 and [bb.size for _, bb in law._products] == [qplaw.GIL_ROWS, 35]
+    z0 = law._z.copy()                                   # (its constant term among them)
+    law._z[:] = np.random.default_rng(2).normal(size=law._z.size)
+    law._fill_buf()
+    assert np.allclose(law._buf, law._G @ law._z, rtol=1e-12, atol=1e-6)
+    law._z[:] = z0
+    hz, k = law.new_horizon(y0), [0]
+
+    def step():
+        k[0] += 1
+        hz.push(y0 + (0.5 * P if (k[0] // 40) % 2 else 0.0))
+        law.step(y0, hz)
+
+    assert turns_taken_during(step, 2000) == 0 and law.constrained > 1000     # DAQP solved them

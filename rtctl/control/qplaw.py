@@ -28,7 +28,9 @@ command for that step; the fallbacks are counted (and the controller logs them).
 
 Real-time: the step works in arrays allocated once (numpy ``out=``), and DAQP writes its
 solution and multipliers into arrays allocated once too (rtctl.control.daqpcall); what is
-left is a few Python floats.
+left is a few Python floats. No call on the step's path releases the interpreter lock (the
+product is np.matmul's, not np.dot's: see GIL_ROWS), so no other thread of the daemon runs
+in the middle of a tick.
 The slack it reports is the one DAQP's multipliers give, s = rho |lambda| on the soft rows.
 """
 
@@ -62,6 +64,15 @@ _SOFT = 8             # DAQP's sense flag of a soft constraint
 _NOW = time.perf_counter_ns
 _UPDATE_VD = UPDATE_V | UPDATE_D      # a step changes f and the bounds
 _count_nonzero = np.count_nonzero
+_matmul = np.matmul
+#: The most rows one matmul of the step computes. np.dot hands a matrix-vector product to
+#: BLAS with the interpreter lock released, whatever its size (numpy's cblas_matrixproduct),
+#: which lets a status or notify thread take the lock in the middle of a tick. np.matmul, a
+#: generalized ufunc, releases it only when its iteration, here the output's rows, exceeds
+#: 500 (NPY_BEGIN_THREADS_THRESHOLDED in PyUFunc_GeneralizedFunctionInternal), and computes
+#: the same product with the same BLAS kernel below that. tests/test_qp.py counts a second
+#: thread's turns during the steps, so a numpy that changes this is seen.
+GIL_ROWS = 500
 _max, _min = np.maximum.reduce, np.minimum.reduce    # without ndarray.max's Python wrapper
 
 
@@ -176,6 +187,9 @@ class QpLaw(GainLaw):
         self._zmv = memoryview(self._z)
         self._iu, self._ie, self._ig = iu, ie, ig
         self._buf = np.zeros(2 * m + n)
+        # buf = G z in blocks of at most GIL_ROWS rows, so that no product releases the lock
+        self._products = tuple((self._G[a:a + GIL_ROWS], self._buf[a:a + GIL_ROWS])
+                               for a in range(0, self._buf.size, GIL_ROWS))
         self._bu, self._bl, self._f = self._buf[:m], self._buf[m:2 * m], self._buf[2 * m:]
         self._bu_y, self._bl_y = self._bu[2 * n:], self._bl[2 * n:]
         self._sense = np.zeros(m, dtype=np.int32)
@@ -183,7 +197,7 @@ class QpLaw(GainLaw):
         self._soft0 = 2 * n                                                  # the first output row in lam
         self._siso = nx == nu == 1
         self._a, self._b = float(self._A[0][0]), float(self._B[0][0])
-        np.dot(self._G, self._z, out=self._buf)                              # a valid problem for setup
+        self._fill_buf()                                                     # a valid problem for setup
         exitflag, _ = model.setup(self._Hq, self._f, A, self._bu, self._bl, self._sense)
         if exitflag < 0:
             raise ValueError(f"DAQP could not set up the QP of this design (exit {exitflag}: "
@@ -241,7 +255,7 @@ class QpLaw(GainLaw):
         v, ig = horizon.values, self._ig
         for i in range(len(v)):                                # Gamma(k), Eq. 37 (no temporary)
             z[ig + i] = v[i]
-        np.dot(self._G, self._z, out=self._buf)                # bounds and f, all at once (see __init__)
+        self._fill_buf()                                       # bounds and f, all at once (see __init__)
         direct = self._direct
         if direct is not None:                                 # DAQP reads them where they are
             flag = direct.update(_UPDATE_VD)                   # < 0: data refused, not re-formed
@@ -289,6 +303,13 @@ class QpLaw(GainLaw):
         if self.step_timer is not None:
             self.step_timer.add((_NOW() - t0) * 1e-3)
         return uabs[0] if nu == 1 else uabs
+
+    def _fill_buf(self):
+        """buf = G z (the bounds and f of this step's QP) from the z written in place, keeping
+        the interpreter lock (see GIL_ROWS). Real-time safe."""
+        zarr = self._z
+        for Gb, bb in self._products:
+            _matmul(Gb, zarr, out=bb)
 
     def reset(self, u_applied_volts, y_pa):
         """As :meth:`GainLaw.reset`, with u(k-1) brought inside the valve limits: the QP's
