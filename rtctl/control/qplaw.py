@@ -212,7 +212,7 @@ class QpLaw(GainLaw):
         if daqp_direct:
             try:
                 direct = attach(model, f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense,
-                                simple_bounds=n)
+                                simple_bounds=n, H=self._Hq, A=A)
                 sl, sl_ref = direct.res.soft_slack, self._slack_from(direct.lam)
                 if not math.isclose(sl, sl_ref, rel_tol=1e-6, abs_tol=1e-6):
                     raise NotAttached(f"DAQP's soft_slack {sl!r} is not rho |lambda| {sl_ref!r}")
