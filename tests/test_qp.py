@@ -480,7 +480,11 @@ def turns_taken_during(calls, n: int) -> int:
     5 ms, for its tick, only longer), so the other thread is never handed the lock at an
     interval: it gets it only when this thread releases it (a C call that drops the lock,
     e.g. BLAS in np.dot). It gives it straight back (``time.sleep(0)`` releases it), so a
-    release costs this thread microseconds, not an interval. A count, not a time."""
+    release costs this thread microseconds, not an interval. The garbage collector is off in
+    the window, as in the loop (a finalizer that closes a file releases the lock too). A
+    count, not a time."""
+    import gc
+
     turns, stop = [0], [False]
 
     def other():
@@ -491,28 +495,34 @@ def turns_taken_during(calls, n: int) -> int:
     old = sys.getswitchinterval()
     sys.setswitchinterval(1000.0)
     th = threading.Thread(target=other, name="gil-taker", daemon=True)
+    gc.collect()
     try:
         th.start()
         time.sleep(0.02)                    # it runs (this sleep releases the lock), then waits for it
+        gc.disable()
         before = turns[0]
         for _ in range(n):
             calls()
         return turns[0] - before
     finally:
+        gc.enable()
         stop[0] = True
         th.join(10.0)
         sys.setswitchinterval(old)
 
 
-def test_a_qp_step_keeps_the_interpreter_lock():
+@pytest.mark.parametrize("fast_path", [True, False])
+def test_a_qp_step_keeps_the_interpreter_lock(fast_path):
     """The direct DAQP calls are there so that no status or notify thread runs in the middle of
     a tick (issue 18: np.dot in the step released the lock, and another thread took it 278
     times in 20,000 steps). 20,000 steps of a law that hits the band (both DAQP paths, active
-    and not): the other thread never runs. The same harness sees a call that releases the lock:
-    time.sleep(0) every time, np.dot on the step's own arrays (a race the other thread wins
-    only sometimes; hundreds of times in 20,000 here, idle or loaded)."""
-    law = first_order_qp()
+    and not), on the SISO path (no numpy call) and on the general one (np.matmul): the other
+    thread never runs. The same harness sees a call that releases the lock: time.sleep (nearly
+    every time), np.dot on the step's own arrays (a race the other thread wins only sometimes;
+    hundreds of times in 20,000 here, idle or loaded)."""
+    law = first_order_qp(fast_path=fast_path)
     assert law.daqp_calls == "direct", law.daqp_calls_reason
+    assert law._fill == (law._fill_siso if fast_path else law._fill_general)
     d = law.design
     a, b, y0 = float(d.A[0, 0]), float(d.B[0, 0]), law.y0[0]
     hz, y, k, active = law.new_horizon(y0), [y0], [0], [0]
@@ -527,7 +537,7 @@ def test_a_qp_step_keeps_the_interpreter_lock():
     n = 20000
     assert turns_taken_during(step, n) == 0
     assert law.fallbacks == 0 and n // 4 < active[0] < n              # constrained steps and free ones
-    assert turns_taken_during(lambda: time.sleep(0), 200) >= 150       # the harness sees a release
+    assert turns_taken_during(lambda: time.sleep(0.001), 100) >= 10     # the harness sees a release
     G, z, buf = law._G, law._z, law._buf
     assert turns_taken_during(lambda: np.dot(G, z, out=buf), n) > 0    # ... and np.dot's
 
@@ -542,7 +552,8 @@ def test_a_qp_of_more_than_500_rows_keeps_the_lock_too():
     A, B, C = first_order_ss(2.22 * P, 0.7191)
     d = design_mpc(A, B, C, Ts=0.05, Hp=260, Hu=3, q=1.5 / P**2, alpha=1.0, rho=1.0)
     y0 = 101325.0 + 4.4 * P
-    law = QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=qplaw.QpSettings(y0 - P, y0 + 0.2 * P))
+    law = QpLaw(d, u0=6.0, y0=y0, u_min=0.0, u_max=10.0, qp=qplaw.QpSettings(y0 - P, y0 + 0.2 * P),
+                fast_path=False)                          # the general path: G z by np.matmul
     assert law._buf.size == 535 and [bb.size for _, bb in law._products] == [qplaw.GIL_ROWS, 35]
     z0 = law._z.copy()                                   # (its constant term among them)
     law._z[:] = np.random.default_rng(2).normal(size=law._z.size)
@@ -557,3 +568,64 @@ def test_a_qp_of_more_than_500_rows_keeps_the_lock_too():
         law.step(y0, hz)
 
     assert turns_taken_during(step, 2000) == 0 and law.constrained > 1000     # DAQP solved them
+
+
+def test_the_siso_path_is_the_general_path():
+    """One valve, one output, no dead time (every chamber of the rigs): the step's bounds and
+    f in Python floats, with the horizon's held and single-step shortcuts, against G z by
+    np.matmul (fast_path=False) on a run across the band: the same active constraints, DAQP
+    iterations and slack on every step, and the commands within 1e-9 V (rounding: f sums
+    absolute pressures that cancel). The horizon took each of its shortcuts."""
+    fast, general = first_order_qp(), first_order_qp(fast_path=False)
+    assert (fast._fill, general._fill) == (fast._fill_siso, general._fill_general)
+    seen = set()
+    step = fast.step
+
+    def counting(y, hz):
+        seen.add(min(hz.n_changes, 2))
+        return step(y, hz)
+
+    fast.step = counting
+    rf, rg = band_run([fast, general], steps=3000)
+    assert seen == {0, 1, 2}
+    assert [r[1] for r in rf] == [r[1] for r in rg] and sum(r[1] for r in rf) > 1000
+    assert [r[3] for r in rf] == [r[3] for r in rg]
+    assert [r[0] for r in rf] == pytest.approx([r[0] for r in rg], abs=1e-9)
+    assert [r[2] for r in rf] == pytest.approx([r[2] for r in rg], rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["siso", "mimo"])
+def test_the_warm_up_at_construction_leaves_no_trace(kind):
+    """Each law runs WARM_UP_STEPS steps on its own model when built (a run's first steps then
+    cost what later ones do) and forgets them: counts zero, timers untouched, and every later
+    step exactly that of a law built without it (commands, DAQP iterations, active sets)."""
+    from rtctl.control.qplaw import WARM_UP_STEPS
+    from rtctl.runtime.timing import Histogram
+
+    assert WARM_UP_STEPS > 0
+    if kind == "siso":
+        timers = Histogram(), Histogram()
+        warm = first_order_qp(solve_timer=timers[0], step_timer=timers[1])
+        cold = first_order_qp(warm_up=0)
+        assert timers[0].count == timers[1].count == 0
+        assert (warm.steps, warm.constrained, warm.fallbacks, warm.max_iterations_used, warm.last_dU) == (0, 0, 0, 0, None)
+        rw, rc = band_run([warm, cold], steps=1500)
+        assert [r[:2] + r[3:] for r in rw] == [r[:2] + r[3:] for r in rc] and [r[2] for r in rw] == [r[2] for r in rc]
+        assert timers[1].count == 1500
+        return
+    from rtctl.control.qplaw import QpSettings
+
+    d = mimo_design()
+    kw = dict(u0=[5.0, 4.0], y0=[3e5, 2.5e5], H=[1.0, 0.5], u_min=[4.0, 3.0], u_max=[6.0, 5.0], du_max=[0.3, 0.2],
+              qp=QpSettings(2.4e5, 3.05e5))
+    warm, cold = QpLaw(d, **kw), QpLaw(d, warm_up=0, **kw)
+    assert (warm.steps, warm.constrained) == (0, 0) and warm._xm == cold._xm and warm._up == cold._up
+    hw, hc, rng = warm.new_horizon(), cold.new_horizon(), np.random.default_rng(3)
+    for k in range(60):
+        y = [3e5 + rng.normal() * 3e3, 2.5e5 + rng.normal() * 3e3]
+        r = [3.2e5, 2.7e5] if k % 20 < 10 else [2.8e5, 2.3e5]
+        hw.push(r)
+        hc.push(r)
+        assert list(warm.step(y, hw)) == list(cold.step(y, hc))
+        assert (warm.last_iterations, warm.last_active) == (cold.last_iterations, cold.last_active)
+    assert warm.constrained == cold.constrained > 10

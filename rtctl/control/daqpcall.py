@@ -49,8 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["KNOWN_VERSIONS", "UPDATE_D", "UPDATE_SENSE", "UPDATE_V", "WORK_SLOT", "DirectCalls", "NotAttached",
-           "attach", "loaded_release", "locate_workspace"]
+__all__ = ["KNOWN_VERSIONS", "RES_EXITFLAG", "RES_ITER", "RES_SOFT_SLACK", "RES_SOLVE_TIME", "UPDATE_D",
+           "UPDATE_SENSE", "UPDATE_V", "WORK_SLOT", "DirectCalls", "NotAttached", "attach", "loaded_release",
+           "locate_workspace"]
 
 #: daqp_update_ldp's mask bits (daqp/include/constants.h)
 UPDATE_V, UPDATE_D, UPDATE_SENSE = 4, 8, 16
@@ -214,10 +215,17 @@ def loaded_release(module, distributions=None) -> str:
     raise NotAttached(f"{path} is in no installed daqp distribution's RECORD: its release is unknown")
 
 
+#: DAQPResult's fields as indices into DirectCalls.res_d (doubles) and res_i (ints)
+RES_SOFT_SLACK, RES_SOLVE_TIME = _Result.soft_slack.offset // 8, _Result.solve_time.offset // 8
+RES_EXITFLAG, RES_ITER = _Result.exitflag.offset // 4, _Result.iter.offset // 4
+
+
 class DirectCalls:
     """The two calls on an attached workspace. After :meth:`solve`: ``x`` and ``lam`` (the
     preallocated arrays DAQP wrote) and ``res``, DAQP's result (``res.iter``,
-    ``res.solve_time`` in s, ``res.exitflag``)."""
+    ``res.solve_time`` in s, ``res.exitflag``), also as ``res_d[RES_SOFT_SLACK]``,
+    ``res_d[RES_SOLVE_TIME]``, ``res_i[RES_EXITFLAG]``, ``res_i[RES_ITER]`` (memoryviews of
+    the same bytes: cheaper to read on the step's path than ctypes' field descriptors)."""
 
     def __init__(self, lib, model, work: int, problem_address: int, n: int, m: int):
         self._model = model                    # the workspace lives as long as the Model
@@ -226,8 +234,11 @@ class DirectCalls:
         self._solve.argtypes, self._solve.restype = [c_void_p, c_void_p], None
         self.x, self.lam = np.zeros(n), np.zeros(m)
         self.res = _Result(self.x.ctypes.data, self.lam.ctypes.data)
+        raw = memoryview(self.res).cast("B")
+        self.res_d, self.res_i = raw.cast("d"), raw.cast("i")
         self._work, self._qp = c_void_p(work), c_void_p(problem_address)
         self.res_ref = ctypes.byref(self.res)
+        self.refused = False
 
     def update(self, mask: int) -> int:
         """``daqp_update_ldp(mask)``: re-form the parts of DAQP's problem that ``mask`` names
@@ -239,6 +250,17 @@ class DirectCalls:
         """``daqp_solve``, warm from the last active set; returns DAQP's exit flag."""
         self._solve(self.res_ref, self._work)
         return self.res.exitflag
+
+    def update_and_solve(self, mask: int) -> int:
+        """:meth:`update` then, unless DAQP refused the data (``refused`` then True, and the
+        update's flag, < 0, is returned), :meth:`solve`: DAQP's exit flag. One Python call
+        for the step's two C calls. Real-time safe."""
+        flag = self._update(mask, self._work, self._qp)
+        self.refused = flag < 0
+        if flag < 0:
+            return flag
+        self._solve(self.res_ref, self._work)
+        return self.res_i[RES_EXITFLAG]
 
 
 def attach(model, *, f: np.ndarray, bupper: np.ndarray, blower: np.ndarray, sense: np.ndarray,

@@ -26,11 +26,16 @@ and the bounds; each solve starts from the previous step's active set (warm star
 iteration cap. A step that fails (or hits the cap) falls back to the gain law's clipped
 command for that step; the fallbacks are counted (and the controller logs them).
 
-Real-time: the step works in arrays allocated once (numpy ``out=``), and DAQP writes its
-solution and multipliers into arrays allocated once too (rtctl.control.daqpcall); what is
-left is a few Python floats. No call on the step's path releases the interpreter lock (the
-product is np.matmul's, not np.dot's: see GIL_ROWS), so no other thread of the daemon runs
-in the middle of a tick.
+Real-time: the step writes its data into arrays allocated once, and DAQP writes its solution
+and multipliers into arrays allocated once too (rtctl.control.daqpcall); what is left is a
+few Python floats. With one valve and one output (every chamber of the rigs) the bounds and
+f are Python arithmetic on G's coefficients, with the horizon's held and single-step
+shortcuts, and no numpy call: a tick comes to the step with cold caches, and there each
+numpy call costs 10-40 us (README, "Cost"); otherwise one product G z, by np.matmul. No
+call on the step's path releases the interpreter lock (np.matmul, not np.dot: see
+GIL_ROWS), so no other thread of the daemon runs in the middle of a tick. Each law runs a
+few steps on its own model when built and forgets them (:meth:`QpLaw._warm_up`), so that a
+run's first steps cost what the later ones do.
 The slack it reports is the one DAQP's multipliers give, s = rho |lambda| on the soft rows.
 """
 
@@ -39,10 +44,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from operator import mul as _mul
 
 import numpy as np
 
-from rtctl.control.daqpcall import UPDATE_D, UPDATE_SENSE as _UPDATE_SENSE, UPDATE_V, NotAttached, attach
+from rtctl.control.daqpcall import (RES_ITER, RES_SOFT_SLACK, RES_SOLVE_TIME, UPDATE_D, UPDATE_SENSE as _UPDATE_SENSE,
+                                    UPDATE_V, NotAttached, attach)
 from rtctl.control.gainlaw import GainLaw
 from rtctl.control.mpc import MpcDesign, _vec
 
@@ -63,7 +70,6 @@ _INF = 1e30           # DAQP's infinity
 _SOFT = 8             # DAQP's sense flag of a soft constraint
 _NOW = time.perf_counter_ns
 _UPDATE_VD = UPDATE_V | UPDATE_D      # a step changes f and the bounds
-_count_nonzero = np.count_nonzero
 _matmul = np.matmul
 #: The most rows one matmul of the step computes. np.dot hands a matrix-vector product to
 #: BLAS with the interpreter lock released, whatever its size (numpy's cblas_matrixproduct),
@@ -73,6 +79,8 @@ _matmul = np.matmul
 #: the same product with the same BLAS kernel below that. tests/test_qp.py counts a second
 #: thread's turns during the steps, so a numpy that changes this is seen.
 GIL_ROWS = 500
+#: steps each law runs on its own model when built, then forgets (QpLaw._warm_up)
+WARM_UP_STEPS = 40
 _max, _min = np.maximum.reduce, np.minimum.reduce    # without ndarray.max's Python wrapper
 
 
@@ -114,6 +122,9 @@ class QpLaw(GainLaw):
     ``steps``, ``fallbacks``, ``constrained``; ``max_slack_pa``, ``max_iterations_used``;
     ``last_dU``, the moves solved (an array the next step overwrites; copy it to keep it).
 
+    ``warm_up`` (default WARM_UP_STEPS): steps run on the law's own model when built, then
+    forgotten (state, counts, timers and DAQP's active set as built); 0 for none.
+
     ``daqp_direct`` (default True): make DAQP's two per-step calls on the binding's
     workspace directly (:mod:`rtctl.control.daqpcall`: no allocation, the GIL kept);
     ``daqp_calls`` says what the law uses, ``"direct"`` or ``"binding"`` (the binding's
@@ -122,7 +133,7 @@ class QpLaw(GainLaw):
     """
 
     def __init__(self, design: MpcDesign, *, u0, y0, u_min, u_max, qp: QpSettings, H=1.0, du_max=None,
-                 solve_timer=None, step_timer=None, fast_path=True, daqp_direct=True):
+                 solve_timer=None, step_timer=None, fast_path=True, daqp_direct=True, warm_up=WARM_UP_STEPS):
         super().__init__(design, u0=u0, y0=y0, u_min=u_min, u_max=u_max, H=H, du_max=du_max,
                          fast_path=fast_path)
         import daqp   # here: the gain law never maps it
@@ -197,6 +208,13 @@ class QpLaw(GainLaw):
         self._soft0 = 2 * n                                                  # the first output row in lam
         self._siso = nx == nu == 1
         self._a, self._b = float(self._A[0][0]), float(self._B[0][0])
+        self._bmv = memoryview(self._buf)
+        self._m_rows = m
+        if fast_path and nx == nu == ny == 1:
+            self._fill = self._fill_siso
+            self._siso_rows(G, n, m, iu, ie, i1, ig)
+        else:
+            self._fill = self._fill_general
         self._fill_buf()                                                     # a valid problem for setup
         exitflag, _ = model.setup(self._Hq, self._f, A, self._bu, self._bl, self._sense)
         if exitflag < 0:
@@ -216,11 +234,18 @@ class QpLaw(GainLaw):
                 sl, sl_ref = direct.res.soft_slack, self._slack_from(direct.lam)
                 if not math.isclose(sl, sl_ref, rel_tol=1e-6, abs_tol=1e-6):
                     raise NotAttached(f"DAQP's soft_slack {sl!r} is not rho |lambda| {sl_ref!r}")
-                self._direct, self._res, self._xmv = direct, direct.res, memoryview(direct.x)
+                self._direct, self._xmv = direct, memoryview(direct.x)
+                self._lammv = memoryview(direct.lam)
                 self.daqp_calls, self.daqp_calls_reason = "direct", ""
             except NotAttached as exc:
                 self.daqp_calls_reason = str(exc)
         model.settings = {"iter_limit": int(qp.max_iterations)}
+        self._zero_counts()
+        if warm_up:
+            self._warm_up(int(warm_up))
+
+    def _zero_counts(self):
+        """The counts and the last step's figures as before any step. Not real-time safe."""
         self.steps = self.fallbacks = self.constrained = 0
         #: fallbacks by DAQP exit flag (NOT_FINITE for a reading that was not a number); the
         #: keys are the few flags of DAQP_EXIT, so it stops growing at once
@@ -229,41 +254,60 @@ class QpLaw(GainLaw):
         self.last_exit, self.last_fallback, self.last_slack_pa, self.last_active = 0, False, 0.0, False
         self.last_iterations, self.last_dU = 0, None
 
+    def _warm_up(self, steps: int) -> None:
+        """``steps`` steps in a closed loop on the law's own model, the setpoint swinging about
+        the work point, then held there, then past the output band's top (DAQP solves free and
+        constrained problems, the horizon takes each of its shortcuts), and then everything as
+        built again: the state, the counts, the timers, DAQP's active set (the next solve starts
+        cold, as after the layout check). What it leaves is what a run's first steps paid for:
+        the interpreter's specialisation of the step's code, and the first calls into ctypes,
+        numpy and DAQP (lazy binding, first touch of their pages). Not real-time safe."""
+        saved = (self._xm, self._xn, list(self._xm), list(self._xn), list(self._up), list(self._u), list(self._e))
+        timers, self.solve_timer, self.step_timer = (self.solve_timer, self.step_timer), None, None
+        ny, y0, band = self.ny, self.y0, self.qp
+        high = [band.y_max_pa + 0.5 * (band.y_max_pa - y0[o]) for o in range(ny)]
+        hz = self.new_horizon()
+        for k in range(steps):
+            phase = 3 * k // steps                              # swinging, held, past the band
+            r = high if phase == 2 else [y0[o] + (0.0 if phase else 0.05 * (k % 3) * (band.y_max_pa - y0[o]))
+                                         for o in range(ny)]
+            hz.push(r[0] if ny == 1 else r)
+            xm, C = self._xm, self._C
+            y = [y0[o] + sum(C[o][s] * xm[s] for s in range(self.nx)) for o in range(ny)]
+            self.step(y[0] if ny == 1 else y, hz)
+        self._xm, self._xn = saved[0], saved[1]
+        for dst, src in zip((self._xm, self._xn, self._up, self._u, self._e), saved[2:]):
+            dst[:] = src
+        self.solve_timer, self.step_timer = timers
+        self._forget_active_set()
+        self._zero_counts()
+
     def _step_qp(self, y_measured_pa, horizon):
         """One constrained MPC step (Eq. 28 with the limits), or the gain law's on a failed
         solve. Same contract as :meth:`GainLaw.step`. Real-time safe: no array is allocated
         on the direct calls (DAQP writes into arrays allocated once); on the binding's calls,
         the binding allocates its result arrays and a dict."""
         t0 = _NOW()
-        nu, ny = self.nu, self.ny
-        xm, up, C, y0, z = self._xm, self._up, self._C, self.y0, self._zmv   # z: a memoryview,
-        nx, iu, ie = self.nx, self._iu, self._ie                             # floats in, no numpy scalar
-        for s in range(nx):
-            z[s] = xm[s]
-        for j in range(nu):
-            z[iu + j] = up[j]
+        nu, ny, nx = self.nu, self.ny, self.nx
+        xm, up, C, y0, e = self._xm, self._up, self._C, self.y0, self._e
         bad = False
         for o in range(ny):                                    # e = y - y_m (Eq. 43 sign erratum)
             acc = (y_measured_pa if ny == 1 else y_measured_pa[o]) - y0[o]
             Co = C[o]
             for s in range(nx):
                 acc -= Co[s] * xm[s]
-            z[ie + o] = acc
+            e[o] = acc
             bad = bad or acc - acc != 0.0                      # NaN or inf
         if bad:                                                # a NaN reading: the gain law's step
             return self._fall_back(y_measured_pa, horizon, NOT_FINITE, t0)  # propagates it as ever
-        v, ig = horizon.values, self._ig
-        for i in range(len(v)):                                # Gamma(k), Eq. 37 (no temporary)
-            z[ig + i] = v[i]
-        self._fill_buf()                                       # bounds and f, all at once (see __init__)
+        self._fill(horizon)                                    # this step's bounds and f, in place
         direct = self._direct
         if direct is not None:                                 # DAQP reads them where they are
-            flag = direct.update(_UPDATE_VD)                   # < 0: data refused, not re-formed
-            if flag < 0:
+            flag = direct.update_and_solve(_UPDATE_VD)
+            if direct.refused:                                 # the data refused, not re-formed
                 return self._fall_back(y_measured_pa, horizon, flag, t0)
-            flag = direct.solve()
-            res = self._res
-            x, dU, lam, it, solve_s = self._xmv, direct.x, direct.lam, res.iter, res.solve_time
+            rd = direct.res_d
+            x, dU, lam, it, solve_s = self._xmv, direct.x, self._lammv, direct.res_i[RES_ITER], rd[RES_SOLVE_TIME]
         else:
             flag = self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             if flag < 0:
@@ -279,13 +323,13 @@ class QpLaw(GainLaw):
             self._forget_active_set()
             return self._fall_back(y_measured_pa, horizon, flag, t0)
         self.last_exit, self.last_fallback, self.last_dU = flag, False, dU
-        active = bool(_count_nonzero(lam))
+        active = any(lam)                                      # (not np.count_nonzero: no numpy call)
         self.last_active = active
         self.steps += 1
         sl = 0.0
         if active:                                             # the output band's slack (Pa)
             self.constrained += 1
-            sl = res.soft_slack if direct is not None else self._slack_from(lam)
+            sl = rd[RES_SOFT_SLACK] if direct is not None else self._slack_from(lam)
         self.last_slack_pa = sl
         if sl > self.max_slack_pa:
             self.max_slack_pa = sl
@@ -303,6 +347,69 @@ class QpLaw(GainLaw):
         if self.step_timer is not None:
             self.step_timer.add((_NOW() - t0) * 1e-3)
         return uabs[0] if nu == 1 else uabs
+
+    def _fill_general(self, horizon):
+        """This step's bounds and f: buf = G z, z = [x_m; u(k-1); y - y_m; 1; Gamma(k)] written
+        in place (Gamma: Eq. 37, no temporary). Real-time safe."""
+        z, xm, up, e = self._zmv, self._xm, self._up, self._e     # z: a memoryview, floats in
+        iu, ie, ig = self._iu, self._ie, self._ig
+        for s in range(self.nx):
+            z[s] = xm[s]
+        for j in range(self.nu):
+            z[iu + j] = up[j]
+        for o in range(self.ny):
+            z[ie + o] = e[o]
+        v = horizon.values
+        for i in range(len(v)):
+            z[ig + i] = v[i]
+        self._fill_buf()
+
+    def _siso_rows(self, G, n, m, iu, ie, i1, ig):
+        """G's rows as the floats :meth:`_fill_siso` needs (nx = nu = ny = 1): the valve rows'
+        constants, the output rows' coefficients (the same in bupper and blower, the constants
+        differ), f's rows with the cumulative sums of their Gamma part (the horizon's
+        shortcuts). Not real-time safe."""
+        t = lambda a: tuple(float(x) for x in a)
+        assert np.array_equal(G[2 * n:m, :i1], G[m + 2 * n:2 * m, :i1])
+        self._rows_valve = tuple((n + r, m + n + r, float(G[n + r, i1]), float(G[m + n + r, i1]))
+                                 for r in range(n))
+        assert np.all(G[2 * n:m, ie] == -1.0)
+        self._rows_out = tuple((r, m + r, float(G[r, 0]), float(G[r, iu]), float(G[r, i1]), float(G[m + r, i1]))
+                               for r in range(2 * n, m))
+        rows = []
+        for r in range(2 * m, 2 * m + n):
+            g = G[r, ig:]
+            head = np.concatenate([[0.0], np.cumsum(g)])                 # g[:c] summed
+            tail = np.concatenate([np.cumsum(g[::-1])[::-1], [0.0]])     # g[c:] summed
+            rows.append((r, float(G[r, 0]), float(G[r, iu]), float(G[r, ie]), float(G[r, i1]), t(g), t(head),
+                         t(tail)))
+        self._rows_f = tuple(rows)
+
+    def _fill_siso(self, horizon):
+        """:meth:`_fill_general` for nx = nu = ny = 1, in Python floats from G's coefficients
+        (:meth:`_siso_rows`) and without numpy: every numpy call costs 10-40 us when a tick
+        comes to it with cold caches (README, "Cost"). With a held or single-step horizon, f's
+        Gamma part is O(1), as in GainLaw._step_siso. Real-time safe."""
+        b, x, u, e = self._bmv, self._xm[0], self._up[0], self._e[0]
+        for r_hi, r_lo, c_hi, c_lo in self._rows_valve:     # u_max - u0 - u(k-1), u_min - u0 - u(k-1)
+            b[r_hi] = c_hi - u
+            b[r_lo] = c_lo - u
+        for r_hi, r_lo, cx, cu, c_hi, c_lo in self._rows_out:   # the band less the free response Y
+            y = cx * x + cu * u - e                         # (G's coefficient of e is -1)
+            b[r_hi] = c_hi + y
+            b[r_lo] = c_lo + y
+        v, nch = horizon.values, horizon.n_changes          # f = E M z - E Gamma
+        if nch == 0:
+            v0 = v[0]
+            for r, cx, cu, ce, c1, g, head, tail in self._rows_f:
+                b[r] = c1 + cx * x + cu * u + ce * e + head[-1] * v0
+        elif nch == 1:
+            c, v0, v1 = horizon.change_index, v[0], v[-1]
+            for r, cx, cu, ce, c1, g, head, tail in self._rows_f:
+                b[r] = c1 + cx * x + cu * u + ce * e + (head[c] * v0 + tail[c] * v1)
+        else:
+            for r, cx, cu, ce, c1, g, head, tail in self._rows_f:
+                b[r] = c1 + cx * x + cu * u + ce * e + sum(map(_mul, g, v))
 
     def _fill_buf(self):
         """buf = G z (the bounds and f of this step's QP) from the z written in place, keeping
