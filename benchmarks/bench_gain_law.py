@@ -15,7 +15,8 @@ anchor, the QpLaw as the loop runs it (DAQP set up once, warm-started from the l
 set, its two C calls made directly: rtctl.control.daqpcall), the same through the daqp
 binding's ``Model.update`` / ``Model.solve`` (what the direct calls save), and the QpLaw
 with DAQP set up from scratch every step (``daqp.solve``); the setpoint moves across the top
-of the QP's output band, so part of the steps have a limit active.
+of the QP's output band, so part of the steps have a limit active. These are warm steps;
+benchmarks/bench_qp_run.py sets them beside the step's cost in a run.
 """
 
 from __future__ import annotations
