@@ -73,10 +73,17 @@ def loosened(text: str) -> str:
     return text + "\nsafety:\n" + loose
 
 
-def rig_on_card(tmp_path: Path, port: int) -> Path:
-    """The rig config pointed at the simulated card, on-demand timing, no heartbeat line."""
+def rig_on_card(tmp_path: Path, port: int, timing: str = "hardware") -> Path:
+    """The rig config pointed at the simulated card, no heartbeat line. ``hardware`` timing,
+    the rig's: the card paces the loop and stamps each scan with its own clock (on demand, a
+    host timestamp taken after a gRPC reply that a loaded machine delayed can make two scans
+    50 ms apart look 4 ms apart, and the rate check trips). ``on_demand`` where a run is held
+    to the sim's bounds: hardware timing puts each command out a clock later (10 ms at 100 Hz,
+    1 ms on the rig at 1 kHz), a delay the sim has not."""
     text = loosened(RIG.read_text())
-    text = re.sub(r"  timing: hardware.*", "  timing: on_demand", text)
+    assert "  timing: hardware" in text
+    if timing != "hardware":
+        text = re.sub(r"  timing: hardware.*", f"  timing: {timing}", text)
     text = re.sub(r"  heartbeat_line: .*\n", "", text)
     text = re.sub(r"  # grpc: .*", f'  grpc: {{address: "127.0.0.1:{port}", session: rtctl}}', text)
     path = tmp_path / "rig-on-card.yaml"
@@ -98,7 +105,6 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
     port = next(gen)
     try:
         cfg = rig_on_card(tmp_path, port)
-        cfg.write_text(cfg.read_text().replace("  timing: on_demand", "  timing: hardware"))
         exp = tmp_path / "exp.yaml"
         exp.write_text(EXPERIMENT.replace("start_at: atmosphere\n", "").replace("duration_s: 8", "duration_s: 12"))
         out = tmp_path / "run"
@@ -158,7 +164,7 @@ def test_same_step_tracks_within_the_same_bounds_on_sim_and_on_the_card(tmp_path
     sim_rig = tmp_path / "sim200.yaml"
     sim_rig.write_text(loosened(SIM.read_text()))
     runs = {}
-    for name, cfg, extra in (("sim", sim_rig, ["--fast"]), ("ni", rig_on_card(tmp_path, simcard), [])):
+    for name, cfg, extra in (("sim", sim_rig, ["--fast"]), ("ni", rig_on_card(tmp_path, simcard, "on_demand"), [])):
         out = tmp_path / name
         proc = rtctl("run", "--config", str(cfg), "--experiment", str(exp), "--out", str(out), *extra, timeout=120)
         assert proc.returncode == 0, proc.stderr[-2000:]
@@ -250,7 +256,7 @@ def test_the_cascade_isolates_on_the_card_through_nidaqmx(tmp_path):
     gen = card("--start-at", "work_point", "--excitation", str(shaker))
     port = next(gen)
     try:
-        cfg = rig_on_card(tmp_path, port)
+        cfg = rig_on_card(tmp_path, port, "on_demand")
         exp = tmp_path / "active.yaml"
         exp.write_text(f"kind: experiment\nrig: {cfg}\nname: card-active\nduration_s: 30\n"
                        "isolation: {skyhook_damping_ratio: 0.3}\n")
