@@ -88,9 +88,10 @@ def prepare(req: RunRequest) -> Prepared:
         raise ConfigError("rtctl run", "--duration", f"must be a positive number of seconds, got {req.duration_s}")
     if duration is None and req.fast:
         raise ConfigError(exp_path, "duration_s", "'hold' runs until stopped: give --duration with --fast")
-    if req.fast and exp.spec.end == "hold":
-        raise ConfigError(exp_path, "end", "'hold' goes on until stopped: not with --fast (simulated time "
-                                           "would run away); use end: vent")
+    if req.fast and exp.spec.end == "hold" and req.duration_s is None:
+        # On simulated time nothing stops a hold but a signal: --duration bounds the run then.
+        raise ConfigError(exp_path, "end", "'hold' goes on until stopped: with --fast give --duration "
+                                           "(simulated time would run away), or use end: vent")
     return Prepared(req, rig_path, exp_path, exp, exp.rig, plan_isolated(exp.rig), duration)
 
 
@@ -238,7 +239,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         rate_hz=cfg.loop.rate_hz, duration_s=prep.duration_s, spin_s=cfg.loop.spin_us * 1e-6,
         priority=0 if req.fast else cfg.loop.priority, cpu=cfg.loop.cpu,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
-        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold"))
+        # 'end: hold' on simulated time: --duration (required there) ends the hold, then the vent.
+        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast))
 
     def write_summary(summary: dict) -> None:
         try:

@@ -226,3 +226,35 @@ def test_a_full_disk_while_recording_vents_and_ends_with_a_clear_error(tmp_path,
     assert "final state" in proc.stdout
     summary_line = next(l for l in proc.stdout.splitlines() if l.startswith("experiment fill"))
     assert ": fault, final state" in summary_line
+
+
+HOLD = """name: hold
+duration_s: 2
+end: hold
+start_at: work_point
+setpoints:
+  all:
+    - hold: {duration_s: 1}
+    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 1}
+"""
+
+
+def test_fast_end_hold_needs_duration_which_then_bounds_the_hold(tmp_path):
+    """`end: hold` on simulated time: refused without --duration (nothing else would stop
+    it), and with --duration the run holds the last setpoint until then and vents."""
+    exp = experiment(tmp_path, HOLD)
+    proc = run("--sim", "--fast", "--experiment", str(exp), "--out", str(tmp_path / "no"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"rtctl: {exp}: end: 'hold' goes on until stopped: with --fast give --duration (simulated time would "
+        f"run away), or use end: vent"]
+    assert not (tmp_path / "no").exists()
+    out = tmp_path / "held"
+    proc = run("--sim", "--fast", "--experiment", str(exp), "--duration", "3", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["end_reason"] == "completed" and s["final_state"] == "vented" and s["timing"]["ticks"] == 3001
+    data = read_run_data(out / "data.tdms")
+    held = (data["t_s"] >= 2.0) & (data["state"] == STATE_CODES["running"])
+    assert data["t_s"][held][-1] == pytest.approx(3.0, abs=2e-3)       # held from 2 s to 3 s, then vented
+    assert np.all(data["upper.setpoint_pa"][held] == pytest.approx(P_ATM + 4.6 * KGF_CM2))
