@@ -326,6 +326,20 @@ class SimCfg(Strict):
     seed: int = 1
 
 
+class Recording(Strict):
+    """How a run's data is kept on disk (``rtctl.runtime.record``). Without a rotation key the
+    run writes one ``data.tdms``; with one it writes ``data-0001.tdms``, ``data-0002.tdms``, ...
+    each a whole TDMS file, the next begun when this one holds ``rotate_every_h`` hours of
+    rows or reaches ``rotate_mb`` megabytes (10^6 bytes), whichever comes first."""
+
+    rotate_every_h: Positive | None = None
+    rotate_mb: Positive | None = None
+    # Below this much free space (10^9 bytes) on the run folder's disk, the recorder keeps a
+    # decimated record (min/max/mean per 0.1 s) instead of every tick; None: every tick
+    # until the disk is full (then the write error vents the run).
+    min_free_gb: NonNegative | None = None
+
+
 class RigConfig(Strict):
     kind: Literal["rig"] = "rig"
     name: str
@@ -344,6 +358,7 @@ class RigConfig(Strict):
     stroke: Lvdt | None = None
     limits: Limits
     safety: SafetyCfg = SafetyCfg()
+    recording: Recording = Recording()
     sim: SimCfg | None = None
     ni: Ni | None = None
     _path: str = PrivateAttr("config")

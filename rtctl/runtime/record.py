@@ -11,8 +11,24 @@ What survives what:
 - a clean stop (:meth:`Recorder.close`): everything, the partial block included;
 - ``kill -9`` of rtctl: the writer sees its pipe close, and writes every block handed over
   and the rows of the block being filled, which are in the shared memory it still maps;
-- ``kill -9`` of both: every block written before, at most the last 0.1 s lost. Each
-  segment is self-contained, so the file opens either way.
+- ``kill -9`` of both: every block written before, at most the last 0.1 s lost (1 s of a
+  decimated record). Each segment is self-contained, so the file opens either way.
+
+A run that lasts for days (``recording:`` in the rig config, README "Runs that last for days"):
+- rotation: with a :class:`Rotation` the rows go to ``data-0001.tdms``, ``data-0002.tdms``, ...
+  (:func:`part_name`), the next file begun between two blocks once this one holds its hours
+  of rows or its bytes. Each file starts with the root properties and is a TDMS file of its
+  own; :func:`data_files` lists a run's files in order and :func:`read_run_data` reads them
+  as one. Without one, one ``data.tdms``, as before;
+- decimation: with ``min_free_bytes``, once the run folder's disk has less free space, the
+  writer keeps a decimated record instead of every row: per block (0.1 s), the number of
+  rows and each column's min, max and mean, in the group ``decimated`` (:data:`DECIMATED`,
+  channels ``rows`` and ``<column>.min|max|mean``), ten blocks to a segment. It latches;
+  only a write error (a disk that is really full) stops the recording, as before;
+- an ``observer`` (``rtctl.analysis.live``) sees every block in the writer process as it
+  passes, full-rate whatever is written, and its result comes back at the close: the
+  summary's metrics, the plot's envelope and the transmissibility, without reading the run
+  back.
 
 A write error (disk full, ...) is raised as a flag in the shared memory, which the loop
 reads every tick (:attr:`Recorder.error`) and vents on. Rows recorded after it, or while
@@ -21,14 +37,18 @@ the writer is so far behind that no block is free, are counted in ``dropped``.
 
 from __future__ import annotations
 
+import io
 import logging
 import multiprocessing as mp
+import re
+import shutil
 import signal
 import struct
 import time
+from dataclasses import dataclass
 from multiprocessing import shared_memory
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
@@ -37,9 +57,14 @@ from nptdms.log import log_manager as _nptdms_log
 from hal.interface import SENSOR_ROLES
 from rtctl.runtime.timing import name_thread
 
-__all__ = ["Recorder", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data", "GROUP", "STATE_CODES", "controlled", "ending"]
+__all__ = ["Recorder", "Rotation", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data",
+           "iter_run_data", "read_run_decimated", "data_files", "part_name", "DATA_FILE", "GROUP", "DECIMATED",
+           "STATE_CODES", "controlled", "ending", "segment_bytes", "record_rates", "disk_budget", "budget_line"]
 
 GROUP = "ticks"
+DECIMATED = "decimated"                  # the group of the decimated record
+DATA_FILE = "data.tdms"                  # a run without rotation; with it, part_name(1), part_name(2), ...
+DECIMATED_SEGMENT_BINS = 10              # bins (blocks) per segment of the decimated record: 1 s
 # npTDMS warns (on stderr, its own handler) about a cut-short last segment; read_run_data
 # handles that.
 _nptdms_log.set_level(logging.ERROR)
@@ -62,10 +87,43 @@ _INT_COLUMNS = ("tick", "state")
 # The header ends in the ring by which the writer gives blocks back: it writes the block's
 # index at ring[returned % pool], then counts it in _RETURNED; the loop reads the count and
 # the ring without a system call (a pipe's poll and read cost the hand-over tick ~60 us here).
-_ERROR, _WRITTEN, _FILLING, _FILLED, _RETURNED = 0, 1, 2, 3, 4      # header slots
-_RING0, _RING_MAX = 5, 256                           # the ring: slots 5 .. 5 + pool - 1
+_ERROR, _WRITTEN, _FILLING, _FILLED, _RETURNED = 0, 1, 2, 3, 4      # header slots the loop uses
+# ... and those only the writer writes, read by the daemon's other threads (status, events):
+# every block written and the file closed; the current file's number (0: one data.tdms);
+# 1 + the first tick of the decimated record (0: every row kept); decimated bins and the rows
+# they hold; the free space last measured, MB (-1: not measured)
+_DONE, _PART, _DECIMATED, _BINS, _BIN_ROWS, _FREE_MB = 5, 6, 7, 8, 9, 10
+_RING0, _RING_MAX = 11, 256                          # the ring: slots 11 .. 11 + pool - 1
 _HEADER = _RING0 + _RING_MAX
 _TEXT = 512                                          # bytes of error text
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """When the writer begins the next file: after ``every_rows`` rows (the hours of the
+    config at the loop rate), or once the file has ``every_bytes``; None: no such limit."""
+
+    every_rows: int | None = None
+    every_bytes: int | None = None
+
+
+def part_name(n: int) -> str:
+    """The name of a rotated run's ``n``-th file (from 1): ``data-0001.tdms``."""
+    return f"data-{n:04d}.tdms"
+
+
+_PART_RE = re.compile(r"^data-(\d{4,})\.tdms$")
+
+
+def data_files(run: str | Path) -> list[Path]:
+    """A run's data files, in order: ``data.tdms``, or ``data-0001.tdms``, ``data-0002.tdms``, ...
+    (by number); a file path is itself. Empty when the folder has none."""
+    run = Path(run)
+    if not run.is_dir():
+        return [run] if run.is_file() else []
+    parts = sorted(((int(m.group(1)), p) for p in run.glob("data-*.tdms") if (m := _PART_RE.match(p.name))))
+    single = run / DATA_FILE
+    return ([single] if single.is_file() else []) + [p for _, p in parts]
 
 
 #: Columns recorded after the chambers' when the rig has them: the strut's other sensors
@@ -94,21 +152,30 @@ class Recorder:
 
     Parameters
     ----------
-    path : the .tdms file to create
+    path : the .tdms file to create; with ``rotation``, the run's ``data.tdms`` beside which
+        the numbered files (:func:`part_name`) are written instead
     chambers : chamber names (column groups)
     extra : the columns of STRUT_COLUMNS to record after the chambers'
     block_rows : rows per segment (0.1 s at the loop rate)
-    properties : written once as the file's root properties (run metadata)
+    properties : written as each file's root properties (run metadata), with its ``part``
     pool : blocks in the shared memory (3.2 s at 1 kHz)
     wait_when_full : when the writer is ``pool`` blocks behind, wait for it (a run on
         simulated time, which outpaces any disk) instead of dropping rows (real time,
         where the loop must not wait; the dropped rows are counted and reported)
+    rotation : when to begin the next file (:class:`Rotation`); None: one file
+    min_free_bytes : below this free space on the folder's disk, keep the decimated record
+    observer : an object with ``feed(rows)`` (a 2-D float64 array, one row per tick, the
+        ``columns``; its own copy) and ``finish()`` (a picklable result), run in the writer
+        process on every block (``rtctl.analysis.live.LiveRun``); its result is
+        :attr:`analysis` after :meth:`close`
     """
 
     def __init__(self, path: str | Path, chambers: Sequence[str], *, block_rows: int,
                  properties: dict | None = None, pool: int = 32, wait_when_full: bool = False,
-                 extra: Sequence[str] = ()) -> None:
+                 extra: Sequence[str] = (), rotation: Rotation | None = None, min_free_bytes: float | None = None,
+                 observer=None) -> None:
         self.path = Path(path)
+        self.rotation, self.min_free_bytes = rotation, min_free_bytes
         self.columns = columns_for(chambers, extra)
         self.width = len(self.columns)
         self.block_rows = int(block_rows)
@@ -116,7 +183,8 @@ class Recorder:
         if not 1 <= self.pool <= _RING_MAX:
             raise ValueError(f"pool must be 1..{_RING_MAX} blocks, got {pool!r}")
         self.wait_when_full = wait_when_full
-        open(self.path, "wb").close()            # fail here, in one line, if it cannot be created
+        first = self.path if rotation is None else self.path.with_name(part_name(1))
+        open(first, "wb").close()                # fail here, in one line, if it cannot be created
         size = 8 * _HEADER + _TEXT + 8 * self.pool * self.block_rows * self.width
         self._shm = shared_memory.SharedMemory(create=True, size=size)
         self._head = self._shm.buf[: 8 * _HEADER].cast("q")
@@ -124,13 +192,18 @@ class Recorder:
         for i in range(_HEADER):
             self._head[i] = 0
         self._head[_FILLING] = -1
+        self._head[_FREE_MB] = -1
+        self._head[_PART] = 0 if rotation is None else 1
         ctx = mp.get_context("spawn")            # a clean interpreter: no inherited threads or locks
         self._to_writer, writer_end = ctx.Pipe(duplex=False)[::-1]
+        self._results, results_end = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_writer_main, name="rtctl-recorder", daemon=False, args=(
-            self._shm.name, str(self.path), self.columns, self.block_rows, self.pool,
-            {k: str(v) for k, v in (properties or {}).items()}, writer_end))
+            self._shm.name, _Plan(self.path, self.columns, self.block_rows, self.pool,
+                                  {k: str(v) for k, v in (properties or {}).items()}, rotation, min_free_bytes),
+            writer_end, results_end, observer))
         self._proc.start()
         writer_end.close()
+        results_end.close()
         self._free = list(range(self.pool - 1, -1, -1))
         self._seen = 0                 # blocks read back from the ring
         self._block = -1
@@ -140,7 +213,10 @@ class Recorder:
         self.dropped = 0
         self._closed = False
         self._final_error: str | None = None
-        self._final_written = 0
+        self._final: dict | None = None
+        #: after :meth:`close`: the observer's result, or None with ``analysis_error`` saying why
+        self.analysis = None
+        self.analysis_error: str | None = None
         self._take()
 
     # ------------------------------------------------------------------ loop side
@@ -156,8 +232,8 @@ class Recorder:
 
     @property
     def written(self) -> int:
-        """Rows the writer has written and flushed."""
-        return self._final_written if self._closed else int(self._head[_WRITTEN])
+        """Rows the writer has written and flushed (every row kept; not the decimated ones)."""
+        return self._final["written"] if self._closed else int(self._head[_WRITTEN])
 
     def record(self, values: Sequence[float]) -> None:
         """Append one row (``len(columns)`` floats). Real-time safe: copies into shared memory."""
@@ -206,8 +282,31 @@ class Recorder:
         self._head[_FILLING] = self._block
         return True
 
-    def close(self) -> None:
-        """Hand over the partial block, let the writer finish, release all. Not real-time safe."""
+    # ------------------------------------------------------------------ the daemon's other threads
+    def state(self) -> dict:
+        """What the recording is doing: its files, full or decimated, the free space last
+        measured. For the status socket, events and summary.json; not real-time (reads the
+        header the writer keeps)."""
+        if self._closed:
+            return dict(self._final["state"])
+        h = self._head
+        part, dec = int(h[_PART]), int(h[_DECIMATED])
+        files = [self.path.name] if part == 0 else [part_name(n) for n in range(1, part + 1)]
+        return {"files": files, "mode": "decimated" if dec else "full",
+                "decimated_since_tick": dec - 1 if dec else None, "rows_written": int(h[_WRITTEN]),
+                "decimated_bins": int(h[_BINS]), "decimated_rows": int(h[_BIN_ROWS]),
+                "free_gb": None if h[_FREE_MB] < 0 else round(h[_FREE_MB] / 1e3, 3),
+                "min_free_gb": None if self.min_free_bytes is None else self.min_free_bytes / 1e9}
+
+    def close(self, analysis_timeout_s: float = 30.0) -> None:
+        """:meth:`close_data`, then :meth:`collect_analysis`. Not real-time safe."""
+        self.close_data()
+        self.collect_analysis(analysis_timeout_s)
+
+    def close_data(self, timeout_s: float = 30.0) -> None:
+        """Hand over the partial block, wait until the writer has written every block and
+        closed its file (at most ``timeout_s``), release the shared memory. The observer's
+        result is still to come (:meth:`collect_analysis`). Not real-time safe."""
         if self._closed:
             return
         try:
@@ -218,19 +317,48 @@ class Recorder:
             self._to_writer.send_bytes(struct.pack("qq", -1, 0))
         except (OSError, ValueError):
             pass
-        self._proc.join(timeout=30)
-        if self._proc.is_alive():
+        deadline = time.monotonic() + timeout_s
+        while not self._head[_DONE] and self._proc.is_alive() and time.monotonic() < deadline:
+            self._proc.join(0.005)
+        if not self._head[_DONE] and self._proc.is_alive():
             self._proc.kill()
             self._proc.join()
-        if self._proc.exitcode not in (0, None) and not self._head[_ERROR]:
+        if self._proc.exitcode not in (0, None) and not self._head[_DONE] and not self._head[_ERROR]:
             self._set_error(f"recording to {self.path} failed: the writer process ended with {self._proc.exitcode}")
-        self._final_error, self._final_written = self.error, self.written
+        self._final_error = self.error
+        self._final = {"written": int(self._head[_WRITTEN]), "state": self.state()}
         self._closed = True
         self._to_writer.close()
         self._head.release()
         self._rows.release()
         self._shm.close()
         self._shm.unlink()
+
+    def collect_analysis(self, timeout_s: float = 30.0) -> None:
+        """The observer's result from the writer (:attr:`analysis`), waited for at most
+        ``timeout_s``; the writer is ended either way. ``analysis_error`` says what went
+        wrong (no observer, it failed, or it ran out of time). Not real-time safe."""
+        if self._results is None:
+            return
+        try:
+            if self._results.poll(timeout_s):
+                kind, value = self._results.recv()
+                if kind == "ok":
+                    self.analysis = value
+                else:
+                    self.analysis_error = value
+            else:
+                self.analysis_error = f"the recorder's analysis did not finish within {timeout_s:g} s"
+        except (EOFError, OSError):
+            self.analysis_error = f"the recorder's process ended without its analysis (exit status " \
+                                  f"{self._proc.exitcode})"
+        finally:
+            self._results.close()
+            self._results = None
+            self._proc.join(2.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
 
     def _set_error(self, text: str) -> None:
         _put_error(self._shm.buf, text)
@@ -242,62 +370,81 @@ def _put_error(buf, text: str) -> None:
     buf[:8 * _HEADER].cast("q")[_ERROR] = 1
 
 
-def _writer_main(shm_name: str, path: str, columns: list[str], block_rows: int, pool: int, props: dict,
-                 inbox) -> None:
-    """The writer process: blocks in, TDMS segments out, until told to stop or orphaned."""
+# --------------------------------------------------------------------------- the writer process
+@dataclass(frozen=True)
+class _Plan:
+    """What the writer process is to write (picklable: handed to the spawned process)."""
+
+    path: Path
+    columns: list
+    block_rows: int
+    pool: int
+    props: dict
+    rotation: Rotation | None
+    min_free_bytes: float | None
+
+
+def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer) -> None:
+    """The writer process: blocks in, TDMS segments out, until told to stop or orphaned;
+    then the observer's result out."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C and SIGTERM are for rtctl, which then
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # closes us; a dead rtctl shows as end of pipe
     name_thread("rtctl-writer")
     shm = shared_memory.SharedMemory(name=shm_name)
-    try:
-        _write_blocks(shm, path, columns, block_rows, pool, inbox, props)
-    finally:
-        shm.close()
-
-
-def _write_blocks(shm, path, columns, block_rows, pool, inbox, props) -> None:
-    width = len(columns)
     head = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
+    feed = _Feed(observer)
+    files = None
+    try:
+        files = _Files(plan, shm, head)
+        if files.ok:
+            _serve(files, plan, shm, head, inbox, feed)
+        files.close()
+        head[_DONE] = 1
+    finally:
+        files = head = None                         # the views into the shared memory, before its close
+        shm.close()
+    try:
+        outbox.send(feed.finish())
+    except (OSError, ValueError):
+        pass                                        # rtctl is gone, or stopped waiting for it
+
+
+class _Feed:
+    """The observer as the writer runs it: a failure stops the analysis, never the recording."""
+
+    def __init__(self, observer) -> None:
+        self.observer, self.error = observer, None
+
+    def __call__(self, data: np.ndarray) -> None:
+        if self.observer is None:
+            return
+        try:
+            self.observer.feed(data)
+        except Exception as exc:  # the data is what matters; the summary says why it has no analysis
+            self.observer, self.error = None, f"the recorder's analysis failed: {exc.__class__.__name__}: {exc}"
+
+    def finish(self) -> tuple[str, object]:
+        if self.observer is None:
+            return "error", self.error or "no analysis asked for"
+        try:
+            return "ok", self.observer.finish()
+        except Exception as exc:
+            return "error", f"the recorder's analysis failed: {exc.__class__.__name__}: {exc}"
+
+
+def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed) -> None:
+    """Write each block handed over; let the observer see it; give the block back; stop on
+    -1 or EOF (rtctl gone: the block it was filling is saved too)."""
+    width, rows_per_block = len(plan.columns), plan.block_rows
     rows = np.ndarray((len(shm.buf) - 8 * _HEADER - _TEXT) // 8, dtype=np.float64, buffer=shm.buf,
                       offset=8 * _HEADER + _TEXT)
-    try:
-        fh = open(path, "wb")
-    except OSError as exc:
-        _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
-        return
-    try:
-        _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, width)
-    finally:
-        try:
-            fh.close()
-        except OSError:  # the buffer a full disk refused: already reported by the flag
-            pass
 
-
-def _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, width) -> None:
-    """Write each block handed over as a segment; give the block back; stop on -1 or EOF."""
-    first = True
-    failed = False
-    writer = TdmsWriter(fh)
-
-    def write(block: int, n: int) -> None:
-        nonlocal first, failed
-        if failed or n <= 0:
+    def take(block: int, n: int) -> None:
+        if n <= 0:
             return
-        data = rows[block * block_rows * width: (block * block_rows + n) * width].reshape(n, width)
-        objs = [RootObject(props), GroupObject(GROUP)] if first else []
-        for j, name in enumerate(columns):
-            col = data[:, j]
-            objs.append(ChannelObject(GROUP, name, col.astype(np.int64) if name in _INT_COLUMNS else col.copy()))
-        try:
-            writer.write_segment(objs)
-            fh.flush()
-        except Exception as exc:  # disk full, I/O error: the flag stops the loop, which vents
-            failed = True
-            _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
-            return
-        first = False
-        head[_WRITTEN] += n
+        data = rows[block * rows_per_block * width: (block * rows_per_block + n) * width].reshape(n, width).copy()
+        files.write(data)
+        feed(data)
 
     while True:
         try:
@@ -305,41 +452,299 @@ def _serve(fh, shm, path, columns, block_rows, pool, inbox, props, head, rows, w
         except (EOFError, OSError):        # rtctl is gone (kill -9): save the block it was filling
             filling, filled = int(head[_FILLING]), int(head[_FILLED])
             if filling >= 0:
-                write(filling, filled)
+                take(filling, filled)
             break
         if block < 0:
             break
-        write(block, n)
+        take(block, n)
         r = int(head[_RETURNED])                 # give the block back: the ring entry first,
-        head[_RING0 + r % pool] = block          # then the count that publishes it
+        head[_RING0 + r % plan.pool] = block     # then the count that publishes it
         head[_RETURNED] = r + 1
-    if first and not failed:                # no rows at all: still a valid, empty file
+
+
+def _segment(columns: Sequence[str], data: np.ndarray, declare: Sequence = ()) -> list:
+    """The objects of one segment of full-rate rows (``declare``: the root and group objects
+    a file's first segment carries)."""
+    objs = list(declare)
+    for j, name in enumerate(columns):
+        col = data[:, j]
+        objs.append(ChannelObject(GROUP, name, col.astype(np.int64) if name in _INT_COLUMNS else col.copy()))
+    return objs
+
+
+def _bins(data: np.ndarray) -> np.ndarray:
+    """One decimated bin of a block: [rows, then per column min, max, mean] (NaN ignored; a
+    column all NaN in the block gives NaN)."""
+    finite = np.isfinite(data)
+    count = finite.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(finite, data, 0.0).sum(axis=0) / count
+        lo, hi = np.fmin.reduce(data, axis=0), np.fmax.reduce(data, axis=0)
+    return np.concatenate([[len(data)], np.column_stack([lo, hi, mean]).ravel()])
+
+
+def _decimated_names(columns: Sequence[str]) -> list[str]:
+    return ["rows"] + [f"{c}.{k}" for c in columns for k in ("min", "max", "mean")]
+
+
+def _decimated_segment(columns: Sequence[str], bins: np.ndarray, declare: Sequence = ()) -> list:
+    objs = list(declare)
+    for j, name in enumerate(_decimated_names(columns)):
+        col = bins[:, j]
+        whole = name == "rows" or (name.endswith((".min", ".max")) and name.rsplit(".", 1)[0] in _INT_COLUMNS)
+        objs.append(ChannelObject(DECIMATED, name, col.astype(np.int64) if whole else col.copy()))
+    return objs
+
+
+class _Files:
+    """The run's files as the writer keeps them: the current one, when to rotate, full or
+    decimated, and every error raised in the shared memory's flag (the loop vents on it)."""
+
+    def __init__(self, plan: _Plan, shm, head) -> None:
+        self.plan, self.shm, self.head = plan, shm, head
+        self.rotation = plan.rotation
+        self.part = 0 if self.rotation is None else 1
+        self.folder = plan.path.parent
+        self.fh = self.writer = None
+        self.failed = False
+        self.pending: list[np.ndarray] = []     # decimated bins not yet written
+        self.ok = self._open()
+
+    @property
+    def path(self) -> Path:
+        return self.plan.path if self.part == 0 else self.plan.path.with_name(part_name(self.part))
+
+    def _fail(self, exc: Exception) -> None:
+        self.failed = True
+        _put_error(self.shm.buf, f"recording to {self.path} failed: {exc.__class__.__name__}: {exc}")
+
+    def _open(self) -> bool:
         try:
-            writer.write_segment([RootObject(props), GroupObject(GROUP)])
-        except Exception as exc:
-            _put_error(shm.buf, f"recording to {path} failed: {exc.__class__.__name__}: {exc}")
+            self.fh = open(self.path, "wb")
+        except OSError as exc:
+            self._fail(exc)
+            return False
+        self.writer = TdmsWriter(self.fh)
+        self.rows_in_file = 0
+        self.declared: set = set()
+        return True
+
+    def _declare(self, group: str) -> list:
+        """The root and group objects, the first time a group goes into this file."""
+        if group in self.declared:
+            return []
+        first = not self.declared
+        self.declared.add(group)
+        props = {"bin_rows": str(self.plan.block_rows),
+                 "content": "per bin of bin_rows ticks: rows, and each column's min, max, mean"} \
+            if group == DECIMATED else {}
+        root = [RootObject({**self.plan.props, "part": str(max(self.part, 1))})] if first else []
+        return root + [GroupObject(group, props)]
+
+    def _put(self, objs: list) -> bool:
+        try:
+            self.writer.write_segment(objs)
+            self.fh.flush()
+        except Exception as exc:  # disk full, I/O error: the flag stops the loop, which vents
+            self._fail(exc)
+            return False
+        return True
+
+    def _rotate_if_due(self) -> None:
+        r = self.rotation
+        if r is None or not self.rows_in_file:
+            return
+        if (r.every_rows is not None and self.rows_in_file >= r.every_rows) or \
+                (r.every_bytes is not None and self.fh.tell() >= r.every_bytes):
+            self._flush_bins()
+            self._close_file()
+            if self.failed:
+                return
+            self.part += 1
+            if self._open():
+                self.head[_PART] = self.part
+
+    def _decimating(self, data: np.ndarray) -> bool:
+        """Whether this block goes to the decimated record: latched once the free space fell
+        below the limit (measured before each block)."""
+        if self.head[_DECIMATED]:
+            return True
+        if self.plan.min_free_bytes is None:
+            return False
+        try:
+            free = shutil.disk_usage(self.folder).free
+        except OSError:
+            return False
+        self.head[_FREE_MB] = int(free // 1_000_000)
+        if free >= self.plan.min_free_bytes:
+            return False
+        self.head[_DECIMATED] = 1 + int(data[0, 1])         # column 1 is the tick
+        return True
+
+    def write(self, data: np.ndarray) -> None:
+        """One block of rows: a segment of them, or a bin of the decimated record."""
+        if self.failed:
+            return
+        self._rotate_if_due()
+        if self.failed:
+            return
+        if self._decimating(data):
+            self.pending.append(_bins(data))
+            self.rows_in_file += len(data)
+            if len(self.pending) >= DECIMATED_SEGMENT_BINS:
+                self._flush_bins()
+            return
+        if self._put(_segment(self.plan.columns, data, self._declare(GROUP))):
+            self.rows_in_file += len(data)
+            self.head[_WRITTEN] += len(data)
+
+    def _flush_bins(self) -> None:
+        if not self.pending or self.failed:
+            return
+        bins, self.pending = np.vstack(self.pending), []
+        if self._put(_decimated_segment(self.plan.columns, bins, self._declare(DECIMATED))):
+            self.head[_BINS] += len(bins)
+            self.head[_BIN_ROWS] += int(bins[:, 0].sum())
+
+    def _close_file(self) -> None:
+        if self.fh is None:
+            return
+        if not self.declared and not self.failed:         # no rows at all: still a valid, empty file
+            self._put(self._declare(GROUP))
+        try:
+            self.fh.close()
+        except OSError:  # the buffer a full disk refused: already reported by the flag
+            pass
+        self.fh = None
+
+    def close(self) -> None:
+        self._flush_bins()
+        self._close_file()
+
+
+# --------------------------------------------------------------------------- reading a run
+def _read_file(path: Path, keep: Callable[[str], bool] | None, group: str = GROUP) -> dict[str, np.ndarray]:
+    """One TDMS file's channels of ``group`` (see :func:`read_run_data`)."""
+    if path.stat().st_size == 0:           # a rotated file a kill -9 caught before its first segment
+        return {}
+    if keep is None:
+        f = TdmsFile.read(str(path))
+        if group not in [g.name for g in f.groups()]:
+            return {}
+        data = {ch.name: ch[:] for ch in f[group].channels()}
+        n = min((len(v) for v in data.values()), default=0)
+        return {k: v[:n] for k, v in data.items()}
+    with TdmsFile.open(str(path)) as f:       # metadata only; each channel read on request
+        if group not in [g.name for g in f.groups()]:
+            return {}
+        chans = f[group].channels()
+        n = min((len(ch) for ch in chans), default=0)                 # the rows every channel has
+        return {ch.name: ch[:n] for ch in chans if keep(ch.name)}
+
+
+def _joined(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    parts = [p for p in parts if p]
+    if len(parts) <= 1:
+        return parts[0] if parts else {}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def read_run_data(path: str | Path, keep: Callable[[str], bool] | None = None) -> dict[str, np.ndarray]:
-    """The recorded channels of a run's TDMS file as arrays (the file opened by npTDMS):
-    every one, or those whose name ``keep`` accepts, reading only their data (the memory of
-    a long run's read-back is that of the channels used; the file's metadata is parsed once
-    either way).
+    """The recorded channels of a run as arrays: ``path`` a run folder (its :func:`data_files`
+    read as one, in order) or one TDMS file. Every channel, or those whose name ``keep``
+    accepts, reading only their data (the memory of a long run's read-back is that of the
+    channels used; each file's metadata is parsed once either way).
 
     A file cut short (a kill -9, a full disk) can end in a partial segment whose channels
     hold different lengths: only the complete rows (every channel's, read or not) are returned.
+    The rows of a decimated record are not here: :func:`read_run_decimated`.
     """
-    if keep is None:
-        f = TdmsFile.read(str(path))
-        if GROUP not in [g.name for g in f.groups()]:
-            return {}
-        data = {ch.name: ch[:] for ch in f[GROUP].channels()}
-    else:
-        with TdmsFile.open(str(path)) as f:       # metadata only; each channel read on request
+    return _joined([_read_file(p, keep) for p in data_files(path)])
+
+
+def iter_run_data(path: str | Path, chunk_rows: int = 1 << 18) -> Iterator[dict[str, np.ndarray]]:
+    """A run's rows (every channel) in chunks of at most ``chunk_rows``, file by file: what
+    :func:`read_run_data` returns, without holding a run of days in memory at once."""
+    for p in data_files(path):
+        if p.stat().st_size == 0:
+            continue
+        with TdmsFile.open(str(p)) as f:
             if GROUP not in [g.name for g in f.groups()]:
-                return {}
+                continue
             chans = f[GROUP].channels()
-            n = min((len(ch) for ch in chans), default=0)                 # the rows every channel has
-            return {ch.name: ch[:n] for ch in chans if keep(ch.name)}
-    n = min((len(v) for v in data.values()), default=0)
-    return {k: v[:n] for k, v in data.items()}
+            n = min((len(ch) for ch in chans), default=0)
+            for i in range(0, n, chunk_rows):
+                yield {ch.name: ch[i: min(n, i + chunk_rows)] for ch in chans}
+
+
+def read_run_decimated(path: str | Path) -> dict[str, np.ndarray]:
+    """The decimated record of a run (``rows`` and ``<column>.min|max|mean`` per bin), or {}."""
+    return _joined([_read_file(p, None, DECIMATED) for p in data_files(path)])
+
+
+# --------------------------------------------------------------------------- the disk budget
+def segment_bytes(columns: Sequence[str], rows: int, decimated: bool = False) -> int:
+    """Bytes on disk of one segment of ``rows`` rows (or, ``decimated``, of ``rows`` bins) of
+    these columns after a file's first: measured by writing two with npTDMS, as the writer
+    does, so the metadata each segment repeats is counted."""
+    buf = io.BytesIO()
+    w = TdmsWriter(buf)
+    if decimated:
+        bins = np.zeros((rows, len(_decimated_names(columns))))
+        make = lambda declare: _decimated_segment(columns, bins, declare)
+        declare = [RootObject({}), GroupObject(DECIMATED)]
+    else:
+        data = np.zeros((rows, len(columns)))
+        make = lambda declare: _segment(columns, data, declare)
+        declare = [RootObject({}), GroupObject(GROUP)]
+    w.write_segment(make(declare))
+    first = buf.tell()
+    w.write_segment(make([]))
+    return buf.tell() - first
+
+
+def record_rates(columns: Sequence[str], rate_hz: float, block_rows: int) -> dict:
+    """What a run writes: bytes per row (its segment's share included) and per hour, full
+    and decimated (a bin per block, :data:`DECIMATED_SEGMENT_BINS` to a segment)."""
+    per_block = segment_bytes(columns, block_rows)
+    per_dec = segment_bytes(columns, DECIMATED_SEGMENT_BINS, decimated=True)
+    blocks_per_h = 3600.0 * rate_hz / block_rows
+    return {"channels": len(columns), "rate_hz": rate_hz, "block_rows": block_rows,
+            "bytes_per_row": per_block / block_rows, "bytes_per_h": per_block * blocks_per_h,
+            "decimated_bytes_per_h": per_dec * blocks_per_h / DECIMATED_SEGMENT_BINS}
+
+
+def _existing(folder: Path) -> Path:
+    """The folder, or its nearest ancestor that exists (a run folder not made yet)."""
+    folder = Path(folder).absolute()
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def disk_budget(folder: str | Path, columns: Sequence[str], rate_hz: float, block_rows: int,
+                min_free_bytes: float | None = None) -> dict:
+    """How long the disk holding ``folder`` records at this rate and channel count: hours of
+    every row (down to ``min_free_bytes``, if given), then hours of the decimated record in
+    what is left. Not real-time."""
+    rates = record_rates(columns, rate_hz, block_rows)
+    where = _existing(Path(folder))
+    free = shutil.disk_usage(where).free
+    reserve = min_free_bytes or 0.0
+    full_h = max(0.0, free - reserve) / rates["bytes_per_h"]
+    dec_h = (min(free, reserve) / rates["decimated_bytes_per_h"]) if min_free_bytes is not None else None
+    return {**rates, "folder": str(where), "free_bytes": free, "min_free_bytes": min_free_bytes,
+            "hours_full": full_h, "hours_decimated": dec_h}
+
+
+def budget_line(b: dict) -> str:
+    """One line of :func:`disk_budget`, for ``rtctl check`` and the start of a run."""
+    line = (f"disk: {b['free_bytes'] / 1e9:.1f} GB free at {b['folder']}: {b['hours_full']:.1f} h of every row "
+            f"at {b['rate_hz']:g} Hz, {b['channels']} channels ({b['bytes_per_row']:.0f} B/row with the TDMS "
+            f"segments' metadata, {b['bytes_per_h'] / 1e6:.0f} MB/h)")
+    if b["hours_decimated"] is not None:
+        line += (f", then {b['hours_decimated']:.0f} h decimated below recording.min_free_gb "
+                 f"{b['min_free_bytes'] / 1e9:g} ({b['decimated_bytes_per_h'] / 1e6:.1f} MB/h)")
+        if b["hours_full"] == 0.0:
+            line += "; already below it: the run records decimated from the start"
+    return line
