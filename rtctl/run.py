@@ -35,10 +35,10 @@ from rtctl.assemble import backend_for, controller_for, safety_for
 from rtctl.control.qplaw import QpLaw, fallback_cause
 from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
 from rtctl.runtime.loop import Loop, LoopSettings
-from rtctl.analysis.metrics import chamber_metrics
 from rtctl.runtime.notify import Notifier, NotifyThread
-from rtctl.plant import cascade_params, gains_json, in_child, io_config, plan_isolated
-from rtctl.runtime.record import Recorder, controlled, read_run_data, strut_columns
+from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
+from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, columns_for, data_files, disk_budget, \
+    strut_columns
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, loop_snapshot, server_path
 from rtctl.runtime.timing import name_thread
@@ -47,6 +47,10 @@ __all__ = ["RunRequest", "prepare", "execute"]
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT = 0, 2, 3
 FAST_STALL_S = 10.0   # the supervisor's stall timeout on simulated time (see _run)
+# The stop waits this long for the recorder's analysis (the summary's metrics, the plot's
+# envelope, the transmissibility, kept up while the run went: well under a second after a
+# day); past it the summary says the analysis ran out, with everything else in it.
+ANALYSIS_TIMEOUT_S = 20.0
 
 
 @dataclass(frozen=True)
@@ -110,7 +114,7 @@ def output_dir(out: str | None, name: str, marker: str, what: str = "run") -> Pa
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(path, "", f"cannot create the {what} folder: {exc.strerror or exc}") from None
-    if (path / marker).exists():
+    if (path / marker).exists() or (marker == DATA_FILE and data_files(path)):
         raise ConfigError(path, "", f"already holds a {what} ({marker}); give another --out")
     return path
 
@@ -179,7 +183,7 @@ def execute(prep: Prepared, *, progress: bool | None = None) -> int:
     except BackendError as exc:
         raise ConfigError(prep.rig_path, "backend", f"{cfg.backend}: {exc}") from None
     try:
-        run_dir = output_dir(req.out, exp.spec.name, "data.tdms")
+        run_dir = output_dir(req.out, exp.spec.name, DATA_FILE)
     except ConfigError:
         backend.close()
         raise
@@ -208,13 +212,61 @@ def _describe_run(prep: Prepared, run_dir: Path, started, backend_name: str) -> 
     _write_json(run_dir / "resolved.json", {"rig": cfg.model_dump(), "experiment": exp.spec.model_dump(warnings=False),
                                              "duration_s": prep.duration_s})
     _write_json(run_dir / "gains.json", gains_json(prep.plans))
-    if cfg.strut is not None and (exp.isolation is not None or exp.free):
-        _write_json(run_dir / "cascade.json", cascade_params(cfg, prep.plans, isolation=exp.isolation,
-                                                             open_loop=exp.open_loop))
+    cascade = _cascade_of(prep)
+    if cascade is not None:
+        _write_json(run_dir / "cascade.json", cascade)
     _write_json(run_dir / "run.json", {"versions": _versions(), "host": platform.node(),
                                         "platform": platform.platform(), "backend": backend_name,
                                         "rig_config": str(prep.rig_path), "experiment": str(prep.exp_path),
                                         "started_utc": started.isoformat()})
+
+
+def _cascade_of(prep: Prepared) -> dict | None:
+    """What ``cascade.json`` holds (the transmissibility's prediction), for a run on the strut."""
+    cfg, exp = prep.cfg, prep.exp
+    if cfg.strut is None or not (exp.isolation is not None or exp.free):
+        return None
+    return cascade_params(cfg, prep.plans, isolation=exp.isolation, open_loop=exp.open_loop)
+
+
+def _as_json(x):
+    """``x`` as it reads back from the run folder's JSON files."""
+    return json.loads(json.dumps(x, default=str))
+
+
+def _live_analysis(prep: Prepared, columns: list[str], outer) -> "LiveRun":
+    """The recorder's observer: summary.json's metrics, the isolation block and the plot,
+    kept up while the run goes (``rtctl.analysis.live``), from what the read-back used."""
+    from rtctl.analysis.live import LiveRun
+
+    cfg, exp = prep.cfg, prep.exp
+    names = list(cfg.chambers)
+    profiled = {n: exp.profiles.get(n) for n in names}
+    bounds = {} if exp.open_loop else {n: prof.segment_bounds() if prof is not None else None
+                                       for n, prof in profiled.items()}
+    preview = {n: cfg.mpc.Hp * cfg.mpc.period_s if prof is not None else 0.0 for n, prof in profiled.items()}
+    cascade = _cascade_of(prep)
+    return LiveRun(columns, bounds=bounds, preview_s=preview, period_s=1.0 / cfg.loop.rate_hz,
+                   transmissibility=outer is not None or exp.free,
+                   excitation=_as_json(exp.spec.model_dump(warnings=False)).get("excitation"),
+                   cascade=None if cascade is None else _as_json(cascade))
+
+
+def recording_plan(cfg: RigConfig) -> tuple[Rotation | None, float | None]:
+    """The rig config's ``recording``: when to rotate (None: one data.tdms) and the free space,
+    bytes, below which the record is decimated (None: never)."""
+    r = cfg.recording
+    rotation = None
+    if r.rotate_every_h is not None or r.rotate_mb is not None:
+        rotation = Rotation(
+            every_rows=max(1, round(r.rotate_every_h * 3600.0 * cfg.loop.rate_hz)) if r.rotate_every_h else None,
+            every_bytes=max(1, round(r.rotate_mb * 1e6)) if r.rotate_mb else None)
+    return rotation, None if r.min_free_gb is None else r.min_free_gb * 1e9
+
+
+def block_rows(cfg: RigConfig) -> int:
+    """Rows per recorded block (segment): 0.1 s at the loop rate."""
+    return max(1, int(round(0.1 * cfg.loop.rate_hz)))
 
 
 def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev, progress: bool | None) -> int:
@@ -226,15 +278,29 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     safety = safety_for(cfg, exp.isolation)
     ctl = controller_for(exp, prep.plans)
     _keep_off_the_loop_cpu(cfg.loop.cpu if not req.fast else None, ev)
+    outer = getattr(ctl, "outer", None)
+    extra = strut_columns(io_config(cfg), outer)
+    columns = columns_for(names, extra)
+    rotation, min_free = recording_plan(cfg)
     try:
-        recorder = Recorder(run_dir / "data.tdms", names, block_rows=max(1, int(round(0.1 / period))),
+        recorder = Recorder(run_dir / DATA_FILE, names, block_rows=block_rows(cfg),
                             properties={"experiment": exp.spec.name, "rig": cfg.name, "backend": backend_name,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
-                            wait_when_full=req.fast, extra=strut_columns(io_config(cfg), getattr(ctl, "outer", None)))
+                            wait_when_full=req.fast, extra=extra, rotation=rotation, min_free_bytes=min_free,
+                            observer=_live_analysis(prep, columns, outer))
     except OSError as exc:
         backend.close()
         log.events_to(None)
-        raise ConfigError(run_dir / "data.tdms", "", f"cannot create: {exc.strerror or exc}") from None
+        raise ConfigError(run_dir / DATA_FILE, "", f"cannot create: {exc.strerror or exc}") from None
+    recording = RecordingEvents(recorder, period, ev)
+    budget = disk_budget(run_dir, columns, cfg.loop.rate_hz, block_rows(cfg), min_free)
+    print(f"recording: {recorder.state()['files'][0]}" + (", rotated" if rotation else "") + f"; {budget_line(budget)}",
+          flush=True)
+    ev.info("recording", file=recorder.state()["files"][0], rotate_every_h=cfg.recording.rotate_every_h,
+            rotate_mb=cfg.recording.rotate_mb, min_free_gb=cfg.recording.min_free_gb, channels=len(columns),
+            bytes_per_row=round(budget["bytes_per_row"], 1), mb_per_h=round(budget["bytes_per_h"] / 1e6, 1),
+            free_gb=round(budget["free_bytes"] / 1e9, 3), hours_full=round(budget["hours_full"], 1),
+            hours_decimated=None if budget["hours_decimated"] is None else round(budget["hours_decimated"], 1))
     loop = Loop(backend, ctl, safety, recorder, LoopSettings(
         rate_hz=cfg.loop.rate_hz, duration_s=prep.duration_s, spin_s=cfg.loop.spin_us * 1e-6,
         priority=0 if req.fast else cfg.loop.priority, cpu=cfg.loop.cpu,
@@ -249,35 +315,31 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
             print(f"rtctl: {run_dir / 'summary.json'}: cannot write: {exc.strerror or exc}", file=sys.stderr)
 
     def finish(stalled: str | None = None) -> int:
-        recorder.close()
-        # First what needs no read-back (end reason, faults, vent, rows, timing): on disk at
-        # once, so that a stop whose read-back outlasts its time (a long service run against
-        # systemd's TimeoutStopSec) still leaves it. Then the metrics, which read the file.
-        summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, {}, None,
-                           pending=True)
+        stop_t0 = time.monotonic()
+        recorder.close_data()
+        # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
+        # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
+        # the recorder's analysis, kept up while the run went: what it costs does not grow
+        # with the run (rtctl.analysis.live).
+        summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, pending=True)
         write_summary(summary)
-        # The file read back once, for the summary's metrics and the plot: the channels they
-        # use (a long run's file is parsed once, not twice, before the daemon may exit).
-        data, read_error = {}, None
-        if recorder.written:
-            try:
-                from rtctl.analysis.report import plot_channel
+        if recorder.written or recorder.state()["decimated_rows"]:
+            recorder.collect_analysis(ANALYSIS_TIMEOUT_S)
+            summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled)
+            live = recorder.analysis
+            if live is not None:
+                try:
+                    from rtctl.analysis.report import plot_runs
 
-                data = read_run_data(run_dir / "data.tdms", plot_channel)
-            except Exception as exc:  # the file is there for the user to inspect; the summary says why
-                read_error = f"cannot reread data: {exc}"
-            summary = _summary(prep, run_dir, started, backend_name, loop, safety, recorder, stalled, data,
-                               read_error)
+                    plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere,
+                              loaded=[(summary, live["plot"])])
+                except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
+                    ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
+            summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
             write_summary(summary)
-        if data:
-            try:
-                from rtctl.analysis.report import plot_runs
-
-                plot_runs([run_dir], run_dir / "plot.png", p_atm=cfg.gas.atmosphere, loaded=[(summary, data)])
-            except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
-                ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
+        recording.poll()
         ev.info("stop", end_reason=summary["end_reason"], final_state=summary["final_state"],
-                rows=summary["rows"], run_dir=str(run_dir))
+                rows=summary["rows"], run_dir=str(run_dir), stop_s=summary["stop_s"])
         log.events_to(None)
         _print_summary(summary, run_dir)
         return EXIT_FAULT if summary["end_reason"] == "fault" else EXIT_OK
@@ -332,7 +394,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         notify.start()
         thread.start()
         try:
-            _wait(loop, safety, ev, prep.duration_s, progress)
+            _wait(loop, safety, ev, prep.duration_s, progress, recording)
         except Exception as exc:  # the main thread's own trouble must not cut the run short of its vent
             ev.error("main_thread", cause=f"{exc.__class__.__name__}: {exc}")
             loop.request_stop(f"internal error: {exc.__class__.__name__}")
@@ -371,13 +433,17 @@ def _keep_off_the_loop_cpu(cpu: int | None, ev) -> None:
         ev.warning("realtime", notes=[f"could not keep the helper threads off CPU {cpu}: {exc}"])
 
 
-def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bool | None) -> None:
-    """Main thread: log state changes and progress while the loop runs (never per tick)."""
+def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bool | None,
+          recording: RecordingEvents | None = None) -> None:
+    """Main thread: log state changes, the recording's and progress while the loop runs
+    (never per tick)."""
     seen, fb, last_progress = 0, 0, time.monotonic()
     tty = sys.stderr.isatty() if progress is None else progress
     while not loop.done.wait(0.1 if tty else 0.25):
         seen = _log_transitions(safety, ev, seen)
         fb = _log_qp_fallbacks(loop, ev, fb)
+        if recording is not None:
+            recording.poll()
         now = time.monotonic()
         if tty:
             _progress_bar(loop, duration_s)
@@ -391,6 +457,29 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
         sys.stderr.write("\n")
     _log_transitions(safety, ev, seen)
     _log_qp_fallbacks(loop, ev, fb)
+
+
+class RecordingEvents:
+    """The recording's events, from the main thread (never per tick): a ``recording_rotated``
+    for each new file, one ``recording_decimated`` when the record turned decimated."""
+
+    def __init__(self, recorder: Recorder, period_s: float, ev) -> None:
+        self.recorder, self.period_s, self.ev = recorder, period_s, ev
+        self.files, self.mode = 1, "full"
+
+    def poll(self) -> None:
+        st = self.recorder.state()
+        for name in st["files"][self.files:]:
+            self.ev.info("recording_rotated", file=name, rows_written=st["rows_written"])
+        self.files = len(st["files"])
+        if st["mode"] == "decimated" and self.mode != "decimated":
+            self.ev.warning("recording_decimated", since_tick=st["decimated_since_tick"],
+                            since_t_s=round(st["decimated_since_tick"] * self.period_s, 4), free_gb=st["free_gb"],
+                            min_free_gb=st["min_free_gb"],
+                            cause=f"{st['free_gb']} GB free, below recording.min_free_gb {st['min_free_gb']:g}: the "
+                                  f"record keeps the rows, min, max and mean of each {self.recorder.block_rows} "
+                                  f"ticks from here on")
+        self.mode = st["mode"]
 
 
 def _log_qp_fallbacks(loop: Loop, ev, seen: int) -> int:
@@ -443,55 +532,58 @@ def _progress_bar(loop: Loop, duration_s: float | None) -> None:
     sys.stderr.flush()
 
 
-def _summary(prep: Prepared, run_dir: Path, started, backend_name: str, loop: Loop, safety: Safety,
-             recorder: Recorder, stalled: str | None, data: dict, read_error: str | None,
-             pending: bool = False) -> dict:
-    """summary.json: counts, timing, faults, and the tracking metrics from ``data`` (the run's
-    channels as read back; ``read_error`` if that failed). ``pending``: written before the
-    read-back, without the metrics; ``analysis`` says which."""
-    exp, names = prep.exp, list(prep.cfg.chambers)
+def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Safety, recorder: Recorder,
+             stalled: str | None, pending: bool = False) -> dict:
+    """summary.json: counts, timing, faults, the recording, and the tracking metrics and the
+    isolation block from the recorder's analysis (``recorder.analysis``, kept up while the
+    run went; ``recorder.analysis_error`` if there is none). ``pending``: written before the
+    analysis is collected, without it; ``analysis`` says which."""
+    exp = prep.exp
     faults = [{"t_s": f.t_s, "kind": f.kind, "cause": f.cause} for f in ([safety.fault] if safety.fault else [])]
     if recorder.error and not any(f["kind"] == "record_error" for f in faults):
         faults.append({"t_s": loop.tick * loop.period, "kind": "record_error", "cause": recorder.error})
     end_reason = "fault" if (safety.fault or stalled) else (loop.end_reason or "signal")
-    chambers = {}
-    if read_error:
-        faults.append({"t_s": None, "kind": "record_error", "cause": read_error})
-    running = controlled(data["state"]) if data and "state" in data else None
-    if running is not None and running.sum() > 1 and not exp.open_loop:
-        t = data["t_s"]
-        for n in names:
-            prof = exp.profiles.get(n)
-            sp = data[f"{n}.setpoint_pa"][running]
-            # The cascade's setpoints come from the outer loop: one segment, its tracking errors
-            bounds = prof.segment_bounds() if prof is not None else [(0.0, math.inf, "cascade", float(sp[0]))]
-            chambers[n] = chamber_metrics(t[running], sp, data[f"{n}.pressure_pa"][running], bounds,
-                                          preview_s=prep.cfg.mpc.Hp * prep.cfg.mpc.period_s if prof else 0.0)
+    rec = recorder.state()
+    live = None if pending else recorder.analysis
     timing = {"rate_hz": prep.cfg.loop.rate_hz, "sched": loop.rt.sched, "ticks": loop.ticks_run,
               "missed_ticks": loop.missed_ticks, "overruns": loop.overruns, "late_samples": loop.late_samples,
               **loop.controller.mpc_counts(), "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
               "realtime_notes": list(loop.rt.notes)}
-    analysis = ("none: no rows recorded" if not recorder.written else "pending: reading data.tdms back" if pending
-                else f"failed: {read_error}" if read_error else "complete")
+    analysis = ("none: no rows recorded" if not (recorder.written or rec["decimated_rows"])
+                else "pending: the recorder's analysis" if pending
+                else f"failed: {recorder.analysis_error}" if live is None else "complete")
     return {"experiment": exp.spec.name, "backend": backend_name, "started_utc": started.isoformat(),
             "rig": prep.cfg.name, "duration_s": prep.duration_s, "open_loop": exp.open_loop,
-            "rows": recorder.written,
-            "rows_dropped": recorder.dropped, "end_reason": end_reason, "final_state": safety.state,
-            "analysis": analysis,
+            "rows": recorder.written, "rows_dropped": recorder.dropped, "end_reason": end_reason,
+            "final_state": safety.state, "analysis": analysis, "stop_s": None,
             "vent_confirmed": loop.vent_confirmed, "faults": faults,
             "transitions": [{"t_s": x.t_s, "from": x.from_state, "to": x.to_state, "cause": x.cause}
                             for x in safety.transitions],
-            "final_commands_v": loop.backend.last_commands(), "timing": timing, "chambers": chambers,
+            "final_commands_v": loop.backend.last_commands(), "timing": timing,
+            "recording": _recording_summary(prep.cfg, rec, loop.period),
+            "chambers": live["chambers"] if live is not None else {},
             "qp": loop.controller.qp_counts(),
-            "isolation": _isolation_summary(prep, run_dir, loop, safety, estimate=not stalled) if data else None}
+            "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None}
 
 
-def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety, estimate: bool = True) -> dict | None:
+def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:
+    """summary.json's ``recording``: the files in order, the config's rules, and the
+    decimated record (None: every row kept)."""
+    r = cfg.recording
+    since = rec["decimated_since_tick"]
+    return {"files": rec["files"], "rotate_every_h": r.rotate_every_h, "rotate_mb": r.rotate_mb,
+            "min_free_gb": r.min_free_gb, "mode": rec["mode"], "free_gb": rec["free_gb"],
+            "decimated": None if since is None else {
+                "since_tick": since, "since_t_s": round(since * period_s, 6), "bins": rec["decimated_bins"],
+                "rows": rec["decimated_rows"], "bin_ticks": block_rows(cfg),
+                "cause": f"free space below recording.min_free_gb {r.min_free_gb:g}"}}
+
+
+def _isolation_summary(prep: Prepared, loop: Loop, safety: Safety, measured: dict | None) -> dict | None:
     """The cascade's block of summary.json: the outer loop's counts and, where the run was
     excited and recorded the base, the measured and predicted transmissibility peaks and the
-    RMS accelerations (``rtctl.analysis.transmissibility``, in a forked child: the daemon,
-    whose memory is locked, never maps scipy). None for a run without a strut; no estimate
-    after a stall (other threads may hold locks: no fork then)."""
+    RMS accelerations (``measured``: the recorder's analysis, ``rtctl.analysis.live``, made
+    as the rows passed; the daemon never maps scipy). None for a run without a strut."""
     exp = prep.exp
     outer = getattr(loop.controller, "outer", None)
     if outer is None and not exp.free:
@@ -500,28 +592,25 @@ def _isolation_summary(prep: Prepared, run_dir: Path, loop: Loop, safety: Safety
         "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
         "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
         "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
-    if not estimate:
-        out["transmissibility_error"] = "not estimated: the loop stalled"
-        return out
-    try:
-        out.update(in_child(_summary_block, run_dir, name="rtctl-analysis", what="the transmissibility estimate"))
-    except ConfigError as exc:            # nothing to estimate (no base sensor, too short): say why
-        out["transmissibility_error"] = exc.message
-    except RuntimeError as exc:
-        out["transmissibility_error"] = str(exc)
+    if measured is None:
+        out["transmissibility_error"] = "not estimated"
+    elif "error" in measured:
+        out["transmissibility_error"] = measured["error"]
+    else:
+        out.update(measured["block"])
     return out
-
-
-def _summary_block(run_dir: Path) -> dict:
-    from rtctl.analysis.transmissibility import summary_block   # scipy: in the child only
-
-    return summary_block(run_dir)
 
 
 def _print_summary(s: dict, run_dir: Path) -> None:
     print(f"run folder: {run_dir}")
+    rec = s["recording"]
+    files = rec["files"][0] if len(rec["files"]) == 1 else f"{rec['files'][0]} .. {rec['files'][-1]}"
     print(f"experiment {s['experiment']} on {s['backend']}: {s['end_reason']}, final state {s['final_state']}, "
-          f"{s['rows']} rows")
+          f"{s['rows']} rows in {files}" + ("" if s["stop_s"] is None else f"; the stop took {s['stop_s']:.2f} s"))
+    dec = rec["decimated"]
+    if dec:
+        print(f"  decimated record from {dec['since_t_s']:.1f} s (tick {dec['since_tick']}): {dec['bins']} bins of "
+              f"{dec['bin_ticks']} ticks ({dec['rows']} rows), {dec['cause']}")
     for f in s["faults"]:
         print(f"  fault at {f['t_s'] if f['t_s'] is None else round(f['t_s'], 3)} s: {f['kind']}: {f['cause']}")
     tm = s["timing"]

@@ -74,25 +74,26 @@ def test_default_run_completes_and_leaves_the_folder(default_run):
         ("starting", "running"), ("running", "venting"), ("venting", "vented")]
 
 
-def test_summary_is_on_disk_before_the_read_back_that_a_stop_may_not_finish(default_run, tmp_path):
-    """A long service run's stop reads data.tdms back for the metrics (seconds per hour of
-    run); systemd may kill it meanwhile. Killed right there, the run must still leave
-    summary.json with all that needs no read-back, and say the metrics are pending."""
+def test_summary_is_on_disk_before_the_analysis_that_a_stop_may_not_finish(default_run, tmp_path):
+    """The stop collects the recorder's analysis (kept up while the run went) after writing
+    summary.json with all that needs none; systemd may kill it meanwhile. Killed right
+    there, the run must still leave that summary, saying the analysis is pending."""
     out = tmp_path / "killed"
     code = ("import os, sys\n"
-            "import rtctl.run\n"
-            "rtctl.run.read_run_data = lambda *a, **k: os._exit(137)   # the kill, as the read-back starts\n"
+            "from rtctl.runtime.record import Recorder\n"
+            "Recorder.collect_analysis = lambda *a, **k: os._exit(137)   # the kill, as the stop waits for it\n"
             "from rtctl.cli import main\n"
             f"sys.exit(main(['run', '--sim', '--fast', '--duration', '3', '--out', {str(out)!r}]))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 137, proc.stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["analysis"].startswith("pending") and s["chambers"] == {}
+    assert s["analysis"].startswith("pending") and s["chambers"] == {} and s["stop_s"] is None
     assert s["end_reason"] == "completed" and s["vent_confirmed"] is True and s["faults"] == []
     assert s["rows"] == len(read_run_data(out / "data.tdms")["t_s"]) > 3000
     assert s["timing"]["ticks"] == 3001 and TIMING_KEYS <= set(s["timing"])
     full = json.loads((default_run[1] / "summary.json").read_text())     # a stop that finished
     assert full["analysis"] == "complete" and set(full["chambers"]) == {"upper", "lower"}
+    assert 0 < full["stop_s"] < 30
 
 
 def test_reading_some_channels_back_gives_exactly_those_of_the_full_read(default_run, tmp_path):

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-__all__ = ["segment_metrics", "chamber_metrics"]
+__all__ = ["segment_metrics", "chamber_metrics", "chamber_figures", "cascade_bounds", "run_metrics"]
 
 SETTLE_BAND = 0.02  # 2 % of the step
 
@@ -91,7 +91,15 @@ def chamber_metrics(t: np.ndarray, sp: np.ndarray, p: np.ndarray, bounds: list[t
     finite = np.isfinite(p)
     e = (sp - p)[finite]
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    return chamber_figures(segs, float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
+                           float(np.sum(np.abs(e)) * dt) if len(e) else None,
+                           float(np.max(p[finite])) if finite.any() else None)
 
+
+def chamber_figures(segs: list[dict], rms_error_pa: float | None, iae_pa_s: float | None,
+                    peak_pa: float | None) -> dict:
+    """A chamber's whole-run figures from its segments' and the whole run's errors: overshoot
+    and settling the worst over the steps, the steady-state error the last segment's."""
     def worst(key):
         vals = [s[key] for s in segs if s[key] is not None]
         return max(vals) if vals else None
@@ -101,8 +109,33 @@ def chamber_metrics(t: np.ndarray, sp: np.ndarray, p: np.ndarray, bounds: list[t
         "overshoot_pct": worst("overshoot_pct"),
         "settling_time_s": worst("settling_time_s"),
         "steady_state_error_pa": last["steady_state_error_pa"] if last else None,
-        "rms_error_pa": float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
-        "iae_pa_s": float(np.sum(np.abs(e)) * dt) if len(e) else None,
-        "peak_pa": float(np.max(p[finite])) if finite.any() else None,    # the highest pressure, Pa abs
+        "rms_error_pa": rms_error_pa,
+        "iae_pa_s": iae_pa_s,
+        "peak_pa": peak_pa,    # the highest pressure, Pa abs
         "segments": segs,
     }
+
+
+def cascade_bounds(sp0: float) -> list[tuple[float, float, str, float]]:
+    """The one segment of a chamber whose setpoints come from the outer loop (the cascade),
+    starting from its first setpoint ``sp0``: its tracking errors over the whole run."""
+    return [(0.0, math.inf, "cascade", sp0)]
+
+
+def run_metrics(data: dict, bounds: dict[str, list | None], preview_s: dict[str, float]) -> dict:
+    """summary.json's ``chambers`` from a run's channels as read back: per chamber,
+    :func:`chamber_metrics` of the rows where the controller had the rig. ``bounds[name]``:
+    its profile's segments, or None (the cascade: :func:`cascade_bounds`); ``preview_s[name]``
+    its preview. {} with fewer than two such rows (or no chamber)."""
+    from rtctl.runtime.record import controlled
+
+    running = controlled(data["state"]) if data and "state" in data else None
+    if running is None or running.sum() <= 1:
+        return {}
+    t = data["t_s"][running]
+    out = {}
+    for n, b in bounds.items():
+        sp = data[f"{n}.setpoint_pa"][running]
+        out[n] = chamber_metrics(t, sp, data[f"{n}.pressure_pa"][running], b or cascade_bounds(float(sp[0])),
+                                 preview_s=preview_s[n])
+    return out

@@ -14,36 +14,48 @@ from typing import Sequence, TextIO
 import numpy as np
 
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import GROUP, STRUT_COLUMNS, columns_for, controlled, ending, read_run_data
+from rtctl.runtime.record import (DECIMATED, GROUP, STRUT_COLUMNS, columns_for, controlled, data_files, ending, iter_run_data,
+                                  read_run_data, read_run_decimated)
 
-__all__ = ["load_run", "export_csv", "plot_runs"]
+__all__ = ["load_run", "export_csv", "plot_runs", "plot_data", "envelope", "plot_channel"]
 
 KGF_CM2 = 98066.5
 
 
 def load_run(run: str | Path, keep=None) -> tuple[dict, dict[str, np.ndarray]]:
     """A run folder's summary and data (every channel, or those ``keep`` accepts: see
-    :func:`read_run_data`). Raises ConfigError (one line) if it is not one."""
+    :func:`read_run_data`; a rotated run's files read as one). Raises ConfigError (one line)
+    if it is not one."""
+    run, where = _run_folder(run)
+    try:
+        data = read_run_data(run, keep)
+    except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
+        raise ConfigError(where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
+    if not data or "t_s" not in data:
+        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run)")
+    return _summary_of(run), data
+
+
+def _run_folder(run: str | Path) -> tuple[Path, Path]:
+    """The run folder and what to name in an error about its data (its one file, or itself).
+    Raises ConfigError (one line) if it is not a run folder."""
     run = Path(run)
     if not run.is_dir():
         raise ConfigError(run, "", "not a run folder (" + ("a file, not a directory" if run.exists()
                                                         else "no such directory") + ")")
-    data_path = run / "data.tdms"
-    if not data_path.is_file():
-        raise ConfigError(run, "", "not a run folder: it has no data.tdms")
-    summary = {}
-    if (run / "summary.json").is_file():
-        try:
-            summary = json.loads((run / "summary.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(run / "summary.json", "", f"unreadable: {exc}") from None
+    files = data_files(run)
+    if not files:
+        raise ConfigError(run, "", "not a run folder: it has no data.tdms (or data-0001.tdms, ...)")
+    return run, files[0] if len(files) == 1 else run
+
+
+def _summary_of(run: Path) -> dict:
+    if not (run / "summary.json").is_file():
+        return {}
     try:
-        data = read_run_data(data_path, keep)
-    except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
-        raise ConfigError(data_path, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
-    if not data or "t_s" not in data:
-        raise ConfigError(data_path, "", f"holds no '{GROUP}' data (an empty or truncated run)")
-    return summary, data
+        return json.loads((run / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(run / "summary.json", "", f"unreadable: {exc}") from None
 
 
 def _chambers(data: dict) -> list[str]:
@@ -51,15 +63,27 @@ def _chambers(data: dict) -> list[str]:
 
 
 def export_csv(run: str | Path, out: TextIO) -> int:
-    """Write the run's data as CSV with a header row; returns the number of rows."""
-    _, data = load_run(run)
-    cols = [c for c in columns_for(_chambers(data), STRUT_COLUMNS) if c in data]
-    n = len(data["t_s"])
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(cols)
-    arrays = [data[c] for c in cols]
-    for i in range(n):
-        writer.writerow([repr(float(a[i])) if a.dtype.kind == "f" else int(a[i]) for a in arrays])
+    """Write the run's data as CSV with a header row; returns the number of rows. A rotated
+    run's files are written one after the other, in chunks (a run of days is never held in
+    memory whole). Floats as ``repr`` (they read back exactly), integers as integers."""
+    run, where = _run_folder(run)
+    cols, n = None, 0
+    chunks = iter_run_data(run)
+    while True:
+        try:
+            chunk = next(chunks)
+        except StopIteration:
+            break
+        except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
+            raise ConfigError(where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
+        if cols is None:
+            cols = [c for c in columns_for(_chambers(chunk), STRUT_COLUMNS) if c in chunk]
+            out.write(",".join(cols) + "\n")
+        text = [list(map(repr if chunk[c].dtype.kind == "f" else str, chunk[c].tolist())) for c in cols]
+        out.write("".join(",".join(row) + "\n" for row in zip(*text)))
+        n += len(chunk["t_s"])
+    if cols is None:
+        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run)")
     return n
 
 
@@ -91,70 +115,104 @@ def plot_channel(name: str) -> bool:
         name.endswith((".pressure_pa", ".setpoint_pa", ".command_v"))
 
 
+def plot_data(data: dict, decimated: dict | None = None) -> dict:
+    """What :func:`plot_runs` draws of one run, from its channels as read back (and its
+    decimated record, if any: each bin's min and max): the chambers, each drawn channel's
+    :func:`envelope` (SI units), whether it has a finite value, the range of each chamber's
+    pressure and setpoint while controlled (the zoom), and the vent (first and last time).
+    ``rtctl.analysis.live`` keeps the same while a run goes."""
+    t, state = data["t_s"], data["state"]
+    cols = [c for c in data if plot_channel(c) and c not in ("t_s", "state")]
+    lines, finite = {}, {}
+    dec = decimated if decimated and len(decimated.get("rows", ())) else None
+    for c in cols:
+        lines[c] = envelope(t, data[c])
+        finite[c] = bool(np.isfinite(data[c]).any())
+        if dec is not None and f"{c}.min" in dec:          # after the rows kept, the bins' min and max
+            tb = np.repeat(dec["t_s.min"], 2)
+            yb = np.column_stack([dec[f"{c}.min"], dec[f"{c}.max"]]).ravel()
+            lines[c] = (np.concatenate([lines[c][0], tb]), np.concatenate([lines[c][1], yb]))
+            finite[c] = finite[c] or bool(np.isfinite(yb).any())
+    ctl = controlled(state)
+    zoom = {}
+    for c in _chambers(data):
+        both = np.concatenate([data[f"{c}.pressure_pa"][ctl], data[f"{c}.setpoint_pa"][ctl]])
+        both = both[np.isfinite(both)]
+        zoom[c] = (float(both.min()), float(both.max())) if len(both) else None
+    vent = np.nonzero(ending(state))[0]
+    t_end = float(t[-1]) if len(t) else None
+    if dec is not None:
+        t_end = float(dec["t_s.max"][-1])
+        vent_bins = np.nonzero(ending(dec["state.max"]))[0]
+        if not len(vent) and len(vent_bins):
+            return {"chambers": _chambers(data), "lines": lines, "finite": finite, "zoom": zoom,
+                    "vent": (float(dec["t_s.min"][vent_bins[0]]), t_end)}
+    return {"chambers": _chambers(data), "lines": lines, "finite": finite, "zoom": zoom,
+            "vent": (float(t[vent[0]]), t_end) if len(vent) else None}
+
+
 def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0,
               loaded: Sequence[tuple[dict, dict]] | None = None) -> Path:
     """Setpoint and pressure per chamber, valve commands and tick latency, runs overlaid.
     A long run is drawn from its :func:`envelope` (a bounded number of points per line).
-    ``loaded``: each run's (summary, data) already in memory (at least the :func:`plot_channel` ones),
-    instead of reading them again."""
+    ``loaded``: each run's (summary, :func:`plot_data`) already made (the stop of a run:
+    ``rtctl.analysis.live``), instead of reading the runs."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     if loaded is not None:
-        loaded = [(Path(r), summary, data) for r, (summary, data) in zip(runs, loaded)]
+        loaded = [(Path(r), summary, pd) for r, (summary, pd) in zip(runs, loaded)]
     else:
-        loaded = [(Path(r), *load_run(r, plot_channel)) for r in runs]
-    chambers = _chambers(loaded[0][2])
+        loaded = []
+        for r in runs:
+            summary, data = load_run(r, plot_channel)
+            loaded.append((Path(r), summary, plot_data(data, read_run_decimated(r) if Path(r).is_dir() else None)))
+    chambers = loaded[0][2]["chambers"]
     # a run on the strut: its stroke, and the outer loop's force, in a panel each
-    strut = [c for c in ("stroke_m", "force_n") if any(c in d and np.isfinite(d[c]).any() for _, _, d in loaded)]
+    strut = [c for c in ("stroke_m", "force_n") if any(pd["finite"].get(c) for _, _, pd in loaded)]
     nrows = len(chambers) + 2 + len(strut)
     fig, axes = plt.subplots(nrows, 1, figsize=(10, 2.4 * nrows), sharex=True, squeeze=False)
     axes = axes[:, 0]
     extra = dict(zip(strut, axes[len(chambers): len(chambers) + len(strut)]))   # before commands and latency
-    for k, (path, summary, d) in enumerate(loaded):
+    gauge = lambda line: (line[0], (line[1] - p_atm) / KGF_CM2)
+    for k, (path, summary, pd) in enumerate(loaded):
         label = summary.get("experiment", path.name) if len(loaded) > 1 else None
-        t = d["t_s"]
+        lines = pd["lines"]
         color = f"C{k}"
         for ax, c in zip(axes, chambers):
-            ax.plot(*envelope(t, (d[f"{c}.pressure_pa"] - p_atm) / KGF_CM2), color=color, lw=1.0,
+            ax.plot(*gauge(lines[f"{c}.pressure_pa"]), color=color, lw=1.0,
                     label=f"{label}: pressure" if label else "pressure")
-            ax.plot(*envelope(t, (d[f"{c}.setpoint_pa"] - p_atm) / KGF_CM2), color=color if label else "k", lw=0.8,
+            ax.plot(*gauge(lines[f"{c}.setpoint_pa"]), color=color if label else "k", lw=0.8,
                     ls="--", label=f"{label}: setpoint" if label else "setpoint")
             ax.set_ylabel(f"{c}\nkgf/cm² gauge")
         for col, ax in extra.items():
-            if col in d:
+            if col in lines:
                 scale, unit = (1e3, "stroke\nmm") if col == "stroke_m" else (1.0, "outer loop's\nforce, N")
-                ax.plot(*envelope(t, d[col] * scale), lw=0.8, color=color, label=label)
+                ax.plot(lines[col][0], lines[col][1] * scale, lw=0.8, color=color, label=label)
                 ax.set_ylabel(unit)
         ax = axes[-2]
         for j, c in enumerate(chambers):
-            ax.plot(*envelope(t, d[f"{c}.command_v"]), lw=0.8, color=color, ls=["-", ":", "-.", "--"][j % 4],
+            ax.plot(*lines[f"{c}.command_v"], lw=0.8, color=color, ls=["-", ":", "-.", "--"][j % 4],
                     label=f"{label + ': ' if label else ''}{c}")
         ax.set_ylabel("valve command\nV")
         ax = axes[-1]
-        lat = d["latency_us"]
-        if np.isfinite(lat).any():
-            ax.plot(*envelope(t, lat), lw=0.5, color=color, label=label)
+        if pd["finite"].get("latency_us"):
+            ax.plot(*lines["latency_us"], lw=0.5, color=color, label=label)
         else:
             ax.text(0.5, 0.5, "simulated time (--fast): no wake latency", transform=ax.transAxes,
                     ha="center", va="center")
         ax.set_ylabel("wake latency\nus")
-        ctl = controlled(d["state"])
-        if ctl.any():  # zoom on the controlled part; the vent's fall to atmosphere would hide it
-            for ax, c in zip(axes, chambers):
-                both = np.concatenate([d[f"{c}.pressure_pa"][ctl], d[f"{c}.setpoint_pa"][ctl]])
-                both = (both[np.isfinite(both)] - p_atm) / KGF_CM2
-                if len(both):
-                    lo, hi = both.min(), both.max()
-                    pad = max(0.05, 0.1 * (hi - lo))
-                    y0, y1 = ax.get_ylim() if k else (np.inf, -np.inf)
-                    ax.set_ylim(min(y0, lo - pad), max(y1, hi + pad))
-        vent = np.nonzero(ending(d["state"]))[0]
-        if len(vent):
+        for ax, c in zip(axes, chambers):   # zoom on the controlled part; the vent's fall to atmosphere would hide it
+            if pd["zoom"].get(c) is not None:
+                lo, hi = ((v - p_atm) / KGF_CM2 for v in pd["zoom"][c])
+                pad = max(0.05, 0.1 * (hi - lo))
+                y0, y1 = ax.get_ylim() if k else (np.inf, -np.inf)
+                ax.set_ylim(min(y0, lo - pad), max(y1, hi + pad))
+        if pd["vent"] is not None:
             for a in axes:
-                a.axvspan(t[vent[0]], t[-1], color="0.9", zorder=0)
+                a.axvspan(*pd["vent"], color="0.9", zorder=0)
     for a in axes:
         a.grid(True, lw=0.3)
         if a.get_legend_handles_labels()[0]:
@@ -176,4 +234,9 @@ def export_main(run: str, file: str | None) -> int:
         with open(file, "w", newline="", encoding="utf-8") as fh:
             n = export_csv(run, fh)
         print(f"{n} rows written to {file}", file=sys.stderr)
+    dec = (_summary_of(Path(run)).get("recording") or {}).get("decimated")
+    if dec:   # what the CSV does not hold: the bins kept once the disk ran low
+        print(f"rtctl: {run}: from tick {dec['since_tick']} on, the run kept a decimated record ({dec['bins']} bins, "
+              f"{dec['rows']} rows): not in this CSV; it is the group '{DECIMATED}' of its TDMS files",
+              file=sys.stderr)
     return 0

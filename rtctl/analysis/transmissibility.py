@@ -35,8 +35,9 @@ from rtctl.analysis.report import load_run
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
 
-__all__ = ["h1", "demodulate", "segment_length", "estimate", "summary_block", "transmissibility_json",
-           "format_table", "plot", "transmissibility_main"]
+__all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", "summary_block", "block_of",
+           "window_rule", "tone_windows", "payload_signal", "NotEstimated", "transmissibility_json", "format_table",
+           "plot", "transmissibility_main"]
 
 # Skipped after the excitation fades in, and at each tone's start: the strut's own transient
 # (1 / (zeta w_n) is 1-2 s at f_n 2 Hz, zeta 0.05-0.08) dies out first.
@@ -67,18 +68,21 @@ def _tones(ex: dict) -> list[tuple[float, float, float]]:
             for t in tone_schedule(freqs, ex["dwell_s"], ex.get("ramp_s", 0.5), ex.get("start_s", 0.0))]
 
 
-def _window(ex: dict | None, t: np.ndarray) -> tuple[float, float]:
-    """The part of the run to analyse: the excitation's steady part, else the whole run. For a
-    sine or stepped sine the whole excitation (each tone then skips its own settling)."""
+def window_rule(ex: dict | None, t_first: float) -> tuple[float, float, float]:
+    """The part of the run to analyse, as ``(start, end, lag)``: from ``start`` to ``end``
+    (inf: the run's end) and at least ``lag`` before the last sample. The excitation's steady
+    part, else the whole run after the settling; for a sine or stepped sine the whole
+    excitation (each tone then skips its own settling). ``t_first``: the first sample's time."""
     if ex is None or ex["kind"] == "still":
-        return float(t[0]) + SETTLE_S, float(t[-1])
+        return t_first + SETTLE_S, math.inf, 0.0
     if ex["kind"] in ("sine", "stepped_sine"):
         tones = _tones(ex)
-        return tones[0][1], min(tones[-1][2], float(t[-1]))
+        return tones[0][1], tones[-1][2], 0.0
     start, ramp = ex.get("start_s", 0.0), ex.get("ramp_s", 0.0)
     dur = ex.get("duration_s")
-    end = start + dur if dur is not None else float(t[-1])
-    return start + ramp + SETTLE_S, min(end - ramp, float(t[-1]))
+    if dur is None:                          # it fades out over the last ramp_s of the run
+        return start + ramp + SETTLE_S, math.inf, ramp
+    return start + ramp + SETTLE_S, start + dur - ramp, 0.0
 
 
 def _band(ex: dict | None, fs: float) -> tuple[float, float]:
@@ -143,77 +147,123 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
     """
     run = Path(run)
     _, data = load_run(run)
-    if "base_accel_m_s2" not in data:
-        raise ConfigError(run, "", "no base acceleration recorded (base_accel): the transmissibility needs it")
-    if "payload_accel_m_s2" in data:
-        y_name, velocity = "payload_accel_m_s2", False
-    elif "payload_velocity_m_s" in data:
-        y_name, velocity = "payload_velocity_m_s", True
-    else:
-        raise ConfigError(run, "", "no payload sensor recorded (payload_accel or payload_velocity)")
-    t = data["t_s"]
-    keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
-    if keep.sum() < 100:
-        raise ConfigError(run, "", "fewer than 100 controlled rows with finite base and payload readings")
-    t, x, y = t[keep], data["base_accel_m_s2"][keep], data[y_name][keep]
-    ex = _excitation(run)
-    t0, t1 = _window(ex, t)
-    dt = float(np.median(np.diff(t)))
+    try:
+        y_name, velocity = payload_signal(data)
+        t = data["t_s"]
+        keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
+        return estimate_arrays(t[keep], data["base_accel_m_s2"][keep], data[y_name][keep], y_name, _excitation(run),
+                               resolution_hz=resolution_hz, band_hz=band_hz, run=str(run))
+    except NotEstimated as exc:
+        raise ConfigError(run, "", str(exc)) from None
+
+
+class NotEstimated(Exception):
+    """What a run lacks for the estimate (one line, without the run's name)."""
+
+
+def payload_signal(channels) -> tuple[str, bool]:
+    """The payload's channel among ``channels`` (its accelerometer, else the geophone) and
+    whether it is a velocity. Raises NotEstimated without a base or payload sensor."""
+    if "base_accel_m_s2" not in channels:
+        raise NotEstimated("no base acceleration recorded (base_accel): the transmissibility needs it")
+    if "payload_accel_m_s2" in channels:
+        return "payload_accel_m_s2", False
+    if "payload_velocity_m_s" in channels:
+        return "payload_velocity_m_s", True
+    raise NotEstimated("no payload sensor recorded (payload_accel or payload_velocity)")
+
+
+def estimate_arrays(t: np.ndarray, x: np.ndarray, y: np.ndarray, y_name: str, ex: dict | None, *,
+                    resolution_hz: float | None = None, band_hz: tuple[float, float] | None = None,
+                    run: str = "", h1=h1, t_first: float | None = None, dt: float | None = None) -> dict:
+    """:func:`estimate` of the controlled rows with finite readings: time ``t``, base ``x``,
+    payload ``y`` (of channel ``y_name``), the run's excitation ``ex``. ``h1``: the H1
+    estimator (``rtctl.analysis.spectra.h1``, numpy, for the recorder's writer); ``t_first``
+    and ``dt``: the first row's time and the time step, when ``t`` holds only the rows from
+    the window on (``rtctl.analysis.live``). Raises NotEstimated (or ConfigError, for a
+    --resolution that cannot be met)."""
+    velocity = y_name.endswith("_m_s")
+    if len(t) < 100:
+        raise NotEstimated("fewer than 100 controlled rows with finite base and payload readings")
+    t_first = float(t[0]) if t_first is None else t_first
+    start, end, lag = window_rule(ex, t_first)
+    t0, t1 = start, min(end, float(t[-1]) - lag)
+    dt = float(np.median(np.diff(t))) if dt is None else dt
     fs = 1.0 / dt
-    grid = np.arange(max(t0, t[0]), min(t1, t[-1]), dt)
+    grid = np.arange(max(t0, t_first), min(t1, t[-1]), dt)
     if len(grid) < int(4 * fs):
-        raise ConfigError(run, "", f"the excited part of the run ({t0:.1f} .. {t1:.1f} s) is shorter than 4 s")
+        raise NotEstimated(f"the excited part of the run ({t0:.1f} .. {t1:.1f} s) is shorter than 4 s")
     xs, ys = np.interp(grid, t, x), np.interp(grid, t, y)
     lo, hi = band_hz or _band(ex, fs)
-    out = {"run": str(run), "kind": ex["kind"] if ex else "unknown", "payload_signal": y_name,
+    out = {"run": run, "kind": ex["kind"] if ex else "unknown", "payload_signal": y_name,
            "window_s": [float(grid[0]), float(grid[-1])], "fs_hz": fs, "band_hz": [lo, hi], "base": xs, "payload": ys}
     if ex is not None and ex["kind"] in ("sine", "stepped_sine"):
-        freqs, T, coh, amp = [], [], [], []
-        for f, a, b in _tones(ex):
-            a = a + min(max(SETTLE_S, 3.0 / f), 0.5 * (b - a))      # after the strut's transient
+        fits = []
+        for f, a, b in tone_windows(ex):
             m = (grid >= a) & (grid < b)
-            got = demodulate(grid[m], xs[m], ys[m], f) if m.sum() else None
-            if got is not None:
-                freqs.append(f)
-                T.append(got[0])
-                coh.append(got[1])
-                amp.append(got[2])
-        if not freqs:
-            raise ConfigError(run, "", "no tone of the sine excitation lasted two cycles after settling")
-        out.update(method="demodulation", frequency_hz=np.array(freqs), T=np.array(T), coherence=np.array(coh),
-                   tone_base=np.array(amp))
-        out["band_hz"] = [min(freqs), max(freqs)] if band_hz is None else list(band_hz)
+            fits.append((f, demodulate(grid[m], xs[m], ys[m], f) if m.sum() else None))
+        out.update(tones_result(fits, band_hz))
     else:
         nper = segment_length(len(grid), fs, resolution_hz)
         if resolution_hz and len(grid) < 2 * nper:     # one segment: a coherence of 1, whatever the data
             raise ConfigError("rtctl transmissibility", "--resolution",
                               f"{resolution_hz:g} Hz needs {2 * nper / fs:.0f} s of excitation for two averages; "
                               f"{run} has {len(grid) / fs:.0f} s: give at least {2 * fs / len(grid):.3g} Hz")
-        f, T, coh = h1(xs, ys, fs, nper)
-        sel = (f >= lo) & (f <= hi)
-        if not sel.any():
-            raise ConfigError(run, "", f"no frequency of the estimate ({fs / nper:.3g} Hz apart) inside "
-                                       f"{lo:g} .. {hi:g} Hz; give a finer --resolution")
-        out.update(method="H1", frequency_hz=f[sel], T=T[sel], coherence=coh[sel], nperseg=nper)
+        out.update(h1_result(*h1(xs, ys, fs, nper), lo, hi, fs, nper))
     if velocity:
         out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
     return out
 
 
-def _predicted(run: Path, f: np.ndarray) -> np.ndarray | None:
-    """The linearised cascade's curve at ``f``; None without cascade.json or where the run's
-    chambers have no first-order model (a state-space one has no single K and T)."""
+def tone_windows(ex: dict) -> list[tuple[float, float, float]]:
+    """(frequency, from, to) of each tone's part that is demodulated: after the strut's transient."""
+    return [(f, a + min(max(SETTLE_S, 3.0 / f), 0.5 * (b - a)), b) for f, a, b in _tones(ex)]
+
+
+def tones_result(fits, band_hz=None) -> dict:
+    """The demodulation's part of an estimate from each tone's (frequency, demodulate's result)."""
+    fits = [(f, got) for f, got in fits if got is not None]
+    if not fits:
+        raise NotEstimated("no tone of the sine excitation lasted two cycles after settling")
+    freqs = [f for f, _ in fits]
+    return {"method": "demodulation", "frequency_hz": np.array(freqs), "T": np.array([g[0] for _, g in fits]),
+            "coherence": np.array([g[1] for _, g in fits]), "tone_base": np.array([g[2] for _, g in fits]),
+            "band_hz": [min(freqs), max(freqs)] if band_hz is None else list(band_hz)}
+
+
+def h1_result(f, T, coh, lo, hi, fs, nper) -> dict:
+    """The H1 part of an estimate: the frequencies inside the band ``lo .. hi`` Hz."""
+    sel = (f >= lo) & (f <= hi)
+    if not sel.any():
+        raise NotEstimated(f"no frequency of the estimate ({fs / nper:.3g} Hz apart) inside "
+                           f"{lo:g} .. {hi:g} Hz; give a finer --resolution")
+    return {"method": "H1", "frequency_hz": f[sel], "T": T[sel], "coherence": coh[sel], "nperseg": nper}
+
+
+def _cascade(run: Path) -> dict | None:
     try:
-        params = json.loads((run / "cascade.json").read_text())
+        return json.loads((run / "cascade.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _predicted(run: Path, f: np.ndarray, params: dict | None = None) -> np.ndarray | None:
+    """The linearised cascade's curve at ``f`` (of ``params``, else the run's cascade.json);
+    None without them or where the run's chambers have no first-order model (a state-space
+    one has no single K and T)."""
+    params = _cascade(run) if params is None else params
+    if params is None:
+        return None
+    try:
         T = predict(params, f)
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):
         return None
     return T if np.all(np.isfinite(T)) else None
 
 
-def _predicted_peak(run: Path, band: Sequence[float]) -> dict | None:
+def _predicted_peak(run: Path, band: Sequence[float], params: dict | None = None) -> dict | None:
     f = np.geomspace(band[0], band[1], 4000)
-    T = _predicted(run, f)
+    T = _predicted(run, f, params)
     return None if T is None else peak(f, T)
 
 
@@ -238,19 +288,28 @@ def summary_block(run: Path) -> dict:
     """The ``isolation`` block's measured part for ``summary.json``: peaks and RMS accelerations
     (in the band, from the PSD; for tones, of their fitted amplitudes)."""
     e = estimate(run)
-    band = e["band_hz"]
+    rms = None
+    if e["method"] != "demodulation":
+        velocity = e["payload_signal"].endswith("_m_s")
+        rms = (_band_rms(e["base"], e["fs_hz"], e["band_hz"], False),
+               _band_rms(e["payload"], e["fs_hz"], e["band_hz"], velocity))
+    return block_of(e, _predicted_peak(Path(run), e["band_hz"]), rms)
+
+
+def block_of(e: dict, predicted_peak: dict | None, band_rms: tuple[float, float] | None) -> dict:
+    """The ``isolation`` block's measured part from an estimate, the predicted peak and the
+    base's and payload's RMS in the band (for H1; tones: from their fitted amplitudes)."""
     if e["method"] == "demodulation":
         base_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"]) ** 2 / 2.0)))
         payload_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"] * e["T"]) ** 2 / 2.0)))
     else:
-        base_rms = _band_rms(e["base"], e["fs_hz"], band, False)
-        payload_rms = _band_rms(e["payload"], e["fs_hz"], band, e["payload_signal"].endswith("_m_s"))
-    pk, pp = peak(e["frequency_hz"], e["T"]), _predicted_peak(Path(run), band)
+        base_rms, payload_rms = band_rms
+    pk = peak(e["frequency_hz"], e["T"])
     return {"kind": e["kind"], "method": e["method"], "window_s": e["window_s"],
             "peak": {k: _number(v) for k, v in pk.items()},
-            "predicted_peak": None if pp is None else {k: _number(v) for k, v in pp.items()},
+            "predicted_peak": None if predicted_peak is None else {k: _number(v) for k, v in predicted_peak.items()},
             "base_accel_rms_m_s2": _number(base_rms), "payload_accel_rms_m_s2": _number(payload_rms),
-            "band_hz": list(band)}
+            "band_hz": list(e["band_hz"])}
 
 
 def transmissibility_json(estimates: Sequence[dict]) -> dict:

@@ -1,0 +1,564 @@
+"""The stop's analysis kept up to date while a run goes, in the recorder's writer process.
+
+A run's summary used to read the whole run back at the stop: about 17 s per hour of run at
+1 kHz, so that a service that ran for days outlived systemd's stop timeout. :class:`LiveRun`
+is the recorder's observer (``rtctl.runtime.record.Recorder``, ``observer=``): the writer
+process hands it every block of rows as it passes (full-rate, whether the file keeps every
+row or a decimated record), and at the close it returns what the stop needs, at a cost that
+does not grow with the run:
+
+- ``chambers``: summary.json's tracking metrics (``rtctl.analysis.metrics``). A setpoint
+  segment is kept while it lasts and measured by ``segment_metrics`` itself when the first
+  row after it comes (the same numbers as the read-back); the whole run's figures are sums.
+  A segment too long to keep (more than ``keep_bytes`` over the chambers), and the cascade's
+  one segment once it is, are measured as they pass (:class:`_Streamed`): RMS, IAE and
+  steady-state error (from the mean error of time bins, the last partly counted); their
+  overshoot and settling are not (``note`` says so);
+- ``plot``: what ``rtctl.analysis.report.plot_runs`` draws (``plot_data``), each line's
+  min/max envelope in buckets of equal rows, doubled in size as the run grows;
+- ``transmissibility``: the isolation block (``rtctl.analysis.transmissibility``): the rows
+  are kept for up to ``tf_keep_rows`` (35 min at 1 kHz) and estimated as the read-back
+  does; past that, the H1 spectra and the tones' fits are summed as the rows pass
+  (``rtctl.analysis.spectra``), on the grid, segments and windows of the read-back.
+
+Where the incremental result is the read-back's and where it is not (``tests/test_live.py``):
+kept segments and kept transmissibility rows give the same numbers (the H1 and band RMS in
+numpy instead of scipy: equal to 1e-12); the whole run's sums differ in the order of
+addition (1e-12); a median of time steps past ``dt_keep`` values comes from a histogram (the
+mean of the median's bin, 1e-4 of a period); a streamed segment's steady-state error counts
+the bin the tail starts in by its time share; a streamed H1 uses the time step measured
+over its first ``tf_keep_rows`` rows, so that on a clock that jitters its grid can end a
+segment apart from the read-back's.
+
+Not real-time: the writer process, off the loop. numpy only (no scipy).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from rtctl.analysis import spectra
+from rtctl.analysis.metrics import cascade_bounds, chamber_figures, segment_metrics
+from rtctl.analysis.report import PLOT_POINTS, plot_channel
+from rtctl.analysis.transmissibility import (NotEstimated, _band, _predicted_peak, block_of, estimate_arrays,
+                                             h1_result, payload_signal, segment_length, tone_windows, tones_result,
+                                             window_rule)
+from rtctl.errors import ConfigError
+from rtctl.runtime.record import controlled, ending
+
+__all__ = ["LiveRun"]
+
+KEEP_BYTES = 256e6            # the setpoint segments kept at once, all chambers
+TF_KEEP_ROWS = 1 << 21        # rows the transmissibility keeps before it sums as they pass
+DT_KEEP = 1 << 20             # time steps kept for an exact median
+BINS = 1 << 14                # time bins of a streamed segment's errors
+
+
+class LiveRun:
+    """The recorder's observer for ``rtctl run`` (see the module docstring).
+
+    Parameters
+    ----------
+    columns : the recorded columns, in order (``Recorder.columns``)
+    bounds : per chamber its profile's segments (start s, end s, kind, start Pa), or None for
+        the cascade's setpoints; {} for no tracking metrics (an open-loop run)
+    preview_s : per chamber the setpoint preview of its profile (``chamber_metrics``)
+    period_s : the loop period
+    transmissibility : estimate the isolation block (a run on the strut)
+    excitation : the experiment's ``excitation`` as resolved (``resolved.json``), or None
+    cascade : the run's ``cascade.json`` parameters (the predicted peak), or None
+    """
+
+    def __init__(self, columns: Sequence[str], *, bounds: dict, preview_s: dict, period_s: float,
+                 transmissibility: bool = False, excitation: dict | None = None, cascade: dict | None = None,
+                 keep_bytes: float = KEEP_BYTES, tf_keep_rows: int = TF_KEEP_ROWS, dt_keep: int = DT_KEEP) -> None:
+        idx = {c: i for i, c in enumerate(columns)}
+        self.metrics = _Metrics(idx, bounds, preview_s, period_s, keep_bytes, dt_keep) if bounds else None
+        self.plot = _Plot(columns)
+        self.tf = _Transmissibility(idx, excitation, cascade, tf_keep_rows) if transmissibility else None
+
+    def feed(self, rows: np.ndarray) -> None:
+        """One block of rows (ticks x columns), in order."""
+        ctl = controlled(rows[:, 2])
+        self.plot.feed(rows, ctl)
+        if self.metrics is not None and ctl.any():
+            self.metrics.feed(rows[ctl])
+        if self.tf is not None:
+            self.tf.feed(rows, ctl)
+
+    def finish(self) -> dict:
+        """{"chambers": summary.json's, "plot": ``plot_data``'s dict, "transmissibility":
+        {"block": the isolation block's measured part} or {"error": why not}, or None}."""
+        return {"chambers": self.metrics.finish() if self.metrics is not None else {},
+                "plot": self.plot.finish(),
+                "transmissibility": self.tf.finish() if self.tf is not None else None}
+
+
+# --------------------------------------------------------------------------- helpers
+class _Buckets:
+    """Rows gathered into at most ``capacity`` buckets of ``size`` rows each (the last one
+    filling), ``size`` doubled by merging neighbours whenever all are full: per bucket its
+    first and last time, its row count, and per value column a min, max or sum."""
+
+    _OPS = {"min": (np.fmin, np.nan), "max": (np.fmax, np.nan), "sum": (np.add, 0.0)}
+
+    def __init__(self, capacity: int, ops: Sequence[str]) -> None:
+        self.cap, self.size, self.nb, self.fill = int(capacity), 1, 0, 0
+        self.ufuncs = [self._OPS[o][0] for o in ops]
+        self.identity = np.array([self._OPS[o][1] for o in ops])
+        self.acc = np.empty((self.cap, len(ops)))
+        self.t_first = np.empty(self.cap)
+        self.t_last = np.empty(self.cap)
+        self.count = np.zeros(self.cap, np.int64)
+
+    def _reduce(self, v: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        return np.column_stack([f.reduceat(v[:, j], starts) for j, f in enumerate(self.ufuncs)])
+
+    def _combine(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.column_stack([f(a[:, j], b[:, j]) for j, f in enumerate(self.ufuncs)])
+
+    def push(self, t: np.ndarray, v: np.ndarray) -> None:
+        n, i = len(t), 0
+        if not n:
+            return
+        if self.nb and self.fill < self.size:                  # top up the open bucket
+            k = min(self.size - self.fill, n)
+            b = self.nb - 1
+            self.acc[b: b + 1] = self._combine(self.acc[b: b + 1], self._reduce(v[:k], np.array([0])))
+            self.t_last[b], self.count[b] = t[k - 1], self.count[b] + k
+            self.fill += k
+            i = k
+        while i < n:
+            if self.nb == self.cap:
+                self._merge()
+            m = min(self.cap - self.nb, -(-(n - i) // self.size))
+            starts = np.arange(m) * self.size
+            end = min(n, i + m * self.size)
+            b = slice(self.nb, self.nb + m)
+            self.acc[b] = self._reduce(v[i:end], starts)
+            self.t_first[b] = t[i + starts]
+            self.t_last[b] = t[np.minimum(i + starts + self.size, end) - 1]
+            self.count[b] = np.minimum(starts + self.size, end - i) - starts
+            self.nb += m
+            self.fill = int(self.count[self.nb - 1])
+            i = end
+
+    def _merge(self) -> None:
+        """Neighbours into one (all buckets are full here): half as many, twice the size."""
+        h = self.cap // 2
+        self.acc[:h] = self._combine(self.acc[0:self.cap:2], self.acc[1:self.cap:2])
+        self.t_first[:h] = self.t_first[0:self.cap:2]
+        self.t_last[:h] = self.t_last[1:self.cap:2]
+        self.count[:h] = self.count[0:self.cap:2] + self.count[1:self.cap:2]
+        self.nb, self.size = h, self.size * 2
+        self.fill = self.size
+
+
+class _Median:
+    """The median of values pushed: exact (``np.median``) up to ``keep`` of them, then from a
+    histogram over 0 .. 4x the median so far (the mean of the values in the median's bin)."""
+
+    def __init__(self, keep: int) -> None:
+        self.keep, self.kept, self.n = keep, [], 0
+        self.hist = None
+
+    def push(self, v: np.ndarray) -> None:
+        if not len(v):
+            return
+        self.n += len(v)
+        if self.hist is None:
+            self.kept.append(v.copy())
+            if self.n > self.keep:
+                values = np.concatenate(self.kept)
+                self.kept = []
+                top = 4.0 * float(np.median(values)) or 1.0
+                self.edges = np.linspace(0.0, top, (1 << 16) + 1)   # 2^16 bins, and one each side
+                self.hist = [np.zeros((1 << 16) + 2, np.int64), np.zeros((1 << 16) + 2)]
+                self.n -= len(values)
+                self.push(values)
+            return
+        j = np.searchsorted(self.edges, v, side="right")       # 0: below, len(edges): above
+        self.hist[0] += np.bincount(j, minlength=len(self.hist[0]))[: len(self.hist[0])]
+        self.hist[1] += np.bincount(j, weights=v, minlength=len(self.hist[1]))[: len(self.hist[1])]
+
+    def median(self) -> float:
+        if self.hist is None:
+            return float(np.median(np.concatenate(self.kept))) if self.kept else 0.0
+        counts, sums = self.hist
+        c = np.cumsum(counts)
+        lo, hi = np.searchsorted(c, (self.n - 1) // 2, side="right"), np.searchsorted(c, self.n // 2, side="right")
+        return 0.5 * (sums[lo] / counts[lo] + sums[hi] / counts[hi])
+
+
+# --------------------------------------------------------------------------- metrics
+class _Metrics:
+    """summary.json's ``chambers`` (``rtctl.analysis.metrics.run_metrics``) as the rows pass."""
+
+    def __init__(self, idx: dict, bounds: dict, preview_s: dict, period_s: float, keep_bytes: float,
+                 dt_keep: int) -> None:
+        self.names = list(bounds)
+        self.cols = [(idx[f"{n}.setpoint_pa"], idx[f"{n}.pressure_pa"]) for n in self.names]
+        keep_rows = max(1, int(keep_bytes / (24 * len(self.names))))
+        self.segments = [_Segments(bounds[n], preview_s[n], keep_rows, dt_keep) for n in self.names]
+        self.whole = np.zeros((len(self.names), 3))            # per chamber: finite rows, sum e^2, sum |e|
+        self.peak = np.full(len(self.names), np.nan)
+        self.dt = _Median(dt_keep)
+        self.rows, self.t_last = 0, None
+
+    def feed(self, rows: np.ndarray) -> None:
+        t = rows[:, 0]
+        self.dt.push(np.diff(t if self.t_last is None else np.concatenate([[self.t_last], t])))
+        for i, (isp, ip) in enumerate(self.cols):
+            sp, p = rows[:, isp], rows[:, ip]
+            fin = np.isfinite(p)
+            e = (sp - p)[fin]
+            self.whole[i] += (len(e), float(np.sum(e * e)), float(np.sum(np.abs(e))))
+            if fin.any():
+                self.peak[i] = np.fmax(self.peak[i], np.max(p[fin]))
+            self.segments[i].push(t, sp, p)
+        self.rows += len(t)
+        self.t_last = float(t[-1])
+
+    def finish(self) -> dict:
+        if self.rows <= 1:
+            return {}
+        dt = self.dt.median()
+        out = {}
+        for i, n in enumerate(self.names):
+            count, e2, ae = self.whole[i]
+            out[n] = chamber_figures(self.segments[i].finish(self.t_last),
+                                     float(np.sqrt(e2 / count)) if count else None,
+                                     float(ae * dt) if count else None,
+                                     float(self.peak[i]) if np.isfinite(self.peak[i]) else None)
+        return out
+
+
+class _Segments:
+    """One chamber's setpoint segments as the rows come: each kept until a row after its end
+    (then ``segment_metrics`` of it), or streamed past ``keep_rows``."""
+
+    def __init__(self, bounds: list | None, preview_s: float, keep_rows: int, dt_keep: int) -> None:
+        self.bounds, self.preview_s, self.keep_rows, self.dt_keep = bounds, preview_s, keep_rows, dt_keep
+        self.done: dict[int, dict] = {}
+        self.kept: dict[int, list] = {}
+        self.streamed: dict[int, _Streamed] = {}
+        self.j = 0                                              # the first segment not measured yet
+
+    def _preview(self, j: int, last: bool) -> float:
+        return 0.0 if last or j == len(self.bounds) - 1 else self.preview_s
+
+    def push(self, t: np.ndarray, sp: np.ndarray, p: np.ndarray) -> None:
+        if self.bounds is None:
+            self.bounds = cascade_bounds(float(sp[0]))
+        j = self.j
+        while j < len(self.bounds) and self.bounds[j][0] <= t[-1]:
+            t0, t1 = self.bounds[j][:2]
+            i0, i1 = np.searchsorted(t, (t0, t1))
+            if i1 > i0:
+                self._add(j, t[i0:i1], sp[i0:i1], p[i0:i1])
+            j += 1
+        while self.j < len(self.bounds) and self.bounds[self.j][1] < t[-1]:   # a row after its end: measured
+            self.done[self.j] = self._measure(self.j, self.bounds[self.j][1], last=False)
+            self.j += 1
+
+    def _add(self, j: int, t, sp, p) -> None:
+        if j in self.streamed:
+            self.streamed[j].push(t, sp, p)
+            return
+        parts = self.kept.setdefault(j, [])
+        parts.append((t.copy(), sp.copy(), p.copy()))
+        if sum(len(x[0]) for x in parts) > self.keep_rows:        # too long to keep: measured as it passes
+            t0, t1, kind, start = self.bounds[j]
+            s = self.streamed[j] = _Streamed(t0, t1, kind, self.dt_keep)
+            for part in self.kept.pop(j):
+                s.push(*part)
+
+    def _measure(self, j: int, t1: float, last: bool) -> dict:
+        t0, _, kind, start = self.bounds[j]
+        preview = self._preview(j, last)
+        if j in self.streamed:
+            return self.streamed.pop(j).result(t1, preview, cut=last and t1 < self.bounds[j][1])
+        parts = self.kept.pop(j, [])
+        t, sp, p = (np.concatenate([x[k] for x in parts]) if parts else np.empty(0) for k in range(3))
+        return segment_metrics(t, sp, p, t0, t1, kind, start, preview_s=preview)
+
+    def finish(self, end_s: float) -> list[dict]:
+        """Every segment begun before the run's last row ``end_s``, as ``chamber_metrics`` lists them."""
+        segs = []
+        for j, (t0, t1, kind, start) in enumerate(self.bounds or ()):
+            if t0 >= end_s:
+                break
+            if j not in self.done:
+                last = j == len(self.bounds) - 1 or t1 >= end_s
+                self.done[j] = self._measure(j, min(t1, end_s), last)
+            segs.append(self.done[j])
+        return segs
+
+
+class _Streamed:
+    """``segment_metrics`` of a segment too long to keep, as its rows pass: RMS and IAE from
+    sums, the steady-state error from time bins of the errors. The last row is held back: a
+    segment the run's end cuts short does not count its last row (as ``segment_metrics``)."""
+
+    def __init__(self, t0: float, t1: float, kind: str, dt_keep: int) -> None:
+        self.t0, self.t1, self.kind = t0, t1, kind
+        self.n, self.e2, self.ae = 0, 0.0, 0.0
+        self.dt = _Median(dt_keep)
+        self.bins = _Buckets(BINS, ("sum",))
+        self.t_prev = None                  # the last finite row's time
+        self.held = None                    # the row held back
+
+    def push(self, t, sp, p) -> None:
+        if self.held is not None:
+            t, sp, p = (np.concatenate([[h], x]) for h, x in zip(self.held, (t, sp, p)))
+        self.held = (t[-1], sp[-1], p[-1])
+        self._count(t[:-1], sp[:-1], p[:-1])
+
+    def _count(self, t, sp, p) -> None:
+        m = np.isfinite(p)
+        ts, e = t[m], (sp - p)[m]
+        if not len(ts):
+            return
+        self.dt.push(np.diff(ts if self.t_prev is None else np.concatenate([[self.t_prev], ts])))
+        self.t_prev = float(ts[-1])
+        self.n += len(e)
+        self.e2 += float(np.sum(e * e))
+        self.ae += float(np.sum(np.abs(e)))
+        self.bins.push(ts, e[:, None])
+
+    def result(self, t1: float, preview_s: float, cut: bool) -> dict:
+        if self.held is not None and not cut:
+            self._count(*(np.array([h]) for h in self.held))
+        out = {"kind": self.kind, "t0_s": float(self.t0), "t1_s": float(t1), "overshoot_pct": None,
+               "settling_time_s": None, "steady_state_error_pa": None, "rms_error_pa": None, "iae_pa_s": None}
+        if self.n < 2:
+            return out
+        out["rms_error_pa"] = math.sqrt(self.e2 / self.n)
+        out["iae_pa_s"] = self.ae * self.dt.median()
+        b = self.bins
+        k = slice(0, b.nb)
+        own_end = max(t1 - preview_s, self.t0 + 0.5 * (t1 - self.t0))
+        first, last = b.t_first[0], min(own_end, self.t_prev)
+        out["steady_state_error_pa"] = _bin_mean(b.t_first[k], b.t_last[k], b.acc[k, 0], b.count[k],
+                                                 first + 0.8 * (last - first), own_end)
+        if self.kind in ("step", "ramp"):
+            out["note"] = "streamed (too long to keep in memory): overshoot and settling not measured"
+        return out
+
+
+def _bin_mean(t_first, t_last, sums, counts, a: float, b: float) -> float | None:
+    """The mean of the values in time bins over [a, b): each bin counted by the share of its
+    time span inside (rows evenly spread within a bin)."""
+    span = np.maximum(t_last - t_first, 1e-300)
+    share = np.clip((np.minimum(t_last, b) - np.maximum(t_first, a)) / span, 0.0, 1.0)
+    share[(t_first >= a) & (t_last < b)] = 1.0
+    share[(t_last < a) | (t_first >= b)] = 0.0
+    n = float(np.sum(share * counts))
+    return float(np.sum(share * sums) / n) if n > 0 else None
+
+
+# --------------------------------------------------------------------------- the plot
+class _Plot:
+    """``plot_data`` of the run as the rows pass: each drawn channel's min/max in buckets."""
+
+    def __init__(self, columns: Sequence[str]) -> None:
+        self.cols = [c for c in columns if plot_channel(c) and c not in ("t_s", "state")]
+        self.idx = [list(columns).index(c) for c in self.cols]
+        self.chambers = [c[: -len(".pressure_pa")] for c in self.cols if c.endswith(".pressure_pa")]
+        self.zoom_idx = [(self.cols.index(f"{c}.pressure_pa"), self.cols.index(f"{c}.setpoint_pa"))
+                         for c in self.chambers]
+        k = len(self.cols)
+        self.buckets = _Buckets(PLOT_POINTS, ["min"] * k + ["max"] * k)
+        self.finite = np.zeros(k, bool)
+        self.zoom = np.full((len(self.chambers), 2), np.nan)
+        self.vent = None
+        self.t_end = None
+
+    def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
+        v = rows[:, self.idx]
+        t = rows[:, 0]
+        self.buckets.push(t, np.hstack([v, v]))
+        self.finite |= np.isfinite(v).any(axis=0)
+        if ctl.any():
+            c = v[ctl]
+            for i, (ip, isp) in enumerate(self.zoom_idx):
+                both = c[:, [ip, isp]]
+                self.zoom[i] = (np.fmin(self.zoom[i, 0], np.fmin.reduce(both, axis=None)),
+                                np.fmax(self.zoom[i, 1], np.fmax.reduce(both, axis=None)))
+        if self.vent is None:
+            e = np.nonzero(ending(rows[:, 2]))[0]
+            if len(e):
+                self.vent = float(t[e[0]])
+        self.t_end = float(t[-1])
+
+    def finish(self) -> dict:
+        """``plot_data``'s dict: with no more rows than ``PLOT_POINTS``, the rows as they are
+        (as ``envelope``); else each bucket's min and max at its first time, in at most
+        ``PLOT_POINTS / 2`` buckets."""
+        b, k = self.buckets, len(self.cols)
+        n = b.nb
+        acc, tf = b.acc[:n], b.t_first[:n]
+        if b.size == 1:
+            lines = {c: (tf.copy(), acc[:, j].copy()) for j, c in enumerate(self.cols)}
+        else:
+            if n % 2:                            # neighbours into one: at most PLOT_POINTS / 2 buckets
+                acc, tf = np.vstack([acc, acc[-1:]]), np.append(tf, tf[-1])
+            lo = np.fmin(acc[0::2, :k], acc[1::2, :k])
+            hi = np.fmax(acc[0::2, k:], acc[1::2, k:])
+            t2 = np.repeat(tf[0::2], 2)
+            lines = {c: (t2, np.column_stack([lo[:, j], hi[:, j]]).ravel()) for j, c in enumerate(self.cols)}
+        zoom = {c: None if not np.isfinite(self.zoom[i]).all() else (float(self.zoom[i, 0]), float(self.zoom[i, 1]))
+                for i, c in enumerate(self.chambers)}
+        return {"chambers": self.chambers, "lines": lines, "finite": dict(zip(self.cols, map(bool, self.finite))),
+                "zoom": zoom, "vent": None if self.vent is None else (self.vent, self.t_end),
+                "bucket_rows": 2 * b.size if b.size > 1 else 1}
+
+
+# --------------------------------------------------------------------------- the transmissibility
+class _Transmissibility:
+    """The isolation block's measured part as the rows pass: the controlled rows with finite
+    base and payload readings kept up to ``keep_rows`` (then ``estimate_arrays``, as the
+    read-back), past that summed on the read-back's grid (:class:`_Gridded`)."""
+
+    def __init__(self, idx: dict, ex: dict | None, cascade: dict | None, keep_rows: int) -> None:
+        self.ex, self.cascade, self.keep_rows = ex, cascade, keep_rows
+        try:
+            self.y_name, self.velocity = payload_signal(idx)
+            self.error = None
+            self.ix, self.iy = idx["base_accel_m_s2"], idx[self.y_name]
+        except NotEstimated as exc:
+            self.error = str(exc)
+        self.kept: list = []
+        self.n = 0
+        self.t_first = self.dt = None
+        self.grid: _Gridded | None = None
+
+    def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
+        if self.error is not None:
+            return
+        x, y = rows[:, self.ix], rows[:, self.iy]
+        keep = ctl & np.isfinite(x) & np.isfinite(y)
+        if not keep.any():
+            return
+        t, x, y = rows[keep, 0], x[keep], y[keep]
+        if self.grid is not None:
+            self.grid.push(t, x, y)
+            return
+        if self.t_first is None:
+            self.t_first = float(t[0])
+        self.kept.append((t, x, y))
+        self.n += len(t)
+        if self.n > self.keep_rows:
+            self._stream()
+
+    def _stream(self) -> None:
+        """Past ``keep_rows``: from here on, summed on the grid. An H1 estimate waits until its
+        segments are the read-back's (``segment_length``: 2^15 once the grid has 4.5 times
+        that); meanwhile the rows before the window are let go."""
+        t, x, y = (np.concatenate([k[j] for k in self.kept]) for j in range(3))
+        if self.dt is None:
+            self.dt = float(np.median(np.diff(t)))
+        start, end, lag = window_rule(self.ex, self.t_first)
+        tones = self.ex is not None and self.ex["kind"] in ("sine", "stepped_sine")
+        g0 = max(start, self.t_first)
+        if not tones and (min(end, t[-1] - lag) - g0) / self.dt < 4.5 * (1 << 15):
+            i = max(0, int(np.searchsorted(t, g0)) - 1)
+            self.kept, self.n = [(t[i:], x[i:], y[i:])], len(t) - i
+            return
+        self.grid = _Gridded(self.ex, g0, end, lag, self.dt, tones)
+        self.kept = []
+        self.grid.push(t, x, y)
+
+    def finish(self) -> dict:
+        if self.error is not None:
+            return {"error": self.error}
+        try:
+            if self.grid is not None:
+                e, rms = self.grid.estimate(self.y_name)
+            else:
+                t, x, y = ((np.concatenate([k[j] for k in self.kept]) if self.kept else np.empty(0))
+                           for j in range(3))
+                e = estimate_arrays(t, x, y, self.y_name, self.ex, h1=spectra.h1, t_first=self.t_first, dt=self.dt)
+                rms = None
+                if e["method"] != "demodulation":
+                    rms = (spectra.band_rms(e["base"], e["fs_hz"], e["band_hz"], False),
+                           spectra.band_rms(e["payload"], e["fs_hz"], e["band_hz"], self.velocity))
+        except (NotEstimated, ConfigError) as exc:
+            return {"error": getattr(exc, "message", None) or str(exc)}
+        return {"block": block_of(e, _predicted_peak(None, e["band_hz"], self.cascade) if self.cascade else None,
+                                  rms)}
+
+
+class _Gridded:
+    """The estimate's grid (``np.arange(g0, stop, dt)``, the samples linearly interpolated
+    onto it, as the read-back) filled as the samples come, into the H1 and band-RMS sums or
+    the tones' fits."""
+
+    def __init__(self, ex: dict | None, g0: float, end: float, lag: float, dt: float, tones: bool) -> None:
+        self.ex, self.g0, self.end, self.lag, self.dt = ex, g0, end, lag, dt
+        self.delta = (g0 + dt) - g0                  # np.arange's own step
+        self.k = 0                                   # the next grid point
+        self.q = (np.empty(0), np.empty(0), np.empty(0))   # samples from the one before the next point
+        self.fs = 1.0 / dt
+        if tones:
+            self.tones = [(f, a, b, spectra.ToneFit(f)) for f, a, b in tone_windows(ex)]
+        else:
+            self.tones = None
+            self.nper = segment_length(1 << 30, self.fs)   # the read-back's for a grid this long: 2^15
+            self.pair = spectra.Welch(self.nper, 3 * self.nper // 4)
+            psd = min(4096, self.nper)
+            self.px, self.py = spectra.Welch(psd, psd // 2, pair=False), spectra.Welch(psd, psd // 2, pair=False)
+        self.last = None
+
+    def push(self, t, x, y) -> None:
+        qt, qx, qy = (np.concatenate([a, b]) for a, b in zip(self.q, (t, x, y)))
+        stop = min(self.end, float(qt[-1]) - self.lag)
+        count = max(0, math.ceil((stop - self.g0) / self.dt) - self.k) if stop > self.g0 else 0
+        g = self.g0 + np.arange(self.k, self.k + count) * self.delta
+        if count and self.k <= 1 <= self.k + count - 1:
+            g[1 - self.k] = self.g0 + self.dt
+        g = g[g < stop]
+        if len(g):
+            xs, ys = np.interp(g, qt, qx), np.interp(g, qt, qy)
+            self._take(g, xs, ys)
+            self.k += len(g)
+            self.last = float(g[-1])
+        nxt = self.g0 + self.k * self.delta
+        i = max(0, int(np.searchsorted(qt, nxt, side="right")) - 1)   # keep the sample before the next point
+        self.q = (qt[i:], qx[i:], qy[i:])
+
+    def _take(self, g, xs, ys) -> None:
+        if self.tones is not None:
+            for f, a, b, fit in self.tones:
+                m = (g >= a) & (g < b)
+                if m.any():
+                    fit.push(g[m], xs[m], ys[m])
+            return
+        self.pair.push(xs, ys)
+        self.px.push(xs)
+        self.py.push(ys)
+
+    def estimate(self, y_name: str) -> tuple[dict, tuple | None]:
+        """The estimate's dict (as ``estimate_arrays``'s, without the signals) and the band RMS."""
+        fs, n = self.fs, self.k
+        if n < int(4 * fs):
+            raise NotEstimated(f"the excited part of the run ({self.g0:.1f} .. {self.last or self.g0:.1f} s) is "
+                               f"shorter than 4 s")
+        lo, hi = _band(self.ex, fs)
+        out = {"kind": self.ex["kind"] if self.ex else "unknown", "payload_signal": y_name,
+               "window_s": [float(self.g0), float(self.last)], "fs_hz": fs, "band_hz": [lo, hi]}
+        rms = None
+        if self.tones is not None:
+            out.update(tones_result([(f, fit.result()) for f, _, _, fit in self.tones]))
+        else:
+            T, coh = self.pair.h1()
+            out.update(h1_result(self.pair.frequencies(fs), T, coh, lo, hi, fs, self.nper))
+            velocity = y_name.endswith("_m_s")
+            rms = (spectra.band_rms(None, fs, (lo, hi), False, welch=self.px),
+                   spectra.band_rms(None, fs, (lo, hi), velocity, welch=self.py))
+        if y_name.endswith("_m_s"):
+            out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
+        return out, rms
