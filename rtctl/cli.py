@@ -48,9 +48,23 @@ def cmd_check(args: argparse.Namespace) -> int:
             what = f"{len(e.profiles)} chamber profile(s)"
         print(f"{args.file}: experiment '{e.spec.name}' OK against rig config {e.rig.path} "
               f"({length}, {what}{', ' if extras else ''}{', '.join(extras)})")
+        print(_recording(e.rig, e.isolation is not None, args.out))
         return EXIT_OK
     print(check_file(args.file))
+    from rtctl.config import load_rig
+
+    print(_recording(load_rig(args.file), False, args.out))
     return EXIT_OK
+
+
+def _recording(cfg, outer: bool, out: str | None) -> str:
+    """The disk budget of a run on ``cfg`` (with the outer loop's force columns if ``outer``)."""
+    from rtctl.plant import io_config
+    from rtctl.run import recording_line
+    from rtctl.runtime.record import columns_for, strut_columns
+
+    columns = columns_for(list(cfg.chambers), strut_columns(io_config(cfg), True if outer else None))
+    return recording_line(cfg, columns, Path(out or "runs"))[0]
 
 
 def cmd_linearize(args: argparse.Namespace) -> int:
@@ -214,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     c.add_argument("--config", metavar="FILE", help="the rig config to check an experiment against "
                                                      "(default: the one it names, or the built-in sim)")
+    c.add_argument("--out", metavar="DIR", help="where the run would write, for the disk budget (default: runs/)")
     c.set_defaults(func=cmd_check)
 
     c = sub.add_parser("linearize", help="work point, K, T and velocity gain of each chamber")

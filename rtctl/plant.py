@@ -24,7 +24,7 @@ from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
+           "plan", "plan_isolated", "in_child", "ChildTimeout", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -114,6 +114,10 @@ def plan(cfg: RigConfig) -> dict[str, ChamberPlan]:
     return out
 
 
+#: The MPC design takes well under a second per chamber; past this, something is wrong.
+DESIGN_TIMEOUT_S = 120.0
+
+
 def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
     """:func:`plan` in a forked child process: the same result, but this process never maps scipy.
 
@@ -124,14 +128,16 @@ def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
     (ConfigError). Falls back to :func:`plan` where fork is unavailable. Not real-time:
     call before any thread starts.
     """
-    return in_child(plan, cfg, name="rtctl-design", what="the MPC design process")
+    return in_child(plan, cfg, name="rtctl-design", what="the MPC design process", timeout_s=DESIGN_TIMEOUT_S)
 
 
-def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process"):
+def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process", timeout_s: float | None = None):
     """``fn(*args)`` in a forked child process, its result back (pickled): for work that needs
     scipy, which the daemon must not map (see :func:`plan_isolated`). A ConfigError raised
-    there is raised here; anything else as RuntimeError naming ``what``. Runs ``fn`` here
-    where fork is unavailable. Not real-time: call with no other thread running."""
+    there is raised here; anything else as RuntimeError naming ``what``; a child that has not
+    answered within ``timeout_s`` is killed and :class:`ChildTimeout` (a RuntimeError) says
+    so. Runs ``fn`` here where fork is unavailable. Not real-time: call with no other thread
+    running."""
     if "fork" not in mp.get_all_start_methods():
         return fn(*args)
     ctx = mp.get_context("fork")
@@ -140,6 +146,9 @@ def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process"
     child.start()
     outbox.close()
     try:
+        if timeout_s is not None and not inbox.poll(timeout_s):
+            child.kill()
+            raise ChildTimeout(f"{what} did not finish within {timeout_s:g} s (killed)")
         kind, value = inbox.recv()
     except EOFError:
         kind, value = "died", None
@@ -151,6 +160,10 @@ def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process"
     if kind == "config":
         raise ConfigError(*value)
     raise RuntimeError(f"{what} failed: {value or f'exit status {child.exitcode}'}")
+
+
+class ChildTimeout(RuntimeError):
+    """:func:`in_child`'s child ran out of time."""
 
 
 def _child(fn, args, outbox) -> None:

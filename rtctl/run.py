@@ -96,7 +96,11 @@ def prepare(req: RunRequest) -> Prepared:
         # On simulated time nothing stops a hold but a signal: --duration bounds the run then.
         raise ConfigError(exp_path, "end", "'hold' goes on until stopped: with --fast give --duration "
                                            "(simulated time would run away), or use end: vent")
-    return Prepared(req, rig_path, exp_path, exp, exp.rig, plan_isolated(exp.rig), duration)
+    try:
+        plans = plan_isolated(exp.rig)
+    except RuntimeError as exc:          # the design's own failure, or its child out of time: one line
+        raise ConfigError(exp.rig.path, "mpc", str(exc)) from None
+    return Prepared(req, rig_path, exp_path, exp, exp.rig, plans, duration)
 
 
 def output_dir(out: str | None, name: str, marker: str, what: str = "run") -> Path:
@@ -264,6 +268,19 @@ def recording_plan(cfg: RigConfig) -> tuple[Rotation | None, float | None]:
     return rotation, None if r.min_free_gb is None else r.min_free_gb * 1e9
 
 
+def recording_line(cfg: RigConfig, columns: list[str], folder: Path) -> tuple[str, dict]:
+    """The recording as ``rtctl check`` and the start of a run say it: where the rows go and
+    how many hours the disk holding ``folder`` takes at this rate and channel count; and
+    the numbers (:func:`rtctl.runtime.record.disk_budget`)."""
+    rotation, min_free = recording_plan(cfg)
+    r = cfg.recording
+    every = " or ".join(x for x in (r.rotate_every_h and f"{r.rotate_every_h:g} h", r.rotate_mb and f"{r.rotate_mb:g} MB")
+                        if x)
+    files = DATA_FILE if rotation is None else f"data-0001.tdms, data-0002.tdms, ... (a new file every {every})"
+    budget = disk_budget(folder, columns, cfg.loop.rate_hz, block_rows(cfg), min_free)
+    return f"recording: {files}; {budget_line(budget)}", budget
+
+
 def block_rows(cfg: RigConfig) -> int:
     """Rows per recorded block (segment): 0.1 s at the loop rate."""
     return max(1, int(round(0.1 * cfg.loop.rate_hz)))
@@ -293,9 +310,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         log.events_to(None)
         raise ConfigError(run_dir / DATA_FILE, "", f"cannot create: {exc.strerror or exc}") from None
     recording = RecordingEvents(recorder, period, ev)
-    budget = disk_budget(run_dir, columns, cfg.loop.rate_hz, block_rows(cfg), min_free)
-    print(f"recording: {recorder.state()['files'][0]}" + (", rotated" if rotation else "") + f"; {budget_line(budget)}",
-          flush=True)
+    line, budget = recording_line(cfg, columns, run_dir)
+    print(line, flush=True)
     ev.info("recording", file=recorder.state()["files"][0], rotate_every_h=cfg.recording.rotate_every_h,
             rotate_mb=cfg.recording.rotate_mb, min_free_gb=cfg.recording.min_free_gb, channels=len(columns),
             bytes_per_row=round(budget["bytes_per_row"], 1), mb_per_h=round(budget["bytes_per_h"] / 1e6, 1),

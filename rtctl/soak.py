@@ -123,8 +123,10 @@ def _check_input(args) -> tuple[Path, Path]:
     if cfg.backend != "sim":
         raise SoakInputError(f"{rig}: backend: the soak runs on the sim, this config is {cfg.backend!r}")
     if args.out:
+        from rtctl.runtime.record import data_files
+
         out = Path(args.out)
-        if (out / "data.tdms").exists():
+        if data_files(out):
             raise SoakInputError(f"{out}: already holds a run (data.tdms); give another --out")
     else:
         stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
@@ -260,7 +262,7 @@ def _watch(proc: subprocess.Popen, out: Path, soak_s: float, every_s: float, rep
 
 
 def _read_results(out: Path, report: dict) -> None:
-    """summary.json and data.tdms: faults, timing and every row accounted for."""
+    """summary.json and the data files: faults, timing and every row accounted for."""
     fail = report["failures"].append
     try:
         s = json.loads((out / "summary.json").read_text())
@@ -279,12 +281,12 @@ def _read_results(out: Path, report: dict) -> None:
             fail(f"end reason {s.get('end_reason')!r}, not 'signal' (the soak's SIGTERM)")
         if s.get("rows_dropped"):
             fail(f"{s['rows_dropped']} rows dropped by the recorder")
-    tdms = out / "data.tdms"
+    tdms = out          # its data files, read as one (a rotated run's too)
     try:
-        from rtctl.runtime.record import ending, read_run_data
+        from rtctl.runtime.record import data_files, ending, read_run_data
 
-        d = read_run_data(tdms)
-        report["file_bytes"] = tdms.stat().st_size
+        d = read_run_data(tdms, ("t_s", "state").__contains__)
+        report["file_bytes"] = sum(f.stat().st_size for f in data_files(out))
         report["rows_file"] = len(d.get("t_s", []))
         # The rows the vent wrote after the loop's last tick (the stopping tick's own row,
         # already marked venting, is one of the ticks run).
@@ -296,9 +298,9 @@ def _read_results(out: Path, report: dict) -> None:
     if report["ticks"] is not None:  # a late sample is a tick without a row
         report["rows_expected"] = report["ticks"] - (report["late_samples"] or 0) + report["vent_rows"]
     if report["rows_summary"] is not None and report["rows_file"] != report["rows_summary"]:
-        fail(f"rows lost: {report['rows_file']} in data.tdms, the summary says {report['rows_summary']}")
+        fail(f"rows lost: {report['rows_file']} in the data files, the summary says {report['rows_summary']}")
     if report["rows_expected"] is not None and report["rows_file"] != report["rows_expected"]:
-        fail(f"rows lost: {report['rows_file']} in data.tdms, {report['ticks']} ticks run - "
+        fail(f"rows lost: {report['rows_file']} in the data files, {report['ticks']} ticks run - "
              f"{report['late_samples']} late + {report['vent_rows']} vent rows = {report['rows_expected']}")
 
 
@@ -311,7 +313,7 @@ def _print(r: dict) -> None:
           f"faults: {len(r['faults'] or [])}")
     print(f"rss: {mb(r['rss_start_kb'])} at {WARMUP_S:g} s, {mb(r['rss_end_kb'])} at the end, "
           f"growth {mb(r['rss_growth_kb'])}")
-    print(f"rows: {r['rows_file']} in data.tdms, {r['rows_summary']} in the summary, {r['rows_expected']} "
+    print(f"rows: {r['rows_file']} in the data files, {r['rows_summary']} in the summary, {r['rows_expected']} "
           f"expected ({r['ticks']} ticks - "
           f"{r['late_samples']} late + {r['vent_rows']} vent rows), {r['rows_dropped']} dropped; "
           f"file {r['file_bytes']} bytes")

@@ -257,9 +257,10 @@ def test_loop_snapshot_has_the_documented_keys():
         backend=SimpleNamespace(last_commands=lambda: [6.1, 5.9]),
         tick=1500, period=0.001, missed_ticks=2, overruns=1, late_samples=0, wake=wake, compute=compute)
     snap = loop_snapshot(loop, experiment="default", backend="sim")()
-    assert set(snap) == {"state", "fault", "degraded", "isolation", "qp", "t_s", "tick", "pressures_pa", "setpoints_pa",
-                         "commands_v", "late_ticks", "missed_ticks", "overruns", "late_samples", "timing",
-                         "experiment", "backend"}
+    assert set(snap) == {"state", "fault", "degraded", "isolation", "recording", "qp", "t_s", "tick", "pressures_pa",
+                         "setpoints_pa", "commands_v", "late_ticks", "missed_ticks", "overruns", "late_samples",
+                         "timing", "experiment", "backend"}
+    assert snap["recording"] is None                                  # no recorder in this loop
     assert snap["degraded"] is None and snap["isolation"] is None     # no outer loop in this run
     assert snap["fault"] == {"kind": "k", "cause": "c", "t_s": 0.5, "tick": 500}
     assert snap["pressures_pa"] == {"upper": 532000.0, "lower": 533500.0}

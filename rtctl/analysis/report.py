@@ -22,18 +22,27 @@ __all__ = ["load_run", "export_csv", "plot_runs", "plot_data", "envelope", "plot
 KGF_CM2 = 98066.5
 
 
-def load_run(run: str | Path, keep=None) -> tuple[dict, dict[str, np.ndarray]]:
+def load_run(run: str | Path, keep=None, decimated_ok: bool = False) -> tuple[dict, dict[str, np.ndarray]]:
     """A run folder's summary and data (every channel, or those ``keep`` accepts: see
     :func:`read_run_data`; a rotated run's files read as one). Raises ConfigError (one line)
-    if it is not one."""
+    if it is not one; ``decimated_ok``: a run whose whole record is decimated gives no data
+    ({}) instead (its bins: :func:`read_run_decimated`)."""
     run, where = _run_folder(run)
     try:
         data = read_run_data(run, keep)
     except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
         raise ConfigError(where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
     if not data or "t_s" not in data:
-        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run)")
+        if decimated_ok and _decimated_only(run):
+            return _summary_of(run), {}
+        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run" +
+                          (f"; its whole record is decimated: the group '{DECIMATED}')" if _decimated_only(run)
+                           else ")"))
     return _summary_of(run), data
+
+
+def _decimated_only(run: Path) -> bool:
+    return ((_summary_of(run).get("recording") or {}).get("decimated") or {}).get("since_tick") == 0
 
 
 def _run_folder(run: str | Path) -> tuple[Path, Path]:
@@ -83,7 +92,7 @@ def export_csv(run: str | Path, out: TextIO) -> int:
         out.write("".join(",".join(row) + "\n" for row in zip(*text)))
         n += len(chunk["t_s"])
     if cols is None:
-        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run)")
+        load_run(run, keep=lambda name: False)     # the one line that says why
     return n
 
 
@@ -117,38 +126,34 @@ def plot_channel(name: str) -> bool:
 
 def plot_data(data: dict, decimated: dict | None = None) -> dict:
     """What :func:`plot_runs` draws of one run, from its channels as read back (and its
-    decimated record, if any: each bin's min and max): the chambers, each drawn channel's
-    :func:`envelope` (SI units), whether it has a finite value, the range of each chamber's
-    pressure and setpoint while controlled (the zoom), and the vent (first and last time).
-    ``rtctl.analysis.live`` keeps the same while a run goes."""
-    t, state = data["t_s"], data["state"]
-    cols = [c for c in data if plot_channel(c) and c not in ("t_s", "state")]
+    decimated record, if any: each bin's min and max, after the rows kept): the chambers,
+    each drawn channel's :func:`envelope` (SI units), whether it has a finite value, the
+    range of each chamber's pressure and setpoint while controlled (the zoom), and the vent
+    (first and last time). ``rtctl.analysis.live`` keeps the same while a run goes."""
+    dec = decimated if decimated and len(decimated.get("rows", ())) else {}
+    names = list(data) or [k[:-4] for k in dec if k.endswith(".min")]
+    cols = [c for c in names if plot_channel(c) and c not in ("t_s", "state")]
+    t, state = (data["t_s"], data["state"]) if data else (np.empty(0), np.empty(0))
+    tb, stb = (np.repeat(dec["t_s.min"], 2), np.repeat(dec["state.max"], 2)) if dec else (np.empty(0), np.empty(0))
     lines, finite = {}, {}
-    dec = decimated if decimated and len(decimated.get("rows", ())) else None
     for c in cols:
-        lines[c] = envelope(t, data[c])
-        finite[c] = bool(np.isfinite(data[c]).any())
-        if dec is not None and f"{c}.min" in dec:          # after the rows kept, the bins' min and max
-            tb = np.repeat(dec["t_s.min"], 2)
-            yb = np.column_stack([dec[f"{c}.min"], dec[f"{c}.max"]]).ravel()
-            lines[c] = (np.concatenate([lines[c][0], tb]), np.concatenate([lines[c][1], yb]))
-            finite[c] = finite[c] or bool(np.isfinite(yb).any())
-    ctl = controlled(state)
+        te, ye = envelope(t, data[c]) if data else (t, t)
+        yb = np.column_stack([dec[f"{c}.min"], dec[f"{c}.max"]]).ravel() if dec else tb
+        lines[c] = (np.concatenate([te, tb]), np.concatenate([ye, yb])) if dec else (te, ye)
+        finite[c] = bool(np.isfinite(lines[c][1]).any())
+    ctl, ctl_b = controlled(state), controlled(stb)
     zoom = {}
-    for c in _chambers(data):
-        both = np.concatenate([data[f"{c}.pressure_pa"][ctl], data[f"{c}.setpoint_pa"][ctl]])
+    chambers = [c[: -len(".pressure_pa")] for c in cols if c.endswith(".pressure_pa")]
+    for c in chambers:
+        both = [data[f"{c}.{k}"][ctl] for k in ("pressure_pa", "setpoint_pa")] if data else []
+        both += [lines[f"{c}.{k}"][1][len(lines[f"{c}.{k}"][1]) - len(tb):][ctl_b] for k in ("pressure_pa", "setpoint_pa")]
+        both = np.concatenate(both)
         both = both[np.isfinite(both)]
         zoom[c] = (float(both.min()), float(both.max())) if len(both) else None
-    vent = np.nonzero(ending(state))[0]
-    t_end = float(t[-1]) if len(t) else None
-    if dec is not None:
-        t_end = float(dec["t_s.max"][-1])
-        vent_bins = np.nonzero(ending(dec["state.max"]))[0]
-        if not len(vent) and len(vent_bins):
-            return {"chambers": _chambers(data), "lines": lines, "finite": finite, "zoom": zoom,
-                    "vent": (float(dec["t_s.min"][vent_bins[0]]), t_end)}
-    return {"chambers": _chambers(data), "lines": lines, "finite": finite, "zoom": zoom,
-            "vent": (float(t[vent[0]]), t_end) if len(vent) else None}
+    t_all = np.concatenate([t, tb])
+    vent = np.nonzero(ending(np.concatenate([state, stb])))[0]
+    return {"chambers": chambers, "lines": lines, "finite": finite, "zoom": zoom,
+            "vent": (float(t_all[vent[0]]), float(dec["t_s.max"][-1] if dec else t[-1])) if len(vent) else None}
 
 
 def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0,
@@ -167,8 +172,8 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
     else:
         loaded = []
         for r in runs:
-            summary, data = load_run(r, plot_channel)
-            loaded.append((Path(r), summary, plot_data(data, read_run_decimated(r) if Path(r).is_dir() else None)))
+            summary, data = load_run(r, plot_channel, decimated_ok=True)
+            loaded.append((Path(r), summary, plot_data(data, read_run_decimated(r))))
     chambers = loaded[0][2]["chambers"]
     # a run on the strut: its stroke, and the outer loop's force, in a panel each
     strut = [c for c in ("stroke_m", "force_n") if any(pd["finite"].get(c) for _, _, pd in loaded)]

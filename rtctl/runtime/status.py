@@ -85,8 +85,9 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
     """The snapshot function for :class:`StatusServer` over a :class:`rtctl.runtime.loop.Loop`.
 
     Reads the loop's public counters, ``safety.state``/``fault``, ``last_sample``,
-    ``controller.names``/``setpoint_pa``, ``backend.last_commands()`` and the two
-    Histograms; copies lists before use (the loop refills them in place). Not real-time.
+    ``controller.names``/``setpoint_pa``, ``backend.last_commands()``, the two Histograms
+    and ``recorder.state()`` (the recording: its files, ``mode`` full or decimated); copies
+    lists before use (the loop refills them in place). Not real-time.
     """
 
     def snapshot() -> dict:
@@ -99,6 +100,8 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
             commands = [math.nan] * len(names)
         pressures = list(sample.pressures_pa) if sample is not None else [math.nan] * len(names)
         d, outer = safety.degraded, getattr(ctl, "outer", None)
+        recorder = getattr(loop, "recorder", None)
+        recording = recorder.state() if hasattr(recorder, "state") else None
         strut = None if outer is None else {
             "outer_loop": outer.state, "force_demand_n": outer.force_demand_n, "force_n": outer.force_n,
             "force_saturated_ticks": outer.saturated_ticks,
@@ -109,6 +112,7 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
             "fault": None if f is None else {"kind": f.kind, "cause": f.cause, "t_s": f.t_s, "tick": f.tick},
             "degraded": None if d is None else {"kind": d.kind, "cause": d.cause, "t_s": d.t_s, "tick": d.tick},
             "isolation": strut,
+            "recording": recording,                         # files, full or decimated, free space
             "qp": ctl.qp_counts(timings=False),            # None with the gain law
             "t_s": loop.tick * loop.period,
             "tick": loop.tick,
@@ -505,6 +509,18 @@ def format_status(s: dict) -> str:
         lines.append(f"isolation: outer loop {iso.get('outer_loop')}   force {_f(iso.get('force_n'), '.1f')} N "
                      f"(demand {_f(iso.get('force_demand_n'), '.1f')} N, saturated {iso.get('force_saturated_ticks')} "
                      f"ticks)   stroke {_f(None if stroke is None else stroke * 1e3, '.2f')} mm")
+    rec = s.get("recording")
+    if rec:
+        files = rec.get("files") or ["-"]
+        free = rec.get("free_gb")
+        where = f"{files[-1]}" + (f" ({len(files)} files)" if len(files) > 1 else "") + \
+            (f", {free:g} GB free" if free is not None else "")
+        if rec.get("mode") == "decimated":
+            lines.append(f"recording: DECIMATED since tick {rec.get('decimated_since_tick')} (free space below "
+                         f"recording.min_free_gb {_f(rec.get('min_free_gb'), 'g')}): min/max/mean per 0.1 s, "
+                         f"{rec.get('decimated_bins')} bins; {where}")
+        else:
+            lines.append(f"recording: every row, {rec.get('rows_written')} written; {where}")
     p, sp, u = s.get("pressures_pa") or {}, s.get("setpoints_pa") or {}, s.get("commands_v") or {}
     kpa = lambda v: None if v is None else v / 1e3
     lines.append(f"{'chamber':<10} {'pressure kPa abs':>17} {'setpoint kPa abs':>17} {'command V':>10}")
