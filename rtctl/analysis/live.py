@@ -336,13 +336,18 @@ class _Streamed:
                "settling_time_s": None, "steady_state_error_pa": None, "rms_error_pa": None, "iae_pa_s": None}
         if self.n < 2:
             return out
+        dt = self.dt.median()
         out["rms_error_pa"] = math.sqrt(self.e2 / self.n)
-        out["iae_pa_s"] = self.ae * self.dt.median()
+        out["iae_pa_s"] = self.ae * dt
         b = self.bins
-        k = slice(0, b.nb)
-        own_end = max(t1 - preview_s, self.t0 + 0.5 * (t1 - self.t0))
-        first, last = b.t_first[0], min(own_end, self.t_prev)
-        out["steady_state_error_pa"] = _bin_mean(b.t_first[k], b.t_last[k], b.acc[k, 0], b.count[k],
+        tf, tl = b.t_first[:b.nb], b.t_last[:b.nb]
+        own_end = max(t1 - preview_s, self.t0 + 0.5 * (t1 - self.t0))      # before the next step's preview
+        # the last row before it: a bin's last row, or one step before it inside the bin it cuts
+        before = tl < own_end
+        cut = (tf < own_end) & ~before
+        first = tf[0]
+        last = own_end - dt if cut.any() else tl[before].max() if before.any() else first
+        out["steady_state_error_pa"] = _bin_mean(tf, tl, b.acc[:b.nb, 0], b.count[:b.nb],
                                                  first + 0.8 * (last - first), own_end)
         if self.kind in ("step", "ramp"):
             out["note"] = "streamed (too long to keep in memory): overshoot and settling not measured"
@@ -380,7 +385,8 @@ class _Plot:
     def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
         v = rows[:, self.idx]
         t = rows[:, 0]
-        self.buckets.push(t, np.hstack([v, v]))
+        if self.cols:
+            self.buckets.push(t, np.hstack([v, v]))
         self.finite |= np.isfinite(v).any(axis=0)
         if ctl.any():
             c = v[ctl]
