@@ -1,7 +1,8 @@
 """``rtctl run``: validate everything, open the rig, run the loop, vent, leave a run folder.
 
 The run folder ``runs/<UTC timestamp>-<experiment>/`` (or ``--out DIR``) holds:
-``data.tdms`` (every tick), ``rig.yaml`` and ``experiment.yaml`` (the files as given),
+``data.tdms`` (every tick; with the rig's ``recording.rotate_*``, ``data-0001.tdms``, ...),
+``rig.yaml`` and ``experiment.yaml`` (the files as given),
 ``resolved.json`` (the config and experiment as run, SI), ``gains.json``, ``run.json``
 (versions, host, backend), ``events.jsonl`` and ``summary.json``.
 

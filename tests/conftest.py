@@ -1,6 +1,7 @@
 """Shared helpers of the tests that run rtctl as a process."""
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -71,3 +72,27 @@ def small_tmpfs(mnt: Path, size: str = "256k"):
         yield mnt
     finally:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def json_close(a, b, rel: float = 1e-12, path: str = "") -> None:
+    """Two JSON-like values equal, floats within ``rel`` (and 1e-12 absolute): the summary
+    the recorder's analysis made against the read-back's (the sums' order of addition)."""
+    import pytest
+
+    if isinstance(a, dict):
+        assert set(a) == set(b), (path, set(a) ^ set(b))
+        for k in a:
+            json_close(a[k], b[k], rel, f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            json_close(x, y, rel, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a == pytest.approx(b, rel=rel, abs=1e-12), path
+    else:
+        assert a == b, path
+
+
+def as_json(x):
+    """``x`` as summary.json holds it."""
+    return json.loads(json.dumps(x))

@@ -9,7 +9,6 @@ it keeps, sums as the rows pass (the limits are made small here to get there in 
 """
 
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -24,7 +23,8 @@ from rtctl.analysis.report import PLOT_POINTS, plot_data
 from rtctl.analysis.transmissibility import estimate, summary_block
 from rtctl.config import load_rig
 from rtctl.experiment import load_experiment
-from rtctl.runtime.record import controlled, read_run_data
+from rtctl.runtime.record import read_run_data
+from conftest import as_json, json_close as close
 from test_transmissibility import FS, respond, stepped_run, write_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,22 +66,6 @@ def fed(data: dict, block: int = 100, **kw) -> dict:
     return live.finish()
 
 
-def close(a, b, rel=1e-12, path=""):
-    """JSON-like values equal, floats within ``rel``."""
-    if isinstance(a, dict):
-        assert set(a) == set(b), (path, set(a) ^ set(b))
-        for k in a:
-            close(a[k], b[k], rel, f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            close(x, y, rel, f"{path}[{i}]")
-    elif isinstance(a, float) or isinstance(b, float):
-        assert a == pytest.approx(b, rel=rel, abs=1e-12), path
-    else:
-        assert a == b, path
-
-
 # --------------------------------------------------------------------------- the run's own summary
 def test_the_summary_made_as_the_run_went_is_the_read_backs(runs):
     """summary.json of two real runs (made in the writer process, no read-back) against the
@@ -91,11 +75,11 @@ def test_the_summary_made_as_the_run_went_is_the_read_backs(runs):
         s = json.loads((runs[name] / "summary.json").read_text())
         assert s["analysis"] == "complete" and s["stop_s"] < 30
         bounds, preview = plan(runs[name])
-        old = json.loads(json.dumps(run_metrics(read_run_data(runs[name]), bounds, preview)))
+        old = as_json(run_metrics(read_run_data(runs[name]), bounds, preview))
         close(s["chambers"], old)
     s = json.loads((runs["cascade"] / "summary.json").read_text())
     iso = {k: v for k, v in s["isolation"].items() if k != "outer_loop"}
-    close(iso, json.loads(json.dumps(summary_block(runs["cascade"]))), rel=1e-9)
+    close(iso, as_json(summary_block(runs["cascade"])), rel=1e-9)
     assert s["isolation"]["peak"]["magnitude_db"] > 0 and s["isolation"]["method"] == "H1"
 
 
@@ -161,7 +145,7 @@ def test_a_long_h1_is_summed_on_the_read_backs_grid_and_segments(tmp_path):
     data = read_run_data(run)
     got = fed(data, bounds={}, preview_s={}, period_s=1e-3, transmissibility=True, tf_keep_rows=150_000)
     ref = summary_block(run)
-    close(got["transmissibility"]["block"], json.loads(json.dumps(ref)), rel=1e-6)
+    close(got["transmissibility"]["block"], as_json(ref), rel=1e-6)
     e = estimate(run)
     live = LiveRun(list(data), bounds={}, preview_s={}, period_s=1e-3, transmissibility=True, tf_keep_rows=150_000)
     rows = np.column_stack([data[c].astype(float) for c in data])
@@ -182,7 +166,7 @@ def test_tones_are_fitted_as_they_pass_as_the_read_back_fits_them(tmp_path):
     data = read_run_data(run)
     ex = json.loads((run / "resolved.json").read_text())["experiment"]["excitation"]
     got = fed(data, bounds={}, preview_s={}, period_s=1e-3, transmissibility=True, excitation=ex, tf_keep_rows=5_000)
-    close(got["transmissibility"]["block"], json.loads(json.dumps(summary_block(run))), rel=1e-9)
+    close(got["transmissibility"]["block"], as_json(summary_block(run)), rel=1e-9)
     assert got["transmissibility"]["block"]["method"] == "demodulation"
 
 

@@ -6,6 +6,7 @@ fast sim, rotated, and rotated runs read as the unrotated run of the same experi
 
 import itertools
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from nptdms import TdmsFile
 
+from conftest import as_json, json_close
 from rtctl.analysis.metrics import run_metrics
 from rtctl.config import load_rig
 from rtctl.experiment import load_experiment
@@ -59,22 +61,6 @@ def rtctl(*args, timeout=3600, **kw):
 
 def summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
-
-
-def same(a, b, rel=1e-9, path=""):
-    """JSON values equal, floats within ``rel`` (the sums' order of addition)."""
-    if isinstance(a, dict):
-        assert set(a) == set(b), (path, set(a) ^ set(b))
-        for k in a:
-            same(a[k], b[k], rel, f"{path}.{k}")
-    elif isinstance(a, list):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            same(x, y, rel, f"{path}[{i}]")
-    elif isinstance(a, float) or isinstance(b, float):
-        assert a == pytest.approx(b, rel=rel, abs=1e-9), path
-    else:
-        assert a == b, path
 
 
 @pytest.mark.slow
@@ -124,8 +110,7 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     bounds = {n: e.profiles[n].segment_bounds() for n in rigc.chambers}
     preview = {n: rigc.mpc.Hp * rigc.mpc.period_s for n in rigc.chambers}
     keep = {"t_s", "state"} | {f"{n}.{k}" for n in rigc.chambers for k in ("setpoint_pa", "pressure_pa")}
-    same(json.loads(json.dumps(run_metrics(read_run_data(long_, keep.__contains__), bounds, preview))),
-         s["chambers"])
+    json_close(as_json(run_metrics(read_run_data(long_, keep.__contains__), bounds, preview)), s["chambers"], rel=1e-9)
     # rtctl export: the rows of the files, each file's read by npTDMS itself
     csv = tmp_path / "hours.csv"
     proc = rtctl("export", str(long_), "--csv", str(csv))
@@ -142,6 +127,8 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
                 for j, name in enumerate(header):
                     np.testing.assert_array_equal(got[:, j], group[name][i: i + len(lines)], err_msg=name)
         assert fh.readline() == ""                         # and no row more
+    csv.unlink()                                           # 4.5 GB of the shared /tmp, once it passed
+    shutil.rmtree(long_)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """A run that lasts for days: rotation, the disk budget, the decimated record (README "Runs
 that last for days", rtctl.runtime.record)."""
 
+import contextlib
 import json
 import os
 import signal
@@ -14,23 +15,12 @@ import pytest
 from nptdms import TdmsFile
 
 from conftest import read_or_empty, small_tmpfs, wait_for
+from test_run import HOLD, experiment as run_experiment
 from rtctl.runtime.record import (DECIMATED, GROUP, Recorder, Rotation, data_files, iter_run_data, read_run_data,
                                   read_run_decimated, record_rates)
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
-
-HOLD = """kind: experiment
-name: long
-duration_s: 2
-end: hold
-start_at: work_point
-setpoints:
-  all:
-    - hold: {duration_s: 1}
-    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 1}
-"""
-
 
 def rig(tmp_path: Path, recording: str, name: str = "rig.yaml") -> Path:
     """config/sim.yaml with a ``recording:`` block."""
@@ -39,10 +29,9 @@ def rig(tmp_path: Path, recording: str, name: str = "rig.yaml") -> Path:
     return path
 
 
-def experiment(tmp_path: Path, body: str = HOLD) -> Path:
-    path = tmp_path / "exp.yaml"
-    path.write_text(f"rig: {SIM}\n" + body)
-    return path
+def experiment(tmp_path: Path) -> Path:
+    """2 s of setpoints, then held until stopped (test_run's HOLD)."""
+    return run_experiment(tmp_path, HOLD)
 
 
 def rtctl(*args, cwd=None, timeout=180):
@@ -100,6 +89,23 @@ def test_rotation_by_size_keeps_each_file_near_its_size(tmp_path):
     assert len(read_run_data(tmp_path)["tick"]) == 20_000
 
 
+@contextlib.contextmanager
+def daemon(cfg: Path, out: Path, ready: str = "status_socket"):
+    """``rtctl run --config CFG`` in real time on the hold experiment, once ``ready`` is in its
+    events: (the process, its status socket). Never left running."""
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment",
+                             str(experiment(out.parent)), "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_for(lambda: ready in read_or_empty(out / "events.jsonl"))
+        yield proc, next(json.loads(line)["path"] for line in read_or_empty(out / "events.jsonl").splitlines()
+                         if '"status_socket"' in line)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def _children(pid: int) -> list[int]:
     try:
         return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
@@ -114,13 +120,7 @@ def test_kill_9_with_rotation_keeps_every_file_whole(tmp_path, kill):
     the rows run on from tick 0 without a gap, whatever file the kill caught."""
     cfg = rig(tmp_path, "  rotate_every_h: 0.0002\n")           # a new file every 0.72 s
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment",
-                             str(experiment(tmp_path)), "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        assert wait_for(lambda: "status_socket" in read_or_empty(out / "events.jsonl"))
-        sock = next(json.loads(line)["path"] for line in read_or_empty(out / "events.jsonl").splitlines()
-                    if '"status_socket"' in line)
+    with daemon(cfg, out) as (proc, sock):
         time.sleep(2.6)
         st = json.loads(rtctl("status", "--socket", sock, "--json", timeout=30).stdout)
         rows_then = st["tick"] - st["missed_ticks"]
@@ -129,10 +129,6 @@ def test_kill_9_with_rotation_keeps_every_file_whole(tmp_path, kill):
         for pid in victims:
             os.kill(pid, signal.SIGKILL)
         proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     files = data_files(out)
     assert len(files) >= 3
     if kill == "rtctl":
@@ -245,22 +241,64 @@ def test_a_disk_that_runs_low_mid_run_turns_the_record_decimated_not_vented(tmp_
 def test_status_says_the_record_is_decimated(tmp_path):
     cfg = rig(tmp_path, "  min_free_gb: 1000000\n")
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment",
-                             str(experiment(tmp_path)), "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        assert wait_for(lambda: "recording_decimated" in read_or_empty(out / "events.jsonl"))
-        sock = next(json.loads(line)["path"] for line in read_or_empty(out / "events.jsonl").splitlines()
-                    if '"status_socket"' in line)
+    with daemon(cfg, out, ready="recording_decimated") as (proc, sock):
         q = rtctl("status", "--socket", sock, timeout=30)
         js = json.loads(rtctl("status", "--socket", sock, "--json", timeout=30).stdout)
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert q.returncode == 0
     assert "recording: DECIMATED since tick 0 (free space below recording.min_free_gb 1e+06)" in q.stdout
     assert js["recording"]["mode"] == "decimated" and js["recording"]["decimated_since_tick"] == 0
     assert proc.returncode == 0
+
+
+# --------------------------------------------------------------------------- what the stop waits for
+class SlowObserver:
+    """An observer whose result comes after the stop stopped waiting (picklable: the writer
+    process imports this module)."""
+
+    def __init__(self):
+        self.rows = 0
+
+    def feed(self, rows):
+        self.rows += len(rows)
+
+    def finish(self):
+        time.sleep(30)
+        return self.rows
+
+
+class CountingObserver(SlowObserver):
+    def finish(self):
+        return {"rows": self.rows}
+
+
+def test_the_stop_waits_for_the_recorders_analysis_only_so_long(tmp_path):
+    """The observer's result comes back at the close; one that runs out of time is given up
+    (the writer ended) and said so, and the data is whole either way."""
+    for observer, timeout in ((CountingObserver(), 30.0), (SlowObserver(), 0.5)):
+        out = tmp_path / type(observer).__name__
+        out.mkdir()
+        rec = Recorder(out / "data.tdms", ["a"], block_rows=100, wait_when_full=True, observer=observer)
+        row = [0.0] * len(rec.columns)
+        for i in range(1234):
+            row[1] = i
+            rec.record(row)
+        started = time.monotonic()
+        rec.close(analysis_timeout_s=timeout)
+        assert time.monotonic() - started < timeout + 5 and not rec._proc.is_alive()
+        assert rec.written == 1234 and len(read_run_data(out)["tick"]) == 1234
+        if timeout == 30.0:
+            assert rec.analysis == {"rows": 1234} and rec.analysis_error is None
+        else:
+            assert rec.analysis is None and rec.analysis_error == "the recorder's analysis did not finish within 0.5 s"
+
+
+def test_a_child_the_daemon_waits_on_has_a_timeout():
+    from rtctl.plant import ChildTimeout, in_child
+
+    started = time.monotonic()
+    with pytest.raises(ChildTimeout, match=r"^the nap did not finish within 0.3 s \(killed\)$"):
+        in_child(time.sleep, 20, what="the nap", timeout_s=0.3)
+    assert time.monotonic() - started < 5
+    assert in_child(sum, [1, 2, 3], timeout_s=30) == 6

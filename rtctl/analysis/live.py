@@ -51,7 +51,7 @@ from rtctl.runtime.record import controlled, ending
 
 __all__ = ["LiveRun"]
 
-KEEP_BYTES = 256e6            # the setpoint segments kept at once, all chambers
+KEEP_BYTES = 64e6             # the setpoint segments kept at once, all chambers
 TF_KEEP_ROWS = 1 << 21        # rows the transmissibility keeps before it sums as they pass
 DT_KEEP = 1 << 20             # time steps kept for an exact median
 BINS = 1 << 14                # time bins of a streamed segment's errors
@@ -103,22 +103,27 @@ class _Buckets:
     filling), ``size`` doubled by merging neighbours whenever all are full: per bucket its
     first and last time, its row count, and per value column a min, max or sum."""
 
-    _OPS = {"min": (np.fmin, np.nan), "max": (np.fmax, np.nan), "sum": (np.add, 0.0)}
+    _OPS = {"min": (np.fmin,), "max": (np.fmax,), "sum": (np.add,)}
 
     def __init__(self, capacity: int, ops: Sequence[str]) -> None:
         self.cap, self.size, self.nb, self.fill = int(capacity), 1, 0, 0
-        self.ufuncs = [self._OPS[o][0] for o in ops]
-        self.identity = np.array([self._OPS[o][1] for o in ops])
+        self.groups: list[tuple] = []           # (ufunc, first column, last + 1): runs of one op
+        for j, o in enumerate(ops):
+            f = self._OPS[o][0]
+            if self.groups and self.groups[-1][0] is f:
+                self.groups[-1] = (f, self.groups[-1][1], j + 1)
+            else:
+                self.groups.append((f, j, j + 1))
         self.acc = np.empty((self.cap, len(ops)))
         self.t_first = np.empty(self.cap)
         self.t_last = np.empty(self.cap)
         self.count = np.zeros(self.cap, np.int64)
 
     def _reduce(self, v: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        return np.column_stack([f.reduceat(v[:, j], starts) for j, f in enumerate(self.ufuncs)])
+        return np.concatenate([f.reduceat(v[:, a:b], starts, axis=0) for f, a, b in self.groups], axis=1)
 
-    def _combine(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return np.column_stack([f(a[:, j], b[:, j]) for j, f in enumerate(self.ufuncs)])
+    def _combine(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.concatenate([f(x[:, a:b], y[:, a:b]) for f, a, b in self.groups], axis=1)
 
     def push(self, t: np.ndarray, v: np.ndarray) -> None:
         n, i = len(t), 0
@@ -244,6 +249,7 @@ class _Segments:
         self.bounds, self.preview_s, self.keep_rows, self.dt_keep = bounds, preview_s, keep_rows, dt_keep
         self.done: dict[int, dict] = {}
         self.kept: dict[int, list] = {}
+        self.rows_kept: dict[int, int] = {}
         self.streamed: dict[int, _Streamed] = {}
         self.j = 0                                              # the first segment not measured yet
 
@@ -270,7 +276,8 @@ class _Segments:
             return
         parts = self.kept.setdefault(j, [])
         parts.append((t.copy(), sp.copy(), p.copy()))
-        if sum(len(x[0]) for x in parts) > self.keep_rows:        # too long to keep: measured as it passes
+        self.rows_kept[j] = self.rows_kept.get(j, 0) + len(t)
+        if self.rows_kept[j] > self.keep_rows:                  # too long to keep: measured as it passes
             t0, t1, kind, start = self.bounds[j]
             s = self.streamed[j] = _Streamed(t0, t1, kind, self.dt_keep)
             for part in self.kept.pop(j):
@@ -440,6 +447,7 @@ class _Transmissibility:
         self.kept: list = []
         self.n = 0
         self.t_first = self.dt = None
+        self.retry_at = -math.inf               # when to try _stream again (an H1 waiting for its segments)
         self.grid: _Gridded | None = None
 
     def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
@@ -457,7 +465,7 @@ class _Transmissibility:
             self.t_first = float(t[0])
         self.kept.append((t, x, y))
         self.n += len(t)
-        if self.n > self.keep_rows:
+        if self.n > self.keep_rows and t[-1] >= self.retry_at:
             self._stream()
 
     def _stream(self) -> None:
@@ -473,6 +481,7 @@ class _Transmissibility:
         if not tones and (min(end, t[-1] - lag) - g0) / self.dt < 4.5 * (1 << 15):
             i = max(0, int(np.searchsorted(t, g0)) - 1)
             self.kept, self.n = [(t[i:], x[i:], y[i:])], len(t) - i
+            self.retry_at = g0 + 4.5 * (1 << 15) * self.dt + lag
             return
         self.grid = _Gridded(self.ex, g0, end, lag, self.dt, tones)
         self.kept = []

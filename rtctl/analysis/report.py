@@ -5,7 +5,6 @@ Not real-time: these read the finished run folder.
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from pathlib import Path
