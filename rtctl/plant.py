@@ -24,7 +24,7 @@ from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "in_child", "ChildTimeout", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
+           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:

@@ -36,6 +36,7 @@ Not real-time: the writer process, off the loop. numpy only (no scipy).
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Sequence
 
 import numpy as np
@@ -43,9 +44,9 @@ import numpy as np
 from rtctl.analysis import spectra
 from rtctl.analysis.metrics import cascade_bounds, chamber_figures, segment_metrics
 from rtctl.analysis.report import PLOT_POINTS, plot_channel
-from rtctl.analysis.transmissibility import (NotEstimated, _band, _predicted_peak, block_of, estimate_arrays,
-                                             h1_result, payload_signal, segment_length, tone_windows, tones_result,
-                                             window_rule)
+from rtctl.analysis.transmissibility import (NotEstimated, _band, _predicted_peak, accel_over_payload, block_of,
+                                             estimate_arrays, h1_result, payload_signal, segment_length, tone_windows,
+                                             tones_result, window_rule)
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled, ending
 
@@ -439,7 +440,7 @@ class _Transmissibility:
     def __init__(self, idx: dict, ex: dict | None, cascade: dict | None, keep_rows: int) -> None:
         self.ex, self.cascade, self.keep_rows = ex, cascade, keep_rows
         try:
-            self.y_name, self.velocity = payload_signal(idx)
+            self.y_name = payload_signal(idx)
             self.error = None
             self.ix, self.iy = idx["base_accel_m_s2"], idx[self.y_name]
         except NotEstimated as exc:
@@ -499,8 +500,9 @@ class _Transmissibility:
                 e = estimate_arrays(t, x, y, self.y_name, self.ex, h1=spectra.h1, t_first=self.t_first, dt=self.dt)
                 rms = None
                 if e["method"] != "demodulation":
-                    rms = (spectra.band_rms(e["base"], e["fs_hz"], e["band_hz"], False),
-                           spectra.band_rms(e["payload"], e["fs_hz"], e["band_hz"], self.velocity))
+                    rms = (spectra.band_rms(e["base"], e["fs_hz"], e["band_hz"]),
+                           spectra.band_rms(e["payload"], e["fs_hz"], e["band_hz"],
+                                            partial(accel_over_payload, y_name=self.y_name)))
         except (NotEstimated, ConfigError) as exc:
             return {"error": getattr(exc, "message", None) or str(exc)}
         return {"block": block_of(e, _predicted_peak(None, e["band_hz"], self.cascade) if self.cascade else None,
@@ -571,9 +573,7 @@ class _Gridded:
         else:
             T, coh = self.pair.h1()
             out.update(h1_result(self.pair.frequencies(fs), T, coh, lo, hi, fs, self.nper))
-            velocity = y_name.endswith("_m_s")
-            rms = (spectra.band_rms(None, fs, (lo, hi), False, welch=self.px),
-                   spectra.band_rms(None, fs, (lo, hi), velocity, welch=self.py))
-        if y_name.endswith("_m_s"):
-            out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
+            rms = (spectra.band_rms(None, fs, (lo, hi), welch=self.px),
+                   spectra.band_rms(None, fs, (lo, hi), partial(accel_over_payload, y_name=y_name), welch=self.py))
+        out["T"] = out["T"] * accel_over_payload(out["frequency_hz"], y_name)
         return out, rms

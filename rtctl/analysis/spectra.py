@@ -89,17 +89,18 @@ def h1(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarra
     return w.frequencies(fs), T, coh
 
 
-def band_rms(sig: np.ndarray, fs: float, band, velocity: bool, nper: int | None = None,
-             welch: Welch | None = None) -> float:
-    """RMS inside ``band`` (Hz) from the Welch PSD (segments of ``min(len, 4096)``, half
-    overlapping; or the sums of ``welch``); a velocity is differentiated (j w)."""
+def band_rms(sig: np.ndarray | None, fs: float, band, scale=None, welch: Welch | None = None) -> float:
+    """RMS inside ``band`` (Hz) from the Welch PSD of ``sig`` (segments of ``min(len, 4096)``,
+    half overlapping) or the sums of ``welch``; ``scale(f)``, if given, multiplies the
+    spectrum at each frequency (a velocity into an acceleration: j w) before the PSD is summed
+    as ``|scale|^2``."""
     if welch is None:
-        nper = nper or min(len(sig), 4096)
+        nper = min(len(sig), 4096)
         welch = Welch(nper, nper // 2, pair=False)
         welch.push(sig)
     f, P = welch.frequencies(fs), welch.density(fs)
-    if velocity:
-        P = P * (2 * np.pi * f) ** 2
+    if scale is not None:
+        P = P * np.abs(scale(f)) ** 2
     sel = (f >= band[0]) & (f <= band[1])
     return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
 

@@ -36,7 +36,7 @@ from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
 
 __all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", "summary_block", "block_of",
-           "window_rule", "tone_windows", "payload_signal", "NotEstimated", "transmissibility_json", "format_table",
+           "window_rule", "tone_windows", "payload_signal", "accel_over_payload", "NotEstimated", "transmissibility_json", "format_table",
            "plot", "transmissibility_main"]
 
 # Skipped after the excitation fades in, and at each tone's start: the strut's own transient
@@ -148,7 +148,7 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
     run = Path(run)
     _, data = load_run(run)
     try:
-        y_name, velocity = payload_signal(data)
+        y_name = payload_signal(data)
         t = data["t_s"]
         keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
         return estimate_arrays(t[keep], data["base_accel_m_s2"][keep], data[y_name][keep], y_name, _excitation(run),
@@ -157,19 +157,26 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
         raise ConfigError(run, "", str(exc)) from None
 
 
+def accel_over_payload(f: np.ndarray, y_name: str):
+    """The payload's acceleration over its sensor's signal ``y_name`` at ``f`` Hz: 1 for the
+    accelerometer, j w for the geophone's velocity. The estimate's T is multiplied by it, a
+    power spectrum by its magnitude squared: the one place that says what the sensor reads."""
+    return 2j * np.pi * np.asarray(f) if y_name.endswith("_m_s") else 1.0
+
+
 class NotEstimated(Exception):
     """What a run lacks for the estimate (one line, without the run's name)."""
 
 
-def payload_signal(channels) -> tuple[str, bool]:
-    """The payload's channel among ``channels`` (its accelerometer, else the geophone) and
-    whether it is a velocity. Raises NotEstimated without a base or payload sensor."""
+def payload_signal(channels) -> str:
+    """The payload's channel among ``channels``: its accelerometer, else the geophone. Raises
+    NotEstimated without a base or payload sensor."""
     if "base_accel_m_s2" not in channels:
         raise NotEstimated("no base acceleration recorded (base_accel): the transmissibility needs it")
     if "payload_accel_m_s2" in channels:
-        return "payload_accel_m_s2", False
+        return "payload_accel_m_s2"
     if "payload_velocity_m_s" in channels:
-        return "payload_velocity_m_s", True
+        return "payload_velocity_m_s"
     raise NotEstimated("no payload sensor recorded (payload_accel or payload_velocity)")
 
 
@@ -182,7 +189,6 @@ def estimate_arrays(t: np.ndarray, x: np.ndarray, y: np.ndarray, y_name: str, ex
     and ``dt``: the first row's time and the time step, when ``t`` holds only the rows from
     the window on (``rtctl.analysis.live``). Raises NotEstimated (or ConfigError, for a
     --resolution that cannot be met)."""
-    velocity = y_name.endswith("_m_s")
     if len(t) < 100:
         raise NotEstimated("fewer than 100 controlled rows with finite base and payload readings")
     t_first = float(t[0]) if t_first is None else t_first
@@ -210,8 +216,7 @@ def estimate_arrays(t: np.ndarray, x: np.ndarray, y: np.ndarray, y_name: str, ex
                               f"{resolution_hz:g} Hz needs {2 * nper / fs:.0f} s of excitation for two averages; "
                               f"{run} has {len(grid) / fs:.0f} s: give at least {2 * fs / len(grid):.3g} Hz")
         out.update(h1_result(*h1(xs, ys, fs, nper), lo, hi, fs, nper))
-    if velocity:
-        out["T"] = out["T"] * (2j * np.pi * out["frequency_hz"])
+    out["T"] = out["T"] * accel_over_payload(out["frequency_hz"], y_name)
     return out
 
 
@@ -267,14 +272,15 @@ def _predicted_peak(run: Path, band: Sequence[float], params: dict | None = None
     return None if T is None else peak(f, T)
 
 
-def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], velocity: bool) -> float:
-    """RMS of a signal inside ``band`` (Hz) from its Welch PSD; a velocity is differentiated (j w)."""
+def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], y_name: str | None = None) -> float:
+    """RMS of a signal inside ``band`` (Hz) from its Welch PSD, as an acceleration: the payload
+    sensor ``y_name``'s through :func:`accel_over_payload` (None: the base's, as it is)."""
     from scipy import signal
 
     nper = min(len(sig), 4096)
     f, P = signal.welch(sig, fs=fs, nperseg=nper)
-    if velocity:
-        P = P * (2 * np.pi * f) ** 2
+    if y_name is not None:
+        P = P * np.abs(accel_over_payload(f, y_name)) ** 2
     sel = (f >= band[0]) & (f <= band[1])
     return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
 
@@ -290,9 +296,8 @@ def summary_block(run: Path) -> dict:
     e = estimate(run)
     rms = None
     if e["method"] != "demodulation":
-        velocity = e["payload_signal"].endswith("_m_s")
-        rms = (_band_rms(e["base"], e["fs_hz"], e["band_hz"], False),
-               _band_rms(e["payload"], e["fs_hz"], e["band_hz"], velocity))
+        rms = (_band_rms(e["base"], e["fs_hz"], e["band_hz"]),
+               _band_rms(e["payload"], e["fs_hz"], e["band_hz"], e["payload_signal"]))
     return block_of(e, _predicted_peak(Path(run), e["band_hz"]), rms)
 
 
