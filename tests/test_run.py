@@ -74,25 +74,26 @@ def test_default_run_completes_and_leaves_the_folder(default_run):
         ("starting", "running"), ("running", "venting"), ("venting", "vented")]
 
 
-def test_summary_is_on_disk_before_the_read_back_that_a_stop_may_not_finish(default_run, tmp_path):
-    """A long service run's stop reads data.tdms back for the metrics (seconds per hour of
-    run); systemd may kill it meanwhile. Killed right there, the run must still leave
-    summary.json with all that needs no read-back, and say the metrics are pending."""
+def test_summary_is_on_disk_before_the_analysis_that_a_stop_may_not_finish(default_run, tmp_path):
+    """The stop collects the recorder's analysis (kept up while the run went) after writing
+    summary.json with all that needs none; systemd may kill it meanwhile. Killed right
+    there, the run must still leave that summary, saying the analysis is pending."""
     out = tmp_path / "killed"
     code = ("import os, sys\n"
-            "import rtctl.run\n"
-            "rtctl.run.read_run_data = lambda *a, **k: os._exit(137)   # the kill, as the read-back starts\n"
+            "from rtctl.runtime.record import Recorder\n"
+            "Recorder.collect_analysis = lambda *a, **k: os._exit(137)   # the kill, as the stop waits for it\n"
             "from rtctl.cli import main\n"
             f"sys.exit(main(['run', '--sim', '--fast', '--duration', '3', '--out', {str(out)!r}]))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 137, proc.stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["analysis"].startswith("pending") and s["chambers"] == {}
+    assert s["analysis"].startswith("pending") and s["chambers"] == {} and s["stop_s"] is None
     assert s["end_reason"] == "completed" and s["vent_confirmed"] is True and s["faults"] == []
     assert s["rows"] == len(read_run_data(out / "data.tdms")["t_s"]) > 3000
     assert s["timing"]["ticks"] == 3001 and TIMING_KEYS <= set(s["timing"])
     full = json.loads((default_run[1] / "summary.json").read_text())     # a stop that finished
     assert full["analysis"] == "complete" and set(full["chambers"]) == {"upper", "lower"}
+    assert 0 < full["stop_s"] < 30
 
 
 def test_reading_some_channels_back_gives_exactly_those_of_the_full_read(default_run, tmp_path):
@@ -226,3 +227,35 @@ def test_a_full_disk_while_recording_vents_and_ends_with_a_clear_error(tmp_path,
     assert "final state" in proc.stdout
     summary_line = next(l for l in proc.stdout.splitlines() if l.startswith("experiment fill"))
     assert ": fault, final state" in summary_line
+
+
+HOLD = """name: hold
+duration_s: 2
+end: hold
+start_at: work_point
+setpoints:
+  all:
+    - hold: {duration_s: 1}
+    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 1}
+"""
+
+
+def test_fast_end_hold_needs_duration_which_then_bounds_the_hold(tmp_path):
+    """`end: hold` on simulated time: refused without --duration (nothing else would stop
+    it), and with --duration the run holds the last setpoint until then and vents."""
+    exp = experiment(tmp_path, HOLD)
+    proc = run("--sim", "--fast", "--experiment", str(exp), "--out", str(tmp_path / "no"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"rtctl: {exp}: end: 'hold' goes on until stopped: with --fast give --duration (simulated time would "
+        f"run away), or use end: vent"]
+    assert not (tmp_path / "no").exists()
+    out = tmp_path / "held"
+    proc = run("--sim", "--fast", "--experiment", str(exp), "--duration", "3", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["end_reason"] == "completed" and s["final_state"] == "vented" and s["timing"]["ticks"] == 3001
+    data = read_run_data(out / "data.tdms")
+    held = (data["t_s"] >= 2.0) & (data["state"] == STATE_CODES["running"])
+    assert data["t_s"][held][-1] == pytest.approx(3.0, abs=2e-3)       # held from 2 s to 3 s, then vented
+    assert np.all(data["upper.setpoint_pa"][held] == pytest.approx(P_ATM + 4.6 * KGF_CM2))
