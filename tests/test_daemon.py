@@ -125,8 +125,22 @@ def test_status_of_a_running_daemon(tmp_path):
         human = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", sock_path],
                                capture_output=True, text=True, timeout=30)
         assert human.returncode == 0 and "running" in human.stdout
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
+        # --follow, as over SSH: a line a refresh while it runs, then the end, exit 0.
+        follow = subprocess.Popen([sys.executable, "-m", "rtctl", "status", "--socket", sock_path, "--follow",
+                                   "--interval", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            seen = [follow.stdout.readline() for _ in range(3)]
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+            rest, ferr = follow.communicate(timeout=30)
+        finally:
+            if follow.poll() is None:
+                follow.kill()
+                follow.wait()
+        ticks = [int(line.split(" tick=")[1].split()[0]) for line in seen]
+        assert all("state=running" in line for line in seen) and ticks == sorted(set(ticks)), seen
+        assert follow.returncode == 0, ferr
+        assert rest.splitlines()[-1].startswith(f"the daemon at {sock_path} is gone")
     finally:
         if proc.poll() is None:
             proc.kill()

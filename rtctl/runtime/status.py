@@ -29,7 +29,8 @@ from typing import Any, Callable, Mapping
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
-           "server_path", "default_socket", "query", "format_status", "status_main", "add_arguments"]
+           "server_path", "default_socket", "query", "format_status", "format_line", "follow", "status_main",
+           "add_arguments"]
 
 MAX_REQUEST = 256            # bytes, newline included
 MAX_REPLY = 1 << 20          # what query() accepts
@@ -543,19 +544,118 @@ def format_status(s: dict) -> str:
     return "\n".join(lines)
 
 
+def format_line(s: dict) -> str:
+    """One line of ``rtctl status --follow`` where the output is not a terminal (a log, a
+    pipe): ``key=value`` fields, space-separated, the same ones on every line."""
+    kpa = lambda v: "-" if v is None or not math.isfinite(v) else f"{v / 1e3:.1f}"
+    f, d, t = s.get("fault"), s.get("degraded"), s.get("timing") or {}
+    p, sp, u = s.get("pressures_pa") or {}, s.get("setpoints_pa") or {}, s.get("commands_v") or {}
+    fields = [time.strftime("%H:%M:%S"), f"t={_f(s.get('t_s'), '.3f')}", f"tick={s.get('tick')}",
+              f"state={s.get('state')}"]
+    for n in dict.fromkeys([*p, *sp, *u]):
+        fields.append(f"{n}={kpa(p.get(n))}/{kpa(sp.get(n))}kPa,{_f(u.get(n), '.3f')}V")
+    fields += [f"overruns={s.get('overruns')}", f"missed={s.get('missed_ticks')}",
+               f"late_samples={s.get('late_samples')}"]
+    if t.get("mpc_steps_due"):
+        fields.append(f"mpc={t.get('mpc_steps')}/{t.get('mpc_steps_due')},late={t.get('mpc_steps_late')}")
+    iso = s.get("isolation")
+    if iso:
+        fields.append(f"outer={iso.get('outer_loop')},force={_f(iso.get('force_n'), '.1f')}N,"
+                      f"saturated={iso.get('force_saturated_ticks')}")
+    rec = s.get("recording")
+    if rec:
+        fields.append(f"recording={rec.get('mode', 'full')}")
+    if d:
+        fields.append(f"degraded={d.get('kind')}")
+    fields.append("fault=-" if not f else f"fault={f.get('kind')}")
+    if f:
+        fields.append(f"cause={json.dumps(str(f.get('cause')))}")
+    return " ".join(fields)
+
+
+_HOME_CLEAR = "\x1b[H\x1b[J"          # cursor home, clear to the end of the screen
+
+
+def follow(path: str | os.PathLike, *, interval_s: float = 1.0, count: int | None = None, timeout_s: float = 2.0,
+           out=None, tty: bool | None = None) -> int:
+    """``rtctl status --follow``: the status every ``interval_s`` (on a fixed schedule, so
+    the refreshes do not drift), redrawn in place on a terminal, one :func:`format_line` per
+    refresh otherwise; ``count`` refreshes, else until the daemon goes or Ctrl-C.
+
+    Returns 0 when it stops (counted out, Ctrl-C, or the daemon gone after it had answered:
+    a run that ended, said on the last line); 2 with one line on stderr when no daemon
+    answers at the start or an answer is not a daemon's status.
+    """
+    out = sys.stdout if out is None else out
+    tty = out.isatty() if tty is None else tty
+    shown, last, deadline = 0, None, time.monotonic()
+    try:
+        while count is None or shown < count:
+            try:
+                reply = query(path, timeout=timeout_s)
+            except StatusUnavailable as exc:
+                if last is None:
+                    raise
+                ended = f"state {last.get('state')} at t {_f(last.get('t_s'), '.3f')} s, tick {last.get('tick')}"
+                out.write(f"the daemon at {path} is gone ({exc}); its last status: {ended}\n")
+                out.flush()
+                return 0
+            try:
+                text = format_status(reply) if tty else format_line(reply)
+            except (AttributeError, KeyError, TypeError, ValueError) as exc:   # some other JSON shape
+                raise StatusError(f"{path}: the reply is not an rtctl daemon's status "
+                                  f"({exc.__class__.__name__}: {exc})") from None
+            if tty:
+                text = f"{_HOME_CLEAR}{text}\n\nevery {interval_s:g} s from {path}; Ctrl-C to stop"
+            out.write(text + "\n")
+            out.flush()
+            last, shown = reply, shown + 1
+            if count is not None and shown >= count:
+                break
+            deadline += interval_s
+            now = time.monotonic()
+            if deadline < now:                       # a slow answer: the next refresh on the schedule
+                deadline += math.ceil((now - deadline) / interval_s) * interval_s
+            time.sleep(deadline - now)
+    except KeyboardInterrupt:
+        out.write("\n")
+        out.flush()
+    except BrokenPipeError:                          # rtctl status -f | head: the reader has had enough
+        os.dup2(os.open(os.devnull, os.O_WRONLY), out.fileno())   # no second error at exit
+    return 0
+
+
 def add_arguments(parser) -> None:
     """The options of ``rtctl status`` on an argparse (sub)parser."""
     parser.add_argument("--socket", metavar="PATH",
                         help=f"the daemon's status socket (default: the one *.sock in {RUNTIME_DIR})")
     parser.add_argument("--json", action="store_true", help="print the daemon's JSON reply")
     parser.add_argument("--timeout", type=float, default=2.0, metavar="S", help="seconds to wait for the answer")
+    parser.add_argument("--follow", "-f", action="store_true",
+                        help="refresh until the daemon ends or Ctrl-C: the table in place on a terminal, "
+                             "one key=value line per refresh otherwise")
+    parser.add_argument("--interval", type=float, default=1.0, metavar="S",
+                        help="with --follow: seconds between refreshes (default 1, at least 0.05)")
+    parser.add_argument("--count", type=int, metavar="N", help="with --follow: stop after N refreshes")
 
 
 def status_main(args) -> int:
-    """``rtctl status [--socket PATH] [--json]``: 0 and the table (or JSON); 2 and one
-    line on stderr when no daemon answers."""
+    """``rtctl status [--socket PATH] [--json] [--follow [--interval S] [--count N]]``: 0 and
+    the table (or JSON, or the followed refreshes); 2 and one line on stderr when no daemon
+    answers or an option is out of range."""
+    follow_, interval, count = getattr(args, "follow", False), getattr(args, "interval", 1.0), getattr(args, "count", None)
+    if follow_ or count is not None or interval != 1.0:
+        problem = ("--interval and --count go with --follow" if not follow_ else
+                   "--follow prints tables or lines, not --json" if getattr(args, "json", False) else
+                   f"--interval {interval:g}: give at least 0.05 s" if not interval >= 0.05 else
+                   f"--count {count}: give at least 1" if count is not None and count < 1 else None)
+        if problem:
+            print(f"rtctl status: {problem}", file=sys.stderr)
+            return 2
     try:
         path = Path(args.socket) if getattr(args, "socket", None) else default_socket()
+        if follow_:
+            return follow(path, interval_s=interval, count=count, timeout_s=getattr(args, "timeout", 2.0))
         reply = query(path, timeout=getattr(args, "timeout", 2.0))
     except StatusError as exc:
         print(f"rtctl: {exc}", file=sys.stderr)
