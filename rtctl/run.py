@@ -41,7 +41,8 @@ from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
 from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, columns_for, data_files, disk_budget, \
     strut_columns
 from rtctl.runtime.safety import Safety
-from rtctl.runtime.status import StatusError, StatusServer, loop_snapshot, server_path
+from rtctl.runtime.status import StatusError, StatusServer, bind_unix, loop_snapshot, server_path
+from rtctl.runtime.tap import tap_path
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["RunRequest", "prepare", "execute"]
@@ -234,6 +235,18 @@ def _cascade_of(prep: Prepared) -> dict | None:
     return cascade_params(cfg, prep.plans, isolation=exp.isolation, open_loop=exp.open_loop)
 
 
+def _tap_socket(sock_path: Path, ev) -> "socket.socket | None":
+    """The live tap's listening socket beside the status socket (``rtctl.runtime.tap``), served
+    by the recorder's writer process; None (and a warning event) where it cannot be made."""
+    try:
+        sock = bind_unix(tap_path(sock_path), "tap socket")
+    except StatusError as exc:
+        ev.warning("tap_socket", cause=str(exc))
+        return None
+    ev.info("tap_socket", path=str(tap_path(sock_path)))
+    return sock
+
+
 def _as_json(x):
     """``x`` as it reads back from the run folder's JSON files."""
     return json.loads(json.dumps(x, default=str))
@@ -301,13 +314,19 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     extra = strut_columns(io_config(cfg), outer)
     columns = columns_for(names, extra)
     rotation, min_free = recording_plan(cfg)
+    sock_path = server_path(exp.spec.name, run_dir)
+    tap = _tap_socket(sock_path, ev)
     try:
         recorder = Recorder(run_dir / DATA_FILE, names, block_rows=block_rows(cfg),
                             properties={"experiment": exp.spec.name, "rig": cfg.name, "backend": backend_name,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
                             wait_when_full=req.fast, extra=extra, rotation=rotation, min_free_bytes=min_free,
-                            observer=_live_analysis(prep, columns, outer))
+                            observer=_live_analysis(prep, columns, outer),
+                            tap=None if tap is None else (tap, tap_path(sock_path), 1.0 / cfg.loop.rate_hz))
     except OSError as exc:
+        if tap is not None:
+            tap.close()
+            tap_path(sock_path).unlink(missing_ok=True)
         backend.close()
         log.events_to(None)
         raise ConfigError(run_dir / DATA_FILE, "", f"cannot create: {exc.strerror or exc}") from None
@@ -382,7 +401,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     # protocol (READY, STATUS, WATCHDOG while healthy, STOPPING) and the status socket.
     notify = NotifyThread(loop, Notifier.from_env(unset=True))
     try:
-        status = StatusServer(server_path(exp.spec.name, run_dir),
+        status = StatusServer(sock_path,
                               loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name))
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:

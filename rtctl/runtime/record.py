@@ -168,12 +168,15 @@ class Recorder:
         ``columns``; its own copy) and ``finish()`` (a picklable result), run in the writer
         process on every block (``rtctl.analysis.live.LiveRun``); its result is
         :attr:`analysis` after :meth:`close`
+    tap : ``(socket, path, period_s)``: a listening Unix socket (``bind_unix``) on which the
+        writer process serves every block to subscribers (:mod:`rtctl.runtime.tap`); this
+        process's copy is closed once the writer has it. None: no tap
     """
 
     def __init__(self, path: str | Path, chambers: Sequence[str], *, block_rows: int,
                  properties: dict | None = None, pool: int = 32, wait_when_full: bool = False,
                  extra: Sequence[str] = (), rotation: Rotation | None = None, min_free_bytes: float | None = None,
-                 observer=None) -> None:
+                 observer=None, tap: tuple | None = None) -> None:
         self.path = Path(path)
         self.rotation, self.min_free_bytes = rotation, min_free_bytes
         self.columns = columns_for(chambers, extra)
@@ -200,10 +203,12 @@ class Recorder:
         self._proc = ctx.Process(target=_writer_main, name="rtctl-recorder", daemon=False, args=(
             self._shm.name, _Plan(self.path, self.columns, self.block_rows, self.pool,
                                   {k: str(v) for k, v in (properties or {}).items()}, rotation, min_free_bytes),
-            writer_end, results_end, observer))
+            writer_end, results_end, observer, tap))
         self._proc.start()
         writer_end.close()
         results_end.close()
+        if tap is not None:
+            tap[0].close()                       # the writer holds its own copy of the socket
         self._free = list(range(self.pool - 1, -1, -1))
         self._seen = 0                 # blocks read back from the ring
         self._block = -1
@@ -384,25 +389,33 @@ class _Plan:
     min_free_bytes: float | None
 
 
-def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer) -> None:
-    """The writer process: blocks in, TDMS segments out, until told to stop or orphaned;
-    then the observer's result out."""
+def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer, tap=None) -> None:
+    """The writer process: blocks in, TDMS segments out (and to the tap's subscribers),
+    until told to stop or orphaned; then the observer's result out."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C and SIGTERM are for rtctl, which then
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # closes us; a dead rtctl shows as end of pipe
     name_thread("rtctl-writer")
     shm = shared_memory.SharedMemory(name=shm_name)
     head = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
     feed = _Feed(observer)
-    files = None
+    files = server = None
+    if tap is not None:
+        from rtctl.runtime.tap import TapServer
+
+        sock, path, period_s = tap
+        server = TapServer(sock, path, plan.columns, period_s=period_s, block_rows=plan.block_rows)
+        server.start()
     try:
         files = _Files(plan, shm, head)
         if files.ok:
-            _serve(files, plan, shm, head, inbox, feed)
+            _serve(files, plan, shm, head, inbox, feed, server)
         files.close()
         head[_DONE] = 1
     finally:
         files = head = None                         # the views into the shared memory, before its close
         shm.close()
+        if server is not None:
+            server.close()                          # the subscribers get the last frames, then the end
     try:
         outbox.send(feed.finish())
     except (OSError, ValueError):
@@ -432,9 +445,9 @@ class _Feed:
             return "error", f"the recorder's analysis failed: {exc.__class__.__name__}: {exc}"
 
 
-def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed) -> None:
-    """Write each block handed over; let the observer see it; give the block back; stop on
-    -1 or EOF (rtctl gone: the block it was filling is saved too)."""
+def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None) -> None:
+    """Write each block handed over; let the observer and the tap see it; give the block
+    back; stop on -1 or EOF (rtctl gone: the block it was filling is saved too)."""
     width, rows_per_block = len(plan.columns), plan.block_rows
     rows = np.ndarray((len(shm.buf) - 8 * _HEADER - _TEXT) // 8, dtype=np.float64, buffer=shm.buf,
                       offset=8 * _HEADER + _TEXT)
@@ -444,6 +457,8 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed) -> None:
             return
         data = rows[block * rows_per_block * width: (block * rows_per_block + n) * width].reshape(n, width).copy()
         files.write(data)
+        if tap is not None:
+            tap.publish(data)                       # read only, by the tap's thread
         feed(data)
 
     while True:

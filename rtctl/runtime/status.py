@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
-           "server_path", "default_socket", "query", "format_status", "format_line", "follow", "status_main",
+           "server_path", "default_socket", "bind_unix", "query", "format_status", "format_line", "follow", "status_main",
            "add_arguments"]
 
 MAX_REQUEST = 256            # bytes, newline included
@@ -187,31 +187,7 @@ class StatusServer(threading.Thread):
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
 
     def _bind(self) -> socket.socket:
-        p = self.path
-        if len(os.fsencode(p)) > _SUN_PATH_MAX:
-            raise StatusError(f"{p}: path too long for a Unix socket ({len(os.fsencode(p))} > {_SUN_PATH_MAX} bytes)")
-        try:
-            st = os.lstat(p)
-        except FileNotFoundError:
-            pass
-        else:
-            if not stat.S_ISSOCK(st.st_mode):
-                raise StatusError(f"{p}: exists and is not a socket; not replacing it")
-            if _alive(p):
-                raise StatusError(f"{p}: another daemon is listening there")
-            os.unlink(p)  # stale: its daemon died without removing it
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        old = os.umask(0o117)  # born 0660: no moment at which others could connect
-        try:
-            sock.bind(os.fspath(p))
-        except OSError as exc:
-            sock.close()
-            raise StatusError(f"{p}: cannot create the status socket: {exc.strerror or exc}") from None
-        finally:
-            os.umask(old)
-        os.chmod(p, SOCKET_MODE)
-        sock.listen(64)
-        return sock
+        return bind_unix(self.path, "status socket")
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "StatusServer":
@@ -369,6 +345,36 @@ def _alive(path: str | os.PathLike) -> bool:
         return False
     finally:
         s.close()
+
+
+def bind_unix(p: Path, what: str) -> socket.socket:
+    """A listening Unix stream socket at ``p``, born mode 0660 (the daemon's user and group):
+    a stale socket left by a killed daemon is replaced; a live one, or a file that is not a
+    socket, is refused (:class:`StatusError`, one line naming ``what``)."""
+    if len(os.fsencode(p)) > _SUN_PATH_MAX:
+        raise StatusError(f"{p}: path too long for a Unix socket ({len(os.fsencode(p))} > {_SUN_PATH_MAX} bytes)")
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        pass
+    else:
+        if not stat.S_ISSOCK(st.st_mode):
+            raise StatusError(f"{p}: exists and is not a socket; not replacing it")
+        if _alive(p):
+            raise StatusError(f"{p}: another daemon is listening there")
+        os.unlink(p)  # stale: its daemon died without removing it
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old = os.umask(0o117)  # born 0660: no moment at which others could connect
+    try:
+        sock.bind(os.fspath(p))
+    except OSError as exc:
+        sock.close()
+        raise StatusError(f"{p}: cannot create the {what}: {exc.strerror or exc}") from None
+    finally:
+        os.umask(old)
+    os.chmod(p, SOCKET_MODE)
+    sock.listen(64)
+    return sock
 
 
 # --------------------------------------------------------------------------- paths
