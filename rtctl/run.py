@@ -402,7 +402,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     notify = NotifyThread(loop, Notifier.from_env(unset=True))
     try:
         status = StatusServer(sock_path,
-                              loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name))
+                              loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name, run_dir=str(run_dir),
+                                            tap=None if tap is None else str(tap_path(sock_path))))
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
         status = None

@@ -259,7 +259,7 @@ def test_loop_snapshot_has_the_documented_keys():
     snap = loop_snapshot(loop, experiment="default", backend="sim")()
     assert set(snap) == {"state", "fault", "degraded", "isolation", "recording", "qp", "t_s", "tick", "pressures_pa",
                          "setpoints_pa", "commands_v", "late_ticks", "missed_ticks", "overruns", "late_samples",
-                         "timing", "experiment", "backend"}
+                         "timing", "experiment", "backend", "run_dir", "tap"}
     assert snap["recording"] is None                                  # no recorder in this loop
     assert snap["degraded"] is None and snap["isolation"] is None     # no outer loop in this run
     assert snap["fault"] == {"kind": "k", "cause": "c", "t_s": 0.5, "tick": 500}

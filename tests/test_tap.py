@@ -192,6 +192,10 @@ def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_cos
     proc = start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))
     try:
         path = tap_of(out)
+        st = json.loads(subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket",
+                                        str(Path(path).with_suffix(".sock")), "--json"],
+                                       capture_output=True, text=True, timeout=30).stdout)
+        assert st["tap"] == path and st["run_dir"] == str(out)             # the status says where both are
         victim = subprocess.Popen([sys.executable, "-c", f"from rtctl.runtime.tap import Subscription\n"
                                    f"s = Subscription({path!r}, bin_ticks=5)\nimport time; time.sleep(60)"])
         full = Subscription(path)

@@ -82,13 +82,16 @@ def histogram_summary(h, chunk: int = 256) -> dict[str, float | int | None]:
     return out
 
 
-def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
+def loop_snapshot(loop, *, experiment: str, backend: str, run_dir: str | None = None,
+                  tap: str | None = None) -> Callable[[], dict]:
     """The snapshot function for :class:`StatusServer` over a :class:`rtctl.runtime.loop.Loop`.
 
     Reads the loop's public counters, ``safety.state``/``fault``, ``last_sample``,
     ``controller.names``/``setpoint_pa``, ``backend.last_commands()``, the two Histograms
     and ``recorder.state()`` (the recording: its files, ``mode`` full or decimated); copies
-    lists before use (the loop refills them in place). Not real-time.
+    lists before use (the loop refills them in place). ``run_dir``: the run folder (its
+    ``events.jsonl``); ``tap``: the live tap's socket (``rtctl.runtime.tap``), or None.
+    Not real-time.
     """
 
     def snapshot() -> dict:
@@ -128,6 +131,8 @@ def loop_snapshot(loop, *, experiment: str, backend: str) -> Callable[[], dict]:
                        "compute_us": histogram_summary(loop.compute), **ctl.mpc_counts()},
             "experiment": experiment,
             "backend": backend,
+            "run_dir": run_dir,
+            "tap": tap,
         }
 
     return snapshot
