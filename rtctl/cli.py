@@ -300,6 +300,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(c)
     c.set_defaults(func=cmd_status)
 
+    c = sub.add_parser("get", help="the tunable settings in force in a running rtctl")
+    from rtctl.runtime import tuning  # standard library and rtctl.errors at import
+
+    tuning.add_get_arguments(c)
+    c.set_defaults(func=lambda args: tuning.get_main(args))
+
+    c = sub.add_parser("set", help="change settings of a running rtctl, together on one tick (live tuning)")
+    tuning.add_set_arguments(c)
+    c.set_defaults(func=lambda args: tuning.set_main(args))
+
     c = sub.add_parser("sweep", help="Figs. 7-8: tracking-error norm over Hp x alpha on the fast sim, in parallel")
     from rtctl.sweep import add_arguments as sweep_arguments  # standard library and rtctl.config only
 

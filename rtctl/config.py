@@ -372,6 +372,20 @@ class SimCfg(Strict):
     seed: int = 1
 
 
+class Tuning(Strict):
+    """Live tuning of a running rtctl (``rtctl set``, README "Live tuning").
+
+    ``group``: besides the daemon's own user, the members of this group may change settings
+    (the socket's peer credentials decide); None: the daemon's user only. ``ramp_s``: an
+    outer-loop gain change (and velocity compensation switched) goes linearly from the old
+    value to the new over this time. ``min_interval_s``: accepted changes at most this often.
+    """
+
+    group: str | None = None
+    ramp_s: NonNegative = 1.0
+    min_interval_s: NonNegative = 1.0
+
+
 class Recording(Strict):
     """How a run's data is kept on disk (``rtctl.runtime.record``). Without a rotation key the
     run writes one ``data.tdms``; with one it writes ``data-0001.tdms``, ``data-0002.tdms``, ...
@@ -405,6 +419,7 @@ class RigConfig(Strict):
     limits: Limits
     safety: SafetyCfg = SafetyCfg()
     recording: Recording = Recording()
+    tuning: Tuning = Tuning()
     sim: SimCfg | None = None
     ni: Ni | None = None
     _path: str = PrivateAttr("config")
@@ -556,10 +571,24 @@ def _tag_of(member: Any) -> str | None:
 
 
 def _user_loc(raw: tuple) -> tuple:
-    """The key path as written in the file: without the tags pydantic adds for unions."""
+    """The key path as written in the file: without the tags pydantic adds for unions (a
+    discriminated union's tag; a plain union's member, by its class name, ``isolation:
+    IsolationCfg | 'off'``, or its literal)."""
     return tuple(k for i, k in enumerate(raw)
                  if not (i and isinstance(k, str) and (raw[i - 1] == k or (raw[i - 1] == "model"
-                                                                           and k in _MODEL_TAGS))))
+                                                                           and k in _MODEL_TAGS)
+                                                       or k in _schema_class_names() or k.startswith("literal["))))
+
+
+def _schema_class_names() -> set[str]:
+    """The names of rtctl's schema classes (pydantic models), as a plain union puts them in a loc."""
+    seen, todo = set(), [BaseModel]
+    while todo:
+        for c in todo.pop().__subclasses__():
+            if c.__module__.startswith("rtctl.") and c.__name__ not in seen:
+                seen.add(c.__name__)
+            todo.append(c)
+    return seen
 
 
 def _unwrap(cls: Any) -> Any:

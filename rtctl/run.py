@@ -33,6 +33,7 @@ from rtctl import __version__
 from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
 from rtctl.assemble import backend_for, controller_for, safety_for
+from rtctl.control.pressure import Controller
 from rtctl.control.qplaw import QpLaw, fallback_cause
 from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
 from rtctl.runtime.loop import Loop, LoopSettings
@@ -235,6 +236,47 @@ def _cascade_of(prep: Prepared) -> dict | None:
     return cascade_params(cfg, prep.plans, isolation=exp.isolation, open_loop=exp.open_loop)
 
 
+def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, ev):
+    """Live tuning of this run (``rtctl.runtime.tuning``): None for open-loop valves."""
+    from rtctl.config import load_yaml
+    from rtctl.runtime.tuning import Tuner
+
+    if not isinstance(ctl, Controller):
+        return None
+    data, _ = load_yaml(prep.exp_path)
+
+    def record(rec: dict) -> None:
+        (ev.info if rec["accepted"] else ev.warning)("tuning" if rec["accepted"] else "tuning_refused", **rec)
+        recorder.note(rec)
+
+    def clock() -> tuple[int, float, bool]:
+        return loop.tick, loop.tick * loop.period, (safety.state in ("running", "degraded")
+                                                    and not loop.done.is_set())
+
+    return Tuner(data, load_rig(prep.rig_path), prep.exp, ctl, prep.plans, clock=clock, record=record)
+
+
+def _tuning_handlers(tuner) -> dict:
+    """The status socket's ``get`` and ``set`` (``rtctl get``, ``rtctl set``)."""
+    from rtctl.runtime.tuning import TUNABLE
+
+    if tuner is None:
+        refuse = lambda text, peer: {"refused": "rtctl set: this run drives the valves open loop: nothing to tune"}
+        return {"get": lambda text, peer: {"values": {}, "tunable": {}}, "set": refuse}
+
+    def set_(text: str, peer) -> dict:
+        try:
+            req = json.loads(text)
+        except ValueError:
+            req = None
+        if not isinstance(req, dict) or not isinstance(req.get("changes"), dict) or \
+                not isinstance(req.get("dry_run", False), bool):
+            return {"refused": 'rtctl set: the request is set {"changes": {KEY: VALUE, ...}, "dry_run": false}'}
+        return tuner.set(req["changes"], peer, dry_run=req.get("dry_run", False))
+
+    return {"get": lambda text, peer: {"values": tuner.values(), "tunable": TUNABLE}, "set": set_}
+
+
 def _tap_socket(sock_path: Path, ev) -> "socket.socket | None":
     """The live tap's listening socket beside the status socket (``rtctl.runtime.tap``), served
     by the recorder's writer process; None (and a warning event) where it cannot be made."""
@@ -344,6 +386,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
         # 'end: hold' on simulated time: --duration (required there) ends the hold, then the vent.
         vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast))
+    tuner = _tuner(prep, ctl, loop, safety, recorder, ev)
 
     def write_summary(summary: dict) -> None:
         try:
@@ -358,11 +401,11 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
         # the recorder's analysis, kept up while the run went: what it costs does not grow
         # with the run (rtctl.analysis.live).
-        summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, pending=True)
+        summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, pending=True, tuner=tuner)
         write_summary(summary)
         if recorder.written or recorder.state()["decimated_rows"]:
             recorder.collect_analysis(ANALYSIS_TIMEOUT_S)
-            summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled)
+            summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, tuner=tuner)
             live = recorder.analysis
             if live is not None:
                 try:
@@ -403,7 +446,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     try:
         status = StatusServer(sock_path,
                               loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name, run_dir=str(run_dir),
-                                            tap=None if tap is None else str(tap_path(sock_path))))
+                                            tap=None if tap is None else str(tap_path(sock_path))),
+                              handlers=_tuning_handlers(tuner))
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
         status = None
@@ -571,7 +615,7 @@ def _progress_bar(loop: Loop, duration_s: float | None) -> None:
 
 
 def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Safety, recorder: Recorder,
-             stalled: str | None, pending: bool = False) -> dict:
+             stalled: str | None, pending: bool = False, tuner=None) -> dict:
     """summary.json: counts, timing, faults, the recording, and the tracking metrics and the
     isolation block from the recorder's analysis (``recorder.analysis``, kept up while the
     run went; ``recorder.analysis_error`` if there is none). ``pending``: written before the
@@ -599,6 +643,7 @@ def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Saf
                             for x in safety.transitions],
             "final_commands_v": loop.backend.last_commands(), "timing": timing,
             "recording": _recording_summary(prep.cfg, rec, loop.period),
+            "changes": list(tuner.records) if tuner is not None else [],   # rtctl set, accepted or refused
             "chambers": live["chambers"] if live is not None else {},
             "qp": loop.controller.qp_counts(),
             "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None}

@@ -417,8 +417,13 @@ class StrutIsolation:
                    upper.p0_pa, gu.side * gu.area_m2 / gu.volume_m3, gl.area_m2, gu.area_m2,
                    lower.lo_pa, lower.hi_pa, upper.lo_pa, upper.hi_pa,
                    lower.T_s / lower.K_pa_per_v if gains.force_feedforward else 0.0,
-                   upper.T_s / upper.K_pa_per_v if gains.force_feedforward else 0.0,
-                   gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
+                   upper.T_s / upper.K_pa_per_v if gains.force_feedforward else 0.0)
+        # The feedback's gains (c_sky, c_rel, k_pos) in force; a retune ramps them (_ramp_*).
+        self._fb = (gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
+        self._fb_from = self._fb_to = self._fb
+        self._ramp_s = self._ramp_t = 0.0
+        self._off_after_ramp = False         # active -> off: the force ramps out, then the passive strut
+        self._restart = False                # off -> active: the filters start at rest on the next sample
         # The tick's state: the stroke before, and the force parts of the setpoints before (Pa).
         self._s_prev = math.nan
         self._dp_lower = self._dp_upper = 0.0
@@ -429,7 +434,64 @@ class StrutIsolation:
         gives no transient and, high-passed, no force), and the setpoints at the passive
         strut's pressures there (the tick's :meth:`update` then runs as on every tick). Not real-time."""
         s = sample.stroke_m if sample.stroke_m == sample.stroke_m else 0.0
-        raw = sample.payload_velocity_m_s if self._geophone else sample.payload_accel_m_s2
+        self._at_rest(sample.payload_velocity_m_s if self._geophone else sample.payload_accel_m_s2)
+        self.ff_lower.reset()
+        self.ff_upper.reset()
+        lo, up = self.lower, self.upper
+        base_l, base_u = (sealed_pressure(s, c.p0_pa, c.geometry, self.n) for c in (lo, up))
+        p_l, p_u, _ = split_force(0.0, lo, up, base_l, base_u)
+        self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
+        self._s_prev, self._dp_lower, self._dp_upper = s, p_l - base_l, p_u - base_u
+
+    def retune(self, gains: IsolationGains, ramp_s: float) -> None:
+        """New gains, from the next :meth:`update` on (the loop thread, between two ticks:
+        ``Controller.compute`` applies a pending change first). The feedback's gains (c_sky,
+        c_rel, k_pos) go linearly from those in force to the new ones over ``ramp_s``, so
+        the force demand has no step; ``active`` False ramps them to 0 and then holds the
+        passive strut; True (from off) starts every filter at rest on the next sample and
+        ramps up from 0. The high-pass corner changes at once, its state kept; the force
+        feed-forward's switch goes through its low-pass. Real-time safe (a few assignments)."""
+        target = (gains.skyhook_n_s_per_m, gains.relative_damping_n_s_per_m, gains.position_n_per_m)
+        if not gains.active:
+            target = (0.0, 0.0, 0.0)
+        if gains.active and self.state == "off":
+            self._fb = (0.0, 0.0, 0.0)
+            self._restart = True
+        self._off_after_ramp = not gains.active and self.state == "active"
+        self._fb_from, self._fb_to = self._fb, target
+        self._ramp_s, self._ramp_t = max(float(ramp_s), 0.0), 0.0
+        if self._ramp_s == 0.0:
+            self._fb = target
+            if self._off_after_ramp:
+                self.state, self._off_after_ramp = "off", False
+        hp = self.highpass
+        hp.w = 2.0 * math.pi * gains.highpass_hz
+        hp.a = 1.0 / (1.0 + hp.w * hp.dt)
+        lo, up, k = self.lower, self.upper, self._k
+        self._k = k[:12] + (lo.T_s / lo.K_pa_per_v if gains.force_feedforward else 0.0,
+                            up.T_s / up.K_pa_per_v if gains.force_feedforward else 0.0)
+        self.gains = gains
+
+    @property
+    def ramping(self) -> bool:
+        """A retune's ramp is under way."""
+        return self._ramp_t < self._ramp_s
+
+    def _ramp(self, dt: float) -> None:
+        """The feedback's gains ``dt`` further along the ramp. Real-time safe."""
+        self._ramp_t += dt
+        w = self._ramp_t / self._ramp_s
+        if w >= 1.0:
+            self._fb, self._ramp_s, self._ramp_t = self._fb_to, 0.0, 0.0
+            if self._off_after_ramp:
+                self.state, self._off_after_ramp = "off", False
+            return
+        a, b = self._fb_from, self._fb_to
+        self._fb = (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
+
+    def _at_rest(self, raw: float) -> float:
+        """Every filter of the payload's velocity path at rest on its reading ``raw``; the
+        high-pass's input. Not real-time (at the start, and once at an off -> active retune)."""
         raw = raw if raw == raw else 0.0
         if self._geophone:
             if self.extension is not None:
@@ -439,13 +501,7 @@ class StrutIsolation:
             self.integrator.reset(raw)
             raw = self.integrator.y
         self.highpass.reset(raw)
-        self.ff_lower.reset()
-        self.ff_upper.reset()
-        lo, up = self.lower, self.upper
-        base_l, base_u = (sealed_pressure(s, c.p0_pa, c.geometry, self.n) for c in (lo, up))
-        p_l, p_u, _ = split_force(0.0, lo, up, base_l, base_u)
-        self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
-        self._s_prev, self._dp_lower, self._dp_upper = s, p_l - base_l, p_u - base_u
+        return raw
 
     def drop(self, cause: str) -> None:
         """The payload sensor failed: freeze the last force and ramp it to zero. Not real-time
@@ -465,8 +521,10 @@ class StrutIsolation:
         first; else :func:`split_force`) and the feed-forward (:func:`force_feedforward` on
         the force parts' rate of change over ``dt``, low-passed).
         """
-        (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u,
-         c_sky, c_rel, k_pos) = self._k
+        (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._k
+        if self._ramp_s:                    # a retune's ramp (rtctl set) under way
+            self._ramp(dt)
+        c_sky, c_rel, k_pos = self._fb
         n = self.n
         s = sample.stroke_m
         s_prev = self._s_prev
@@ -478,6 +536,10 @@ class StrutIsolation:
         if ds != ds:                                                   # no stroke-rate sensor: the LVDT's
             ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
         self._s_prev = s
+        if self._restart:                   # off -> active (rtctl set): the filters at rest first
+            self._restart = False
+            self.state = "active"
+            self._at_rest(sample.payload_velocity_m_s if self._geophone else sample.payload_accel_m_s2)
         state = self.state
         if state == "active":
             if self._geophone:              # the payload's velocity (_payload_velocity, written out)

@@ -123,6 +123,30 @@ class Controller:
         self.mpc_steps_late = 0                  # of those, run after their due tick
         self.mpc_periods_skipped = 0             # periods that passed with no step (the model advanced)
         self.last_tick = -1                      # the last tick computed
+        #: a change of settings (``rtctl set``) to apply at the start of the next tick: an
+        #: object with ``apply(controller, tick)``, built whole by another thread beforehand
+        #: (``rtctl.runtime.tuning``); the loop thread takes it, applies it, and clears this
+        self.pending = None
+        self._vel_ramp: list | None = None       # [from, to, t, duration]: velocity compensation switched
+
+    def ramp_velocity_gain(self, to: Sequence[float], ramp_s: float) -> None:
+        """Velocity compensation's gains to ``to`` (per chamber, V per m/s), linearly over
+        ``ramp_s`` from those in force, so that switching it on or off puts no step into the
+        commands. Real-time safe (the loop thread, from a pending change)."""
+        if ramp_s <= 0.0:
+            self.vel_gain[:] = to
+            self._vel_ramp = None
+        else:
+            self._vel_ramp = [list(self.vel_gain), list(to), 0.0, float(ramp_s)]
+
+    def _step_vel_ramp(self, dt: float) -> None:
+        r = self._vel_ramp
+        r[2] += dt
+        w = min(r[2] / r[3], 1.0)
+        for i, (a, b) in enumerate(zip(r[0], r[1])):
+            self.vel_gain[i] = a + w * (b - a)
+        if w >= 1.0:
+            self._vel_ramp = None
 
     def mpc_steps_due(self, tick: int | None = None) -> int:
         """MPC steps due up to and including ``tick`` (default: the last tick computed),
@@ -209,6 +233,12 @@ class Controller:
         """
         elapsed = (tick - self.last_tick) * self.dt if self.last_tick >= 0 else self.dt   # since the tick before
         self.last_tick = tick
+        change = self.pending
+        if change is not None:                                    # rtctl set: a group, on this tick
+            self.pending = None
+            change.apply(self, tick)
+        if self._vel_ramp is not None:
+            self._step_vel_ramp(elapsed)
         t = tick * self.dt
         v = sample.velocity_m_s
         p = sample.pressures_pa

@@ -38,7 +38,9 @@ the writer is so far behind that no block is free, are counted in ``dropped``.
 from __future__ import annotations
 
 import io
+import json
 import logging
+import math
 import multiprocessing as mp
 import re
 import shutil
@@ -58,11 +60,12 @@ from hal.interface import SENSOR_ROLES
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["Recorder", "Rotation", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data",
-           "iter_run_data", "read_run_decimated", "data_files", "part_name", "DATA_FILE", "GROUP", "DECIMATED",
+           "iter_run_data", "read_run_decimated", "read_run_changes", "CHANGES", "data_files", "part_name", "DATA_FILE", "GROUP", "DECIMATED",
            "STATE_CODES", "controlled", "ending", "segment_bytes", "record_rates", "disk_budget", "budget_line"]
 
 GROUP = "ticks"
 DECIMATED = "decimated"                  # the group of the decimated record
+CHANGES = "changes"                      # the group of the changes of settings (rtctl set)
 DATA_FILE = "data.tdms"                  # a run without rotation; with it, part_name(1), part_name(2), ...
 DECIMATED_SEGMENT_BINS = 10              # bins (blocks) per segment of the decimated record: 1 s
 # npTDMS warns (on stderr, its own handler) about a cut-short last segment; read_run_data
@@ -210,6 +213,7 @@ class Recorder:
         if tap is not None:
             tap[0].close()                       # the writer holds its own copy of the socket
         self._free = list(range(self.pool - 1, -1, -1))
+        self._notes: list[bytes] = []            # change records for the writer (note())
         self._seen = 0                 # blocks read back from the ring
         self._block = -1
         self._n = 0                    # rows in the current block
@@ -253,7 +257,15 @@ class Recorder:
         if self._n == self.block_rows:
             self._hand_over()
 
+    def note(self, record: dict) -> None:
+        """A record of a change of settings (``rtctl.runtime.tuning``), to be written into the
+        data file itself (group ``changes``, :func:`read_run_changes`). Any thread: the loop
+        thread sends it with the next block, so the pipe to the writer has one writer."""
+        self._notes.append(json.dumps(record, default=str).encode())
+
     def _hand_over(self) -> None:
+        while self._notes:                       # changes of settings first: before their block
+            self._to_writer.send_bytes(self._notes.pop(0))
         self._to_writer.send_bytes(struct.pack("qq", self._block, self._n))
         self.rows += self._n
         self._block, self._n = -1, 0
@@ -315,6 +327,8 @@ class Recorder:
         if self._closed:
             return
         try:
+            while self._notes:
+                self._to_writer.send_bytes(self._notes.pop(0))
             if self._block >= 0 and self._n:
                 self._to_writer.send_bytes(struct.pack("qq", self._block, self._n))
                 self.rows += self._n
@@ -463,7 +477,11 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
 
     while True:
         try:
-            block, n = struct.unpack("qq", inbox.recv_bytes())
+            msg = inbox.recv_bytes()
+            if len(msg) != 16:                   # a change record (Recorder.note), JSON
+                files.note(msg.decode())
+                continue
+            block, n = struct.unpack("qq", msg)
         except (EOFError, OSError):        # rtctl is gone (kill -9): save the block it was filling
             filling, filled = int(head[_FILLING]), int(head[_FILLED])
             if filling >= 0:
@@ -552,9 +570,26 @@ class _Files:
         self.declared.add(group)
         props = {"bin_rows": str(self.plan.block_rows),
                  "content": "per bin of bin_rows ticks: rows, and each column's min, max, mean"} \
-            if group == DECIMATED else {}
+            if group == DECIMATED else \
+            {"content": "per change of settings (rtctl set), accepted or refused: its tick, time and "
+                        "record (JSON: who, old and new values, the reason of a refusal)"} \
+            if group == CHANGES else {}
         root = [RootObject({**self.plan.props, "part": str(max(self.part, 1))})] if first else []
         return root + [GroupObject(group, props)]
+
+    def note(self, text: str) -> None:
+        """A change record (JSON, ``Recorder.note``) into the group ``changes`` of this file."""
+        if self.failed or self.writer is None:
+            return
+        try:
+            rec = json.loads(text)
+        except ValueError:
+            return
+        num = lambda k: float(rec[k]) if isinstance(rec.get(k), (int, float)) else math.nan
+        self._put(self._declare(CHANGES) + [
+            ChannelObject(CHANGES, "tick", np.array([num("tick")])),
+            ChannelObject(CHANGES, "t_s", np.array([num("t_s")])),
+            ChannelObject(CHANGES, "record", np.array([text]))])
 
     def _put(self, objs: list) -> bool:
         try:
@@ -690,6 +725,22 @@ def iter_run_data(path: str | Path, chunk_rows: int = 1 << 18) -> Iterator[dict[
             n = min((len(ch) for ch in chans), default=0)
             for i in range(0, n, chunk_rows):
                 yield {ch.name: ch[i: min(n, i + chunk_rows)] for ch in chans}
+
+
+def read_run_changes(path: str | Path) -> list[dict]:
+    """The changes of settings recorded in a run's data files (group ``changes``), in order:
+    each the record ``rtctl set`` made (who, when, old and new values, accepted or refused)."""
+    out = []
+    for f in data_files(path):
+        if f.stat().st_size == 0:
+            continue
+        try:
+            tdms = TdmsFile.read(f)
+        except Exception:                        # a file cut short: what it holds of the ticks counts
+            continue
+        if CHANGES in [g.name for g in tdms.groups()]:
+            out += [json.loads(str(r)) for r in tdms[CHANGES]["record"][:]]
+    return out
 
 
 def read_run_decimated(path: str | Path) -> dict[str, np.ndarray]:

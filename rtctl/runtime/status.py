@@ -5,6 +5,11 @@ listener. A request is one line, ``status\\n``; the reply is one JSON line (stat
 time, per chamber pressures, setpoints and commands, late ticks, timing percentiles,
 experiment, backend) or ``{"error": ...}``, and the server closes the connection.
 
+The daemon adds two more (``handlers``, :mod:`rtctl.runtime.tuning`): ``get`` (the tunable
+settings in force) and ``set {json}`` (a group of changes, ``{"changes": {...}, "dry_run":
+bool}``, up to :data:`SET_MAX_REQUEST` bytes), answered from a worker thread once the loop has
+applied it; the caller's peer credentials (``SO_PEERCRED``) go with each.
+
 The server is one thread blocked in ``selectors`` (epoll) between requests; the reply
 comes from a snapshot function the daemon passes in (:func:`loop_snapshot` builds the
 usual one). A request costs the loop thread only the interpreter for the snapshot,
@@ -20,6 +25,7 @@ import os
 import selectors
 import socket
 import stat
+import struct
 import sys
 import threading
 import time
@@ -27,12 +33,14 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from rtctl.runtime.timing import name_thread
+from rtctl.runtime.tuning import Peer
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
-           "server_path", "default_socket", "bind_unix", "query", "format_status", "format_line", "follow", "status_main",
+           "server_path", "default_socket", "bind_unix", "request", "query", "format_status", "format_line", "follow", "status_main",
            "add_arguments"]
 
 MAX_REQUEST = 256            # bytes, newline included
+SET_MAX_REQUEST = 8192       # a 'set' request's JSON
 MAX_REPLY = 1 << 20          # what query() accepts
 MAX_CLIENTS = 8
 SOCKET_MODE = 0o660
@@ -155,9 +163,10 @@ def _line(obj: dict) -> bytes:
 
 # --------------------------------------------------------------------------- server
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "deadline")
+    __slots__ = ("sock", "inbuf", "outbuf", "deadline", "pending")
 
     def __init__(self, sock: socket.socket, deadline: float) -> None:
+        self.pending = False           # a request in the worker thread: its answer still to come
         self.sock, self.inbuf, self.outbuf, self.deadline = sock, b"", b"", deadline
 
 
@@ -173,10 +182,15 @@ class StatusServer(threading.Thread):
 
     def __init__(self, path: str | os.PathLike, snapshot: Callable[[], dict], *,
                  client_timeout_s: float = 2.0, max_request: int = MAX_REQUEST,
-                 max_clients: int = MAX_CLIENTS) -> None:
+                 max_clients: int = MAX_CLIENTS, handlers: Mapping[str, Callable] | None = None) -> None:
         super().__init__(name="rtctl-status", daemon=True)
         self.path = Path(path)
         self.snapshot = snapshot
+        #: more requests than ``status``: word -> ``f(argument text, Peer) -> dict``; ``set``
+        #: (a change, which waits for the loop's tick) runs in a worker thread, one at a time
+        self.handlers = dict(handlers or {})
+        self._done: list = []                    # (fd, reply bytes) from the worker thread
+        self._worker = None
         self.client_timeout_s, self.max_request, self.max_clients = client_timeout_s, max_request, max_clients
         self.requests = 0
         self.errors = 0
@@ -207,6 +221,8 @@ class StatusServer(threading.Thread):
         if self._closed:
             return
         self._closed = True
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
         try:
             self._wake_w.send(b"x")
         except OSError:
@@ -242,7 +258,13 @@ class StatusServer(threading.Thread):
                     if key.data == "listen":
                         self._accept()
                     elif key.data == "wake":
-                        return
+                        if self._closed:
+                            return
+                        try:
+                            self._wake_r.recv(4096)
+                        except (BlockingIOError, InterruptedError):
+                            pass
+                        self._deliver()
                     else:
                         self._service(key.fd, mask)
                 except Exception:  # one bad connection never ends the server
@@ -250,7 +272,7 @@ class StatusServer(threading.Thread):
                     if isinstance(key.data, int):
                         self._drop(key.fd)
             now = time.monotonic()
-            for fd in [fd for fd, c in self._clients.items() if c.deadline <= now]:
+            for fd in [fd for fd, c in self._clients.items() if c.deadline <= now and not c.pending]:
                 self._drop(fd)  # slow or silent client
 
     def _accept(self) -> None:
@@ -270,9 +292,12 @@ class StatusServer(threading.Thread):
         c = self._clients.get(fd)
         if c is None:
             return
+        if c.pending:
+            return                      # its answer is being made; anything more it sends waits
+        limit = SET_MAX_REQUEST if c.inbuf.startswith(b"set ") else self.max_request
         if mask & selectors.EVENT_READ and not c.outbuf:
             try:
-                data = c.sock.recv(self.max_request + 1)
+                data = c.sock.recv(limit + 1)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -280,27 +305,42 @@ class StatusServer(threading.Thread):
                 return
             if not data:  # peer closed (or shut down its side) before a full line
                 if c.inbuf.strip():
-                    self._reply(c, self._answer(c.inbuf))
+                    self._reply(c, self._answer(c, c.inbuf))
                 else:
                     self._drop(fd)
                 return
             c.inbuf += data
+            limit = SET_MAX_REQUEST if c.inbuf.startswith(b"set ") else self.max_request
             if b"\n" in c.inbuf:
                 line = c.inbuf.split(b"\n", 1)[0]
-                self._reply(c, self._answer(line) if len(line) < self.max_request else
-                            _line({"error": f"request longer than {self.max_request - 1} bytes"}))
-            elif len(c.inbuf) >= self.max_request:
+                self._reply(c, self._answer(c, line) if len(line) < limit else
+                            _line({"error": f"request longer than {limit - 1} bytes"}))
+            elif len(c.inbuf) >= limit:
                 self.errors += 1
-                self._reply(c, _line({"error": f"request longer than {self.max_request - 1} bytes"}))
+                self._reply(c, _line({"error": f"request longer than {limit - 1} bytes"}))
             return
         if mask & selectors.EVENT_WRITE and c.outbuf:
             self._flush(c)
 
-    def _answer(self, line: bytes) -> bytes:
+    def _answer(self, c: _Client, line: bytes) -> bytes | None:
         req = line.strip()
+        word, _, arg = req.partition(b" ")
+        handler = self.handlers.get(word.decode("ascii", "replace")) if word != b"status" else None
+        if handler is not None:
+            try:
+                peer = Peer(*struct.unpack("3i", c.sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                                   struct.calcsize("3i"))))
+                text = arg.decode("utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                self.errors += 1
+                return _line({"error": f"bad request: {exc}"})
+            if word == b"set":                   # waits for the loop's tick: not in this thread
+                return self._defer(c, handler, text, peer)
+            return self._call(handler, text, peer)
         if req != b"status":
             self.errors += 1
-            return _line({"error": "unknown request; send 'status'"})
+            known = ", ".join(repr(w) for w in ["status", *self.handlers])
+            return _line({"error": f"unknown request; send one of {known}"})
         self.requests += 1
         try:
             snap = self.snapshot()
@@ -309,7 +349,51 @@ class StatusServer(threading.Thread):
             return _line({"error": f"snapshot failed: {exc.__class__.__name__}: {exc}"})
         return _line(snap)
 
-    def _reply(self, c: _Client, data: bytes) -> None:
+    def _call(self, handler, text: str, peer) -> bytes:
+        self.requests += 1
+        try:
+            return _line(handler(text, peer))
+        except Exception as exc:                 # a handler's failure is an answer, not a dead server
+            self.errors += 1
+            return _line({"error": f"{exc.__class__.__name__}: {exc}"})
+
+    def _defer(self, c: _Client, handler, text: str, peer) -> None:
+        """Run ``handler`` in the worker thread; its answer goes out when it comes (``_deliver``)."""
+        import concurrent.futures as cf
+
+        if self._worker is None:
+            self._worker = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtctl-tune")
+        c.pending, c.inbuf = True, b""
+        fd = c.sock.fileno()
+        sock = c.sock
+
+        def done(fut) -> None:
+            try:
+                data = fut.result()
+            except BaseException as exc:         # cancelled at the close, or failed
+                data = _line({"error": f"{exc.__class__.__name__}: {exc}"})
+            self._done.append((fd, sock, data))
+            try:
+                self._wake_w.send(b"r")
+            except OSError:
+                pass
+
+        self._worker.submit(self._call, handler, text, peer).add_done_callback(done)
+        return None
+
+    def _deliver(self) -> None:
+        """The worker's answers, to their clients (still connected: the same socket)."""
+        while self._done:
+            fd, sock, data = self._done.pop(0)
+            c = self._clients.get(fd)
+            if c is not None and c.sock is sock:
+                c.pending = False
+                c.deadline = time.monotonic() + self.client_timeout_s
+                self._reply(c, data)
+
+    def _reply(self, c: _Client, data: bytes | None) -> None:
+        if data is None:                          # deferred: the answer comes from the worker
+            return
         c.outbuf = data
         c.inbuf = b""
         self._flush(c)
@@ -427,6 +511,15 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
     Raises :class:`StatusUnavailable` when nothing answers there, :class:`StatusError`
     when the daemon answers with an error or not with JSON.
     """
+    reply = request(path, b"status\n", timeout)
+    if not isinstance(reply.get("state"), str):
+        raise StatusError(f"{path}: the reply has no 'state': not an rtctl daemon's status")
+    return reply
+
+
+def request(path: str | os.PathLike, line: bytes, timeout: float = 2.0) -> dict:
+    """One request ``line`` (newline included) to the daemon at ``path``; the decoded JSON
+    reply (``status``, ``get``, ``set ...``). Raises as :func:`query`."""
     try:
         mode = os.stat(path).st_mode
     except FileNotFoundError:
@@ -461,7 +554,7 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
         buf = b""
         try:
             try:
-                s.sendall(b"status\n")
+                s.sendall(line)
             except (BrokenPipeError, ConnectionResetError):
                 pass                                  # closed on us: read what it said, if anything
             while b"\n" not in buf and len(buf) <= MAX_REPLY:
@@ -494,8 +587,6 @@ def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
         raise StatusError(f"{path}: the reply is not a JSON object: not an rtctl daemon")
     if "error" in reply:
         raise StatusError(f"{path}: {reply['error']}")
-    if not isinstance(reply.get("state"), str):
-        raise StatusError(f"{path}: the reply has no 'state': not an rtctl daemon's status")
     return reply
 
 

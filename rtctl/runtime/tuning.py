@@ -1,0 +1,427 @@
+"""Live tuning: ``rtctl get`` and ``rtctl set`` on a running rtctl (README "Live tuning").
+
+A change is a group of ``key: value`` pairs, the keys the experiment file's own dotted paths
+(``isolation.skyhook_damping_ratio``). It is checked as the file is: the experiment as it
+was given, with the group written in, goes through the same schema and rules
+(:func:`rtctl.config.validate`, :func:`rtctl.experiment.resolve`), so a refused value gets the
+same one line naming its key and what is allowed, and nothing of the group is applied. An
+accepted group is built whole here, off the loop, and handed to the loop as one pending
+change (``Controller.pending``), which the loop applies at the start of one tick; the reply
+says that tick. Gains go over ``tuning.ramp_s`` from the old value to the new (bumpless);
+accepted changes come at most every ``tuning.min_interval_s``.
+
+Who: observing (``get``) needs the status socket (its group); a change needs the daemon's
+own user or the rig config's ``tuning.group``, decided from the socket's peer credentials
+(``SO_PEERCRED``). Every change, accepted or refused, is recorded with who (uid and user),
+when (tick and time), old and new values and the reason of a refusal: in ``events.jsonl``,
+in the data file itself (group ``changes``) and in ``summary.json`` (``changes``).
+
+Not real-time: the status server's worker thread.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import pwd
+import grp
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from rtctl.errors import ConfigError
+
+__all__ = ["Tuner", "TUNABLE", "Peer", "parse_assignment", "refusal_for"]
+
+#: What may change while the loop runs, with what each is (``rtctl set --help``, README).
+TUNABLE = {
+    "isolation.active": "the outer loop on (true) or off (false: the passive strut)",
+    "isolation.skyhook_damping_ratio": "c_sky as a damping ratio of the strut at its work point",
+    "isolation.skyhook_n_s_per_m": "c_sky, N s/m (setting one of the two skyhook keys drops the other)",
+    "isolation.relative_damping_n_s_per_m": "c_rel, N s/m",
+    "isolation.position_n_per_m": "k_pos, N/m",
+    "isolation.highpass_hz": "the payload velocity's high-pass corner, Hz",
+    "isolation.force_feedforward": "the force feed-forward on or off",
+    "velocity_compensation": "Sec. 5.4's velocity feed-forward on or off",
+}
+_SKYHOOK = ("isolation.skyhook_damping_ratio", "isolation.skyhook_n_s_per_m")
+#: Keys that are not tunable, by prefix, and why (the refusal says it).
+_NOT_TUNABLE = (
+    ("limits", "limits are the rig's protection: not tunable while it runs (change the rig config, restart)"),
+    ("safety", "safety settings are not tunable while the rig runs (change the config, restart)"),
+    ("loop", "the loop rate and timing are fixed for a run (change the rig config, restart)"),
+    ("ni", "channels are wired at the start: not tunable while running"),
+    ("mpc", "the inner loop's design (q, alpha, rho, Hp, Hu, H, preview_steps, max_move_v, solver) is "
+            "not tunable in this version yet: change the experiment's mpc: and restart"),
+    ("setpoints", "the setpoint profile is the experiment's: not tunable while running"),
+    ("commands", "the open-loop commands are the experiment's: not tunable while running"),
+)
+
+
+@dataclass(frozen=True)
+class Peer:
+    """Who is on the other end of a socket (``SO_PEERCRED``)."""
+
+    pid: int
+    uid: int
+    gid: int
+
+    @property
+    def user(self) -> str:
+        try:
+            return pwd.getpwuid(self.uid).pw_name
+        except KeyError:
+            return str(self.uid)
+
+    def groups(self) -> set[int]:
+        """The peer process's groups as the kernel has them (``/proc/PID/status``), else its
+        user's in the group database."""
+        try:
+            for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+                if line.startswith("Groups:"):
+                    return {self.gid, *map(int, line.split()[1:])}
+        except (OSError, ValueError):
+            pass
+        try:
+            return set(os.getgrouplist(pwd.getpwuid(self.uid).pw_name, self.gid))
+        except KeyError:
+            return {self.gid}
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` as ``rtctl set`` takes it: the value read as a YAML scalar (``0.5``,
+    ``true``, ``4.5 kgf/cm2 gauge``), as the file would give it. Raises ValueError."""
+    import yaml
+
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"{text!r}: give KEY=VALUE (e.g. isolation.skyhook_damping_ratio=0.5)")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    if isinstance(value, (dict, list)):
+        raise ValueError(f"{key}: give one value, not a {type(value).__name__}")
+    return key, value
+
+
+def refusal_for(key: str) -> str | None:
+    """Why ``key`` may not change while running (one line), or None when it may."""
+    if key in TUNABLE:
+        return None
+    head = key.split(".", 1)[0]
+    for prefix, why in _NOT_TUNABLE:
+        if head == prefix:
+            return why
+    if key.endswith(".channel") or ".channels" in key:
+        return "channels are wired at the start: not tunable while running"
+    return f"not a tunable key; tunable: {', '.join(TUNABLE)}"
+
+
+class Tuner:
+    """The running experiment's settings, their changes and their records.
+
+    Parameters
+    ----------
+    data : the experiment file's content as given (a dict, before validation)
+    rig : the rig config as loaded (before the experiment's overrides)
+    exp : the experiment as resolved at the start (``LoadedExperiment``)
+    controller : the running ``Controller`` (``pending``, ``outer``, ``vel_gain``)
+    plans : the chambers' plans (their velocity gains)
+    clock : ``() -> (tick, t_s, running)``: the loop's tick now, and whether it still ticks
+    record : called with every change's record (events, the data file, the summary)
+    """
+
+    def __init__(self, data: dict, rig, exp, controller, plans: dict, *, clock: Callable[[], tuple],
+                 record: Callable[[dict], None]) -> None:
+        self.data, self.rig, self.exp, self.ctl, self.plans = copy.deepcopy(data), rig, exp, controller, plans
+        self.clock, self.record = clock, record
+        self.tuning = rig.tuning
+        self.active = bool(exp.isolation is not None and exp.isolation.active)
+        self.velocity_compensation = bool(exp.velocity_compensation)
+        self.records: list[dict] = []
+        self._last_accept = -math.inf
+        self._lock = threading.Lock()            # one change at a time
+
+    # ------------------------------------------------------------------ values in force
+    def values(self) -> dict:
+        """The tunable settings in force, keyed by their dotted paths (``rtctl get --json``)."""
+        out: dict[str, Any] = {"velocity_compensation": self.velocity_compensation}
+        outer = getattr(self.ctl, "outer", None)
+        if outer is not None:
+            iso = self.data.get("isolation") if isinstance(self.data.get("isolation"), dict) else {}
+            g = outer.gains
+            out.update({"isolation.active": self.active,
+                        "isolation.skyhook_damping_ratio": iso.get("skyhook_damping_ratio"),
+                        "isolation.skyhook_n_s_per_m": g.skyhook_n_s_per_m,
+                        "isolation.relative_damping_n_s_per_m": g.relative_damping_n_s_per_m,
+                        "isolation.position_n_per_m": g.position_n_per_m,
+                        "isolation.highpass_hz": g.highpass_hz,
+                        "isolation.force_feedforward": g.force_feedforward})
+        return dict(sorted(out.items()))
+
+    # ------------------------------------------------------------------ a change
+    def set(self, changes: dict, peer: Peer, *, dry_run: bool = False) -> dict:
+        """Check, build and apply one group of changes. Returns the reply: ``{"applied":
+        {key: value}, "tick", "t_s", "ramp_s", "in_force"}`` or ``{"refused": one line}``
+        (``dry_run``: ``{"would_apply": ...}``). Each call is recorded (:attr:`records`)."""
+        with self._lock:
+            old = self.values()
+            try:
+                self._may_write(peer)
+                new_data, active, vc = self._checked(changes)
+                gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
+                if not dry_run:
+                    self._rate_limit()
+            except ConfigError as exc:
+                return self._refused(changes, peer, old, str(exc), dry_run)
+            if dry_run:
+                rec = self._record(changes, peer, old, None, accepted=True, dry_run=True)
+                return {"would_apply": rec["changes"], "in_force": old}
+            change = _Change(gains, [p.model.velocity_gain_v_per_m_s if vc else 0.0 for p in self._plans()],
+                             self.tuning.ramp_s)
+            self.ctl.pending = change
+            deadline = time.monotonic() + 5.0
+            while change.tick is None:
+                _, _, running = self.clock()
+                if not running or time.monotonic() > deadline:
+                    if self.ctl.pending is change:
+                        self.ctl.pending = None
+                    if change.tick is None:
+                        return self._refused(changes, peer, old, "rtctl set: the loop is not ticking: nothing applied",
+                                             False)
+                time.sleep(0.001)
+            self.data, self.active, self.velocity_compensation = new_data, active, vc
+            self._last_accept = time.monotonic()
+            rec = self._record(changes, peer, old, change, accepted=True)
+            return {"applied": rec["changes"], "tick": change.tick, "t_s": rec["t_s"],
+                    "ramp_s": self.tuning.ramp_s, "in_force": self.values()}
+
+    def _plans(self):
+        return [self.plans[n] for n in self.ctl.names]
+
+    def _may_write(self, peer: Peer) -> None:
+        if peer.uid == os.geteuid():
+            return
+        group = self.tuning.group
+        if group is not None:
+            try:
+                gid = grp.getgrnam(group).gr_gid
+            except KeyError:
+                gid = None
+            if gid is not None and gid in peer.groups():
+                return
+        who = f"user {peer.user} (uid {peer.uid})"
+        allowed = f"the daemon's user ({_user(os.geteuid())})" + (f" or group {group}" if group else "")
+        raise ConfigError("rtctl set", "", f"{who} may observe but not tune: changes need {allowed} "
+                                           f"(rig config tuning.group)")
+
+    def _rate_limit(self) -> None:
+        wait = self._last_accept + self.tuning.min_interval_s - time.monotonic()
+        if wait > 0:
+            raise ConfigError("rtctl set", "", f"changes come at most every {self.tuning.min_interval_s:g} s "
+                                               f"(rig config tuning.min_interval_s): try again in {wait:.1f} s")
+
+    def _checked(self, changes: dict) -> tuple[dict, bool, bool]:
+        """The experiment's data with the group written in, validated and resolved as the file
+        is; the outer loop's on/off and velocity compensation after it."""
+        from rtctl.config import validate
+        from rtctl.experiment import Experiment, resolve
+
+        if not changes:
+            raise ConfigError("rtctl set", "", "give at least one KEY=VALUE")
+        outer = getattr(self.ctl, "outer", None)
+        for key in changes:
+            why = refusal_for(key)
+            if why is not None:
+                raise ConfigError("rtctl set", key, why)
+            if key.startswith("isolation.") and outer is None:
+                raise ConfigError("rtctl set", key, "this run has no outer loop (no isolation: in the experiment)")
+            if key.startswith("isolation.") and outer.state == "dropped":
+                raise ConfigError("rtctl set", key, f"the outer loop dropped out ({outer.drop_cause}): "
+                                                    f"the run goes on passive, not tunable")
+        data = copy.deepcopy(self.data)
+        active = self.active
+        for key, value in changes.items():
+            if key == "isolation.active":
+                if not isinstance(value, bool):
+                    raise ConfigError("rtctl set", key, f"must be true or false, got {value!r}")
+                active = value
+                continue
+            if key == "velocity_compensation":
+                data["velocity_compensation"] = value
+                continue
+            node = data.get("isolation")
+            if not isinstance(node, dict):           # 'off' in the file: the gains start here
+                node = data["isolation"] = {}
+            name = key.split(".", 1)[1]
+            if key in _SKYHOOK:                      # one of the two: the other goes
+                for other in _SKYHOOK:
+                    node.pop(other.split(".", 1)[1], None)
+            node[name] = value
+        if active and not isinstance(data.get("isolation"), dict):
+            raise ConfigError("rtctl set", "isolation.active", "the run started passive: give the gains with it "
+                                                               "(e.g. isolation.skyhook_damping_ratio=0.3)")
+        spec = validate(data, Experiment, "rtctl set", None, {"p_atm": self.rig.gas.atmosphere})
+        exp = resolve(spec, self.rig, "rtctl set", None)
+        self._resolved = exp
+        return data, active, bool(exp.velocity_compensation)
+
+    def _gains(self, data: dict, active: bool):
+        """The outer loop's new gains (as ``assemble.outer_loop_for`` makes them), on or off."""
+        g = self._resolved.isolation
+        outer = self.ctl.outer
+        if g is None or not g.active:                # the file's 'off': keep the gains in force, off
+            g = outer.gains
+        lo, up = outer.lower, outer.upper
+        if not (lo.T_s == lo.T_s and up.T_s == up.T_s):   # a state-space model has no single T
+            g = dataclasses.replace(g, force_feedforward=False)
+        return dataclasses.replace(g, active=active)
+
+    # ------------------------------------------------------------------ the records
+    def _refused(self, changes: dict, peer: Peer, old: dict, reason: str, dry_run: bool) -> dict:
+        self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run)
+        return {"refused": reason}
+
+    def _record(self, changes: dict, peer: Peer, old: dict, change, *, accepted: bool, reason: str | None = None,
+                dry_run: bool = False) -> dict:
+        tick, t_s, _ = self.clock()
+        if change is not None:
+            tick, t_s = change.tick, change.tick * self.ctl.dt
+        now = self.values() if accepted and not dry_run else old
+        rec = {"accepted": accepted, "dry_run": dry_run, "uid": peer.uid, "user": peer.user, "pid": peer.pid,
+               "tick": tick, "t_s": t_s, "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "changes": {k: {"old": old.get(k), "new": v if not accepted or dry_run else now.get(k, v)}
+                           for k, v in changes.items()},
+               "reason": reason, "ramp_s": self.tuning.ramp_s if accepted and not dry_run else None}
+        if not dry_run:
+            self.records.append(rec)
+            self.record(rec)
+        return rec
+
+
+def _user(uid: int) -> str:
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:
+        return str(uid)
+
+
+class _Change:
+    """One accepted group, built whole off the loop; ``apply`` runs on the loop thread at the
+    start of a tick (``Controller.compute``) and sets :attr:`tick` last."""
+
+    __slots__ = ("gains", "vel_gain", "ramp_s", "tick")
+
+    def __init__(self, gains, vel_gain: list[float], ramp_s: float) -> None:
+        self.gains, self.vel_gain, self.ramp_s, self.tick = gains, vel_gain, ramp_s, None
+
+    def apply(self, controller, tick: int) -> None:
+        """Real-time safe: a few assignments (the ramps run in the ticks that follow)."""
+        if self.gains is not None and controller.outer is not None:
+            controller.outer.retune(self.gains, self.ramp_s)
+        if self.vel_gain != controller.vel_gain:
+            controller.ramp_velocity_gain(self.vel_gain, self.ramp_s)
+        self.tick = tick
+
+
+# --------------------------------------------------------------------------- rtctl get / rtctl set
+def add_get_arguments(parser) -> None:
+    parser.add_argument("key", nargs="?", metavar="KEY", help="one setting (default: all tunable ones)")
+    parser.add_argument("--socket", metavar="PATH", help="the daemon's status socket (default: the one *.sock "
+                                                         "in /run/rtctl)")
+    parser.add_argument("--json", action="store_true", help="the values in force as one JSON object")
+
+
+def add_set_arguments(parser) -> None:
+    parser.add_argument("assignments", nargs="+", metavar="KEY=VALUE",
+                        help="settings to change together, on one tick (e.g. isolation.skyhook_damping_ratio=0.5)")
+    parser.add_argument("--dry-run", action="store_true", help="check the group and say what it would change")
+    parser.add_argument("--socket", metavar="PATH", help="the daemon's status socket (default: the one *.sock "
+                                                         "in /run/rtctl)")
+    parser.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
+
+
+def _ask(args, line: bytes, timeout: float) -> dict:
+    from rtctl.runtime.status import default_socket, request
+
+    path = Path(args.socket) if args.socket else default_socket()
+    return request(path, line, timeout)
+
+
+def _show(v) -> str:
+    import json
+
+    return json.dumps(v)
+
+
+def get_main(args) -> int:
+    """``rtctl get [KEY] [--json]``: 0 and the values in force; 2 and one line when no daemon
+    answers or KEY is not a tunable setting."""
+    import json
+    import sys
+
+    from rtctl.runtime.status import StatusError
+
+    try:
+        reply = _ask(args, b"get\n", 5.0)
+    except StatusError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 2
+    values = reply.get("values") or {}
+    if args.key is not None:
+        if args.key not in values:
+            why = refusal_for(args.key) or "not a setting of this run"
+            print(f"rtctl: rtctl get: {args.key}: {why}", file=sys.stderr)
+            return 2
+        print(json.dumps({args.key: values[args.key]}) if args.json else _show(values[args.key]))
+        return 0
+    if args.json:
+        print(json.dumps(values, indent=2))
+        return 0
+    what = reply.get("tunable") or TUNABLE
+    width = max((len(k) for k in values), default=0)
+    for k, v in values.items():
+        print(f"{k:<{width}}  {_show(v):>10}  {what.get(k, '')}")
+    return 0
+
+
+def set_main(args) -> int:
+    """``rtctl set KEY=VALUE ... [--dry-run]``: 0 when applied (or, dry, when it would be),
+    2 with one line on stderr when refused or no daemon answers."""
+    import json
+    import sys
+
+    from rtctl.runtime.status import StatusError
+
+    try:
+        changes = dict(parse_assignment(a) for a in args.assignments)
+    except ValueError as exc:
+        print(f"rtctl: rtctl set: {exc}", file=sys.stderr)
+        return 2
+    line = b"set " + json.dumps({"changes": changes, "dry_run": bool(args.dry_run)}).encode() + b"\n"
+    try:
+        reply = _ask(args, line, 15.0)           # the group waits for its tick (and the ramp's start)
+    except StatusError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    if "refused" in reply:
+        print(f"rtctl: {reply['refused']}", file=sys.stderr)
+        return 2
+    if args.json:
+        return 0
+    done = reply.get("applied") or reply.get("would_apply") or {}
+    head = (f"would apply (dry run; nothing changed):" if "would_apply" in reply else
+            f"applied at tick {reply.get('tick')} (t {reply.get('t_s', 0.0):.3f} s)"
+            + (f", ramped over {reply.get('ramp_s'):g} s" if reply.get("ramp_s") else "") + ":")
+    print(head)
+    for k, ch in done.items():
+        print(f"  {k}: {_show(ch.get('old'))} -> {_show(ch.get('new'))}")
+    return 0

@@ -1,0 +1,209 @@
+"""Live tuning (#19 items 4-6, the outer loop's part): ``rtctl get`` / ``rtctl set`` on a
+running rtctl, checked as the file is, applied together on one tick, ramped, rate-limited,
+allowed by the socket's peer credentials, and recorded (events.jsonl, data.tdms, summary)."""
+
+import grp
+import json
+import os
+import pwd
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import start_run, wait_for
+from rtctl.runtime.record import read_run_changes, read_run_data
+from rtctl.runtime.status import StatusError, request
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+TUNE_GROUP = "rtctl-tune"
+OBSERVER, TUNER = "rtctl-observer", "rtctl-tuner"
+
+
+def rtctl(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def ensure_users() -> None:
+    """A tuning group and two users: one in it, one not (both in the socket's group, root's
+    here, as an operator is in the daemon's group)."""
+    if subprocess.run(["getent", "group", TUNE_GROUP], capture_output=True).returncode:
+        subprocess.run(["groupadd", TUNE_GROUP], check=True)
+    for user, groups in ((OBSERVER, "root"), (TUNER, f"root,{TUNE_GROUP}")):
+        if subprocess.run(["id", user], capture_output=True).returncode:
+            subprocess.run(["useradd", "--no-create-home", "-G", groups, user], check=True)
+
+
+def as_user(user: str, sock: str, line: bytes) -> dict:
+    """``line`` sent to ``sock`` by a process running as ``user`` (its own uid, gid and
+    groups, as the kernel reports them through SO_PEERCRED): the reply, or {"error": ...}."""
+    pw = pwd.getpwnam(user)
+    groups = os.getgrouplist(user, pw.pw_gid)
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                                   # the child: drop to the user
+        try:
+            os.close(r)
+            os.setgroups(groups)
+            os.setgid(pw.pw_gid)
+            os.setuid(pw.pw_uid)
+            try:
+                out = request(sock, line, 15.0)
+            except StatusError as exc:
+                out = {"error": str(exc)}
+            os.write(w, json.dumps(out).encode())
+        finally:
+            os._exit(0)
+    os.close(w)
+    data = b""
+    while chunk := os.read(r, 65536):
+        data += chunk
+    os.close(r)
+    os.waitpid(pid, 0)
+    return json.loads(data)
+
+
+def set_line(changes: dict, dry_run=False) -> bytes:
+    return b"set " + json.dumps({"changes": changes, "dry_run": dry_run}).encode() + b"\n"
+
+
+@pytest.fixture
+def open_dir():
+    """A run folder others may reach (the pytest tmp folder is root's alone): the socket is
+    in it, and the other users connect to it."""
+    d = Path(tempfile.mkdtemp(prefix="rtctl-tune-", dir="/tmp"))
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_dir):
+    ensure_users()
+    rig = open_dir / "sim.yaml"
+    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 1.0\n")
+    exp = open_dir / "exp.yaml"
+    exp.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
+                   .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 12"))
+    out = open_dir / "run"
+    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "10")
+    try:
+        assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
+        sock = str(out / "status.sock")
+        time.sleep(3.0)
+        got = rtctl("get", "--socket", sock, "--json")
+        assert got.returncode == 0, got.stderr
+        before = json.loads(got.stdout)
+        assert before["isolation.skyhook_damping_ratio"] == 0.3 and before["isolation.active"] is True
+        assert before["isolation.skyhook_n_s_per_m"] == pytest.approx(845.8, abs=0.5)   # README: 846 N s/m
+        one = rtctl("get", "--socket", sock, "isolation.highpass_hz")
+        assert one.returncode == 0 and one.stdout.strip() == "0.05"
+
+        ok = rtctl("set", "--socket", sock, "isolation.skyhook_damping_ratio=0.5", "--json")
+        assert ok.returncode == 0, ok.stderr
+        applied = json.loads(ok.stdout)
+        tick = applied["tick"]
+        assert applied["applied"] == {"isolation.skyhook_damping_ratio": {"old": 0.3, "new": 0.5}}
+        assert applied["in_force"]["isolation.skyhook_n_s_per_m"] == pytest.approx(
+            before["isolation.skyhook_n_s_per_m"] * 0.5 / 0.3, rel=1e-9)
+
+        again = rtctl("set", "--socket", sock, "isolation.relative_damping_n_s_per_m=50")  # within the second
+        assert again.returncode == 2 and "at most every 1 s" in again.stderr and len(again.stderr.splitlines()) == 1
+
+        time.sleep(1.1)
+        for args, says in ((["isolation.skyhook_damping_ratio=-1"],
+                            "isolation.skyhook_damping_ratio: input should be greater than or equal to 0, got -1"),
+                           (["isolation.highpass_hz=0.1", "isolation.skyhook_damping_ratio=abc"],
+                            "isolation.skyhook_damping_ratio: input should be a valid number, got 'abc'"),
+                           (["limits.max_pressure=9"], "limits.max_pressure: limits are the rig's protection"),
+                           (["isolation.skyhook_damping_ratio"], "give KEY=VALUE")):
+            bad = rtctl("set", "--socket", sock, *args)
+            assert bad.returncode == 2 and bad.stdout == "", bad
+            assert len(bad.stderr.strip().splitlines()) == 1 and says in bad.stderr and "Traceback" not in bad.stderr
+        still = json.loads(rtctl("get", "--socket", sock, "--json").stdout)
+        assert still["isolation.highpass_hz"] == 0.05                     # nothing of a refused group applied
+        assert still["isolation.skyhook_damping_ratio"] == 0.5
+
+        dry = rtctl("set", "--socket", sock, "--dry-run", "isolation.position_n_per_m=100")
+        assert dry.returncode == 0 and "would apply" in dry.stdout
+        assert json.loads(rtctl("get", "--socket", sock, "--json").stdout)["isolation.position_n_per_m"] == 0.0
+
+        observer = as_user(OBSERVER, sock, set_line({"isolation.position_n_per_m": 100}))
+        assert "may observe but not tune" in observer["refused"] and f"user {OBSERVER}" in observer["refused"]
+        assert as_user(OBSERVER, sock, b"get\n")["values"]["isolation.position_n_per_m"] == 0.0   # it may watch
+        tuner = as_user(TUNER, sock, set_line({"isolation.position_n_per_m": 100}))
+        assert tuner["applied"] == {"isolation.position_n_per_m": {"old": 0.0, "new": 100}}, tuner
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "completed" and not summary["faults"]
+
+    # Every change, accepted or refused, with who and when: events, the data file, the summary.
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    tuning = [e for e in events if e["event"] in ("tuning", "tuning_refused")]
+    in_file = read_run_changes(out)
+    assert [(r["accepted"], r["user"], r["tick"]) for r in in_file] == \
+        [(e["accepted"], e["user"], e["tick"]) for e in tuning] == \
+        [(r["accepted"], r["user"], r["tick"]) for r in summary["changes"]]
+    assert [(r["user"], r["accepted"]) for r in in_file] == [
+        ("root", True), ("root", False), ("root", False), ("root", False), ("root", False),
+        (OBSERVER, False), (TUNER, True)]                 # the CLI's KEY without =VALUE never reached it
+    assert in_file[0]["tick"] == tick and in_file[0]["changes"] == applied["applied"]
+    assert "may observe but not tune" in in_file[5]["reason"]
+
+    # Bumpless, then in force: the force demand has no step at the swap (the gain ramps over
+    # 1 s), and afterwards the feedback is stronger (c_sky 1.67 times: the force's RMS per
+    # the geophone's, which the geophone's extension and the high-pass shape the same way).
+    data = read_run_data(out)
+    F, ticks = data["force_demand_n"], data["tick"].astype(int)
+    i = int(np.searchsorted(ticks, tick))
+    dF = np.abs(np.diff(F))
+    assert dF[i - 1:i + 1200].max() <= 1.5 * dF[i - 1000:i].max()
+    v = data["payload_velocity_m_s"]
+    gain = lambda a, b: F[a:b].std() / v[a:b].std()                       # force per payload velocity
+    assert gain(i + 1200, i + 3200) > 1.3 * gain(i - 2000, i)
+
+
+def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_is(tmp_path):
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-steps\nduration_s: 4\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 4}\n")
+    out = tmp_path / "run"
+    proc = start_run(out, "--sim", "--experiment", str(exp))
+    try:
+        assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
+        sock = str(out / "status.sock")
+        got = rtctl("get", "--socket", sock, "--json")
+        assert got.returncode == 0 and json.loads(got.stdout) == {"velocity_compensation": True}
+        no = rtctl("set", "--socket", sock, "isolation.skyhook_damping_ratio=0.5")
+        assert no.returncode == 2 and "this run has no outer loop" in no.stderr
+        mpc = rtctl("set", "--socket", sock, "mpc.alpha=2.1")
+        assert mpc.returncode == 2 and "mpc.alpha: the inner loop's design" in mpc.stderr
+        off = rtctl("set", "--socket", sock, "velocity_compensation=false")
+        assert off.returncode == 0, off.stderr
+        assert rtctl("get", "--socket", sock, "velocity_compensation").stdout.strip() == "false"
+        unknown = rtctl("get", "--socket", sock, "isolation.skyhook_damping_ratio")
+        assert unknown.returncode == 2 and len(unknown.stderr.strip().splitlines()) == 1
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    changes = json.loads((out / "summary.json").read_text())["changes"]
+    assert [c["accepted"] for c in changes] == [False, False, True]
+
+
+def test_no_daemon_is_one_line_exit_2(tmp_path):
+    for args in (["get"], ["set", "isolation.active=false"]):
+        p = rtctl(*args, "--socket", str(tmp_path / "none.sock"))
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
