@@ -95,6 +95,11 @@ limits:
   min_pressure: -0.2 kgf/cm2 gauge   # a little below atmosphere: noise at rest must not trip it
   max_stroke_mm: 15.0      # vent beyond this (armed once the payload has been lifted inside it)
 
+tuning:                    # live tuning (rtctl set, README 'Live tuning')
+  group: null              # besides the daemon's user, this group may tune (systemd/README.md)
+  ramp_s: 1.0              # an outer-loop gain change goes from old to new over this
+  min_interval_s: 1.0      # accepted changes at most this often
+
 ni:
   device: PXI1Slot2        # as NI MAX names the card
   product_type: PXI-6070E  # checked at start: a different card is refused
