@@ -153,7 +153,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_transmissibility(args: argparse.Namespace) -> int:
     from rtctl.analysis.transmissibility import transmissibility_main
 
-    return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution)
+    return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
+                                 by_change=args.by_change)
 
 
 def cmd_simcard(args: argparse.Namespace) -> int:
@@ -264,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("runs", metavar="RUN", nargs="+")
     c.add_argument("--json", action="store_true", help="print the curves and peaks as JSON")
     c.add_argument("--out", metavar="FILE", help="PNG file (default: RUN/transmissibility.png)")
+    c.add_argument("--by-change", action="store_true",
+                   help="one curve per parameter set of a run tuned while it ran (rtctl set), "
+                        "split at each accepted change")
     c.add_argument("--resolution", type=float, metavar="HZ",
                    help="frequency resolution of the H1 estimate (default: at least 8 averages)")
     c.set_defaults(func=cmd_transmissibility)

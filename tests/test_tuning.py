@@ -207,3 +207,57 @@ def test_no_daemon_is_one_line_exit_2(tmp_path):
     for args in (["get"], ["set", "isolation.active=false"]):
         p = rtctl(*args, "--socket", str(tmp_path / "none.sock"))
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+def _exp(tmp: Path, name: str, seconds: int, ratio: float = 0.3) -> Path:
+    path = tmp / f"{name}.yaml"
+    path.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
+                    .replace("rig: ../sim.yaml", f"rig: {SIM}").replace("duration_s: 120", f"duration_s: {seconds}")
+                    .replace("name: isolation-active", f"name: {name}")
+                    .replace("skyhook_damping_ratio: 0.3", f"skyhook_damping_ratio: {ratio}"))
+    return path
+
+
+def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_path):
+    """#19 acceptance: skyhook 0.3, then 0.5 set while the run goes: `rtctl transmissibility
+    --by-change` gives both curves, each within 2 dB of the peak of its own separate run."""
+    from rtctl.runtime.status import query
+
+    out = tmp_path / "tuned"
+    proc = start_run(out, "--sim", "--fast", "--experiment", str(_exp(tmp_path, "tuned", 140)))
+    try:
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        t_s = 0.0
+        while t_s < 65.0:                                         # simulated time: set it at 65 s or after
+            try:
+                t_s = query(sock)["t_s"]
+            except StatusError:
+                assert proc.poll() is None, proc.communicate()[1][-2000:]
+            time.sleep(0.02)
+        reply = request(sock, set_line({"isolation.skyhook_damping_ratio": 0.5}), 15.0)
+        assert "applied" in reply, reply
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    alone = {}
+    for ratio in (0.3, 0.5):
+        run = tmp_path / f"alone-{ratio}"
+        p = rtctl("run", "--sim", "--fast", "--experiment", str(_exp(tmp_path, f"alone{ratio}", 70, ratio)),
+                  "--out", str(run), timeout=120)
+        assert p.returncode == 0, p.stderr[-2000:]
+        got = rtctl("transmissibility", str(run), "--json")
+        alone[ratio] = json.loads(got.stdout)["runs"][0]["peak"]["magnitude_db"]
+    by = rtctl("transmissibility", str(out), "--by-change", "--json")
+    assert by.returncode == 0, by.stderr
+    curves = json.loads(by.stdout)["runs"]
+    assert [c["label"].split(": ", 1)[1].split(" (")[0] for c in curves] == ["as started", "skyhook_damping_ratio=0.5"]
+    assert curves[1]["segment"]["from_s"] == pytest.approx(reply["t_s"] + 1.0 + 5.0)   # after the ramp and settling
+    for c, ratio in zip(curves, (0.3, 0.5)):
+        assert abs(c["peak"]["magnitude_db"] - alone[ratio]) <= 2.0, (ratio, c["peak"], alone[ratio])
+        assert abs(c["predicted_peak"]["magnitude_db"] - c["peak"]["magnitude_db"]) <= 2.0   # its own prediction
+    assert alone[0.3] - alone[0.5] > 1.0                          # two different curves, not one twice
+    assert (out / "transmissibility-by-change.png").stat().st_size > 10_000

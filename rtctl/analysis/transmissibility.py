@@ -38,7 +38,7 @@ from rtctl.runtime.record import controlled
 
 __all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", "summary_block", "block_of",
            "window_rule", "tone_windows", "payload_signal", "accel_over_payload", "geophone_of",
-           "NotEstimated", "transmissibility_json", "format_table",
+           "NotEstimated", "transmissibility_json", "format_table", "estimate_by_change",
            "plot", "transmissibility_main"]
 
 # Skipped after the excitation fades in, and at each tone's start: the strut's own transient
@@ -153,6 +153,64 @@ def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tu
                                geophone=geophone_of(run))
     except NotEstimated as exc:
         raise ConfigError(run, "", str(exc)) from None
+
+
+def estimate_by_change(run: str | Path, *, resolution_hz: float | None = None) -> list[dict]:
+    """:func:`estimate` of each parameter set of a run tuned while it ran (``rtctl set``):
+    the run split at each accepted change (the data file's ``changes``), each part from the
+    end of the change's ramp and the strut's settling (``SETTLE_S``) to the next change. Each
+    estimate has ``label`` (the set's keys) and ``params`` (cascade.json with the set in
+    force: its predicted curve). A part too short is left out, said in ``skipped``."""
+    from rtctl.runtime.record import read_run_changes
+
+    run = Path(run)
+    changes = [c for c in read_run_changes(run) if c.get("accepted") and not c.get("dry_run")]
+    _, data = load_run(run)
+    try:
+        y_name = payload_signal(data)
+    except NotEstimated as exc:
+        raise ConfigError(run, "", str(exc)) from None
+    t = data["t_s"]
+    keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
+    t, x, y = t[keep], data["base_accel_m_s2"][keep], data[y_name][keep]
+    if not len(t):
+        raise ConfigError(run, "", "no controlled rows with finite base and payload readings")
+    base, ex, geo = _cascade(run), _excitation(run), geophone_of(run)
+    starts = [float(t[0])] + [c["t_s"] + (c.get("ramp_s") or 0.0) + SETTLE_S for c in changes]
+    ends = [c["t_s"] for c in changes] + [math.inf]
+    settings = [{}] + [c.get("in_force") or {} for c in changes]
+    out, skipped = [], []
+    for k, (a, b, st) in enumerate(zip(starts, ends, settings)):
+        sel = (t >= a) & (t < b)
+        label = "as started" if k == 0 else ", ".join(f"{key.split('.')[-1]}={changes[k - 1]['changes'][key]['new']}"
+                                                      for key in changes[k - 1]["changes"])
+        try:
+            e = estimate_arrays(t[sel], x[sel], y[sel], y_name, ex, resolution_hz=resolution_hz, run=str(run),
+                                t_first=a, geophone=geo)
+        except NotEstimated as exc:
+            skipped.append(f"{label} ({a:.1f} .. {min(b, float(t[-1])):.1f} s): {exc}")
+            continue
+        e["label"] = f"{run.name}: {label} (from {a:.1f} s)"
+        e["params"] = _with_settings(base, st)
+        e["segment"] = {"from_s": a, "to_s": None if b == math.inf else b, "settings": st}
+        out.append(e)
+    if not out:
+        raise ConfigError(run, "", "no part of the run between its changes is long enough: " + "; ".join(skipped))
+    for e in out:
+        e["skipped"] = skipped
+    return out
+
+
+def _with_settings(params: dict | None, settings: dict) -> dict | None:
+    """cascade.json's parameters with a tuned set in force (``isolation.<field>`` keys)."""
+    if params is None or params.get("isolation") is None:
+        return params
+    iso = dict(params["isolation"])
+    for key, v in settings.items():
+        field = key.split(".", 1)[1] if key.startswith("isolation.") else None
+        if field in iso and v is not None:
+            iso[field] = v
+    return {**params, "isolation": iso}
 
 
 def accel_over_payload(f: np.ndarray, y_name: str, geophone: dict | None = None):
@@ -339,14 +397,15 @@ def transmissibility_json(estimates: Sequence[dict]) -> dict:
     runs = []
     for e in estimates:
         T = e["T"]
-        pred = _predicted(Path(e["run"]), e["frequency_hz"])
+        pred = _predicted(Path(e["run"]), e["frequency_hz"], e.get("params"))
         runs.append({"run": e["run"], "frequency_hz": [float(x) for x in e["frequency_hz"]],
                      "magnitude_db": [float(x) for x in 20 * np.log10(np.abs(T))],
                      "phase_deg": [float(x) for x in np.degrees(np.angle(T))],
                      "coherence": [float(x) for x in e["coherence"]],
                      "predicted_db": None if pred is None else [float(x) for x in 20 * np.log10(np.abs(pred))],
                      "peak": peak(e["frequency_hz"], T),
-                     "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"])})
+                     "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"], e.get("params")),
+                     **({"label": e["label"], "segment": e["segment"]} if "segment" in e else {})})
     return {"runs": runs}
 
 
@@ -361,8 +420,8 @@ def _rows_to_show(f: np.ndarray, per_decade: int = 40) -> np.ndarray:
 def format_table(e: dict, doc: dict) -> str:
     """The human table of one run: frequency, |T| dB, phase, coherence, predicted dB; the peaks."""
     f, T, coh = e["frequency_hz"], e["T"], e["coherence"]
-    pred = _predicted(Path(e["run"]), f)
-    lines = [f"{e['run']}: {e['kind']} excitation, {e['method']}, {e['payload_signal']} over base_accel_m_s2, "
+    pred = _predicted(Path(e["run"]), f, e.get("params"))
+    lines = [f"{e.get('label', e['run'])}: {e['kind']} excitation, {e['method']}, {e['payload_signal']} over base_accel_m_s2, "
              f"{e['window_s'][0]:.1f} .. {e['window_s'][1]:.1f} s",
              f"{'f Hz':>8} {'|T| dB':>8} {'phase deg':>10} {'coherence':>10} {'predicted dB':>13}"]
     for i in _rows_to_show(f):
@@ -389,14 +448,14 @@ def plot(estimates: Sequence[dict], out: str | Path) -> Path:
     for k, e in enumerate(estimates):
         color, f, T = f"C{k}", e["frequency_hz"], e["T"]
         run = Path(e["run"])
-        label = (json.loads((run / "summary.json").read_text()).get("experiment", run.name)
-                 if (run / "summary.json").is_file() else run.name)
+        label = e.get("label") or (json.loads((run / "summary.json").read_text()).get("experiment", run.name)
+                                   if (run / "summary.json").is_file() else run.name)
         style = dict(marker="o", ms=3, lw=1.0) if e["method"] == "demodulation" else dict(lw=1.0)
         ax_m.semilogx(f, 20 * np.log10(np.abs(T)), color=color, label=f"{label}: measured", **style)
         ax_p.semilogx(f, np.degrees(np.angle(T)), color=color, **style)
         ax_c.semilogx(f, e["coherence"], color=color, **style)
         fp = np.geomspace(e["band_hz"][0], e["band_hz"][1], 800)
-        Tp = _predicted(run, fp)
+        Tp = _predicted(run, fp, e.get("params"))
         if Tp is not None:
             ax_m.semilogx(fp, 20 * np.log10(np.abs(Tp)), color=color, ls="--", lw=1.0, label=f"{label}: predicted")
             ax_p.semilogx(fp, np.degrees(np.angle(Tp)), color=color, ls="--", lw=0.8)
@@ -418,14 +477,18 @@ def plot(estimates: Sequence[dict], out: str | Path) -> Path:
 
 
 def transmissibility_main(runs: Sequence[str], *, as_json: bool = False, out: str | None = None,
-                          resolution_hz: float | None = None) -> int:
-    """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ]``."""
+                          resolution_hz: float | None = None, by_change: bool = False) -> int:
+    """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ] [--by-change]``."""
     if resolution_hz is not None and not (resolution_hz > 0 and math.isfinite(resolution_hz)):
         raise ConfigError("rtctl transmissibility", "--resolution", f"must be a positive number of Hz, "
                                                                      f"got {resolution_hz}")
-    estimates = [estimate(r, resolution_hz=resolution_hz) for r in runs]
+    if by_change:
+        estimates = [e for r in runs for e in estimate_by_change(r, resolution_hz=resolution_hz)]
+    else:
+        estimates = [estimate(r, resolution_hz=resolution_hz) for r in runs]
     doc = transmissibility_json(estimates)
-    path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
+    path = Path(out) if out else Path(runs[0]) / ("transmissibility-by-change.png" if by_change else
+                                                  "transmissibility.png" if len(runs) == 1
                                                   else "transmissibility-overlay.png")
     plot(estimates, path)
     if as_json:
@@ -435,5 +498,7 @@ def transmissibility_main(runs: Sequence[str], *, as_json: bool = False, out: st
         for e, d in zip(estimates, doc["runs"]):
             print(format_table(e, d))
             print()
+        for note in dict.fromkeys(n for e in estimates for n in e.get("skipped", ())):
+            print(f"left out, too short: {note}")
         print(f"plot: {path}")
     return 0

@@ -298,7 +298,8 @@ class Tuner:
                "tick": tick, "t_s": t_s, "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                "changes": {k: {"old": old.get(k), "new": v if not accepted or dry_run else now.get(k, v)}
                            for k, v in changes.items()},
-               "reason": reason, "ramp_s": self.tuning.ramp_s if accepted and not dry_run else None}
+               "reason": reason, "ramp_s": self.tuning.ramp_s if accepted and not dry_run else None,
+               "in_force": now if accepted and not dry_run else None}   # the whole set from here on
         if not dry_run:
             self.records.append(rec)
             self.record(rec)
