@@ -24,7 +24,7 @@ from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "card_plant", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "in_child", "io_config", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
+           "plan", "plan_isolated", "plan_spawned", "in_child", "io_config", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -129,6 +129,20 @@ def plan_isolated(cfg: RigConfig) -> dict[str, ChamberPlan]:
     call before any thread starts.
     """
     return in_child(plan, cfg, name="rtctl-design", what="the MPC design process", timeout_s=DESIGN_TIMEOUT_S)
+
+
+def plan_spawned(cfg: RigConfig) -> dict[str, ChamberPlan]:
+    """:func:`plan` in a spawned interpreter (``rtctl set mpc.*`` while the loop runs): not a
+    fork of the running daemon, whose locked memory and real-time thread a fork would copy
+    and stall. Raises what :func:`plan` raises (ConfigError). Not real-time."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        try:
+            return pool.submit(plan, cfg).result(timeout=DESIGN_TIMEOUT_S)
+        except cf.TimeoutError:
+            raise ChildTimeout(f"the MPC design process did not answer in {DESIGN_TIMEOUT_S:g} s") from None
 
 
 def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process", timeout_s: float | None = None):

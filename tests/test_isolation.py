@@ -277,3 +277,49 @@ def test_a_gap_moves_the_filters_on_by_the_time_that_passed():
         iso.update(sample(v=v), dt)
         ff.append(iso.ff_v[1])
     assert ff[100] == pytest.approx(ff[99], rel=1e-3) and ff[101] == pytest.approx(ff[99], rel=1e-3)
+
+
+# --------------------------------------------------------------------------- retune (rtctl set)
+def _running(gains: IsolationGains) -> StrutIsolation:
+    lower, upper = chambers()
+    iso = StrutIsolation(lower, upper, gains, n=1.2, dt=DT, n_chambers=2)
+    iso.start(sample())
+    return iso
+
+
+def _c_in_force(iso: StrutIsolation, k: int) -> float:
+    """One tick of a 1 Hz payload velocity; the c_sky the tick used: F = -c_sky v_hp (no other term)."""
+    iso.update(sample(v=0.01 * math.sin(2 * math.pi * k * DT) + 0.002), DT)
+    return -iso.force_demand_n / iso.highpass.y
+
+
+def test_a_retune_ramps_c_sky_linearly_over_its_ramp_no_step():
+    """Guards the ramp: a retune that set c_sky at once (the force stepping by the change times
+    the payload's velocity) fails the per-tick bound."""
+    g = IsolationGains(active=True, skyhook_n_s_per_m=846.0)
+    iso = _running(g)
+    for k in range(2000):
+        assert _c_in_force(iso, k) == pytest.approx(846.0, rel=1e-9)
+    iso.retune(IsolationGains(active=True, skyhook_n_s_per_m=1410.0), ramp_s=1.0)
+    c = [_c_in_force(iso, 2000 + k) for k in range(1500)]
+    steps = np.diff([846.0] + c)
+    assert np.all(steps[:999] > 0) and steps.max() <= (1410.0 - 846.0) * DT / 1.0 * (1 + 1e-6)
+    assert np.abs(steps[1001:]).max() < 1e-6
+    assert c[998] < 1410.0 and c[1010:] == pytest.approx([1410.0] * 490, rel=1e-9)
+    assert iso.state == "active" and not iso.ramping
+
+
+def test_a_retune_off_ramps_the_force_out_then_the_strut_is_passive_and_back_on_from_rest():
+    iso = _running(IsolationGains(active=True, skyhook_n_s_per_m=846.0))
+    for k in range(1000):
+        _c_in_force(iso, k)
+    iso.retune(IsolationGains(active=False, skyhook_n_s_per_m=846.0), ramp_s=0.5)
+    forces = []
+    for k in range(1000):
+        iso.update(sample(v=0.01 * math.sin(2 * math.pi * k * DT) + 0.002), DT)
+        forces.append(iso.force_demand_n)
+    assert iso.state == "off" and forces[-1] == 0.0
+    assert np.abs(np.diff(forces)).max() < 0.2                     # out over 0.5 s, no step
+    iso.retune(IsolationGains(active=True, skyhook_n_s_per_m=846.0), ramp_s=0.5)
+    iso.update(sample(v=0.05), DT)                                 # on: its filters at rest on this reading
+    assert iso.state == "active" and iso.highpass.y == 0.0 and iso.force_demand_n == 0.0

@@ -161,13 +161,13 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
     assert "may observe but not tune" in in_file[5]["reason"]
 
     # Bumpless, then in force: the force demand has no step at the swap (the gain ramps over
-    # 1 s), and afterwards the feedback is stronger (c_sky 1.67 times: the force's RMS per
+    # 1 s: c_sky's 564 N s/m more at once would step it by ~6 N at the payload's velocity), and afterwards the feedback is stronger (c_sky 1.67 times: the force's RMS per
     # the geophone's, which the geophone's extension and the high-pass shape the same way).
     data = read_run_data(out)
     F, ticks = data["force_demand_n"], data["tick"].astype(int)
     i = int(np.searchsorted(ticks, tick))
     dF = np.abs(np.diff(F))
-    assert dF[i - 1:i + 1200].max() <= 1.5 * dF[i - 1000:i].max()
+    assert dF[i - 1:i + 5].max() <= 1.5 * dF[i - 1000:i].max()          # a step at once would be ~6 N
     v = data["payload_velocity_m_s"]
     gain = lambda a, b: F[a:b].std() / v[a:b].std()                       # force per payload velocity
     assert gain(i + 1200, i + 3200) > 1.3 * gain(i - 2000, i)
@@ -183,11 +183,15 @@ def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_i
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
         got = rtctl("get", "--socket", sock, "--json")
-        assert got.returncode == 0 and json.loads(got.stdout) == {"velocity_compensation": True}
+        values = json.loads(got.stdout)
+        assert got.returncode == 0 and values["velocity_compensation"] is True
+        assert set(values) == {"velocity_compensation", "mpc.q", "mpc.alpha", "mpc.rho", "mpc.Hp", "mpc.Hu", "mpc.H",
+                               "mpc.preview_steps", "mpc.max_move_v"} and values["mpc.alpha"] == 2.0
         no = rtctl("set", "--socket", sock, "isolation.skyhook_damping_ratio=0.5")
         assert no.returncode == 2 and "this run has no outer loop" in no.stderr
-        mpc = rtctl("set", "--socket", sock, "mpc.alpha=2.1")
-        assert mpc.returncode == 2 and "mpc.alpha: the inner loop's design" in mpc.stderr
+        mpc = rtctl("set", "--socket", sock, "mpc.solver=qp")
+        assert mpc.returncode == 2 and "mpc.solver: of the inner loop, q, alpha" in mpc.stderr
+        assert "the solver and its qp settings are fixed for a run" in mpc.stderr
         off = rtctl("set", "--socket", sock, "velocity_compensation=false")
         assert off.returncode == 0, off.stderr
         assert rtctl("get", "--socket", sock, "velocity_compensation").stdout.strip() == "false"
@@ -261,3 +265,49 @@ def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_pat
         assert abs(c["predicted_peak"]["magnitude_db"] - c["peak"]["magnitude_db"]) <= 2.0   # its own prediction
     assert alone[0.3] - alone[0.5] > 1.0                          # two different curves, not one twice
     assert (out / "transmissibility-by-change.png").stat().st_size > 10_000
+
+
+def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
+    """#19 acceptance: `rtctl set mpc.alpha=2.1` during a real-time run applies at an MPC step
+    boundary; at the swap the valve command moves no more than a law's own largest move (the
+    old law's in the second before, the new law's in the second after; held setpoint). A law
+    built fresh at the swap (no state taken over) jumps by far more."""
+    exp = tmp_path / "exp.yaml"
+    # No sensor noise: the moves of the second before are the settling after the step (the
+    # largest at its start), not noise, so the comparison is the law's and not a draw.
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-mpc\nduration_s: 8\nsim: {{noise_pa: 0}}\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n"
+                   "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 7}\n")
+    out = tmp_path / "run"
+    proc = start_run(out, "--sim", "--experiment", str(exp))
+    try:
+        assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
+        sock = str(out / "status.sock")
+        time.sleep(3.0)
+        impossible = rtctl("set", "--socket", sock, "mpc.Hp=0")
+        assert impossible.returncode == 2 and "mpc.Hp: input should be greater than or equal to 1" in impossible.stderr
+        ok = rtctl("set", "--socket", sock, "mpc.alpha=2.1", "--json")
+        assert ok.returncode == 0, ok.stderr
+        reply = json.loads(ok.stdout)
+        assert json.loads(rtctl("get", "--socket", sock, "mpc.alpha", "--json").stdout) == {"mpc.alpha": 2.1}
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    tick, N = reply["tick"], 50                                    # 1 kHz loop, 0.05 s MPC period
+    assert tick % N == 0 and reply["mpc_swapped_at_tick"] == {"upper": tick, "lower": tick}
+    data = read_run_data(out)
+    i = int(np.searchsorted(data["tick"], tick))
+    assert data["tick"][i] == tick
+    for name in ("upper", "lower"):
+        u = data[f"{name}.command_v"] - data[f"{name}.feedforward_v"]     # the MPC's part of the command
+        moves = np.abs(np.diff(u))
+        before, after = moves[i - 1000:i - 1].max(), moves[i:i + 1000].max()
+        assert before > 1e-6                                               # the law moving (ADC dither)
+        # No jump beyond a law's own move: the old one's in the second before, the new one's in
+        # the second after (alpha 2.1 dithers ~2 % wider on the ADC's 244 Pa steps than 2.0).
+        assert moves[i - 1] <= max(before, after), (name, moves[i - 1], before, after)
+        assert moves[i - 1] <= 1.05 * before, (name, moves[i - 1], before)
+    assert [c["accepted"] for c in json.loads((out / "summary.json").read_text())["changes"]] == [False, True]

@@ -108,6 +108,8 @@ class Controller:
         self.Hp = plans[0].design.Hp if plans else 0
         #: MPC steps of setpoint lookahead, 0..Hp (Eq. 37 sees r up to k+P, held beyond).
         self.P = self.Hp if preview_steps is None else max(0, min(int(preview_steps), self.Hp))
+        #: per chamber its preview (a new design swapped in at that chamber's step may change it)
+        self.Ps = [self.P] * len(plans)
         self.vel_gain = [p.model.velocity_gain_v_per_m_s if velocity_compensation else 0.0 for p in plans]
         n = len(plans)
         # Outputs of the last tick, preallocated (read by the recorder and the status server).
@@ -128,6 +130,10 @@ class Controller:
         #: (``rtctl.runtime.tuning``); the loop thread takes it, applies it, and clears this
         self.pending = None
         self._vel_ramp: list | None = None       # [from, to, t, duration]: velocity compensation switched
+        #: a new design (``rtctl set mpc.*``): per chamber (law, horizon, preview steps) to swap
+        #: in at that chamber's next MPC step, or None once swapped; ``swapped_tick`` its ticks
+        self.swap: list | None = None
+        self.swapped_tick: list = [None] * len(plans)
 
     def ramp_velocity_gain(self, to: Sequence[float], ramp_s: float) -> None:
         """Velocity compensation's gains to ``to`` (per chamber, V per m/s), linearly over
@@ -205,7 +211,7 @@ class Controller:
         self.mpc_steps = self.mpc_steps_late = self.mpc_periods_skipped = 0
         self.last_tick = -1
 
-    def _preview(self, hz, prof: Profile, m: int, t0: float = 0.0, shift: bool = True) -> None:
+    def _preview(self, hz, prof: Profile, m: int, t0: float = 0.0, shift: bool = True, P: int | None = None) -> None:
         """Gamma(m) = [r(m+1) .. r(m+P), r(m+P) ...] over Hp MPC steps (Eq. 37), the steps at
         ``t0 + m Ts`` (``t0``: the chamber's phase, s). Real-time safe.
 
@@ -213,13 +219,14 @@ class Controller:
         the paper's shift register: one new value per step. Otherwise the window is rebuilt in
         place (P profile values).
         """
-        Ts, P = self.Ts, self.P
-        if P == self.Hp and m and shift:
+        Ts, Hp = self.Ts, hz.Hp
+        P = self.P if P is None else P
+        if P == Hp and m and shift:
             hz.push(prof.value(t0 + (m + P) * Ts))           # r(k+Hp) shifted in
             return
         v = hz.values
         r = prof.value(t0 + m * Ts)
-        for j in range(self.Hp):
+        for j in range(Hp):
             if j < P:
                 r = prof.value(t0 + (m + j + 1) * Ts)
             v[j] = r
@@ -234,8 +241,8 @@ class Controller:
         elapsed = (tick - self.last_tick) * self.dt if self.last_tick >= 0 else self.dt   # since the tick before
         self.last_tick = tick
         change = self.pending
-        if change is not None:                                    # rtctl set: a group, on this tick
-            self.pending = None
+        if change is not None and (not change.at_step or tick >= self._next[0]):   # rtctl set: a group,
+            self.pending = None                                   # on this tick (a new design: on a step's)
             change.apply(self, tick)
         if self._vel_ramp is not None:
             self._step_vel_ramp(elapsed)
@@ -260,6 +267,21 @@ class Controller:
             self.commands_v[i] = lo if u < lo else hi if u > hi else u
         return self.commands_v
 
+    def _swap_in(self, i: int, tick: int) -> GainLaw:
+        """Chamber i's new law, built whole off the loop, takes the old one's state (the
+        internal model's state, the command applied, the model error) and its place. Real-time
+        safe (list copies)."""
+        new, hz, P = self.swap[i]
+        old = self.laws[i]
+        for dst, src in ((new._xm, old._xm), (new._xn, old._xn), (new._up, old._up), (new._u, old._u),
+                         (new._e, old._e)):
+            dst[:] = src
+        self.laws[i], self.horizons[i], self.Ps[i] = new, hz, P
+        self.swap[i], self.swapped_tick[i] = None, tick
+        if all(x is None for x in self.swap):
+            self.swap = None
+        return new
+
     def _mpc_step(self, i: int, law: GainLaw, tick: int, y: float, sp: float, prof) -> None:
         """Chamber i's due MPC step at ``tick``: the latest due one, the model first moved on
         over any period that passed without a step. Real-time safe."""
@@ -269,11 +291,15 @@ class Controller:
         if skipped:                                               # periods with no step: the valve
             law.advance(skipped)                                  # held its command meanwhile
             self.mpc_periods_skipped += skipped
+        swap = self.swap
+        if swap is not None and swap[i] is not None:              # rtctl set mpc.*: the new design
+            law = self._swap_in(i, tick)                          # from this step on (bumpless)
+            skipped = skipped or 1                                # its horizon filled whole below
         hz = self.horizons[i]
         if self.outer is not None:
             hz.hold(sp)                                           # no preview of a feedback setpoint
         elif m:
-            self._preview(hz, prof, m, ph * self.dt, shift=not skipped)
+            self._preview(hz, prof, m, ph * self.dt, shift=not skipped, P=self.Ps[i])
         self.u_mpc[i] = law.step(y, hz)
         if self.solver == "qp" and law.last_fallback and self.qp_fallbacks_n < self.QP_FALLBACKS_KEPT:
             j = self.qp_fallbacks_n

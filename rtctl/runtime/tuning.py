@@ -47,7 +47,16 @@ TUNABLE = {
     "isolation.highpass_hz": "the payload velocity's high-pass corner, Hz",
     "isolation.force_feedforward": "the force feed-forward on or off",
     "velocity_compensation": "Sec. 5.4's velocity feed-forward on or off",
+    "mpc.q": "the tracking error's weight, (kgf/cm^2)^-2 (Eq. 36): redesigned, swapped in at an MPC step",
+    "mpc.alpha": "the reference trajectory's shape (Eq. 37): redesigned, swapped in at an MPC step",
+    "mpc.rho": "the move weight: redesigned, swapped in at an MPC step",
+    "mpc.Hp": "the prediction horizon, MPC steps: redesigned, swapped in at an MPC step",
+    "mpc.Hu": "the control horizon, MPC steps: redesigned, swapped in at an MPC step",
+    "mpc.H": "the model error correction's gain (Eq. 38)",
+    "mpc.preview_steps": "the setpoint lookahead, MPC steps (0..Hp)",
+    "mpc.max_move_v": "the move limit per MPC step, V (null: none)",
 }
+_MPC = ("q", "alpha", "rho", "Hp", "Hu", "H", "preview_steps", "max_move_v")
 _SKYHOOK = ("isolation.skyhook_damping_ratio", "isolation.skyhook_n_s_per_m")
 #: Keys that are not tunable, by prefix, and why (the refusal says it).
 _NOT_TUNABLE = (
@@ -55,8 +64,8 @@ _NOT_TUNABLE = (
     ("safety", "safety settings are not tunable while the rig runs (change the config, restart)"),
     ("loop", "the loop rate and timing are fixed for a run (change the rig config, restart)"),
     ("ni", "channels are wired at the start: not tunable while running"),
-    ("mpc", "the inner loop's design (q, alpha, rho, Hp, Hu, H, preview_steps, max_move_v, solver) is "
-            "not tunable in this version yet: change the experiment's mpc: and restart"),
+    ("mpc", "of the inner loop, q, alpha, rho, Hp, Hu, H, preview_steps and max_move_v are tunable; "
+            "the MPC period, stagger, the solver and its qp settings are fixed for a run (restart)"),
     ("setpoints", "the setpoint profile is the experiment's: not tunable while running"),
     ("commands", "the open-loop commands are the experiment's: not tunable while running"),
 )
@@ -143,6 +152,7 @@ class Tuner:
         self.clock, self.record = clock, record
         self.tuning = rig.tuning
         self.active = bool(exp.isolation is not None and exp.isolation.active)
+        self.mpc = exp.rig.mpc                   # the inner loop's settings in force
         self.velocity_compensation = bool(exp.velocity_compensation)
         self.records: list[dict] = []
         self._last_accept = -math.inf
@@ -152,6 +162,8 @@ class Tuner:
     def values(self) -> dict:
         """The tunable settings in force, keyed by their dotted paths (``rtctl get --json``)."""
         out: dict[str, Any] = {"velocity_compensation": self.velocity_compensation}
+        if hasattr(self.ctl, "laws"):
+            out.update({f"mpc.{k}": getattr(self.mpc, k) for k in _MPC})
         outer = getattr(self.ctl, "outer", None)
         if outer is not None:
             iso = self.data.get("isolation") if isinstance(self.data.get("isolation"), dict) else {}
@@ -178,16 +190,21 @@ class Tuner:
                 gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
                 if not dry_run:
                     self._rate_limit()
+                new_mpc = self._resolved.rig.mpc
+                swap = self._design(new_mpc) if any(k.startswith("mpc.") for k in changes) and not dry_run else None
             except ConfigError as exc:
                 return self._refused(changes, peer, old, str(exc), dry_run)
+            except Exception as exc:             # the design process failed: nothing applied
+                return self._refused(changes, peer, old, f"rtctl set: mpc: the new design failed: "
+                                                         f"{exc.__class__.__name__}: {exc}", dry_run)
             if dry_run:
                 rec = self._record(changes, peer, old, None, accepted=True, dry_run=True)
                 return {"would_apply": rec["changes"], "in_force": old}
             change = _Change(gains, [p.model.velocity_gain_v_per_m_s if vc else 0.0 for p in self._plans()],
-                             self.tuning.ramp_s)
+                             self.tuning.ramp_s, swap)
             self.ctl.pending = change
-            deadline = time.monotonic() + 5.0
-            while change.tick is None:
+            deadline = time.monotonic() + 5.0 + self.mpc.period_s * 2
+            while change.tick is None or (swap is not None and self.ctl.swap is not None):
                 _, _, running = self.clock()
                 if not running or time.monotonic() > deadline:
                     if self.ctl.pending is change:
@@ -196,11 +213,38 @@ class Tuner:
                         return self._refused(changes, peer, old, "rtctl set: the loop is not ticking: nothing applied",
                                              False)
                 time.sleep(0.001)
-            self.data, self.active, self.velocity_compensation = new_data, active, vc
+            self.data, self.active, self.velocity_compensation, self.mpc = new_data, active, vc, new_mpc
             self._last_accept = time.monotonic()
             rec = self._record(changes, peer, old, change, accepted=True)
-            return {"applied": rec["changes"], "tick": change.tick, "t_s": rec["t_s"],
-                    "ramp_s": self.tuning.ramp_s, "in_force": self.values()}
+            reply = {"applied": rec["changes"], "tick": change.tick, "t_s": rec["t_s"],
+                     "ramp_s": self.tuning.ramp_s, "in_force": self.values()}
+            if swap is not None:
+                reply["mpc_swapped_at_tick"] = dict(zip(self.ctl.names, self.ctl.swapped_tick))
+            return reply
+
+    def _design(self, mpc) -> list:
+        """The new MPC design of every chamber, made in a child process as at the start (the
+        daemon never maps scipy), and its laws and horizons built here, off the loop: per
+        chamber (law, horizon, preview steps) for ``Controller.swap``."""
+        from rtctl.control.gainlaw import GainLaw
+        from rtctl.plant import plan_spawned
+
+        if getattr(self.ctl, "solver", "gain") != "gain":
+            raise ConfigError("rtctl set", "mpc", "the constrained law (mpc.solver: qp) is not redesigned while "
+                                                  "running in this version: restart with the new mpc:")
+        plans = plan_spawned(self._resolved.rig)
+        out = []
+        for i, name in enumerate(self.ctl.names):
+            p, old = plans[name], self.ctl.laws[i]
+            lo, hi = self.ctl.limits[i]
+            law = GainLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi, H=mpc.H,
+                          du_max=mpc.max_move_v)
+            if law.nx != old.nx:
+                raise ConfigError("rtctl set", "mpc", f"chamber {name}: the new design's model has {law.nx} states, "
+                                                      f"the running one {old.nx}: not swappable")
+            P = p.design.Hp if mpc.preview_steps is None else max(0, min(int(mpc.preview_steps), p.design.Hp))
+            out.append((law, law.new_horizon(), P))
+        return out
 
     def _plans(self):
         return [self.plans[n] for n in self.ctl.names]
@@ -240,6 +284,8 @@ class Tuner:
             why = refusal_for(key)
             if why is not None:
                 raise ConfigError("rtctl set", key, why)
+            if key.startswith("mpc.") and not hasattr(self.ctl, "laws"):
+                raise ConfigError("rtctl set", key, "this run drives the valves open loop: no MPC to tune")
             if key.startswith("isolation.") and outer is None:
                 raise ConfigError("rtctl set", key, "this run has no outer loop (no isolation: in the experiment)")
             if key.startswith("isolation.") and outer.state == "dropped":
@@ -255,6 +301,12 @@ class Tuner:
                 continue
             if key == "velocity_compensation":
                 data["velocity_compensation"] = value
+                continue
+            if key.startswith("mpc."):
+                node = data.get("mpc")
+                if not isinstance(node, dict):
+                    node = data["mpc"] = {}
+                node[key.split(".", 1)[1]] = value
                 continue
             node = data.get("isolation")
             if not isinstance(node, dict):           # 'off' in the file: the gains start here
@@ -315,15 +367,19 @@ def _user(uid: int) -> str:
 
 class _Change:
     """One accepted group, built whole off the loop; ``apply`` runs on the loop thread at the
-    start of a tick (``Controller.compute``) and sets :attr:`tick` last."""
+    start of a tick (``Controller.compute``; with a new design, a tick on which the first
+    chamber's MPC step is due: ``at_step``) and sets :attr:`tick` last."""
 
-    __slots__ = ("gains", "vel_gain", "ramp_s", "tick")
+    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "at_step", "tick")
 
-    def __init__(self, gains, vel_gain: list[float], ramp_s: float) -> None:
-        self.gains, self.vel_gain, self.ramp_s, self.tick = gains, vel_gain, ramp_s, None
+    def __init__(self, gains, vel_gain: list[float], ramp_s: float, swap: list | None = None) -> None:
+        self.gains, self.vel_gain, self.ramp_s, self.swap, self.tick = gains, vel_gain, ramp_s, swap, None
+        self.at_step = swap is not None
 
     def apply(self, controller, tick: int) -> None:
-        """Real-time safe: a few assignments (the ramps run in the ticks that follow)."""
+        """Real-time safe: a few assignments (the ramps and the swaps run in the ticks that follow)."""
+        if self.swap is not None:
+            controller.swap = list(self.swap)    # each chamber's law at its next MPC step
         if self.gains is not None and controller.outer is not None:
             controller.outer.retune(self.gains, self.ramp_s)
         if self.vel_gain != controller.vel_gain:
