@@ -644,6 +644,8 @@ def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Saf
             "final_commands_v": loop.backend.last_commands(), "timing": timing,
             "recording": _recording_summary(prep.cfg, rec, loop.period),
             "changes": list(tuner.records) if tuner is not None else [],   # rtctl set, accepted or refused
+            # the run's parts between accepted changes, each with its own figures ([] without)
+            "by_change": (live or {}).get("by_change") or [],
             "chambers": live["chambers"] if live is not None else {},
             "qp": loop.controller.qp_counts(),
             "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None}

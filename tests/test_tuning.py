@@ -265,6 +265,14 @@ def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_pat
         assert abs(c["predicted_peak"]["magnitude_db"] - c["peak"]["magnitude_db"]) <= 2.0   # its own prediction
     assert alone[0.3] - alone[0.5] > 1.0                          # two different curves, not one twice
     assert (out / "transmissibility-by-change.png").stat().st_size > 10_000
+    # summary.json has the same parts, made as the run went (the recorder's writer process).
+    parts = json.loads((out / "summary.json").read_text())["by_change"]
+    assert [p["label"] for p in parts] == ["as started", "isolation.skyhook_damping_ratio=0.5"]
+    assert parts[0]["to_s"] == pytest.approx(reply["t_s"]) and parts[1]["tick"] == reply["tick"]
+    assert parts[1]["settings"]["isolation.skyhook_damping_ratio"] == 0.5
+    for p, c in zip(parts, curves):
+        assert p["isolation"]["block"]["peak"]["magnitude_db"] == pytest.approx(c["peak"]["magnitude_db"], abs=0.1)
+        assert all(ch["rows"] > 50_000 and ch["rms_error_pa"] > 0 for ch in p["chambers"].values())
 
 
 def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):

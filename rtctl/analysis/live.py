@@ -35,6 +35,7 @@ Not real-time: the writer process, off the loop. numpy only (no scipy).
 
 from __future__ import annotations
 
+import json
 import math
 from functools import partial
 from typing import Sequence
@@ -44,7 +45,7 @@ import numpy as np
 from rtctl.analysis import spectra
 from rtctl.analysis.metrics import cascade_bounds, chamber_figures, segment_metrics
 from rtctl.analysis.report import PLOT_POINTS, plot_channel
-from rtctl.analysis.transmissibility import (NotEstimated, _band, _predicted_peak, accel_over_payload, block_of,
+from rtctl.analysis.transmissibility import (SETTLE_S, NotEstimated, _with_settings, _band, _predicted_peak, accel_over_payload, block_of,
                                              estimate_arrays, h1_result, payload_signal, segment_length, tone_windows,
                                              tones_result, window_rule)
 from rtctl.errors import ConfigError
@@ -82,6 +83,7 @@ class LiveRun:
         self.metrics = _Metrics(idx, bounds, preview_s, period_s, keep_bytes, dt_keep) if bounds else None
         self.plot = _Plot(columns)
         self.tf = _Transmissibility(idx, excitation, cascade, tf_keep_rows, geophone) if transmissibility else None
+        self.parts = _Parts(idx, (excitation, cascade, tf_keep_rows, geophone) if transmissibility else None)
 
     def feed(self, rows: np.ndarray) -> None:
         """One block of rows (ticks x columns), in order."""
@@ -91,13 +93,19 @@ class LiveRun:
             self.metrics.feed(rows[ctl])
         if self.tf is not None:
             self.tf.feed(rows, ctl)
+        self.parts.feed(rows, ctl)
+
+    def note(self, text: str) -> None:
+        """A change record (``Recorder.note``, JSON): an accepted change begins a new part."""
+        self.parts.note(json.loads(text))
 
     def finish(self) -> dict:
         """{"chambers": summary.json's, "plot": ``plot_data``'s dict, "transmissibility":
         {"block": the isolation block's measured part} or {"error": why not}, or None}."""
         return {"chambers": self.metrics.finish() if self.metrics is not None else {},
                 "plot": self.plot.finish(),
-                "transmissibility": self.tf.finish() if self.tf is not None else None}
+                "transmissibility": self.tf.finish() if self.tf is not None else None,
+                "by_change": self.parts.finish()}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -431,6 +439,86 @@ class _Plot:
         return {"chambers": self.chambers, "lines": lines, "finite": dict(zip(self.cols, map(bool, self.finite))),
                 "zoom": zoom, "vent": None if self.vent is None else (self.vent, self.t_end),
                 "bucket_rows": 2 * b.size if b.size > 1 else 1}
+
+
+# --------------------------------------------------------------------------- the parts of a tuned run
+class _Parts:
+    """summary.json's ``by_change``: the run split at each accepted change of settings
+    (``rtctl set``), per part each chamber's tracking error (RMS, largest) and, on the strut,
+    the isolation block. A part runs from the end of its change's ramp and the strut's
+    settling (``SETTLE_S``) to the next change. The rows are routed a block late, so that a
+    change's record, which reaches the writer at the latest with the block after its tick,
+    always splits them at its own tick."""
+
+    def __init__(self, idx: dict, tf_args: tuple | None) -> None:
+        self.idx, self.tf_args = idx, tf_args          # (excitation, cascade, keep rows, geophone): on the strut
+        self.chambers = [c[:-len(".pressure_pa")] for c in idx if c.endswith(".pressure_pa")]
+        self.parts: list[dict] = []
+        self.held: tuple | None = None
+
+    def _part(self, start: float, label: str, settings: dict, tick) -> dict:
+        return {"label": label, "from_s": start, "to_s": math.inf, "tick": tick, "settings": settings,
+                "sums": {n: [0, 0.0, 0.0] for n in self.chambers},      # rows, sum of e^2, max |e|
+                "tf": self._tf(settings) if self.tf_args is not None else None}
+
+    def _tf(self, settings: dict) -> "_Transmissibility":
+        ex, cascade, keep, geophone = self.tf_args
+        return _Transmissibility(self.idx, ex, _with_settings(cascade, settings), keep, geophone)
+
+    def note(self, rec: dict) -> None:
+        if not rec.get("accepted") or rec.get("dry_run"):
+            return
+        if not self.parts:
+            self.parts.append(self._part(-math.inf, "as started", {}, 0))
+        t = float(rec["t_s"])
+        self.parts[-1]["to_s"] = t
+        label = ", ".join(f"{k}={v.get('new')}" for k, v in (rec.get("changes") or {}).items())
+        self.parts.append(self._part(t + float(rec.get("ramp_s") or 0.0) + SETTLE_S, label,
+                                     rec.get("in_force") or {}, rec.get("tick")))
+
+    def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
+        held, self.held = self.held, (rows, ctl)
+        if held is not None:
+            self._route(*held)
+
+    def _route(self, rows: np.ndarray, ctl: np.ndarray) -> None:
+        if not self.parts:
+            self.parts.append(self._part(-math.inf, "as started", {}, 0))
+        t = rows[:, 0]
+        for p in self.parts:
+            if p["to_s"] <= t[0] or p["from_s"] > t[-1]:
+                continue
+            sel = (t >= p["from_s"]) & (t < p["to_s"])
+            if not sel.any():
+                continue
+            mine = ctl & sel
+            for n, acc in p["sums"].items():
+                e = rows[mine, self.idx[f"{n}.pressure_pa"]] - rows[mine, self.idx[f"{n}.setpoint_pa"]]
+                e = e[np.isfinite(e)]
+                if len(e):
+                    acc[0] += len(e)
+                    acc[1] += float(np.dot(e, e))
+                    acc[2] = max(acc[2], float(np.abs(e).max()))
+            if p["tf"] is not None:
+                p["tf"].feed(rows[sel], ctl[sel])
+
+    def finish(self) -> list[dict]:
+        """[] for a run without an accepted change; else one dict a part."""
+        if self.held is not None:
+            self._route(*self.held)
+            self.held = None
+        if len(self.parts) < 2:
+            return []
+        out = []
+        for p in self.parts:
+            out.append({"label": p["label"], "from_s": None if p["from_s"] == -math.inf else p["from_s"],
+                        "to_s": None if p["to_s"] == math.inf else p["to_s"], "tick": p["tick"],
+                        "settings": p["settings"],
+                        "chambers": {n: {"rows": a[0], "rms_error_pa": math.sqrt(a[1] / a[0]) if a[0] else None,
+                                         "max_abs_error_pa": a[2] if a[0] else None}
+                                     for n, a in p["sums"].items()},
+                        "isolation": p["tf"].finish() if p["tf"] is not None else None})
+        return out
 
 
 # --------------------------------------------------------------------------- the transmissibility

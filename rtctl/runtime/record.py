@@ -450,6 +450,15 @@ class _Feed:
         except Exception as exc:  # the data is what matters; the summary says why it has no analysis
             self.observer, self.error = None, f"the recorder's analysis failed: {exc.__class__.__name__}: {exc}"
 
+    def note(self, text: str) -> None:
+        """A change record for an observer that splits by changes (``note(text)``)."""
+        if self.observer is None or not hasattr(self.observer, "note"):
+            return
+        try:
+            self.observer.note(text)
+        except Exception as exc:  # as in __call__: the analysis stops, never the recording
+            self.observer, self.error = None, f"the recorder's analysis failed: {exc.__class__.__name__}: {exc}"
+
     def finish(self) -> tuple[str, object]:
         if self.observer is None:
             return "error", self.error or "no analysis asked for"
@@ -480,6 +489,7 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
             msg = inbox.recv_bytes()
             if len(msg) != 16:                   # a change record (Recorder.note), JSON
                 files.note(msg.decode())
+                feed.note(msg.decode())
                 continue
             block, n = struct.unpack("qq", msg)
         except (EOFError, OSError):        # rtctl is gone (kill -9): save the block it was filling
