@@ -270,9 +270,12 @@ def _tuning_handlers(tuner) -> dict:
         except ValueError:
             req = None
         if not isinstance(req, dict) or not isinstance(req.get("changes"), dict) or \
-                not isinstance(req.get("dry_run", False), bool):
-            return {"refused": 'rtctl set: the request is set {"changes": {KEY: VALUE, ...}, "dry_run": false}'}
-        return tuner.set(req["changes"], peer, dry_run=req.get("dry_run", False))
+                not all(isinstance(req.get(k, False), bool) for k in ("dry_run", "take_over")) or \
+                not isinstance(req.get("client", "cli"), str):
+            return {"refused": 'rtctl set: the request is set {"changes": {KEY: VALUE, ...}, "dry_run": false, '
+                               '"client": NAME, "take_over": false}'}
+        return tuner.set(req["changes"], peer, dry_run=req.get("dry_run", False), client=req.get("client", "cli"),
+                         take_over=req.get("take_over", False))
 
     return {"get": lambda text, peer: {"values": tuner.values(), "tunable": TUNABLE}, "set": set_}
 

@@ -69,8 +69,9 @@ def as_user(user: str, sock: str, line: bytes) -> dict:
     return json.loads(data)
 
 
-def set_line(changes: dict, dry_run=False) -> bytes:
-    return b"set " + json.dumps({"changes": changes, "dry_run": dry_run}).encode() + b"\n"
+def set_line(changes: dict, dry_run=False, take_over=False) -> bytes:
+    return b"set " + json.dumps({"changes": changes, "dry_run": dry_run, "client": "cli",
+                                 "take_over": take_over}).encode() + b"\n"
 
 
 @pytest.fixture
@@ -86,12 +87,12 @@ def open_dir():
 def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_dir):
     ensure_users()
     rig = open_dir / "sim.yaml"
-    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 1.0\n")
+    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 3.0\n")
     exp = open_dir / "exp.yaml"
     exp.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
-                   .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 12"))
+                   .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 18"))
     out = open_dir / "run"
-    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "10")
+    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "16")
     try:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
@@ -113,9 +114,9 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
             before["isolation.skyhook_n_s_per_m"] * 0.5 / 0.3, rel=1e-9)
 
         again = rtctl("set", "--socket", sock, "isolation.relative_damping_n_s_per_m=50")  # within the second
-        assert again.returncode == 2 and "at most every 1 s" in again.stderr and len(again.stderr.splitlines()) == 1
+        assert again.returncode == 2 and "at most every 3 s" in again.stderr and len(again.stderr.splitlines()) == 1
 
-        time.sleep(1.1)
+        time.sleep(3.1)
         for args, says in ((["isolation.skyhook_damping_ratio=-1"],
                             "isolation.skyhook_damping_ratio: input should be greater than or equal to 0, got -1"),
                            (["isolation.highpass_hz=0.1", "isolation.skyhook_damping_ratio=abc"],
@@ -136,8 +137,12 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
         observer = as_user(OBSERVER, sock, set_line({"isolation.position_n_per_m": 100}))
         assert "may observe but not tune" in observer["refused"] and f"user {OBSERVER}" in observer["refused"]
         assert as_user(OBSERVER, sock, b"get\n")["values"]["isolation.position_n_per_m"] == 0.0   # it may watch
-        tuner = as_user(TUNER, sock, set_line({"isolation.position_n_per_m": 100}))
+        held = as_user(TUNER, sock, set_line({"isolation.position_n_per_m": 100}))     # root controls it
+        assert "root (cli) controls the tuning of this run; give --take-over" in held["refused"], held
+        tuner = as_user(TUNER, sock, set_line({"isolation.position_n_per_m": 100}, take_over=True))
         assert tuner["applied"] == {"isolation.position_n_per_m": {"old": 0.0, "new": 100}}, tuner
+        back = rtctl("set", "--socket", sock, "isolation.position_n_per_m=0")   # now the tuner has it
+        assert back.returncode == 2 and f"{TUNER} (cli) controls the tuning" in back.stderr
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -156,9 +161,10 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
         [(r["accepted"], r["user"], r["tick"]) for r in summary["changes"]]
     assert [(r["user"], r["accepted"]) for r in in_file] == [
         ("root", True), ("root", False), ("root", False), ("root", False), ("root", False),
-        (OBSERVER, False), (TUNER, True)]                 # the CLI's KEY without =VALUE never reached it
+        (OBSERVER, False), (TUNER, False), (TUNER, True), ("root", False)]   # KEY without =VALUE: never sent
     assert in_file[0]["tick"] == tick and in_file[0]["changes"] == applied["applied"]
     assert "may observe but not tune" in in_file[5]["reason"]
+    assert in_file[7]["took_over_from"] == "root (cli)" and in_file[7]["client"] == "cli"   # taking over: recorded
 
     # Bumpless, then in force: the force demand has no step at the swap (the gain ramps over
     # 1 s: c_sky's 564 N s/m more at once would step it by ~6 N at the payload's velocity), and afterwards the feedback is stronger (c_sky 1.67 times: the force's RMS per

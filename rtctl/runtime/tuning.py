@@ -157,6 +157,9 @@ class Tuner:
         self.records: list[dict] = []
         self._last_accept = -math.inf
         self._lock = threading.Lock()            # one change at a time
+        #: who controls the tuning: (uid, user, client) of the first accepted change, until
+        #: another client takes over explicitly (``take_over``, recorded)
+        self.controller: tuple | None = None
 
     # ------------------------------------------------------------------ values in force
     def values(self) -> dict:
@@ -178,7 +181,8 @@ class Tuner:
         return dict(sorted(out.items()))
 
     # ------------------------------------------------------------------ a change
-    def set(self, changes: dict, peer: Peer, *, dry_run: bool = False) -> dict:
+    def set(self, changes: dict, peer: Peer, *, dry_run: bool = False, client: str = "cli",
+            take_over: bool = False) -> dict:
         """Check, build and apply one group of changes. Returns the reply: ``{"applied":
         {key: value}, "tick", "t_s", "ramp_s", "in_force"}`` or ``{"refused": one line}``
         (``dry_run``: ``{"would_apply": ...}``). Each call is recorded (:attr:`records`)."""
@@ -186,6 +190,8 @@ class Tuner:
             old = self.values()
             try:
                 self._may_write(peer)
+                who = (peer.uid, peer.user, str(client)[:64])
+                took = self._control(who, take_over, dry_run)
                 new_data, active, vc = self._checked(changes)
                 gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
                 if not dry_run:
@@ -215,7 +221,9 @@ class Tuner:
                 time.sleep(0.001)
             self.data, self.active, self.velocity_compensation, self.mpc = new_data, active, vc, new_mpc
             self._last_accept = time.monotonic()
-            rec = self._record(changes, peer, old, change, accepted=True)
+            if took is not None or self.controller is None:
+                self.controller = who
+            rec = self._record(changes, peer, old, change, accepted=True, client=who[2], took_over_from=took)
             reply = {"applied": rec["changes"], "tick": change.tick, "t_s": rec["t_s"],
                      "ramp_s": self.tuning.ramp_s, "in_force": self.values()}
             if swap is not None:
@@ -264,6 +272,18 @@ class Tuner:
         allowed = f"the daemon's user ({_user(os.geteuid())})" + (f" or group {group}" if group else "")
         raise ConfigError("rtctl set", "", f"{who} may observe but not tune: changes need {allowed} "
                                            f"(rig config tuning.group)")
+
+    def _control(self, who: tuple, take_over: bool, dry_run: bool):
+        """One client controls the tuning; the others observe. Returns whom ``who`` takes it
+        over from (a description, recorded), or None. Raises ConfigError for another client's
+        change without ``take_over``."""
+        c = self.controller
+        if c is None or c == who:
+            return None
+        if not take_over:
+            raise ConfigError("rtctl set", "", f"{c[1]} ({c[2]}) controls the tuning of this run; "
+                                               f"give --take-over to take it (recorded)")
+        return None if dry_run else f"{c[1]} ({c[2]})"
 
     def _rate_limit(self) -> None:
         wait = self._last_accept + self.tuning.min_interval_s - time.monotonic()
@@ -341,7 +361,7 @@ class Tuner:
         return {"refused": reason}
 
     def _record(self, changes: dict, peer: Peer, old: dict, change, *, accepted: bool, reason: str | None = None,
-                dry_run: bool = False) -> dict:
+                dry_run: bool = False, client: str | None = None, took_over_from: str | None = None) -> dict:
         tick, t_s, _ = self.clock()
         if change is not None:
             tick, t_s = change.tick, change.tick * self.ctl.dt
@@ -351,7 +371,8 @@ class Tuner:
                "changes": {k: {"old": old.get(k), "new": v if not accepted or dry_run else now.get(k, v)}
                            for k, v in changes.items()},
                "reason": reason, "ramp_s": self.tuning.ramp_s if accepted and not dry_run else None,
-               "in_force": now if accepted and not dry_run else None}   # the whole set from here on
+               "in_force": now if accepted and not dry_run else None,   # the whole set from here on
+               "client": client, "took_over_from": took_over_from}
         if not dry_run:
             self.records.append(rec)
             self.record(rec)
@@ -399,6 +420,8 @@ def add_set_arguments(parser) -> None:
     parser.add_argument("assignments", nargs="+", metavar="KEY=VALUE",
                         help="settings to change together, on one tick (e.g. isolation.skyhook_damping_ratio=0.5)")
     parser.add_argument("--dry-run", action="store_true", help="check the group and say what it would change")
+    parser.add_argument("--take-over", action="store_true",
+                        help="take the control of the tuning from the client that has it (recorded)")
     parser.add_argument("--socket", metavar="PATH", help="the daemon's status socket (default: the one *.sock "
                                                          "in /run/rtctl)")
     parser.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
@@ -461,7 +484,8 @@ def set_main(args) -> int:
     except ValueError as exc:
         print(f"rtctl: rtctl set: {exc}", file=sys.stderr)
         return 2
-    line = b"set " + json.dumps({"changes": changes, "dry_run": bool(args.dry_run)}).encode() + b"\n"
+    line = b"set " + json.dumps({"changes": changes, "dry_run": bool(args.dry_run), "client": "cli",
+                                 "take_over": bool(args.take_over)}).encode() + b"\n"
     try:
         reply = _ask(args, line, 15.0)           # the group waits for its tick (and the ramp's start)
     except StatusError as exc:
