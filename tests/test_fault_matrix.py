@@ -274,6 +274,10 @@ SHAKE = "excitation: {{kind: random, rms_m_s2: {rms}, band_hz: [0.5, 20], durati
 ACTIVE = "isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}\n"
 NARROW = ("isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2, "
           "setpoint_range: [4.2 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n")
+# On the card the rig is config/rig.yaml's, whose geophone is flat to DC (no natural frequency
+# given): nothing to compensate, and the experiment may not ask for it.
+ACTIVE_CARD = "isolation: {skyhook_damping_ratio: 0.3}\n"
+NARROW_CARD = "isolation: {skyhook_damping_ratio: 0.3, setpoint_range: [4.2 kgf/cm2 gauge, 4.45 kgf/cm2 gauge]}\n"
 CASCADE_SENSOR_CASES = {   # case -> (fault line, at_s, the cause's words, most ticks from start to degraded)
     "payload sensor dropout": ("{kind: sensor_dropout, sensor: payload_velocity, at_s: 8.0}", 8.0, "reading is nan", 1),
     "payload sensor stuck": ("{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 8.0, "unchanged", 700),
@@ -498,9 +502,9 @@ def run_cascade_card(tmp: Path, env: dict) -> None:
     (``rtctl simcard --excitation``) and the sensor's fault; the run's experiment has neither."""
     cases = [
         ("stroke beyond its limit", "isolation: off\n", RESONANT.format(amp=0.6), "", 30),
-        ("payload sensor stuck", ACTIVE, SHAKE.format(rms=0.2, dur=20),
+        ("payload sensor stuck", ACTIVE_CARD, SHAKE.format(rms=0.2, dur=20),
          "{kind: sensor_stuck, sensor: payload_velocity, at_s: 8.0}", 16),
-        ("force saturation", NARROW, SHAKE.format(rms=0.6, dur=20), "", 16),
+        ("force saturation", NARROW_CARD, SHAKE.format(rms=0.6, dur=20), "", 16),
     ]
     for case, run_body, card_body, fault, duration in cases:
         name = "card-" + case.replace(" ", "-")
@@ -515,6 +519,7 @@ def run_cascade_card(tmp: Path, env: dict) -> None:
                          timeout=180)
         finally:
             stop(card)
+        assert proc.returncode != 2, f"{name}: refused: {proc.stderr[-500:]}"      # bad input, not a run
         mode = "NI backend on simcard, 100 Hz"
         if case.startswith("stroke"):
             d = read_run_data(out / "data.tdms")

@@ -192,9 +192,11 @@ def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_cos
     proc = start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))
     try:
         path = tap_of(out)
-        st = json.loads(subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket",
-                                        str(Path(path).with_suffix(".sock")), "--json"],
-                                       capture_output=True, text=True, timeout=30).stdout)
+        assert wait_for(lambda: Path(path).with_suffix(".sock").exists())   # made once the loop runs
+        q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", str(Path(path).with_suffix(".sock")),
+                            "--json", "--timeout", "10"], capture_output=True, text=True, timeout=30)
+        assert q.returncode == 0, q.stderr
+        st = json.loads(q.stdout)
         assert st["tap"] == path and st["run_dir"] == str(out)             # the status says where both are
         victim = subprocess.Popen([sys.executable, "-c", f"from rtctl.runtime.tap import Subscription\n"
                                    f"s = Subscription({path!r}, bin_ticks=5)\nimport time; time.sleep(60)"])
@@ -230,3 +232,53 @@ def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_cos
         sel = (ticks >= b[0, 1]) & (ticks <= b[1, 1])
         assert sel.sum() == 50
         assert b[0, 2] == data["upper.pressure_pa"][sel].min() and b[1, 2] == data["upper.pressure_pa"][sel].max()
+
+
+def _abuse_tap(path: str, n: int) -> int:
+    """``n`` bad clients on the tap, one after another: garbage, an oversized request, a
+    request cut short by a half-close, a silent one, a subscriber that never reads."""
+    sent = 0
+    for k in range(n):
+        payload, shut = ((b"\x00\xff garbage\n", False), (b"{" * 100_000, False), (b'{"bin_t', True),
+                         (b"", False), (b'{"bin_ticks": 1}\n', False))[k % 5]
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(2.0)
+        try:
+            for _ in range(400):                 # the backlog full for a moment: as a client would, retry
+                try:
+                    s.connect(path)
+                    break
+                except BlockingIOError:
+                    time.sleep(0.005)
+            else:
+                continue
+            sent += 1                            # connected; what it sends may be cut off (EPIPE)
+            if payload:
+                s.sendall(payload)
+            if shut:
+                s.shutdown(socket.SHUT_WR)
+        except OSError:
+            pass
+        finally:
+            s.close()
+    return sent
+
+
+def test_200_bad_clients_on_the_tap_leave_the_run_ticking_with_no_fault(tmp_path):
+    out = tmp_path / "run"
+    proc = start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))
+    try:
+        path = tap_of(out)
+        with Subscription(path, bin_ticks=100) as good:              # a subscriber beside the abuse
+            assert _abuse_tap(path, 200) == 200
+            frames = list(good)                                      # to the run's end
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "completed" and not summary["faults"]
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and len(seqs) >= 20   # the good one lost nothing

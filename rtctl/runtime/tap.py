@@ -82,6 +82,7 @@ class _Sub:
     out: memoryview | None = None        # the frame being sent
     progress: float = 0.0                # when it last took bytes (or had nothing waiting)
     skip_before: int = 0                 # blocks published before it subscribed are not its
+    last_seq: int = 0                    # the last block it was given
     half_closed: bool = False            # it shut its side down: it still reads
     events: int = selectors.EVENT_READ   # what the selector watches for it (0: nothing)
 
@@ -311,7 +312,7 @@ class TapServer(threading.Thread):
                 if frame is not None:
                     s.queue.append(frame)
             if final and s.rest is not None and len(s.rest):            # the last, partial bin
-                s.queue.append(_minmax_frame(blocks[-1][0] if blocks else s.skip_before, s.rest))
+                s.queue.append(_minmax_frame(s.last_seq, s.rest))   # the block that brought its last rows
                 s.rest = None
             while len(s.queue) > self.queue_blocks:                     # fell behind: the oldest go
                 s.queue.popleft()
@@ -319,6 +320,7 @@ class TapServer(threading.Thread):
                 self._send(fd, s)
 
     def _frame(self, s: _Sub, seq: int, rows: np.ndarray) -> memoryview | None:
+        s.last_seq = seq
         data = rows[:, s.cols]
         if s.bin_ticks == 1:
             return _pack(ROWS, seq, np.ascontiguousarray(data))
@@ -405,9 +407,20 @@ class Subscription:
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self.sock.settimeout(timeout_s)
         try:
-            self.sock.connect(os.fspath(self.path))
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    self.sock.connect(os.fspath(self.path))
+                    break
+                except BlockingIOError:          # the tap's backlog is full for a moment
+                    if time.monotonic() >= deadline:
+                        raise
+                    time.sleep(0.01)
             req = {"bin_ticks": bin_ticks} | ({} if channels is None else {"channels": list(channels)})
-            self.sock.sendall(_line(req))
+            try:
+                self.sock.sendall(_line(req))
+            except (BrokenPipeError, ConnectionResetError):
+                pass                             # refused at once (all taken): its line is there to read
             self._buf = bytearray()
             head = self._readline()
         except (OSError, ValueError) as exc:
