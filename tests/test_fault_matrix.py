@@ -146,11 +146,13 @@ def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detec
         after = tick > trip
         if after.any() and not (cmd[:, after] == np.array(SAFE)[:, None]).all():
             failures.append("a row after the trip holds a command other than safe_v")
-    # Rows: the loop's ticks that read a sample, plus the vent's rows after the tripping tick.
+    # Rows: the loop's ticks that read a sample (summary ticks: a late read or a failed read is
+    # not one, and has no row), plus the vent's rows after the tripping tick.
     rows_file, rows_summary = len(d["t_s"]), s["rows"]
-    # A read fault's tick has no row; any other tripping tick's row is among the venting rows.
+    # A tripping tick that read a sample has its row among the venting rows (counted once); a
+    # read fault's tick read none.
     read_fault = bool(fault and fault["kind"] == "read_fault")
-    expected = ticks - late - (1 if read_fault or len(venting) else 0) + len(venting)
+    expected = ticks - (1 if len(venting) and not read_fault else 0) + len(venting)
     if rows_check == "exact":
         rows_ok = rows_file == rows_summary == expected
         rows_txt = f"{rows_file} / {expected}"
