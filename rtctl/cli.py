@@ -314,6 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
     tuning.add_set_arguments(c)
     c.set_defaults(func=lambda args: tuning.set_main(args))
 
+    c = sub.add_parser("capture", help="a triggered capture of every tick of a running rtctl, saved in its run folder")
+    from rtctl.runtime import capture as capture_cmd  # numpy at import; the capture runs in the daemon's writer
+
+    capture_cmd.add_arguments(c)
+    c.set_defaults(func=lambda args: capture_cmd.capture_main(args))
+
     c = sub.add_parser("sweep", help="Figs. 7-8: tracking-error norm over Hp x alpha on the fast sim, in parallel")
     from rtctl.sweep import add_arguments as sweep_arguments  # standard library and rtctl.config only
 

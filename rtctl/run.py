@@ -280,6 +280,32 @@ def _tuning_handlers(tuner) -> dict:
     return {"get": lambda text, peer: {"values": tuner.values(), "tunable": TUNABLE}, "set": set_}
 
 
+def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev) -> dict:
+    """The status socket's ``capture {json}`` (arm a trigger; ``{"stop": true}`` disarms) and
+    ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer."""
+    from rtctl.runtime.capture import captures_in, check_request
+
+    ids = iter(range(1, 1 << 30))
+
+    def capture(text: str, peer) -> dict:
+        try:
+            req = json.loads(text) if text.strip() else None
+            if isinstance(req, dict) and req.get("stop") is True and len(req) == 1:
+                recorder.note({"type": "capture_stop", "id": None})
+                ev.info("capture_stopped", user=peer.user, uid=peer.uid)
+                return {"stopped": True}
+            spec = check_request(req, recorder.columns, rate_hz)
+        except ValueError as exc:
+            return {"refused": f"rtctl capture: {exc}"}
+        rec = {"type": "capture", "id": next(ids), **spec, "armed_by": peer.user, "armed_tick": loop.tick}
+        recorder.note(rec)
+        ev.info("capture_armed", **{("trigger_level" if k == "level" else k): v for k, v in rec.items() if k != "type"})
+        return {"armed": rec["id"], "saves_to": str(run_dir / "captures"), **spec}
+
+    return {"capture": capture, "captures": lambda text, peer: {"captures": captures_in(run_dir),
+                                                                 "run_dir": str(run_dir)}}
+
+
 def _tap_socket(sock_path: Path, ev) -> "socket.socket | None":
     """The live tap's listening socket beside the status socket (``rtctl.runtime.tap``), served
     by the recorder's writer process; None (and a warning event) where it cannot be made."""
@@ -450,7 +476,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         status = StatusServer(sock_path,
                               loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name, run_dir=str(run_dir),
                                             tap=None if tap is None else str(tap_path(sock_path))),
-                              handlers=_tuning_handlers(tuner))
+                              handlers={**_tuning_handlers(tuner),
+                                        **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev)})
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
         status = None

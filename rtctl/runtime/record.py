@@ -469,8 +469,12 @@ class _Feed:
 
 
 def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None) -> None:
-    """Write each block handed over; let the observer and the tap see it; give the block
-    back; stop on -1 or EOF (rtctl gone: the block it was filling is saved too)."""
+    """Write each block handed over; let the observer, the tap and the armed triggers
+    (:mod:`rtctl.runtime.capture`) see it; give the block back; stop on -1 or EOF (rtctl
+    gone: the block it was filling is saved too)."""
+    from rtctl.runtime.capture import Captures
+
+    captures = Captures(plan.path.parent, plan.columns, plan.props)
     width, rows_per_block = len(plan.columns), plan.block_rows
     rows = np.ndarray((len(shm.buf) - 8 * _HEADER - _TEXT) // 8, dtype=np.float64, buffer=shm.buf,
                       offset=8 * _HEADER + _TEXT)
@@ -480,6 +484,8 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
             return
         data = rows[block * rows_per_block * width: (block * rows_per_block + n) * width].reshape(n, width).copy()
         files.write(data)
+        if captures.armed:
+            captures.feed(data)
         if tap is not None:
             tap.publish(data)                       # read only, by the tap's thread
         feed(data)
@@ -487,9 +493,17 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
     while True:
         try:
             msg = inbox.recv_bytes()
-            if len(msg) != 16:                   # a change record (Recorder.note), JSON
-                files.note(msg.decode())
-                feed.note(msg.decode())
+            if len(msg) != 16:                   # a record (Recorder.note), JSON: a change, or a capture's
+                text = msg.decode()
+                try:
+                    kind = json.loads(text).get("type")
+                except (ValueError, AttributeError):
+                    kind = None
+                if kind in ("capture", "capture_stop"):
+                    captures.request(json.loads(text))
+                    continue
+                files.note(text)
+                feed.note(text)
                 continue
             block, n = struct.unpack("qq", msg)
         except (EOFError, OSError):        # rtctl is gone (kill -9): save the block it was filling

@@ -294,7 +294,7 @@ class StatusServer(threading.Thread):
             return
         if c.pending:
             return                      # its answer is being made; anything more it sends waits
-        limit = SET_MAX_REQUEST if c.inbuf.startswith(b"set ") else self.max_request
+        limit = SET_MAX_REQUEST if c.inbuf.startswith((b"set ", b"capture ")) else self.max_request
         if mask & selectors.EVENT_READ and not c.outbuf:
             try:
                 data = c.sock.recv(limit + 1)
@@ -310,7 +310,7 @@ class StatusServer(threading.Thread):
                     self._drop(fd)
                 return
             c.inbuf += data
-            limit = SET_MAX_REQUEST if c.inbuf.startswith(b"set ") else self.max_request
+            limit = SET_MAX_REQUEST if c.inbuf.startswith((b"set ", b"capture ")) else self.max_request
             if b"\n" in c.inbuf:
                 line = c.inbuf.split(b"\n", 1)[0]
                 self._reply(c, self._answer(c, line) if len(line) < limit else
