@@ -156,6 +156,9 @@ def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detec
     if rows_check == "exact":
         rows_ok = rows_file == rows_summary == expected
         rows_txt = f"{rows_file} / {expected}"
+    elif rows_check == "stall":   # the loop thread lives on while the supervisor stops the run: the read
+        rows_ok = rows_file == rows_summary and expected - 1 <= rows_file <= expected   # it was stuck in
+        rows_txt = f"{rows_file} / {expected}"                                         # may return first
     else:  # a full disk: what made it before the disk filled, fewer than recorded
         expected = rows_summary
         rows_ok = 0 < rows_file <= rows_summary and (np.diff(tick) >= 1).all()
@@ -229,7 +232,8 @@ def run_stall(tmp: Path, env: dict) -> None:
     out = tmp / "stall"
     exp = experiment(tmp, "{kind: read_block, at_s: 2.5, block_s: 3.0}", duration="hold", name="stall.yaml")
     proc = rtctl("run", "--sim", "--experiment", str(exp), "--out", str(out), env=env, timeout=60)
-    row = measure(out, start_tick=2500, kind_re="stall", max_detect=2, exit_code=proc.returncode, want_exit=3)
+    row = measure(out, start_tick=2500, kind_re="stall", max_detect=2, exit_code=proc.returncode, want_exit=3,
+                  rows_check="stall")
     s = json.loads((out / "summary.json").read_text())
     row["vent"] = "at the trip"   # the supervisor vents through the backend, then ends the process
     row["note"] = f"read blocks 3 s > stall_timeout_s 0.2 s: {s['faults'][0]['cause']}"
