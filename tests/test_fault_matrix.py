@@ -557,7 +557,7 @@ def write_table(seconds: float) -> None:
     lines = [
         "# Fault matrix",
         "",
-        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `RTCTL_WRITE_FAULT_MATRIX=1 python -m pytest -m slow "
+        f"Generated {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC by `RTCTL_WRITE_FAULT_MATRIX=1 python -m pytest -m slow -n 0 "
         f"tests/test_fault_matrix.py` (as root, for the tmpfs) in {seconds:.0f} s on {os.uname().nodename}.",
         "",
         "Detection: ticks from the fault's start to the trip. Vent: ticks from the trip to the first "
