@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_status)
 
     c = sub.add_parser("get", help="the tunable settings in force in a running rtctl")
-    from rtctl.runtime import tuning  # standard library and rtctl.errors at import
+    from rtctl import tuning  # the standard library, rtctl.errors and the status client at import
 
     tuning.add_get_arguments(c)
     c.set_defaults(func=lambda args: tuning.get_main(args))

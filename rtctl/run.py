@@ -237,9 +237,9 @@ def _cascade_of(prep: Prepared) -> dict | None:
 
 
 def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, ev):
-    """Live tuning of this run (``rtctl.runtime.tuning``): None for open-loop valves."""
+    """Live tuning of this run (``rtctl.tuning``): None for open-loop valves."""
     from rtctl.config import load_yaml
-    from rtctl.runtime.tuning import Tuner
+    from rtctl.tuning import Tuner
 
     if not isinstance(ctl, Controller):
         return None
@@ -258,7 +258,7 @@ def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, 
 
 def _tuning_handlers(tuner) -> dict:
     """The status socket's ``get`` and ``set`` (``rtctl get``, ``rtctl set``)."""
-    from rtctl.runtime.tuning import TUNABLE
+    from rtctl.tuning import TUNABLE
 
     if tuner is None:
         refuse = lambda text, peer: {"refused": "rtctl set: this run drives the valves open loop: nothing to tune"}

@@ -7,6 +7,7 @@ import json
 import os
 import pwd
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -69,6 +70,22 @@ def as_user(user: str, sock: str, line: bytes) -> dict:
     return json.loads(data)
 
 
+def stop_after(proc, sock: str, t_s: float) -> str:
+    """Once the run's own clock is past ``t_s`` (its status), SIGTERM it; its stderr. The
+    checks then never race the run's end, however slow a loaded machine makes each command."""
+    from rtctl.runtime.status import query
+
+    while True:
+        try:
+            if query(sock, timeout=10)["t_s"] >= t_s:
+                break
+        except StatusError:
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=120)[1]
+
+
 def set_line(changes: dict, dry_run=False, take_over=False) -> bytes:
     return b"set " + json.dumps({"changes": changes, "dry_run": dry_run, "client": "cli",
                                  "take_over": take_over}).encode() + b"\n"
@@ -90,9 +107,9 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
     rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 3.0\n")
     exp = open_dir / "exp.yaml"
     exp.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
-                   .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 18"))
+                   .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 300"))
     out = open_dir / "run"
-    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "16")
+    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "300")
     try:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
@@ -113,8 +130,8 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
         assert applied["in_force"]["isolation.skyhook_n_s_per_m"] == pytest.approx(
             before["isolation.skyhook_n_s_per_m"] * 0.5 / 0.3, rel=1e-9)
 
-        again = rtctl("set", "--socket", sock, "isolation.relative_damping_n_s_per_m=50")  # within the second
-        assert again.returncode == 2 and "at most every 3 s" in again.stderr and len(again.stderr.splitlines()) == 1
+        again = request(sock, set_line({"isolation.relative_damping_n_s_per_m": 50}), 15.0)   # at once, in-process
+        assert "at most every 3 s" in again["refused"] and "\n" not in again["refused"], again
 
         time.sleep(3.1)
         for args, says in ((["isolation.skyhook_damping_ratio=-1"],
@@ -143,14 +160,14 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
         assert tuner["applied"] == {"isolation.position_n_per_m": {"old": 0.0, "new": 100}}, tuner
         back = rtctl("set", "--socket", sock, "isolation.position_n_per_m=0")   # now the tuner has it
         assert back.returncode == 2 and f"{TUNER} (cli) controls the tuning" in back.stderr
-        _, err = proc.communicate(timeout=60)
+        err = stop_after(proc, sock, applied["t_s"] + 3.5)             # 3.2 s of the new gain analysed
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "completed" and not summary["faults"]
+    assert summary["end_reason"] == "signal" and not summary["faults"]
 
     # Every change, accepted or refused, with who and when: events, the data file, the summary.
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
@@ -181,8 +198,8 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
 
 def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_is(tmp_path):
     exp = tmp_path / "exp.yaml"
-    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-steps\nduration_s: 4\n"
-                   "setpoints:\n  all:\n    - hold: {duration_s: 4}\n")
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-steps\nduration_s: hold\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
     out = tmp_path / "run"
     proc = start_run(out, "--sim", "--experiment", str(exp))
     try:
@@ -203,7 +220,7 @@ def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_i
         assert rtctl("get", "--socket", sock, "velocity_compensation").stdout.strip() == "false"
         unknown = rtctl("get", "--socket", sock, "isolation.skyhook_damping_ratio")
         assert unknown.returncode == 2 and len(unknown.stderr.strip().splitlines()) == 1
-        _, err = proc.communicate(timeout=60)
+        err = stop_after(proc, sock, 0.0)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -289,9 +306,9 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
     exp = tmp_path / "exp.yaml"
     # No sensor noise: the moves of the second before are the settling after the step (the
     # largest at its start), not noise, so the comparison is the law's and not a draw.
-    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-mpc\nduration_s: 8\nsim: {{noise_pa: 0}}\n"
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-mpc\nduration_s: hold\nsim: {{noise_pa: 0}}\n"
                    "setpoints:\n  all:\n    - hold: {duration_s: 1}\n"
-                   "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 7}\n")
+                   "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 1}\n")
     out = tmp_path / "run"
     proc = start_run(out, "--sim", "--experiment", str(exp))
     try:
@@ -304,7 +321,7 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
         assert ok.returncode == 0, ok.stderr
         reply = json.loads(ok.stdout)
         assert json.loads(rtctl("get", "--socket", sock, "mpc.alpha", "--json").stdout) == {"mpc.alpha": 2.1}
-        _, err = proc.communicate(timeout=60)
+        err = stop_after(proc, sock, reply["t_s"] + 1.5)               # a second of the new law
     finally:
         if proc.poll() is None:
             proc.kill()

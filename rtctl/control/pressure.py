@@ -127,7 +127,7 @@ class Controller:
         self.last_tick = -1                      # the last tick computed
         #: a change of settings (``rtctl set``) to apply at the start of the next tick: an
         #: object with ``apply(controller, tick)``, built whole by another thread beforehand
-        #: (``rtctl.runtime.tuning``); the loop thread takes it, applies it, and clears this
+        #: (``rtctl.tuning``); the loop thread takes it, applies it, and clears this
         self.pending = None
         self._vel_ramp: list | None = None       # [from, to, t, duration]: velocity compensation switched
         #: a new design (``rtctl set mpc.*``): per chamber (law, horizon, preview steps) to swap

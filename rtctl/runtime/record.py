@@ -258,7 +258,7 @@ class Recorder:
             self._hand_over()
 
     def note(self, record: dict) -> None:
-        """A record of a change of settings (``rtctl.runtime.tuning``), to be written into the
+        """A record of a change of settings (``rtctl.tuning``), to be written into the
         data file itself (group ``changes``, :func:`read_run_changes`). Any thread: the loop
         thread sends it with the next block, so the pipe to the writer has one writer."""
         self._notes.append(json.dumps(record, default=str).encode())

@@ -5,7 +5,7 @@ listener. A request is one line, ``status\\n``; the reply is one JSON line (stat
 time, per chamber pressures, setpoints and commands, late ticks, timing percentiles,
 experiment, backend) or ``{"error": ...}``, and the server closes the connection.
 
-The daemon adds two more (``handlers``, :mod:`rtctl.runtime.tuning`): ``get`` (the tunable
+The daemon adds two more (``handlers``, :mod:`rtctl.tuning`): ``get`` (the tunable
 settings in force) and ``set {json}`` (a group of changes, ``{"changes": {...}, "dry_run":
 bool}``, up to :data:`SET_MAX_REQUEST` bytes), answered from a worker thread once the loop has
 applied it; the caller's peer credentials (``SO_PEERCRED``) go with each.
@@ -22,21 +22,22 @@ from __future__ import annotations
 import json
 import math
 import os
+import pwd
 import selectors
 import socket
 import stat
 import struct
 import sys
 import threading
+from dataclasses import dataclass
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from rtctl.runtime.timing import name_thread
-from rtctl.runtime.tuning import Peer
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
-           "server_path", "default_socket", "bind_unix", "request", "query", "format_status", "format_line", "follow", "status_main",
+           "server_path", "default_socket", "bind_unix", "request", "Peer", "query", "format_status", "format_line", "follow", "status_main",
            "add_arguments"]
 
 MAX_REQUEST = 256            # bytes, newline included
@@ -162,6 +163,36 @@ def _line(obj: dict) -> bytes:
 
 
 # --------------------------------------------------------------------------- server
+@dataclass(frozen=True)
+class Peer:
+    """Who is on the other end of a socket (``SO_PEERCRED``)."""
+
+    pid: int
+    uid: int
+    gid: int
+
+    @property
+    def user(self) -> str:
+        try:
+            return pwd.getpwuid(self.uid).pw_name
+        except KeyError:
+            return str(self.uid)
+
+    def groups(self) -> set[int]:
+        """The peer process's groups as the kernel has them (``/proc/PID/status``), else its
+        user's in the group database."""
+        try:
+            for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+                if line.startswith("Groups:"):
+                    return {self.gid, *map(int, line.split()[1:])}
+        except (OSError, ValueError):
+            pass
+        try:
+            return set(os.getgrouplist(pwd.getpwuid(self.uid).pw_name, self.gid))
+        except KeyError:
+            return {self.gid}
+
+
 class _Client:
     __slots__ = ("sock", "inbuf", "outbuf", "deadline", "pending")
 

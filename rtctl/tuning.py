@@ -34,8 +34,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from rtctl.errors import ConfigError
+from rtctl.runtime.status import Peer
 
-__all__ = ["Tuner", "TUNABLE", "Peer", "parse_assignment", "refusal_for"]
+__all__ = ["Tuner", "TUNABLE", "parse_assignment", "refusal_for"]
 
 #: What may change while the loop runs, with what each is (``rtctl set --help``, README).
 TUNABLE = {
@@ -69,36 +70,6 @@ _NOT_TUNABLE = (
     ("setpoints", "the setpoint profile is the experiment's: not tunable while running"),
     ("commands", "the open-loop commands are the experiment's: not tunable while running"),
 )
-
-
-@dataclass(frozen=True)
-class Peer:
-    """Who is on the other end of a socket (``SO_PEERCRED``)."""
-
-    pid: int
-    uid: int
-    gid: int
-
-    @property
-    def user(self) -> str:
-        try:
-            return pwd.getpwuid(self.uid).pw_name
-        except KeyError:
-            return str(self.uid)
-
-    def groups(self) -> set[int]:
-        """The peer process's groups as the kernel has them (``/proc/PID/status``), else its
-        user's in the group database."""
-        try:
-            for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-                if line.startswith("Groups:"):
-                    return {self.gid, *map(int, line.split()[1:])}
-        except (OSError, ValueError):
-            pass
-        try:
-            return set(os.getgrouplist(pwd.getpwuid(self.uid).pw_name, self.gid))
-        except KeyError:
-            return {self.gid}
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:
