@@ -32,6 +32,26 @@ def start_run(out: Path, *args: str, env: dict | None = None) -> subprocess.Pope
                             env={**os.environ, **(env or {})})
 
 
+@contextlib.contextmanager
+def reaped(proc: subprocess.Popen):
+    """``with reaped(start_run(...)) as proc:``: the process is killed and waited for at the
+    end, whatever the block did (no run left behind by a failed assertion)."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def ended(proc: subprocess.Popen, out: Path, err: str, end_reason: str = "completed") -> dict:
+    """The run's exit 0, its end reason and no fault; its summary.json."""
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == end_reason and not summary["faults"], (summary["end_reason"], summary["faults"])
+    return summary
+
+
 def signal_after(proc: subprocess.Popen, out: Path, seconds: float, sig=signal.SIGTERM,
                  still_running: bool = False) -> str:
     """Once the run's data file exists, wait ``seconds``, send ``sig``, wait for the exit.

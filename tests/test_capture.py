@@ -4,13 +4,12 @@ single, normal or auto; exact to the tick; saved into the run folder as a run of
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import start_run, wait_for
+from conftest import ended, reaped, start_run, wait_for
 from rtctl.runtime.capture import Captures, captures_in, check_request
 from rtctl.runtime.record import read_run_data
 
@@ -98,8 +97,7 @@ def test_a_capture_triggered_by_a_setpoint_step_in_a_real_time_run(tmp_path):
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: capture\nduration_s: 14\n"
                    "setpoints:\n  all:\n    - hold: {duration_s: 7}\n    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 7}\n")
     out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(exp))
-    try:
+    with reaped(start_run(out, "--sim", "--experiment", str(exp))) as proc:
         assert wait_for(lambda: (out / "status.sock").exists())
         sock = str(out / "status.sock")
         bad = rtctl("capture", "--socket", sock, "--channel", "upper.setpoint", "--level", "1", "--wait", "0")
@@ -112,11 +110,7 @@ def test_a_capture_triggered_by_a_setpoint_step_in_a_real_time_run(tmp_path):
         listed = rtctl("capture", "--socket", sock, "--list")
         assert listed.returncode == 0 and "capture-0001: upper.setpoint_pa rising" in listed.stdout
         _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err[-2000:]
+    ended(proc, out, err)
     assert folder == out / "captures" / "capture-0001"
     meta = json.loads((folder / "capture.json").read_text())
     run = read_run_data(out)

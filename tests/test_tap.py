@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import start_run, wait_for
+from conftest import ended, reaped, start_run, wait_for
 from rtctl.runtime.record import read_run_data
 from rtctl.runtime.status import bind_unix
-from rtctl.runtime.tap import FRAME, MAX_SUBSCRIBERS, Subscription, TapError, TapServer, tap_path
+from rtctl.runtime.tap import FRAME, MAX_SUBSCRIBERS, Subscription, TapError, TapServer
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -189,8 +189,7 @@ def tap_of(out: Path) -> str:
 
 def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_costs_nothing(tmp_path):
     out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))
-    try:
+    with reaped(start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))) as proc:
         path = tap_of(out)
         assert wait_for(lambda: Path(path).with_suffix(".sock").exists())   # made once the loop runs
         q = subprocess.run([sys.executable, "-m", "rtctl", "status", "--socket", str(Path(path).with_suffix(".sock")),
@@ -210,13 +209,7 @@ def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_cos
         full.close()
         mm.close()
         _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "completed" and not summary["faults"], summary["end_reason"]
+    ended(proc, out, err)
     assert not Path(path).exists()                           # the tap's socket went with the run
     seqs = [f.seq for f in frames]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no block missed
@@ -266,19 +259,12 @@ def _abuse_tap(path: str, n: int) -> int:
 
 def test_200_bad_clients_on_the_tap_leave_the_run_ticking_with_no_fault(tmp_path):
     out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))
-    try:
+    with reaped(start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))) as proc:
         path = tap_of(out)
         with Subscription(path, bin_ticks=100) as good:              # a subscriber beside the abuse
             assert _abuse_tap(path, 200) == 200
             frames = list(good)                                      # to the run's end
         _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "completed" and not summary["faults"]
+    ended(proc, out, err)
     seqs = [f.seq for f in frames]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and len(seqs) >= 20   # the good one lost nothing

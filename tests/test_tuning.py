@@ -2,7 +2,6 @@
 running rtctl, checked as the file is, applied together on one tick, ramped, rate-limited,
 allowed by the socket's peer credentials, and recorded (events.jsonl, data.tdms, summary)."""
 
-import grp
 import json
 import os
 import pwd
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import start_run, wait_for
+from conftest import ended, reaped, start_run, wait_for
 from rtctl.runtime.record import read_run_changes, read_run_data
 from rtctl.runtime.status import StatusError, request
 
@@ -109,8 +108,7 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
     exp.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
                    .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 300"))
     out = open_dir / "run"
-    proc = start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "300")
-    try:
+    with reaped(start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "300")) as proc:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
         time.sleep(3.0)
@@ -161,13 +159,7 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
         back = rtctl("set", "--socket", sock, "isolation.position_n_per_m=0")   # now the tuner has it
         assert back.returncode == 2 and f"{TUNER} (cli) controls the tuning" in back.stderr
         err = stop_after(proc, sock, applied["t_s"] + 3.5)             # 3.2 s of the new gain analysed
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "signal" and not summary["faults"]
+    summary = ended(proc, out, err, "signal")
 
     # Every change, accepted or refused, with who and when: events, the data file, the summary.
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
@@ -201,8 +193,7 @@ def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_i
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-steps\nduration_s: hold\n"
                    "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
     out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(exp))
-    try:
+    with reaped(start_run(out, "--sim", "--experiment", str(exp))) as proc:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
         got = rtctl("get", "--socket", sock, "--json")
@@ -221,10 +212,6 @@ def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_i
         unknown = rtctl("get", "--socket", sock, "isolation.skyhook_damping_ratio")
         assert unknown.returncode == 2 and len(unknown.stderr.strip().splitlines()) == 1
         err = stop_after(proc, sock, 0.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err[-2000:]
     changes = json.loads((out / "summary.json").read_text())["changes"]
     assert [c["accepted"] for c in changes] == [False, False, True]
@@ -251,8 +238,7 @@ def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_pat
     from rtctl.runtime.status import query
 
     out = tmp_path / "tuned"
-    proc = start_run(out, "--sim", "--fast", "--experiment", str(_exp(tmp_path, "tuned", 140)))
-    try:
+    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(_exp(tmp_path, "tuned", 140)))) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         t_s = 0.0
@@ -265,10 +251,6 @@ def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_pat
         reply = request(sock, set_line({"isolation.skyhook_damping_ratio": 0.5}), 15.0)
         assert "applied" in reply, reply
         _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err[-2000:]
     alone = {}
     for ratio in (0.3, 0.5):
@@ -310,8 +292,7 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
                    "setpoints:\n  all:\n    - hold: {duration_s: 1}\n"
                    "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 1}\n")
     out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(exp))
-    try:
+    with reaped(start_run(out, "--sim", "--experiment", str(exp))) as proc:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
         sock = str(out / "status.sock")
         time.sleep(3.0)
@@ -322,10 +303,6 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
         reply = json.loads(ok.stdout)
         assert json.loads(rtctl("get", "--socket", sock, "mpc.alpha", "--json").stdout) == {"mpc.alpha": 2.1}
         err = stop_after(proc, sock, reply["t_s"] + 1.5)               # a second of the new law
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err[-2000:]
     tick, N = reply["tick"], 50                                    # 1 kHz loop, 0.05 s MPC period
     assert tick % N == 0 and reply["mpc_swapped_at_tick"] == {"upper": tick, "lower": tick}
