@@ -199,6 +199,16 @@ def cmd_status(args: argparse.Namespace) -> int:
     return status_main(args)
 
 
+def cmd_panel(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("bokeh") is None:
+        raise BadInput("rtctl panel needs bokeh: pip install 'rtctl[panel]'")
+    from rtctl.panel.server import panel_main
+
+    return panel_main(args)
+
+
 def cmd_identify(args: argparse.Namespace) -> int:
     from rtctl.analysis.identify import identify_main
 
@@ -299,6 +309,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(c)
     c.set_defaults(func=cmd_status)
+
+    c = sub.add_parser("panel", help="a web page (on loopback) that watches a running rtctl, or replays a run")
+    c.add_argument("--socket", metavar="PATH", help="the daemon's status socket (default: the one *.sock in "
+                                                     "/run/rtctl or $RTCTL_RUNTIME_DIR)")
+    c.add_argument("--run", metavar="DIR", help="a recorded run folder to replay instead (no daemon needed)")
+    c.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: a free one, printed)")
+    c.add_argument("--bind", metavar="ADDR", default="127.0.0.1",
+                   help="the address to serve on (default 127.0.0.1; any other needs --allow-remote)")
+    c.add_argument("--allow-remote", action="store_true",
+                   help="serve on a --bind address other machines reach (writes then need the token)")
+    c.set_defaults(func=cmd_panel)
 
     c = sub.add_parser("sweep", help="Figs. 7-8: tracking-error norm over Hp x alpha on the fast sim, in parallel")
     from rtctl.sweep import add_arguments as sweep_arguments  # standard library and rtctl.config only

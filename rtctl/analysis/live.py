@@ -50,7 +50,7 @@ from rtctl.analysis.transmissibility import (NotEstimated, _band, _predicted_pea
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled, ending
 
-__all__ = ["LiveRun"]
+__all__ = ["LiveRun", "TransmissibilityFeed"]
 
 KEEP_BYTES = 64e6             # the setpoint segments kept at once, all chambers
 TF_KEEP_ROWS = 1 << 21        # rows the transmissibility keeps before it sums as they pass
@@ -81,7 +81,7 @@ class LiveRun:
         idx = {c: i for i, c in enumerate(columns)}
         self.metrics = _Metrics(idx, bounds, preview_s, period_s, keep_bytes, dt_keep) if bounds else None
         self.plot = _Plot(columns)
-        self.tf = _Transmissibility(idx, excitation, cascade, tf_keep_rows, geophone) if transmissibility else None
+        self.tf = TransmissibilityFeed(idx, excitation, cascade, tf_keep_rows, geophone) if transmissibility else None
 
     def feed(self, rows: np.ndarray) -> None:
         """One block of rows (ticks x columns), in order."""
@@ -434,7 +434,7 @@ class _Plot:
 
 
 # --------------------------------------------------------------------------- the transmissibility
-class _Transmissibility:
+class TransmissibilityFeed:
     """The isolation block's measured part as the rows pass: the controlled rows with finite
     base and payload readings kept up to ``keep_rows`` (then ``estimate_arrays``, as the
     read-back), past that summed on the read-back's grid (:class:`_Gridded`)."""
@@ -491,23 +491,31 @@ class _Transmissibility:
         self.kept = []
         self.grid.push(t, x, y)
 
+    def estimate(self, band_rms: bool = True) -> tuple[dict, tuple | None]:
+        """The estimate of the rows so far: ``estimate_arrays``' dict (streamed: without the
+        signals) and, with ``band_rms``, the base's and payload's RMS in the band (None for
+        tones, or without ``band_rms``). Callable at any time (``rtctl panel`` draws the curve
+        as the run goes); raises NotEstimated (or ConfigError) while the rows do not suffice."""
+        if self.error is not None:
+            raise NotEstimated(self.error)
+        if self.grid is not None:
+            e, rms = self.grid.estimate(self.y_name, self.geophone)
+            return e, rms if band_rms else None
+        t, x, y = ((np.concatenate([k[j] for k in self.kept]) if self.kept else np.empty(0)) for j in range(3))
+        e = estimate_arrays(t, x, y, self.y_name, self.ex, h1=spectra.h1, t_first=self.t_first, dt=self.dt,
+                            geophone=self.geophone)
+        rms = None
+        if band_rms and e["method"] != "demodulation":
+            rms = (spectra.band_rms(e["base"], e["fs_hz"], e["band_hz"]),
+                   spectra.band_rms(e["payload"], e["fs_hz"], e["band_hz"],
+                                    partial(accel_over_payload, y_name=self.y_name, geophone=self.geophone)))
+        return e, rms
+
     def finish(self) -> dict:
         if self.error is not None:
             return {"error": self.error}
         try:
-            if self.grid is not None:
-                e, rms = self.grid.estimate(self.y_name, self.geophone)
-            else:
-                t, x, y = ((np.concatenate([k[j] for k in self.kept]) if self.kept else np.empty(0))
-                           for j in range(3))
-                e = estimate_arrays(t, x, y, self.y_name, self.ex, h1=spectra.h1, t_first=self.t_first, dt=self.dt,
-                                   geophone=self.geophone)
-                rms = None
-                if e["method"] != "demodulation":
-                    rms = (spectra.band_rms(e["base"], e["fs_hz"], e["band_hz"]),
-                           spectra.band_rms(e["payload"], e["fs_hz"], e["band_hz"],
-                                            partial(accel_over_payload, y_name=self.y_name,
-                                                    geophone=self.geophone)))
+            e, rms = self.estimate()
         except (NotEstimated, ConfigError) as exc:
             return {"error": getattr(exc, "message", None) or str(exc)}
         return {"block": block_of(e, _predicted_peak(None, e["band_hz"], self.cascade) if self.cascade else None,

@@ -1,0 +1,276 @@
+"""The page of ``rtctl panel``: one Bokeh document per open browser tab, fed from a source.
+
+Laid out top to bottom: the title; the state strip (the state's badge, then the daemon's
+figures: fault, degraded, timing, MPC steps, outer loop, recording, and the panel's own
+problems such as a tap that refused it); the controls (the channels, the window, pause; on a
+recorded run the span of the run shown); then the traces, one plot per unit, every plot on
+one time axis (zoom and pan with Bokeh's tools), beside a column with the transmissibility
+(|T| measured and predicted, its coherence), the events, and the places where the tuning
+form and the captures list go (#19 items 3 and 4: ``Page.tuning`` and ``Page.captures``,
+empty columns today).
+
+The traces come from :meth:`LiveSource.traces` ten times a second, streamed into each
+channel's ``ColumnDataSource`` (``trace:<channel>``) with a rollover of the window's points;
+the rest four times a second. Bokeh draws everything; no JavaScript of ours. Not real-time:
+the panel's process (Bokeh's event loop).
+"""
+
+from __future__ import annotations
+
+import html
+import secrets
+
+from bokeh.core.validation import silence
+from bokeh.core.validation.warnings import EMPTY_LAYOUT
+from bokeh.layouts import column, row
+from bokeh.models import (ColumnDataSource, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice, RangeSlider,
+                          Select, Span, TableColumn, Toggle)
+from bokeh.palettes import Category10_10
+from bokeh.plotting import figure
+
+from rtctl.panel import tf
+from rtctl.panel.traces import GROUPS, WINDOWS_S, default_channels, group_of, plotted, points
+
+__all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
+
+silence(EMPTY_LAYOUT, True)      # the tuning and captures columns are empty until #19 items 3 and 4
+
+TRACE_MS = 100                   # the traces, ten times a second (the tap's blocks are 0.1 s)
+SLOW_MS = 250                    # the strip, the events, the transmissibility
+DEFAULT_WINDOW_S = 10
+WHOLE = "whole run"
+SIDE_PX = 470
+BADGE = {"running": "#2e7d32", "starting": "#1565c0", "degraded": "#ef6c00", "venting": "#ef6c00",
+         "fault": "#c62828", "vented": "#546e7a", "ended": "#37474f", "waiting": "#78909c"}
+LEVEL = {"ok": "#2e7d32", "warn": "#ef6c00", "bad": "#c62828", "": "#333"}
+
+
+def window_label(w: float) -> str:
+    return f"{w:g} s" if w < 60 else f"{w / 60:g} min"
+
+
+class Page:
+    """One browser tab's document over ``source`` (a LiveSource or a ReplaySource).
+    ``token``: the panel's; ``can_write`` says whether this page was opened with it (the
+    writes of #19 item 4 will need it; watching does not)."""
+
+    def __init__(self, doc, source, token: str | None = None) -> None:
+        self.doc, self.source = doc, source
+        args = getattr(getattr(doc, "session_context", None), "request", None)
+        given = (args.arguments.get("token", [b""])[0].decode(errors="replace") if args is not None else "")
+        self.can_write = bool(token) and secrets.compare_digest(given, token)
+        self.root = None
+        doc.title = "rtctl panel"
+        self.key = None
+        self._strip_html = None
+        self.build()
+        doc.add_periodic_callback(self.update_traces, TRACE_MS)
+        doc.add_periodic_callback(self.update_slow, SLOW_MS)
+
+    # ------------------------------------------------------------------ layout
+    def build(self) -> None:
+        """The whole layout for the source's channels (again on a new run)."""
+        src = self.source
+        self.key = src.layout_key()
+        self.columns = list(src.columns)
+        self.index = {c: i for i, c in enumerate(self.columns)}
+        chans = plotted(self.columns)
+        self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
+        self.title = Div(text=f"<b>rtctl panel</b> &middot; {html.escape(src.title)}", name="title")
+        self.state = Div(text="", name="state", width=130)
+        self.strip = Div(text="", name="strip", sizing_mode="stretch_width")
+        self.channels = MultiChoice(title="channels", options=chans, value=default_channels(self.columns),
+                                    name="channels", sizing_mode="stretch_width")
+        self.channels.on_change("value", lambda attr, old, new: self.on_channels())
+        windows = [window_label(w) for w in WINDOWS_S] + ([] if src.live else [WHOLE])
+        self.window = Select(title="window", options=windows, name="window", width=110,
+                             value=window_label(DEFAULT_WINDOW_S) if src.live else WHOLE)
+        self.window.on_change("value", lambda attr, old, new: self.on_window())
+        controls = [self.channels, self.window]
+        if src.live:
+            self.pause = Toggle(label="pause", name="pause", active=False, width=90, margin=(24, 5, 5, 5))
+            self.pause.on_change("active", lambda attr, old, new: self.on_pause())
+            controls.append(self.pause)
+            self.x_range = DataRange1d(follow="end", follow_interval=float(DEFAULT_WINDOW_S), range_padding=0,
+                                       only_visible=True)
+        else:
+            t0, t1 = src.span_s
+            self.span = RangeSlider(title="span of the run shown, s", start=t0, end=t1, value=(t0, t1),
+                                    step=max((t1 - t0) / 2000, 1e-3), name="span", sizing_mode="stretch_width")
+            self.span.on_change("value_throttled", lambda attr, old, new: self.load_span())
+            self.x_range = DataRange1d(range_padding=0, only_visible=True)
+        self.figures, self.lines = [], {}
+        for g in GROUPS:
+            members = [c for c in chans if group_of(c) is g]
+            if not members:
+                continue
+            fig = figure(height=175, sizing_mode="stretch_width", x_range=self.x_range, title=g.title,
+                         y_axis_label=g.unit, tools="xpan,xwheel_zoom,box_zoom,reset,save,crosshair",
+                         active_scroll="xwheel_zoom", name=f"plot:{g.key}")
+            fig.xaxis.axis_label = "run time, s"
+            for i, c in enumerate(members):
+                cds = ColumnDataSource({"t": [], "y": []}, name=f"trace:{c}")
+                r = fig.line("t", "y", source=cds, color=Category10_10[i % 10], line_width=1.2,
+                             visible=c in self.channels.value)
+                self.lines[c] = (cds, r, fig, g.scale)
+            fig.add_layout(Legend(items=[], location="top_left", click_policy="hide", label_text_font_size="8pt",
+                                  background_fill_alpha=0.6))
+            self.figures.append(fig)
+        note = None if self.columns else Div(text="<i>traces: waiting for the run's channels from its tap</i>")
+        traces = column([f for f in self.figures] + ([note] if note else []), sizing_mode="stretch_width")
+        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
+        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
+        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
+        root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
+                       row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
+                       row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
+        if self.root is not None:                # a new run: the page anew (BokehJS rebuilds a new root cleanly)
+            self.doc.remove_root(self.root)
+        self.root = root
+        self.doc.add_root(root)
+        self.on_channels(load=False)
+        if not src.live:
+            self.load_span()
+        self.update_slow()
+
+    def _tf_block(self) -> list:
+        self.tf_note = Div(text="", name="tf_note", width=SIDE_PX)
+        self.tf_cds = ColumnDataSource({"f": [], "db": [], "coherence": []}, name="tf")
+        self.tf_pred = ColumnDataSource({"f": [], "db": []}, name="tf_predicted")
+        if tf.channels_for(self.columns) is None:
+            return [self.tf_note]
+        mag = figure(x_axis_type="log", height=230, width=SIDE_PX, title="transmissibility: payload / base",
+                     y_axis_label="|T| dB", tools="pan,wheel_zoom,box_zoom,reset,save", name="plot:tf")
+        mag.line("f", "db", source=self.tf_cds, color="#1f77b4", line_width=1.5, legend_label="measured (H1)")
+        mag.line("f", "db", source=self.tf_pred, color="#d62728", line_dash="dashed", line_width=1.2,
+                 legend_label="predicted (cascade.json)")
+        mag.add_layout(Span(location=0, dimension="width", line_color="#999", line_width=0.8))
+        mag.legend.location = "bottom_left"
+        mag.legend.label_text_font_size = "8pt"
+        coh = figure(x_axis_type="log", height=120, width=SIDE_PX, x_range=mag.x_range, y_range=(0, 1.05),
+                     y_axis_label="coherence", tools="pan,wheel_zoom,reset", name="plot:coherence")
+        coh.line("f", "coherence", source=self.tf_cds, color="#2ca02c", line_width=1.2)
+        coh.xaxis.axis_label = "frequency, Hz"
+        return [self.tf_note, mag, coh]
+
+    def _events_block(self) -> list:
+        self.ev_cds = ColumnDataSource({k: [] for k in ("time", "t_s", "event", "level", "detail")}, name="events")
+        table = DataTable(source=self.ev_cds, width=SIDE_PX, height=300, index_position=None, name="events_table",
+                          columns=[TableColumn(field="time", title="time", width=62),
+                                   TableColumn(field="t_s", title="t s", width=62),
+                                   TableColumn(field="event", title="event", width=90),
+                                   TableColumn(field="detail", title="detail", width=256)])
+        return [Div(text="<b>events</b> (events.jsonl, newest first)", width=SIDE_PX), table]
+
+    # ------------------------------------------------------------------ the controls
+    def on_channels(self, load: bool = True) -> None:
+        chosen = set(self.channels.value)
+        for c, (cds, r, fig, _) in self.lines.items():
+            r.visible = c in chosen
+            if c not in chosen and len(cds.data["t"]):
+                cds.data = {"t": [], "y": []}
+        for fig in self.figures:
+            shown = [(c, r) for c, (_, r, f, _) in self.lines.items() if f is fig and c in chosen]
+            fig.visible = bool(shown)
+            fig.legend.items = [LegendItem(label=c, renderers=[r]) for c, r in shown]
+        if load:
+            self.cursor = None
+            if not self.source.live:
+                self.load_span()
+
+    def _window_index(self) -> int | None:
+        labels = [window_label(w) for w in WINDOWS_S]
+        return labels.index(self.window.value) if self.window.value in labels else None
+
+    def on_window(self) -> None:
+        i = self._window_index()
+        if self.source.live:
+            self.x_range.follow_interval = float(WINDOWS_S[i])
+            self.cursor = None
+            return
+        t0, t1 = self.source.span_s
+        if i is None:
+            self.span.value = (t0, t1)
+        else:
+            lo = max(t0, min(self.span.value[0], t1 - WINDOWS_S[i]))
+            self.span.value = (lo, min(t1, lo + WINDOWS_S[i]))
+        self.load_span()
+
+    def on_pause(self) -> None:
+        self.pause.label = "paused: resume" if self.pause.active else "pause"
+        self.cursor = None
+
+    # ------------------------------------------------------------------ the data
+    def _shown(self):
+        return [(c, *self.lines[c]) for c in self.channels.value if c in self.lines]
+
+    def update_traces(self) -> None:
+        if not self.source.live or self.pause.active or self.key != self.source.layout_key():
+            return
+        bins, cursor, fresh, keep = self.source.traces(self._window_index(), self.cursor)
+        if bins is None or (not fresh and not len(bins)):
+            return
+        self.cursor = cursor
+        it = self.index["t_s"]
+        for c, cds, _, _, scale in self._shown():
+            t, y = points(bins, it, self.index[c], scale)
+            if fresh:
+                cds.data = {"t": t, "y": y}
+            else:
+                cds.stream({"t": t, "y": y}, rollover=keep)
+
+    def load_span(self) -> None:
+        """A recorded run: the span the slider shows, in bins of about 2000 points."""
+        shown = self._shown()
+        t0, t1 = self.span.value
+        bins, idx = self.source.span(t0, t1, [c for c, *_ in shown])
+        for c, cds, _, _, scale in shown:
+            t, y = points(bins, idx["t_s"], idx[c], scale)
+            cds.data = {"t": t, "y": y}
+
+    def update_slow(self) -> None:
+        if self.key != self.source.layout_key():
+            self.build()
+            return
+        self._update_strip()
+        self._update_events()
+        self._update_tf()
+
+    def _update_strip(self) -> None:
+        s = self.source.strip()
+        text = html.escape(s["state"])
+        if text != self.state.text:
+            self.state.text = text
+            self.state.styles = {"background": BADGE.get(s["state"], "#455a64"), "color": "white",
+                                 "font-weight": "bold", "font-size": "15px", "padding": "6px 10px",
+                                 "border-radius": "4px", "text-align": "center"}
+        parts = [f"<span style='color:#333'>{html.escape(s['headline'])}</span>"]
+        parts += [f"<span style='margin-right:14px'><b>{html.escape(label)}</b> "
+                  f"<span style='color:{LEVEL.get(level, '#333')}'>{html.escape(text)}</span></span>"
+                  for label, text, level in s["fields"]]
+        if s.get("note"):
+            parts.append(f"<span style='color:#c62828'><b>{html.escape(s['note'])}</b></span>")
+        body = "<div style='font-size:12.5px;line-height:1.5'>" + parts[0] + "<br>" + " ".join(parts[1:]) + "</div>"
+        if body != self._strip_html:
+            self._strip_html = body
+            self.strip.text = body
+
+    def _update_events(self) -> None:
+        rows, cursor, fresh = self.source.events_since(self.ev_cursor)
+        if not fresh and not rows:
+            return
+        self.ev_cursor = cursor
+        self.ev_rows = (rows[::-1] + ([] if fresh else self.ev_rows))[:500]
+        self.ev_cds.data = {k: [r[k] for r in self.ev_rows] for k in ("time", "t_s", "event", "level", "detail")}
+
+    def _update_tf(self) -> None:
+        version, curve, text = self.source.transmissibility()
+        if version == self.tf_version:
+            return
+        self.tf_version = version
+        self.tf_note.text = f"<span style='font-size:12px'>{html.escape(text)}</span>"
+        if curve is None:
+            return
+        self.tf_cds.data = {"f": curve["frequency_hz"], "db": curve["magnitude_db"], "coherence": curve["coherence"]}
+        if curve["predicted_hz"] is not None:
+            self.tf_pred.data = {"f": curve["predicted_hz"], "db": curve["predicted_db"]}

@@ -1,0 +1,436 @@
+"""Where ``rtctl panel``'s page gets what it shows: a running daemon, or a recorded run.
+
+Both sources answer the page the same questions (its traces, its state strip, its events,
+its transmissibility); the page is one, whichever it reads.
+
+:class:`LiveSource` runs three threads in the panel's process, whatever the number of open
+pages:
+
+- the status poller: ``status`` on the daemon's socket every 0.25 s (``rtctl.runtime.status.
+  query``), the run folder's events.jsonl tailed (``run_dir`` of the reply), and once the
+  daemon is gone its summary.json. A daemon that answers again afterwards (the service
+  restarted) is a new run: the page starts anew. No daemon at the start: it waits for one;
+- the traces: one subscription to the live tap (``tap`` of the reply), every channel in
+  min/max bins of a few ticks, merged into each window's level (:class:`traces.Levels`);
+- in an isolation run, the transmissibility: a second subscription, at the full rate, of
+  the state and the base's and payload's sensors (:mod:`rtctl.panel.tf`).
+
+A tap that refuses the panel (all its subscribers taken) or is not there is retried every
+2 s, and the strip says so; the status goes on. The daemon never waits for the panel: the tap
+drops a subscriber that falls behind (the levels then show a gap), and a panel killed costs
+the run nothing. Not real-time: the panel's process.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtctl.errors import ConfigError
+from rtctl.panel import strip, tf
+from rtctl.panel.traces import POINTS, Levels, base_bin, minmax_bins
+from rtctl.runtime.status import StatusError, query
+from rtctl.runtime.tap import Subscription, TapError
+
+__all__ = ["EventTail", "LiveSource", "ReplaySource", "read_events"]
+
+POLL_S = 0.25                    # the status, 4 times a second
+GONE_AFTER = 2                   # unanswered requests in a row: the daemon is gone
+RETRY_S = 2.0                    # a tap that refused or is not there, tried again
+EVENTS_KEPT = 500                # events a page lists
+TAIL_BYTES = 256 * 1024          # of a long events.jsonl, the panel starts from its last part
+TF_MIN_S = 2.0                   # the transmissibility at most every 2 s, and at most 5 % of a core
+
+
+def _parse(lines) -> list[dict]:
+    out = []
+    for line in lines:
+        try:
+            ev = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(ev, dict):
+            out.append(ev)
+    return out
+
+
+class EventTail:
+    """The lines of an events.jsonl as they are written (its last :data:`TAIL_BYTES` first)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.offset, self.partial, self.started = Path(path), None, b"", False
+
+    def poll(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as f:
+                size = f.seek(0, 2)
+                if self.offset is None or size < self.offset:
+                    self.offset = max(0, size - TAIL_BYTES)
+                    self.partial = b""
+                    skip = self.offset > 0
+                else:
+                    skip = False
+                f.seek(self.offset)
+                data = f.read()
+        except OSError:
+            return []
+        self.offset += len(data)
+        data = self.partial + data
+        lines = data.split(b"\n")
+        self.partial = lines.pop()
+        if skip and lines:
+            lines = lines[1:]                 # the first is cut
+        return _parse(lines)
+
+
+def read_events(path: Path) -> list[dict]:
+    """Every line of a finished run's events.jsonl."""
+    try:
+        return _parse(Path(path).read_bytes().split(b"\n"))
+    except OSError:
+        return []
+
+
+def _summary(run: Path | None) -> dict | None:
+    try:
+        s = json.loads((Path(run) / "summary.json").read_text()) if run else None
+    except (OSError, ValueError):
+        return None
+    return s if isinstance(s, dict) else None
+
+
+class _Common:
+    """What both sources keep for the page: the events and the transmissibility."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self._events: collections.deque = collections.deque(maxlen=EVENTS_KEPT)
+        self._events_total = 0
+        self.tf_curve: tf.Curve | None = None
+        self.tf_text = "transmissibility: waiting for the run's channels"
+        self.tf_version = 0
+
+    def _add_events(self, events: list[dict]) -> None:
+        rows = [r for r in map(strip.event_row, events) if r is not None]
+        with self.lock:
+            self._events.extend(rows)
+            self._events_total += len(rows)
+
+    def events_since(self, cursor: int | None) -> tuple[list[dict], int, bool]:
+        """The event rows after ``cursor``, the new cursor, and whether they are all it keeps."""
+        with self.lock:
+            total, kept = self._events_total, list(self._events)
+        if cursor is None or total - cursor > len(kept) or cursor > total:
+            return kept, total, True
+        return kept[len(kept) - (total - cursor):], total, False
+
+    def _set_tf(self, curve: tf.Curve | None, text: str) -> None:
+        with self.lock:
+            if curve is not None or self.tf_curve is None:
+                self.tf_curve = curve
+            self.tf_text = text if curve is not None or self.tf_curve is None else self.tf_text
+            self.tf_version += 1
+
+    def transmissibility(self) -> tuple[int, tf.Curve | None, str]:
+        with self.lock:
+            return self.tf_version, self.tf_curve, self.tf_text
+
+
+class LiveSource(_Common):
+    """A running daemon, from its status socket ``socket`` (see the module docstring).
+    ``start()`` starts the threads, ``close()`` ends the subscriptions."""
+
+    live = True
+
+    def __init__(self, socket: str | Path, *, poll_s: float = POLL_S, retry_s: float = RETRY_S) -> None:
+        super().__init__()
+        self.socket, self.poll_s, self.retry_s = Path(socket), poll_s, retry_s
+        self.status: dict | None = None       # the last reply
+        self.alive = False
+        self.why: str | None = None           # no daemon (yet, or any more): the client's line
+        self.summary: dict | None = None
+        self.run_dir: Path | None = None
+        self.generation = 0                   # a new run: the page starts anew
+        self.columns: list[str] = []
+        self.levels: Levels | None = None
+        self.tap_note: str | None = "traces: waiting for the daemon"
+        self._closing = threading.Event()
+        self._subs: set = set()
+        self._threads = [threading.Thread(target=f, name=f"rtctl-panel-{n}", daemon=True)
+                         for n, f in (("status", self._poll), ("traces", self._traces), ("tf", self._tf))]
+
+    @property
+    def title(self) -> str:
+        return f"live from {self.socket}"
+
+    def start(self) -> "LiveSource":
+        for t in self._threads:
+            t.start()
+        return self
+
+    def close(self) -> None:
+        self._closing.set()
+        with self.lock:
+            subs = list(self._subs)
+        for s in subs:
+            s.close()
+
+    # ------------------------------------------------------------------ what the page asks
+    def layout_key(self) -> tuple:
+        """Changes when the page must be built anew (a new run, the channels known)."""
+        with self.lock:
+            return self.generation, tuple(self.columns)
+
+    def strip(self) -> dict:
+        with self.lock:
+            st, alive, why, summary = self.status, self.alive, self.why, self.summary
+            note = self.tap_note
+        if st is None:
+            return {"state": "waiting", "headline": f"no daemon at {self.socket} yet ({why}): waiting for one",
+                    "fields": [], "note": None}
+        if not alive:
+            return strip.ended(st, why or "the daemon is gone", summary)
+        out = strip.of_status(st)
+        out["note"] = note
+        return out
+
+    def traces(self, window: int, cursor: int | None) -> tuple[np.ndarray | None, int | None, bool, int]:
+        """The bins of window ``window`` after ``cursor`` (``Levels.since``), and the points a
+        page keeps for it; None bins before the tap has answered."""
+        with self.lock:
+            if self.levels is None:
+                return None, None, True, 0
+            return (*self.levels.since(window, cursor), self.levels.keep_points(window))
+
+    # ------------------------------------------------------------------ the threads
+    def _sleep(self, s: float) -> bool:
+        return self._closing.wait(s)
+
+    def _poll(self) -> None:
+        tail: EventTail | None = None
+        fails = 0
+        while not self._closing.is_set():
+            try:
+                st = query(self.socket, timeout=2.0)
+            except StatusError as exc:
+                fails += 1
+                with self.lock:
+                    self.why = str(exc)
+                    if fails >= GONE_AFTER:
+                        self.alive = False
+                    run = self.run_dir if self.status is not None and self.summary is None else None
+                if tail is not None:
+                    self._add_events(tail.poll())
+                if run is not None:
+                    s = _summary(run)
+                    with self.lock:
+                        self.summary = s
+                self._sleep(self.poll_s if self.status is not None else self.retry_s / 4)
+                continue
+            fails = 0
+            run = Path(st["run_dir"]) if st.get("run_dir") else None
+            with self.lock:
+                last = self.status
+                if last is None or run != self.run_dir or (st.get("tick") or 0) < (last.get("tick") or 0):
+                    if self.status is not None:               # not the first: a new run
+                        self.generation += 1
+                        self.columns, self.levels, self.summary = [], None, None
+                        self._events.clear()
+                        self.tf_curve, self.tf_text = None, "transmissibility: waiting for the run's channels"
+                        self.tf_version += 1
+                    self.run_dir = run
+                    tail = EventTail(run / "events.jsonl") if run is not None else None
+                    if run is None:
+                        self._events.append({"time": "", "t_s": "", "event": "-", "level": "warning",
+                                             "detail": "the daemon does not say its run folder: no events"})
+                        self._events_total += 1
+                self.status, self.alive, self.why = st, True, None
+            if tail is not None:
+                self._add_events(tail.poll())
+            self._sleep(self.poll_s)
+
+    def _live(self) -> tuple[dict | None, int]:
+        with self.lock:
+            return (self.status if self.alive else None), self.generation
+
+    def _subscribe(self, st: dict, gen: int, what: str, **kw) -> Subscription | None:
+        """A subscription to the daemon's tap, or None (the strip's note says why)."""
+        path = st.get("tap")
+        if not path:
+            self._note(gen, f"{what}: this daemon serves no live tap (an rtctl without one)")
+            return None
+        try:
+            sub = Subscription(path, timeout_s=2.0, **kw)
+        except TapError as exc:
+            self._note(gen, f"{what}: {exc}; trying again every {self.retry_s:g} s")
+            return None
+        with self.lock:
+            if gen != self.generation or self._closing.is_set():
+                sub.close()
+                return None
+            self._subs.add(sub)
+        return sub
+
+    def _note(self, gen: int, text: str | None) -> None:
+        with self.lock:
+            if gen == self.generation:
+                self.tap_note = text
+
+    def _drop(self, sub: Subscription) -> None:
+        with self.lock:
+            self._subs.discard(sub)
+        sub.close()
+
+    def _traces(self) -> None:
+        while not self._closing.is_set():
+            st, gen = self._live()
+            if st is None:
+                self._sleep(0.1)
+                continue
+            tick, t_s = st.get("tick") or 0, st.get("t_s") or 0.0
+            period = t_s / tick if tick > 0 and t_s > 0 else 1e-3
+            sub = self._subscribe(st, gen, "traces", bin_ticks=base_bin(period))
+            if sub is None:
+                self._sleep(self.retry_s)
+                continue
+            with self.lock:
+                if self.levels is None or self.columns != sub.columns:
+                    self.columns = list(sub.columns)
+                    self.levels = Levels(sub.columns, sub.header["period_s"], sub.header["bin_ticks"],
+                                         sub.header.get("block_rows", 100))
+                self.tap_note = None
+                levels = self.levels
+            try:
+                for frame in sub:
+                    if frame.kind == "minmax":
+                        with self.lock:
+                            if gen != self.generation:
+                                break
+                            levels.push(frame.seq, frame.data)
+            except (OSError, TapError) as exc:
+                self._note(gen, f"traces: the tap's connection failed ({exc}); subscribing again")
+            finally:
+                self._drop(sub)
+            self._sleep(0.5)
+
+    def _tf(self) -> None:
+        while not self._closing.is_set():
+            st, gen = self._live()
+            with self.lock:
+                columns, run = list(self.columns), self.run_dir
+            if st is None or not columns:
+                self._sleep(0.2)
+                continue
+            chans = tf.channels_for(columns)
+            if chans is None:
+                self._set_tf(None, "transmissibility: not an isolation run (no base and payload sensors recorded)")
+                while self._live()[1] == gen and not self._closing.is_set():
+                    self._sleep(0.5)
+                continue
+            sub = self._subscribe(st, gen, "transmissibility", channels=chans)
+            if sub is None:
+                self._sleep(self.retry_s)
+                continue
+            est = tf.LiveTransmissibility(sub.columns, run)
+            next_at = time.monotonic() + 1.0
+            try:
+                for frame in sub:
+                    if self._live()[1] != gen:
+                        break
+                    est.push(frame.data)
+                    if time.monotonic() >= next_at:
+                        next_at = self._estimate(est)
+            except (OSError, TapError):
+                pass
+            finally:
+                self._drop(sub)
+            if est.rows:
+                self._estimate(est)
+            self._sleep(0.5)
+
+    def _estimate(self, est: tf.LiveTransmissibility) -> float:
+        """The curve so far into the page's hands; when to estimate again (at most 5 % of a core)."""
+        t0 = time.monotonic()
+        try:
+            curve, text = est.curve()
+        except Exception as exc:                  # never the end of the panel: say it
+            curve, text = None, f"transmissibility: the estimate failed ({exc.__class__.__name__}: {exc})"
+        self._set_tf(curve, text)
+        spent = time.monotonic() - t0
+        return time.monotonic() + max(TF_MIN_S, 20.0 * spent)
+
+
+class ReplaySource(_Common):
+    """A recorded run folder (``rtctl panel --run``): its rows (``read_run_data``: every
+    channel, rotated files read as one), events.jsonl and summary.json. The transmissibility
+    is estimated in a thread (``rtctl transmissibility``'s). Raises ConfigError when ``run``
+    is not a run folder with data."""
+
+    live = False
+
+    def __init__(self, run: str | Path) -> None:
+        super().__init__()
+        from rtctl.runtime.record import data_files, read_run_data
+
+        self.run = Path(run)
+        if not self.run.is_dir():
+            raise ConfigError(self.run, "", "no such run folder" if not self.run.exists() else "not a folder")
+        if not data_files(self.run):
+            raise ConfigError(self.run, "", "not a run folder: no data.tdms (nor data-NNNN.tdms) in it")
+        try:
+            self.data = read_run_data(self.run)
+        except Exception as exc:                  # npTDMS on a file that is not TDMS
+            raise ConfigError(self.run, "", f"cannot read its data ({exc.__class__.__name__}: {exc})") from None
+        if "t_s" not in self.data or len(self.data["t_s"]) < 2:
+            raise ConfigError(self.run, "", "the run recorded fewer than 2 rows: nothing to show")
+        self.columns = list(self.data)
+        self.t_s = self.data["t_s"]
+        self.summary = _summary(self.run)
+        self._add_events(read_events(self.run / "events.jsonl"))
+        self.generation = 0
+        chans = tf.channels_for(self.columns)
+        if chans is None:
+            self.tf_text = "transmissibility: not an isolation run (no base and payload sensors recorded)"
+            self._thread = None
+        else:
+            self.tf_text = "transmissibility: estimating the run's (rtctl transmissibility's estimate)"
+            self._thread = threading.Thread(target=lambda: self._set_tf(*tf.recorded(self.run)),
+                                            name="rtctl-panel-tf", daemon=True)
+
+    @property
+    def title(self) -> str:
+        return f"replay of {self.run}"
+
+    def start(self) -> "ReplaySource":
+        if self._thread is not None:
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def layout_key(self) -> tuple:
+        return 0, tuple(self.columns)
+
+    def strip(self) -> dict:
+        return strip.of_summary(self.summary, str(self.run))
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        return float(self.t_s[0]), float(self.t_s[-1])
+
+    def span(self, t0: float, t1: float, channels) -> tuple[np.ndarray, dict]:
+        """The rows from ``t0`` to ``t1`` s of ``t_s`` and ``channels`` in min/max bins, about
+        :data:`POINTS` points across (every row for a span that short), and the column of each."""
+        i0, i1 = np.searchsorted(self.t_s, [t0, t1], side="left")
+        i1 = max(i1 + 1, i0 + 1)
+        names = ["t_s", *[c for c in channels if c != "t_s"]]
+        rows = np.column_stack([np.asarray(self.data[c][i0:i1], dtype=float) for c in names])
+        k = max(1, math.ceil(len(rows) / (POINTS // 2)))
+        return minmax_bins(rows, k), {c: i for i, c in enumerate(names)}
