@@ -200,10 +200,10 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_panel(args: argparse.Namespace) -> int:
-    import importlib.util
-
-    if importlib.util.find_spec("bokeh") is None:
-        raise BadInput("rtctl panel needs bokeh: pip install 'rtctl[panel]'")
+    try:
+        import bokeh  # noqa: F401  (the panel's one extra dependency)
+    except ImportError:
+        raise BadInput("rtctl panel needs bokeh: pip install 'rtctl[panel]'") from None
     from rtctl.panel.server import panel_main
 
     return panel_main(args)

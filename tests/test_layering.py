@@ -1,5 +1,7 @@
 """The layering of STYLE.md: ``hal`` imports nothing of rtctl, and inside rtctl every import
-points down: commands -> analysis -> runtime -> control -> base (units, errors) -> hal."""
+points down: commands -> analysis -> runtime -> control -> base (units, errors) -> hal. The
+front panel (``rtctl/panel/``) is a room above analysis that nothing imports but the command
+line: the daemon never maps Bokeh."""
 
 import ast
 from pathlib import Path
@@ -16,6 +18,7 @@ ALLOWED = {
     "control": set(),
     "runtime": {"control"},
     "analysis": {"control", "runtime"},
+    "panel": {"control", "runtime", "analysis"},
 }
 
 
@@ -57,3 +60,13 @@ def test_base_modules_import_only_hal():
     for mod in ("units", "errors"):
         bad = [n for n in _imports(RTCTL / f"{mod}.py") if n.startswith("rtctl")]
         assert bad == [], f"rtctl/{mod}.py must import nothing of rtctl, imports {bad}"
+
+
+def test_nothing_but_the_command_line_imports_the_panel():
+    offenders = []
+    for path in sorted(RTCTL.rglob("*.py")):
+        if path.parent.name == "panel" or path == RTCTL / "cli.py":
+            continue
+        offenders += [f"{path.relative_to(ROOT)}: {n}" for n in _imports(path)
+                      if n == "rtctl.panel" or n.startswith("rtctl.panel.") or n.split(".")[0] in ("bokeh", "tornado")]
+    assert offenders == []

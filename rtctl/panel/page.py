@@ -59,26 +59,40 @@ class Page:
         args = getattr(getattr(doc, "session_context", None), "request", None)
         given = (args.arguments.get("token", [b""])[0].decode(errors="replace") if args is not None else "")
         self.can_write = bool(token) and secrets.compare_digest(given, token)
-        self.root = None
         doc.title = "rtctl panel"
-        self.key = None
-        self._strip_html = None
+        self.key, self._strip_html = None, None
+        self.title = Div(text=f"<b>rtctl panel</b> &middot; {html.escape(source.title)}", name="title")
+        self.state = Div(text="", name="state", width=130)
+        self.strip = Div(text="", name="strip", sizing_mode="stretch_width")
+        self.controls = row([], sizing_mode="stretch_width")
+        self.traces = column([], sizing_mode="stretch_width")
+        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
+        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
+        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
+        doc.add_root(column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"), self.controls,
+                             row(self.traces, side, sizing_mode="stretch_width")],
+                            sizing_mode="stretch_width", name="root"))
         self.build()
         doc.add_periodic_callback(self.update_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
 
     # ------------------------------------------------------------------ layout
     def build(self) -> None:
-        """The whole layout for the source's channels (again on a new run)."""
+        """What depends on the run's channels: the controls and the traces (again on a new
+        run, when the events and the transmissibility start anew too)."""
         src = self.source
+        for old in self._built():              # BokehJS keeps models that fell out of the page: their
+            old.name = None                    # names go, so that the new ones' are the only ones
         self.key = src.layout_key()
         self.columns = list(src.columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
         chans = plotted(self.columns)
         self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
-        self.title = Div(text=f"<b>rtctl panel</b> &middot; {html.escape(src.title)}", name="title")
-        self.state = Div(text="", name="state", width=130)
-        self.strip = Div(text="", name="strip", sizing_mode="stretch_width")
+        for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
+            cds.data = {k: [] for k in cds.data}
+        isolation = tf.channels_for(self.columns) is not None
+        for fig in self.tf_figures:
+            fig.visible = isolation
         self.channels = MultiChoice(title="channels", options=chans, value=default_channels(self.columns),
                                     name="channels", sizing_mode="stretch_width")
         self.channels.on_change("value", lambda attr, old, new: self.on_channels())
@@ -117,28 +131,25 @@ class Page:
                                   background_fill_alpha=0.6))
             self.figures.append(fig)
         note = None if self.columns else Div(text="<i>traces: waiting for the run's channels from its tap</i>")
-        traces = column([f for f in self.figures] + ([note] if note else []), sizing_mode="stretch_width")
-        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
-        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
-        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
-        root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
-                       row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
-                       row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
-        if self.root is not None:                # a new run: the page anew (BokehJS rebuilds a new root cleanly)
-            self.doc.remove_root(self.root)
-        self.root = root
-        self.doc.add_root(root)
+        self.controls.children = [column(row(controls, sizing_mode="stretch_width"),
+                                         *([self.span] if not src.live else []), sizing_mode="stretch_width")]
+        self.traces.children = [*self.figures, *([note] if note else [])]
         self.on_channels(load=False)
         if not src.live:
             self.load_span()
         self.update_slow()
 
+    def _built(self) -> list:
+        """The named models of the last :meth:`build`."""
+        if self.key is None:
+            return []
+        out = [self.channels, self.window, *self.figures, *[cds for cds, *_ in self.lines.values()]]
+        return out + ([self.pause] if self.source.live else [self.span])
+
     def _tf_block(self) -> list:
         self.tf_note = Div(text="", name="tf_note", width=SIDE_PX)
         self.tf_cds = ColumnDataSource({"f": [], "db": [], "coherence": []}, name="tf")
         self.tf_pred = ColumnDataSource({"f": [], "db": []}, name="tf_predicted")
-        if tf.channels_for(self.columns) is None:
-            return [self.tf_note]
         mag = figure(x_axis_type="log", height=230, width=SIDE_PX, title="transmissibility: payload / base",
                      y_axis_label="|T| dB", tools="pan,wheel_zoom,box_zoom,reset,save", name="plot:tf")
         mag.line("f", "db", source=self.tf_cds, color="#1f77b4", line_width=1.5, legend_label="measured (H1)")
@@ -151,6 +162,7 @@ class Page:
                      y_axis_label="coherence", tools="pan,wheel_zoom,reset", name="plot:coherence")
         coh.line("f", "coherence", source=self.tf_cds, color="#2ca02c", line_width=1.2)
         coh.xaxis.axis_label = "frequency, Hz"
+        self.tf_figures = (mag, coh)
         return [self.tf_note, mag, coh]
 
     def _events_block(self) -> list:

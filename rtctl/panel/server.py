@@ -12,7 +12,8 @@ the browser can read the rig through it.
 
 At the start it prints the URL with a token (``secrets.token_urlsafe``, as Jupyter does),
 kept as :attr:`PanelServer.token`: the page's writes (#19 item 4) will need it; watching
-does not. Bad input (both --socket and --run, a missing run folder, a port in use, a
+does not. It lowers its own priority (nice 10), so that on a busy core the daemon's writer
+process, which serves the tap, comes first. Bad input (both --socket and --run, a missing run folder, a port in use, a
 non-loopback --bind without --allow-remote, no daemon's socket to be found) is one line on
 stderr and exit status 2. SIGTERM or Ctrl-C stops it (exit 0). Not real-time: a process of
 its own, which nothing of the daemon imports.
@@ -33,6 +34,7 @@ from pathlib import Path
 __all__ = ["PanelServer", "PanelError", "panel_main", "DEFAULT_PORT", "LOOPBACK_ORIGINS", "is_loopback"]
 
 DEFAULT_PORT = 8765
+NICE = 10                        # the panel's niceness: the daemon's own processes come first
 LOOPBACK_ORIGINS = ("localhost:*", "127.0.0.1:*", "[::1]:*")
 
 
@@ -168,6 +170,10 @@ def panel_main(args) -> int:
     except PanelError as exc:
         print(f"rtctl panel: {exc}", file=sys.stderr)
         return 2
+    try:
+        os.nice(NICE)                                  # the daemon's writer (and the tap) before the panel
+    except OSError:
+        pass
     source.start()
     print(f"rtctl panel: {source.title}", flush=True)
     print(f"  {server.url}", flush=True)

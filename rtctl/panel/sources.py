@@ -26,9 +26,11 @@ from __future__ import annotations
 import collections
 import json
 import math
+import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -46,6 +48,12 @@ RETRY_S = 2.0                    # a tap that refused or is not there, tried aga
 EVENTS_KEPT = 500                # events a page lists
 TAIL_BYTES = 256 * 1024          # of a long events.jsonl, the panel starts from its last part
 TF_MIN_S = 2.0                   # the transmissibility at most every 2 s, and at most 5 % of a core
+
+
+def _say(line: str) -> None:
+    """What the panel tells its terminal (or journal): a subscription made or refused, a run
+    begun or gone."""
+    print(f"rtctl panel: {line}", file=sys.stderr, flush=True)
 
 
 def _parse(lines) -> list[dict]:
@@ -148,9 +156,11 @@ class LiveSource(_Common):
 
     live = True
 
-    def __init__(self, socket: str | Path, *, poll_s: float = POLL_S, retry_s: float = RETRY_S) -> None:
+    def __init__(self, socket: str | Path, *, poll_s: float = POLL_S, retry_s: float = RETRY_S,
+                 say: Callable[[str], None] | None = None) -> None:
         super().__init__()
         self.socket, self.poll_s, self.retry_s = Path(socket), poll_s, retry_s
+        self.say = say or _say
         self.status: dict | None = None       # the last reply
         self.alive = False
         self.why: str | None = None           # no daemon (yet, or any more): the client's line
@@ -222,9 +232,12 @@ class LiveSource(_Common):
                 fails += 1
                 with self.lock:
                     self.why = str(exc)
+                    gone = fails >= GONE_AFTER and self.alive
                     if fails >= GONE_AFTER:
                         self.alive = False
                     run = self.run_dir if self.status is not None and self.summary is None else None
+                if gone:
+                    self.say(f"the daemon is gone ({exc}); the page keeps the run's last data")
                 if tail is not None:
                     self._add_events(tail.poll())
                 if run is not None:
@@ -237,8 +250,10 @@ class LiveSource(_Common):
             run = Path(st["run_dir"]) if st.get("run_dir") else None
             with self.lock:
                 last = self.status
-                if last is None or run != self.run_dir or (st.get("tick") or 0) < (last.get("tick") or 0):
-                    if self.status is not None:               # not the first: a new run
+                new = last is None or run != self.run_dir or (st.get("tick") or 0) < (last.get("tick") or 0)
+                begun = new or not self.alive
+                if new:
+                    if last is not None:                      # not the first: a new run
                         self.generation += 1
                         self.columns, self.levels, self.summary = [], None, None
                         self._events.clear()
@@ -251,6 +266,8 @@ class LiveSource(_Common):
                                              "detail": "the daemon does not say its run folder: no events"})
                         self._events_total += 1
                 self.status, self.alive, self.why = st, True, None
+            if begun:
+                self.say(f"watching {st.get('experiment')} on {st.get('backend')} ({self.socket}; run folder {run})")
             if tail is not None:
                 self._add_events(tail.poll())
             self._sleep(self.poll_s)
@@ -279,8 +296,11 @@ class LiveSource(_Common):
 
     def _note(self, gen: int, text: str | None) -> None:
         with self.lock:
-            if gen == self.generation:
+            changed = gen == self.generation and text != self.tap_note
+            if changed:
                 self.tap_note = text
+        if changed and text:
+            self.say(text)
 
     def _drop(self, sub: Subscription) -> None:
         with self.lock:
@@ -306,6 +326,8 @@ class LiveSource(_Common):
                                          sub.header.get("block_rows", 100))
                 self.tap_note = None
                 levels = self.levels
+            self.say(f"traces: subscribed to the tap {sub.path} ({len(sub.columns)} channels, min/max bins of "
+                     f"{sub.header['bin_ticks']} ticks)")
             try:
                 for frame in sub:
                     if frame.kind == "minmax":
@@ -338,11 +360,14 @@ class LiveSource(_Common):
                 self._sleep(self.retry_s)
                 continue
             est = tf.LiveTransmissibility(sub.columns, run)
+            self.say(f"transmissibility: subscribed to the tap {sub.path} ({', '.join(chans)} at the full rate)")
             next_at = time.monotonic() + 1.0
             try:
                 for frame in sub:
                     if self._live()[1] != gen:
                         break
+                    if not est.rows and (st.get("tick") or 0) <= tf.BACKFILL_TICKS:
+                        est.backfill(frame.data[0, 1])          # the rows before the panel began
                     est.push(frame.data)
                     if time.monotonic() >= next_at:
                         next_at = self._estimate(est)

@@ -8,8 +8,8 @@ the rows pass): one estimator for the command, the summary and the page. On a re
 (``--run``) it is :func:`rtctl.analysis.transmissibility.estimate` itself. Beside it, the
 linearised cascade's curve of the run's ``cascade.json``.
 
-A live panel estimates from the rows since it subscribed (a panel started before the run
-has them all). Not real-time: the panel's process; numpy (the live feed) and scipy (the
+A live panel that begins after the run reads the rows it missed from the run's data.tdms
+first (runs of up to 35 minutes so far; a longer one is estimated from the panel's start). Not real-time: the panel's process; numpy (the live feed) and scipy (the
 prediction, the recorded run's estimate).
 """
 
@@ -25,9 +25,11 @@ from rtctl.analysis.cascade import peak
 from rtctl.analysis.live import TF_KEEP_ROWS, TransmissibilityFeed
 from rtctl.analysis.transmissibility import (NotEstimated, _excitation, _predicted, geophone_of, payload_signal)
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import controlled
+from rtctl.runtime.record import controlled, read_run_data
 
-__all__ = ["Curve", "channels_for", "LiveTransmissibility", "curve_of", "recorded"]
+__all__ = ["Curve", "channels_for", "LiveTransmissibility", "curve_of", "recorded", "BACKFILL_TICKS"]
+
+BACKFILL_TICKS = TF_KEEP_ROWS    # a run this long so far (ticks) is read back for the estimate
 
 #: What a curve holds: the measured |T| (dB) and coherence at ``frequency_hz``, the predicted
 #: |T| (dB) on ``predicted_hz`` (or None), and one line saying what was estimated.
@@ -85,6 +87,23 @@ class LiveTransmissibility:
         self.feed = TransmissibilityFeed(self.index, ex, self.cascade, keep_rows,
                                          geophone_of(self.run) if self.run else None)
         self.rows = 0
+
+    def backfill(self, first_tick: float) -> int:
+        """The run's rows before the tap's first (``first_tick``), read from its data.tdms
+        (the writer writes a block before the tap sends it), so that the estimate is the whole
+        run's, whenever the panel began. The number of rows read (0: none, or no run folder)."""
+        if self.run is None:
+            return 0
+        names = list(self.index)
+        try:
+            data = read_run_data(self.run, keep=lambda c: c in self.index)
+            n = int(np.searchsorted(data["tick"], first_tick))
+            rows = np.column_stack([np.asarray(data[c][:n], dtype=float) for c in names])
+        except (OSError, KeyError, ValueError):
+            return 0
+        for i in range(0, n, 1 << 16):
+            self.push(rows[i:i + (1 << 16)])
+        return n
 
     def push(self, rows: np.ndarray) -> None:
         """A block of the tap's rows (ticks x the subscription's columns)."""

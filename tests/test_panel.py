@@ -1,0 +1,382 @@
+"""rtctl panel (#19 item 2): the page in a real browser (Debian's chromium, driven by
+Playwright) over a real-time sim run and over its recorded folder.
+
+The page is read through BokehJS in the browser (``Bokeh.documents[0].get_model_by_name``):
+what the plots hold is what the user sees. ``RTCTL_PANEL_SCREENSHOT=docs/panel.png pytest
+tests/test_panel.py -k isolation`` saves README's picture (the test always takes one)."""
+
+import json
+import os
+import queue
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import start_run, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                    reason="Debian's chromium drives these tests: apt-get install chromium")
+
+# A short isolation run: random base acceleration from 0.5 s, the estimate's window 6 .. 18 s.
+ISOLATION = """kind: experiment
+name: panel-isolation
+rig: {sim}
+isolation:
+  skyhook_damping_ratio: 0.3
+  highpass_hz: 0.05
+  geophone_extend_to_hz: 0.2
+  force_feedforward: true
+excitation:
+  kind: random
+  rms_m_s2: 0.2
+  band_hz: [0.5, 20.0]
+  duration_s: 18
+  seed: 1
+  start_s: 0.5
+  ramp_s: 0.5
+"""
+STEPS = ("kind: experiment\nrig: {sim}\nname: panel-steps\nduration_s: {d}\nsetpoints:\n  all:\n"
+         "    - hold: {{duration_s: 1}}\n    - step: {{to: 4.5 kgf/cm2 gauge, duration_s: {s}}}\n")
+
+
+# --------------------------------------------------------------------------- helpers
+def socket_of(out: Path, event: str) -> str:
+    """A socket's path from the run's events.jsonl (``status_socket``, ``tap_socket``)."""
+    ev = out / "events.jsonl"
+    assert wait_for(lambda: ev.exists() and f'"{event}"' in ev.read_text()), f"the run never said its {event}"
+    return next(json.loads(line)["path"] for line in ev.read_text().splitlines() if f'"{event}"' in line)
+
+
+class Panel:
+    """``rtctl panel ARGS --port 0`` as a process; ``url`` from its first lines, its stderr
+    kept. Stopped (SIGTERM, then kill) on exit: no process left behind."""
+
+    def __init__(self, *args: str, log: Path) -> None:
+        self.log = log
+        self.proc = subprocess.Popen([sys.executable, "-m", "rtctl", "panel", *args, "--port", "0"],
+                                     stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        self.url, deadline = None, time.monotonic() + 30
+        while self.url is None and time.monotonic() < deadline:
+            try:
+                m = re.search(r"http://127\.0\.0\.1:\d+/\?token=[\w-]+", lines.get(timeout=0.5))
+            except queue.Empty:
+                assert self.proc.poll() is None, f"rtctl panel exited: {self.stderr()}"
+                continue
+            self.url = m.group(0) if m else None
+        assert self.url, f"rtctl panel printed no URL: {self.stderr()}"
+        self.origin = self.url.split("/?")[0]
+
+    def stderr(self) -> str:
+        return self.log.read_text() if self.log.exists() else ""
+
+    def __enter__(self) -> "Panel":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def js(page, name: str, expr: str):
+    """``expr`` of the page's Bokeh model named ``name`` (as ``m``), or None without it."""
+    return page.evaluate(f"() => {{ const d = window.Bokeh && Bokeh.documents[0]; "
+                         f"const m = d && d.get_model_by_name({json.dumps(name)}); return m ? ({expr}) : null }}")
+
+
+def until(page, name: str, expr: str, timeout: float = 30.0):
+    """Wait until ``expr`` of model ``name`` is truthy; its value."""
+    got = None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = js(page, name, expr)
+        if got:
+            return got
+        time.sleep(0.1)
+    raise AssertionError(f"{name}: {expr} never true within {timeout:g} s (last {got!r})")
+
+
+SPAN = "(() => { const t = Array.from(m.data.t).filter(Number.isFinite); return t.length ? " \
+       "[t.length, Math.min(...t), Math.max(...t)] : null })()"
+
+
+def opened(browser, url: str):
+    """A page on ``url``, with what it requested and any error it raised."""
+    page = browser.new_page(viewport={"width": 1500, "height": 1050})
+    page.requests, page.errors = [], []
+    page.on("request", lambda r: page.requests.append(r.url))
+    page.on("websocket", lambda w: page.requests.append(w.url))
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(url)
+    page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0 && "
+                           "Bokeh.documents[0].get_model_by_name('state') !== null", timeout=30000)
+    return page
+
+
+def loads_only_from(page, origin: str) -> None:
+    host = origin.split("//")[1]
+    foreign = [u for u in page.requests if u.split("//")[1].split("/")[0] != host]
+    assert page.requests and not foreign, foreign
+    html = urllib.request.urlopen(origin + "/", timeout=10).read().decode()
+    hosts = {u.split("//")[1].split("/")[0] for u in re.findall(r"https?://[^\s\"'<>)]+", html)}
+    assert hosts <= {host}, hosts                           # no CDN: BokehJS comes from the panel
+
+
+# --------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium drives these tests: apt-get install chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+class Run:
+    def __init__(self, out: Path, proc: subprocess.Popen) -> None:
+        self.out, self.proc, self.summary = out, proc, None
+
+    def finished(self) -> dict:
+        """Wait for the run's end; its summary.json (the run must have completed cleanly)."""
+        if self.summary is None:
+            _, err = self.proc.communicate(timeout=90)
+            assert self.proc.returncode == 0, err[-2000:]
+            self.summary = json.loads((self.out / "summary.json").read_text())
+        assert self.summary["end_reason"] == "completed" and not self.summary["faults"], self.summary["faults"]
+        return self.summary
+
+
+@pytest.fixture(scope="module")
+def isolation_run(tmp_path_factory):
+    """The real-time isolation run the page watches (16.5 s), started before the test."""
+    d = tmp_path_factory.mktemp("iso")
+    exp = d / "iso.yaml"
+    exp.write_text(ISOLATION.format(sim=SIM))
+    proc = start_run(d / "run", "--sim", "--experiment", str(exp))
+    try:
+        yield Run(d / "run", proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+# --------------------------------------------------------------------------- live
+@needs_chromium
+def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_path):
+    """The traces move, pause holds them, the events come, the transmissibility builds up
+    (rtctl transmissibility's estimate, to the last digit at the end), and the end is said
+    with the last data kept; everything the page loads comes from the panel."""
+    from rtctl.analysis.transmissibility import estimate, transmissibility_json
+
+    out = isolation_run.out
+    with Panel("--socket", socket_of(out, "status_socket"), log=tmp_path / "panel.err") as panel:
+        page = opened(browser, panel.url)
+        until(page, "state", "m.text == 'running'")
+        # the traces move: at least 2 s of the run in the plot, and more a moment later
+        n, t0, t1 = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+                                                           f"return s && s[2] - s[1] >= 2 ? s : null }})()", 20)
+        assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
+        time.sleep(0.6)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > t1
+        assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
+        # pause holds the traces, resume brings them up to date
+        page.get_by_role("button", name="pause").click()
+        until(page, "pause", "m.active")
+        time.sleep(0.3)
+        held_t = js(page, "trace:upper.pressure_pa", SPAN)[2]
+        time.sleep(0.7)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] == held_t
+        page.get_by_role("button", name="paused: resume").click()
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {held_t}", 5)
+        # the events as they come
+        until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
+        assert js(page, "events", "m.data.event.includes('tap_socket')")
+        # the transmissibility builds up (its window opens at 6 s, 4 s of it make the first estimate)
+        until(page, "tf_note", "m.text.includes('H1 of payload_velocity_m_s')", 30)
+        until(page, "tf", "m.data.f.length > 0")
+        assert js(page, "tf_predicted", "m.data.f.length") > 100        # beside the predicted curve
+        shot = Path(os.environ.get("RTCTL_PANEL_SCREENSHOT") or tmp_path / "panel.png")
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.stat().st_size > 50_000
+        # the end: said on the strip, with the summary's word; the traces keep the last data
+        until(page, "state", "m.text == 'ended'", 40)
+        until(page, "strip", "m.text.includes('completed')", 20)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > 18.0
+        summary = isolation_run.finished()
+        want = transmissibility_json([estimate(out)])["runs"][0]
+        got = until(page, "tf", f"m.data.db.length == {len(want['magnitude_db'])} ? Array.from(m.data.db) : null",
+                    20)
+        np.testing.assert_allclose(got, want["magnitude_db"], atol=1e-6)   # the command's estimate
+        assert summary["isolation"]["peak"]["magnitude_db"] == pytest.approx(max(got), abs=1e-6)
+        loads_only_from(page, panel.origin)
+        assert not page.errors, page.errors
+        page.close()
+    assert panel.proc.returncode == 0
+    err = panel.stderr()
+    assert "traces: subscribed" in err and "transmissibility: subscribed" in err and "Traceback" not in err, err
+
+
+@needs_chromium
+def test_the_page_replays_a_recorded_run(isolation_run, browser, tmp_path):
+    """--run DIR: the whole run at first, a window picked shows its span at a finer grain,
+    the summary on the strip, every event, the run's transmissibility; no daemon."""
+    isolation_run.finished()
+    out = isolation_run.out
+    with Panel("--run", str(out), log=tmp_path / "panel.err") as panel:
+        page = opened(browser, panel.url)
+        assert until(page, "state", "m.text") == "vented"
+        until(page, "strip", "m.text.includes('completed')")
+        n, t0, t1 = until(page, "trace:upper.pressure_pa", SPAN)
+        assert t0 < 0.05 and t1 > 18.4 and 1500 < n <= 2100             # the whole run, about 2000 points
+        assert js(page, "events", "m.data.event[0]") == "stop"           # newest first
+        until(page, "tf", "m.data.f.length > 0", 20)
+        page.locator("select:not([multiple])").select_option("5 s")
+        n5, a, b = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+                                                          f"return s && s[2] - s[1] < 5.1 ? s : null }})()", 10)
+        assert b - a > 4.9 and n5 > 1500                                 # 5 s at 2.5 ms a point
+        assert js(page, "span", "m.value[1] - m.value[0]") == pytest.approx(5.0)
+        loads_only_from(page, panel.origin)
+        assert not page.errors, page.errors
+        page.close()
+    assert panel.proc.returncode == 0
+
+
+@needs_chromium
+def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_run_nothing(browser, tmp_path):
+    """Every place of the tap taken: the page says so in one line and the strip goes on; the
+    places free again, the traces come. Then the panel is killed -9, its page open: the run
+    completes, every row recorded, no fault."""
+    from rtctl.runtime.tap import MAX_SUBSCRIBERS, Subscription
+
+    exp = tmp_path / "steps.yaml"
+    exp.write_text(STEPS.format(sim=SIM, d=7, s=6))
+    out = tmp_path / "run"
+    proc = start_run(out, "--sim", "--experiment", str(exp))
+    try:
+        held = [Subscription(socket_of(out, "tap_socket"), bin_ticks=100_000) for _ in range(MAX_SUBSCRIBERS)]
+        with Panel("--socket", socket_of(out, "status_socket"), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            until(page, "strip", "m.text.includes('the tap serves 8 subscribers, all taken')", 10)
+            until(page, "state", "m.text == 'running'")                  # the status goes on
+            assert js(page, "strip", "m.text.includes('overruns')")
+            for s in held:
+                s.close()
+            until(page, "trace:upper.pressure_pa", SPAN, 10)             # subscribed again within 2 s
+            until(page, "strip", "!m.text.includes('all taken')")
+            assert proc.poll() is None, "the run ended before the panel was killed"
+            panel.proc.send_signal(signal.SIGKILL)                        # mid-run, its page open
+            panel.proc.wait()
+            page.close()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "completed" and not summary["faults"]
+    assert summary["rows_dropped"] == 0
+    assert "Traceback" not in err
+    assert "all taken" in panel.stderr() and "traces: subscribed" in panel.stderr()
+
+
+# --------------------------------------------------------------------------- the command line
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """A short run on simulated time: a folder to replay."""
+    d = tmp_path_factory.mktemp("fast")
+    exp = d / "steps.yaml"
+    exp.write_text(STEPS.format(sim=SIM, d=2, s=1))
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "run", "--sim", "--fast", "--experiment", str(exp),
+                           "--out", str(d / "run")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return d / "run"
+
+
+def panel_says(*args: str, env: dict | None = None) -> str:
+    """rtctl panel's one line of refusal (asserting exit status 2 and no traceback)."""
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "panel", *args], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, **(env or {})})
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_a_bind_beyond_loopback_needs_allow_remote():
+    assert panel_says("--bind", "0.0.0.0") == ("rtctl panel: --bind 0.0.0.0 serves the panel beyond this machine: "
+                                               "give --allow-remote (writes then need the token)")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--socket", "/tmp/x.sock", "--run", "/tmp"], "not both"),
+    (["--run", "/nonexistent/run"], "/nonexistent/run: no such run folder"),
+    (["--socket", "/nonexistent/dir/x.sock"], "no folder /nonexistent/dir"),
+    (["--port", "70000", "--run", "/tmp"], "--port 70000: give 0..65535"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, says):
+    assert says in panel_says(*args)
+
+
+def test_a_run_folder_that_is_not_one_and_a_file_for_a_socket(tmp_path):
+    assert "not a run folder: no data.tdms" in panel_says("--run", str(tmp_path))
+    (tmp_path / "plain").write_text("")
+    assert "is not a socket" in panel_says("--socket", str(tmp_path / "plain"))
+
+
+def test_no_daemon_to_be_found_without_socket(tmp_path):
+    line = panel_says(env={"RTCTL_RUNTIME_DIR": str(tmp_path)})
+    assert "no status socket in" in line and "give --socket PATH" in line
+
+
+def test_a_port_in_use_is_one_line(recorded):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        line = panel_says("--run", str(recorded), "--port", str(port))
+    assert line == (f"rtctl panel: port {port} on 127.0.0.1 is in use (another rtctl panel?): give another --port, "
+                    f"or --port 0 for a free one")
+
+
+def test_without_bokeh_the_panel_says_how_to_install_it():
+    code = ("import sys; sys.modules['bokeh'] = None\nfrom rtctl.cli import main\n"
+            "raise SystemExit(main(['panel', '--run', '/tmp']))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "rtctl: rtctl panel needs bokeh: pip install 'rtctl[panel]'"
+
+
+def test_the_daemon_maps_nothing_of_the_panel():
+    code = ("import sys, rtctl.run, rtctl.runtime.loop, rtctl.runtime.record, rtctl.runtime.tap, "
+            "rtctl.runtime.status, rtctl.analysis.live, rtctl.cli\nrtctl.cli.build_parser()\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('bokeh', 'tornado') "
+            "or m.startswith('rtctl.panel'))\nprint(bad)\nraise SystemExit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
