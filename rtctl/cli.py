@@ -200,8 +200,10 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_panel(args: argparse.Namespace) -> int:
+    import importlib
+
     try:
-        import bokeh  # noqa: F401  (the panel's one extra dependency)
+        importlib.import_module("bokeh")                # the panel's one extra dependency
     except ImportError:
         raise BadInput("rtctl panel needs bokeh: pip install 'rtctl[panel]'") from None
     from rtctl.panel.server import panel_main

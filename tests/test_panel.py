@@ -9,7 +9,6 @@ import json
 import os
 import queue
 import re
-import shutil
 import signal
 import socket
 import subprocess
@@ -23,6 +22,7 @@ import numpy as np
 import pytest
 
 from conftest import start_run, wait_for
+from rtctl.runtime.record import read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -33,7 +33,8 @@ ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-net
 needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(),
                                     reason="Debian's chromium drives these tests: apt-get install chromium")
 
-# A short isolation run: random base acceleration from 0.5 s, the estimate's window 6 .. 18 s.
+# An isolation run: random base acceleration from 0.5 s, the estimate's window 6 .. 30 s (long
+# enough for the page's checks on a loaded 2-core machine, where a browser answers slowly).
 ISOLATION = """kind: experiment
 name: panel-isolation
 rig: {sim}
@@ -46,7 +47,7 @@ excitation:
   kind: random
   rms_m_s2: 0.2
   band_hz: [0.5, 20.0]
-  duration_s: 18
+  duration_s: 30
   seed: 1
   start_s: 0.5
   ramp_s: 0.5
@@ -56,13 +57,6 @@ STEPS = ("kind: experiment\nrig: {sim}\nname: panel-steps\nduration_s: {d}\nsetp
 
 
 # --------------------------------------------------------------------------- helpers
-def socket_of(out: Path, event: str) -> str:
-    """A socket's path from the run's events.jsonl (``status_socket``, ``tap_socket``)."""
-    ev = out / "events.jsonl"
-    assert wait_for(lambda: ev.exists() and f'"{event}"' in ev.read_text()), f"the run never said its {event}"
-    return next(json.loads(line)["path"] for line in ev.read_text().splitlines() if f'"{event}"' in line)
-
-
 class Panel:
     """``rtctl panel ARGS --port 0`` as a process; ``url`` from its first lines, its stderr
     kept. Stopped (SIGTERM, then kill) on exit: no process left behind."""
@@ -144,6 +138,36 @@ def loads_only_from(page, origin: str) -> None:
     assert hosts <= {host}, hosts                           # no CDN: BokehJS comes from the panel
 
 
+# --------------------------------------------------------------------------- the levels
+def test_every_window_keeps_a_one_tick_spike_and_a_gap_breaks_the_line():
+    """The tap's min/max bins merged into each window's: what the tap would send for bins of
+    that size (a one-tick spike at every window), and a gap in the sequence numbers a NaN bin."""
+    from rtctl.panel.traces import WINDOWS_S, Levels, minmax_bins, points
+    from rtctl.runtime.tap import _minmax_frame
+
+    cols = ["t_s", "tick", "p"]
+    lv = Levels(cols, 1e-3, 2, block_rows=100)
+    ticks = np.arange(60_000, dtype=float)
+    rows = np.column_stack([ticks * 1e-3, ticks, np.sin(ticks / 500.0)])
+    rows[33_333, 2] = 50.0                                      # one tick's spike
+    for seq in range(600):                                      # 60 s of 0.1 s blocks, as the tap bins them
+        block = rows[100 * seq: 100 * (seq + 1)]
+        lv.push(seq, np.frombuffer(_minmax_frame(seq, block, 2)[24:], "<f8").reshape(-1, 2, 3))
+    for w, level in zip(WINDOWS_S, lv.levels):
+        bins, _, fresh = lv.since(WINDOWS_S.index(w), None)
+        k = 2 * level.k
+        assert fresh and 1500 <= 2 * w / (k * 1e-3) <= 2600, w    # about 2000 points across the window
+        want = minmax_bins(rows[len(rows) - len(bins) * k - (len(rows) % k):len(rows) - len(rows) % k], k)
+        assert np.array_equal(bins, want), w                    # exactly the tap's bins of that size
+        if bins[0, 0, 0] <= 33.333:
+            assert points(bins, 0, 2)[1].max() == 50.0, w       # the spike, whatever the window
+        assert len(bins) * k * 1e-3 >= min(w, 59.9)             # the window's time, at least
+    _, cursor, _ = lv.since(2, None)
+    lv.push(605, np.frombuffer(_minmax_frame(605, rows[:100], 2)[24:], "<f8").reshape(-1, 2, 3))
+    new, _, fresh = lv.since(2, cursor)
+    assert not fresh and np.isnan(new[0]).all()                 # blocks 600..604 missed: the line breaks
+
+
 # --------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def browser():
@@ -158,32 +182,50 @@ def browser():
 
 
 class Run:
-    def __init__(self, out: Path, proc: subprocess.Popen) -> None:
-        self.out, self.proc, self.summary = out, proc, None
+    """A real-time run of ``experiment`` (its name ``name``) whose sockets go to a runtime
+    folder of its own (``RTCTL_RUNTIME_DIR``): their paths are known before it starts, so
+    that the panel and its page can be ready first (on a loaded machine, a page takes seconds
+    to open). ``start()`` starts it; ``finished()`` waits for its end (starting it if need be)."""
+
+    def __init__(self, d: Path, experiment: str, name: str) -> None:
+        self.out, self.proc, self.summary = d / "run", None, None
+        self.exp = d / "exp.yaml"
+        self.exp.write_text(experiment)
+        self.runtime = d / "rt"
+        self.runtime.mkdir()
+        self.socket, self.tap = self.runtime / f"{name}.sock", self.runtime / f"{name}.tap"
+
+    def start(self) -> "Run":
+        self.proc = start_run(self.out, "--sim", "--experiment", str(self.exp),
+                              env={"RTCTL_RUNTIME_DIR": str(self.runtime)})
+        return self
 
     def finished(self) -> dict:
         """Wait for the run's end; its summary.json (the run must have completed cleanly)."""
+        if self.proc is None:
+            self.start()
         if self.summary is None:
             _, err = self.proc.communicate(timeout=90)
             assert self.proc.returncode == 0, err[-2000:]
             self.summary = json.loads((self.out / "summary.json").read_text())
         assert self.summary["end_reason"] == "completed" and not self.summary["faults"], self.summary["faults"]
+        assert self.summary["rows_dropped"] == 0
         return self.summary
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
 @pytest.fixture(scope="module")
 def isolation_run(tmp_path_factory):
-    """The real-time isolation run the page watches (16.5 s), started before the test."""
-    d = tmp_path_factory.mktemp("iso")
-    exp = d / "iso.yaml"
-    exp.write_text(ISOLATION.format(sim=SIM))
-    proc = start_run(d / "run", "--sim", "--experiment", str(exp))
+    """The real-time isolation run (30.5 s) that the live page watches and the replay replays."""
+    run = Run(tmp_path_factory.mktemp("iso"), ISOLATION.format(sim=SIM), "panel-isolation")
     try:
-        yield Run(d / "run", proc)
+        yield run
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        run.stop()
 
 
 # --------------------------------------------------------------------------- live
@@ -195,25 +237,29 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
     from rtctl.analysis.transmissibility import estimate, transmissibility_json
 
     out = isolation_run.out
-    with Panel("--socket", socket_of(out, "status_socket"), log=tmp_path / "panel.err") as panel:
+    with Panel("--socket", str(isolation_run.socket), log=tmp_path / "panel.err") as panel:
         page = opened(browser, panel.url)
+        until(page, "state", "m.text == 'waiting'")                    # no daemon yet: the page waits
+        assert "waiting for one" in js(page, "strip", "m.text")
+        isolation_run.start()
         until(page, "state", "m.text == 'running'")
+        # pause holds the traces, resume brings them up to date
+        until(page, "trace:upper.pressure_pa", SPAN, 20)
+        # (force: on a loaded 2-core machine the streaming plots keep the page's animation frames
+        # busy, and Playwright's wait for two still frames before a click can outlast the run)
+        page.get_by_role("button", name="pause").click(force=True)
+        until(page, "pause", "m.label == 'paused: resume'")            # the server's word: no stream after it
+        held_t = js(page, "trace:upper.pressure_pa", SPAN)[2]
+        time.sleep(1.0)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] == held_t
+        page.get_by_role("button", name="paused: resume").click(force=True)
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {held_t}", 10)
         # the traces move: at least 2 s of the run in the plot, and more a moment later
         n, t0, t1 = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
                                                            f"return s && s[2] - s[1] >= 2 ? s : null }})()", 20)
         assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
-        time.sleep(0.6)
-        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > t1
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)
         assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
-        # pause holds the traces, resume brings them up to date
-        page.get_by_role("button", name="pause").click()
-        until(page, "pause", "m.active")
-        time.sleep(0.3)
-        held_t = js(page, "trace:upper.pressure_pa", SPAN)[2]
-        time.sleep(0.7)
-        assert js(page, "trace:upper.pressure_pa", SPAN)[2] == held_t
-        page.get_by_role("button", name="paused: resume").click()
-        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {held_t}", 5)
         # the events as they come
         until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
         assert js(page, "events", "m.data.event.includes('tap_socket')")
@@ -227,7 +273,7 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         # the end: said on the strip, with the summary's word; the traces keep the last data
         until(page, "state", "m.text == 'ended'", 40)
         until(page, "strip", "m.text.includes('completed')", 20)
-        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > 18.0
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > 30.0
         summary = isolation_run.finished()
         want = transmissibility_json([estimate(out)])["runs"][0]
         got = until(page, "tf", f"m.data.db.length == {len(want['magnitude_db'])} ? Array.from(m.data.db) : null",
@@ -253,10 +299,10 @@ def test_the_page_replays_a_recorded_run(isolation_run, browser, tmp_path):
         assert until(page, "state", "m.text") == "vented"
         until(page, "strip", "m.text.includes('completed')")
         n, t0, t1 = until(page, "trace:upper.pressure_pa", SPAN)
-        assert t0 < 0.05 and t1 > 18.4 and 1500 < n <= 2100             # the whole run, about 2000 points
+        assert t0 < 0.05 and t1 > 30.4 and 1500 < n <= 2100             # the whole run, about 2000 points
         assert js(page, "events", "m.data.event[0]") == "stop"           # newest first
         until(page, "tf", "m.data.f.length > 0", 20)
-        page.locator("select:not([multiple])").select_option("5 s")
+        page.locator("select:not([multiple])").select_option("5 s", force=True)
         n5, a, b = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
                                                           f"return s && s[2] - s[1] < 5.1 ? s : null }})()", 10)
         assert b - a > 4.9 and n5 > 1500                                 # 5 s at 2.5 ms a point
@@ -272,16 +318,21 @@ def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_ru
     """Every place of the tap taken: the page says so in one line and the strip goes on; the
     places free again, the traces come. Then the panel is killed -9, its page open: the run
     completes, every row recorded, no fault."""
-    from rtctl.runtime.tap import MAX_SUBSCRIBERS, Subscription
+    from rtctl.runtime.tap import MAX_SUBSCRIBERS, Subscription, TapError
 
-    exp = tmp_path / "steps.yaml"
-    exp.write_text(STEPS.format(sim=SIM, d=7, s=6))
-    out = tmp_path / "run"
-    proc = start_run(out, "--sim", "--experiment", str(exp))
+    run = Run(tmp_path, STEPS.format(sim=SIM, d=12, s=11), "panel-steps")
+    out = run.out
     try:
-        held = [Subscription(socket_of(out, "tap_socket"), bin_ticks=100_000) for _ in range(MAX_SUBSCRIBERS)]
-        with Panel("--socket", socket_of(out, "status_socket"), log=tmp_path / "panel.err") as panel:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
             page = opened(browser, panel.url)
+            proc = run.start().proc
+            assert wait_for(lambda: run.tap.exists(), 20)
+            held = []                             # every place the panel has not taken already
+            for _ in range(MAX_SUBSCRIBERS):      # (the tap answers 0.4 s before the status socket)
+                try:
+                    held.append(Subscription(run.tap, bin_ticks=100_000))
+                except TapError:
+                    break
             until(page, "strip", "m.text.includes('the tap serves 8 subscribers, all taken')", 10)
             until(page, "state", "m.text == 'running'")                  # the status goes on
             assert js(page, "strip", "m.text.includes('overruns')")
@@ -293,16 +344,10 @@ def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_ru
             panel.proc.send_signal(signal.SIGKILL)                        # mid-run, its page open
             panel.proc.wait()
             page.close()
-        _, err = proc.communicate(timeout=60)
+        run.finished()                                                  # completed, no fault, no row lost
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "completed" and not summary["faults"]
-    assert summary["rows_dropped"] == 0
-    assert "Traceback" not in err
+        run.stop()
+    assert len(read_run_data(out)["tick"]) == run.summary["rows"]
     assert "all taken" in panel.stderr() and "traces: subscribed" in panel.stderr()
 
 

@@ -20,10 +20,12 @@ from __future__ import annotations
 import html
 import secrets
 
+import numpy as np
+
 from bokeh.core.validation import silence
 from bokeh.core.validation.warnings import EMPTY_LAYOUT
 from bokeh.layouts import column, row
-from bokeh.models import (ColumnDataSource, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice, RangeSlider,
+from bokeh.models import (ColumnDataSource, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice, RangeSlider, Range1d,
                           Select, Span, TableColumn, Toggle)
 from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
@@ -35,11 +37,12 @@ __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 
 silence(EMPTY_LAYOUT, True)      # the tuning and captures columns are empty until #19 items 3 and 4
 
-TRACE_MS = 100                   # the traces, ten times a second (the tap's blocks are 0.1 s)
+TRACE_MS = 100                   # the traces, ten times a second (the tap sends a block every 0.1 s)
 SLOW_MS = 250                    # the strip, the events, the transmissibility
 DEFAULT_WINDOW_S = 10
 WHOLE = "whole run"
 SIDE_PX = 470
+STRIP_PX = 60                    # three lines of the strip
 BADGE = {"running": "#2e7d32", "starting": "#1565c0", "degraded": "#ef6c00", "venting": "#ef6c00",
          "fault": "#c62828", "vented": "#546e7a", "ended": "#37474f", "waiting": "#78909c"}
 LEVEL = {"ok": "#2e7d32", "warn": "#ef6c00", "bad": "#c62828", "": "#333"}
@@ -60,39 +63,47 @@ class Page:
         given = (args.arguments.get("token", [b""])[0].decode(errors="replace") if args is not None else "")
         self.can_write = bool(token) and secrets.compare_digest(given, token)
         doc.title = "rtctl panel"
-        self.key, self._strip_html = None, None
-        self.title = Div(text=f"<b>rtctl panel</b> &middot; {html.escape(source.title)}", name="title")
-        self.state = Div(text="", name="state", width=130)
-        self.strip = Div(text="", name="strip", sizing_mode="stretch_width")
-        self.controls = row([], sizing_mode="stretch_width")
-        self.traces = column([], sizing_mode="stretch_width")
-        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
-        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
-        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
-        doc.add_root(column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"), self.controls,
-                             row(self.traces, side, sizing_mode="stretch_width")],
-                            sizing_mode="stretch_width", name="root"))
+        self.key, self.root = None, None
         self.build()
         doc.add_periodic_callback(self.update_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
 
     # ------------------------------------------------------------------ layout
     def build(self) -> None:
-        """What depends on the run's channels: the controls and the traces (again on a new
-        run, when the events and the transmissibility start anew too)."""
+        """The page for the source's channels: the strip alone until they are known, then the
+        whole page, as a new root (BokehJS draws it from scratch; the old root's names are
+        cleared, as BokehJS keeps the models that fell out of the page). A new run on other
+        channels builds it again; on the same ones, :meth:`reset` empties it."""
         src = self.source
-        for old in self._built():              # BokehJS keeps models that fell out of the page: their
-            old.name = None                    # names go, so that the new ones' are the only ones
-        self.key = src.layout_key()
+        if self.root is not None:
+            for m in self.root.references():
+                if m.name:
+                    m.name = None
+            self.doc.remove_root(self.root)
+        self.key, self._strip_html = src.layout_key(), None
         self.columns = list(src.columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
         chans = plotted(self.columns)
         self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
-        for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
-            cds.data = {k: [] for k in cds.data}
-        isolation = tf.channels_for(self.columns) is not None
+        self.tf_version_ranged = None
+        self.title = Div(text=f"<b>rtctl panel</b> &middot; {html.escape(src.title)}", name="title")
+        self.state = Div(text="", name="state", width=130)
+        self.strip = Div(text="", name="strip", sizing_mode="stretch_width", height=STRIP_PX,
+                         styles={"overflow": "hidden"})     # a fixed height: the page does not jump
+        if not self.columns:                     # no daemon, or no tap yet: the strip alone
+            self.lines, self.figures = {}, []
+            self.root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
+                                Div(text="<i>the traces, the events and the transmissibility come with the "
+                                         "run's channels, from its tap</i>")], sizing_mode="stretch_width",
+                               name="root")
+            self.doc.add_root(self.root)
+            self._update_strip()
+            return
+        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
+        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
+        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
         for fig in self.tf_figures:
-            fig.visible = isolation
+            fig.visible = tf.channels_for(self.columns) is not None
         self.channels = MultiChoice(title="channels", options=chans, value=default_channels(self.columns),
                                     name="channels", sizing_mode="stretch_width")
         self.channels.on_change("value", lambda attr, old, new: self.on_channels())
@@ -122,6 +133,8 @@ class Page:
                          y_axis_label=g.unit, tools="xpan,xwheel_zoom,box_zoom,reset,save,crosshair",
                          active_scroll="xwheel_zoom", name=f"plot:{g.key}")
             fig.xaxis.axis_label = "run time, s"
+            fig.min_border_left = 80                  # the y axis' room fixed: its labels change as
+                                                      # the data does, and a new width is a new layout
             for i, c in enumerate(members):
                 cds = ColumnDataSource({"t": [], "y": []}, name=f"trace:{c}")
                 r = fig.line("t", "y", source=cds, color=Category10_10[i % 10], line_width=1.2,
@@ -130,28 +143,25 @@ class Page:
             fig.add_layout(Legend(items=[], location="top_left", click_policy="hide", label_text_font_size="8pt",
                                   background_fill_alpha=0.6))
             self.figures.append(fig)
-        note = None if self.columns else Div(text="<i>traces: waiting for the run's channels from its tap</i>")
-        self.controls.children = [column(row(controls, sizing_mode="stretch_width"),
-                                         *([self.span] if not src.live else []), sizing_mode="stretch_width")]
-        self.traces.children = [*self.figures, *([note] if note else [])]
+        traces = column(self.figures, sizing_mode="stretch_width")
+        self.root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
+                            row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
+                            row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
+        self.doc.add_root(self.root)
         self.on_channels(load=False)
         if not src.live:
             self.load_span()
         self.update_slow()
 
-    def _built(self) -> list:
-        """The named models of the last :meth:`build`."""
-        if self.key is None:
-            return []
-        out = [self.channels, self.window, *self.figures, *[cds for cds, *_ in self.lines.values()]]
-        return out + ([self.pause] if self.source.live else [self.span])
-
     def _tf_block(self) -> list:
         self.tf_note = Div(text="", name="tf_note", width=SIDE_PX)
         self.tf_cds = ColumnDataSource({"f": [], "db": [], "coherence": []}, name="tf")
         self.tf_pred = ColumnDataSource({"f": [], "db": []}, name="tf_predicted")
+        # Ranges of their own until the first estimate: a DataRange1d without data has BokehJS
+        # try again at every frame (a busy page for nothing).
         mag = figure(x_axis_type="log", height=230, width=SIDE_PX, title="transmissibility: payload / base",
-                     y_axis_label="|T| dB", tools="pan,wheel_zoom,box_zoom,reset,save", name="plot:tf")
+                     x_range=Range1d(0.3, 30.0), y_range=Range1d(-40.0, 20.0), y_axis_label="|T| dB",
+                     tools="pan,wheel_zoom,box_zoom,reset,save", name="plot:tf")
         mag.line("f", "db", source=self.tf_cds, color="#1f77b4", line_width=1.5, legend_label="measured (H1)")
         mag.line("f", "db", source=self.tf_pred, color="#d62728", line_dash="dashed", line_width=1.2,
                  legend_label="predicted (cascade.json)")
@@ -163,6 +173,7 @@ class Page:
         coh.line("f", "coherence", source=self.tf_cds, color="#2ca02c", line_width=1.2)
         coh.xaxis.axis_label = "frequency, Hz"
         self.tf_figures = (mag, coh)
+        self.tf_mag = mag
         return [self.tf_note, mag, coh]
 
     def _events_block(self) -> list:
@@ -217,7 +228,7 @@ class Page:
         return [(c, *self.lines[c]) for c in self.channels.value if c in self.lines]
 
     def update_traces(self) -> None:
-        if not self.source.live or self.pause.active or self.key != self.source.layout_key():
+        if not self.source.live or not self.columns or self.pause.active or self.key != self.source.layout_key():
             return
         bins, cursor, fresh, keep = self.source.traces(self._window_index(), self.cursor)
         if bins is None or (not fresh and not len(bins)):
@@ -241,12 +252,27 @@ class Page:
             cds.data = {"t": t, "y": y}
 
     def update_slow(self) -> None:
-        if self.key != self.source.layout_key():
-            self.build()
-            return
+        key = self.source.layout_key()
+        if key != self.key:
+            if key[1] == self.key[1]:            # a new run on the same channels: the same page, emptied
+                self.reset(key)
+            else:
+                self.build()
+                return
         self._update_strip()
+        if not self.columns:
+            return
         self._update_events()
         self._update_tf()
+
+    def reset(self, key: tuple) -> None:
+        """A new run: every plot and list emptied, then filled from the new run's data."""
+        self.key = key
+        self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
+        for cds, *_ in self.lines.values():
+            cds.data = {"t": [], "y": []}
+        for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
+            cds.data = {k: [] for k in cds.data}
 
     def _update_strip(self) -> None:
         s = self.source.strip()
@@ -284,5 +310,13 @@ class Page:
         if curve is None:
             return
         self.tf_cds.data = {"f": curve["frequency_hz"], "db": curve["magnitude_db"], "coherence": curve["coherence"]}
+        db = [curve["magnitude_db"]]
         if curve["predicted_hz"] is not None:
             self.tf_pred.data = {"f": curve["predicted_hz"], "db": curve["predicted_db"]}
+            db.append(curve["predicted_db"])
+        f, db = curve["frequency_hz"], np.concatenate(db)
+        db = db[np.isfinite(db)]
+        if len(f) and len(db) and self.tf_version_ranged is None:     # once: the user may zoom after
+            self.tf_version_ranged = version
+            self.tf_mag.x_range.update(start=float(f[0]), end=float(f[-1]))
+            self.tf_mag.y_range.update(start=float(db.min()) - 3.0, end=float(db.max()) + 3.0)
