@@ -267,6 +267,7 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         until(page, "tf_note", "m.text.includes('H1 of payload_velocity_m_s')", 30)
         until(page, "tf", "m.data.f.length > 0")
         assert js(page, "tf_predicted", "m.data.f.length") > 100        # beside the predicted curve
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 22", 30)      # the picture: 16 s of estimate
         shot = Path(os.environ.get("RTCTL_PANEL_SCREENSHOT") or tmp_path / "panel.png")
         page.screenshot(path=str(shot), full_page=True)
         assert shot.stat().st_size > 50_000
