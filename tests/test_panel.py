@@ -426,3 +426,22 @@ def test_the_daemon_maps_nothing_of_the_panel():
             "or m.startswith('rtctl.panel'))\nprint(bad)\nraise SystemExit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_websocket_takes_loopback_origins_only(recorded, tmp_path):
+    """No other web site open in the browser reads the rig through the panel (any loopback
+    port is the panel's own or an SSH tunnel's)."""
+    import http.client
+
+    with Panel("--run", str(recorded), log=tmp_path / "panel.err") as panel:
+        port = int(panel.origin.rsplit(":", 1)[1])
+        said = {}
+        for origin in ("http://evil.example", "http://192.0.2.7:8765", "http://localhost:9999", panel.origin):
+            c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+            c.request("GET", "/ws", headers={"Upgrade": "websocket", "Connection": "Upgrade", "Origin": origin,
+                                             "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+                                             "Sec-WebSocket-Version": "13"})
+            said[origin] = c.getresponse().status
+            c.close()
+    assert said == {"http://evil.example": 403, "http://192.0.2.7:8765": 403, "http://localhost:9999": 101,
+                    panel.origin: 101}
