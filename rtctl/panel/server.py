@@ -156,14 +156,14 @@ def panel_main(args) -> int:
                              f"(writes then need the token)")
         if args.run:
             from rtctl.errors import ConfigError
-            from rtctl.panel.sources import ReplaySource
+            from rtctl.panel.replay import ReplaySource
 
             try:
                 source = ReplaySource(args.run)
             except ConfigError as exc:
                 raise PanelError(str(exc)) from None
         else:
-            from rtctl.panel.sources import LiveSource
+            from rtctl.panel.live import LiveSource
 
             source = LiveSource(_live_socket(args.socket))
         server = PanelServer(source, address=args.bind, port=args.port, allow_remote=args.allow_remote)

@@ -1,7 +1,4 @@
-"""Where ``rtctl panel``'s page gets what it shows: a running daemon, or a recorded run.
-
-Both sources answer the page the same questions (its traces, its state strip, its events,
-its transmissibility); the page is one, whichever it reads.
+"""``rtctl panel``'s source on a running daemon (a recorded run: :mod:`rtctl.panel.replay`).
 
 :class:`LiveSource` runs three threads in the panel's process, whatever the number of open
 pages:
@@ -23,9 +20,6 @@ the run nothing. Not real-time: the panel's process.
 
 from __future__ import annotations
 
-import collections
-import json
-import math
 import sys
 import threading
 import time
@@ -34,19 +28,17 @@ from typing import Callable
 
 import numpy as np
 
-from rtctl.errors import ConfigError
 from rtctl.panel import strip, tf
-from rtctl.panel.traces import POINTS, Levels, base_bin, minmax_bins
+from rtctl.panel.store import EventTail, Store, read_summary
+from rtctl.panel.traces import Levels, base_bin
 from rtctl.runtime.status import StatusError, query
 from rtctl.runtime.tap import Subscription, TapError
 
-__all__ = ["EventTail", "LiveSource", "ReplaySource", "read_events"]
+__all__ = ["LiveSource"]
 
 POLL_S = 0.25                    # the status, 4 times a second
 GONE_AFTER = 2                   # unanswered requests in a row: the daemon is gone
 RETRY_S = 2.0                    # a tap that refused or is not there, tried again
-EVENTS_KEPT = 500                # events a page lists
-TAIL_BYTES = 256 * 1024          # of a long events.jsonl, the panel starts from its last part
 TF_MIN_S = 2.0                   # the transmissibility at most every 2 s, and at most 5 % of a core
 
 
@@ -56,101 +48,7 @@ def _say(line: str) -> None:
     print(f"rtctl panel: {line}", file=sys.stderr, flush=True)
 
 
-def _parse(lines) -> list[dict]:
-    out = []
-    for line in lines:
-        try:
-            ev = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(ev, dict):
-            out.append(ev)
-    return out
-
-
-class EventTail:
-    """The lines of an events.jsonl as they are written (its last :data:`TAIL_BYTES` first)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.offset, self.partial, self.started = Path(path), None, b"", False
-
-    def poll(self) -> list[dict]:
-        try:
-            with open(self.path, "rb") as f:
-                size = f.seek(0, 2)
-                if self.offset is None or size < self.offset:
-                    self.offset = max(0, size - TAIL_BYTES)
-                    self.partial = b""
-                    skip = self.offset > 0
-                else:
-                    skip = False
-                f.seek(self.offset)
-                data = f.read()
-        except OSError:
-            return []
-        self.offset += len(data)
-        data = self.partial + data
-        lines = data.split(b"\n")
-        self.partial = lines.pop()
-        if skip and lines:
-            lines = lines[1:]                 # the first is cut
-        return _parse(lines)
-
-
-def read_events(path: Path) -> list[dict]:
-    """Every line of a finished run's events.jsonl."""
-    try:
-        return _parse(Path(path).read_bytes().split(b"\n"))
-    except OSError:
-        return []
-
-
-def _summary(run: Path | None) -> dict | None:
-    try:
-        s = json.loads((Path(run) / "summary.json").read_text()) if run else None
-    except (OSError, ValueError):
-        return None
-    return s if isinstance(s, dict) else None
-
-
-class _Common:
-    """What both sources keep for the page: the events and the transmissibility."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self._events: collections.deque = collections.deque(maxlen=EVENTS_KEPT)
-        self._events_total = 0
-        self.tf_curve: tf.Curve | None = None
-        self.tf_text = "transmissibility: waiting for the run's channels"
-        self.tf_version = 0
-
-    def _add_events(self, events: list[dict]) -> None:
-        rows = [r for r in map(strip.event_row, events) if r is not None]
-        with self.lock:
-            self._events.extend(rows)
-            self._events_total += len(rows)
-
-    def events_since(self, cursor: int | None) -> tuple[list[dict], int, bool]:
-        """The event rows after ``cursor``, the new cursor, and whether they are all it keeps."""
-        with self.lock:
-            total, kept = self._events_total, list(self._events)
-        if cursor is None or total - cursor > len(kept) or cursor > total:
-            return kept, total, True
-        return kept[len(kept) - (total - cursor):], total, False
-
-    def _set_tf(self, curve: tf.Curve | None, text: str) -> None:
-        with self.lock:
-            if curve is not None or self.tf_curve is None:
-                self.tf_curve = curve
-            self.tf_text = text if curve is not None or self.tf_curve is None else self.tf_text
-            self.tf_version += 1
-
-    def transmissibility(self) -> tuple[int, tf.Curve | None, str]:
-        with self.lock:
-            return self.tf_version, self.tf_curve, self.tf_text
-
-
-class LiveSource(_Common):
+class LiveSource(Store):
     """A running daemon, from its status socket ``socket`` (see the module docstring).
     ``start()`` starts the threads, ``close()`` ends the subscriptions."""
 
@@ -241,7 +139,7 @@ class LiveSource(_Common):
                 if tail is not None:
                     self._add_events(tail.poll())
                 if run is not None:
-                    s = _summary(run)
+                    s = read_summary(run)
                     with self.lock:
                         self.summary = s
                 self._sleep(self.poll_s if self.status is not None else self.retry_s / 4)
@@ -389,73 +287,3 @@ class LiveSource(_Common):
         self._set_tf(curve, text)
         spent = time.monotonic() - t0
         return time.monotonic() + max(TF_MIN_S, 20.0 * spent)
-
-
-class ReplaySource(_Common):
-    """A recorded run folder (``rtctl panel --run``): its rows (``read_run_data``: every
-    channel, rotated files read as one), events.jsonl and summary.json. The transmissibility
-    is estimated in a thread (``rtctl transmissibility``'s). Raises ConfigError when ``run``
-    is not a run folder with data."""
-
-    live = False
-
-    def __init__(self, run: str | Path) -> None:
-        super().__init__()
-        from rtctl.runtime.record import data_files, read_run_data
-
-        self.run = Path(run)
-        if not self.run.is_dir():
-            raise ConfigError(self.run, "", "no such run folder" if not self.run.exists() else "not a folder")
-        if not data_files(self.run):
-            raise ConfigError(self.run, "", "not a run folder: no data.tdms (nor data-NNNN.tdms) in it")
-        try:
-            self.data = read_run_data(self.run)
-        except Exception as exc:                  # npTDMS on a file that is not TDMS
-            raise ConfigError(self.run, "", f"cannot read its data ({exc.__class__.__name__}: {exc})") from None
-        if "t_s" not in self.data or len(self.data["t_s"]) < 2:
-            raise ConfigError(self.run, "", "the run recorded fewer than 2 rows: nothing to show")
-        self.columns = list(self.data)
-        self.t_s = self.data["t_s"]
-        self.summary = _summary(self.run)
-        self._add_events(read_events(self.run / "events.jsonl"))
-        self.generation = 0
-        chans = tf.channels_for(self.columns)
-        if chans is None:
-            self.tf_text = "transmissibility: not an isolation run (no base and payload sensors recorded)"
-            self._thread = None
-        else:
-            self.tf_text = "transmissibility: estimating the run's (rtctl transmissibility's estimate)"
-            self._thread = threading.Thread(target=lambda: self._set_tf(*tf.recorded(self.run)),
-                                            name="rtctl-panel-tf", daemon=True)
-
-    @property
-    def title(self) -> str:
-        return f"replay of {self.run}"
-
-    def start(self) -> "ReplaySource":
-        if self._thread is not None:
-            self._thread.start()
-        return self
-
-    def close(self) -> None:
-        pass
-
-    def layout_key(self) -> tuple:
-        return 0, tuple(self.columns)
-
-    def strip(self) -> dict:
-        return strip.of_summary(self.summary, str(self.run))
-
-    @property
-    def span_s(self) -> tuple[float, float]:
-        return float(self.t_s[0]), float(self.t_s[-1])
-
-    def span(self, t0: float, t1: float, channels) -> tuple[np.ndarray, dict]:
-        """The rows from ``t0`` to ``t1`` s of ``t_s`` and ``channels`` in min/max bins, about
-        :data:`POINTS` points across (every row for a span that short), and the column of each."""
-        i0, i1 = np.searchsorted(self.t_s, [t0, t1], side="left")
-        i1 = max(i1 + 1, i0 + 1)
-        names = ["t_s", *[c for c in channels if c != "t_s"]]
-        rows = np.column_stack([np.asarray(self.data[c][i0:i1], dtype=float) for c in names])
-        k = max(1, math.ceil(len(rows) / (POINTS // 2)))
-        return minmax_bins(rows, k), {c: i for i, c in enumerate(names)}
