@@ -188,6 +188,7 @@ class Run:
     to open). ``start()`` starts it; ``finished()`` waits for its end (starting it if need be)."""
 
     def __init__(self, d: Path, experiment: str, name: str) -> None:
+        d.mkdir(parents=True, exist_ok=True)
         self.out, self.proc, self.summary = d / "run", None, None
         self.exp = d / "exp.yaml"
         self.exp.write_text(experiment)
@@ -445,3 +446,32 @@ def test_the_websocket_takes_loopback_origins_only(recorded, tmp_path):
             c.close()
     assert said == {"http://evil.example": 403, "http://192.0.2.7:8765": 403, "http://localhost:9999": 101,
                     panel.origin: 101}
+
+
+@pytest.mark.slow
+@needs_chromium
+def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
+    """The service restarted: after the first run's end, a second daemon on the same socket is
+    a new run (its events, its traces from its own start), on the page that stayed open."""
+    first = Run(tmp_path / "a", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
+    second = Run(tmp_path / "b", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
+    second.runtime.rmdir()
+    second.runtime, second.socket, second.tap = first.runtime, first.socket, first.tap
+    try:
+        with Panel("--socket", str(first.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            first.start()
+            until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 2.5", 30)
+            first.finished()
+            until(page, "state", "m.text == 'ended'", 20)
+            second.start()
+            until(page, "state", "m.text == 'running'", 30)
+            until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; return s && s[2] < 2.5 }})()", 20)
+            assert js(page, "strip", f"m.text.includes({json.dumps(str(second.socket))})") is not None
+            until(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(second.out))}))", 20)
+            assert not js(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(first.out))}))")
+            second.finished()
+            page.close()
+    finally:
+        first.stop()
+        second.stop()
