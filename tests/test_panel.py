@@ -1,0 +1,477 @@
+"""rtctl panel (#19 item 2): the page in a real browser (Debian's chromium, driven by
+Playwright) over a real-time sim run and over its recorded folder.
+
+The page is read through BokehJS in the browser (``Bokeh.documents[0].get_model_by_name``):
+what the plots hold is what the user sees. ``RTCTL_PANEL_SCREENSHOT=docs/panel.png pytest
+tests/test_panel.py -k isolation`` saves README's picture (the test always takes one)."""
+
+import json
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import start_run, wait_for
+from rtctl.runtime.record import read_run_data
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                    reason="Debian's chromium drives these tests: apt-get install chromium")
+
+# An isolation run: random base acceleration from 0.5 s, the estimate's window 6 .. 30 s (long
+# enough for the page's checks on a loaded 2-core machine, where a browser answers slowly).
+ISOLATION = """kind: experiment
+name: panel-isolation
+rig: {sim}
+isolation:
+  skyhook_damping_ratio: 0.3
+  highpass_hz: 0.05
+  geophone_extend_to_hz: 0.2
+  force_feedforward: true
+excitation:
+  kind: random
+  rms_m_s2: 0.2
+  band_hz: [0.5, 20.0]
+  duration_s: 30
+  seed: 1
+  start_s: 0.5
+  ramp_s: 0.5
+"""
+STEPS = ("kind: experiment\nrig: {sim}\nname: panel-steps\nduration_s: {d}\nsetpoints:\n  all:\n"
+         "    - hold: {{duration_s: 1}}\n    - step: {{to: 4.5 kgf/cm2 gauge, duration_s: {s}}}\n")
+
+
+# --------------------------------------------------------------------------- helpers
+class Panel:
+    """``rtctl panel ARGS --port 0`` as a process; ``url`` from its first lines, its stderr
+    kept. Stopped (SIGTERM, then kill) on exit: no process left behind."""
+
+    def __init__(self, *args: str, log: Path) -> None:
+        self.log = log
+        self.proc = subprocess.Popen([sys.executable, "-m", "rtctl", "panel", *args, "--port", "0"],
+                                     stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        self.url, deadline = None, time.monotonic() + 30
+        while self.url is None and time.monotonic() < deadline:
+            try:
+                m = re.search(r"http://127\.0\.0\.1:\d+/\?token=[\w-]+", lines.get(timeout=0.5))
+            except queue.Empty:
+                assert self.proc.poll() is None, f"rtctl panel exited: {self.stderr()}"
+                continue
+            self.url = m.group(0) if m else None
+        assert self.url, f"rtctl panel printed no URL: {self.stderr()}"
+        self.origin = self.url.split("/?")[0]
+
+    def stderr(self) -> str:
+        return self.log.read_text() if self.log.exists() else ""
+
+    def __enter__(self) -> "Panel":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def js(page, name: str, expr: str):
+    """``expr`` of the page's Bokeh model named ``name`` (as ``m``), or None without it."""
+    return page.evaluate(f"() => {{ const d = window.Bokeh && Bokeh.documents[0]; "
+                         f"const m = d && d.get_model_by_name({json.dumps(name)}); return m ? ({expr}) : null }}")
+
+
+def until(page, name: str, expr: str, timeout: float = 30.0):
+    """Wait until ``expr`` of model ``name`` is truthy; its value."""
+    got = None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = js(page, name, expr)
+        if got:
+            return got
+        time.sleep(0.1)
+    raise AssertionError(f"{name}: {expr} never true within {timeout:g} s (last {got!r})")
+
+
+SPAN = "(() => { const t = Array.from(m.data.t).filter(Number.isFinite); return t.length ? " \
+       "[t.length, Math.min(...t), Math.max(...t)] : null })()"
+
+
+def opened(browser, url: str):
+    """A page on ``url``, with what it requested and any error it raised."""
+    page = browser.new_page(viewport={"width": 1500, "height": 1050})
+    page.requests, page.errors = [], []
+    page.on("request", lambda r: page.requests.append(r.url))
+    page.on("websocket", lambda w: page.requests.append(w.url))
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(url)
+    page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0 && "
+                           "Bokeh.documents[0].get_model_by_name('state') !== null", timeout=30000)
+    return page
+
+
+def loads_only_from(page, origin: str) -> None:
+    host = origin.split("//")[1]
+    foreign = [u for u in page.requests if u.split("//")[1].split("/")[0] != host]
+    assert page.requests and not foreign, foreign
+    html = urllib.request.urlopen(origin + "/", timeout=10).read().decode()
+    hosts = {u.split("//")[1].split("/")[0] for u in re.findall(r"https?://[^\s\"'<>)]+", html)}
+    assert hosts <= {host}, hosts                           # no CDN: BokehJS comes from the panel
+
+
+# --------------------------------------------------------------------------- the levels
+def test_every_window_keeps_a_one_tick_spike_and_a_gap_breaks_the_line():
+    """The tap's min/max bins merged into each window's: what the tap would send for bins of
+    that size (a one-tick spike at every window), and a gap in the sequence numbers a NaN bin."""
+    from rtctl.panel.traces import WINDOWS_S, Levels, minmax_bins, points
+    from rtctl.runtime.tap import _minmax_frame
+
+    cols = ["t_s", "tick", "p"]
+    lv = Levels(cols, 1e-3, 2, block_rows=100)
+    ticks = np.arange(60_000, dtype=float)
+    rows = np.column_stack([ticks * 1e-3, ticks, np.sin(ticks / 500.0)])
+    rows[33_333, 2] = 50.0                                      # one tick's spike
+    for seq in range(600):                                      # 60 s of 0.1 s blocks, as the tap bins them
+        block = rows[100 * seq: 100 * (seq + 1)]
+        lv.push(seq, np.frombuffer(_minmax_frame(seq, block, 2)[24:], "<f8").reshape(-1, 2, 3))
+    for w, level in zip(WINDOWS_S, lv.levels):
+        bins, _, fresh = lv.since(WINDOWS_S.index(w), None)
+        k = 2 * level.k
+        assert fresh and 1500 <= 2 * w / (k * 1e-3) <= 2600, w    # about 2000 points across the window
+        want = minmax_bins(rows[len(rows) - len(bins) * k - (len(rows) % k):len(rows) - len(rows) % k], k)
+        assert np.array_equal(bins, want), w                    # exactly the tap's bins of that size
+        if bins[0, 0, 0] <= 33.333:
+            assert points(bins, 0, 2)[1].max() == 50.0, w       # the spike, whatever the window
+        assert len(bins) * k * 1e-3 >= min(w, 59.9)             # the window's time, at least
+    _, cursor, _ = lv.since(2, None)
+    lv.push(605, np.frombuffer(_minmax_frame(605, rows[:100], 2)[24:], "<f8").reshape(-1, 2, 3))
+    new, _, fresh = lv.since(2, cursor)
+    assert not fresh and np.isnan(new[0]).all()                 # blocks 600..604 missed: the line breaks
+
+
+# --------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium drives these tests: apt-get install chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+class Run:
+    """A real-time run of ``experiment`` (its name ``name``) whose sockets go to a runtime
+    folder of its own (``RTCTL_RUNTIME_DIR``): their paths are known before it starts, so
+    that the panel and its page can be ready first (on a loaded machine, a page takes seconds
+    to open). ``start()`` starts it; ``finished()`` waits for its end (starting it if need be)."""
+
+    def __init__(self, d: Path, experiment: str, name: str) -> None:
+        d.mkdir(parents=True, exist_ok=True)
+        self.out, self.proc, self.summary = d / "run", None, None
+        self.exp = d / "exp.yaml"
+        self.exp.write_text(experiment)
+        self.runtime = d / "rt"
+        self.runtime.mkdir()
+        self.socket, self.tap = self.runtime / f"{name}.sock", self.runtime / f"{name}.tap"
+
+    def start(self) -> "Run":
+        self.proc = start_run(self.out, "--sim", "--experiment", str(self.exp),
+                              env={"RTCTL_RUNTIME_DIR": str(self.runtime)})
+        return self
+
+    def finished(self) -> dict:
+        """Wait for the run's end; its summary.json (the run must have completed cleanly)."""
+        if self.proc is None:
+            self.start()
+        if self.summary is None:
+            _, err = self.proc.communicate(timeout=90)
+            assert self.proc.returncode == 0, err[-2000:]
+            self.summary = json.loads((self.out / "summary.json").read_text())
+        assert self.summary["end_reason"] == "completed" and not self.summary["faults"], self.summary["faults"]
+        assert self.summary["rows_dropped"] == 0
+        return self.summary
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def isolation_run(tmp_path_factory):
+    """The real-time isolation run (30.5 s) that the live page watches and the replay replays."""
+    run = Run(tmp_path_factory.mktemp("iso"), ISOLATION.format(sim=SIM), "panel-isolation")
+    try:
+        yield run
+    finally:
+        run.stop()
+
+
+# --------------------------------------------------------------------------- live
+@needs_chromium
+def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_path):
+    """The traces move, pause holds them, the events come, the transmissibility builds up
+    (rtctl transmissibility's estimate, to the last digit at the end), and the end is said
+    with the last data kept; everything the page loads comes from the panel."""
+    from rtctl.analysis.transmissibility import estimate, transmissibility_json
+
+    out = isolation_run.out
+    with Panel("--socket", str(isolation_run.socket), log=tmp_path / "panel.err") as panel:
+        page = opened(browser, panel.url)
+        until(page, "state", "m.text == 'waiting'")                    # no daemon yet: the page waits
+        assert "waiting for one" in js(page, "strip", "m.text")
+        isolation_run.start()
+        until(page, "state", "m.text == 'running'")
+        # pause holds the traces, resume brings them up to date
+        until(page, "trace:upper.pressure_pa", SPAN, 20)
+        # (force: on a loaded 2-core machine the streaming plots keep the page's animation frames
+        # busy, and Playwright's wait for two still frames before a click can outlast the run)
+        page.get_by_role("button", name="pause").click(force=True)
+        until(page, "pause", "m.label == 'paused: resume'")            # the server's word: no stream after it
+        held_t = js(page, "trace:upper.pressure_pa", SPAN)[2]
+        time.sleep(1.0)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] == held_t
+        page.get_by_role("button", name="paused: resume").click(force=True)
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {held_t}", 10)
+        # the traces move: at least 2 s of the run in the plot, and more a moment later
+        n, t0, t1 = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+                                                           f"return s && s[2] - s[1] >= 2 ? s : null }})()", 20)
+        assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)
+        assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
+        # the events as they come
+        until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
+        assert js(page, "events", "m.data.event.includes('tap_socket')")
+        # the transmissibility builds up (its window opens at 6 s, 4 s of it make the first estimate)
+        until(page, "tf_note", "m.text.includes('H1 of payload_velocity_m_s')", 30)
+        until(page, "tf", "m.data.f.length > 0")
+        assert js(page, "tf_predicted", "m.data.f.length") > 100        # beside the predicted curve
+        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 22", 30)      # the picture: 16 s of estimate
+        shot = Path(os.environ.get("RTCTL_PANEL_SCREENSHOT") or tmp_path / "panel.png")
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.stat().st_size > 50_000
+        # the end: said on the strip, with the summary's word; the traces keep the last data
+        until(page, "state", "m.text == 'ended'", 40)
+        until(page, "strip", "m.text.includes('completed')", 20)
+        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > 30.0
+        summary = isolation_run.finished()
+        want = transmissibility_json([estimate(out)])["runs"][0]
+        got = until(page, "tf", f"m.data.db.length == {len(want['magnitude_db'])} ? Array.from(m.data.db) : null",
+                    20)
+        np.testing.assert_allclose(got, want["magnitude_db"], atol=1e-6)   # the command's estimate
+        assert summary["isolation"]["peak"]["magnitude_db"] == pytest.approx(max(got), abs=1e-6)
+        loads_only_from(page, panel.origin)
+        assert not page.errors, page.errors
+        page.close()
+    assert panel.proc.returncode == 0
+    err = panel.stderr()
+    assert "traces: subscribed" in err and "transmissibility: subscribed" in err and "Traceback" not in err, err
+
+
+@needs_chromium
+def test_the_page_replays_a_recorded_run(isolation_run, browser, tmp_path):
+    """--run DIR: the whole run at first, a window picked shows its span at a finer grain,
+    the summary on the strip, every event, the run's transmissibility; no daemon."""
+    isolation_run.finished()
+    out = isolation_run.out
+    with Panel("--run", str(out), log=tmp_path / "panel.err") as panel:
+        page = opened(browser, panel.url)
+        assert until(page, "state", "m.text") == "vented"
+        until(page, "strip", "m.text.includes('completed')")
+        n, t0, t1 = until(page, "trace:upper.pressure_pa", SPAN)
+        assert t0 < 0.05 and t1 > 30.4 and 1500 < n <= 2100             # the whole run, about 2000 points
+        assert js(page, "events", "m.data.event[0]") == "stop"           # newest first
+        until(page, "tf", "m.data.f.length > 0", 20)
+        page.locator("select:not([multiple])").select_option("5 s", force=True)
+        n5, a, b = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+                                                          f"return s && s[2] - s[1] < 5.1 ? s : null }})()", 10)
+        assert b - a > 4.9 and n5 > 1500                                 # 5 s at 2.5 ms a point
+        assert js(page, "span", "m.value[1] - m.value[0]") == pytest.approx(5.0)
+        loads_only_from(page, panel.origin)
+        assert not page.errors, page.errors
+        page.close()
+    assert panel.proc.returncode == 0
+
+
+@needs_chromium
+def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_run_nothing(browser, tmp_path):
+    """Every place of the tap taken: the page says so in one line and the strip goes on; the
+    places free again, the traces come. Then the panel is killed -9, its page open: the run
+    completes, every row recorded, no fault."""
+    from rtctl.runtime.tap import MAX_SUBSCRIBERS, Subscription, TapError
+
+    run = Run(tmp_path, STEPS.format(sim=SIM, d=12, s=11), "panel-steps")
+    out = run.out
+    try:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            proc = run.start().proc
+            assert wait_for(lambda: run.tap.exists(), 20)
+            held = []                             # every place the panel has not taken already
+            for _ in range(MAX_SUBSCRIBERS):      # (the tap answers 0.4 s before the status socket)
+                try:
+                    held.append(Subscription(run.tap, bin_ticks=100_000))
+                except TapError:
+                    break
+            until(page, "strip", "m.text.includes('the tap serves 8 subscribers, all taken')", 10)
+            until(page, "state", "m.text == 'running'")                  # the status goes on
+            assert js(page, "strip", "m.text.includes('overruns')")
+            for s in held:
+                s.close()
+            until(page, "trace:upper.pressure_pa", SPAN, 10)             # subscribed again within 2 s
+            until(page, "strip", "!m.text.includes('all taken')")
+            assert proc.poll() is None, "the run ended before the panel was killed"
+            panel.proc.send_signal(signal.SIGKILL)                        # mid-run, its page open
+            panel.proc.wait()
+            page.close()
+        run.finished()                                                  # completed, no fault, no row lost
+    finally:
+        run.stop()
+    assert len(read_run_data(out)["tick"]) == run.summary["rows"]
+    assert "all taken" in panel.stderr() and "traces: subscribed" in panel.stderr()
+
+
+# --------------------------------------------------------------------------- the command line
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """A short run on simulated time: a folder to replay."""
+    d = tmp_path_factory.mktemp("fast")
+    exp = d / "steps.yaml"
+    exp.write_text(STEPS.format(sim=SIM, d=2, s=1))
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "run", "--sim", "--fast", "--experiment", str(exp),
+                           "--out", str(d / "run")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return d / "run"
+
+
+def panel_says(*args: str, env: dict | None = None) -> str:
+    """rtctl panel's one line of refusal (asserting exit status 2 and no traceback)."""
+    proc = subprocess.run([sys.executable, "-m", "rtctl", "panel", *args], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, **(env or {})})
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_a_bind_beyond_loopback_needs_allow_remote():
+    assert panel_says("--bind", "0.0.0.0") == ("rtctl panel: --bind 0.0.0.0 serves the panel beyond this machine: "
+                                               "give --allow-remote (writes then need the token)")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--socket", "/tmp/x.sock", "--run", "/tmp"], "not both"),
+    (["--run", "/nonexistent/run"], "/nonexistent/run: no such run folder"),
+    (["--socket", "/nonexistent/dir/x.sock"], "no folder /nonexistent/dir"),
+    (["--port", "70000", "--run", "/tmp"], "--port 70000: give 0..65535"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, says):
+    assert says in panel_says(*args)
+
+
+def test_a_run_folder_that_is_not_one_and_a_file_for_a_socket(tmp_path):
+    assert "not a run folder: no data.tdms" in panel_says("--run", str(tmp_path))
+    (tmp_path / "plain").write_text("")
+    assert "is not a socket" in panel_says("--socket", str(tmp_path / "plain"))
+
+
+def test_no_daemon_to_be_found_without_socket(tmp_path):
+    line = panel_says(env={"RTCTL_RUNTIME_DIR": str(tmp_path)})
+    assert "no status socket in" in line and "give --socket PATH" in line
+
+
+def test_a_port_in_use_is_one_line(recorded):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        line = panel_says("--run", str(recorded), "--port", str(port))
+    assert line == (f"rtctl panel: port {port} on 127.0.0.1 is in use (another rtctl panel?): give another --port, "
+                    f"or --port 0 for a free one")
+
+
+def test_without_bokeh_the_panel_says_how_to_install_it():
+    code = ("import sys; sys.modules['bokeh'] = None\nfrom rtctl.cli import main\n"
+            "raise SystemExit(main(['panel', '--run', '/tmp']))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "rtctl: rtctl panel needs bokeh: pip install 'rtctl[panel]'"
+
+
+def test_the_daemon_maps_nothing_of_the_panel():
+    code = ("import sys, rtctl.run, rtctl.runtime.loop, rtctl.runtime.record, rtctl.runtime.tap, "
+            "rtctl.runtime.status, rtctl.analysis.live, rtctl.cli\nrtctl.cli.build_parser()\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('bokeh', 'tornado') "
+            "or m.startswith('rtctl.panel'))\nprint(bad)\nraise SystemExit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_websocket_takes_loopback_origins_only(recorded, tmp_path):
+    """No other web site open in the browser reads the rig through the panel (any loopback
+    port is the panel's own or an SSH tunnel's)."""
+    import http.client
+
+    with Panel("--run", str(recorded), log=tmp_path / "panel.err") as panel:
+        port = int(panel.origin.rsplit(":", 1)[1])
+        said = {}
+        for origin in ("http://evil.example", "http://192.0.2.7:8765", "http://localhost:9999", panel.origin):
+            c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+            c.request("GET", "/ws", headers={"Upgrade": "websocket", "Connection": "Upgrade", "Origin": origin,
+                                             "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+                                             "Sec-WebSocket-Version": "13"})
+            said[origin] = c.getresponse().status
+            c.close()
+    assert said == {"http://evil.example": 403, "http://192.0.2.7:8765": 403, "http://localhost:9999": 101,
+                    panel.origin: 101}
+
+
+@pytest.mark.slow
+@needs_chromium
+def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
+    """The service restarted: after the first run's end, a second daemon on the same socket is
+    a new run (its events, its traces from its own start), on the page that stayed open."""
+    first = Run(tmp_path / "a", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
+    second = Run(tmp_path / "b", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
+    second.runtime.rmdir()
+    second.runtime, second.socket, second.tap = first.runtime, first.socket, first.tap
+    try:
+        with Panel("--socket", str(first.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            first.start()
+            until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 2.5", 30)
+            first.finished()
+            until(page, "state", "m.text == 'ended'", 20)
+            second.start()
+            until(page, "state", "m.text == 'running'", 30)
+            until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; return s && s[2] < 2.5 }})()", 20)
+            assert js(page, "strip", f"m.text.includes({json.dumps(str(second.socket))})") is not None
+            until(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(second.out))}))", 20)
+            assert not js(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(first.out))}))")
+            second.finished()
+            page.close()
+    finally:
+        first.stop()
+        second.stop()
