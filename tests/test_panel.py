@@ -187,9 +187,9 @@ class Run:
     that the panel and its page can be ready first (on a loaded machine, a page takes seconds
     to open). ``start()`` starts it; ``finished()`` waits for its end (starting it if need be)."""
 
-    def __init__(self, d: Path, experiment: str, name: str) -> None:
+    def __init__(self, d: Path, experiment: str, name: str, fast: bool = False) -> None:
         d.mkdir(parents=True, exist_ok=True)
-        self.out, self.proc, self.summary = d / "run", None, None
+        self.out, self.proc, self.summary, self.fast = d / "run", None, None, fast
         self.exp = d / "exp.yaml"
         self.exp.write_text(experiment)
         self.runtime = d / "rt"
@@ -197,7 +197,7 @@ class Run:
         self.socket, self.tap = self.runtime / f"{name}.sock", self.runtime / f"{name}.tap"
 
     def start(self) -> "Run":
-        self.proc = start_run(self.out, "--sim", "--experiment", str(self.exp),
+        self.proc = start_run(self.out, "--sim", "--experiment", str(self.exp), *(["--fast"] if self.fast else []),
                               env={"RTCTL_RUNTIME_DIR": str(self.runtime)})
         return self
 
@@ -229,7 +229,18 @@ def isolation_run(tmp_path_factory):
         run.stop()
 
 
+@pytest.fixture(scope="module")
+def isolation_recorded(tmp_path_factory):
+    """The same isolation run on simulated time (a few seconds): a recorded run to replay."""
+    run = Run(tmp_path_factory.mktemp("iso-fast"), ISOLATION.format(sim=SIM), "panel-isolation-fast", fast=True)
+    try:
+        yield run
+    finally:
+        run.stop()
+
+
 # --------------------------------------------------------------------------- live
+@pytest.mark.slow                  # 30 s of real time and a browser: the slow set (.ci/run runs it)
 @needs_chromium
 def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_path):
     """The traces move, pause holds them, the events come, the transmissibility builds up
@@ -291,11 +302,11 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
 
 
 @needs_chromium
-def test_the_page_replays_a_recorded_run(isolation_run, browser, tmp_path):
+def test_the_page_replays_a_recorded_run(isolation_recorded, browser, tmp_path):
     """--run DIR: the whole run at first, a window picked shows its span at a finer grain,
     the summary on the strip, every event, the run's transmissibility; no daemon."""
-    isolation_run.finished()
-    out = isolation_run.out
+    isolation_recorded.finished()
+    out = isolation_recorded.out
     with Panel("--run", str(out), log=tmp_path / "panel.err") as panel:
         page = opened(browser, panel.url)
         assert until(page, "state", "m.text") == "vented"

@@ -232,6 +232,7 @@ def _exp(tmp: Path, name: str, seconds: int, ratio: float = 0.3) -> Path:
     return path
 
 
+@pytest.mark.slow                  # three isolation runs of 70-140 s on the fast sim: the slow set
 def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_path):
     """#19 acceptance: skyhook 0.3, then 0.5 set while the run goes: `rtctl transmissibility
     --by-change` gives both curves, each within 2 dB of the peak of its own separate run."""
