@@ -93,7 +93,9 @@ def test_a_subscriber_that_falls_behind_loses_the_oldest_blocks_and_sees_the_gap
             break
     sub.close()
     assert seqs == sorted(seqs) and seqs[-1] == 199
-    assert len(seqs) < 200 and any(b - a > 1 for a, b in zip(seqs, seqs[1:]))   # a gap, said by the numbers
+    first = sub.header["next_seq"]                                   # what it subscribed from
+    got = [first - 1] + seqs
+    assert len(seqs) < 200 and any(b - a > 1 for a, b in zip(got, got[1:]))   # a gap, said by the numbers
 
 
 def test_a_stuck_subscriber_is_dropped_and_the_others_go_on(tap):
