@@ -123,6 +123,7 @@ class Tuner:
         self.clock, self.record = clock, record
         self.tuning = rig.tuning
         self.active = bool(exp.isolation is not None and exp.isolation.active)
+        self.started_active = self.active
         self.mpc = exp.rig.mpc                   # the inner loop's settings in force
         self.velocity_compensation = bool(exp.velocity_compensation)
         self.records: list[dict] = []
@@ -307,9 +308,12 @@ class Tuner:
                 for other in _SKYHOOK:
                     node.pop(other.split(".", 1)[1], None)
             node[name] = value
-        if active and not isinstance(data.get("isolation"), dict):
-            raise ConfigError("rtctl set", "isolation.active", "the run started passive: give the gains with it "
-                                                               "(e.g. isolation.skyhook_damping_ratio=0.3)")
+        if active and not self.started_active:
+            # The safety block watches the payload sensor only when the run starts active
+            # (assemble.safety_for): switched on here, a stuck or out-of-range sensor would go unseen.
+            raise ConfigError("rtctl set", "isolation.active", "the run started passive, so its safety block does "
+                                                               "not watch the payload sensor: start it active "
+                                                               "(isolation: with its gains) to switch it off and on")
         spec = validate(data, Experiment, "rtctl set", None, {"p_atm": self.rig.gas.atmosphere})
         exp = resolve(spec, self.rig, "rtctl set", None)
         self._resolved = exp

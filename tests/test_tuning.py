@@ -320,3 +320,20 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
         assert moves[i - 1] <= max(before, after), (name, moves[i - 1], before, after)
         assert moves[i - 1] <= 1.05 * before, (name, moves[i - 1], before)
     assert [c["accepted"] for c in json.loads((out / "summary.json").read_text())["changes"]] == [False, True]
+
+
+def test_a_run_that_started_passive_is_not_switched_active(tmp_path):
+    """The safety block watches the payload sensor only in a run that starts active: switching
+    the outer loop on in a passive one would leave a stuck sensor unseen, so it is refused."""
+    exp = tmp_path / "passive.yaml"
+    exp.write_text((ROOT / "config/experiments/isolation_passive.yaml").read_text()
+                   .replace("rig: ../sim.yaml", f"rig: {SIM}"))
+    out = tmp_path / "run"
+    with reaped(start_run(out, "--sim", "--experiment", str(exp), "--duration", "300")) as proc:
+        assert wait_for(lambda: (out / "status.sock").exists())
+        sock = str(out / "status.sock")
+        on = rtctl("set", "--socket", sock, "isolation.active=true", "isolation.skyhook_damping_ratio=0.3")
+        assert on.returncode == 2 and "the run started passive, so its safety block does not watch" in on.stderr
+        assert json.loads(rtctl("get", "--socket", sock, "--json").stdout)["isolation.active"] is False
+        err = stop_after(proc, sock, 0.0)
+    ended(proc, out, err, "signal")
