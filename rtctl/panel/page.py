@@ -37,7 +37,7 @@ __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 
 silence(EMPTY_LAYOUT, True)      # the tuning and captures columns are empty until #19 items 3 and 4
 
-TRACE_MS = 100                   # the traces, ten times a second (the tap sends a block every 0.1 s)
+TRACE_MS = 200                   # the traces, five times a second: at ten a headless browser on 2 cores fell behind
 SLOW_MS = 250                    # the strip, the events, the transmissibility
 DEFAULT_WINDOW_S = 10
 WHOLE = "whole run"
