@@ -161,7 +161,7 @@ def test_sigterm_during_a_real_time_run_vents_and_exits_0(tmp_path):
     exp = experiment(tmp_path, "name: long\nduration_s: hold\nsetpoints:\n  all:\n    - hold: {duration_s: 1}\n")
     out = tmp_path / "run"
     proc = start_run(out, "--sim", "--experiment", str(exp))
-    stderr = signal_after(proc, out, 1.5)
+    stderr = signal_after(proc, out, 3.0)          # 1000 ticks and more by then, even on a host that stalls
     assert proc.returncode == 0, stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["end_reason"] == "signal" and s["final_state"] == "vented"
