@@ -121,7 +121,7 @@ def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detec
     s = json.loads((out / "summary.json").read_text())
     d = read_run_data(out / "data.tdms")
     rate = s["timing"]["rate_hz"]
-    ticks, late = s["timing"]["ticks"], s["timing"]["late_samples"]
+    ticks = s["timing"]["ticks"]
     state, tick = d["state"], d["tick"].astype(int)
     cmd = np.array([d["upper.command_v"], d["lower.command_v"]])
     fault = s["faults"][0] if s["faults"] else None

@@ -150,6 +150,11 @@ class Highpass:
         """Start at rest on input ``x`` (output 0)."""
         self.x, self.y = x, 0.0
 
+    def set_corner(self, corner_hz: float) -> None:
+        """A new corner, the state kept (``rtctl set isolation.highpass_hz``). Real-time safe."""
+        self.w = 2.0 * math.pi * corner_hz
+        self.a = 1.0 / (1.0 + self.w * self.dt)
+
     def step(self, x: float, dt: float) -> float:
         """The output after ``dt`` seconds with input ``x`` now. Real-time safe."""
         a = self.a if dt == self.dt else 1.0 / (1.0 + self.w * dt)
@@ -464,9 +469,7 @@ class StrutIsolation:
             self._fb = target
             if self._off_after_ramp:
                 self.state, self._off_after_ramp = "off", False
-        hp = self.highpass
-        hp.w = 2.0 * math.pi * gains.highpass_hz
-        hp.a = 1.0 / (1.0 + hp.w * hp.dt)
+        self.highpass.set_corner(gains.highpass_hz)
         lo, up, k = self.lower, self.upper, self._k
         self._k = k[:12] + (lo.T_s / lo.K_pa_per_v if gains.force_feedforward else 0.0,
                             up.T_s / up.K_pa_per_v if gains.force_feedforward else 0.0)

@@ -496,11 +496,11 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
             if len(msg) != 16:                   # a record (Recorder.note), JSON: a change, or a capture's
                 text = msg.decode()
                 try:
-                    kind = json.loads(text).get("type")
-                except (ValueError, AttributeError):
-                    kind = None
-                if kind in ("capture", "capture_stop"):
-                    captures.request(json.loads(text))
+                    rec = json.loads(text)
+                except ValueError:
+                    rec = None
+                if isinstance(rec, dict) and rec.get("type") in ("capture", "capture_stop"):
+                    captures.request(rec)
                     continue
                 files.note(text)
                 feed.note(text)
