@@ -90,6 +90,7 @@ def rtctl(*args, timeout=90):
     return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_capture_triggered_by_a_setpoint_step_in_a_real_time_run(tmp_path):
     """#19 acceptance: a capture triggered by a setpoint step saves a file whose pre-trigger
     share is the one asked, within one tick; it opens as a run (rtctl export)."""

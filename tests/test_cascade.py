@@ -168,6 +168,7 @@ def test_a_failed_payload_sensor_degrades_the_run_which_goes_on(tmp_path):
     assert np.abs(d["stroke_m"][after]).max() < 0.015
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_rtctl_status_shows_the_degraded_state_of_a_running_daemon(tmp_path):
     exp = experiment(tmp_path, "live", "duration_s: hold\nend: hold\nisolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}\n"
                      "excitation: {kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20], duration_s: 30, start_s: 0.5}\n"

@@ -158,6 +158,7 @@ def step_metrics(out: Path) -> dict:
     return {n: c["segments"][1] for n, c in s["chambers"].items()}
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_same_step_tracks_within_the_same_bounds_on_sim_and_on_the_card(tmp_path, simcard):
     exp = tmp_path / "exp.yaml"
     exp.write_text(EXPERIMENT)
@@ -179,6 +180,7 @@ def test_same_step_tracks_within_the_same_bounds_on_sim_and_on_the_card(tmp_path
     assert summary["backend"] == "ni" and summary["final_commands_v"] == [5.0, 5.0]
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_kill_9_then_rtctl_vent_leaves_the_card_at_the_safe_commands(tmp_path, simcard):
     cfg = rig_on_card(tmp_path, simcard)
     exp = tmp_path / "hold.yaml"

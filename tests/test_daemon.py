@@ -56,6 +56,7 @@ def drain(sock, until_s: float) -> list[tuple[float, str]]:
     return got
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_notify_ready_watchdog_while_healthy_none_after_a_stall_then_stopping(tmp_path, notify_socket):
     sock, path = notify_socket
     # The read blocks for 3 s at t = 2.5 s: the loop stalls, the supervisor vents and ends it.
@@ -97,6 +98,7 @@ def test_sigint_vents_and_exits_0(tmp_path):
     assert s["rows"] == len(read_run_data(out / "data.tdms")["t_s"])
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_status_of_a_running_daemon(tmp_path):
     proc, out = start(tmp_path, experiment(tmp_path))
     try:
@@ -150,6 +152,7 @@ def test_status_of_a_running_daemon(tmp_path):
     assert gone.returncode == 2 and len(gone.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_end_hold_keeps_holding_after_the_profile_until_stopped_then_vents(tmp_path):
     exp = tmp_path / "exp.yaml"
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: holdend\nduration_s: 1\nend: hold\n"
@@ -188,6 +191,7 @@ def _abuse(path: str, stop_at: float) -> int:
     return sent
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_bad_status_clients_do_not_disturb_the_loop(tmp_path):
     """While four threads feed the socket garbage, 1 MB requests, half-closed and silent
     connections, the loop keeps ticking, status still answers, and the run ends complete."""

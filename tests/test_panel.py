@@ -328,6 +328,7 @@ def test_the_page_replays_a_recorded_run(isolation_recorded, browser, tmp_path):
     assert panel.proc.returncode == 0
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 @needs_chromium
 def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_run_nothing(browser, tmp_path):
     """Every place of the tap taken: the page says so in one line and the strip goes on; the

@@ -189,6 +189,7 @@ def tap_of(out: Path) -> str:
                 if '"tap_socket"' in line)
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_real_time_run_taps_every_tick_as_recorded_and_a_killed_subscriber_costs_nothing(tmp_path):
     out = tmp_path / "run"
     with reaped(start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))) as proc:
@@ -259,6 +260,7 @@ def _abuse_tap(path: str, n: int) -> int:
     return sent
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_200_bad_clients_on_the_tap_leave_the_run_ticking_with_no_fault(tmp_path):
     out = tmp_path / "run"
     with reaped(start_run(out, "--sim", "--experiment", str(experiment(tmp_path)))) as proc:

@@ -100,10 +100,11 @@ def open_dir():
     shutil.rmtree(d, ignore_errors=True)
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_dir):
     ensure_users()
     rig = open_dir / "sim.yaml"
-    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 3.0\n")
+    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  ramp_s: 1.0\n  min_interval_s: 10.0\n")
     exp = open_dir / "exp.yaml"
     exp.write_text((ROOT / "config/experiments/isolation_active.yaml").read_text()
                    .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 300"))
@@ -122,6 +123,7 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
 
         ok = rtctl("set", "--socket", sock, "isolation.skyhook_damping_ratio=0.5", "--json")
         assert ok.returncode == 0, ok.stderr
+        accepted_by = time.monotonic()            # the daemon took it before this (10 s: a loaded host's CLI takes seconds)
         applied = json.loads(ok.stdout)
         tick = applied["tick"]
         assert applied["applied"] == {"isolation.skyhook_damping_ratio": {"old": 0.3, "new": 0.5}}
@@ -129,9 +131,9 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
             before["isolation.skyhook_n_s_per_m"] * 0.5 / 0.3, rel=1e-9)
 
         again = request(sock, set_line({"isolation.relative_damping_n_s_per_m": 50}), 15.0)   # at once, in-process
-        assert "at most every 3 s" in again["refused"] and "\n" not in again["refused"], again
+        assert "at most every 10 s" in again["refused"] and "\n" not in again["refused"], again
 
-        time.sleep(3.1)
+        time.sleep(max(0.0, accepted_by + 10.2 - time.monotonic()))
         for args, says in ((["isolation.skyhook_damping_ratio=-1"],
                             "isolation.skyhook_damping_ratio: input should be greater than or equal to 0, got -1"),
                            (["isolation.highpass_hz=0.1", "isolation.skyhook_damping_ratio=abc"],
@@ -188,6 +190,7 @@ def test_a_skyhook_change_applies_on_one_tick_ramped_recorded_and_guarded(open_d
     assert gain(i + 1200, i + 3200) > 1.3 * gain(i - 2000, i)
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_is(tmp_path):
     exp = tmp_path / "exp.yaml"
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-steps\nduration_s: hold\n"
@@ -281,6 +284,7 @@ def test_by_change_gives_one_curve_per_skyhook_ratio_each_as_its_own_run(tmp_pat
         assert all(ch["rows"] > 50_000 and ch["rms_error_pa"] > 0 for ch in p["chambers"].values())
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
     """#19 acceptance: `rtctl set mpc.alpha=2.1` during a real-time run applies at an MPC step
     boundary; at the swap the valve command moves no more than a law's own largest move (the
@@ -322,6 +326,7 @@ def test_a_new_mpc_design_swaps_in_at_a_step_boundary_without_a_jump(tmp_path):
     assert [c["accepted"] for c in json.loads((out / "summary.json").read_text())["changes"]] == [False, True]
 
 
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
 def test_a_run_that_started_passive_is_not_switched_active(tmp_path):
     """The safety block watches the payload sensor only in a run that starts active: switching
     the outer loop on in a passive one would leave a stuck sensor unseen, so it is refused."""
