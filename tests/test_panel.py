@@ -101,11 +101,12 @@ def js(page, name: str, expr: str):
 
 
 def until(page, name: str, expr: str, timeout: float = 30.0):
-    """Wait until ``expr`` of model ``name`` is truthy; its value."""
+    """Wait until ``expr`` of model ``name`` is truthy; its value. An ``expr`` that throws
+    (``SPAN[2]`` of a trace with no points yet) is not true yet."""
     got = None
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        got = js(page, name, expr)
+        got = js(page, name, f"(() => {{ try {{ return {expr} }} catch (e) {{ return null }} }})()")
         if got:
             return got
         time.sleep(0.1)
@@ -241,8 +242,6 @@ def isolation_recorded(tmp_path_factory):
 
 # --------------------------------------------------------------------------- live
 @pytest.mark.slow                  # 30 s of real time and a browser: the slow set (.ci/run runs it)
-@pytest.mark.xfail(strict=False, reason="known defect (issue 19): the page falls behind a real-time run on "
-                   "2 cores (BokehJS redraws unthrottled); about half the runs miss the run's last seconds")
 @needs_chromium
 def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_path):
     """The traces move, pause holds them, the events come, the transmissibility builds up
@@ -462,8 +461,6 @@ def test_the_websocket_takes_loopback_origins_only(recorded, tmp_path):
                     panel.origin: 101}
 
 
-@pytest.mark.xfail(strict=False, reason="known defect (issue 19): the page falls behind a real-time run on "
-                   "2 cores (BokehJS redraws unthrottled); about half the runs miss the run's last seconds")
 @pytest.mark.slow
 @needs_chromium
 def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
