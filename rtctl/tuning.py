@@ -158,11 +158,12 @@ class Tuner:
         """Check, build and apply one group of changes. Returns the reply: ``{"applied":
         {key: value}, "tick", "t_s", "ramp_s", "in_force"}`` or ``{"refused": one line}``
         (``dry_run``: ``{"would_apply": ...}``). Each call is recorded (:attr:`records`)."""
+        client = str(client)[:64]
         with self._lock:
             old = self.values()
             try:
                 self._may_write(peer)
-                who = (peer.uid, peer.user, str(client)[:64])
+                who = (peer.uid, peer.user, client)
                 took = self._control(who, take_over, dry_run)
                 new_data, active, vc = self._checked(changes)
                 gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
@@ -171,10 +172,10 @@ class Tuner:
                 new_mpc = self._resolved.rig.mpc
                 swap = self._design(new_mpc) if any(k.startswith("mpc.") for k in changes) and not dry_run else None
             except ConfigError as exc:
-                return self._refused(changes, peer, old, str(exc), dry_run)
+                return self._refused(changes, peer, old, str(exc), dry_run, client)
             except Exception as exc:             # the design process failed: nothing applied
                 return self._refused(changes, peer, old, f"rtctl set: mpc: the new design failed: "
-                                                         f"{exc.__class__.__name__}: {exc}", dry_run)
+                                                         f"{exc.__class__.__name__}: {exc}", dry_run, client)
             if dry_run:
                 rec = self._record(changes, peer, old, None, accepted=True, dry_run=True)
                 return {"would_apply": rec["changes"], "in_force": old}
@@ -189,7 +190,7 @@ class Tuner:
                         self.ctl.pending = None
                     if change.tick is None:
                         return self._refused(changes, peer, old, "rtctl set: the loop is not ticking: nothing applied",
-                                             False)
+                                             False, client)
                 time.sleep(0.001)
             self.data, self.active, self.velocity_compensation, self.mpc = new_data, active, vc, new_mpc
             self._last_accept = time.monotonic()
@@ -331,8 +332,9 @@ class Tuner:
         return dataclasses.replace(g, active=active)
 
     # ------------------------------------------------------------------ the records
-    def _refused(self, changes: dict, peer: Peer, old: dict, reason: str, dry_run: bool) -> dict:
-        self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run)
+    def _refused(self, changes: dict, peer: Peer, old: dict, reason: str, dry_run: bool,
+                 client: str | None = None) -> dict:
+        self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run, client=client)
         return {"refused": reason}
 
     def _record(self, changes: dict, peer: Peer, old: dict, change, *, accepted: bool, reason: str | None = None,

@@ -5,6 +5,7 @@ The page is read through BokehJS in the browser (``Bokeh.documents[0].get_model_
 what the plots hold is what the user sees. ``RTCTL_PANEL_SCREENSHOT=docs/panel.png pytest
 tests/test_panel.py -k isolation`` saves README's picture (the test always takes one)."""
 
+import html
 import json
 import os
 import queue
@@ -488,3 +489,110 @@ def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
     finally:
         first.stop()
         second.stop()
+
+
+# --------------------------------------------------------------------------- the page's writes
+def typed(page, css: str, text: str) -> None:
+    """``text`` typed into the page's text field of class ``css``, committed as a user does (Enter)."""
+    field = page.locator(f".{css} input")
+    field.fill(text, force=True)
+    field.press("Enter")
+
+
+@pytest.mark.slow                  # a real-time daemon and a browser: the slow set (.ci/run)
+@needs_chromium
+def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(browser, tmp_path):
+    """#19 acceptance: through the page, a bad value shows the daemon's one-line error and
+    changes nothing; a page opened without the token is refused and nothing reaches the
+    daemon; the ratio changed reaches events.jsonl, data.tdms and summary.json with the
+    user's name (the panel's process's) and the client 'panel'."""
+    import pwd
+
+    from rtctl.runtime.record import read_run_changes
+
+    user = pwd.getpwuid(os.geteuid()).pw_name
+    run = Run(tmp_path, ISOLATION.format(sim=SIM).replace("duration_s: 30", "duration_s: 25"), "panel-isolation")
+    try:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            watcher = opened(browser, panel.url.split("?")[0])                 # no token: it may watch
+            run.start()
+            until(page, "tuning_values", "m.data.key.includes('isolation.skyhook_damping_ratio')", 30)
+            assert js(page, "tuning_values", "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')]") == "0.3"
+            until(watcher, "tuning_values", "m.data.key.length > 0", 20)
+            assert "watching only" in js(watcher, "tune_reply", "m.text")
+            typed(watcher, "tune_input", "isolation.skyhook_damping_ratio=0.5")
+            watcher.locator(".tune_apply button").click(force=True)
+            said = until(watcher, "tune_reply", "m.text.includes('refused: this page') ? m.text : null", 10)
+            assert "refused: this page was opened without the panel's token" in said
+            typed(page, "tune_input", "isolation.skyhook_damping_ratio=abc")
+            page.locator(".tune_apply button").click(force=True)
+            said = until(page, "tune_reply", "m.text.includes('abc') ? m.text : null", 20)
+            assert "isolation.skyhook_damping_ratio: input should be a valid number, got 'abc'" in said
+            assert "<br" not in said and "\n" not in said
+            time.sleep(1.5)                                                    # the values refresh each second
+            assert js(page, "tuning_values", "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')]") == "0.3"
+            typed(page, "tune_input", "isolation.skyhook_damping_ratio=0.5")
+            page.locator(".tune_apply button").click(force=True)
+            said = html.unescape(until(page, "tune_reply", "m.text.includes('0.5') ? m.text : null", 30))
+            assert "applied at tick" in said and "isolation.skyhook_damping_ratio: 0.3 -> 0.5" in said
+            until(page, "tuning_values",
+                  "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')] == '0.5'", 10)
+            summary = run.finished()
+            assert not page.errors and not watcher.errors, (page.errors, watcher.errors)
+            page.close()
+            watcher.close()
+    finally:
+        run.stop()
+    events = [json.loads(x) for x in (run.out / "events.jsonl").read_text().splitlines()]
+    tuning = [e for e in events if e["event"] in ("tuning", "tuning_refused")]
+    assert [(e["accepted"], e["user"], e["client"]) for e in tuning] == [(False, user, "panel"), (True, user, "panel")]
+    assert tuning[1]["changes"] == {"isolation.skyhook_damping_ratio": {"old": 0.3, "new": 0.5}}
+    in_file = read_run_changes(run.out)                                        # data.tdms itself
+    assert [(r["accepted"], r["user"], r["client"], r["tick"]) for r in in_file] == \
+        [(e["accepted"], e["user"], e["client"], e["tick"]) for e in tuning]
+    assert [(r["accepted"], r["user"], r["tick"]) for r in summary["changes"]] == \
+        [(e["accepted"], e["user"], e["tick"]) for e in tuning]
+    assert "without the token tried to write" in panel.stderr()
+
+
+@pytest.mark.slow                  # a real-time daemon and a browser: the slow set (.ci/run)
+@needs_chromium
+def test_a_capture_armed_from_the_page_holds_the_share_asked_before_a_setpoint_step(browser, tmp_path):
+    """#19 acceptance: a capture armed on the page, triggered by a setpoint step, saves a
+    file whose pre-trigger share is the one asked, within one tick, and the page lists it."""
+    exp = (f"kind: experiment\nrig: {SIM}\nname: panel-capture\nduration_s: 12\n"
+           "setpoints:\n  all:\n    - hold: {duration_s: 8}\n    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 4}\n")
+    run = Run(tmp_path, exp, "panel-capture")
+    level = 101325.0 + 4.5 * 98066.5                                        # between 4.4 and 4.6 kgf/cm2 gauge
+    try:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            run.start()
+            until(page, "capture_channel", "m.options.includes('upper.setpoint_pa')", 30)
+            page.locator(".capture_channel select").select_option("upper.setpoint_pa", force=True)
+            typed(page, "capture_level", "1e999")                            # not finite: refused by the daemon
+            page.locator(".capture_arm button").click(force=True)
+            said = until(page, "capture_reply", "m.text.includes('level') ? m.text : null", 20)
+            assert "give a finite number" in said
+            typed(page, "capture_level", f"{level}")
+            typed(page, "capture_pre", "0.3")
+            typed(page, "capture_length", "0.8")
+            page.locator(".capture_arm button").click(force=True)
+            said = until(page, "capture_reply", "m.text.includes('armed:') ? m.text : null", 20)
+            assert "upper.setpoint_pa rising" in said
+            assert js(page, "state", "m.text") == "running"
+            until(page, "captures", "m.data.capture.includes('capture-0001')", 30)
+            summary = run.finished()
+            page.close()
+    finally:
+        run.stop()
+    folder = run.out / "captures" / "capture-0001"
+    meta = json.loads((folder / "capture.json").read_text())
+    data = read_run_data(run.out)
+    step = int(data["tick"][np.argmax(data["upper.setpoint_pa"] >= level)])
+    assert meta["trigger_tick"] == step and meta["rows"] == 800
+    assert abs(meta["trigger_row"] - 0.3 * meta["rows"]) <= 1                # the share asked, within one tick
+    got = read_run_data(folder)
+    assert len(got["tick"]) == 800 and int(got["tick"][meta["trigger_row"]]) == step
+    assert summary["end_reason"] == "completed"

@@ -31,12 +31,13 @@ import numpy as np
 from rtctl.panel import strip, tf
 from rtctl.panel.store import EventTail, Store, read_summary
 from rtctl.panel.traces import Levels, base_bin
-from rtctl.runtime.status import StatusError, query
+from rtctl.runtime.status import StatusError, query, request
 from rtctl.runtime.tap import Subscription, TapError
 
 __all__ = ["LiveSource"]
 
 POLL_S = 0.25                    # the status, 4 times a second
+SETTINGS_EVERY = 4               # the values in force and the captures saved: every 4th poll (1 s)
 GONE_AFTER = 2                   # unanswered requests in a row: the daemon is gone
 RETRY_S = 2.0                    # a tap that refused or is not there, tried again
 TF_MIN_S = 2.0                   # the transmissibility at most every 2 s, and at most 5 % of a core
@@ -68,6 +69,8 @@ class LiveSource(Store):
         self.columns: list[str] = []
         self.levels: Levels | None = None
         self.tap_note: str | None = "traces: waiting for the daemon"
+        self._tuning: tuple[dict, dict] | None = None     # (values in force, what each is), from get
+        self._captures: list[dict] | None = None
         self._closing = threading.Event()
         self._subs: set = set()
         self._threads = [threading.Thread(target=f, name=f"rtctl-panel-{n}", daemon=True)
@@ -116,13 +119,43 @@ class LiveSource(Store):
                 return None, None, True, 0
             return (*self.levels.since(window, cursor), self.levels.keep_points(window))
 
+    def tuning(self) -> tuple[dict, dict] | None:
+        """The values in force and what each is (the daemon's ``get``, at most 1 s old)."""
+        with self.lock:
+            return self._tuning
+
+    def captures(self) -> list[dict] | None:
+        """The captures saved in the run folder (the daemon's ``captures``), oldest first."""
+        with self.lock:
+            return self._captures
+
+    def request(self, line: bytes, timeout: float) -> dict:
+        """One write (``set {json}``, ``capture {json}``) to the daemon; its reply. Blocks:
+        called in the page's worker thread. The reply's refusal is a reply, not an error."""
+        try:
+            reply = request(self.socket, line, timeout)
+        except StatusError as exc:
+            return {"refused": str(exc)}
+        self._settings()
+        return reply
+
+    def _settings(self) -> None:
+        for line, key in ((b"get\n", "_tuning"), (b"captures\n", "_captures")):
+            try:
+                got = request(self.socket, line, 2.0)
+            except StatusError:
+                continue                          # an rtctl without the request, or gone: keep the last
+            val = (got.get("values") or {}, got.get("tunable") or {}) if key == "_tuning" else got.get("captures")
+            with self.lock:
+                setattr(self, key, val)
+
     # ------------------------------------------------------------------ the threads
     def _sleep(self, s: float) -> bool:
         return self._closing.wait(s)
 
     def _poll(self) -> None:
         tail: EventTail | None = None
-        fails = 0
+        fails = polls = 0
         while not self._closing.is_set():
             try:
                 st = query(self.socket, timeout=2.0)
@@ -154,6 +187,7 @@ class LiveSource(Store):
                     if last is not None:                      # not the first: a new run
                         self.generation += 1
                         self.columns, self.levels, self.summary = [], None, None
+                        self._tuning = self._captures = None
                         self._events.clear()
                         self.tf_curve, self.tf_text = None, "transmissibility: waiting for the run's channels"
                         self.tf_version += 1
@@ -168,6 +202,9 @@ class LiveSource(Store):
                 self.say(f"watching {st.get('experiment')} on {st.get('backend')} ({self.socket}; run folder {run})")
             if tail is not None:
                 self._add_events(tail.poll())
+            polls = 0 if begun else polls + 1
+            if polls % SETTINGS_EVERY == 0:
+                self._settings()
             self._sleep(self.poll_s)
 
     def _live(self) -> tuple[dict | None, int]:

@@ -5,9 +5,9 @@ figures: fault, degraded, timing, MPC steps, outer loop, recording, and the pane
 problems such as a tap that refused it); the controls (the channels, the window, pause; on a
 recorded run the span of the run shown); then the traces, one plot per unit, every plot on
 one time axis (zoom and pan with Bokeh's tools), beside a column with the transmissibility
-(|T| measured and predicted, its coherence), the events, and the places where the tuning
-form and the captures list go (#19 items 3 and 4: ``Page.tuning`` and ``Page.captures``,
-empty columns today).
+(|T| measured and predicted, its coherence), the events, the tuning form and the triggered
+captures (:mod:`rtctl.panel.controls`; on a recorded run, the changes made and the captures
+saved).
 
 The traces come from :meth:`LiveSource.traces` ten times a second, streamed into each
 channel's ``ColumnDataSource`` (``trace:<channel>``) with a rollover of the window's points;
@@ -22,8 +22,6 @@ import secrets
 
 import numpy as np
 
-from bokeh.core.validation import silence
-from bokeh.core.validation.warnings import EMPTY_LAYOUT
 from bokeh.layouts import column, row
 from bokeh.models import (ColumnDataSource, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice, RangeSlider, Range1d,
                           Select, Span, TableColumn, Toggle)
@@ -31,11 +29,10 @@ from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
 
 from rtctl.panel import tf
+from rtctl.panel.controls import CaptureForm, TuningForm, recorded_block
 from rtctl.panel.traces import GROUPS, WINDOWS_S, default_channels, group_of, plotted, points
 
 __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
-
-silence(EMPTY_LAYOUT, True)      # the tuning and captures columns are empty until #19 items 3 and 4
 
 TRACE_MS = 200                   # the traces, five times a second: at ten a headless browser on 2 cores fell behind
 SLOW_MS = 250                    # the strip, the events, the transmissibility
@@ -54,8 +51,8 @@ def window_label(w: float) -> str:
 
 class Page:
     """One browser tab's document over ``source`` (a LiveSource or a ReplaySource).
-    ``token``: the panel's; ``can_write`` says whether this page was opened with it (the
-    writes of #19 item 4 will need it; watching does not)."""
+    ``token``: the panel's; ``can_write`` says whether this page was opened with it (its
+    writes need it; watching does not)."""
 
     def __init__(self, doc, source, token: str | None = None) -> None:
         self.doc, self.source = doc, source
@@ -91,7 +88,7 @@ class Page:
         self.strip = Div(text="", name="strip", sizing_mode="stretch_width", height=STRIP_PX,
                          styles={"overflow": "hidden"})     # a fixed height: the page does not jump
         if not self.columns:                     # no daemon, or no tap yet: the strip alone
-            self.lines, self.figures = {}, []
+            self.lines, self.figures, self.forms = {}, [], []
             self.root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
                                 Div(text="<i>the traces, the events and the transmissibility come with the "
                                          "run's channels, from its tap</i>")], sizing_mode="stretch_width",
@@ -99,9 +96,13 @@ class Page:
             self.doc.add_root(self.root)
             self._update_strip()
             return
-        self.tuning = column(name="tuning", width=SIDE_PX)        # #19 item 4: the tuning form
-        self.captures = column(name="captures", width=SIDE_PX)    # #19 item 3: the captures list
-        side = column([*self._tf_block(), *self._events_block(), self.tuning, self.captures], width=SIDE_PX)
+        if src.live:                                   # the writes: rtctl set and rtctl capture
+            self.forms = [TuningForm(self.doc, src, self.can_write),
+                          CaptureForm(self.doc, src, self.can_write, chans)]
+            writes = [f.block for f in self.forms]
+        else:                                          # a recorded run: what was changed and captured
+            self.forms, writes = [], [recorded_block(src.run, src.summary)]
+        side = column([*self._tf_block(), *self._events_block(), *writes], width=SIDE_PX)
         for fig in self.tf_figures:
             fig.visible = tf.channels_for(self.columns) is not None
         self.channels = MultiChoice(title="channels", options=chans, value=default_channels(self.columns),
@@ -264,6 +265,8 @@ class Page:
             return
         self._update_events()
         self._update_tf()
+        for form in self.forms:
+            form.update()
 
     def reset(self, key: tuple) -> None:
         """A new run: every plot and list emptied, then filled from the new run's data."""
@@ -273,6 +276,8 @@ class Page:
             cds.data = {"t": [], "y": []}
         for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
             cds.data = {k: [] for k in cds.data}
+        for form in self.forms:
+            form.reset()
 
     def _update_strip(self) -> None:
         s = self.source.strip()

@@ -11,8 +11,8 @@ pages of loopback origins only (any port: the tunnel's), so that no other web si
 the browser can read the rig through it.
 
 At the start it prints the URL with a token (``secrets.token_urlsafe``, as Jupyter does),
-kept as :attr:`PanelServer.token`: the page's writes (#19 item 4) will need it; watching
-does not. It lowers its own priority (nice 10), so that on a busy core the daemon's writer
+kept as :attr:`PanelServer.token`: the page's writes (the tuning form, the captures) need
+it; watching does not. It lowers its own priority (nice 10), so that on a busy core the daemon's writer
 process, which serves the tap, comes first. Bad input (both --socket and --run, a missing run folder, a port in use, a
 non-loopback --bind without --allow-remote, no daemon's socket to be found) is one line on
 stderr and exit status 2. SIGTERM or Ctrl-C stops it (exit 0). Not real-time: a process of
