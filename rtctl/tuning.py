@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from rtctl.errors import ConfigError
-from rtctl.runtime.status import Peer
+from rtctl.runtime.status import Peer, parse_assignment, set_line
 
 __all__ = ["Tuner", "TUNABLE", "parse_assignment", "refusal_for"]
 
@@ -70,24 +70,6 @@ _NOT_TUNABLE = (
     ("setpoints", "the setpoint profile is the experiment's: not tunable while running"),
     ("commands", "the open-loop commands are the experiment's: not tunable while running"),
 )
-
-
-def parse_assignment(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` as ``rtctl set`` takes it: the value read as a YAML scalar (``0.5``,
-    ``true``, ``4.5 kgf/cm2 gauge``), as the file would give it. Raises ValueError."""
-    import yaml
-
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise ValueError(f"{text!r}: give KEY=VALUE (e.g. isolation.skyhook_damping_ratio=0.5)")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else None
-    except yaml.YAMLError:
-        value = raw
-    if isinstance(value, (dict, list)):
-        raise ValueError(f"{key}: give one value, not a {type(value).__name__}")
-    return key, value
 
 
 def refusal_for(key: str) -> str | None:
@@ -461,8 +443,7 @@ def set_main(args) -> int:
     except ValueError as exc:
         print(f"rtctl: rtctl set: {exc}", file=sys.stderr)
         return 2
-    line = b"set " + json.dumps({"changes": changes, "dry_run": bool(args.dry_run), "client": "cli",
-                                 "take_over": bool(args.take_over)}).encode() + b"\n"
+    line = set_line(changes, dry_run=bool(args.dry_run), client="cli", take_over=bool(args.take_over))
     try:
         reply = _ask(args, line, 15.0)           # the group waits for its tick (and the ramp's start)
     except StatusError as exc:

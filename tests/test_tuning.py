@@ -86,8 +86,9 @@ def stop_after(proc, sock: str, t_s: float) -> str:
 
 
 def set_line(changes: dict, dry_run=False, take_over=False) -> bytes:
-    return b"set " + json.dumps({"changes": changes, "dry_run": dry_run, "client": "cli",
-                                 "take_over": take_over}).encode() + b"\n"
+    from rtctl.runtime.status import set_line as line
+
+    return line(changes, dry_run=dry_run, client="cli", take_over=take_over)
 
 
 @pytest.fixture

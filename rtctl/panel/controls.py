@@ -27,7 +27,7 @@ from bokeh.layouts import column, row
 from bokeh.models import Button, CheckboxGroup, ColumnDataSource, DataTable, Div, Select, TableColumn, TextInput
 
 from rtctl.runtime.capture import EDGES, MODES, captures_in
-from rtctl.tuning import parse_assignment
+from rtctl.runtime.status import parse_assignment, set_line
 
 __all__ = ["TuningForm", "CaptureForm", "NO_TOKEN", "WIDTH"]
 
@@ -123,8 +123,7 @@ class TuningForm(_Form):
         except ValueError as exc:
             self.reply.text = _line(f"rtctl set: {exc}", BAD)
             return
-        line = b"set " + json.dumps({"changes": changes, "dry_run": dry_run, "client": "panel",
-                                     "take_over": bool(self.take_over.active)}).encode() + b"\n"
+        line = set_line(changes, dry_run=dry_run, client="panel", take_over=bool(self.take_over.active))
 
         def said(reply: dict) -> tuple[str, str]:
             if "refused" in reply:

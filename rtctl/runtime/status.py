@@ -536,6 +536,31 @@ def default_socket(environ: Mapping[str, str] | None = None) -> Path:
 
 
 # --------------------------------------------------------------------------- client
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` as ``rtctl set`` (and the panel's tuning form) takes it: the value read as a YAML scalar (``0.5``,
+    ``true``, ``4.5 kgf/cm2 gauge``), as the file would give it. Raises ValueError."""
+    import yaml
+
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"{text!r}: give KEY=VALUE (e.g. isolation.skyhook_damping_ratio=0.5)")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    if isinstance(value, (dict, list)):
+        raise ValueError(f"{key}: give one value, not a {type(value).__name__}")
+    return key, value
+
+
+def set_line(changes: dict, *, dry_run: bool = False, client: str = "cli", take_over: bool = False) -> bytes:
+    """The ``set`` request of one group of changes (``rtctl set``, the panel's form): the
+    daemon's tuner checks it (:meth:`rtctl.tuning.Tuner.set`)."""
+    return b"set " + json.dumps({"changes": changes, "dry_run": bool(dry_run), "client": str(client),
+                                 "take_over": bool(take_over)}).encode() + b"\n"
+
+
 def query(path: str | os.PathLike, timeout: float = 2.0) -> dict:
     """Ask the daemon at ``path`` for its status; the decoded JSON reply.
 
