@@ -596,3 +596,74 @@ def test_a_capture_armed_from_the_page_holds_the_share_asked_before_a_setpoint_s
     got = read_run_data(folder)
     assert len(got["tick"]) == 800 and int(got["tick"][meta["trigger_row"]]) == step
     assert summary["end_reason"] == "completed"
+
+
+def _bad_http_client(i: int, host: str, port: int, token: str) -> None:
+    """One of 200 bad clients of the panel's HTTP and websocket side: garbage, an oversized
+    request, a half-closed one, a silent one, a websocket upgrade from a foreign origin, a
+    websocket frame of garbage after a good upgrade."""
+    import base64
+    import random
+
+    rnd = random.Random(i)
+    s = socket.create_connection((host, port), timeout=5)
+    try:
+        kind = i % 6
+        if kind == 0:
+            s.sendall(bytes(rnd.getrandbits(8) for _ in range(rnd.randint(1, 4000))))
+        elif kind == 1:
+            s.sendall(b"GET /?token=" + b"A" * 200_000 + b" HTTP/1.1\r\nHost: x\r\n\r\n")
+        elif kind == 2:
+            s.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Half: ")
+            s.shutdown(socket.SHUT_WR)
+        elif kind == 3:
+            pass                                                  # connects, says nothing, goes
+        else:
+            key = base64.b64encode(os.urandom(16)).decode()
+            origin = "http://evil.example" if kind == 4 else f"http://{host}:{port}"
+            s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                       f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                       f"Origin: {origin}\r\n\r\n").encode())
+            if kind == 5:
+                s.sendall(bytes([0x81, 0xFE, 0xFF, 0xFF]) + os.urandom(64))   # a frame far longer than sent
+        s.settimeout(0.5)
+        try:
+            s.recv(65536)
+        except OSError:
+            pass
+    finally:
+        s.close()
+
+
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
+@needs_chromium
+def test_200_bad_clients_on_the_panel_leave_the_run_ticking_and_the_page_served(browser, tmp_path):
+    """#19 acceptance (the panel's side; tests/test_tap.py has the tap's): 200 garbage,
+    oversized, half-closed and foreign-origin requests on the panel's port while a page
+    watches a real-time run: the run completes with no fault and every row, the panel
+    still serves the page, and the page's traces still move."""
+    run = Run(tmp_path, STEPS.format(sim=SIM, d=12, s=11), "panel-steps")
+    try:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            run.start()
+            until(page, "state", "m.text == 'running'", 30)
+            host, port = panel.origin.split("//")[1].split(":")
+            token = panel.url.split("token=")[1]
+            threads = [threading.Thread(target=_bad_http_client, args=(i, host, int(port), token)) for i in range(200)]
+            for k in range(0, 200, 20):                          # 20 at a time
+                for t in threads[k:k + 20]:
+                    t.start()
+                for t in threads[k:k + 20]:
+                    t.join(30)
+            assert urllib.request.urlopen(panel.url, timeout=10).status == 200     # still served
+            _, _, t1 = until(page, "trace:upper.pressure_pa", SPAN, 10)
+            until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)        # still moving
+            assert panel.proc.poll() is None
+            assert not page.errors, page.errors
+            page.close()
+        summary = run.finished()                                  # completed, no fault, no row lost
+    finally:
+        run.stop()
+    assert len(read_run_data(run.out)["tick"]) == summary["rows"]
+    assert panel.proc.returncode == 0 and "Traceback" not in panel.stderr(), panel.stderr()[-3000:]

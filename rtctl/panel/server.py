@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import errno
 import ipaddress
+import logging
 import os
 import secrets
 import signal
@@ -40,6 +41,21 @@ LOOPBACK_ORIGINS = ("localhost:*", "127.0.0.1:*", "[::1]:*")
 
 class PanelError(Exception):
     """Bad input to ``rtctl panel``: its text is the one line shown (exit status 2)."""
+
+
+class _OneLineForABadRequest(logging.Filter):
+    """A websocket request that is not Bokeh's (no ``bokeh`` subprotocol, a bad token
+    header) makes Bokeh's handler raise, and Tornado logs it with a traceback: in the
+    journal, one line instead (a scan of the port must not read as a crash)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from bokeh.protocol.exceptions import ProtocolError
+
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, ProtocolError):
+            record.msg, record.args = "refused a websocket request that is not a Bokeh page's: %s", (exc,)
+            record.exc_info = record.exc_text = None
+        return True
 
 
 def is_loopback(address: str) -> bool:
@@ -91,6 +107,7 @@ class PanelServer:
         app = Application(FunctionHandler(lambda doc: Page(doc, source, self.token)))
         self.tornado = BokehTornado({"/": app}, extra_websocket_origins=origins,
                                     absolute_url=f"http://{_host_for_url(address)}:{self.port}")
+        logging.getLogger("tornado.application").addFilter(_OneLineForABadRequest())
         self.http = HTTPServer(self.tornado, xheaders=False)
         self.http.add_sockets(self.sockets)
         self.loop = IOLoop.current()
