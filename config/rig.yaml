@@ -11,6 +11,7 @@ loop:
   rate_hz: 1000            # I/O loop: safety checks, velocity feed-forward, recording
   timing: hardware         # the card's AI sample clock paces the loop; AO follows it
   priority: 80             # SCHED_FIFO priority of the loop thread
+  helper_priority: 1       # the daemon's other threads and its writer: above ordinary processes
 
 gas:
   supply: 6.0 kgf/cm2 gauge

@@ -97,6 +97,11 @@ class Loop(Strict):
     timing: Literal["hardware", "on_demand"] = "on_demand"
     spin_us: Annotated[float, Field(ge=0)] = 200.0     # sleep until this long before the deadline, then spin
     priority: Annotated[int, Field(ge=0, le=99)] = 80  # SCHED_FIFO priority of the loop thread (0: none)
+    # SCHED_FIFO priority of the daemon's other threads and its recorder's writer process
+    # (0: none; ignored when priority is 0): below the loop's, above every ordinary process,
+    # so that a busy machine (a browser, a build) cannot stop one of them while it holds the
+    # interpreter lock the loop needs, or starve the writer that serves the tap (README).
+    helper_priority: Annotated[int, Field(ge=0, le=98)] = 1
     cpu: Annotated[int, Field(ge=0)] | None = None     # pin the loop thread to this CPU
     lock_memory: bool = True
 
@@ -719,6 +724,8 @@ def _semantics(cfg: RigConfig, fail) -> None:
         # measured as ~45 missed ticks once a second with spin_us = the period.
         fail(("loop", "spin_us"), f"must be less than half the loop period ({0.5e6 / loop.rate_hz:g} us at "
                                   f"loop.rate_hz {loop.rate_hz:g}), got {loop.spin_us:g}")
+    if loop.priority and loop.helper_priority >= loop.priority:
+        fail(("loop", "helper_priority"), f"must be below loop.priority ({loop.priority}), got {loop.helper_priority}")
     lo, hi = cfg.valve.range_v
     if not lo < cfg.valve.centre_v < hi:
         fail(("valve", "centre_v"), f"must lie inside valve.range_v [{lo:g}, {hi:g}], got {cfg.valve.centre_v:g}")

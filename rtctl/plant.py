@@ -7,6 +7,7 @@ Not real-time: runs once, before the loop starts. Everything that can be precomp
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 
 import numpy as np
 
@@ -138,11 +139,30 @@ def plan_spawned(cfg: RigConfig) -> dict[str, ChamberPlan]:
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_design_child,
+                                initargs=(os.getpid(),)) as pool:
         try:
             return pool.submit(plan, cfg).result(timeout=DESIGN_TIMEOUT_S)
         except cf.TimeoutError:
             raise ChildTimeout(f"the MPC design process did not answer in {DESIGN_TIMEOUT_S:g} s") from None
+
+
+def _design_child(parent: int) -> None:
+    """The spawned design process, first thing: an ordinary process's priority (it inherits
+    the daemon's helper priority, and scipy's design is seconds of a core), and killed with
+    the daemon (PR_SET_PDEATHSIG: a daemon killed mid-design leaves no orphan)."""
+    import ctypes
+    import signal
+
+    from rtctl.runtime.timing import ordinary_priority
+
+    ordinary_priority()
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)   # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:                  # the daemon went before the prctl: go too
+        os._exit(1)
 
 
 def in_child(fn, *args, name: str = "rtctl-child", what: str = "a child process", timeout_s: float | None = None):

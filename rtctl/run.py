@@ -44,7 +44,7 @@ from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, col
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, bind_unix, loop_snapshot, server_path
 from rtctl.runtime.tap import tap_path
-from rtctl.runtime.timing import name_thread
+from rtctl.runtime.timing import make_helpers_realtime, name_thread, ordinary_priority
 
 __all__ = ["RunRequest", "prepare", "execute"]
 
@@ -381,6 +381,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     safety = safety_for(cfg, exp.isolation)
     ctl = controller_for(exp, prep.plans)
     _keep_off_the_loop_cpu(cfg.loop.cpu if not req.fast else None, ev)
+    if not req.fast and cfg.loop.priority:     # before the recorder's writer and the threads: they inherit it
+        note = make_helpers_realtime(cfg.loop.helper_priority)
+        if note:
+            ev.warning("realtime", notes=[note])
     outer = getattr(ctl, "outer", None)
     extra = strut_columns(io_config(cfg), outer)
     columns = columns_for(names, extra)
@@ -425,6 +429,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
 
     def finish(stalled: str | None = None) -> int:
         stop_t0 = time.monotonic()
+        ordinary_priority()                     # the read-back and the plot: an ordinary process's work
         recorder.close_data()
         # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then

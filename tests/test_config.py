@@ -71,6 +71,8 @@ CASES = {
     "list where a mapping belongs": ("  rate_hz: 1000 ", "  rate_hz: [1000] ", "loop.rate_hz", "valid number"),
     "spin longer than half the period": ("  timing: on_demand\n", "  timing: on_demand\n  spin_us: 600\n",
                                          "loop.spin_us", "less than half the loop period (500 us"),
+    "helpers not below the loop": ("  timing: on_demand\n", "  timing: on_demand\n  helper_priority: 80\n",
+                                   "loop.helper_priority", "must be below loop.priority (80), got 80"),
     "bad enum": ("backend: sim", "backend: simulated", "backend", "'sim' or 'ni'"),
     "bad model source": ("    model: {source: physics}\n    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0",
                          "    model: {source: guess}\n    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0",

@@ -115,6 +115,17 @@ def test_status_of_a_running_daemon(tmp_path):
                    if (p / "stat").exists() and f" {proc.pid} " in read_or_empty(p / "stat")
                    and read_or_empty(p / "comm").strip() == "rtctl-writer"]
         assert writers, "no rtctl-writer child process"
+        # The loop at SCHED_FIFO 80; its helpers and the writer at loop.helper_priority (1):
+        # above every ordinary process, so a busy machine cannot stop one holding the
+        # interpreter lock the loop waits for, nor starve the writer (README, bench_panel.py).
+        def policy(tid: int) -> tuple[int, int]:
+            return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+        threads = {Path(t, "comm").read_text().strip(): int(t.name) for t in Path(f"/proc/{proc.pid}/task").iterdir()}
+        assert policy(threads["rtctl-loop"]) == (os.SCHED_FIFO, 80)
+        for name in ("rtctl-status", "rtctl-supervis"):
+            assert policy(threads[name]) == (os.SCHED_FIFO, 1), name
+        assert policy(int(writers[0].name)) == (os.SCHED_FIFO, 1)
         # The design ran in a child: the daemon never mapped scipy (~120 MB locked otherwise).
         maps = Path(f"/proc/{proc.pid}/maps").read_text()
         assert "site-packages/scipy/" not in maps

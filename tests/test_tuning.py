@@ -343,3 +343,48 @@ def test_a_run_that_started_passive_is_not_switched_active(tmp_path):
         assert json.loads(rtctl("get", "--socket", sock, "--json").stdout)["isolation.active"] is False
         err = stop_after(proc, sock, 0.0)
     ended(proc, out, err, "signal")
+
+
+@pytest.mark.slow                  # a real-time daemon: the slow set, one test at a time (.ci/run)
+def test_a_daemon_killed_mid_design_leaves_no_design_process(tmp_path):
+    """`rtctl set mpc.alpha=...` designs in a spawned interpreter; kill -9 of the daemon while
+    it designs takes the design process with it (PR_SET_PDEATHSIG), and it ran at an ordinary
+    process's priority, not the daemon's helpers'."""
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-kill\nduration_s: hold\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
+    out = tmp_path / "run"
+
+    def children_of(pid: int) -> list[int]:            # of any of its threads (the design's is the tuner's)
+        kids = []
+        for t in Path(f"/proc/{pid}/task").glob("*"):
+            try:
+                kids += [int(x) for x in (t / "children").read_text().split()]
+            except OSError:
+                pass
+        return kids
+
+    with reaped(start_run(out, "--sim", "--experiment", str(exp))) as proc:
+        assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())
+        sock = str(out / "status.sock")
+        before = set(children_of(proc.pid))                    # the writer (and its resource tracker)
+        setter = subprocess.Popen([sys.executable, "-m", "rtctl", "set", "--socket", sock, "mpc.alpha=2.1"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        design, deadline = None, time.monotonic() + 30
+        while design is None and time.monotonic() < deadline:
+            for c in set(children_of(proc.pid)) - before:
+                try:
+                    if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                        design = c
+                except OSError:
+                    pass
+            time.sleep(0.005)
+        assert design is not None, "no design process seen"
+        time.sleep(0.3)                                         # its initializer has run
+        policy = os.sched_getscheduler(design)
+        proc.kill()
+        proc.wait()
+        setter.communicate(timeout=30)
+    assert policy == os.SCHED_OTHER
+    assert wait_for(lambda: not Path(f"/proc/{design}").exists() or
+                    Path(f"/proc/{design}/stat").read_text().split()[2] == "Z", 10), "the design process outlived the daemon"

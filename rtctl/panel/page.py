@@ -34,7 +34,7 @@ from rtctl.panel.traces import GROUPS, WINDOWS_S, default_channels, group_of, pl
 
 __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 
-TRACE_MS = 200                   # the traces, five times a second: at ten a headless browser on 2 cores fell behind
+TRACE_MS = 100                   # the traces, ten times a second
 SLOW_MS = 250                    # the strip, the events, the transmissibility
 DEFAULT_WINDOW_S = 10
 WHOLE = "whole run"

@@ -11,7 +11,8 @@ import sys
 import time
 from dataclasses import dataclass
 
-__all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime", "name_thread"]
+__all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime", "name_thread",
+           "make_helpers_realtime", "ordinary_priority"]
 
 now = time.monotonic
 
@@ -135,6 +136,30 @@ def make_realtime(priority: int | None, cpu: int | None, lock_memory: bool) -> R
         rep.dma_latency_fd = _hold_cpu_dma_latency(notes)
     rep.notes = tuple(notes)
     return rep
+
+
+def make_helpers_realtime(priority: int) -> str | None:
+    """Give the CALLING thread SCHED_FIFO ``priority`` (the threads and processes it starts
+    afterwards inherit it: the daemon's status, notify and supervisor threads, the recorder's
+    writer), or leave it and say why (one line). Called once, before they start."""
+    if not priority:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        return f"SCHED_FIFO {priority} for the helper threads not permitted ({exc.strerror or exc}); they run SCHED_OTHER"
+    return None
+
+
+def ordinary_priority() -> None:
+    """The CALLING thread (or a child process, first thing) back to SCHED_OTHER: work that is
+    not the loop's helpers' (the read-back at the stop, an MPC design) must not hold a core
+    above ordinary processes. Best effort."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
 
 
 def _hold_cpu_dma_latency(notes: list[str]) -> int | None:
