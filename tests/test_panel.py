@@ -101,7 +101,7 @@ def js(page, name: str, expr: str):
                          f"const m = d && d.get_model_by_name({json.dumps(name)}); return m ? ({expr}) : null }}")
 
 
-def until(page, name: str, expr: str, timeout: float = 30.0):
+def until(page, name: str, expr: str, timeout: float = 30.0, show: str | None = None):
     """Wait until ``expr`` of model ``name`` is truthy; its value. An ``expr`` that throws
     (``SPAN[2]`` of a trace with no points yet) is not true yet."""
     got = None
@@ -111,7 +111,8 @@ def until(page, name: str, expr: str, timeout: float = 30.0):
         if got:
             return got
         time.sleep(0.1)
-    raise AssertionError(f"{name}: {expr} never true within {timeout:g} s (last {got!r})")
+    seen = f"; {show}: {js(page, name, show)!r}" if show else ""
+    raise AssertionError(f"{name}: {expr} never true within {timeout:g} s (last {got!r}{seen})")
 
 
 SPAN = "(() => { const t = Array.from(m.data.t).filter(Number.isFinite); return t.length ? " \
@@ -215,6 +216,16 @@ class Run:
         assert self.summary["rows_dropped"] == 0
         return self.summary
 
+    def stopped(self) -> dict:
+        """SIGTERM, as systemd stops the service; its summary.json (a clean stop: exit 0, no fault)."""
+        self.proc.send_signal(signal.SIGTERM)
+        _, err = self.proc.communicate(timeout=90)
+        assert self.proc.returncode == 0, err[-2000:]
+        self.summary = json.loads((self.out / "summary.json").read_text())
+        assert self.summary["end_reason"] == "signal" and not self.summary["faults"], self.summary["faults"]
+        assert self.summary["rows_dropped"] == 0
+        return self.summary
+
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
@@ -274,6 +285,11 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
         until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)
         assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
+        # flow control: the page acknowledges the updates it has taken (the panel sends at most
+        # two ahead of it), and the acknowledgements keep coming
+        taken = int(until(page, "ack", "Number(m.text) > 3 ? m.text : null", 10))
+        until(page, "ack", f"Number(m.text) > {taken}", 10)
+        assert int(js(page, "ping", "m.text")) - int(js(page, "ack", "m.text")) <= 3
         # the events as they come
         until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
         assert js(page, "events", "m.data.event.includes('tap_socket')")
@@ -511,7 +527,8 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
     from rtctl.runtime.record import read_run_changes
 
     user = pwd.getpwuid(os.geteuid()).pw_name
-    run = Run(tmp_path, ISOLATION.format(sim=SIM).replace("duration_s: 30", "duration_s: 25"), "panel-isolation")
+    # Long enough for a page that answers slowly (a browser on the run's 2 cores); stopped when done.
+    run = Run(tmp_path, ISOLATION.format(sim=SIM).replace("duration_s: 30", "duration_s: 120"), "panel-isolation")
     try:
         with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
             page = opened(browser, panel.url)
@@ -527,7 +544,7 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
             assert "refused: this page was opened without the panel's token" in said
             typed(page, "tune_input", "isolation.skyhook_damping_ratio=abc")
             page.locator(".tune_apply button").click(force=True)
-            said = until(page, "tune_reply", "m.text.includes('abc') ? m.text : null", 20)
+            said = until(page, "tune_reply", "m.text.includes('abc') ? m.text : null", 20, show="m.text")
             assert "isolation.skyhook_damping_ratio: input should be a valid number, got 'abc'" in said
             assert "<br" not in said and "\n" not in said
             time.sleep(1.5)                                                    # the values refresh each second
@@ -538,7 +555,7 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
             assert "applied at tick" in said and "isolation.skyhook_damping_ratio: 0.3 -> 0.5" in said
             until(page, "tuning_values",
                   "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')] == '0.5'", 10)
-            summary = run.finished()
+            summary = run.stopped()
             assert not page.errors and not watcher.errors, (page.errors, watcher.errors)
             page.close()
             watcher.close()
@@ -561,8 +578,9 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
 def test_a_capture_armed_from_the_page_holds_the_share_asked_before_a_setpoint_step(browser, tmp_path):
     """#19 acceptance: a capture armed on the page, triggered by a setpoint step, saves a
     file whose pre-trigger share is the one asked, within one tick, and the page lists it."""
-    exp = (f"kind: experiment\nrig: {SIM}\nname: panel-capture\nduration_s: 12\n"
-           "setpoints:\n  all:\n    - hold: {duration_s: 8}\n    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 4}\n")
+    # The step at 40 s: time for a page that answers slowly to arm first; stopped when done.
+    exp = (f"kind: experiment\nrig: {SIM}\nname: panel-capture\nduration_s: 60\n"
+           "setpoints:\n  all:\n    - hold: {duration_s: 40}\n    - step: {to: 4.6 kgf/cm2 gauge, duration_s: 20}\n")
     run = Run(tmp_path, exp, "panel-capture")
     level = 101325.0 + 4.5 * 98066.5                                        # between 4.4 and 4.6 kgf/cm2 gauge
     try:
@@ -582,8 +600,8 @@ def test_a_capture_armed_from_the_page_holds_the_share_asked_before_a_setpoint_s
             said = until(page, "capture_reply", "m.text.includes('armed:') ? m.text : null", 20)
             assert "upper.setpoint_pa rising" in said
             assert js(page, "state", "m.text") == "running"
-            until(page, "captures", "m.data.capture.includes('capture-0001')", 30)
-            summary = run.finished()
+            until(page, "captures", "m.data.capture.includes('capture-0001')", 60)
+            summary = run.stopped()
             page.close()
     finally:
         run.stop()
@@ -595,7 +613,7 @@ def test_a_capture_armed_from_the_page_holds_the_share_asked_before_a_setpoint_s
     assert abs(meta["trigger_row"] - 0.3 * meta["rows"]) <= 1                # the share asked, within one tick
     got = read_run_data(folder)
     assert len(got["tick"]) == 800 and int(got["tick"][meta["trigger_row"]]) == step
-    assert summary["end_reason"] == "completed"
+    assert summary["end_reason"] == "signal"
 
 
 def _bad_http_client(i: int, host: str, port: int, token: str) -> None:

@@ -78,8 +78,13 @@ class _Form:
                 text, color = f"refused: {exc}", BAD
             reply_div.text = _line(text, color)
 
-        fut = _pool.submit(self.source.request, line, timeout)
-        fut.add_done_callback(lambda f: self.doc.add_next_tick_callback(partial(done, f)))
+        def back(fut) -> None:                       # the worker's thread: the reply to the page's loop
+            try:
+                self.doc.add_next_tick_callback(partial(done, fut))
+            except Exception:                        # the page was closed meanwhile: nobody to tell
+                pass
+
+        _pool.submit(self.source.request, line, timeout).add_done_callback(back)
 
 
 class TuningForm(_Form):

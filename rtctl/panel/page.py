@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import html
 import secrets
+import time
 
 import numpy as np
 
 from bokeh.layouts import column, row
-from bokeh.models import (ColumnDataSource, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice, RangeSlider, Range1d,
-                          Select, Span, TableColumn, Toggle)
+from bokeh.models import (ColumnDataSource, CustomJS, DataRange1d, DataTable, Div, Legend, LegendItem, MultiChoice,
+                          RangeSlider, Range1d, Select, Span, TableColumn, Toggle)
 from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
 
@@ -37,6 +38,8 @@ __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 TRACE_MS = 100                   # the traces, ten times a second
 SLOW_MS = 250                    # the strip, the events, the transmissibility
 DEFAULT_WINDOW_S = 10
+IN_FLIGHT = 2                    # updates sent that the page has not yet taken: no more are sent
+ACK_TIMEOUT_S = 2.0              # ... unless it says nothing this long (then one more goes)
 WHOLE = "whole run"
 SIDE_PX = 470
 STRIP_PX = 60                    # three lines of the strip
@@ -61,6 +64,16 @@ class Page:
         self.can_write = bool(token) and secrets.compare_digest(given, token)
         doc.title = "rtctl panel"
         self.key, self.root = None, None
+        # Flow control: the page says which update it has taken (the browser copies ``ping``'s
+        # text into ``ack`` when it applies it, after everything sent before it), and no
+        # more than IN_FLIGHT go out ahead of it. A page that draws slower than the updates
+        # come (a busy machine) then gets fewer, each with everything since the last,
+        # instead of a queue that grows: it never falls seconds behind the run.
+        self.ping = Div(text="0", visible=False, name="ping")
+        self.ack = Div(text="0", visible=False, name="ack")
+        self.ping.js_on_change("text", CustomJS(args={"ack": self.ack}, code="ack.text = cb_obj.text"))
+        self.ack.on_change("text", lambda attr, old, new: self._acked(new))
+        self.sent, self.taken, self.sent_at = 0, 0, 0.0
         self.build()
         doc.add_periodic_callback(self.update_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
@@ -74,7 +87,7 @@ class Page:
         src = self.source
         if self.root is not None:
             for m in self.root.references():
-                if m.name:
+                if m.name and m not in (self.ping, self.ack):       # those two go on to the new root
                     m.name = None
             self.doc.remove_root(self.root)
         self.key, self._strip_html = src.layout_key(), None
@@ -89,7 +102,7 @@ class Page:
                          styles={"overflow": "hidden"})     # a fixed height: the page does not jump
         if not self.columns:                     # no daemon, or no tap yet: the strip alone
             self.lines, self.figures, self.forms = {}, [], []
-            self.root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
+            self.root = column([self.title, self.ping, self.ack, row(self.state, self.strip, sizing_mode="stretch_width"),
                                 Div(text="<i>the traces, the events and the transmissibility come with the "
                                          "run's channels, from its tap</i>")], sizing_mode="stretch_width",
                                name="root")
@@ -145,7 +158,7 @@ class Page:
                                   background_fill_alpha=0.6))
             self.figures.append(fig)
         traces = column(self.figures, sizing_mode="stretch_width")
-        self.root = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"),
+        self.root = column([self.title, self.ping, self.ack, row(self.state, self.strip, sizing_mode="stretch_width"),
                             row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
                             row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
         self.doc.add_root(self.root)
@@ -228,8 +241,26 @@ class Page:
     def _shown(self):
         return [(c, *self.lines[c]) for c in self.channels.value if c in self.lines]
 
+    def _acked(self, text: str) -> None:
+        try:
+            self.taken = max(self.taken, int(text))
+        except ValueError:
+            pass
+
+    def _may_send(self) -> bool:
+        """Whether the page has taken enough of what was sent for one more update."""
+        return (self.sent - self.taken < IN_FLIGHT
+                or time.monotonic() - self.sent_at > ACK_TIMEOUT_S)
+
+    def _sent(self) -> None:
+        self.sent += 1
+        self.sent_at = time.monotonic()
+        self.ping.text = str(self.sent)
+
     def update_traces(self) -> None:
         if not self.source.live or not self.columns or self.pause.active or self.key != self.source.layout_key():
+            return
+        if not self._may_send():
             return
         bins, cursor, fresh, keep = self.source.traces(self._window_index(), self.cursor)
         if bins is None or (not fresh and not len(bins)):
@@ -242,6 +273,7 @@ class Page:
                 cds.data = {"t": t, "y": y}
             else:
                 cds.stream({"t": t, "y": y}, rollover=keep)
+        self._sent()
 
     def load_span(self) -> None:
         """A recorded run: the span the slider shows, in bins of about 2000 points."""
