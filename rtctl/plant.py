@@ -139,12 +139,20 @@ def plan_spawned(cfg: RigConfig) -> dict[str, ChamberPlan]:
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_design_child,
-                                initargs=(os.getpid(),)) as pool:
-        try:
-            return pool.submit(plan, cfg).result(timeout=DESIGN_TIMEOUT_S)
-        except cf.TimeoutError:
-            raise ChildTimeout(f"the MPC design process did not answer in {DESIGN_TIMEOUT_S:g} s") from None
+    from rtctl.runtime.timing import ordinary_priority, restore_priority
+
+    # The process (and the pool's thread) inherit the calling thread's policy from its start:
+    # an ordinary one, not the daemon's helpers' SCHED_FIFO (scipy's design is seconds of a core).
+    was = ordinary_priority()
+    try:
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_design_child,
+                                    initargs=(os.getpid(),)) as pool:
+            try:
+                return pool.submit(plan, cfg).result(timeout=DESIGN_TIMEOUT_S)
+            except cf.TimeoutError:
+                raise ChildTimeout(f"the MPC design process did not answer in {DESIGN_TIMEOUT_S:g} s") from None
+    finally:
+        restore_priority(was)
 
 
 def _design_child(parent: int) -> None:

@@ -102,7 +102,9 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     vent_rows = int(np.sum(state >= STATE_CODES["venting"])) - 1       # the stopping tick's row is a tick
     assert s["rows"] == s["timing"]["ticks"] + vent_rows
     # the stop does not grow with the run
-    assert s["stop_s"] <= 5.0 and s["stop_s"] <= 1.5 * s1["stop_s"], (s["stop_s"], s1["stop_s"])
+    # (a stop that read the run back would take minutes; 1 s of slack for a host's noise on
+    # a 1-minute stop of 0.7 s)
+    assert s["stop_s"] <= 5.0 and s["stop_s"] <= max(1.5 * s1["stop_s"], s1["stop_s"] + 1.0), (s["stop_s"], s1["stop_s"])
     assert (long_ / "plot.png").is_file()
     # the summary's metrics, incremental, are the read-back's (sums in another order: 1e-9)
     rigc = load_rig(cfg)

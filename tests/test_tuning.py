@@ -380,8 +380,7 @@ def test_a_daemon_killed_mid_design_leaves_no_design_process(tmp_path):
                     pass
             time.sleep(0.005)
         assert design is not None, "no design process seen"
-        time.sleep(0.3)                                         # its initializer has run
-        policy = os.sched_getscheduler(design)
+        policy = os.sched_getscheduler(design)                  # from its first instant (spawned so)
         proc.kill()
         proc.wait()
         setter.communicate(timeout=30)

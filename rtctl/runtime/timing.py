@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass
 
 __all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime", "name_thread",
-           "make_helpers_realtime", "ordinary_priority"]
+           "make_helpers_realtime", "ordinary_priority", "restore_priority"]
 
 now = time.monotonic
 
@@ -151,15 +151,28 @@ def make_helpers_realtime(priority: int) -> str | None:
     return None
 
 
-def ordinary_priority() -> None:
+def ordinary_priority() -> tuple[int, int] | None:
     """The CALLING thread (or a child process, first thing) back to SCHED_OTHER: work that is
     not the loop's helpers' (the read-back at the stop, an MPC design) must not hold a core
-    above ordinary processes. Best effort."""
+    above ordinary processes. Best effort; the policy it had, for :func:`restore_priority`."""
     try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        policy = os.sched_getscheduler(0)
+        if policy != os.SCHED_OTHER:
+            was = (policy, os.sched_getparam(0).sched_priority)
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            return was
     except OSError:
         pass
+    return None
+
+
+def restore_priority(was: tuple[int, int] | None) -> None:
+    """The calling thread's policy back to what :func:`ordinary_priority` returned. Best effort."""
+    if was is not None:
+        try:
+            os.sched_setscheduler(0, was[0], os.sched_param(was[1]))
+        except OSError:
+            pass
 
 
 def _hold_cpu_dma_latency(notes: list[str]) -> int | None:
