@@ -142,7 +142,9 @@ class QpCfg(Strict):
 
 class Mpc(Strict):
     period_s: Positive = 0.05
-    Hp: Annotated[int, Field(ge=1)]
+    # At most 500 MPC steps (25 s at 50 ms, far past this plant's settling): the design's
+    # matrices are Hp x Hp, and a horizon of billions (a fuzzed config) asked for 35 GiB.
+    Hp: Annotated[int, Field(ge=1, le=500)]
     Hu: Annotated[int, Field(ge=1)]
     q: Positive = 1.5          # weight of the tracking error in (kgf/cm^2)^-2, as the paper's q (Eq. 36)
     alpha: Positive

@@ -61,6 +61,7 @@ CASES = {
     "wrong type (float for int)": ("  Hu: 3", "  Hu: 3.5", "mpc.Hu", "valid integer"),
     "Hu > Hp": ("  Hu: 3", "  Hu: 20", "mpc.Hu", "must be <= mpc.Hp (16), got 20"),
     "Hp < 1": ("  Hp: 16", "  Hp: 0", "mpc.Hp", "greater than or equal to 1"),
+    "Hp impossibly long": ("  Hp: 16", "  Hp: 4734395114", "mpc.Hp", "less than or equal to 500"),
     "rho <= 0": ("  rho: 1.0", "  rho: 0.0", "mpc.rho", "greater than 0"),
     "alpha <= 0": ("  alpha: 2.0", "  alpha: -1.5", "mpc.alpha", "greater than 0"),
     "period not a multiple": ("  period_s: 0.05 ", "  period_s: 0.0505 ", "mpc.period_s",
