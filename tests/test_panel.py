@@ -208,21 +208,19 @@ class Run:
         """Wait for the run's end; its summary.json (the run must have completed cleanly)."""
         if self.proc is None:
             self.start()
-        if self.summary is None:
-            _, err = self.proc.communicate(timeout=90)
-            assert self.proc.returncode == 0, err[-2000:]
-            self.summary = json.loads((self.out / "summary.json").read_text())
-        assert self.summary["end_reason"] == "completed" and not self.summary["faults"], self.summary["faults"]
-        assert self.summary["rows_dropped"] == 0
-        return self.summary
+        return self._ended("completed")
 
     def stopped(self) -> dict:
         """SIGTERM, as systemd stops the service; its summary.json (a clean stop: exit 0, no fault)."""
         self.proc.send_signal(signal.SIGTERM)
-        _, err = self.proc.communicate(timeout=90)
-        assert self.proc.returncode == 0, err[-2000:]
-        self.summary = json.loads((self.out / "summary.json").read_text())
-        assert self.summary["end_reason"] == "signal" and not self.summary["faults"], self.summary["faults"]
+        return self._ended("signal")
+
+    def _ended(self, end_reason: str) -> dict:
+        if self.summary is None:
+            _, err = self.proc.communicate(timeout=90)
+            assert self.proc.returncode == 0, err[-2000:]
+            self.summary = json.loads((self.out / "summary.json").read_text())
+        assert self.summary["end_reason"] == end_reason and not self.summary["faults"], self.summary["faults"]
         assert self.summary["rows_dropped"] == 0
         return self.summary
 
