@@ -173,7 +173,7 @@ def test_every_window_keeps_a_one_tick_spike_and_a_gap_breaks_the_line():
 
 # --------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
-def browser():
+def chromium():
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian's chromium drives these tests: apt-get install chromium")
     from playwright.sync_api import sync_playwright
@@ -182,6 +182,15 @@ def browser():
         b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         yield b
         b.close()
+
+
+@pytest.fixture
+def browser(chromium):
+    """The module's chromium; every page a test opened is closed after it, passed or not (a
+    page left streaming would load the next test's)."""
+    yield chromium
+    for context in chromium.contexts:
+        context.close()
 
 
 class Run:
@@ -283,11 +292,11 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
         until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)
         assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
-        # flow control: the page acknowledges the updates it has taken (the panel sends at most
-        # two ahead of it), and the acknowledgements keep coming
-        taken = int(until(page, "ack", "Number(m.text) > 3 ? m.text : null", 10))
-        until(page, "ack", f"Number(m.text) > {taken}", 10)
-        assert int(js(page, "ping", "m.text")) - int(js(page, "ack", "m.text")) <= 3
+        # flow control: the page acknowledges each update once drawn (the panel sends the next
+        # only then), and the acknowledgements keep coming
+        taken = int(until(page, "ack", "m.data.n[0] > 3 ? m.data.n[0] : null", 10))
+        until(page, "ack", f"m.data.n[0] > {taken}", 10)
+        assert 0 <= js(page, "ping", "m.data.n[0]") - js(page, "ack", "m.data.n[0]") <= 1
         # the events as they come
         until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
         assert js(page, "events", "m.data.event.includes('tap_socket')")
@@ -482,7 +491,7 @@ def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
     """The service restarted: after the first run's end, a second daemon on the same socket is
     a new run (its events, its traces from its own start), on the page that stayed open."""
     first = Run(tmp_path / "a", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
-    second = Run(tmp_path / "b", STEPS.format(sim=SIM, d=3, s=2), "panel-steps")
+    second = Run(tmp_path / "b", STEPS.format(sim=SIM, d=60, s=59), "panel-steps")     # stopped when seen
     second.runtime.rmdir()
     second.runtime, second.socket, second.tap = first.runtime, first.socket, first.tap
     try:
@@ -494,11 +503,15 @@ def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
             until(page, "state", "m.text == 'ended'", 20)
             second.start()
             until(page, "state", "m.text == 'running'", 30)
-            until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; return s && s[2] < 2.5 }})()", 20)
+            # the second run's trace from its own start, with nothing of the first's before it
+            # (both begin at t 0: a page not emptied would hold a trace that goes back in time)
+            rising = "(() => { const t = Array.from(m.data.t).filter(Number.isFinite); " \
+                     "return t.length > 10 && t[0] < 1 && t[t.length - 1] > 3.5 && t.every((x, i) => !i || x >= t[i - 1]) })()"
+            until(page, "trace:upper.pressure_pa", rising, 30, show=SPAN)
             assert js(page, "strip", f"m.text.includes({json.dumps(str(second.socket))})") is not None
+            second.stopped()                                  # its stop event names its run folder
             until(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(second.out))}))", 20)
             assert not js(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(first.out))}))")
-            second.finished()
             page.close()
     finally:
         first.stop()
@@ -515,8 +528,6 @@ def typed(page, css: str, text: str) -> None:
 
 @pytest.mark.slow                  # a real-time daemon and a browser: the slow set (.ci/run)
 @needs_chromium
-@pytest.mark.xfail(strict=False, reason="known, open (issue 19 note, 2026-12-20): in CI the run's socket was gone "
-                   "before the page's 'abc' reply (the run ended or faulted beside chromium on 2 cores), not seen here")
 def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(browser, tmp_path):
     """#19 acceptance: through the page, a bad value shows the daemon's one-line error and
     changes nothing; a page opened without the token is refused and nothing reaches the

@@ -9,10 +9,17 @@ one time axis (zoom and pan with Bokeh's tools), beside a column with the transm
 captures (:mod:`rtctl.panel.controls`; on a recorded run, the changes made and the captures
 saved).
 
-The traces come from :meth:`LiveSource.traces` ten times a second, streamed into each
+The traces come from :meth:`LiveSource.traces` up to ten times a second, streamed into each
 channel's ``ColumnDataSource`` (``trace:<channel>``) with a rollover of the window's points;
-the rest four times a second. Bokeh draws everything; no JavaScript of ours. Not real-time:
-the panel's process (Bokeh's event loop).
+the rest four times a second. Bokeh draws everything; no JavaScript of ours but the one line
+that acknowledges an update once it is drawn (the flow control). Not real-time: the panel's
+process (Bokeh's event loop).
+
+What costs the browser: in BokehJS a change of any Div's text lays the whole root out again
+(every plot and table measured: about half of a 2-core machine's renderer at the strip's
+four changes a second, measured with Chrome's profiler). So the title and the state strip,
+which change all the time, are a root of their own (``header``), the rest another (``root``),
+and the flow control's counters are ColumnDataSources, which have no view at all.
 """
 
 from __future__ import annotations
@@ -38,8 +45,8 @@ __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 TRACE_MS = 100                   # the traces, ten times a second
 SLOW_MS = 250                    # the strip, the events, the transmissibility
 DEFAULT_WINDOW_S = 10
-IN_FLIGHT = 2                    # updates sent that the page has not yet taken: no more are sent
-ACK_TIMEOUT_S = 2.0              # ... unless it says nothing this long (then one more goes)
+ACK_TIMEOUT_S = 2.0              # an update the page has not acknowledged this long: the next goes anyway
+MAX_REST_S = 1.0                 # the longest rest between two updates (see Page._may_send)
 WHOLE = "whole run"
 SIDE_PX = 470
 STRIP_PX = 60                    # three lines of the strip
@@ -64,16 +71,19 @@ class Page:
         self.can_write = bool(token) and secrets.compare_digest(given, token)
         doc.title = "rtctl panel"
         self.key, self.root = None, None
-        # Flow control: the page says which update it has taken (the browser copies ``ping``'s
-        # text into ``ack`` when it applies it, after everything sent before it), and no
-        # more than IN_FLIGHT go out ahead of it. A page that draws slower than the updates
-        # come (a busy machine) then gets fewer, each with everything since the last,
-        # instead of a queue that grows: it never falls seconds behind the run.
-        self.ping = Div(text="0", visible=False, name="ping")
-        self.ack = Div(text="0", visible=False, name="ack")
-        self.ping.js_on_change("text", CustomJS(args={"ack": self.ack}, code="ack.text = cb_obj.text"))
-        self.ack.on_change("text", lambda attr, old, new: self._acked(new))
-        self.sent, self.taken, self.sent_at = 0, 0, 0.0
+        # Flow control: the page says which update it has drawn (the browser copies ``ping``'s
+        # number into ``ack`` after the frame that drew it), and the next goes only then, after
+        # a rest as long as that update took (:meth:`_may_send`). A page that draws slower than
+        # the updates come (a busy machine) gets fewer, each with everything since the last,
+        # instead of a queue that grows, and keeps half its time for the user's clicks and keys.
+        self.ping = ColumnDataSource({"n": [0]}, name="ping")
+        self.ack = ColumnDataSource({"n": [0]}, name="ack")
+        self.ping.js_on_change("data", CustomJS(args={"ack": self.ack}, code=(
+            "const n = cb_obj.data.n; requestAnimationFrame(() => setTimeout(() => { ack.data = {n: n} }, 0))")))
+        self.ack.on_change("data", lambda attr, old, new: self._acked(new["n"][0]))
+        self.sent, self.taken, self.sent_at, self.taken_at = 0, 0, 0.0, 0.0
+        doc.add_root(self.ping)                  # no view: models of the document only
+        doc.add_root(self.ack)
         self.build()
         doc.add_periodic_callback(self.update_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
@@ -86,10 +96,10 @@ class Page:
         channels builds it again; on the same ones, :meth:`reset` empties it."""
         src = self.source
         if self.root is not None:
-            for m in self.root.references():
-                if m.name and m not in (self.ping, self.ack):       # those two go on to the new root
+            for root in (self.header, self.root):
+                for m in root.references():
                     m.name = None
-            self.doc.remove_root(self.root)
+                self.doc.remove_root(root)
         self.key, self._strip_html = src.layout_key(), None
         self.columns = list(src.columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
@@ -100,12 +110,14 @@ class Page:
         self.state = Div(text="", name="state", width=130)
         self.strip = Div(text="", name="strip", sizing_mode="stretch_width", height=STRIP_PX,
                          styles={"overflow": "hidden"})     # a fixed height: the page does not jump
+        self.header = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width")],
+                             sizing_mode="stretch_width", name="header")
         if not self.columns:                     # no daemon, or no tap yet: the strip alone
             self.lines, self.figures, self.forms = {}, [], []
-            self.root = column([self.title, self.ping, self.ack, row(self.state, self.strip, sizing_mode="stretch_width"),
-                                Div(text="<i>the traces, the events and the transmissibility come with the "
+            self.root = column([Div(text="<i>the traces, the events and the transmissibility come with the "
                                          "run's channels, from its tap</i>")], sizing_mode="stretch_width",
                                name="root")
+            self.doc.add_root(self.header)
             self.doc.add_root(self.root)
             self._update_strip()
             return
@@ -158,9 +170,9 @@ class Page:
                                   background_fill_alpha=0.6))
             self.figures.append(fig)
         traces = column(self.figures, sizing_mode="stretch_width")
-        self.root = column([self.title, self.ping, self.ack, row(self.state, self.strip, sizing_mode="stretch_width"),
-                            row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
+        self.root = column([row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
                             row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
+        self.doc.add_root(self.header)
         self.doc.add_root(self.root)
         self.on_channels(load=False)
         if not src.live:
@@ -241,21 +253,28 @@ class Page:
     def _shown(self):
         return [(c, *self.lines[c]) for c in self.channels.value if c in self.lines]
 
-    def _acked(self, text: str) -> None:
+    def _acked(self, n) -> None:
         try:
-            self.taken = max(self.taken, int(text))
-        except ValueError:
-            pass
+            n = int(n)
+        except (TypeError, ValueError):
+            return
+        if n > self.taken:
+            self.taken, self.taken_at = n, time.monotonic()
 
     def _may_send(self) -> bool:
-        """Whether the page has taken enough of what was sent for one more update."""
-        return (self.sent - self.taken < IN_FLIGHT
-                or time.monotonic() - self.sent_at > ACK_TIMEOUT_S)
+        """Whether the next update may go: the last one drawn, and a rest since as long as it
+        took from its sending to its drawing (at most MAX_REST_S), so that drawing the traces
+        keeps a slow page busy half the time at most; or the last one unacknowledged for
+        ACK_TIMEOUT_S (a page reloaded, an acknowledgement lost)."""
+        now = time.monotonic()
+        if now - self.sent_at > ACK_TIMEOUT_S:
+            return True
+        return self.taken >= self.sent and now - self.taken_at >= min(self.taken_at - self.sent_at, MAX_REST_S)
 
     def _sent(self) -> None:
         self.sent += 1
         self.sent_at = time.monotonic()
-        self.ping.text = str(self.sent)
+        self.ping.data = {"n": [self.sent]}
 
     def update_traces(self) -> None:
         if not self.source.live or not self.columns or self.pause.active or self.key != self.source.layout_key():
