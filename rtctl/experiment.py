@@ -28,7 +28,8 @@ from rtctl.plant import chamber_models, geometry_of
 from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
 
-__all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve"]
+__all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve",
+           "setpoint_outside_limits"]
 
 
 # --------------------------------------------------------------------------- segments
@@ -57,6 +58,14 @@ class ChirpP(Strict):
     f0_hz: Positive
     f1_hz: Positive
     duration_s: Positive
+
+
+class ManualP(Strict):
+    """Held at ``to`` (default: where it starts) until ``rtctl set setpoints.<chamber>.held``
+    says otherwise; without ``duration_s``, to the run's end (its chamber's last segment)."""
+
+    to: Pressure | None = None
+    duration_s: Positive | None = None
 
 
 class CsvP(Strict):
@@ -107,7 +116,11 @@ class _Csv(Strict):
     csv: CsvP
 
 
-SEGMENT_KINDS = ("hold", "step", "ramp", "sine", "square", "chirp", "csv")
+class _Manual(Strict):
+    manual: ManualP
+
+
+SEGMENT_KINDS = ("hold", "step", "ramp", "sine", "square", "chirp", "csv", "manual")
 
 
 def _one_key(value: Any) -> str | None:
@@ -119,7 +132,7 @@ def _one_key(value: Any) -> str | None:
 SegmentItem = Annotated[
     Union[Annotated[_Hold, Tag("hold")], Annotated[_Step, Tag("step")], Annotated[_Ramp, Tag("ramp")],
           Annotated[_Sine, Tag("sine")], Annotated[_Square, Tag("square")], Annotated[_Chirp, Tag("chirp")],
-          Annotated[_Csv, Tag("csv")]],
+          Annotated[_Csv, Tag("csv")], Annotated[_Manual, Tag("manual")]],
     Discriminator(_one_key, custom_error_type="one_key_of",
                   custom_error_message="each segment is a one-key mapping, one of: " + ", ".join(SEGMENT_KINDS)),
 ]
@@ -343,7 +356,16 @@ def default_experiment(rig: RigConfig) -> Path:
     return _shipped() / "experiments" / ("default.yaml" if rig.backend == "sim" else "steps.yaml")
 
 
-def _profile(path: Path, fail, name: str, items: list, rig: RigConfig) -> Profile:
+def setpoint_outside_limits(pa: float, rig: RigConfig) -> str | None:
+    """Why a setpoint (Pa abs) is refused, or None: it must lie inside the rig's pressure
+    limits (the file's segments and ``rtctl set setpoints.<chamber>.held`` alike)."""
+    lo, hi = rig.limits.min_pressure, rig.limits.max_pressure
+    if pa == pa and not lo < pa < hi:
+        return f"setpoint {pa / 1e3:.1f} kPa abs leaves the rig's limits ({lo / 1e3:.1f} .. {hi / 1e3:.1f} kPa abs)"
+    return None
+
+
+def _profile(path: Path, fail, name: str, items: list, rig: RigConfig, hold_after_end: bool = False) -> Profile:
     start = rig.chambers[name].work_point
     p_atm = rig.gas.atmosphere
     segs, t, value = [], 0.0, start
@@ -362,22 +384,27 @@ def _profile(path: Path, fail, name: str, items: list, rig: RigConfig) -> Profil
             seg = Segment(kind, t, p.duration_s, value)
         elif kind in ("step", "ramp"):
             seg = Segment(kind, t, p.duration_s, value, to=p.to)
+        elif kind == "manual":
+            if p.duration_s is None and i != len(items) - 1:
+                fail(loc, "a manual segment without duration_s holds to the run's end: it must be the "
+                          "chamber's last (or give duration_s)")
+            seg = Segment("manual", t, math.inf if p.duration_s is None else p.duration_s, value,
+                          to=value if p.to is None else p.to)
         elif kind in ("sine", "square"):
             seg = Segment(kind, t, p.duration_s, value, amplitude=p.amplitude, frequency_hz=p.frequency_hz)
         else:
             seg = Segment("chirp", t, p.duration_s, value, amplitude=p.amplitude, frequency_hz=p.f0_hz,
                           f1_hz=p.f1_hz)
-        lo, hi = rig.limits.min_pressure, rig.limits.max_pressure
         peak = [seg.start + s * seg.amplitude for s in (-1, 1)] + [seg.to] if kind != "csv" \
             else list(seg.table[1])
         for v in peak:
-            if v == v and not lo < v < hi:
-                fail(loc, f"setpoint {v / 1e3:.1f} kPa abs leaves the rig's limits "
-                          f"({lo / 1e3:.1f} .. {hi / 1e3:.1f} kPa abs)")
+            why = setpoint_outside_limits(v, rig)
+            if why:
+                fail(loc, why)
         segs.append(seg)
         t += seg.duration_s
         value = seg.end_value
-    return Profile(segs, start)
+    return Profile(segs, start, hold_after_end=hold_after_end)
 
 
 def _command_profile(items: list, u0: float, limits: tuple[float, float], fail) -> Profile:
@@ -468,7 +495,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
                                               lambda loc, msg: fail(("commands", key) + loc, msg))
         else:
             profiles[name] = _profile(path, lambda loc, msg: fail(("setpoints", key) + loc[2:], msg), name, items,
-                                      merged)
+                                      merged, hold_after_end=spec.end == "hold")
     sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k)]
     if rig.backend != "sim" and sim_only:
         fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}")
@@ -532,6 +559,8 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         duration = max(p.duration_s for p in profiles.values())
         if duration <= 0:
             fail(("duration_s",), "the profiles are empty; give duration_s (seconds, or 'hold')")
+        if math.isinf(duration):             # an open 'manual' segment: until stopped, as 'hold'
+            duration = None
     vc = spec.velocity_compensation
     if cascade and vc:
         fail(("velocity_compensation",), "the cascade keeps the air spring that Sec. 5.4's compensation would "

@@ -94,7 +94,8 @@ def prepare(req: RunRequest) -> Prepared:
     if req.duration_s is not None and not (req.duration_s > 0 and np.isfinite(req.duration_s)):
         raise ConfigError("rtctl run", "--duration", f"must be a positive number of seconds, got {req.duration_s}")
     if duration is None and req.fast:
-        raise ConfigError(exp_path, "duration_s", "'hold' runs until stopped: give --duration with --fast")
+        raise ConfigError(exp_path, "duration_s", "'hold' (or a manual segment without duration_s) runs until "
+                                                  "stopped: give --duration with --fast")
     if req.fast and exp.spec.end == "hold" and req.duration_s is None:
         # On simulated time nothing stops a hold but a signal: --duration bounds the run then.
         raise ConfigError(exp_path, "end", "'hold' goes on until stopped: with --fast give --duration "
@@ -258,8 +259,6 @@ def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, 
 
 def _tuning_handlers(tuner) -> dict:
     """The status socket's ``get`` and ``set`` (``rtctl get``, ``rtctl set``)."""
-    from rtctl.tuning import TUNABLE
-
     if tuner is None:
         refuse = lambda text, peer: {"refused": "rtctl set: this run drives the valves open loop: nothing to tune"}
         return {"get": lambda text, peer: {"values": {}, "tunable": {}}, "set": refuse}
@@ -277,7 +276,7 @@ def _tuning_handlers(tuner) -> dict:
         return tuner.set(req["changes"], peer, dry_run=req.get("dry_run", False), client=req.get("client", "cli"),
                          take_over=req.get("take_over", False))
 
-    return {"get": lambda text, peer: {"values": tuner.values(), "tunable": TUNABLE}, "set": set_}
+    return {"get": lambda text, peer: {"values": tuner.values(), "tunable": tuner.tunable()}, "set": set_}
 
 
 def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev) -> dict:

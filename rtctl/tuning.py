@@ -35,9 +35,12 @@ from typing import Any, Callable
 
 from rtctl.errors import ConfigError
 from rtctl.runtime.status import Peer, parse_assignment, set_line
+from rtctl.units import format_pressure, parse_pressure
 
 __all__ = ["Tuner", "TUNABLE", "parse_assignment", "refusal_for"]
 
+#: A chamber's held setpoint: ``setpoints.<chamber>.held`` (or ``setpoints.all.held``).
+HELD = "setpoints.<chamber>.held"
 #: What may change while the loop runs, with what each is (``rtctl set --help``, README).
 TUNABLE = {
     "isolation.active": "the outer loop on (true) or off (false: the passive strut)",
@@ -56,6 +59,8 @@ TUNABLE = {
     "mpc.H": "the model error correction's gain (Eq. 38)",
     "mpc.preview_steps": "the setpoint lookahead, MPC steps (0..Hp)",
     "mpc.max_move_v": "the move limit per MPC step, V (null: none)",
+    HELD: "a chamber's setpoint while it is held (a manual segment, or after the profile with end: hold), "
+          "a pressure as in the file ('4.6 kgf/cm2 gauge'): a step, from the change's tick",
 }
 _MPC = ("q", "alpha", "rho", "Hp", "Hu", "H", "preview_steps", "max_move_v")
 _SKYHOOK = ("isolation.skyhook_damping_ratio", "isolation.skyhook_n_s_per_m")
@@ -67,14 +72,21 @@ _NOT_TUNABLE = (
     ("ni", "channels are wired at the start: not tunable while running"),
     ("mpc", "of the inner loop, q, alpha, rho, Hp, Hu, H, preview_steps and max_move_v are tunable; "
             "the MPC period, stagger, the solver and its qp settings are fixed for a run (restart)"),
-    ("setpoints", "the setpoint profile is the experiment's: not tunable while running"),
+    ("setpoints", "the setpoint profile is the experiment's: of it, only a held setpoint is tunable "
+                  "(setpoints.<chamber>.held, in a manual segment or after the profile with end: hold)"),
     ("commands", "the open-loop commands are the experiment's: not tunable while running"),
 )
 
 
+def held_chamber(key: str) -> str | None:
+    """The chamber (or ``all``) of a ``setpoints.<chamber>.held`` key, else None."""
+    parts = key.split(".")
+    return parts[1] if len(parts) == 3 and parts[0] == "setpoints" and parts[2] == "held" and parts[1] else None
+
+
 def refusal_for(key: str) -> str | None:
     """Why ``key`` may not change while running (one line), or None when it may."""
-    if key in TUNABLE:
+    if key in TUNABLE or held_chamber(key) is not None:
         return None
     head = key.split(".", 1)[0]
     for prefix, why in _NOT_TUNABLE:
@@ -121,6 +133,10 @@ class Tuner:
         out: dict[str, Any] = {"velocity_compensation": self.velocity_compensation}
         if hasattr(self.ctl, "laws"):
             out.update({f"mpc.{k}": getattr(self.mpc, k) for k in _MPC})
+            _, t_s, _ = self.clock()
+            for i, prof in self._held_profiles():          # null: not in a held window now
+                out[f"setpoints.{self.ctl.names[i]}.held"] = (
+                    format_pressure(prof.value(t_s), self.rig.gas.atmosphere) if prof.held_window(t_s) else None)
         outer = getattr(self.ctl, "outer", None)
         if outer is not None:
             iso = self.data.get("isolation") if isinstance(self.data.get("isolation"), dict) else {}
@@ -133,6 +149,51 @@ class Tuner:
                         "isolation.highpass_hz": g.highpass_hz,
                         "isolation.force_feedforward": g.force_feedforward})
         return dict(sorted(out.items()))
+
+    def _held_profiles(self) -> list:
+        """(index, profile) of the chambers whose setpoint may be held (a closed-loop run
+        without the outer loop, a profile with held windows)."""
+        if getattr(self.ctl, "outer", None) is not None or not hasattr(self.ctl, "laws"):
+            return []
+        return [(i, p) for i, p in enumerate(self.ctl.profiles) if p is not None and p.held_windows]
+
+    def tunable(self) -> dict:
+        """What each of this run's tunable keys is (``rtctl get``, the panel's table)."""
+        out = {k: v for k, v in TUNABLE.items() if k != HELD}
+        out.update({f"setpoints.{self.ctl.names[i]}.held": TUNABLE[HELD] for i, _ in self._held_profiles()})
+        return out
+
+    def _held(self, changes: dict) -> dict[int, float]:
+        """The held setpoints of a group, checked: {chamber index: Pa abs}. Raises ConfigError."""
+        from rtctl.experiment import setpoint_outside_limits
+
+        out: dict[int, float] = {}
+        for key, value in changes.items():
+            name = held_chamber(key)
+            if name is None:
+                continue
+            if getattr(self.ctl, "outer", None) is not None:
+                raise ConfigError("rtctl set", key, "the outer loop gives this run's setpoints: none is held")
+            if not hasattr(self.ctl, "laws"):
+                raise ConfigError("rtctl set", key, "this run drives the valves open loop: no setpoint to hold")
+            names = list(self.ctl.names)
+            if name != "all" and name not in names:
+                raise ConfigError("rtctl set", key, f"no chamber {name!r}; chambers: {', '.join(names)}, or all")
+            try:
+                pa = parse_pressure(value, self.rig.gas.atmosphere)
+            except ValueError as exc:
+                raise ConfigError("rtctl set", key, str(exc)) from None
+            why = setpoint_outside_limits(pa, self.rig)
+            if why:
+                raise ConfigError("rtctl set", key, why)
+            _, t_s, _ = self.clock()
+            for i in (range(len(names)) if name == "all" else [names.index(name)]):
+                if self.ctl.profiles[i].held_window(t_s) is None:
+                    raise ConfigError("rtctl set", key, f"chamber {names[i]} is not held now (t {t_s:.1f} s): a "
+                                                        f"setpoint is held in a manual segment, or after the "
+                                                        f"profile with end: hold")
+                out[i] = pa
+        return out
 
     # ------------------------------------------------------------------ a change
     def set(self, changes: dict, peer: Peer, *, dry_run: bool = False, client: str = "cli",
@@ -148,6 +209,7 @@ class Tuner:
                 who = (peer.uid, peer.user, client)
                 took = self._control(who, take_over, dry_run)
                 new_data, active, vc = self._checked(changes)
+                held = self._held(changes)
                 gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
                 if not dry_run:
                     self._rate_limit()
@@ -162,7 +224,7 @@ class Tuner:
                 rec = self._record(changes, peer, old, None, accepted=True, dry_run=True)
                 return {"would_apply": rec["changes"], "in_force": old}
             change = _Change(gains, [p.model.velocity_gain_v_per_m_s if vc else 0.0 for p in self._plans()],
-                             self.tuning.ramp_s, swap)
+                             self.tuning.ramp_s, swap, held)
             self.ctl.pending = change
             deadline = time.monotonic() + 5.0 + self.mpc.period_s * 2
             while change.tick is None or (swap is not None and self.ctl.swap is not None):
@@ -259,6 +321,8 @@ class Tuner:
             why = refusal_for(key)
             if why is not None:
                 raise ConfigError("rtctl set", key, why)
+            if held_chamber(key) is not None:
+                continue                             # checked by _held (not a key of the file)
             if key.startswith("mpc.") and not hasattr(self.ctl, "laws"):
                 raise ConfigError("rtctl set", key, "this run drives the valves open loop: no MPC to tune")
             if key.startswith("isolation.") and outer is None:
@@ -269,6 +333,8 @@ class Tuner:
         data = copy.deepcopy(self.data)
         active = self.active
         for key, value in changes.items():
+            if held_chamber(key) is not None:
+                continue
             if key == "isolation.active":
                 if not isinstance(value, bool):
                     raise ConfigError("rtctl set", key, f"must be true or false, got {value!r}")
@@ -350,10 +416,12 @@ class _Change:
     start of a tick (``Controller.compute``; with a new design, a tick on which the first
     chamber's MPC step is due: ``at_step``) and sets :attr:`tick` last."""
 
-    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "at_step", "tick")
+    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "held", "at_step", "tick")
 
-    def __init__(self, gains, vel_gain: list[float], ramp_s: float, swap: list | None = None) -> None:
+    def __init__(self, gains, vel_gain: list[float], ramp_s: float, swap: list | None = None,
+                 held: dict[int, float] | None = None) -> None:
         self.gains, self.vel_gain, self.ramp_s, self.swap, self.tick = gains, vel_gain, ramp_s, swap, None
+        self.held = list((held or {}).items())
         self.at_step = swap is not None
 
     def apply(self, controller, tick: int) -> None:
@@ -364,6 +432,8 @@ class _Change:
             controller.outer.retune(self.gains, self.ramp_s)
         if self.vel_gain != controller.vel_gain:
             controller.ramp_velocity_gain(self.vel_gain, self.ramp_s)
+        for i, pa in self.held:                  # a step of the setpoint (the law's own alpha shapes it)
+            controller.hold_setpoint(i, pa, tick)
         self.tick = tick
 
 

@@ -124,6 +124,7 @@ class Controller:
         self.mpc_steps = 0                       # steps run (chambers summed)
         self.mpc_steps_late = 0                  # of those, run after their due tick
         self.mpc_periods_skipped = 0             # periods that passed with no step (the model advanced)
+        self._rebuild = [False] * n              # a held setpoint moved: the next step's preview anew
         self.last_tick = -1                      # the last tick computed
         #: a change of settings (``rtctl set``) to apply at the start of the next tick: an
         #: object with ``apply(controller, tick)``, built whole by another thread beforehand
@@ -267,6 +268,16 @@ class Controller:
             self.commands_v[i] = lo if u < lo else hi if u > hi else u
         return self.commands_v
 
+    def hold_setpoint(self, i: int, pa: float, tick: int) -> bool:
+        """``rtctl set setpoints.<chamber>.held``: chamber i's setpoint is ``pa`` (Pa abs) from
+        ``tick`` to the end of the held window it is in; its next MPC step sees it across the
+        whole horizon (no preview of a value nobody knew). False outside the held windows.
+        Real-time safe."""
+        if not self.profiles[i].hold(pa, tick * self.dt):
+            return False
+        self._rebuild[i] = True
+        return True
+
     def _swap_in(self, i: int, tick: int) -> GainLaw:
         """Chamber i's new law, built whole off the loop, takes the old one's state (the
         internal model's state, the command applied, the model error) and its place. Real-time
@@ -299,7 +310,8 @@ class Controller:
         if self.outer is not None:
             hz.hold(sp)                                           # no preview of a feedback setpoint
         elif m:
-            self._preview(hz, prof, m, ph * self.dt, shift=not skipped, P=self.Ps[i])
+            self._preview(hz, prof, m, ph * self.dt, shift=not (skipped or self._rebuild[i]), P=self.Ps[i])
+            self._rebuild[i] = False
         self.u_mpc[i] = law.step(y, hz)
         if self.solver == "qp" and law.last_fallback and self.qp_fallbacks_n < self.QP_FALLBACKS_KEPT:
             j = self.qp_fallbacks_n

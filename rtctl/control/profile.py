@@ -12,6 +12,13 @@ ended (the first starts at the chamber's work point):
 - ``chirp``: a sine whose frequency goes linearly from ``f0_hz`` to ``f1_hz``
 - ``csv``: time/setpoint rows from a file (time relative to the segment start), linear
   between rows
+- ``manual``: hold ``to`` (default: the value it starts at) until told otherwise: ``rtctl
+  set setpoints.<chamber>.held=...`` moves it while the run goes (:meth:`Profile.hold`).
+  Without ``duration_s`` it is its chamber's last segment and lasts to the run's end.
+
+A profile's *held windows* are where ``rtctl set`` may move its setpoint: each ``manual``
+segment's span, and, in an experiment that ends with ``end: hold``, everything after the
+profile's end.
 
 Values are SI inside: Pa absolute for setpoints, volts for the valve commands of an
 open-loop experiment. :meth:`Profile.value` is real-time safe.
@@ -52,7 +59,7 @@ class Segment:
         k = self.kind
         if k == "hold":
             return self.start
-        if k == "step":
+        if k == "step" or k == "manual":
             return self.to
         if k == "ramp":
             f = min(max(tau / self.duration_s, 0.0), 1.0)
@@ -79,20 +86,46 @@ class Profile:
     """A chamber's setpoint (or open-loop command) over the whole experiment; held at the
     last value after the end."""
 
-    def __init__(self, segments: list[Segment], initial_pa: float) -> None:
+    def __init__(self, segments: list[Segment], initial_pa: float, hold_after_end: bool = False) -> None:
         self.segments = tuple(segments)
         self.initial_pa = initial_pa
         self._starts = [s.t0 for s in self.segments]
-        self.duration_s = sum(s.duration_s for s in self.segments)
-        self.final_pa = self.segments[-1].end_value if self.segments else initial_pa
+        self.duration_s = sum(s.duration_s for s in self.segments)     # inf: an open 'manual' last
+        self.final_pa = (self.segments[-1].to if self.segments and self.segments[-1].kind == "manual"
+                         else self.segments[-1].end_value if self.segments else initial_pa)
+        #: (start s, end s) of each held window (see the module's doc)
+        self.held_windows = tuple([(s.t0, s.t0 + s.duration_s) for s in self.segments if s.kind == "manual"]
+                                  + ([(self.duration_s, math.inf)] if hold_after_end and
+                                     math.isfinite(self.duration_s) else []))
+        #: the setpoint given by ``rtctl set`` and the window it holds in: (t0, t1, Pa abs)
+        self.held: tuple[float, float, float] | None = None
 
     def value(self, t: float) -> float:
         """Setpoint at experiment time t (s), Pa abs. Real-time safe."""
+        h = self.held
+        if h is not None and h[0] <= t < h[1]:
+            return h[2]
         if not self.segments or t < 0.0:
             return self.initial_pa
         if t >= self.duration_s:
             return self.final_pa
         return self.segments[bisect.bisect_right(self._starts, t) - 1].value(t)
+
+    def held_window(self, t: float) -> tuple[float, float] | None:
+        """The held window that time ``t`` (s) is in, or None. Real-time safe."""
+        for w in self.held_windows:
+            if w[0] <= t < w[1]:
+                return w
+        return None
+
+    def hold(self, pa: float, t: float) -> bool:
+        """From time ``t`` (s) to the end of the held window it is in, the setpoint is ``pa``
+        (Pa abs); False, and nothing changed, outside the held windows. Real-time safe."""
+        w = self.held_window(t)
+        if w is None:
+            return False
+        self.held = (t, w[1], float(pa))
+        return True
 
     def segment_bounds(self) -> list[tuple[float, float, str, float]]:
         """(start s, end s, kind, start value) of each segment, for per-segment metrics."""

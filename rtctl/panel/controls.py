@@ -117,7 +117,7 @@ class TuningForm(_Form):
     def _pick(self, indices) -> None:
         if indices:
             k, v = self.values.data["key"][indices[0]], self.values.data["value"][indices[0]]
-            self.field.value = f"{k}={v}"
+            self.field.value = f"{k}={v}"          # as JSON: '"4.5 kgf/cm2 gauge"' stays one value
 
     def submit(self, dry_run: bool) -> None:
         try:

@@ -1,0 +1,125 @@
+"""A chamber's held setpoint tuned while the run goes (#19 item 4): ``rtctl set
+setpoints.<chamber>.held=...`` in a ``manual`` segment and after the profile with ``end:
+hold``; refused elsewhere, out of the rig's limits, or not a pressure, with the file's own
+one line. On the fast sim (simulated time, a status socket as in real time)."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import reaped, start_run, wait_for
+from rtctl.runtime.record import controlled, read_run_data
+from rtctl.runtime.status import StatusError, query, request, set_line
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+P_ATM, KGF = 101325.0, 98066.5
+
+
+def gauge(kgf: float) -> float:
+    return P_ATM + kgf * KGF
+
+
+def rtctl(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def when(sock: Path, proc, t_s: float) -> float:
+    """Wait until the run's own (simulated) clock is past ``t_s``; that time."""
+    while True:
+        try:
+            now = query(sock, timeout=10)["t_s"]
+            if now >= t_s:
+                return now
+        except StatusError:
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.01)
+
+
+def held(sock: Path, **changes) -> dict:
+    return request(sock, set_line({f"setpoints.{k}.held": v for k, v in changes.items()}, client="test"), 15.0)
+
+
+def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path):
+    rig = tmp_path / "rig.yaml"                  # the sim, with changes as often as the test makes them
+    rig.write_text(SIM.read_text() + "\ntuning:\n  min_interval_s: 0\n")
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {rig}\nname: held\nend: hold\nsim: {{noise_pa: 0}}\n"
+                   "mpc: {preview_steps: 16}\n"                         # the full window: a shift register
+                   "setpoints:\n"
+                   "  upper:\n    - hold: {duration_s: 1}\n    - manual: {to: 4.5 kgf/cm2 gauge, duration_s: 30}\n"
+                   "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 10}\n"
+                   "  lower:\n    - hold: {duration_s: 2}\n")
+    out = tmp_path / "run"
+    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp), "--duration", "60")) as proc:
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        when(sock, proc, 6.0)
+        first = held(sock, upper="4.0 kgf/cm2 gauge", lower="4.2 kgf/cm2 gauge")    # one group, one tick
+        assert "applied" in first, first
+        got = rtctl("get", "--socket", str(sock), "--json")
+        values = json.loads(got.stdout)
+        assert values["setpoints.upper.held"] == "4.000 kgf/cm2 gauge"
+        assert values["setpoints.lower.held"] == "4.200 kgf/cm2 gauge"
+        for change, said in ((dict(upper="9 kgf/cm2 gauge"), "setpoints.upper.held: setpoint 983.9 kPa abs leaves "
+                                                             "the rig's limits (81.7 .. 670.1 kPa abs)"),
+                             (dict(upper="abc"), "setpoints.upper.held: expected a pressure"),
+                             (dict(upper=4.2), "setpoints.upper.held: expected a pressure"),
+                             (dict(middle="4 kgf/cm2 gauge"), "setpoints.middle.held: no chamber 'middle'")):
+            reply = held(sock, **change)
+            assert said in reply.get("refused", ""), reply
+        when(sock, proc, 33.0)                                  # the step after the manual segment
+        reply = held(sock, upper="4.1 kgf/cm2 gauge", lower="4.1 kgf/cm2 gauge")
+        assert "setpoints.upper.held: chamber upper is not held now" in reply.get("refused", ""), reply
+        when(sock, proc, 43.0)                                  # after the profile: end: hold
+        last = held(sock, all="4.3 kgf/cm2 gauge")
+        assert "applied" in last, last
+        _, err = proc.communicate(timeout=120)                   # --duration 60 ends it
+    assert proc.returncode == 0, err[-2000:]
+    d = read_run_data(out)
+    t, tick = d["t_s"], d["tick"].astype(int)
+    up, lo = d["upper.setpoint_pa"], d["lower.setpoint_pa"]
+    k1, k3 = first["tick"], last["tick"]
+    run = controlled(d["state"])                                # ticks of the controller, not the vent
+    before, after = (tick < k1) & (t > 1.5) & run, (tick >= k1) & (t < 30.999) & run
+    np.testing.assert_allclose(up[before], gauge(4.5))
+    np.testing.assert_allclose(up[after], gauge(4.0))           # from the change's tick, to the segment's end
+    np.testing.assert_allclose(lo[(tick >= k1) & (tick < k3) & run], gauge(4.2))
+    np.testing.assert_allclose(up[(t > 31.01) & (t < 40.99)], gauge(4.4))      # the file's step after it
+    np.testing.assert_allclose(up[(tick >= k3) & run], gauge(4.3))
+    np.testing.assert_allclose(lo[(tick >= k3) & run], gauge(4.3))
+    # the MPC sees the new value at its next step, across its horizon: the pressure moves at
+    # once (a preview shifted in would reach the law a horizon, 0.8 s, later) and settles
+    p, t1 = d["upper.pressure_pa"], first["t_s"]
+    assert p[(t > t1 + 0.25) & (t < t1 + 0.3)].mean() < gauge(4.5) - 3e3
+    assert abs(p[(t > t1 + 4.0) & (t < t1 + 5.0)].mean() - gauge(4.0)) < 2e3
+    summary = json.loads((out / "summary.json").read_text())
+    assert [c["accepted"] for c in summary["changes"]] == [True, False, False, False, False, False, True]
+    rec = summary["changes"][0]["changes"]["setpoints.upper.held"]
+    assert rec == {"old": "4.500 kgf/cm2 gauge", "new": "4.000 kgf/cm2 gauge"}
+
+
+def test_a_manual_segment_without_duration_must_be_last_and_runs_until_stopped(tmp_path):
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: manual\n"
+                   "setpoints:\n  all:\n    - manual: {}\n    - hold: {duration_s: 1}\n")
+    p = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(tmp_path / "a"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+    assert "setpoints.all[0].manual" in p.stderr or "setpoints.all.0.manual" in p.stderr, p.stderr
+    assert "must be the chamber's last" in p.stderr
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: manual\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n    - manual: {}\n")
+    p = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--out", str(tmp_path / "b"))
+    assert p.returncode == 2 and "runs until stopped: give --duration with --fast" in p.stderr
+    assert not (tmp_path / "b" / "data.tdms").exists()
+    p = rtctl("run", "--sim", "--fast", "--experiment", str(exp), "--duration", "3", "--out", str(tmp_path / "c"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    d = read_run_data(tmp_path / "c")
+    work = d["upper.setpoint_pa"][0]
+    np.testing.assert_allclose(d["upper.setpoint_pa"][controlled(d["state"])], work)      # held where it started
+    assert d["t_s"][controlled(d["state"])][-1] == pytest.approx(3.0, abs=0.01)
