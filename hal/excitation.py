@@ -70,6 +70,29 @@ class BaseMotion:
         self._n = len(w)
         self._w, self._v, self._a = array("d", w), array("d", v), array("d", a)
         self._w0, self._w_end = float(w[0]), float(w[-1])
+        #: the amplitude's scale, ramped (:meth:`rescale`): (t0, t1, from, to), or None (1)
+        self._ramp: tuple[float, float, float, float] | None = None
+
+    def scale_at(self, t: float) -> tuple[float, float]:
+        """(scale, its rate per second) of the motion at time ``t``. Real-time safe."""
+        r = self._ramp
+        if r is None:
+            return 1.0, 0.0
+        t0, t1, s0, s1 = r
+        if t >= t1:
+            return s1, 0.0
+        if t <= t0:
+            return s0, 0.0
+        rate = (s1 - s0) / (t1 - t0)
+        return s0 + rate * (t - t0), rate
+
+    def rescale(self, scale: float, t: float, ramp_s: float = 0.0) -> None:
+        """From time ``t`` the motion is the table's times ``scale``, reached linearly over
+        ``ramp_s`` from the scale in force (``rtctl set excitation.amplitude_m_s2`` on the sim):
+        the velocity and acceleration carry the ramp's own terms (d/dt of s w), so the base
+        does not jump. Real-time safe."""
+        s0, _ = self.scale_at(t)
+        self._ramp = (t, t + max(float(ramp_s), 1e-9), s0, float(scale))
 
     @property
     def end_s(self) -> float:
@@ -83,13 +106,17 @@ class BaseMotion:
         """
         u = (t - self.start_s) * self._inv
         if u <= 0.0:
-            return self._w0, 0.0, 0.0
+            return self._w0 * self.scale_at(t)[0], 0.0, 0.0
         i = int(u)
         if i >= self._n - 1:
-            return self._w_end, 0.0, 0.0
+            return self._w_end * self.scale_at(t)[0], 0.0, 0.0
         f = u - i
         w, v, a = self._w, self._v, self._a
-        return (w[i] + f * (w[i + 1] - w[i]), v[i] + f * (v[i + 1] - v[i]), a[i] + f * (a[i + 1] - a[i]))
+        wi, vi, ai = w[i] + f * (w[i + 1] - w[i]), v[i] + f * (v[i + 1] - v[i]), a[i] + f * (a[i + 1] - a[i])
+        if self._ramp is None:
+            return wi, vi, ai
+        sc, rate = self.scale_at(t)                  # (s w)' = s v + s' w, (s w)'' = s a + 2 s' v
+        return sc * wi, sc * vi + rate * wi, sc * ai + 2.0 * rate * vi
 
     def acceleration_rms(self, t0: float | None = None, t1: float | None = None) -> float:
         """RMS of the table's acceleration between ``t0`` and ``t1`` (s), m/s^2. Not real-time."""

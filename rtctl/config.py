@@ -577,14 +577,22 @@ def _tag_of(member: Any) -> str | None:
     return None
 
 
-def _user_loc(raw: tuple) -> tuple:
+def _user_loc(raw: tuple, data: Any = None) -> tuple:
     """The key path as written in the file: without the tags pydantic adds for unions (a
     discriminated union's tag; a plain union's member, by its class name, ``isolation:
-    IsolationCfg | 'off'``, or its literal)."""
-    return tuple(k for i, k in enumerate(raw)
-                 if not (i and isinstance(k, str) and (raw[i - 1] == k or (raw[i - 1] == "model"
-                                                                           and k in _MODEL_TAGS)
-                                                       or k in _schema_class_names() or k.startswith("literal["))))
+    IsolationCfg | 'off'``, or its literal; with the file's ``data``, a ``kind:`` union's tag,
+    ``excitation.sine.amplitude_m_s2`` where the file has ``excitation: {kind: sine, ...}``)."""
+    out, node = [], data
+    for i, k in enumerate(raw):
+        if isinstance(node, dict) and isinstance(k, str) and k not in node and node.get("kind") == k:
+            continue                                       # the tag of the node's kind
+        if i and isinstance(k, str) and (raw[i - 1] == k or (raw[i - 1] == "model" and k in _MODEL_TAGS)
+                                         or k in _schema_class_names() or k.startswith("literal[")):
+            continue                                       # a union's member: not a level of the file
+        node = node.get(k) if isinstance(node, dict) else (
+            node[k] if isinstance(node, list) and isinstance(k, int) and 0 <= k < len(node) else None)
+        out.append(k)
+    return tuple(out)
 
 
 def _schema_class_names() -> set[str]:
@@ -608,11 +616,11 @@ def _unwrap(cls: Any) -> Any:
     return cls
 
 
-def _describe(err: dict, schema: type[BaseModel]) -> tuple[tuple, str]:
+def _describe(err: dict, schema: type[BaseModel], data: Any = None) -> tuple[tuple, str]:
     """Turn one pydantic error into (loc, 'what is wrong and what is allowed')."""
     raw, kind, got = tuple(err["loc"]), err["type"], err.get("input")
     # Discriminated unions put the tag in the loc: drop it for the user's key path.
-    loc = _user_loc(raw)
+    loc = _user_loc(raw, data)
     if kind == "extra_forbidden":
         parent = _model_at(schema, raw[:-1])
         allowed = ", ".join(parent.model_fields) if isinstance(parent, type) and issubclass(parent, BaseModel) else "none"
@@ -675,7 +683,7 @@ def validate(data: Any, schema: type[BaseModel], file: str | Path, node: yaml.No
         errors = exc.errors()
         # A typo shows as an unknown key and a missing one: name the typo.
         first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
-        loc, msg = _describe(first, schema)
+        loc, msg = _describe(first, schema, data)
         raise ConfigError(file, _fmt(loc), msg, line=line_of(node, loc)) from None
 
 

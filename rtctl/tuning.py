@@ -59,10 +59,16 @@ TUNABLE = {
     "mpc.H": "the model error correction's gain (Eq. 38)",
     "mpc.preview_steps": "the setpoint lookahead, MPC steps (0..Hp)",
     "mpc.max_move_v": "the move limit per MPC step, V (null: none)",
+    "excitation.amplitude_m_s2": "on the sim, the base excitation's amplitude (sine, stepped or swept sine), m/s^2: "
+                                 "ramped over tuning.ramp_s",
+    "excitation.rms_m_s2": "on the sim, a random base excitation's RMS, m/s^2: ramped over tuning.ramp_s",
     HELD: "a chamber's setpoint while it is held (a manual segment, or after the profile with end: hold), "
           "a pressure as in the file ('4.6 kgf/cm2 gauge'): a step, from the change's tick",
 }
 _MPC = ("q", "alpha", "rho", "Hp", "Hu", "H", "preview_steps", "max_move_v")
+#: The excitation's size key of each kind that has one (rtctl set excitation.<key>).
+_EXCITATION_SIZE = {"sine": "amplitude_m_s2", "stepped_sine": "amplitude_m_s2", "swept_sine": "amplitude_m_s2",
+                    "random": "rms_m_s2"}
 _SKYHOOK = ("isolation.skyhook_damping_ratio", "isolation.skyhook_n_s_per_m")
 #: Keys that are not tunable, by prefix, and why (the refusal says it).
 _NOT_TUNABLE = (
@@ -72,6 +78,8 @@ _NOT_TUNABLE = (
     ("ni", "channels are wired at the start: not tunable while running"),
     ("mpc", "of the inner loop, q, alpha, rho, Hp, Hu, H, preview_steps and max_move_v are tunable; "
             "the MPC period, stagger, the solver and its qp settings are fixed for a run (restart)"),
+    ("excitation", "of the sim's excitation only its size is tunable: excitation.amplitude_m_s2 (sine, stepped "
+                   "or swept sine) or excitation.rms_m_s2 (random)"),
     ("setpoints", "the setpoint profile is the experiment's: of it, only a held setpoint is tunable "
                   "(setpoints.<chamber>.held, in a manual segment or after the profile with end: hold)"),
     ("commands", "the open-loop commands are the experiment's: not tunable while running"),
@@ -133,6 +141,9 @@ class Tuner:
         out: dict[str, Any] = {"velocity_compensation": self.velocity_compensation}
         if hasattr(self.ctl, "laws"):
             out.update({f"mpc.{k}": getattr(self.mpc, k) for k in _MPC})
+            size = self._excitation_size()
+            if size is not None:
+                out[f"excitation.{size}"] = self.data["excitation"][size]
             _, t_s, _ = self.clock()
             for i, prof in self._held_profiles():          # null: not in a held window now
                 out[f"setpoints.{self.ctl.names[i]}.held"] = (
@@ -157,9 +168,40 @@ class Tuner:
             return []
         return [(i, p) for i, p in enumerate(self.ctl.profiles) if p is not None and p.held_windows]
 
+    def _excitation_size(self) -> str | None:
+        """The key of the sim's excitation's size in this run (``amplitude_m_s2`` or
+        ``rms_m_s2``), or None: no excitation on the sim's base, or one without a size."""
+        e = self.exp.spec.excitation
+        if self.rig.backend != "sim" or self.exp.base is None or e is None:
+            return None
+        return _EXCITATION_SIZE.get(e.kind)
+
+    def _excitation_scale(self, changes: dict) -> float | None:
+        """The excitation's new scale against the file's (None: not in the group). Raises
+        ConfigError for a run without a sizable excitation on the sim."""
+        if not any(k.startswith("excitation.") for k in changes):
+            return None
+        size, e = self._excitation_size(), self.exp.spec.excitation
+        return float(getattr(self._resolved.spec.excitation, size)) / float(getattr(e, size))
+
+    def _check_excitation_key(self, key: str) -> None:
+        """Raises ConfigError unless ``key`` is the size of this run's excitation on the sim."""
+        size, e = self._excitation_size(), self.exp.spec.excitation
+        if self.rig.backend != "sim":
+            raise ConfigError("rtctl set", key, f"the excitation is the sim's: this run is on the rig ({self.rig.backend})")
+        if self.exp.base is None or e is None:
+            raise ConfigError("rtctl set", key, "this run has no base excitation (no excitation: in the experiment)")
+        if size is None:
+            raise ConfigError("rtctl set", key, f"a {e.kind} excitation has no size to tune"
+                                                + (" (a csv's is its file's)" if e.kind == "csv" else ""))
+        if key != f"excitation.{size}":
+            raise ConfigError("rtctl set", key, f"a {e.kind} excitation's size is excitation.{size}")
+
     def tunable(self) -> dict:
         """What each of this run's tunable keys is (``rtctl get``, the panel's table)."""
-        out = {k: v for k, v in TUNABLE.items() if k != HELD}
+        size = self._excitation_size()
+        out = {k: v for k, v in TUNABLE.items() if k != HELD and (not k.startswith("excitation.")
+                                                                   or k == f"excitation.{size}")}
         out.update({f"setpoints.{self.ctl.names[i]}.held": TUNABLE[HELD] for i, _ in self._held_profiles()})
         return out
 
@@ -210,6 +252,7 @@ class Tuner:
                 took = self._control(who, take_over, dry_run)
                 new_data, active, vc = self._checked(changes)
                 held = self._held(changes)
+                scale = self._excitation_scale(changes)
                 gains = self._gains(new_data, active) if getattr(self.ctl, "outer", None) is not None else None
                 if not dry_run:
                     self._rate_limit()
@@ -224,7 +267,8 @@ class Tuner:
                 rec = self._record(changes, peer, old, None, accepted=True, dry_run=True)
                 return {"would_apply": rec["changes"], "in_force": old}
             change = _Change(gains, [p.model.velocity_gain_v_per_m_s if vc else 0.0 for p in self._plans()],
-                             self.tuning.ramp_s, swap, held)
+                             self.tuning.ramp_s, swap, held,
+                             None if scale is None else (self.exp.base, scale))
             self.ctl.pending = change
             deadline = time.monotonic() + 5.0 + self.mpc.period_s * 2
             while change.tick is None or (swap is not None and self.ctl.swap is not None):
@@ -323,6 +367,8 @@ class Tuner:
                 raise ConfigError("rtctl set", key, why)
             if held_chamber(key) is not None:
                 continue                             # checked by _held (not a key of the file)
+            if key.startswith("excitation."):
+                self._check_excitation_key(key)
             if key.startswith("mpc.") and not hasattr(self.ctl, "laws"):
                 raise ConfigError("rtctl set", key, "this run drives the valves open loop: no MPC to tune")
             if key.startswith("isolation.") and outer is None:
@@ -343,11 +389,12 @@ class Tuner:
             if key == "velocity_compensation":
                 data["velocity_compensation"] = value
                 continue
-            if key.startswith("mpc."):
-                node = data.get("mpc")
+            if key.startswith("mpc.") or key.startswith("excitation."):
+                head, name = key.split(".", 1)
+                node = data.get(head)
                 if not isinstance(node, dict):
-                    node = data["mpc"] = {}
-                node[key.split(".", 1)[1]] = value
+                    node = data[head] = {}
+                node[name] = value
                 continue
             node = data.get("isolation")
             if not isinstance(node, dict):           # 'off' in the file: the gains start here
@@ -416,12 +463,13 @@ class _Change:
     start of a tick (``Controller.compute``; with a new design, a tick on which the first
     chamber's MPC step is due: ``at_step``) and sets :attr:`tick` last."""
 
-    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "held", "at_step", "tick")
+    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "held", "excitation", "at_step", "tick")
 
     def __init__(self, gains, vel_gain: list[float], ramp_s: float, swap: list | None = None,
-                 held: dict[int, float] | None = None) -> None:
+                 held: dict[int, float] | None = None, excitation: tuple | None = None) -> None:
         self.gains, self.vel_gain, self.ramp_s, self.swap, self.tick = gains, vel_gain, ramp_s, swap, None
         self.held = list((held or {}).items())
+        self.excitation = excitation             # (the sim's BaseMotion, its new scale) or None
         self.at_step = swap is not None
 
     def apply(self, controller, tick: int) -> None:
@@ -434,6 +482,9 @@ class _Change:
             controller.ramp_velocity_gain(self.vel_gain, self.ramp_s)
         for i, pa in self.held:                  # a step of the setpoint (the law's own alpha shapes it)
             controller.hold_setpoint(i, pa, tick)
+        if self.excitation is not None:          # the sim's base: its next read steps the plant with it
+            base, scale = self.excitation
+            base.rescale(scale, tick * controller.dt, self.ramp_s)
         self.tick = tick
 
 

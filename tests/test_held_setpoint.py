@@ -123,3 +123,45 @@ def test_a_manual_segment_without_duration_must_be_last_and_runs_until_stopped(t
     work = d["upper.setpoint_pa"][0]
     np.testing.assert_allclose(d["upper.setpoint_pa"][controlled(d["state"])], work)      # held where it started
     assert d["t_s"][controlled(d["state"])][-1] == pytest.approx(3.0, abs=0.01)
+
+
+def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_path):
+    """#19 item 4, on the sim: ``rtctl set excitation.amplitude_m_s2`` scales the base's shaking
+    from the change's tick over tuning.ramp_s (the base's velocity and acceleration carry the
+    ramp's own terms: no jump); what is not the size, or the other kind's key, is refused."""
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: shaken\nduration_s: 30\nisolation: off\n"
+                   "excitation: {kind: sine, amplitude_m_s2: 0.5, frequency_hz: 3, duration_s: 28, start_s: 0.5}\n")
+    out = tmp_path / "run"
+    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        when(sock, proc, 10.0)
+        for key, value, said in (("excitation.frequency_hz", 4, "excitation.frequency_hz: of the sim's excitation "
+                                                                 "only its size is tunable"),
+                                 ("excitation.rms_m_s2", 1.0, "excitation.rms_m_s2: a sine excitation's size is "
+                                                              "excitation.amplitude_m_s2"),
+                                 ("excitation.amplitude_m_s2", -1, "excitation.amplitude_m_s2: input should be "
+                                                                   "greater than 0")):
+            reply = request(sock, set_line({key: value}, client="test"), 15.0)
+            assert said in reply.get("refused", ""), reply
+        values = json.loads(rtctl("get", "--socket", str(sock), "--json").stdout)
+        assert values["excitation.amplitude_m_s2"] == 0.5 and "excitation.rms_m_s2" not in values
+        reply = request(sock, set_line({"excitation.amplitude_m_s2": 1.0}, client="test"), 15.0)
+        assert "applied" in reply, reply
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    d = read_run_data(out)
+    t, a = d["t_s"], d["base_accel_m_s2"]
+    t1 = reply["t_s"]
+
+    def amplitude(t0, t1):
+        x = a[(t > t0) & (t < t1)]
+        return np.sqrt(2.0) * np.std(x)
+
+    before, after = amplitude(3.0, t1 - 0.1), amplitude(t1 + 1.5, 27.0)
+    assert before == pytest.approx(0.5, rel=0.05) and after == pytest.approx(1.0, rel=0.05)
+    ramp = np.abs(a[(t >= t1) & (t < t1 + 1.0)])
+    assert ramp.max() < 1.1 * after                              # through the ramp: no spike
+    summary = json.loads((out / "summary.json").read_text())
+    assert [c["accepted"] for c in summary["changes"]] == [False, False, False, True]
