@@ -59,13 +59,15 @@ TUNABLE = {
     "mpc.H": "the model error correction's gain (Eq. 38)",
     "mpc.preview_steps": "the setpoint lookahead, MPC steps (0..Hp)",
     "mpc.max_move_v": "the move limit per MPC step, V (null: none)",
+    "mpc.solver": "the inner loop's law: gain (the paper's precomputed gains) or qp (the constrained law, DAQP, "
+                  "with the file's mpc.qp): built off the loop, swapped in at an MPC step",
     "excitation.amplitude_m_s2": "on the sim, the base excitation's amplitude (sine, stepped or swept sine), m/s^2: "
                                  "ramped over tuning.ramp_s",
     "excitation.rms_m_s2": "on the sim, a random base excitation's RMS, m/s^2: ramped over tuning.ramp_s",
     HELD: "a chamber's setpoint while it is held (a manual segment, or after the profile with end: hold), "
           "a pressure as in the file ('4.6 kgf/cm2 gauge'): a step, from the change's tick",
 }
-_MPC = ("q", "alpha", "rho", "Hp", "Hu", "H", "preview_steps", "max_move_v")
+_MPC = ("q", "alpha", "rho", "Hp", "Hu", "H", "preview_steps", "max_move_v", "solver")
 #: The excitation's size key of each kind that has one (rtctl set excitation.<key>).
 _EXCITATION_SIZE = {"sine": "amplitude_m_s2", "stepped_sine": "amplitude_m_s2", "swept_sine": "amplitude_m_s2",
                     "random": "rms_m_s2"}
@@ -76,8 +78,8 @@ _NOT_TUNABLE = (
     ("safety", "safety settings are not tunable while the rig runs (change the config, restart)"),
     ("loop", "the loop rate and timing are fixed for a run (change the rig config, restart)"),
     ("ni", "channels are wired at the start: not tunable while running"),
-    ("mpc", "of the inner loop, q, alpha, rho, Hp, Hu, H, preview_steps and max_move_v are tunable; "
-            "the MPC period, stagger, the solver and its qp settings are fixed for a run (restart)"),
+    ("mpc", "of the inner loop, q, alpha, rho, Hp, Hu, H, preview_steps, max_move_v and solver are tunable; "
+            "the MPC period, stagger and the qp settings are fixed for a run (restart)"),
     ("excitation", "of the sim's excitation only its size is tunable: excitation.amplitude_m_s2 (sine, stepped "
                    "or swept sine) or excitation.rms_m_s2 (random)"),
     ("setpoints", "the setpoint profile is the experiment's: of it, only a held setpoint is tunable "
@@ -295,19 +297,26 @@ class Tuner:
         """The new MPC design of every chamber, made in a child process as at the start (the
         daemon never maps scipy), and its laws and horizons built here, off the loop: per
         chamber (law, horizon, preview steps) for ``Controller.swap``."""
+        from rtctl.assemble import qp_for
         from rtctl.control.gainlaw import GainLaw
+        from rtctl.control.qplaw import QpLaw
         from rtctl.plant import plan_spawned
 
-        if getattr(self.ctl, "solver", "gain") != "gain":
-            raise ConfigError("rtctl set", "mpc", "the constrained law (mpc.solver: qp) is not redesigned while "
-                                                  "running in this version: restart with the new mpc:")
         plans = plan_spawned(self._resolved.rig)
+        qp = qp_for(self._resolved.rig)              # {} for the gain law
+        if qp and self.ctl.qp_timers[0] is None:     # a run that started on the gain law: timers now
+            self.ctl.qp_timers = qp["qp_timers"]
         out = []
         for i, name in enumerate(self.ctl.names):
             p, old = plans[name], self.ctl.laws[i]
             lo, hi = self.ctl.limits[i]
-            law = GainLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi, H=mpc.H,
-                          du_max=mpc.max_move_v)
+            if qp:
+                law = QpLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi, H=mpc.H,
+                            du_max=mpc.max_move_v, qp=qp["qp"], solve_timer=self.ctl.qp_timers[0],
+                            step_timer=self.ctl.qp_timers[1])
+            else:
+                law = GainLaw(p.design, u0=p.model.u0_v, y0=p.model.work_point_pa, u_min=lo, u_max=hi, H=mpc.H,
+                              du_max=mpc.max_move_v)
             if law.nx != old.nx:
                 raise ConfigError("rtctl set", "mpc", f"chamber {name}: the new design's model has {law.nx} states, "
                                                       f"the running one {old.nx}: not swappable")

@@ -204,12 +204,12 @@ def test_a_run_without_an_outer_loop_refuses_its_keys_and_get_lists_what_there_i
         values = json.loads(got.stdout)
         assert got.returncode == 0 and values["velocity_compensation"] is True
         assert set(values) == {"velocity_compensation", "mpc.q", "mpc.alpha", "mpc.rho", "mpc.Hp", "mpc.Hu", "mpc.H",
-                               "mpc.preview_steps", "mpc.max_move_v"} and values["mpc.alpha"] == 2.0
+                               "mpc.preview_steps", "mpc.max_move_v", "mpc.solver"} and values["mpc.alpha"] == 2.0
         no = rtctl("set", "--socket", sock, "isolation.skyhook_damping_ratio=0.5")
         assert no.returncode == 2 and "this run has no outer loop" in no.stderr
-        mpc = rtctl("set", "--socket", sock, "mpc.solver=qp")
-        assert mpc.returncode == 2 and "mpc.solver: of the inner loop, q, alpha" in mpc.stderr
-        assert "the solver and its qp settings are fixed for a run" in mpc.stderr
+        mpc = rtctl("set", "--socket", sock, "mpc.period_s=0.1")
+        assert mpc.returncode == 2 and "mpc.period_s: of the inner loop, q, alpha" in mpc.stderr
+        assert "the MPC period, stagger and the qp settings are fixed for a run" in mpc.stderr
         off = rtctl("set", "--socket", sock, "velocity_compensation=false")
         assert off.returncode == 0, off.stderr
         assert rtctl("get", "--socket", sock, "velocity_compensation").stdout.strip() == "false"

@@ -148,6 +148,11 @@ class GainLaw:
         Use the SISO and constant/single-step shortcuts; False forces the general path.
     """
 
+    #: what the constrained law (:class:`rtctl.control.qplaw.QpLaw`) reports after each step:
+    #: the gain law never falls back (the controller reads it of whichever law a chamber has)
+    last_fallback = False
+    last_exit = 0
+
     def __init__(self, design: MpcDesign, *, u0, y0, u_min, u_max, H=1.0, du_max=None, fast_path=True):
         d = design
         (nx, nu), ny, Hp = d.B.shape, d.C.shape[0], d.Hp

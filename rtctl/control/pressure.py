@@ -101,10 +101,12 @@ class Controller:
         #: the QP's fallbacks to the gain law, the first QP_FALLBACKS_KEPT of them (all are
         #: counted by the laws): tick, chamber index and DAQP exit flag, preallocated; entry j
         #: is valid once qp_fallbacks_n > j (the main thread logs them as they come)
-        kept = self.QP_FALLBACKS_KEPT if qp is not None else 0
+        kept = self.QP_FALLBACKS_KEPT                # (also with the gain law: rtctl set mpc.solver=qp)
         self.qp_fallback_tick, self.qp_fallback_chamber, self.qp_fallback_flag = [0] * kept, [0] * kept, [0] * kept
         self.qp_fallbacks_n = 0
         self.horizons = [law.new_horizon() for law in self.laws]
+        #: the constrained laws a swap replaced (rtctl set mpc.*): their counts stay the run's
+        self.retired: list[QpLaw] = []
         self.Hp = plans[0].design.Hp if plans else 0
         #: MPC steps of setpoint lookahead, 0..Hp (Eq. 37 sees r up to k+P, held beyond).
         self.P = self.Hp if preview_steps is None else max(0, min(int(preview_steps), self.Hp))
@@ -176,9 +178,9 @@ class Controller:
         active, the largest slack of the output band (Pa), the most iterations of a step,
         how DAQP is called (``direct`` or ``binding``, :mod:`rtctl.control.daqpcall`), and (``timings``) the solve / step time histograms' summaries (us; these scan the
         histograms, so the status server leaves them out). Not real-time."""
-        if self.solver != "qp":
+        laws = [law for law in (*self.laws, *self.retired) if isinstance(law, QpLaw)]
+        if not laws:
             return None
-        laws = self.laws
         causes: dict[str, int] = {}
         for law in laws:
             for flag, count in list(law.fallbacks_by_flag.items()):
@@ -289,8 +291,11 @@ class Controller:
             dst[:] = src
         self.laws[i], self.horizons[i], self.Ps[i] = new, hz, P
         self.swap[i], self.swapped_tick[i] = None, tick
+        if isinstance(old, QpLaw):
+            self.retired.append(old)
         if all(x is None for x in self.swap):
             self.swap = None
+            self.solver = "qp" if isinstance(new, QpLaw) else "gain"     # a group swaps every chamber's
         return new
 
     def _mpc_step(self, i: int, law: GainLaw, tick: int, y: float, sp: float, prof) -> None:
@@ -313,7 +318,7 @@ class Controller:
             self._preview(hz, prof, m, ph * self.dt, shift=not (skipped or self._rebuild[i]), P=self.Ps[i])
             self._rebuild[i] = False
         self.u_mpc[i] = law.step(y, hz)
-        if self.solver == "qp" and law.last_fallback and self.qp_fallbacks_n < self.QP_FALLBACKS_KEPT:
+        if law.last_fallback and self.qp_fallbacks_n < self.QP_FALLBACKS_KEPT:
             j = self.qp_fallbacks_n
             self.qp_fallback_tick[j], self.qp_fallback_chamber[j], self.qp_fallback_flag[j] = tick, i, law.last_exit
             self.qp_fallbacks_n = j + 1                           # last: the entry is complete

@@ -1,9 +1,12 @@
-"""A chamber's held setpoint tuned while the run goes (#19 item 4): ``rtctl set
-setpoints.<chamber>.held=...`` in a ``manual`` segment and after the profile with ``end:
-hold``; refused elsewhere, out of the rig's limits, or not a pressure, with the file's own
-one line. On the fast sim (simulated time, a status socket as in real time)."""
+"""Live tuning on the fast sim (#19 item 4; simulated time, a status socket as in real time):
+a chamber's held setpoint (``rtctl set setpoints.<chamber>.held=...`` in a ``manual``
+segment and after the profile with ``end: hold``; refused elsewhere, out of the rig's limits,
+or not a pressure, with the file's own one line), the sim's excitation's size, and the
+inner loop's law switched between the gain law and the QP while the run goes.
+tests/test_tuning.py has the real-time daemon's tests (the slow set)."""
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -45,9 +48,15 @@ def held(sock: Path, **changes) -> dict:
     return request(sock, set_line({f"setpoints.{k}.held": v for k, v in changes.items()}, client="test"), 15.0)
 
 
-def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path):
-    rig = tmp_path / "rig.yaml"                  # the sim, with changes as often as the test makes them
+def quick_rig(tmp_path: Path) -> Path:
+    """The sim, with changes accepted as often as a test makes them (simulated time runs fast)."""
+    rig = tmp_path / "rig.yaml"
     rig.write_text(SIM.read_text() + "\ntuning:\n  min_interval_s: 0\n")
+    return rig
+
+
+def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path):
+    rig = quick_rig(tmp_path)
     exp = tmp_path / "exp.yaml"
     exp.write_text(f"kind: experiment\nrig: {rig}\nname: held\nend: hold\nsim: {{noise_pa: 0}}\n"
                    "mpc: {preview_steps: 16}\n"                         # the full window: a shift register
@@ -165,3 +174,46 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
     assert ramp.max() < 1.1 * after                              # through the ramp: no spike
     summary = json.loads((out / "summary.json").read_text())
     assert [c["accepted"] for c in summary["changes"]] == [False, False, False, True]
+
+
+def test_the_law_goes_from_the_gain_law_to_the_qp_and_back_at_mpc_steps_without_a_jump(tmp_path):
+    """#19 item 4 (mpc.solver): at a held setpoint, inside every limit, the QP's optimum is the
+    gain law's, so the command goes on as before the swap: its move at the swap no larger than
+    the largest of the second before. The QP's steps are counted from the swap on, and kept
+    after the swap back."""
+    exp = tmp_path / "exp.yaml"
+    # Simulated time runs some 20 times faster than the design's child process (a second or
+    # two of real time): a long run, stopped once both swaps are done.
+    exp.write_text(f"kind: experiment\nrig: {quick_rig(tmp_path)}\nname: solver\nduration_s: 600\n"
+                   "sim: {noise_pa: 0}\nsetpoints:\n  all:\n    - hold: {duration_s: 1}\n"
+                   "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 599}\n")
+    out = tmp_path / "run"
+    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        when(sock, proc, 4.0)
+        to_qp = request(sock, set_line({"mpc.solver": "qp"}, client="test"), 30.0)
+        assert "applied" in to_qp, to_qp
+        assert json.loads(rtctl("get", "--socket", str(sock), "mpc.solver", "--json").stdout) == {"mpc.solver": "qp"}
+        when(sock, proc, to_qp["t_s"] + 5.0)
+        back = request(sock, set_line({"mpc.solver": "gain"}, client="test"), 30.0)
+        assert "applied" in back, back
+        when(sock, proc, back["t_s"] + 3.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    d = read_run_data(out)
+    tick, u = d["tick"].astype(int), d["upper.command_v"]
+    n = 50                                                       # ticks per MPC step (50 ms at 1 kHz)
+    for reply in (to_qp, back):
+        k = reply["mpc_swapped_at_tick"]["upper"]
+        assert k % n == 0                                        # an MPC step boundary (no stagger)
+        i = int(np.flatnonzero(tick == k)[0])
+        before = np.abs(np.diff(u[i - 1000:i])).max()
+        assert abs(u[i] - u[i - 1]) <= before + 1e-9, (reply, u[i] - u[i - 1], before)
+    qp = summary["qp"]
+    steps = (back["mpc_swapped_at_tick"]["upper"] - to_qp["mpc_swapped_at_tick"]["upper"]) // n
+    assert qp is not None and qp["steps"] == pytest.approx(2 * steps, abs=2) and qp["fallbacks"] == 0
+    tail = summary["chambers"]["upper"]["segments"][-1]
+    assert abs(tail["steady_state_error_pa"]) < 1e3              # still tracking after both swaps
