@@ -274,14 +274,17 @@ class CardPlant:
         import random
 
         self.rig = rig
-        self._ai: dict[int, tuple[str, object, float]] = {}
+        self._ai: dict[int, tuple[str, object, float, random.Random]] = {}
         names = [c.name for c in rig.chambers]
+        # Each input's noise from a stream of its own (seeded by the seed and its name, as the
+        # sim's: a sensor added leaves the others' draws as they were).
         for ch in io.pressures:
-            self._ai[_card_index(ch.physical)] = ("p", (names.index(ch.chamber), ch.scaling), noise_pa)
+            self._ai[_card_index(ch.physical)] = ("p", (names.index(ch.chamber), ch.scaling), noise_pa,
+                                                  random.Random(f"{seed}:pressure:{ch.chamber}"))
         for role, ch in io.sensors():
-            self._ai[_card_index(ch.physical)] = (role, ch, (sensor_noise or {}).get(role, 0.0))
+            self._ai[_card_index(ch.physical)] = (role, ch, (sensor_noise or {}).get(role, 0.0),
+                                                  random.Random(f"{seed}:{role}"))
         self._ao = {_card_index(v.physical): names.index(v.chamber) for v in io.valves}
-        self._rng = random.Random(seed)
         self._faults = tuple(f for f in faults if f.sensor is not None)
         self._frozen = [math.nan] * len(self._faults)
         self._fired: set[int] = set()           # one-sample spikes already given
@@ -293,11 +296,11 @@ class CardPlant:
         role = self._ai.get(channel)
         if role is None:
             return 0.0
-        kind, what, noise = role
+        kind, what, noise, rng = role
         if kind == "p":
             i, scaling = what
-            return scaling.to_volts(self.rig.p[i] + (self._rng.gauss(0.0, noise) if noise else 0.0))
-        v = what.to_volts(self.rig.sensor_value(kind) + (self._rng.gauss(0.0, noise) if noise else 0.0))
+            return scaling.to_volts(self.rig.p[i] + (rng.gauss(0.0, noise) if noise else 0.0))
+        v = what.to_volts(self.rig.sensor_value(kind) + (rng.gauss(0.0, noise) if noise else 0.0))
         t = self.rig.t
         for k, f in enumerate(self._faults):
             if f.sensor != kind:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import zlib
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -48,6 +49,30 @@ class SimOptions:
     seed: int = 1
     faults: tuple[Fault, ...] = ()
     sensor_noise: tuple[tuple[str, float], ...] = ()
+
+
+class _Noise:
+    """One sensor's noise: unit normal draws from a stream of its own, seeded by the run's
+    seed and the sensor's name (``pressure:upper``, ``payload_velocity``), so that a sensor
+    added to a rig, or noise given to one, leaves every other sensor's draws as they were.
+    Drawn in blocks allocated once."""
+
+    __slots__ = ("_rng", "_buf", "_k")
+
+    def __init__(self, seed: int, name: str) -> None:
+        key = zlib.crc32(name.encode())
+        self._rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(key,)))
+        self._buf = np.zeros(_NOISE_BLOCK)
+        self._k = _NOISE_BLOCK
+
+    def draw(self) -> float:
+        """The next draw. Real-time safe (a block refill writes into the block in place)."""
+        if self._k >= _NOISE_BLOCK:
+            self._rng.standard_normal(out=self._buf)
+            self._k = 0
+        x = self._buf[self._k]
+        self._k += 1
+        return float(x)
 
 
 def _quantise(v: float, lo: float, hi: float, lsb: float) -> float:
@@ -80,10 +105,8 @@ class SimBackend(Backend):
         self._commands = list(rig.u_cmd)  # the card holds what the rig starts at
         self._lock = threading.Lock()
         self._rested = False  # rest() after a vent is a safe final state: stop/close keep it
-        self._rng = np.random.default_rng(options.seed)
-        self._noise = np.zeros(_NOISE_BLOCK)
-        self._k = _NOISE_BLOCK
         self._noise_v = [options.noise_pa / abs(c.scaling.gain_pa_per_v) for c in io.pressures]
+        self._p_noise = [_Noise(options.seed, f"pressure:{c.chamber}") for c in io.pressures]
         # quantise=False turns off the rounding only: the input range still clips, as on a card
         div = float(2 ** options.adc_bits) if options.quantise else math.inf
         self._lsb = [(c.scaling.max_v - c.scaling.min_v) / div for c in io.pressures]
@@ -91,9 +114,9 @@ class SimBackend(Backend):
         unknown = set(noise) - set(SENSOR_ROLES)
         if unknown:
             raise ValueError(f"sensor_noise names no sensor role: {sorted(unknown)}; roles: {list(SENSOR_ROLES)}")
-        # Per wired sensor: (role, Sample attribute, channel, noise volts, LSB volts)
+        # Per wired sensor: (role, Sample attribute, channel, noise volts, LSB volts, its noise)
         self._sensors = [(role, SENSOR_ROLES[role][0], ch, noise.get(role, 0.0) / abs(ch.gain_per_v),
-                          (ch.max_v - ch.min_v) / div) for role, ch in io.sensors()]
+                          (ch.max_v - ch.min_v) / div, _Noise(options.seed, role)) for role, ch in io.sensors()]
         self._index = {name: i for i, name in enumerate(names)}
         self._faults = tuple(options.faults)
         wired = [role for role, _ in io.sensors()]
@@ -143,14 +166,6 @@ class SimBackend(Backend):
             self.vent()
 
     # ------------------------------------------------------------------ I/O
-    def _noise_sample(self) -> float:
-        if self._k >= _NOISE_BLOCK:
-            self._rng.standard_normal(out=self._noise)
-            self._k = 0
-        x = self._noise[self._k]
-        self._k += 1
-        return float(x)
-
     def read(self) -> Sample:
         """Advance the physics, then scan the sensors into the Sample. Real-time safe."""
         rig, s = self.rig, self._sample
@@ -171,15 +186,15 @@ class SimBackend(Backend):
             sc = ch.scaling
             v = sc.to_volts(rig.p[i])
             if noise:
-                v += self._noise_v[i] * self._noise_sample()
+                v += self._noise_v[i] * self._p_noise[i].draw()
             if self._faults:
                 v = self._sensor_faults(i, t, v)
             v = _quantise(v, sc.min_v, sc.max_v, self._lsb[i])
             s.pressures_pa[i] = sc.to_pa(v)
-        for role, attr, ch, noise_v, lsb in self._sensors:
+        for role, attr, ch, noise_v, lsb, stream in self._sensors:
             v = ch.to_volts(rig.sensor_value(role))
             if noise_v > 0.0:
-                v += noise_v * self._noise_sample()
+                v += noise_v * stream.draw()
             if self._faults:
                 v = self._strut_sensor_faults(role, ch, t, v)
             setattr(s, attr, ch.to_si(_quantise(v, ch.min_v, ch.max_v, lsb)))

@@ -3,6 +3,7 @@ filters, the feed-forward, the dropout ramp. Unit level; the runs are in tests/t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -323,3 +324,27 @@ def test_a_retune_off_ramps_the_force_out_then_the_strut_is_passive_and_back_on_
     iso.retune(IsolationGains(active=True, skyhook_n_s_per_m=846.0), ramp_s=0.5)
     iso.update(sample(v=0.05), DT)                                 # on: its filters at rest on this reading
     assert iso.state == "active" and iso.highpass.y == 0.0 and iso.force_demand_n == 0.0
+
+
+def test_a_retuned_high_pass_corner_takes_hold_at_once_its_state_kept():
+    """rtctl set isolation.highpass_hz: the payload velocity's high-pass has the new corner
+    from the next tick (a step of the velocity then decays with the new time constant,
+    1 / (2 pi f_c)), and its output goes on from where it was (no jump at the change)."""
+    g = IsolationGains(active=True, skyhook_n_s_per_m=846.0, highpass_hz=0.05)
+    iso = _running(g)
+    v = 0.002
+    ys = []
+    for _ in range(500):                               # a velocity step at the start: decays at 0.05 Hz
+        iso.update(sample(v=v), DT)
+        ys.append(iso.highpass.y)
+    iso.retune(dataclasses.replace(g, highpass_hz=0.5), ramp_s=0.0)
+    for _ in range(2000):
+        iso.update(sample(v=v), DT)
+        ys.append(iso.highpass.y)
+    ys = np.array(ys)
+    # no jump: the first tick after the change is the new filter's own step from the state kept
+    assert ys[500] == pytest.approx(ys[499] / (1 + 2 * math.pi * 0.5 * DT), rel=1e-9)
+    tau_old, tau_new = 1 / (2 * math.pi * 0.05), 1 / (2 * math.pi * 0.5)
+    assert ys[499] / ys[0] == pytest.approx(math.exp(-0.499 / tau_old), rel=0.01)
+    assert ys[500 + 999] / ys[500] == pytest.approx(math.exp(-1.0 / tau_new), rel=0.02)
+    assert iso.gains.highpass_hz == 0.5

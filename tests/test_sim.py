@@ -753,3 +753,29 @@ def test_the_sims_geophone_reads_the_velocity_through_its_own_resonance(cfg, f_h
     assert abs(complex(c[0], c[1]) - want) < 0.01 * 1e-3, (complex(c[0], c[1]), want)
     assert c[2] == pytest.approx(3e-4, abs=2e-6)
     assert rig.sensor_value("base_accel") == pytest.approx(0.05 + 1e-3 * rig.t)   # the base is still: bias only
+
+
+def test_a_sensor_added_or_given_noise_leaves_every_other_sensors_noise_bit_for_bit(cfg):
+    """#20 item 3: each sensor's noise draws from its own stream (the seed and the sensor's
+    name), so the pressures of a run, and the velocity sensor's, read the same to the bit
+    with the payload's geophone wired or not, and with noise on the other sensors or not."""
+    io = io_config(cfg)
+    assert io.payload_velocity is not None
+    noise = (("velocity", 1e-3), ("payload_velocity", 1e-3), ("base_accel", 0.01), ("stroke", 1e-5))
+
+    def readings(io_, sensor_noise):
+        b = SimBackend(io_, sim_rig(cfg, p_init_pa=P0), SimOptions(fast=True, quantise=True, seed=5, noise_pa=150.0,
+                                                                    sensor_noise=sensor_noise))
+        with b:
+            b.start()
+            out = []
+            for _ in range(3000):
+                s = b.read()
+                out.append((*s.pressures_pa, s.velocity_m_s))
+            return out
+
+    full = readings(io, noise)
+    fewer = readings(replace(io, payload_velocity=None), tuple(x for x in noise if x[0] != "payload_velocity"))
+    quiet = readings(io, (("velocity", 1e-3),))
+    assert full == fewer == quiet                                   # bit for bit, velocity sensor included
+    assert len({r[0] for r in full}) > 20                           # noisy, not a constant
