@@ -217,3 +217,31 @@ def test_the_law_goes_from_the_gain_law_to_the_qp_and_back_at_mpc_steps_without_
     assert qp is not None and qp["steps"] == pytest.approx(2 * steps, abs=2) and qp["fallbacks"] == 0
     tail = summary["chambers"]["upper"]["segments"][-1]
     assert abs(tail["steady_state_error_pa"]) < 1e3              # still tracking after both swaps
+
+
+@pytest.mark.slow                  # an isolation run of 80 s on the fast sim
+def test_by_change_gives_no_predicted_curve_of_a_loop_that_was_redesigned(tmp_path):
+    """cascade.json holds the inner loop's design as the run started: after rtctl set mpc.*
+    the part's prediction would be of another loop. --by-change gives that part its measured
+    curve and says why it has no predicted one; the part before keeps its prediction."""
+    text = ((ROOT / "config/experiments/isolation_active.yaml").read_text()
+            .replace("rig: ../sim.yaml", f"rig: {quick_rig(tmp_path)}").replace("duration_s: 120", "duration_s: 80"))
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(text)
+    out = tmp_path / "run"
+    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        when(sock, proc, 35.0)
+        reply = request(sock, set_line({"mpc.alpha": 2.1}, client="test"), 30.0)
+        assert "applied" in reply, reply
+        _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-2000:]
+    by = rtctl("transmissibility", str(out), "--by-change", "--json")
+    assert by.returncode == 0, by.stderr
+    before, after = json.loads(by.stdout)["runs"]
+    assert before["predicted_db"] is not None and "unpredicted" not in before
+    assert after["predicted_db"] is None and after["predicted_peak"] is None
+    assert f"redesigned at {reply['t_s']:.1f} s" in after["unpredicted"]
+    table = rtctl("transmissibility", str(out), "--by-change")
+    assert table.returncode == 0 and "predicted: - (the inner loop was redesigned" in table.stdout

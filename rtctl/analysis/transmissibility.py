@@ -180,7 +180,10 @@ def estimate_by_change(run: str | Path, *, resolution_hz: float | None = None) -
     ends = [c["t_s"] for c in changes] + [math.inf]
     settings = [{}] + [c.get("in_force") or {} for c in changes]
     out, skipped = [], []
+    redesigned = None                            # when the inner loop was redesigned (rtctl set mpc.*)
     for k, (a, b, st) in enumerate(zip(starts, ends, settings)):
+        if k and redesigned is None and any(key.startswith("mpc.") for key in changes[k - 1]["changes"]):
+            redesigned = changes[k - 1]["t_s"]
         sel = (t >= a) & (t < b)
         label = "as started" if k == 0 else ", ".join(f"{key.split('.')[-1]}={changes[k - 1]['changes'][key]['new']}"
                                                       for key in changes[k - 1]["changes"])
@@ -191,7 +194,11 @@ def estimate_by_change(run: str | Path, *, resolution_hz: float | None = None) -
             skipped.append(f"{label} ({a:.1f} .. {min(b, float(t[-1])):.1f} s): {exc}")
             continue
         e["label"] = f"{run.name}: {label} (from {a:.1f} s)"
-        e["params"] = _with_settings(base, st)
+        # cascade.json holds the inner loop's design as the run started: after a redesign its
+        # prediction would be of another loop, so that part has none (and says why)
+        e["params"] = _with_settings(base, st) if redesigned is None else {
+            UNPREDICTED: f"the inner loop was redesigned at {redesigned:.1f} s (rtctl set mpc.*); cascade.json "
+                         f"has the design the run started with"}
         e["segment"] = {"from_s": a, "to_s": None if b == math.inf else b, "settings": st}
         out.append(e)
     if not out:
@@ -326,12 +333,16 @@ def _cascade(run: Path) -> dict | None:
         return None
 
 
+#: ``params`` of a part of a run with no predicted curve: the reason
+UNPREDICTED = "unpredicted"
+
+
 def _predicted(run: Path, f: np.ndarray, params: dict | None = None) -> np.ndarray | None:
     """The linearised cascade's curve at ``f`` (of ``params``, else the run's cascade.json);
     None without them or where the run's chambers have no first-order model (a state-space
     one has no single K and T)."""
     params = _cascade(run) if params is None else params
-    if params is None:
+    if params is None or UNPREDICTED in params:
         return None
     try:
         T = predict(params, f)
@@ -405,7 +416,8 @@ def transmissibility_json(estimates: Sequence[dict]) -> dict:
                      "predicted_db": None if pred is None else [float(x) for x in 20 * np.log10(np.abs(pred))],
                      "peak": peak(e["frequency_hz"], T),
                      "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"], e.get("params")),
-                     **({"label": e["label"], "segment": e["segment"]} if "segment" in e else {})})
+                     **({"label": e["label"], "segment": e["segment"]} if "segment" in e else {}),
+                     **({"unpredicted": e["params"][UNPREDICTED]} if UNPREDICTED in (e.get("params") or {}) else {})})
     return {"runs": runs}
 
 
@@ -431,7 +443,7 @@ def format_table(e: dict, doc: dict) -> str:
     pk, pp = doc["peak"], doc["predicted_peak"]
     lines.append(f"peak: {pk['magnitude_db']:+.2f} dB at {pk['frequency_hz']:.3f} Hz; predicted: "
                  + (f"{pp['magnitude_db']:+.2f} dB at {pp['frequency_hz']:.3f} Hz" if pp else
-                    "- (the run has no cascade.json)"))
+                    f"- ({doc.get('unpredicted') or 'the run has no cascade.json'})"))
     return "\n".join(lines)
 
 
