@@ -49,7 +49,8 @@ def held(sock: Path, **changes) -> dict:
 
 
 def quick_rig(tmp_path: Path) -> Path:
-    """The sim, with changes accepted as often as a test makes them (simulated time runs fast)."""
+    """The sim, with changes accepted as often as a test makes them (simulated time runs fast;
+    a test runs it with --config: --sim is the built-in sim, whatever the experiment names)."""
     rig = tmp_path / "rig.yaml"
     rig.write_text(SIM.read_text() + "\ntuning:\n  min_interval_s: 0\n")
     return rig
@@ -65,7 +66,7 @@ def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path)
                    "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 10}\n"
                    "  lower:\n    - hold: {duration_s: 2}\n")
     out = tmp_path / "run"
-    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp), "--duration", "60")) as proc:
+    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp), "--duration", "60")) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         when(sock, proc, 6.0)
@@ -184,11 +185,12 @@ def test_the_law_goes_from_the_gain_law_to_the_qp_and_back_at_mpc_steps_without_
     exp = tmp_path / "exp.yaml"
     # Simulated time runs some 20 times faster than the design's child process (a second or
     # two of real time): a long run, stopped once both swaps are done.
-    exp.write_text(f"kind: experiment\nrig: {quick_rig(tmp_path)}\nname: solver\nduration_s: 600\n"
+    rig = quick_rig(tmp_path)
+    exp.write_text(f"kind: experiment\nrig: {rig}\nname: solver\nduration_s: 600\n"
                    "sim: {noise_pa: 0}\nsetpoints:\n  all:\n    - hold: {duration_s: 1}\n"
                    "    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 599}\n")
     out = tmp_path / "run"
-    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
+    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp))) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         when(sock, proc, 4.0)
@@ -224,12 +226,13 @@ def test_by_change_gives_no_predicted_curve_of_a_loop_that_was_redesigned(tmp_pa
     """cascade.json holds the inner loop's design as the run started: after rtctl set mpc.*
     the part's prediction would be of another loop. --by-change gives that part its measured
     curve and says why it has no predicted one; the part before keeps its prediction."""
+    rig = quick_rig(tmp_path)
     text = ((ROOT / "config/experiments/isolation_active.yaml").read_text()
-            .replace("rig: ../sim.yaml", f"rig: {quick_rig(tmp_path)}").replace("duration_s: 120", "duration_s: 80"))
+            .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 80"))
     exp = tmp_path / "exp.yaml"
     exp.write_text(text)
     out = tmp_path / "run"
-    with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
+    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp))) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         when(sock, proc, 35.0)
