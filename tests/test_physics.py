@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import math
+from pathlib import Path
 
 import pytest
 
@@ -301,3 +302,32 @@ def test_physics_imports_only_stdlib():
     imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
     assert imported == {"__future__", "math", "dataclasses"}
     assert set(ph.__all__) <= set(dir(ph))
+
+
+# --------------------------------------------------------------------------- config/paper.yaml
+def test_the_paper_rig_file_has_the_papers_chambers_fig3_ratio_k_and_t():
+    """#20 item 1: config/paper.yaml is the paper's rig as NOTES.md reconstructs it: on the
+    file itself, each chamber's geometry gives Fig. 3's stiffness ratio (1.17 at 4 mm) and
+    linearises to K = 2.22 kgf/cm^2/V, T = 0.7191 s at 4.4 kgf/cm^2 gauge (config/sim.yaml,
+    the isolation strut, does not: its ratio is about 1.03)."""
+    from rtctl.config import load_rig
+    from rtctl.plant import chamber_models, geometry_of
+
+    ROOT = Path(__file__).resolve().parents[1]
+
+    def ratio(path):
+        cfg = load_rig(path)
+        g = geometry_of(cfg, "lower")
+        p0 = cfg.chambers["lower"].work_point
+        l0 = g.half_length_m
+        return spring_stiffness(0.004, p0, p0, l0, l0, g.area_m2, g.area_m2, cfg.gas.n) / \
+            spring_stiffness(0.0, p0, p0, l0, l0, g.area_m2, g.area_m2, cfg.gas.n)
+
+    paper = ROOT / "config" / "paper.yaml"
+    assert ratio(paper) == pytest.approx(1.17, rel=0.01)
+    assert ratio(ROOT / "config" / "sim.yaml") < 1.05
+    cfg = load_rig(paper)
+    assert cfg.strut is None and cfg.payload_velocity is None           # the paper's rig: no payload
+    for name, m in chamber_models(cfg).items():
+        assert m.K_pa_per_v / KGF_CM2 == pytest.approx(2.22, rel=0.01), name
+        assert m.T_s == pytest.approx(0.7191, rel=0.01), name
