@@ -254,7 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_gains)
 
     c = sub.add_parser("run", help="run an experiment on the rig (or the sim) and record it")
-    c.add_argument("--sim", action="store_true", help="the built-in simulated rig")
+    c.add_argument("--sim", nargs="?", const=True, default=False, metavar="NAME",
+                   help="a simulated rig: NAME (sim: the isolation strut; paper: the paper's rig), or without "
+                        "NAME the one the experiment names (rig: paper), else sim")
     c.add_argument("--config", metavar="FILE", help="rig config")
     c.add_argument("--experiment", metavar="FILE", help="experiment (default: the built-in default)")
     c.add_argument("--duration", type=float, metavar="S", help="override the experiment's duration, s")

@@ -29,7 +29,7 @@ from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
 
 __all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve",
-           "setpoint_outside_limits"]
+           "setpoint_outside_limits", "SIM_RIGS", "shipped_rig", "rig_named", "sim_rig_named_by"]
 
 
 # --------------------------------------------------------------------------- segments
@@ -342,6 +342,35 @@ def _shipped() -> Path:
     if (here / "sim.yaml").is_file():
         return here
     return Path(str(importlib.resources.files("rtctl.defaults")))
+
+
+#: The simulated rigs shipped with rtctl, by the name an experiment (``rig: paper``) and the
+#: command line (``rtctl run --sim paper``) give them.
+SIM_RIGS = {"sim": "sim.yaml", "paper": "paper.yaml"}
+
+
+def shipped_rig(name: str) -> Path:
+    """The shipped simulated rig called ``name`` (:data:`SIM_RIGS`). Raises ConfigError."""
+    if name not in SIM_RIGS:
+        raise ConfigError("rtctl run", "--sim", f"no simulated rig {name!r}; the shipped ones: {', '.join(SIM_RIGS)}")
+    return _shipped() / SIM_RIGS[name]
+
+
+def rig_named(named: str, base: Path) -> Path:
+    """The rig config an experiment's ``rig:`` names: a shipped simulated rig by its name
+    (``paper``), else a file path relative to the experiment's folder."""
+    return _shipped() / SIM_RIGS[named] if named in SIM_RIGS else base / named
+
+
+def sim_rig_named_by(experiment: str | Path) -> str | None:
+    """The shipped simulated rig an experiment file names (``rig: paper``), or None (a path,
+    no rig, or an unreadable file: its own loading says what is wrong)."""
+    try:
+        data, _ = load_yaml(Path(experiment))
+    except ConfigError:
+        return None
+    named = data.get("rig") if isinstance(data, dict) else None
+    return named if isinstance(named, str) and named in SIM_RIGS else None
 
 
 def default_paths() -> tuple[Path, Path]:
@@ -688,6 +717,6 @@ def load_experiment(path: str | Path, rig: RigConfig | None = None) -> LoadedExp
         if named is not None and not isinstance(named, str):
             raise ConfigError(path, "rig", f"must be the path of a rig config file, got {named!r}",
                               line_of(node, ("rig",)))
-        rig = load_rig(path.parent / named if named else default_paths()[0])
+        rig = load_rig(rig_named(named, path.parent) if named else default_paths()[0])
     spec = validate(data, Experiment, path, node, {"p_atm": rig.gas.atmosphere})
     return resolve(spec, rig, path, node)

@@ -35,7 +35,8 @@ from rtctl.config import ConfigError, RigConfig, load_rig
 from rtctl.assemble import backend_for, controller_for, safety_for
 from rtctl.control.pressure import Controller
 from rtctl.control.qplaw import QpLaw, fallback_cause
-from rtctl.experiment import LoadedExperiment, default_experiment, default_paths, load_experiment
+from rtctl.experiment import (LoadedExperiment, default_experiment, default_paths, load_experiment, shipped_rig,
+                              sim_rig_named_by)
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.runtime.notify import Notifier, NotifyThread
 from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
@@ -58,9 +59,10 @@ ANALYSIS_TIMEOUT_S = 20.0
 
 @dataclass(frozen=True)
 class RunRequest:
-    config: str | None          # rig config path; None with sim=True: the built-in sim
+    config: str | None          # rig config path; None with sim: a shipped simulated rig
     experiment: str | None      # None: the built-in default
-    sim: bool = False
+    sim: bool | str = False     # True: the sim rig the experiment names (rig: paper), else the built-in sim;
+                                # a name (SIM_RIGS): that one
     duration_s: float | None = None
     fast: bool = False
     out: str | None = None
@@ -82,7 +84,11 @@ def prepare(req: RunRequest) -> Prepared:
     sim_cfg, _ = default_paths()
     if req.config is None and not req.sim:
         raise ConfigError("rtctl run", "", "give --sim or --config FILE")
-    rig_path = Path(req.config) if req.config else sim_cfg
+    if req.config:
+        rig_path = Path(req.config)
+    else:
+        name = req.sim if isinstance(req.sim, str) else (sim_rig_named_by(req.experiment) if req.experiment else None)
+        rig_path = shipped_rig(name) if name else sim_cfg
     rig = load_rig(rig_path)
     if req.sim and rig.backend != "sim":
         raise ConfigError(rig_path, "backend", f"--sim needs a sim rig config, this one is {rig.backend!r}")

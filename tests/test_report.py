@@ -37,8 +37,8 @@ def test_export_writes_every_row_with_a_header(runs, tmp_path):
     proc = rtctl("export", str(run), "--csv")
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.reader(io.StringIO(proc.stdout)))
-    # the sim's strut sensors are recorded too (the piston is clamped: stroke 0, payload still)
-    assert rows[0] == columns_for(["upper", "lower"], ["payload_velocity_m_s", "base_accel_m_s2", "stroke_m"])
+    # the figure experiments run on the paper's rig (config/paper.yaml): no strut sensors
+    assert rows[0] == columns_for(["upper", "lower"], [])
     assert len(rows) - 1 == len(data["t_s"]) == json.loads((run / "summary.json").read_text())["rows"]
     i = 1234
     assert float(rows[i + 1][rows[0].index("upper.pressure_pa")]) == data["upper.pressure_pa"][i]

@@ -259,3 +259,22 @@ def test_fast_end_hold_needs_duration_which_then_bounds_the_hold(tmp_path):
     held = (data["t_s"] >= 2.0) & (data["state"] == STATE_CODES["running"])
     assert data["t_s"][held][-1] == pytest.approx(3.0, abs=2e-3)       # held from 2 s to 3 s, then vented
     assert np.all(data["upper.setpoint_pa"][held] == pytest.approx(P_ATM + 4.6 * KGF_CM2))
+
+
+def test_sim_takes_the_rig_the_experiment_names_or_the_one_named(tmp_path):
+    """#20 item 1: the figure experiments name the paper's rig (rig: paper); rtctl run --sim
+    runs them on it, --sim NAME picks a shipped simulated rig by name, an unknown name is one
+    line and exit 2; an experiment that names a path keeps the built-in sim under --sim."""
+    fig = ROOT / "config" / "experiments" / "fig15_vc.yaml"
+    p = run("--sim", "--fast", "--experiment", str(fig), "--duration", "1", "--out", str(tmp_path / "a"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["rig"] == "sim-paper"
+    p = run("--sim", "paper", "--fast", "--duration", "1", "--out", str(tmp_path / "b"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["rig"] == "sim-paper"
+    p = run("--sim", "--fast", "--duration", "1", "--out", str(tmp_path / "c"))
+    assert p.returncode == 0 and json.loads((tmp_path / "c" / "summary.json").read_text())["rig"] == "sim-isolator"
+    p = run("--sim", "nosuch", "--fast", "--out", str(tmp_path / "d"))
+    assert p.returncode == 2 and p.stderr.strip() == \
+        "rtctl: rtctl run: --sim: no simulated rig 'nosuch'; the shipped ones: sim, paper"
+    assert not (tmp_path / "d").exists()

@@ -3,7 +3,7 @@
 # the overshoot by about 1.2 points and lengthens the settling.
 kind: experiment
 name: fig09-hp12
-rig: ../sim.yaml
+rig: paper               # config/paper.yaml, the paper's rig (rtctl run --sim takes it)
 description: Step response, Hp 12, alpha 2.
 duration_s: 8
 mpc: {Hp: 12, Hu: 3, rho: 1.0, alpha: 2.0}

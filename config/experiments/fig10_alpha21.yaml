@@ -1,7 +1,7 @@
 # Fig. 10: step response against the forgetting factor, alpha = 2.1 (Hp 16, Hu 3, rho 1).
 kind: experiment
 name: fig10-alpha21
-rig: ../sim.yaml
+rig: paper               # config/paper.yaml, the paper's rig (rtctl run --sim takes it)
 description: Step response, alpha 2.1.
 duration_s: 8
 mpc: {Hp: 16, Hu: 3, rho: 1.0, alpha: 2.1}

@@ -4,7 +4,7 @@
 # settles off the setpoint; with H 1 it settles on it (Eqs. 38-44).
 kind: experiment
 name: fig13-H0
-rig: ../sim.yaml
+rig: paper               # config/paper.yaml, the paper's rig (rtctl run --sim takes it)
 description: Mismatched model, model-error correction H = 0.
 duration_s: 12
 mpc: {H: 0.0}

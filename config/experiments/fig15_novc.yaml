@@ -3,7 +3,7 @@
 # the two chambers in opposite directions (Eqs. 12-13); the feed-forward of Sec. 5.4 cancels it.
 kind: experiment
 name: fig15-novc
-rig: ../sim.yaml
+rig: paper               # config/paper.yaml, the paper's rig (rtctl run --sim takes it)
 description: Piston moving, velocity compensation false.
 duration_s: 10
 velocity_compensation: false
