@@ -99,7 +99,10 @@ def test_the_run_folder_holds_the_cascade(shipped):
     s = json.loads((folder / "summary.json").read_text())
     iso = s["isolation"]
     assert iso["outer_loop"]["state"] == "active" and iso["outer_loop"]["force_saturated_ticks"] == 0
-    assert iso["peak"] == active["peak"] and iso["predicted_peak"] == active["predicted_peak"]
+    # the same estimate and prediction as the command's (made in the writer process from the
+    # cascade in memory, there from cascade.json: the last bit may differ)
+    for key in ("peak", "predicted_peak"):
+        assert iso[key] == pytest.approx(active[key], rel=1e-12), key
     assert iso["base_accel_rms_m_s2"] == pytest.approx(0.2, rel=0.1)        # the experiment's 0.2 m/s^2
     assert 0 < iso["payload_accel_rms_m_s2"] < iso["base_accel_rms_m_s2"]
     assert json.loads((folder / "cascade.json").read_text())["isolation"]["active"] is True
