@@ -62,11 +62,11 @@ def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path)
     exp.write_text(f"kind: experiment\nrig: {rig}\nname: held\nend: hold\nsim: {{noise_pa: 0}}\n"
                    "mpc: {preview_steps: 16}\n"                         # the full window: a shift register
                    "setpoints:\n"
-                   "  upper:\n    - hold: {duration_s: 1}\n    - manual: {to: 4.5 kgf/cm2 gauge, duration_s: 30}\n"
-                   "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 10}\n"
+                   "  upper:\n    - hold: {duration_s: 1}\n    - manual: {to: 4.5 kgf/cm2 gauge, duration_s: 60}\n"
+                   "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 60}\n"
                    "  lower:\n    - hold: {duration_s: 2}\n")
     out = tmp_path / "run"
-    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp), "--duration", "60")) as proc:
+    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp), "--duration", "150")) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         when(sock, proc, 6.0)
@@ -83,24 +83,24 @@ def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path)
                              (dict(middle="4 kgf/cm2 gauge"), "setpoints.middle.held: no chamber 'middle'")):
             reply = held(sock, **change)
             assert said in reply.get("refused", ""), reply
-        when(sock, proc, 33.0)                                  # the step after the manual segment
+        when(sock, proc, 63.0)                                  # the step after the manual segment
         reply = held(sock, upper="4.1 kgf/cm2 gauge", lower="4.1 kgf/cm2 gauge")
         assert "setpoints.upper.held: chamber upper is not held now" in reply.get("refused", ""), reply
-        when(sock, proc, 43.0)                                  # after the profile: end: hold
+        when(sock, proc, 123.0)                                 # after the profile: end: hold
         last = held(sock, all="4.3 kgf/cm2 gauge")
         assert "applied" in last, last
-        _, err = proc.communicate(timeout=120)                   # --duration 60 ends it
+        _, err = proc.communicate(timeout=120)                   # --duration 150 ends it
     assert proc.returncode == 0, err[-2000:]
     d = read_run_data(out)
     t, tick = d["t_s"], d["tick"].astype(int)
     up, lo = d["upper.setpoint_pa"], d["lower.setpoint_pa"]
     k1, k3 = first["tick"], last["tick"]
     run = controlled(d["state"])                                # ticks of the controller, not the vent
-    before, after = (tick < k1) & (t > 1.5) & run, (tick >= k1) & (t < 30.999) & run
+    before, after = (tick < k1) & (t > 1.5) & run, (tick >= k1) & (t < 60.999) & run
     np.testing.assert_allclose(up[before], gauge(4.5))
     np.testing.assert_allclose(up[after], gauge(4.0))           # from the change's tick, to the segment's end
     np.testing.assert_allclose(lo[(tick >= k1) & (tick < k3) & run], gauge(4.2))
-    np.testing.assert_allclose(up[(t > 31.01) & (t < 40.99)], gauge(4.4))      # the file's step after it
+    np.testing.assert_allclose(up[(t > 61.01) & (t < 120.99)], gauge(4.4))      # the file's step after it
     np.testing.assert_allclose(up[(tick >= k3) & run], gauge(4.3))
     np.testing.assert_allclose(lo[(tick >= k3) & run], gauge(4.3))
     # the MPC sees the new value at its next step, across its horizon: the pressure moves at
@@ -140,8 +140,10 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
     from the change's tick over tuning.ramp_s (the base's velocity and acceleration carry the
     ramp's own terms: no jump); what is not the size, or the other kind's key, is refused."""
     exp = tmp_path / "exp.yaml"
-    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: shaken\nduration_s: 30\nisolation: off\n"
-                   "excitation: {kind: sine, amplitude_m_s2: 0.5, frequency_hz: 3, duration_s: 28, start_s: 0.5}\n")
+    # Long enough for the slow steps of a loaded machine (simulated time runs some 20 times
+    # faster than the real seconds of a CLI call); stopped once measured.
+    exp.write_text(f"kind: experiment\nrig: {SIM}\nname: shaken\nduration_s: 300\nisolation: off\n"
+                   "excitation: {kind: sine, amplitude_m_s2: 0.5, frequency_hz: 3, duration_s: 298, start_s: 0.5}\n")
     out = tmp_path / "run"
     with reaped(start_run(out, "--sim", "--fast", "--experiment", str(exp))) as proc:
         sock = out / "status.sock"
@@ -159,6 +161,8 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
         assert values["excitation.amplitude_m_s2"] == 0.5 and "excitation.rms_m_s2" not in values
         reply = request(sock, set_line({"excitation.amplitude_m_s2": 1.0}, client="test"), 15.0)
         assert "applied" in reply, reply
+        when(sock, proc, reply["t_s"] + 12.0)
+        proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err[-2000:]
     d = read_run_data(out)
@@ -169,7 +173,7 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
         x = a[(t > t0) & (t < t1)]
         return np.sqrt(2.0) * np.std(x)
 
-    before, after = amplitude(3.0, t1 - 0.1), amplitude(t1 + 1.5, 27.0)
+    before, after = amplitude(3.0, t1 - 0.1), amplitude(t1 + 1.5, t1 + 11.5)
     assert before == pytest.approx(0.5, rel=0.05) and after == pytest.approx(1.0, rel=0.05)
     ramp = np.abs(a[(t >= t1) & (t < t1 + 1.0)])
     assert ramp.max() < 1.1 * after                              # through the ramp: no spike
