@@ -181,6 +181,7 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
     assert [c["accepted"] for c in summary["changes"]] == [False, False, False, True]
 
 
+@pytest.mark.slow                  # two designs in a child process and the QP's set-up: README's command stays short
 def test_the_law_goes_from_the_gain_law_to_the_qp_and_back_at_mpc_steps_without_a_jump(tmp_path):
     """#19 item 4 (mpc.solver): at a held setpoint, inside every limit, the QP's optimum is the
     gain law's, so the command goes on as before the swap: its move at the swap no larger than
