@@ -126,7 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.sim and args.config:
         raise BadInput("give either --sim or --config FILE, not both")
     req = RunRequest(config=args.config, experiment=args.experiment, sim=args.sim, duration_s=args.duration,
-                     fast=args.fast, out=args.out)
+                     fast=args.fast, out=args.out, seed=args.seed)
     return execute(prepare(req))
 
 
@@ -261,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--experiment", metavar="FILE", help="experiment (default: the built-in default)")
     c.add_argument("--duration", type=float, metavar="S", help="override the experiment's duration, s")
     c.add_argument("--fast", action="store_true", help="sim only: unpaced, on simulated time")
+    c.add_argument("--seed", type=int, metavar="N", help="sim only: the sensors' noise seed instead of the "
+                                                         "config's sim.seed")
     c.add_argument("--out", metavar="DIR", help="run folder (default runs/<UTC time>-<experiment>)")
     c.set_defaults(func=cmd_run)
 

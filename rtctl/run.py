@@ -12,6 +12,7 @@ main thread, which handles the signals, while the loop thread runs the tick.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import importlib.metadata
 import json
@@ -66,6 +67,7 @@ class RunRequest:
     duration_s: float | None = None
     fast: bool = False
     out: str | None = None
+    seed: int | None = None     # the sim's noise seed instead of the config's (sim.seed)
 
 
 @dataclass
@@ -96,6 +98,8 @@ def prepare(req: RunRequest) -> Prepared:
         raise ConfigError(rig_path, "backend", "--fast runs on simulated time: only for the sim backend")
     exp_path = Path(req.experiment) if req.experiment else default_experiment(rig)
     exp = load_experiment(exp_path, rig)
+    if req.seed is not None:
+        exp = _seeded(exp, req.seed, rig_path)
     duration = exp.duration_s if req.duration_s is None else req.duration_s
     if req.duration_s is not None and not (req.duration_s > 0 and np.isfinite(req.duration_s)):
         raise ConfigError("rtctl run", "--duration", f"must be a positive number of seconds, got {req.duration_s}")
@@ -111,6 +115,21 @@ def prepare(req: RunRequest) -> Prepared:
     except RuntimeError as exc:          # the design's own failure, or its child out of time: one line
         raise ConfigError(exp.rig.path, "mpc", str(exc)) from None
     return Prepared(req, rig_path, exp_path, exp, exp.rig, plans, duration)
+
+
+def _seeded(exp: LoadedExperiment, seed: int, rig_path: Path) -> LoadedExperiment:
+    """The experiment with the sim's noise seed ``seed`` (``rtctl run --seed``: one of ``rtctl
+    paper``'s seeds by hand). Raises ConfigError on a rig that is not simulated."""
+    from rtctl.config import SimCfg
+
+    cfg = exp.rig
+    if cfg.backend != "sim":
+        raise ConfigError("rtctl run", "--seed", f"the sim's noise seed: only for a simulated rig; "
+                                                 f"{rig_path} uses backend {cfg.backend!r}")
+    if not -2**63 <= seed < 2**63:
+        raise ConfigError("rtctl run", "--seed", f"must be a 64-bit integer, got {seed}")
+    sim = (cfg.sim or SimCfg()).model_copy(update={"seed": int(seed)})
+    return dataclasses.replace(exp, rig=cfg.model_copy(update={"sim": sim}))
 
 
 def output_dir(out: str | None, name: str, marker: str, what: str = "run") -> Path:

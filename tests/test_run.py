@@ -278,3 +278,21 @@ def test_sim_takes_the_rig_the_experiment_names_or_the_one_named(tmp_path):
     assert p.returncode == 2 and p.stderr.strip() == \
         "rtctl: rtctl run: --sim: no simulated rig 'nosuch'; the shipped ones: sim, paper"
     assert not (tmp_path / "d").exists()
+
+
+def test_seed_runs_one_noise_draw_by_hand_the_same_each_time(tmp_path):
+    """#20 item 2: rtctl run --seed N replaces the sim's noise seed (what rtctl paper's seeds
+    are): the same seed gives the same pressures to the bit, another seed others; it is
+    recorded in resolved.json; on a rig that is not simulated it is one line, exit 2."""
+    fig = str(ROOT / "config" / "experiments" / "fig09_hp16.yaml")
+    got = {}
+    for name, seed in (("a", "2"), ("b", "2"), ("c", "3")):
+        p = run("--sim", "--fast", "--experiment", fig, "--duration", "2", "--seed", seed, "--out", str(tmp_path / name))
+        assert p.returncode == 0, p.stderr[-2000:]
+        got[name] = read_run_data(tmp_path / name)["upper.pressure_pa"]
+    assert np.array_equal(got["a"], got["b"]) and not np.array_equal(got["a"], got["c"])
+    assert json.loads((tmp_path / "a" / "resolved.json").read_text())["rig"]["sim"]["seed"] == 2
+    p = run("--config", str(ROOT / "config" / "rig.yaml"), "--seed", "2", "--out", str(tmp_path / "d"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "--seed: the sim's noise seed: only for a simulated rig" in p.stderr
+    assert not (tmp_path / "d").exists()
