@@ -12,8 +12,11 @@ the browser can read the rig through it.
 
 At the start it prints the URL with a token (``secrets.token_urlsafe``, as Jupyter does),
 kept as :attr:`PanelServer.token`: the page's writes (the tuning form, the captures) need
-it; watching does not. It lowers its own priority (nice 10), so that on a busy core the daemon's writer
-process, which serves the tap, comes first. Bad input (both --socket and --run, a missing run folder, a port in use, a
+it; watching does not. It runs at an ordinary priority: the daemon's writer process, which
+serves the tap, and its helper threads run above every ordinary process (``loop.helper_priority``,
+SCHED_FIFO), so the panel need not step aside for them; at nice 10 it lost its core to the
+browsers beside it and a page's data came later (one page on the run's 2 cores, tick to page
+p50: 204 ms at nice 10, 146-176 ms at nice 0 in three runs). Bad input (both --socket and --run, a missing run folder, a port in use, a
 non-loopback --bind without --allow-remote, no daemon's socket to be found) is one line on
 stderr and exit status 2. SIGTERM or Ctrl-C stops it (exit 0). Not real-time: a process of
 its own, which nothing of the daemon imports.
@@ -35,7 +38,6 @@ from pathlib import Path
 __all__ = ["PanelServer", "PanelError", "panel_main", "DEFAULT_PORT", "LOOPBACK_ORIGINS", "is_loopback"]
 
 DEFAULT_PORT = 8765
-NICE = 10                        # the panel's niceness: the daemon's own processes come first
 LOOPBACK_ORIGINS = ("localhost:*", "127.0.0.1:*", "[::1]:*")
 
 
@@ -187,10 +189,6 @@ def panel_main(args) -> int:
     except PanelError as exc:
         print(f"rtctl panel: {exc}", file=sys.stderr)
         return 2
-    try:
-        os.nice(NICE)                                  # the daemon's writer (and the tap) before the panel
-    except OSError:
-        pass
     source.start()
     print(f"rtctl panel: {source.title}", flush=True)
     print(f"  {server.url}", flush=True)
