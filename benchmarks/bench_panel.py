@@ -18,7 +18,9 @@ Side by side in one run, interleaved round by round so that the host's drift hit
 For each run, from its ``summary.json``: the tick's compute time p50 and p99 (read, check,
 compute, write, record: ``timing.compute_us``), the wake latency p99 and the missed ticks.
 Target (issue 19): with three panels, each figure within the run-to-run noise of the runs
-without (the spread of the ``no panel`` rounds), and missed ticks beside cyclictest's.
+without: its mean no worse than theirs by more than their spread (the ``no panel`` rounds'
+max - min; for the missed ticks at least cyclictest's most lost periods of a round). Better
+than without is within.
 
 The page's latency, measured in the browser: every 10 ms each page reads the last point
 of its ``upper.pressure_pa`` trace (the last tick of the newest bin it was sent), and when
@@ -248,9 +250,12 @@ def summarise(plain: list[dict], panels: list[dict], cts: list[int], args) -> di
         a = np.array([r[k] for r in plain], float)
         b = np.array([r[k] for r in panels], float)
         noise = float(a.max() - a.min())
+        if k == "missed_ticks" and cts:                  # the host's own: cyclictest's lost periods
+            noise = max(noise, float(max(cts)))
+        # a cost: only worse than the runs without by more than their spread counts
         rows[k] = {"no_panel": a.tolist(), "three_panels": b.tolist(), "no_panel_mean": float(a.mean()),
                    "three_panels_mean": float(b.mean()), "noise": noise,
-                   "within_noise": bool(abs(b.mean() - a.mean()) <= noise)}
+                   "within_noise": bool(b.mean() <= a.mean() + noise)}
     lat = np.concatenate([np.array(r["latency_ms"]) for r in panels]) if panels else np.array([])
     p95 = float(np.percentile(lat, 95)) if len(lat) else float("nan")
     return {"rounds": args.rounds, "seconds": args.seconds, "pages": args.pages, "rows": rows,
