@@ -224,6 +224,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return sweep_main(args)
 
 
+def cmd_paper(args: argparse.Namespace) -> int:
+    from rtctl.paper import paper_main
+
+    return paper_main(args)
+
+
 def cmd_soak(args: argparse.Namespace) -> int:
     from rtctl.soak import soak_main
 
@@ -352,6 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep_arguments(c)
     c.set_defaults(func=cmd_sweep)
+
+    c = sub.add_parser("paper", help="the paper's figures on its own rig over noise seeds: claim, rtctl's figure, verdict")
+    from rtctl.paper import add_arguments as paper_arguments  # standard library and rtctl.config only
+
+    paper_arguments(c)
+    c.set_defaults(func=cmd_paper)
 
     c = sub.add_parser("soak", help="run the daemon for minutes on a changing experiment; check faults, rows, RSS")
     from rtctl.soak import add_arguments as soak_arguments  # standard library only at import
