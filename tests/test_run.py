@@ -261,6 +261,7 @@ def test_fast_end_hold_needs_duration_which_then_bounds_the_hold(tmp_path):
     assert np.all(data["upper.setpoint_pa"][held] == pytest.approx(P_ATM + 4.6 * KGF_CM2))
 
 
+@pytest.mark.slow                  # several fast-sim runs: README's command stays under 5 min
 def test_sim_takes_the_rig_the_experiment_names_or_the_one_named(tmp_path):
     """#20 item 1: the figure experiments name the paper's rig (rig: paper); rtctl run --sim
     runs them on it, --sim NAME picks a shipped simulated rig by name, an unknown name is one
@@ -280,6 +281,7 @@ def test_sim_takes_the_rig_the_experiment_names_or_the_one_named(tmp_path):
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.slow                  # several fast-sim runs: README's command stays under 5 min
 def test_seed_runs_one_noise_draw_by_hand_the_same_each_time(tmp_path):
     """#20 item 2: rtctl run --seed N replaces the sim's noise seed (what rtctl paper's seeds
     are): the same seed gives the same pressures to the bit, another seed others; it is

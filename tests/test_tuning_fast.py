@@ -56,6 +56,7 @@ def quick_rig(tmp_path: Path) -> Path:
     return rig
 
 
+@pytest.mark.slow                  # a long fast-sim run: README's command stays under 5 min
 def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path):
     rig = quick_rig(tmp_path)
     exp = tmp_path / "exp.yaml"
@@ -135,6 +136,7 @@ def test_a_manual_segment_without_duration_must_be_last_and_runs_until_stopped(t
     assert d["t_s"][controlled(d["state"])][-1] == pytest.approx(3.0, abs=0.01)
 
 
+@pytest.mark.slow                  # a long fast-sim run: README's command stays under 5 min
 def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_path):
     """#19 item 4, on the sim: ``rtctl set excitation.amplitude_m_s2`` scales the base's shaking
     from the change's tick over tuning.ramp_s (the base's velocity and acceleration carry the
