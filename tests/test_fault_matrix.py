@@ -116,7 +116,8 @@ def experiment(tmp: Path, fault: str = "", duration: float | str = 10, name: str
 
 # --------------------------------------------------------------------------- measuring
 def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detect: int, exit_code: int,
-            want_exit: int, rows_check: str = "exact", check_final: bool = True, note: str = "") -> dict:
+            want_exit: int, rows_check: str = "exact", check_final: bool = True, note: str = "",
+            min_detect: int = 0) -> dict:
     """One row of the matrix from a run folder (summary.json, data.tdms)."""
     s = json.loads((out / "summary.json").read_text())
     d = read_run_data(out / "data.tdms")
@@ -174,8 +175,8 @@ def measure(out: Path, *, start_tick: int | None, kind_re: str | None, max_detec
     elif not (fault and re.fullmatch(kind_re, fault["kind"])):
         if not (kind_re == "signal" and fault is None and s["end_reason"] == "signal"):
             failures.append(f"ended {got}, want {kind_re}")
-    if detect is not None and not (0 <= detect <= max_detect):
-        failures.append(f"detected after {detect} ticks, want 0..{max_detect}")
+    if detect is not None and not (min_detect <= detect <= max_detect):
+        failures.append(f"detected after {detect} ticks, want {min_detect}..{max_detect}")
     if vent is not None and vent > 2:
         failures.append(f"valves at safe_v {vent} ticks after the trip, want <= 2")
     final = s["final_commands_v"]
@@ -232,8 +233,11 @@ def run_stall(tmp: Path, env: dict) -> None:
     out = tmp / "stall"
     exp = experiment(tmp, "{kind: read_block, at_s: 2.5, block_s: 3.0}", duration="hold", name="stall.yaml")
     proc = rtctl("run", "--sim", "--experiment", str(exp), "--out", str(out), env=env, timeout=60)
+    # min_detect -1: in real time the sim's faults go by its wall clock, so a tick that wakes a
+    # millisecond late reads at 2.5 s already and blocks one tick early (seen in CI: "loop
+    # stalled at tick 2499"; the same one tick of slack as the rows' check below)
     row = measure(out, start_tick=2500, kind_re="stall", max_detect=2, exit_code=proc.returncode, want_exit=3,
-                  rows_check="stall")
+                  rows_check="stall", min_detect=-1)
     s = json.loads((out / "summary.json").read_text())
     row["vent"] = "at the trip"   # the supervisor vents through the backend, then ends the process
     row["note"] = f"read blocks 3 s > stall_timeout_s 0.2 s: {s['faults'][0]['cause']}"
