@@ -37,6 +37,7 @@ import datetime as dt
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -129,18 +130,16 @@ def verdict(test: str, values: list[float]) -> str:
 
 
 def _sd(values: list[float]) -> float:
-    n = len(values)
-    if n < 2:
-        return 0.0
-    m = sum(values) / n
-    return math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1))
+    """The sample standard deviation over the seeds (0 for one seed)."""
+    return statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 # --------------------------------------------------------------------------- the runs
 def _shipped() -> Path:
-    from rtctl.experiment import _shipped as shipped
+    """The shipped configs' folder (where config/paper.yaml and the figure experiments are)."""
+    from rtctl.experiment import shipped_rig
 
-    return shipped()
+    return shipped_rig("paper").parent
 
 
 def _run(exp: str, seed: int, out: Path) -> dict:
@@ -187,9 +186,7 @@ def _sweep_slope(seed: int, out: Path, workers: int) -> float:
     pts = [(b["Hp"], b["alpha"]) for b in result["best"] if b["alpha"] is not None]
     if len(pts) < 2:
         raise RuntimeError(f"Figs. 7-8 (seed {seed}): fewer than two horizons have a best alpha")
-    mx = sum(h for h, _ in pts) / len(pts)
-    my = sum(a for _, a in pts) / len(pts)
-    return sum((h - mx) * (a - my) for h, a in pts) / sum((h - mx) ** 2 for h, _ in pts)
+    return statistics.linear_regression([h for h, _ in pts], [a for _, a in pts]).slope
 
 
 def run_paper(seeds: int, out: Path, workers: int) -> dict:

@@ -179,6 +179,10 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
     assert before == pytest.approx(0.5, rel=0.05) and after == pytest.approx(1.0, rel=0.05)
     ramp = np.abs(a[(t >= t1) & (t < t1 + 1.0)])
     assert ramp.max() < 1.1 * after                              # through the ramp: no spike
+    # ramped over tuning.ramp_s (1 s): half way through, about half way between the two
+    # (a scale set at once would read the full 1.0 m/s^2 there)
+    mid = np.abs(a[(t >= t1 + 0.35) & (t < t1 + 0.7)]).max()
+    assert 0.6 < mid < 0.9, mid
     summary = json.loads((out / "summary.json").read_text())
     assert [c["accepted"] for c in summary["changes"]] == [False, False, False, True]
 

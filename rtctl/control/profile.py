@@ -91,8 +91,7 @@ class Profile:
         self.initial_pa = initial_pa
         self._starts = [s.t0 for s in self.segments]
         self.duration_s = sum(s.duration_s for s in self.segments)     # inf: an open 'manual' last
-        self.final_pa = (self.segments[-1].to if self.segments and self.segments[-1].kind == "manual"
-                         else self.segments[-1].end_value if self.segments else initial_pa)
+        self.final_pa = self.segments[-1].end_value if self.segments else initial_pa   # a manual's: its to
         #: (start s, end s) of each held window (see the module's doc)
         self.held_windows = tuple([(s.t0, s.t0 + s.duration_s) for s in self.segments if s.kind == "manual"]
                                   + ([(self.duration_s, math.inf)] if hold_after_end and
