@@ -1,6 +1,6 @@
 """What the front panel costs the loop, and how late the page is.
 
-    python benchmarks/bench_panel.py                    # 3 rounds of 20 s, the table
+    python benchmarks/bench_panel.py                    # 3 rounds of 30 s, the table
     python benchmarks/bench_panel.py --rounds 5 --seconds 30 --json out.json
 
 Side by side in one run, interleaved round by round so that the host's drift hits all alike:
@@ -10,10 +10,10 @@ Side by side in one run, interleaved round by round so that the host's drift hit
 - ``cyclictest``: the anchor, ``cyclictest`` at the loop's interval and priority for as long
   (Debian's rt-tests; left out, and said so, without it): the periods it skipped are what
   the host takes from any loop at that priority;
-- ``three panels``: the same run, with ``rtctl panel`` on its socket, three pages of it open
-  in Debian's chromium (headless; the traces at 10 Hz, the strip, the events and the
-  transmissibility), and a capture armed with the page's request (``normal``, on a level
-  that is never crossed: the trigger looks at every tick to the end).
+- ``three panels``: the same run, with ``rtctl panel`` on its socket, three pages of it
+  opened in Debian's chromium once the run answers (headless; the traces at 10 Hz, the
+  strip, the events and the transmissibility), and a capture armed with the page's request
+  (``normal``, on a level that is never crossed: the trigger looks at every tick to the end).
 
 For each run, from its ``summary.json``: the tick's compute time p50 and p99 (read, check,
 compute, write, record: ``timing.compute_us``), the wake latency p99 and the missed ticks.
@@ -22,11 +22,14 @@ without: its mean no worse than theirs by more than their spread (the ``no panel
 max - min; for the missed ticks at least cyclictest's most lost periods of a round). Better
 than without is within.
 
-The page's latency, measured in the browser: every 10 ms each page reads the last point
-of its ``upper.pressure_pa`` trace (the last tick of the newest bin it was sent), and when
-it is new, its age: the browser's clock now minus the wall time of that tick (the run's
-time plus the run's start on the wall clock, which the status socket gives: the least of
-``time.time() - t_s`` over the queries made while the run goes). Target: p95 <= 250 ms.
+The page's latency, measured in the browser, once every page streams (built, and two
+updates drawn: a page's first seconds, while BokehJS builds it and takes the whole window,
+are its opening time, given as the run time the measurement starts at): every 10 ms each
+page reads the last time of its traces (the last tick of the newest bin it was sent), and
+when it is new, its age: the browser's clock now minus the wall time of that tick (the
+run's time plus the run's start on the wall clock, which the status socket gives: the
+least of ``time.time() - t_s`` over the queries made while the run goes). Target: p95 <=
+250 ms.
 Chromium runs on the same 2 cores as the run here (the worst case: README says to open the
 page on another machine).
 """
@@ -76,13 +79,17 @@ excitation:
   start_s: 0.5
   ramp_s: 0.5
 """
+# A page streams: its traces built and two updates drawn (the flow control's acknowledgements).
+STREAMING = """() => { const d = window.Bokeh && Bokeh.documents[0];
+  const m = d && d.get_model_by_name('traces'), a = d && d.get_model_by_name('ack');
+  return !!(m && a && m.data.t && m.data.t.length && a.data.n[0] >= 2) }"""
 # In the page: every 10 ms, the newest point of the trace, and when it is new its age.
 PROBE = """() => {
   window.__lat = [];
   let last = null;
   setInterval(() => {
     const d = window.Bokeh && Bokeh.documents[0];
-    const m = d && d.get_model_by_name('trace:upper.pressure_pa');
+    const m = d && d.get_model_by_name('traces');
     if (!m || !m.data.t || !m.data.t.length) return;
     const t = m.data.t[m.data.t.length - 1];
     if (Number.isFinite(t) && t !== last) { last = t; window.__lat.push([Date.now() / 1000, t]); }
@@ -158,6 +165,10 @@ def run_plain(work: Path, label: str, seconds: float) -> dict:
 
 
 def run_with_panels(work: Path, label: str, seconds: float, pages: int, browser) -> dict:
+    """The run with ``pages`` pages of one ``rtctl panel`` open on it, opened once the run
+    answers (as a user opens the page on a running service). The latency is measured from
+    the moment every page streams (it has drawn two updates: built, and the first full
+    window taken) to the run's end; how long that took is ``ready_s`` (run time)."""
     argv, out, sock, env = _prepare(work, label, seconds)
     proc = None
     panel = subprocess.Popen([sys.executable, "-m", "rtctl", "panel", "--socket", str(sock), "--port", "0"],
@@ -172,16 +183,19 @@ def run_with_panels(work: Path, label: str, seconds: float, pages: int, browser)
                 break
         assert url, "rtctl panel printed no URL"
         threading.Thread(target=lambda: [None for _ in panel.stdout], daemon=True).start()
+        proc = _start(argv, out, env)
+        threading.Thread(target=_wall_offset, args=(sock, proc, stop, offsets), daemon=True).start()
+        _arm(sock, proc)                          # the run answers: open the pages
         opened = []
         for _ in range(pages):
             page = browser.new_page(viewport={"width": 1500, "height": 1050})
             page.goto(url)
-            page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=60000)
-            page.evaluate(PROBE)
             opened.append(page)
-        proc = _start(argv, out, env)             # the pages wait for it, as a user's do for a restart
-        threading.Thread(target=_wall_offset, args=(sock, proc, stop, offsets), daemon=True).start()
-        _arm(sock, proc)
+        for page in opened:
+            page.wait_for_function(STREAMING, timeout=60000)
+        ready = time.time()
+        for page in opened:
+            page.evaluate(PROBE)
         proc.wait(seconds + 120)
         samples = [p.evaluate("() => window.__lat") for p in opened]
         for p in opened:
@@ -196,14 +210,15 @@ def run_with_panels(work: Path, label: str, seconds: float, pages: int, browser)
         except subprocess.TimeoutExpired:
             panel.kill()
     off = min(offsets) if offsets else float("nan")
-    ages = np.concatenate([np.array([w - (off + t) for w, t in s if t > 1.0]) for s in samples if s]) * 1e3
-    return {"label": label, **_summary(out), "latency_ms": ages.tolist(), "armed": True}
+    ages = np.concatenate([np.array([w - (off + t) for w, t in s]) for s in samples if s]) * 1e3
+    return {"label": label, **_summary(out), "latency_ms": ages.tolist(), "armed": True,
+            "ready_s": round(ready - off, 2)}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--pages", type=int, default=3)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -263,6 +278,7 @@ def summarise(plain: list[dict], panels: list[dict], cts: list[int], args) -> di
                                                      for r in plain + panels],
             "latency_ms": {"samples": int(len(lat)), "p50": float(np.percentile(lat, 50)) if len(lat) else None,
                            "p95": p95, "max": float(lat.max()) if len(lat) else None,
+                           "from_run_time_s": [r["ready_s"] for r in panels],
                            "target_p95": LATENCY_P95_MAX_MS, "met": bool(p95 <= LATENCY_P95_MAX_MS)}}
 
 
@@ -276,7 +292,8 @@ def print_report(res: dict) -> None:
     ct = res["cyclictest_periods_lost"]
     print(f"{'cyclictest lost':18} {' '.join(str(x) for x in ct) if ct else 'not installed (apt-get install rt-tests)'}")
     lat = res["latency_ms"]
-    print(f"tick -> page latency (in the browser): {lat['samples']} samples, p50 {lat['p50']:.0f} ms, "
+    print(f"tick -> page latency (in the browser, from run time {lat['from_run_time_s']} s, once every "
+          f"page streams): {lat['samples']} samples, p50 {lat['p50']:.0f} ms, "
           f"p95 {lat['p95']:.0f} ms, max {lat['max']:.0f} ms: target p95 <= {lat['target_p95']:g} ms "
           f"{'MET' if lat['met'] else 'NOT MET'}")
     bad = [r for r in res["runs"] if r["end_reason"] != "completed" or r["faults"]]

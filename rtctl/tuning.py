@@ -271,6 +271,8 @@ class Tuner:
             change = _Change(gains, [p.model.velocity_gain_v_per_m_s if vc else 0.0 for p in self._plans()],
                              self.tuning.ramp_s, swap, held,
                              None if scale is None else (self.exp.base, scale))
+            if swap is not None:
+                self.ctl.keep_qp_counts()
             self.ctl.pending = change
             deadline = time.monotonic() + 5.0 + self.mpc.period_s * 2
             while change.tick is None or (swap is not None and self.ctl.swap is not None):

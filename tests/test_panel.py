@@ -276,22 +276,23 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         isolation_run.start()
         until(page, "state", "m.text == 'running'")
         # pause holds the traces, resume brings them up to date
-        until(page, "trace:upper.pressure_pa", SPAN, 20)
+        until(page, "traces", SPAN, 20)
         # (force: on a loaded 2-core machine the streaming plots keep the page's animation frames
         # busy, and Playwright's wait for two still frames before a click can outlast the run)
         page.get_by_role("button", name="pause").click(force=True)
         until(page, "pause", "m.label == 'paused: resume'")            # the server's word: no stream after it
-        held_t = js(page, "trace:upper.pressure_pa", SPAN)[2]
+        held_t = js(page, "traces", SPAN)[2]
         time.sleep(1.0)
-        assert js(page, "trace:upper.pressure_pa", SPAN)[2] == held_t
+        assert js(page, "traces", SPAN)[2] == held_t
         page.get_by_role("button", name="paused: resume").click(force=True)
-        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {held_t}", 10)
+        until(page, "traces", f"{SPAN}[2] > {held_t}", 10)
         # the traces move: at least 2 s of the run in the plot, and more a moment later
-        n, t0, t1 = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+        n, t0, t1 = until(page, "traces", f"(() => {{ const s = {SPAN}; "
                                                            f"return s && s[2] - s[1] >= 2 ? s : null }})()", 20)
         assert 150 < n / (t1 - t0) < 300        # the 10 s window's min/max bins: about 2000 points across it
-        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)
-        assert until(page, "trace:force_n", SPAN)                      # a strut run: the outer loop's force
+        until(page, "traces", f"{SPAN}[2] > {t1}", 10)
+        assert until(page, "traces", "Array.from(m.data.force_n || []).some(Number.isFinite)")   # a strut run:
+                                                                       # the outer loop's force
         # flow control: the page acknowledges each update once drawn (the panel sends the next
         # only then), and the acknowledgements keep coming
         taken = int(until(page, "ack", "m.data.n[0] > 3 ? m.data.n[0] : null", 10))
@@ -304,14 +305,14 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         until(page, "tf_note", "m.text.includes('H1 of payload_velocity_m_s')", 30)
         until(page, "tf", "m.data.f.length > 0")
         assert js(page, "tf_predicted", "m.data.f.length") > 100        # beside the predicted curve
-        until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 22", 30)      # the picture: 16 s of estimate
+        until(page, "traces", f"{SPAN}[2] > 22", 30)      # the picture: 16 s of estimate
         shot = Path(os.environ.get("RTCTL_PANEL_SCREENSHOT") or tmp_path / "panel.png")
         page.screenshot(path=str(shot), full_page=True)
         assert shot.stat().st_size > 50_000
         # the end: said on the strip, with the summary's word; the traces keep the last data
         until(page, "state", "m.text == 'ended'", 40)
         until(page, "strip", "m.text.includes('completed')", 20)
-        assert js(page, "trace:upper.pressure_pa", SPAN)[2] > 30.0
+        assert js(page, "traces", SPAN)[2] > 30.0
         summary = isolation_run.finished()
         want = transmissibility_json([estimate(out)])["runs"][0]
         got = until(page, "tf", f"m.data.db.length == {len(want['magnitude_db'])} ? Array.from(m.data.db) : null",
@@ -336,15 +337,26 @@ def test_the_page_replays_a_recorded_run(isolation_recorded, browser, tmp_path):
         page = opened(browser, panel.url)
         assert until(page, "state", "m.text") == "vented"
         until(page, "strip", "m.text.includes('completed')")
-        n, t0, t1 = until(page, "trace:upper.pressure_pa", SPAN)
+        n, t0, t1 = until(page, "traces", SPAN)
         assert t0 < 0.05 and t1 > 30.4 and 1500 < n <= 2100             # the whole run, about 2000 points
         assert js(page, "events", "m.data.event[0]") == "stop"           # newest first
         until(page, "tf", "m.data.f.length > 0", 20)
         page.locator("select:not([multiple])").select_option("5 s", force=True)
-        n5, a, b = until(page, "trace:upper.pressure_pa", f"(() => {{ const s = {SPAN}; "
+        n5, a, b = until(page, "traces", f"(() => {{ const s = {SPAN}; "
                                                           f"return s && s[2] - s[1] < 5.1 ? s : null }})()", 10)
         assert b - a > 4.9 and n5 > 1500                                 # 5 s at 2.5 ms a point
         assert js(page, "span", "m.value[1] - m.value[0]") == pytest.approx(5.0)
+        # the channels: by default the chambers and the outer loop's force (three plots); one
+        # more chosen is a line in its unit's plot, one taken away leaves the page (its plot too)
+        assert js(page, "channels", "m.value.includes('force_n') && !m.value.includes('stroke_m')")
+        assert not js(page, "plot:stroke", "m.visible") and js(page, "plot:valve", "m.visible")
+        page.evaluate("() => { const m = Bokeh.documents[0].get_model_by_name('channels'); "
+                      "m.value = m.value.filter(c => !c.endsWith('command_v')).concat(['stroke_m']) }")
+        until(page, "traces", "Array.from(m.data.stroke_m || []).some(Number.isFinite)", 10)
+        assert js(page, "traces", "!('upper.command_v' in m.data)")
+        mm = np.array(js(page, "traces", "Array.from(m.data.stroke_m)"))
+        assert 1500 < len(mm) and np.all(np.abs(mm[np.isfinite(mm)]) < 25)      # in mm, the plot's unit
+        assert js(page, "plot:stroke", "m.visible") and not js(page, "plot:valve", "m.visible")
         loads_only_from(page, panel.origin)
         assert not page.errors, page.errors
         page.close()
@@ -377,7 +389,7 @@ def test_a_tap_that_refuses_is_said_and_a_panel_killed_with_sigkill_costs_the_ru
             assert js(page, "strip", "m.text.includes('overruns')")
             for s in held:
                 s.close()
-            until(page, "trace:upper.pressure_pa", SPAN, 10)             # subscribed again within 2 s
+            until(page, "traces", SPAN, 10)             # subscribed again within 2 s
             until(page, "strip", "!m.text.includes('all taken')")
             assert proc.poll() is None, "the run ended before the panel was killed"
             panel.proc.send_signal(signal.SIGKILL)                        # mid-run, its page open
@@ -498,7 +510,7 @@ def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
         with Panel("--socket", str(first.socket), log=tmp_path / "panel.err") as panel:
             page = opened(browser, panel.url)
             first.start()
-            until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > 2.5", 30)
+            until(page, "traces", f"{SPAN}[2] > 2.5", 30)
             first.finished()
             until(page, "state", "m.text == 'ended'", 20)
             second.start()
@@ -507,7 +519,7 @@ def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
             # (both begin at t 0: a page not emptied would hold a trace that goes back in time)
             rising = "(() => { const t = Array.from(m.data.t).filter(Number.isFinite); " \
                      "return t.length > 10 && t[0] < 1 && t[t.length - 1] > 3.5 && t.every((x, i) => !i || x >= t[i - 1]) })()"
-            until(page, "trace:upper.pressure_pa", rising, 30, show=SPAN)
+            until(page, "traces", rising, 30, show=SPAN)
             assert js(page, "strip", f"m.text.includes({json.dumps(str(second.socket))})") is not None
             second.stopped()                                  # its stop event names its run folder
             until(page, "events", f"m.data.detail.some(d => d.includes({json.dumps(str(second.out))}))", 20)
@@ -686,8 +698,8 @@ def test_200_bad_clients_on_the_panel_leave_the_run_ticking_and_the_page_served(
                 for t in threads[k:k + 20]:
                     t.join(30)
             assert urllib.request.urlopen(panel.url, timeout=10).status == 200     # still served
-            _, _, t1 = until(page, "trace:upper.pressure_pa", SPAN, 10)
-            until(page, "trace:upper.pressure_pa", f"{SPAN}[2] > {t1}", 10)        # still moving
+            _, _, t1 = until(page, "traces", SPAN, 10)
+            until(page, "traces", f"{SPAN}[2] > {t1}", 10)        # still moving
             assert panel.proc.poll() is None
             assert not page.errors, page.errors
             page.close()

@@ -105,7 +105,8 @@ class Controller:
         self.qp_fallback_tick, self.qp_fallback_chamber, self.qp_fallback_flag = [0] * kept, [0] * kept, [0] * kept
         self.qp_fallbacks_n = 0
         self.horizons = [law.new_horizon() for law in self.laws]
-        #: the constrained laws a swap replaced (rtctl set mpc.*): their counts stay the run's
+        #: the constrained laws a swap may replace (rtctl set mpc.*), kept before it (off the
+        #: loop: :meth:`keep_qp_counts`) so that their counts stay the run's
         self.retired: list[QpLaw] = []
         self.Hp = plans[0].design.Hp if plans else 0
         #: MPC steps of setpoint lookahead, 0..Hp (Eq. 37 sees r up to k+P, held beyond).
@@ -178,7 +179,7 @@ class Controller:
         active, the largest slack of the output band (Pa), the most iterations of a step,
         how DAQP is called (``direct`` or ``binding``, :mod:`rtctl.control.daqpcall`), and (``timings``) the solve / step time histograms' summaries (us; these scan the
         histograms, so the status server leaves them out). Not real-time."""
-        laws = [law for law in (*self.laws, *self.retired) if isinstance(law, QpLaw)]
+        laws = list({id(law): law for law in (*self.laws, *self.retired) if isinstance(law, QpLaw)}.values())
         if not laws:
             return None
         causes: dict[str, int] = {}
@@ -280,6 +281,12 @@ class Controller:
         self._rebuild[i] = True
         return True
 
+    def keep_qp_counts(self) -> None:
+        """Before a new design is handed to the loop (``rtctl set mpc.*``; not real-time): the
+        constrained laws in force are kept in :attr:`retired`, so that their steps and
+        fallbacks stay counted once swapped out, and the loop thread's swap grows no list."""
+        self.retired.extend(law for law in self.laws if isinstance(law, QpLaw) and law not in self.retired)
+
     def _swap_in(self, i: int, tick: int) -> GainLaw:
         """Chamber i's new law, built whole off the loop, takes the old one's state (the
         internal model's state, the command applied, the model error) and its place. Real-time
@@ -291,8 +298,6 @@ class Controller:
             dst[:] = src
         self.laws[i], self.horizons[i], self.Ps[i] = new, hz, P
         self.swap[i], self.swapped_tick[i] = None, tick
-        if isinstance(old, QpLaw):
-            self.retired.append(old)
         if all(x is None for x in self.swap):
             self.swap = None
             self.solver = "qp" if isinstance(new, QpLaw) else "gain"     # a group swaps every chamber's

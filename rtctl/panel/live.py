@@ -73,6 +73,7 @@ class LiveSource(Store):
         self._captures: list[dict] | None = None
         self._closing = threading.Event()
         self._subs: set = set()
+        self._on_frame: set[Callable[[], None]] = set()    # the pages' wake-ups (on_frame)
         self._threads = [threading.Thread(target=f, name=f"rtctl-panel-{n}", daemon=True)
                          for n, f in (("status", self._poll), ("traces", self._traces), ("tf", self._tf))]
 
@@ -91,6 +92,14 @@ class LiveSource(Store):
             subs = list(self._subs)
         for s in subs:
             s.close()
+
+    def on_frame(self, wake: Callable[[], None]) -> Callable[[], None]:
+        """Call ``wake`` (from the traces thread: it must be thread-safe, as Bokeh's
+        ``Document.add_next_tick_callback`` is) each time the tap's bins come in, so that a
+        page sends them at once rather than at its next poll; the function that undoes it."""
+        with self.lock:
+            self._on_frame.add(wake)
+        return lambda: self._on_frame.discard(wake)
 
     # ------------------------------------------------------------------ what the page asks
     def layout_key(self) -> tuple:
@@ -270,6 +279,12 @@ class LiveSource(Store):
                             if gen != self.generation:
                                 break
                             levels.push(frame.seq, frame.data)
+                            wakes = list(self._on_frame)
+                        for wake in wakes:
+                            try:
+                                wake()
+                            except Exception:            # a page going away: its own poll is gone too
+                                self._on_frame.discard(wake)
             except (OSError, TapError) as exc:
                 self._note(gen, f"traces: the tap's connection failed ({exc}); subscribing again")
             finally:

@@ -9,8 +9,8 @@ one time axis (zoom and pan with Bokeh's tools), beside a column with the transm
 captures (:mod:`rtctl.panel.controls`; on a recorded run, the changes made and the captures
 saved).
 
-The traces come from :meth:`LiveSource.traces` up to ten times a second, streamed into each
-channel's ``ColumnDataSource`` (``trace:<channel>``) with a rollover of the window's points;
+The traces come from :meth:`LiveSource.traces` up to ten times a second, streamed into one
+``ColumnDataSource`` (``traces``: ``t`` and a column per channel shown) with a rollover of the window's points;
 the rest four times a second. Bokeh draws everything; no JavaScript of ours but the one line
 that acknowledges an update once it is drawn (the flow control). Not real-time: the panel's
 process (Bokeh's event loop).
@@ -85,6 +85,12 @@ class Page:
         doc.add_root(self.ping)                  # no view: models of the document only
         doc.add_root(self.ack)
         self.build()
+        # The traces go out as the tap's bins come in (ten times a second: a block of the
+        # loop's), the poll at TRACE_MS for an update that had to wait for the last one to be
+        # drawn; the strip and the rest at SLOW_MS.
+        if getattr(source, "live", False):
+            undo = source.on_frame(lambda: doc.add_next_tick_callback(self.update_traces))
+            doc.on_session_destroyed(lambda ctx: undo())
         doc.add_periodic_callback(self.update_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
 
@@ -114,6 +120,7 @@ class Page:
                              sizing_mode="stretch_width", name="header")
         if not self.columns:                     # no daemon, or no tap yet: the strip alone
             self.lines, self.figures, self.forms = {}, [], []
+            self.traces = ColumnDataSource({"t": []}, name="traces")
             self.root = column([Div(text="<i>the traces, the events and the transmissibility come with the "
                                          "run's channels, from its tap</i>")], sizing_mode="stretch_width",
                                name="root")
@@ -150,25 +157,27 @@ class Page:
                                     step=max((t1 - t0) / 2000, 1e-3), name="span", sizing_mode="stretch_width")
             self.span.on_change("value_throttled", lambda attr, old, new: self.load_span())
             self.x_range = DataRange1d(range_padding=0, only_visible=True)
-        self.figures, self.lines = [], {}
+        # One source for every trace: the bins' times and a column per channel shown, streamed
+        # as one message per update (a source per channel was a message each: on 2 cores the
+        # page then got its update 0.1-0.3 s later). A line is made when its channel is first
+        # chosen, its column with it (:meth:`on_channels`).
+        self.traces = ColumnDataSource({"t": []}, name="traces")
+        self.figures, self.group_fig, self.lines = [], {}, {}
         for g in GROUPS:
-            members = [c for c in chans if group_of(c) is g]
-            if not members:
+            if not any(group_of(c) is g for c in chans):
                 continue
             fig = figure(height=175, sizing_mode="stretch_width", x_range=self.x_range, title=g.title,
                          y_axis_label=g.unit, tools="xpan,xwheel_zoom,box_zoom,reset,save,crosshair",
-                         active_scroll="xwheel_zoom", name=f"plot:{g.key}")
+                         active_scroll="xwheel_zoom", name=f"plot:{g.key}", visible=False)
             fig.xaxis.axis_label = "run time, s"
             fig.min_border_left = 80                  # the y axis' room fixed: its labels change as
                                                       # the data does, and a new width is a new layout
-            for i, c in enumerate(members):
-                cds = ColumnDataSource({"t": [], "y": []}, name=f"trace:{c}")
-                r = fig.line("t", "y", source=cds, color=Category10_10[i % 10], line_width=1.2,
-                             visible=c in self.channels.value)
-                self.lines[c] = (cds, r, fig, g.scale)
             fig.add_layout(Legend(items=[], location="top_left", click_policy="hide", label_text_font_size="8pt",
                                   background_fill_alpha=0.6))
             self.figures.append(fig)
+            self.group_fig[g.key] = fig
+        self.colour = {c: Category10_10[[m for m in chans if group_of(m) is group_of(c)].index(c) % 10]
+                       for c in chans}
         traces = column(self.figures, sizing_mode="stretch_width")
         self.root = column([row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
                             row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
@@ -213,13 +222,21 @@ class Page:
 
     # ------------------------------------------------------------------ the controls
     def on_channels(self, load: bool = True) -> None:
-        chosen = set(self.channels.value)
-        for c, (cds, r, fig, _) in self.lines.items():
-            r.visible = c in chosen
-            if c not in chosen and len(cds.data["t"]):
-                cds.data = {"t": [], "y": []}
+        """The channels chosen: a line for each (made the first time, in its unit's plot), the
+        shared source's columns for them alone (a channel not shown costs nothing), then the
+        data again from the source (the next update sends everything: ``cursor`` None)."""
+        chosen = [c for c in self.channels.value if c in self.colour]
+        for c in [c for c in self.lines if c not in chosen]:   # the lines go first, then their columns
+            r, fig = self.lines.pop(c)
+            fig.renderers = [x for x in fig.renderers if x is not r]
+        self.traces.data = {"t": [], **{c: [] for c in chosen}}
+        for c in chosen:
+            if c not in self.lines:
+                g = group_of(c)
+                fig = self.group_fig[g.key]
+                self.lines[c] = (fig.line("t", c, source=self.traces, color=self.colour[c], line_width=1.2), fig)
         for fig in self.figures:
-            shown = [(c, r) for c, (_, r, f, _) in self.lines.items() if f is fig and c in chosen]
+            shown = [(c, r) for c, (r, f) in self.lines.items() if f is fig]
             fig.visible = bool(shown)
             fig.legend.items = [LegendItem(label=c, renderers=[r]) for c, r in shown]
         if load:
@@ -250,8 +267,10 @@ class Page:
         self.cursor = None
 
     # ------------------------------------------------------------------ the data
-    def _shown(self):
-        return [(c, *self.lines[c]) for c in self.channels.value if c in self.lines]
+    def _columns(self, bins: np.ndarray, idx: dict) -> dict:
+        """The shared source's columns from min/max bins: the times, each line's channel in its unit."""
+        t = bins[:, :, idx["t_s"]].ravel()
+        return {"t": t, **{c: points(bins, idx["t_s"], idx[c], group_of(c).scale)[1] for c in self.lines}}
 
     def _acked(self, n) -> None:
         try:
@@ -285,23 +304,18 @@ class Page:
         if bins is None or (not fresh and not len(bins)):
             return
         self.cursor = cursor
-        it = self.index["t_s"]
-        for c, cds, _, _, scale in self._shown():
-            t, y = points(bins, it, self.index[c], scale)
-            if fresh:
-                cds.data = {"t": t, "y": y}
-            else:
-                cds.stream({"t": t, "y": y}, rollover=keep)
+        data = self._columns(bins, self.index)
+        if fresh:
+            self.traces.data = data
+        else:
+            self.traces.stream(data, rollover=keep)
         self._sent()
 
     def load_span(self) -> None:
         """A recorded run: the span the slider shows, in bins of about 2000 points."""
-        shown = self._shown()
         t0, t1 = self.span.value
-        bins, idx = self.source.span(t0, t1, [c for c, *_ in shown])
-        for c, cds, _, _, scale in shown:
-            t, y = points(bins, idx["t_s"], idx[c], scale)
-            cds.data = {"t": t, "y": y}
+        bins, idx = self.source.span(t0, t1, list(self.lines))
+        self.traces.data = self._columns(bins, idx)
 
     def update_slow(self) -> None:
         key = self.source.layout_key()
@@ -323,8 +337,7 @@ class Page:
         """A new run: every plot and list emptied, then filled from the new run's data."""
         self.key = key
         self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
-        for cds, *_ in self.lines.values():
-            cds.data = {"t": [], "y": []}
+        self.traces.data = {k: [] for k in self.traces.data}
         for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
             cds.data = {k: [] for k in cds.data}
         for form in self.forms:

@@ -68,12 +68,14 @@ def plotted(columns: Sequence[str]) -> list[str]:
 
 
 def default_channels(columns: Sequence[str]) -> list[str]:
-    """What the page shows at first: per chamber its setpoint, pressure and command, the wake
-    latency; on a strut, the outer loop's force demand and force and the strut's sensors."""
+    """What the page shows at first: per chamber its setpoint, pressure and command; on a
+    strut, the outer loop's force demand and force. The rest (the strut's sensors, the wake
+    latency, ...) is a click away in the channel chooser. Three plots, not seven: a browser
+    on the rig's 2 cores repaints every plot at each update, and with the seven of every
+    unit it drew a tick 0.4-1.4 s late at the 95th percentile, with three 0.18-0.20 s
+    (``benchmarks/bench_panel.py``, one page)."""
     keep = ("setpoint_pa", "pressure_pa", "command_v")
-    strut = ("force_demand_n", "force_n", "payload_velocity_m_s", "payload_accel_m_s2", "base_accel_m_s2",
-             "stroke_m")
-    return [c for c in plotted(columns) if c.rsplit(".", 1)[-1] in keep or c == "latency_us" or c in strut]
+    return [c for c in plotted(columns) if c.rsplit(".", 1)[-1] in keep or c in ("force_demand_n", "force_n")]
 
 
 def base_bin(period_s: float, smallest_window_s: float = WINDOWS_S[0]) -> int:
