@@ -365,32 +365,34 @@ def loop(quick: bool, work: Path, rate: int, hog: bool) -> Result:
 
 
 def sweep(quick: bool) -> Result:
-    # --quick: a 2 x 3 grid, which says whether the sweep runs and scales; the 30 s target is
-    # for the full 5 x 40 grid, so it is not judged on the reduced one.
-    grid = ["--", "--hp", "8,16", "--alpha", "1.0:3.0:3"] if quick else []
+    # --quick: a 2 x 3 grid, which says whether the sweep runs and both engines agree; the
+    # targets (5x, 5 s) are for the full 5 x 40 grid, so they are not judged on the reduced one.
+    grid = ["--repeats", "1", "--", "--hp", "8,16", "--alpha", "1.0:3.0:3"] if quick else []
     r = run("sweep", ["benchmarks/bench_sweep.py", *grid], 150 if quick else 1800)
     rows = []
     for ln in r.out.splitlines():
         f = ln.split()
-        if len(f) == 6 and f[0].isdigit() and f[5].endswith("x"):
+        if len(f) == 6 and f[0] in ("points", "lockstep") and f[5].endswith("x"):
             rows.append(f)
     if not rows:
         r.error(f"no table in the output (exit {r.rc}): {r.err.strip()[-300:]}")
         return r
-    one = next((f for f in rows if f[0] == "1"), rows[0])
-    tgt = next((ln for ln in r.out.splitlines() if ln.startswith("target:")), "")
-    same = next((ln for ln in r.out.splitlines() if ln.startswith("results identical")), "")
+    anchor = next((f for f in rows if f[0] == "points" and f[1] != "1"), rows[0])
+    lines = r.out.splitlines()
+    targets = [ln for ln in lines if ln.startswith("target:")]
+    same = next((ln for ln in lines if ln.startswith("all ") and "identical" in ln), "")
     for f in rows:
         verdict = "info"
-        if f[0] == "2" and tgt and not quick:
-            verdict = f"< 30 s: {'PASS' if tgt.rstrip().endswith('PASS') else 'FAIL'}"
-        elif f[0] == "2" and quick:
-            verdict = "info (reduced grid: the 30 s target is for the full grid)"
-        r.add(f"rtctl sweep {'reduced' if quick else 'full'} grid ({f[1]} points), {f[0]} worker(s): wall s", f"{f[2]}",
-              f"1 worker {one[2]} s", f"{f[5]} speed-up", verdict)
+        if f[0] == "lockstep":
+            if quick:
+                verdict = "info (reduced grid: the targets are for the full grid)"
+            elif targets:
+                verdict = ">= 5x, <= 5 s: " + ("PASS" if all(t.rstrip().endswith("PASS") for t in targets) else "FAIL")
+        r.add(f"rtctl sweep {'reduced' if quick else 'full'} grid ({f[2]} points), {f[0]}, {f[1]} worker(s): wall s",
+              f[3], f"points engine {anchor[3]} s", f"{f[5]} speed-up", verdict)
     if same:
-        r.add("sweep results identical across worker counts", same.split(":")[-1].strip(), "-", "-",
-              _pf(same.rstrip().endswith("yes")))
+        r.add("sweep results identical across engines and runs", "yes" if ": yes" in same else "NO", "-", "-",
+              _pf(": yes" in same))
     return r
 
 

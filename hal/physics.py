@@ -8,6 +8,9 @@ sigma*), which catalogues quote; :func:`effective_area` gives the paper's ``c A`
 The scalar functions and the ``mass_flow``/``dmass_flow_*`` methods are real-time safe:
 pure :mod:`math`, no numpy, no I/O, no allocation beyond floats (and a returned tuple).
 The simulated rig calls them about 1e5 times per second, so they are flat on purpose.
+At the end, the valve and orifice flows (Eqs. 5-11) have array forms for many copies of a
+rig at once (``rtctl sweep`` in lockstep), written in the float functions' order of
+operations so that they give the same floats, bit for bit; numpy is imported only there.
 
 Layering: ``hal`` imports nothing from ``rtctl``.
 """
@@ -43,6 +46,9 @@ __all__ = [
     "spring_stiffness",
     "RigParameters",
     "default_rig",
+    "orifice_mass_flow_array",
+    "valve_conductances_array",
+    "valve_mass_flow_array",
 ]
 
 # The paper calls R "the molar gas constant", but Eqs. 7-13 use mass flow (kg/s), which
@@ -520,3 +526,45 @@ def default_rig() -> RigParameters:
         upper=ChamberGeometry(area_m2=area, volume_m3=volume, side=-1),
         lower=ChamberGeometry(area_m2=area, volume_m3=volume, side=+1),
     )
+
+
+# --------------------------------------------------------------------------- arrays
+# The same equations on numpy arrays, for many copies of one rig stepped in lockstep
+# (``hal.sim.LockstepSim``, ``rtctl sweep``). Each is written in the scalar function's own
+# order of operations, so that it gives the same float, bit for bit, element by element
+# (tests/test_physics.py holds them to it). The real-time sim keeps the float functions
+# above: on its two chambers numpy's per-call cost is larger than the arithmetic.
+def orifice_mass_flow_array(p1, p2, C, b, T: float):
+    """:func:`orifice_mass_flow` (Eqs. 7-11) on arrays: ``p1``, ``p2`` (Pa abs), ``C``
+    (m^3/(s Pa)) and ``b`` broadcast together; ``T`` (K) one value. Returns kg/s from side 1
+    to side 2. Pressures must be > 0 (the rig keeps them >= 1 Pa). Not real-time safe
+    (allocates arrays)."""
+    import numpy as np
+
+    up, down = np.maximum(p1, p2), np.minimum(p1, p2)
+    # phi of Eq. 11 with sigma clamped to sigma* from below: x is then 0 when choked, so
+    # phi = sqrt(1 - 0) = 1 exactly, and 0 at sigma = 1, as the scalar phi's branches give
+    x = (np.maximum(down / up, b) - b) / (1.0 - b)
+    q = C * up * RHO0 * _SQRT_T0 / math.sqrt(T) * np.sqrt(1.0 - x * x)
+    return q * np.sign(p1 - p2)            # from side 1 to side 2; 0 at no drop
+
+
+def valve_conductances_array(u, *, C_max, C_leak, u_min, u_max, u_centre):
+    """:meth:`ProportionalValve.conductances` on an array of commands ``u`` (V): the supply
+    and exhaust edges' conductances, m^3/(s Pa). The valve's parameters broadcast against
+    ``u``, so one call covers chambers with valves of their own. Not real-time safe."""
+    import numpy as np
+
+    opening = u > u_centre
+    du_s = (np.minimum(u, u_max) - u_centre) / (u_max - u_centre)
+    du_e = (u_centre - np.maximum(u, u_min)) / (u_centre - u_min)
+    return (np.where(opening, C_max * du_s + C_leak, C_leak),
+            np.where(opening, C_leak, C_max * du_e + C_leak))
+
+
+def valve_mass_flow_array(u, p, p_s: float, p_a: float, T: float, *, C_max, C_leak, b, u_min, u_max, u_centre):
+    """:meth:`ProportionalValve.mass_flow` (Eqs. 5-6) on arrays of commands ``u`` (V) and
+    chamber pressures ``p`` (Pa abs): the net mass flow into each chamber, kg/s (valve
+    parameters as :func:`valve_conductances_array`). Not real-time safe."""
+    c_s, c_e = valve_conductances_array(u, C_max=C_max, C_leak=C_leak, u_min=u_min, u_max=u_max, u_centre=u_centre)
+    return orifice_mass_flow_array(p_s, p, c_s, b, T) - orifice_mass_flow_array(p, p_a, c_e, b, T)

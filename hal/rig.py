@@ -146,8 +146,12 @@ class SimRig:
         """True when a payload rides on the strut (its motion is computed, not prescribed)."""
         return self.strut is not None
 
-    def advance(self, dt: float) -> None:
+    def advance(self, dt: float, chambers: bool = True) -> None:
         """Integrate ``dt`` seconds in steps of at most ``step_s``. Real-time safe.
+
+        ``chambers`` False moves only the clock, the motion and the sensors' own dynamics
+        of a held or driven piston (not a free payload), for a caller that integrates the
+        chambers itself (``hal.sim.LockstepSim``).
 
         Per step: the stroke and its rate (the motion's, or, with the payload free, the
         payload's against the base's state), each chamber's pressure (Eqs. 5-13 at the volume
@@ -183,7 +187,7 @@ class SimRig:
                 s, v = x - w, xd - wd
             if free:                    # the payload's force at the step's start (Eq. 3, damper, stops, weight)
                 xdd = payload_force(p[il], p[iu], geo_l, geo_u, p_a, s, v, mech) / m
-            for i, ch in enumerate(self.chambers):
+            for i, ch in enumerate(self.chambers if chambers else ()):
                 target = u_cmd[i] if stuck[i] is None else stuck[i]
                 u = u_sp[i] = u_sp[i] + (target - u_sp[i]) * lag
                 q = ch.valve.mass_flow(u, p[i], p_s, p_a, T)

@@ -27,9 +27,10 @@ import numpy as np
 
 from hal.faults import Fault
 from hal.interface import SENSOR_ROLES, Backend, ChannelInfo, IoConfig, ReadFault, Sample, WriteFault
+from hal.physics import orifice_mass_flow_array, pressure_rate, valve_conductances_array
 from hal.rig import SimRig
 
-__all__ = ["SimOptions", "SimBackend"]
+__all__ = ["SimOptions", "SimBackend", "LockstepSim"]
 
 _NOISE_BLOCK = 4096
 
@@ -191,6 +192,14 @@ class SimBackend(Backend):
                 v = self._sensor_faults(i, t, v)
             v = _quantise(v, sc.min_v, sc.max_v, self._lsb[i])
             s.pressures_pa[i] = sc.to_pa(v)
+        self._scan_sensors(s, t)
+        s.t_s = t
+        return s
+
+    def _scan_sensors(self, s: Sample, t: float) -> None:
+        """The strut's sensors other than the pressures into ``s``, as the card reads them.
+        Real-time safe."""
+        rig = self.rig
         for role, attr, ch, noise_v, lsb, stream in self._sensors:
             v = ch.to_volts(rig.sensor_value(role))
             if noise_v > 0.0:
@@ -198,8 +207,6 @@ class SimBackend(Backend):
             if self._faults:
                 v = self._strut_sensor_faults(role, ch, t, v)
             setattr(s, attr, ch.to_si(_quantise(v, ch.min_v, ch.max_v, lsb)))
-        s.t_s = t
-        return s
 
     def write(self, commands_v: Sequence[float]) -> None:
         """Hold the commands (clipped to each valve's range) until the next write. Real-time safe."""
@@ -315,3 +322,119 @@ class SimBackend(Backend):
         if kind == "sensor_drift":
             return v + f.param * (t - f.at_s) / gain
         return v
+
+
+class LockstepSim:
+    """``copies`` copies of one fast sim's rig, stepped together: the same rig, the same
+    start, the same piston motion and the same sensor noise, each copy driven by valve
+    commands of its own. ``rtctl sweep`` runs its grid on it: one point per copy, every
+    point's chambers as one array, so that a tick of the whole grid costs a few numpy
+    calls instead of a tick per point.
+
+    Built from a :class:`SimBackend` (``fast=True``, opened and started) whose rig is held
+    or driven by a motion (no free payload) and which has no faults. That backend's own rig
+    keeps the clock, the motion and the strut's other sensors (velocity, stroke): they do
+    not depend on the valves (its own chambers stand still). Each copy's chambers integrate Eqs. 5-13
+    in the same steps and order as :meth:`hal.rig.SimRig.advance`, through the array forms
+    of :mod:`hal.physics`, and read through the same noise streams and 12-bit card: a copy
+    gives what a run of its own on the sim gives, bit for bit. Not real-time (a batch tool).
+    """
+
+    def __init__(self, backend: SimBackend, copies: int) -> None:
+        rig = backend.rig
+        if not backend.options.fast:
+            raise ValueError("LockstepSim needs a fast (simulated-time) sim")
+        if backend._faults:
+            raise ValueError("LockstepSim runs no faults: a run with faults goes on its own")
+        if rig.free:
+            raise ValueError("LockstepSim needs a held or driven piston: a free payload's motion depends on the valves")
+        self.backend, self.rig, self.copies = backend, rig, int(copies)
+        ch = rig.chambers
+        # Every per-chamber constant as a whole (copies, chambers) array: numpy broadcasts a
+        # row against the copies at several times the cost of a plain elementwise call.
+        col = lambda f: np.tile(np.array([f(c) for c in ch], dtype=float), (self.copies, 1))
+        self._valve = dict(C_max=col(lambda c: c.valve.C_max), C_leak=col(lambda c: c.valve.C_leak),
+                           u_min=col(lambda c: c.valve.u_min), u_max=col(lambda c: c.valve.u_max),
+                           u_centre=col(lambda c: c.valve.u_centre))
+        self.p = np.tile(np.array(rig.p, dtype=float), (self.copies, 1))          # Pa abs, (copies, chambers)
+        # The three orifices of each chamber (supply edge, exhaust edge, bleed) go through one
+        # call of orifice_mass_flow_array: sides, conductances and ratios stacked as (3, copies,
+        # chambers). A chamber without a bleed has a closed one (C 0: no flow).
+        shape = (3,) + self.p.shape
+        self._p1, self._p2, self._C = np.empty(shape), np.empty(shape), np.empty(shape)
+        self._p1[0], self._p2[1], self._p2[2] = rig.supply_pa, rig.gas.p_a, rig.gas.p_a
+        self._C[2] = col(lambda c: c.bleed.C if c.bleed is not None else 0.0)
+        self._b = np.empty(shape)
+        self._b[0] = self._b[1] = col(lambda c: c.valve.b)
+        self._b[2] = col(lambda c: c.bleed.b if c.bleed is not None else 0.0)
+        self.u_cmd = np.tile(np.array(rig.u_cmd, dtype=float), (self.copies, 1))  # V, what the card holds
+        self.u_spool = np.tile(np.array(rig.u_spool, dtype=float), (self.copies, 1))
+        sc = [c.scaling for c in backend.io.pressures]
+        full = lambda xs: np.tile(np.array(xs, dtype=float), (self.copies, 1))
+        self._gain, self._offset = full([x.gain_pa_per_v for x in sc]), full([x.offset_pa for x in sc])
+        self._vlo, self._vhi = full([x.min_v for x in sc]), full([x.max_v for x in sc])
+        self._lsb = full(backend._lsb)
+        self._quantise = bool(np.all(self._lsb > 0.0))
+        self._noise_v = np.array(backend._noise_v) if backend.options.noise_pa > 0.0 else None
+        vc = backend.io.valves
+        self._ulo, self._uhi = full([v.min_v for v in vc]), full([v.max_v for v in vc])
+        self._V, self._dV = np.empty_like(self.p), np.empty_like(self.p)
+        self.sample = Sample(pressures_pa=[math.nan] * len(ch))   # the shared sensors (pressures: :attr:`pressures_pa`)
+        self.pressures_pa = np.empty_like(self.p)
+        self._reads = 0
+
+    def read(self) -> np.ndarray:
+        """Advance one loop period (not before the first read), then scan: returns every
+        copy's pressure readings (Pa abs, (copies, chambers), owned by this object) and fills
+        :attr:`sample` with the shared sensors and the scan's time and number."""
+        b, rig = self.backend, self.rig
+        if self._reads:
+            self._advance(b.period_s)
+        self._reads += 1
+        t = rig.t
+        s = self.sample
+        s.scan = int(round((t - b._t_first) / b.period_s))
+        v = (self.p - self._offset) / self._gain                       # PressureScaling.to_volts
+        if self._noise_v is not None:
+            v += self._noise_v * np.array([stream.draw() for stream in b._p_noise])
+        lo, hi, lsb = self._vlo, self._vhi, self._lsb
+        code = lo + np.round((v - lo) / lsb) * lsb if self._quantise else v     # hal.sim._quantise
+        code = np.where(v <= lo, lo, np.where(v >= hi, hi, code))
+        np.add(self._offset, self._gain * code, out=self.pressures_pa)    # PressureScaling.to_pa
+        b._scan_sensors(s, t)
+        s.t_s = t
+        return self.pressures_pa
+
+    def write(self, commands_v: np.ndarray) -> None:
+        """Every copy's valve commands (V, (copies, chambers)): clipped to each valve's range,
+        a NaN holds the last one (as :meth:`SimBackend.write`)."""
+        u = np.minimum(np.maximum(commands_v, self._ulo), self._uhi)
+        np.copyto(self.u_cmd, u, where=u == u)
+        self.backend._apply(self.u_cmd[0].tolist())      # the backend's own rig follows copy 0
+
+    def _advance(self, dt: float) -> None:
+        """:meth:`hal.rig.SimRig.advance` for every copy's chambers (held or driven piston),
+        step for step; the backend's rig moves the clock and the motion."""
+        rig = self.rig
+        steps = max(1, math.ceil(dt / rig.step_s - 1e-9))
+        h = dt / steps
+        lag = 1.0 - math.exp(-h / rig.tau_v) if rig.tau_v > 0 else 1.0
+        gas = rig.gas
+        T, n, R = gas.T, gas.n, gas.R
+        geos = [c.geometry for c in rig.chambers]
+        p, u_sp, u_cmd, t = self.p, self.u_spool, self.u_cmd, rig.t
+        p1, p2, C, b, V, dV = self._p1, self._p2, self._C, self._b, self._V, self._dV
+        for _ in range(steps):
+            s, v = rig.motion.state(t)
+            u_sp += (u_cmd - u_sp) * lag
+            C[0], C[1] = valve_conductances_array(u_sp, **self._valve)
+            p1[1] = p1[2] = p2[0] = p
+            q = orifice_mass_flow_array(p1, p2, C, b, T)
+            # ProportionalValve.mass_flow (supply edge in, exhaust edge out), then
+            # Orifice.mass_flow added as SimRig.advance adds it: q + (-bleed)
+            q = q[0] - q[1] + -q[2]
+            V[:] = [g.volume(s) for g in geos]
+            dV[:] = [g.volume_rate(v) for g in geos]
+            np.maximum(p + h * pressure_rate(p, q, V, dV, n, R, T), 1.0, out=p)
+            t += h
+        rig.advance(dt, chambers=False)

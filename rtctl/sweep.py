@@ -29,9 +29,21 @@ lies on the plateau, a few Pa deep. With ``--preview full`` (the setpoint known 
 Hp, the paper's Eq. 37) large alphas swing the law ahead of a step, each Hp has a minimum,
 and it moves to smaller alpha as Hp grows, as the paper's Fig. 8 says.
 
-The run of one point is the same tick as ``rtctl run --sim --fast`` (``rtctl.runtime.loop.Loop``
-with the controller and safety of ``rtctl.run``), with an in-memory collector in place of
-the TDMS recorder. Not real-time: a batch tool.
+Two engines give the same numbers, bit for bit (tests/test_sweep.py):
+
+- ``points``: each point is the tick of ``rtctl run --sim --fast`` (``rtctl.runtime.loop.Loop``
+  with the controller and safety of ``rtctl.run``), with an in-memory collector in place of
+  the TDMS recorder; the points spread over worker processes.
+- ``lockstep`` (the default): the points that share one plant (a sim rig, the piston held
+  or driven, no injected faults, the gain law of the profiles) step together: their
+  chambers as arrays on :class:`hal.sim.LockstepSim` (Eqs. 5-13 in the array forms of
+  :mod:`hal.physics`), each point's own ``Controller`` at its MPC steps, the tick's
+  feed-forward, clipping and safety checks as arrays. A point a safety check could trip on
+  (or one that cannot join: a free payload, faults, the QP or the cascade) runs on its own
+  as in ``points``, so its row (and fault) is that engine's. About 8 times faster on 2 cores
+  for the 200-point default grid (benchmarks/bench_sweep.py).
+
+Not real-time: a batch tool.
 """
 
 from __future__ import annotations
@@ -67,6 +79,13 @@ DEFAULT_EXPERIMENT = "fig10_alpha21.yaml"   # hold at the work point, then a 0.2
 NORM_SAMPLING = "every MPC period (Ts), ticks in the starting and running states"
 NORM_TOTAL = "sqrt(sum over chambers of norm^2)"
 
+#: The fewest points worth a process of their own in lockstep: a tick of the grid costs
+#: mostly numpy's per-call overhead, so 200 points cost little more than 100, while a
+#: spawned worker's start (an interpreter importing numpy, scipy, pydantic) costs about as
+#: much as 100 points (measured on 2 cores: the 200-point grid 3.1 s in one process, 3.3-4.1 s
+#: split over two).
+LOCKSTEP_MIN_POINTS = 150
+
 
 @dataclass(frozen=True)
 class SweepSpec:
@@ -81,6 +100,7 @@ class SweepSpec:
     duration_s: float
     workers: int
     chambers: tuple[str, ...]
+    engine: str = "lockstep"    # 'lockstep' (the grid as arrays) or 'points' (one loop per point)
 
 
 # --------------------------------------------------------------------------- arguments
@@ -98,7 +118,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the default, as Figs. 7-8 need it), 'config' (the experiment's or rig's "
                         "mpc.preview_steps) or a number of MPC steps")
     p.add_argument("--duration", default="5", metavar="S", help="seconds of each run (default 5)")
-    p.add_argument("--workers", default=None, metavar="N", help="processes (default: the number of CPUs)")
+    p.add_argument("--workers", default=None, metavar="N",
+                   help=f"processes, at most (default: the number of CPUs); in lockstep one per "
+                        f"{LOCKSTEP_MIN_POINTS} points, as a process's start costs about as much as 100 points")
+    p.add_argument("--engine", default="lockstep", metavar="E",
+                   help="'lockstep' (default: each worker steps its points together, as arrays) or 'points' "
+                        "(each point its own loop, as rtctl run --sim --fast); the numbers are the same")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/<UTC time>-sweep)")
     p.add_argument("--json", action="store_true", help="print sweep.json instead of the table")
 
@@ -212,7 +237,11 @@ def prepare_sweep(args: argparse.Namespace) -> SweepSpec:
     spec = validate(_with_mpc(data, max(hp), 1, alpha[0], preview), Experiment, exp_path, node,
                     {"p_atm": rig.gas.atmosphere})
     resolve(spec, rig, exp_path, node)
-    return SweepSpec(str(rig_path), str(exp_path), hp, alpha, hu, preview, duration, workers, tuple(rig.chambers))
+    engine = str(getattr(args, "engine", "lockstep")).strip()
+    if engine not in ("lockstep", "points"):
+        raise _bad("--engine", f"must be 'lockstep' or 'points', got {engine!r}")
+    return SweepSpec(str(rig_path), str(exp_path), hp, alpha, hu, preview, duration, workers, tuple(rig.chambers),
+                     engine)
 
 
 # --------------------------------------------------------------------------- one point
@@ -257,19 +286,14 @@ class _Collector:
         return [math.sqrt(x) for x in sums]
 
 
-def run_point(rig: RigConfig, data: dict, node, exp_path: str | Path, Hp: int, Hu: int, alpha: float,
-              duration_s: float, preview: str | int = "config") -> dict:
-    """One grid point: validate the override, design, run on the fast sim, take the norms.
-
-    Returns a row: ``Hp``, ``Hu``, ``alpha``, ``preview_steps`` (None if invalid),
-    ``norm_pa`` (per chamber), ``norm_total_pa`` (None unless the run completed), ``stable``
-    (None if invalid), ``fault`` (None, or ``'invalid: ...'``, ``'unstable: ...'``,
-    ``'<fault kind>: <cause>'``) and ``run_s``. Not real-time (it runs a loop).
-    """
+def _prepare(rig: RigConfig, data: dict, node, exp_path: str | Path, Hp: int, Hu: int, alpha: float,
+             preview: str | int):
+    """A point's row, its resolved experiment and plans: validated as a user's override
+    and designed. The experiment is None when the row already says why it is not run
+    (invalid, or its nominal closed loop unstable). Not real-time."""
     from rtctl.experiment import Experiment, resolve
     from rtctl.plant import plan
 
-    t0 = time.perf_counter()
     names = list(rig.chambers)
     row = {"Hp": int(Hp), "Hu": int(Hu), "alpha": float(alpha), "preview_steps": None,
            "norm_pa": {n: None for n in names},
@@ -282,11 +306,31 @@ def run_point(rig: RigConfig, data: dict, node, exp_path: str | Path, Hp: int, H
         plans = plan(exp.rig)
     except ConfigError as exc:
         row["fault"] = f"invalid: {exc.path}: {exc.message}" if exc.path else f"invalid: {exc}"
-        return row
-    try:
-        _run(exp, plans, names, duration_s, row)
-    except Exception as exc:  # one broken point must not end the sweep: its row says why
-        row["fault"] = f"error: {exc.__class__.__name__}: {exc}"
+        return row, None, None
+    row["stable"] = stable = all(plans[n].design.stable for n in names)
+    if not stable:
+        radius = max(max(abs(z) for z in plans[n].design.poles) for n in names)
+        row["fault"] = f"unstable: nominal closed-loop pole radius {radius:.4f} (not run)"
+        return row, None, None
+    return row, exp, plans
+
+
+def run_point(rig: RigConfig, data: dict, node, exp_path: str | Path, Hp: int, Hu: int, alpha: float,
+              duration_s: float, preview: str | int = "config") -> dict:
+    """One grid point on its own: validate the override, design, run on the fast sim, take the norms.
+
+    Returns a row: ``Hp``, ``Hu``, ``alpha``, ``preview_steps`` (None if invalid),
+    ``norm_pa`` (per chamber), ``norm_total_pa`` (None unless the run completed), ``stable``
+    (None if invalid), ``fault`` (None, or ``'invalid: ...'``, ``'unstable: ...'``,
+    ``'<fault kind>: <cause>'``) and ``run_s``. Not real-time (it runs a loop).
+    """
+    t0 = time.perf_counter()
+    row, exp, plans = _prepare(rig, data, node, exp_path, Hp, Hu, alpha, preview)
+    if exp is not None:
+        try:
+            _run(exp, plans, list(rig.chambers), duration_s, row)
+        except Exception as exc:  # one broken point must not end the sweep: its row says why
+            row["fault"] = f"error: {exc.__class__.__name__}: {exc}"
     row["run_s"] = time.perf_counter() - t0
     return row
 
@@ -296,11 +340,6 @@ def _run(exp, plans: dict, names: list, duration_s: float, row: dict) -> None:
     from rtctl.runtime.loop import Loop, LoopSettings
 
     cfg = exp.rig
-    row["stable"] = stable = all(plans[n].design.stable for n in names)
-    if not stable:
-        radius = max(max(abs(z) for z in plans[n].design.poles) for n in names)
-        row["fault"] = f"unstable: nominal closed-loop pole radius {radius:.4f} (not run)"
-        return
     backend = backend_for(exp, plans, fast=True)
     period = 1.0 / cfg.loop.rate_hz
     ctl = controller_for(exp, plans)
@@ -325,6 +364,148 @@ def _run(exp, plans: dict, names: list, duration_s: float, row: dict) -> None:
     norms = rec.norms(round(cfg.mpc.period_s / period))   # sampled at the MPC period
     row["norm_pa"] = dict(zip(names, norms))
     row["norm_total_pa"] = math.sqrt(sum(v * v for v in norms))
+
+
+# --------------------------------------------------------------------------- lockstep
+def lockstep_reason(exp) -> str | None:
+    """Why a point cannot run in lockstep with others (then it runs on its own), or None:
+    the grid's points must share one plant that their valves alone tell apart."""
+    cfg = exp.rig
+    if cfg.backend != "sim":
+        return "not a sim rig"
+    if exp.free:
+        return "a free payload (its motion depends on the valves)"
+    if exp.faults:
+        return "injected faults"
+    if exp.open_loop or exp.isolation is not None:
+        return "no MPC of the profiles (open loop or the cascade)"
+    if cfg.mpc.solver != "gain" or cfg.mpc.stagger:
+        return "mpc.solver qp or mpc.stagger"
+    return None
+
+
+def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> list[tuple[dict, object, dict]]:
+    """Run many designed points (``(row, experiment, plans)`` of :func:`_prepare`) as one
+    grid: their rigs in lockstep on :class:`hal.sim.LockstepSim`, each point's own
+    :class:`~rtctl.control.pressure.Controller` (built as ``rtctl run`` builds it) stepping
+    at its MPC steps, the per-tick part (velocity feed-forward, clipping, the safety checks)
+    as arrays. Fills each row's norms and returns the items of the points that must run on
+    their own instead (:func:`_run`): those a safety check could trip on. A point's numbers
+    are those of its own run, bit for bit (tests/test_sweep.py). Not real-time."""
+    import numpy as np
+
+    from hal.interface import Sample
+    from hal.sim import LockstepSim
+    from rtctl.assemble import backend_for, controller_for, safety_for
+
+    rows = [r for r, _, _ in items]
+    exp0, plans0 = items[0][1], items[0][2]
+    cfg, names = exp0.rig, list(exp0.rig.chambers)
+    P, nc = len(items), len(names)
+    period = 1.0 / cfg.loop.rate_hz
+    every = round(cfg.mpc.period_s / period)
+    backend = backend_for(exp0, plans0, fast=True)
+    ctls = [controller_for(exp, plans) for _, exp, plans in items]
+    safety = safety_for(cfg)           # its limits and ranges; the strut's shared sensors go through it
+    lim = safety.lim
+    full = lambda xs: np.tile(np.array(xs, dtype=float), (P, 1))   # (points, chambers): no broadcasting per tick
+    y_lo = full(np.maximum([a for a, _ in safety._ranges], lim.min_pa))
+    y_hi = full(np.minimum([b for _, b in safety._ranges], lim.max_pa))
+    slack = full(safety._slack)
+    vlo, vhi = full([a for a, _ in safety._valve_ranges]), full([b for _, b in safety._valve_ranges])
+    clo, chi = full([a for a, _ in safety._command_limits]), full([b for _, b in safety._command_limits])
+    u_lo_lim, u_hi_lim = full([lo for lo, _ in ctls[0].limits]), full([hi for _, hi in ctls[0].limits])
+    vel_gain = np.array([c.vel_gain for c in ctls])
+    profiles = ctls[0].profiles
+    trip = np.zeros(P, dtype=bool)                       # a check could trip: the point runs on its own
+    sums = np.zeros((P, nc))
+    last = np.full((P, nc), np.nan)
+    changed_t = np.zeros((P, nc))
+    u_min_seen = np.full((P, nc), np.inf)
+    u_max_seen = np.full((P, nc), -np.inf)
+    off_since = np.full((P, nc), np.nan)
+    u_mpc = np.zeros((P, nc))
+    sp = np.zeros((P, nc))                               # every point's setpoints (the same profiles)
+    samples = [Sample(pressures_pa=[math.nan] * nc) for _ in range(P)]
+    backend.open()
+    try:
+        backend.start()
+        sim = LockstepSim(backend, P)
+        shared = sim.sample
+        applied = sim.u_cmd.copy()
+        t_prev, next_due, k = math.nan, 0, 0
+        while True:
+            y = sim.read()
+            t, k = shared.t_s, shared.scan
+            if k == 0:                                   # the loop's first scan starts every controller
+                for j, c in enumerate(ctls):
+                    _point_sample(samples[j], shared, y[j])
+                    c.start(samples[j], applied[j].tolist())
+                    u_mpc[j] = c.u_mpc
+            # Safety.check_sample: range, limits (a reading on a bound is taken as a trip, so
+            # this is never less strict), rate, and a reading stuck while its valve moves
+            bad = ~((y >= y_lo) & (y <= y_hi))
+            dt = t - t_prev
+            if dt > 0:
+                bad |= (last == last) & (np.abs(y - last) > lim.max_rate_pa_per_s * max(dt, period) + slack)
+            moved = y != last
+            last = np.where(moved, y, last)
+            changed_t = np.where(moved, t, changed_t)
+            u_min_seen = np.where(moved, applied, np.minimum(u_min_seen, applied))
+            u_max_seen = np.where(moved, applied, np.maximum(u_max_seen, applied))
+            bad |= ~moved & (t - changed_t >= lim.stuck_time_s) & (u_max_seen - u_min_seen >= lim.stuck_valve_move_v)
+            if safety._stroke_range is not None and not safety._check_stroke(k, t, shared.stroke_m):
+                trip[:] = True                           # the stroke is every point's: each runs on its own
+            t_prev = t
+            if k * period >= duration_s:                 # the experiment's end: this tick is not computed
+                trip |= bad.any(axis=1)
+                break
+            tc = k * period                              # the controller's time (Controller.compute)
+            sp_now = [prof.value(tc) for prof in profiles]
+            sp[:] = sp_now
+            if k >= next_due:                            # MPC steps: each point's own controller
+                next_due = math.inf
+                for j, c in enumerate(ctls):
+                    if trip[j]:
+                        continue
+                    _point_sample(samples[j], shared, y[j])
+                    c.compute(k, samples[j])
+                    u_mpc[j] = c.u_mpc
+                    next_due = min(next_due, min(c._next))
+                    if c.setpoint_pa != sp_now:
+                        trip[j] = True                   # (profiles differ between points: not one grid)
+            v = shared.velocity_m_s
+            ff = vel_gain * v if v == v and abs(v) != math.inf else np.zeros_like(vel_gain)
+            u = u_mpc + ff
+            u = np.where(u < u_lo_lim, u_lo_lim, np.where(u > u_hi_lim, u_hi_lim, u))
+            # Safety.check_commands and check_tracking
+            bad |= ~((vlo <= u) & (u <= vhi))
+            err = sp - y
+            off = (((u >= chi) & (err > 0)) | ((u <= clo) & (err < 0))) & (np.abs(err) > lim.tracking_error_pa)
+            bad |= off & (off_since == off_since) & (t - off_since >= lim.tracking_time_s)
+            off_since = np.where(off, np.where(off_since == off_since, off_since, t), np.nan)
+            trip |= bad.any(axis=1)
+            sim.write(u)
+            applied = u
+            if k % every == 0:                           # _Collector.norms: sampled at the MPC period
+                e = y - sp
+                sums += e * e
+    finally:
+        backend.close()
+    for j, r in enumerate(rows):
+        if not trip[j]:
+            norms = [math.sqrt(x) for x in sums[j].tolist()]
+            r["norm_pa"] = dict(zip(names, norms))
+            r["norm_total_pa"] = math.sqrt(sum(v * v for v in norms))
+    return [it for j, it in enumerate(items) if trip[j]]
+
+
+def _point_sample(s, shared, pressures) -> None:
+    """One point's Sample: its own pressures, the shared sensors."""
+    s.t_s, s.scan, s.velocity_m_s, s.stroke_m = shared.t_s, shared.scan, shared.velocity_m_s, shared.stroke_m
+    s.payload_velocity_m_s, s.payload_accel_m_s2 = shared.payload_velocity_m_s, shared.payload_accel_m_s2
+    s.base_accel_m_s2 = shared.base_accel_m_s2
+    s.pressures_pa[:] = pressures.tolist()
 
 
 # --------------------------------------------------------------------------- the grid
@@ -353,24 +534,81 @@ def _run_chunk(points: list[tuple[int, int, float]], duration_s: float, preview:
             for hp, hu, a in points]
 
 
-def _chunks(points: list, workers: int) -> list[list]:
-    """About four chunks per worker: small per-task overhead, and the load still balances."""
-    size = max(1, math.ceil(len(points) / (4 * workers)))
+def _lockstep_chunk(points: list[tuple[int, int, float]], duration_s: float, preview: str | int) -> list[dict]:
+    """A worker's share of the grid in lockstep (:func:`run_lockstep`); the points that cannot
+    join it, or that a safety check could trip on, run on their own (:func:`_run`)."""
+    w = _WORKER
+    t0 = time.perf_counter()
+    prepared = [_prepare(w["rig"], w["data"], w["node"], w["exp_path"], hp, hu, a, preview) for hp, hu, a in points]
+    runnable = [it for it in prepared if it[1] is not None]
+    together, alone = [], []
+    for it in runnable:
+        ref = (together or [it])[0]
+        same = all(it[2][n].model.work_point_pa == ref[2][n].model.work_point_pa
+                   and it[2][n].model.u0_v == ref[2][n].model.u0_v for n in it[2])
+        (together if lockstep_reason(it[1]) is None and same else alone).append(it)
+    if together:
+        alone += run_lockstep(together, duration_s)
+    names = list(w["rig"].chambers)
+    for row, exp, plans in alone:
+        try:
+            _run(exp, plans, names, duration_s, row)
+        except Exception as exc:  # one broken point must not end the sweep: its row says why
+            row["fault"] = f"error: {exc.__class__.__name__}: {exc}"
+        row["alone"] = True
+    share = (time.perf_counter() - t0) / max(1, len(prepared))
+    for row, _, _ in prepared:
+        row["run_s"] = share
+    return [row for row, _, _ in prepared]
+
+
+
+
+def _chunks(points: list, workers: int, engine: str = "points") -> list[list]:
+    """``points``: about four chunks per worker (small per-task overhead, and the load still
+    balances); ``lockstep``: one grid per worker, none under :data:`LOCKSTEP_MIN_POINTS`."""
+    if engine == "lockstep":
+        workers = max(1, min(workers, len(points) // LOCKSTEP_MIN_POINTS))
+        size = max(1, math.ceil(len(points) / workers))
+    else:
+        size = max(1, math.ceil(len(points) / (4 * workers)))
     return [points[i:i + size] for i in range(0, len(points), size)]
+
+
+def _lockstep_grid(spec: SweepSpec, chunks: list[list]) -> list[dict]:
+    """One lockstep grid per chunk: the first in this process, the others in spawned workers
+    meanwhile (a worker's start, an interpreter importing numpy and scipy, costs about as
+    much CPU as a hundred points in lockstep). Rows in grid order."""
+    if len(chunks) == 1:
+        _init_worker(spec.rig_path, spec.exp_path)
+        return _lockstep_chunk(chunks[0], spec.duration_s, spec.preview)
+    # spawn: the workers inherit no threads or locks of the caller (a CLI, a test runner)
+    with ProcessPoolExecutor(max_workers=len(chunks) - 1, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_init_worker, initargs=(spec.rig_path, spec.exp_path)) as pool:
+        others = [pool.submit(_lockstep_chunk, c, spec.duration_s, spec.preview) for c in chunks[1:]]
+        _init_worker(spec.rig_path, spec.exp_path)
+        rows = _lockstep_chunk(chunks[0], spec.duration_s, spec.preview)
+        for f in others:
+            rows += f.result()
+    return rows
 
 
 def run_sweep(spec: SweepSpec) -> dict:
     """Run every point over ``spec.workers`` processes; rows in grid order (Hp, then alpha)."""
     points = [(hp, spec.hu, a) for hp in spec.hp for a in spec.alpha]
-    chunks = _chunks(points, spec.workers)
+    chunks = _chunks(points, spec.workers, spec.engine)
     workers = min(spec.workers, len(chunks))
     t0 = time.perf_counter()
-    # spawn: the workers inherit no threads or locks of the caller (a CLI, a test runner)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker, initargs=(spec.rig_path, spec.exp_path)) as pool:
-        rows = [r for chunk in pool.map(_run_chunk, chunks, [spec.duration_s] * len(chunks),
-                                        [spec.preview] * len(chunks)) for r in chunk]
+    if spec.engine == "lockstep":
+        rows = _lockstep_grid(spec, chunks)
+    else:
+        # spawn: the workers inherit no threads or locks of the caller (a CLI, a test runner)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_init_worker, initargs=(spec.rig_path, spec.exp_path)) as pool:
+            rows = [r for chunk in pool.map(_run_chunk, chunks, [spec.duration_s] * len(chunks),
+                                            [spec.preview] * len(chunks)) for r in chunk]
     grid_s = time.perf_counter() - t0
+    alone = sum(1 for r in rows if r.pop("alone", False))
     run_s = sorted(r["run_s"] for r in rows if r["run_s"])
     return {"rig": spec.rig_path, "experiment": spec.exp_path, "duration_s": spec.duration_s, "Hu": spec.hu,
             "preview": spec.preview,
@@ -378,7 +616,8 @@ def run_sweep(spec: SweepSpec) -> dict:
             "norm": {"unit": "Pa", "sampled": NORM_SAMPLING, "total": NORM_TOTAL},
             "points": rows, "best": best_alpha(rows, spec.hp),
             "timing": {"grid_s": grid_s, "points": len(rows), "workers": workers, "chunks": len(chunks),
-                       "chunk_size": len(chunks[0]) if chunks else 0,
+                       "chunk_size": len(chunks[0]) if chunks else 0, "engine": spec.engine,
+                       "points_alone": alone if spec.engine == "lockstep" else len(rows),
                        "point_s_median": run_s[len(run_s) // 2] if run_s else None}}
 
 

@@ -297,10 +297,19 @@ def test_default_rig_matches_notes():
 
 
 def test_physics_imports_only_stdlib():
+    """The float functions the real-time sim calls need nothing but the standard library;
+    numpy is imported only inside the array forms (the lockstep sweep's), when called."""
     tree = ast.parse(open(ph.__file__, encoding="utf-8").read())
-    imported = {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
-    imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    top = [node for node in tree.body if isinstance(node, (ast.Import, ast.ImportFrom))]
+    imported = {a.name for node in top if isinstance(node, ast.Import) for a in node.names}
+    imported |= {node.module for node in top if isinstance(node, ast.ImportFrom)}
     assert imported == {"__future__", "math", "dataclasses"}
+    inner = {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) and node not in top
+             for a in node.names}
+    assert inner == {"numpy"}
+    users = {f.name for f in ast.walk(tree) if isinstance(f, ast.FunctionDef)
+             and any(isinstance(n, ast.Import) for n in ast.walk(f))}
+    assert users == {"orifice_mass_flow_array", "valve_conductances_array"}
     assert set(ph.__all__) <= set(dir(ph))
 
 
@@ -331,3 +340,25 @@ def test_the_paper_rig_file_has_the_papers_chambers_fig3_ratio_k_and_t():
     for name, m in chamber_models(cfg).items():
         assert m.K_pa_per_v / KGF_CM2 == pytest.approx(2.22, rel=0.01), name
         assert m.T_s == pytest.approx(0.7191, rel=0.01), name
+
+
+def test_the_array_forms_give_the_scalar_functions_floats_bit_for_bit(valve):
+    """hal.physics' array forms (the lockstep sweep's) against its float functions (the
+    sim's), element by element: equal, not close, over choked, subsonic and reversed flow,
+    no drop, and commands past both ends of the range."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    p_s, p_a, T = 6.0 * KGF_CM2 + P_ATM, P_ATM, 293.15
+    p = np.concatenate([rng.uniform(5e4, 8e5, 400), [p_s, p_a, 1.0, p_s * 1.01, p_a * 0.5]])
+    u = np.concatenate([rng.uniform(-2.0, 12.0, 400), [5.0, 0.0, 10.0, -1.0, 11.0]])
+    q = ph.valve_mass_flow_array(u, p, p_s, p_a, T, C_max=valve.C_max, C_leak=valve.C_leak, b=valve.b,
+                                 u_min=valve.u_min, u_max=valve.u_max, u_centre=valve.u_centre)
+    assert q.tolist() == [valve.mass_flow(float(a), float(b), p_s, p_a, T) for a, b in zip(u, p)]
+    p2 = np.concatenate([rng.uniform(5e4, 8e5, 400), p[400:]])
+    C = rng.uniform(0.0, 3e-8, p.size)
+    for b in (0.3, 0.45, 0.0):
+        got = ph.orifice_mass_flow_array(p, p2, C, b, T)
+        assert got.tolist() == [orifice_mass_flow(float(x), float(y), float(c), b, T) for x, y, c in zip(p, p2, C)]
+    same = ph.orifice_mass_flow_array(p, p, C, 0.3, T)
+    assert not same.any()                                       # no drop, no flow

@@ -779,3 +779,51 @@ def test_a_sensor_added_or_given_noise_leaves_every_other_sensors_noise_bit_for_
     quiet = readings(io, (("velocity", 1e-3),))
     assert full == fewer == quiet                                   # bit for bit, velocity sensor included
     assert len({r[0] for r in full}) > 20                           # noisy, not a constant
+
+
+def test_the_lockstep_sim_gives_each_copy_what_a_sim_of_its_own_gives_bit_for_bit(cfg):
+    """hal.sim.LockstepSim (rtctl sweep's): five copies of the config's rig with its sensor
+    noise and 12-bit card, the piston driven through a stroke (the velocity sensor reads
+    it), each copy driven by random commands (saturating both ways), against five
+    SimBackends driven alike: the same readings, not close but equal, for 2 s."""
+    from hal.sim import LockstepSim
+
+    motion = Sinusoid(amplitude_m=0.002, frequency_hz=3.0)
+
+    def backend():
+        b = make_backend(cfg, fast=True, motion=motion)
+        b.open()
+        b.start()
+        return b
+
+    n = 5
+    singles = [backend() for _ in range(n)]
+    lock = LockstepSim(backend(), n)
+    rng = np.random.default_rng(3)
+    moved = 0
+    for _ in range(2000):
+        y = lock.read()
+        reads = [s.read() for s in singles]
+        assert y.tolist() == [r.pressures_pa for r in reads]
+        assert lock.sample.velocity_m_s == reads[0].velocity_m_s and lock.sample.scan == reads[0].scan
+        moved += lock.sample.velocity_m_s != 0.0
+        u = rng.uniform(-1.0, 11.0, size=(n, len(cfg.chambers)))
+        lock.write(u)
+        for s, row in zip(singles, u.tolist()):
+            s.write(row)
+    assert moved > 1000                                         # the piston did move
+    assert np.ptp(y) > 1e4                                      # and the copies went their own ways (Pa)
+
+
+def test_the_lockstep_sim_refuses_what_it_cannot_share(cfg):
+    from hal.sim import LockstepSim
+
+    paced = make_backend(cfg, fast=False)
+    with pytest.raises(ValueError, match="fast"):
+        LockstepSim(paced, 2)
+    faulty = make_backend(cfg, fast=True, faults=(Fault("sensor_dropout", 0.5, chamber="upper"),))
+    with pytest.raises(ValueError, match="faults"):
+        LockstepSim(faulty, 2)
+    free = make_backend(cfg, fast=True, free=True)
+    with pytest.raises(ValueError, match="free payload"):
+        LockstepSim(free, 2)

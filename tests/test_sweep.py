@@ -1,6 +1,7 @@
 """``rtctl sweep``: the files of a grid, the norm, Fig. 8's argmin and trend, bad input,
 impossible points, and results that do not depend on the number of workers."""
 
+import argparse
 import csv
 import json
 import math
@@ -45,14 +46,16 @@ def rows_of(path: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
-    """The same grid with 1 and with 2 workers: {workers: (process, out folder)}."""
+    """The same grid in lockstep (1 worker) and one loop per point over 2 workers:
+    {1: (process, out folder), 2: (process, out folder)}."""
     tmp = tmp_path_factory.mktemp("sweep")
     exp = tmp / "step.yaml"
     exp.write_text(STEP)
     out = {}
-    for w in (1, 2):
+    for w, engine in ((1, "lockstep"), (2, "points")):
         folder = tmp / f"workers{w}"
-        proc = sweep_cli("--experiment", str(exp), *GRID, "--workers", str(w), "--out", str(folder), cwd=tmp)
+        proc = sweep_cli("--experiment", str(exp), *GRID, "--workers", str(w), "--engine", engine,
+                         "--out", str(folder), cwd=tmp)
         assert proc.returncode == 0, proc.stderr[-2000:]
         out[w] = (proc, folder)
     return out
@@ -115,11 +118,14 @@ def test_a_longer_horizon_gives_a_smaller_best_alpha_as_in_fig_8(grid):
         assert min(others) - norms[best[hp]] > 500.0, (hp, norms)
 
 
-def test_results_do_not_depend_on_the_number_of_workers(grid):
+def test_results_do_not_depend_on_the_engine_or_the_number_of_workers(grid):
+    """Lockstep in one process and a loop per point over two workers: the same files, bit for bit."""
     one, two = grid[1][1], grid[2][1]
     assert (one / "sweep.csv").read_bytes() == (two / "sweep.csv").read_bytes()
     assert (one / "best.csv").read_bytes() == (two / "best.csv").read_bytes()
-    assert json.loads((one / "sweep.json").read_text())["timing"]["workers"] == 1
+    t1, t2 = (json.loads((d / "sweep.json").read_text())["timing"] for d in (one, two))
+    assert (t1["engine"], t1["workers"], t1["points_alone"]) == ("lockstep", 1, 0)
+    assert (t2["engine"], t2["workers"]) == ("points", 2)
 
 
 def test_a_point_is_the_same_run_as_rtctl_run_fast(grid, tmp_path):
@@ -136,6 +142,47 @@ def test_a_point_is_the_same_run_as_rtctl_run_fast(grid, tmp_path):
     for c in ("upper", "lower"):
         e = d[f"{c}.pressure_pa"][sel] - d[f"{c}.setpoint_pa"][sel]
         assert float(row[f"norm_{c}_pa"]) == pytest.approx(float(np.sqrt(np.sum(e ** 2))), rel=1e-9)
+
+
+def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(tmp_path):
+    """A pressure limit 0.008 kgf/cm2 above the step's target: the points that overshoot it
+    trip over_pressure, the others do not. In lockstep, the points a check could trip on run
+    on their own: the same files as one loop per point, fault rows and norms alike."""
+    paper = (ROOT / "config" / "paper.yaml").read_text()
+    tight = tmp_path / "tight.yaml"
+    tight.write_text(paper.replace("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge"))
+    exp = tmp_path / "step.yaml"
+    exp.write_text(STEP)
+    out = {}
+    for engine in ("lockstep", "points"):
+        out[engine] = tmp_path / engine
+        proc = sweep_cli("--config", str(tight), "--experiment", str(exp), "--hp", "4,8,12", "--alpha", "1:3:5",
+                         "--duration", "2", "--engine", engine, "--workers", "2", "--out", str(out[engine]))
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = rows_of(out["lockstep"] / "sweep.csv")
+    tripped = [r for r in rows if r["fault"]]
+    assert 0 < len(tripped) < len(rows) and all(r["fault"].startswith("over_pressure: ") for r in tripped)
+    assert all(r["norm_total_pa"] == "inf" for r in tripped)
+    assert (out["lockstep"] / "sweep.csv").read_bytes() == (out["points"] / "sweep.csv").read_bytes()
+    t = json.loads((out["lockstep"] / "sweep.json").read_text())["timing"]
+    assert t["engine"] == "lockstep" and t["points_alone"] == len(tripped)
+
+
+def test_a_lockstep_grid_split_over_two_processes_gives_the_same_rows(grid, tmp_path, monkeypatch):
+    """Below sweep.LOCKSTEP_MIN_POINTS a grid stays in one process; with the minimum lowered,
+    the test grid's 8 points split into two lockstep grids, one in a spawned worker: the
+    same sweep.csv as the one-process run of the fixture."""
+    monkeypatch.setattr(sweep, "LOCKSTEP_MIN_POINTS", 4)
+    exp = tmp_path / "step.yaml"
+    exp.write_text(STEP)
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    spec = sweep.prepare_sweep(p.parse_args(["--experiment", str(exp), *GRID, "--workers", "2"]))
+    result = sweep.run_sweep(spec)
+    assert (result["timing"]["workers"], result["timing"]["chunks"]) == (2, 2)
+    result["timing"]["wall_s"] = 1.0
+    sweep.write_outputs(result, tmp_path)
+    assert (tmp_path / "sweep.csv").read_bytes() == (grid[1][1] / "sweep.csv").read_bytes()
 
 
 def test_invalid_unstable_and_faulted_points_are_rows_that_say_why(tmp_path):
@@ -176,6 +223,7 @@ BAD = [
     (["--workers", "two"], "--workers"),
     (["--duration", "-1"], "--duration"),
     (["--preview", "most"], "--preview"),
+    (["--engine", "fast"], "--engine"),
     (["--experiment", "no-such-experiment.yaml"], "no such file"),
     (["--config", "no-such-rig.yaml"], "no such file"),
     (["--config", str(ROOT / "config" / "rig.yaml")], "sim rig config"),
@@ -217,3 +265,19 @@ def test_the_list_syntax():
     assert sweep.parse_alpha("2:2:1") == (2.0,) and sweep.parse_alpha("1.5,2.1") == (1.5, 2.1)
     assert len(sweep.parse_alpha(sweep.DEFAULT_ALPHA)) == 40 and len(sweep.parse_hp(sweep.DEFAULT_HP)) == 5
     assert sweep.parse_preview("full") == "full" and sweep.parse_preview("3") == 3
+
+
+def test_a_moving_piston_with_velocity_compensation_gives_the_same_rows_in_lockstep(tmp_path):
+    """Fig. 15's experiment (the piston driven 2 mm at 1 Hz, velocity compensation on, the
+    velocity sensor read every tick) on the paper's rig: the two engines' files are equal."""
+    exp = ROOT / "config" / "experiments" / "fig15_vc.yaml"
+    out = {}
+    for engine in ("lockstep", "points"):
+        out[engine] = tmp_path / engine
+        proc = sweep_cli("--config", str(ROOT / "config" / "paper.yaml"), "--experiment", str(exp), "--hp", "8,16",
+                         "--alpha", "1,3", "--duration", "3", "--engine", engine, "--out", str(out[engine]))
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = rows_of(out["lockstep"] / "sweep.csv")
+    assert len(rows) == 4 and all(r["fault"] == "" and 1e3 < float(r["norm_total_pa"]) < 1e5 for r in rows)
+    assert (out["lockstep"] / "sweep.csv").read_bytes() == (out["points"] / "sweep.csv").read_bytes()
+    assert json.loads((out["lockstep"] / "sweep.json").read_text())["timing"]["points_alone"] == 0
