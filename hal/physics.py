@@ -8,7 +8,7 @@ sigma*), which catalogues quote; :func:`effective_area` gives the paper's ``c A`
 The scalar functions and the ``mass_flow``/``dmass_flow_*`` methods are real-time safe:
 pure :mod:`math`, no numpy, no I/O, no allocation beyond floats (and a returned tuple).
 The simulated rig calls them about 1e5 times per second, so they are flat on purpose.
-At the end, the valve and orifice flows (Eqs. 5-11) have array forms for many copies of a
+At the end, the valve's conductances and the orifice flow (Eqs. 5-11) have array forms for many copies of a
 rig at once (``rtctl sweep`` in lockstep), written in the float functions' order of
 operations so that they give the same floats, bit for bit; numpy is imported only there.
 
@@ -48,7 +48,6 @@ __all__ = [
     "default_rig",
     "orifice_mass_flow_array",
     "valve_conductances_array",
-    "valve_mass_flow_array",
 ]
 
 # The paper calls R "the molar gas constant", but Eqs. 7-13 use mass flow (kg/s), which
@@ -560,11 +559,3 @@ def valve_conductances_array(u, *, C_max, C_leak, u_min, u_max, u_centre):
     du_e = (u_centre - np.maximum(u, u_min)) / (u_centre - u_min)
     return (np.where(opening, C_max * du_s + C_leak, C_leak),
             np.where(opening, C_leak, C_max * du_e + C_leak))
-
-
-def valve_mass_flow_array(u, p, p_s: float, p_a: float, T: float, *, C_max, C_leak, b, u_min, u_max, u_centre):
-    """:meth:`ProportionalValve.mass_flow` (Eqs. 5-6) on arrays of commands ``u`` (V) and
-    chamber pressures ``p`` (Pa abs): the net mass flow into each chamber, kg/s (valve
-    parameters as :func:`valve_conductances_array`). Not real-time safe."""
-    c_s, c_e = valve_conductances_array(u, C_max=C_max, C_leak=C_leak, u_min=u_min, u_max=u_max, u_centre=u_centre)
-    return orifice_mass_flow_array(p_s, p, c_s, b, T) - orifice_mass_flow_array(p, p_a, c_e, b, T)

@@ -160,6 +160,9 @@ class SimRig:
         """
         if dt <= 0.0:
             return
+        if not chambers and self.strut is not None:
+            raise ValueError("advance(chambers=False) needs a held or driven piston: a free payload moves "
+                             "with the chambers' pressures")
         steps = max(1, math.ceil(dt / self.step_s - 1e-9))
         h = dt / steps
         lag = 1.0 - math.exp(-h / self.tau_v) if self.tau_v > 0 else 1.0

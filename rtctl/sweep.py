@@ -40,8 +40,9 @@ Two engines give the same numbers, bit for bit (tests/test_sweep.py):
   :mod:`hal.physics`), each point's own ``Controller`` at its MPC steps, the tick's
   feed-forward, clipping and safety checks as arrays. A point a safety check could trip on
   (or one that cannot join: a free payload, faults, the QP or the cascade) runs on its own
-  as in ``points``, so its row (and fault) is that engine's. About 8 times faster on 2 cores
-  for the 200-point default grid (benchmarks/bench_sweep.py).
+  as in ``points``, so its row (and fault) is that engine's. About 6 times faster on 2 cores
+  for the 200-point default grid (benchmarks/bench_sweep.py: 24.8 s -> 4.0 s). An
+  experiment that cannot run in lockstep at all runs as ``points``.
 
 Not real-time: a batch tool.
 """
@@ -101,6 +102,7 @@ class SweepSpec:
     workers: int
     chambers: tuple[str, ...]
     engine: str = "lockstep"    # 'lockstep' (the grid as arrays) or 'points' (one loop per point)
+    lockstep_refused: str | None = None   # why the experiment cannot run in lockstep (lockstep_reason)
 
 
 # --------------------------------------------------------------------------- arguments
@@ -236,12 +238,12 @@ def prepare_sweep(args: argparse.Namespace) -> SweepSpec:
     # Whatever fails with the widest horizon and Hu 1 is the experiment's fault, not the grid's.
     spec = validate(_with_mpc(data, max(hp), 1, alpha[0], preview), Experiment, exp_path, node,
                     {"p_atm": rig.gas.atmosphere})
-    resolve(spec, rig, exp_path, node)
+    exp = resolve(spec, rig, exp_path, node)
     engine = str(getattr(args, "engine", "lockstep")).strip()
     if engine not in ("lockstep", "points"):
         raise _bad("--engine", f"must be 'lockstep' or 'points', got {engine!r}")
     return SweepSpec(str(rig_path), str(exp_path), hp, alpha, hu, preview, duration, workers, tuple(rig.chambers),
-                     engine)
+                     engine, lockstep_reason(exp))
 
 
 # --------------------------------------------------------------------------- one point
@@ -442,9 +444,10 @@ def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> l
                     _point_sample(samples[j], shared, y[j])
                     c.start(samples[j], applied[j].tolist())
                     u_mpc[j] = c.u_mpc
-            # Safety.check_sample: range, limits (a reading on a bound is taken as a trip, so
-            # this is never less strict), rate, and a reading stuck while its valve moves
-            bad = ~((y >= y_lo) & (y <= y_hi))
+            # Safety.check_sample: range, limits (a reading on a bound is taken as a trip:
+            # Safety trips at the sensor's rails, so this is never less strict), rate, and a
+            # reading stuck while its valve moves
+            bad = ~((y > y_lo) & (y < y_hi))
             dt = t - t_prev
             if dt > 0:
                 bad |= (last == last) & (np.abs(y - last) > lim.max_rate_pa_per_s * max(dt, period) + slack)
@@ -485,6 +488,8 @@ def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> l
             bad |= off & (off_since == off_since) & (t - off_since >= lim.tracking_time_s)
             off_since = np.where(off, np.where(off_since == off_since, off_since, t), np.nan)
             trip |= bad.any(axis=1)
+            if trip.all():                               # every point runs on its own: stop here
+                break
             sim.write(u)
             applied = u
             if k % every == 0:                           # _Collector.norms: sampled at the MPC period
@@ -548,7 +553,12 @@ def _lockstep_chunk(points: list[tuple[int, int, float]], duration_s: float, pre
                    and it[2][n].model.u0_v == ref[2][n].model.u0_v for n in it[2])
         (together if lockstep_reason(it[1]) is None and same else alone).append(it)
     if together:
-        alone += run_lockstep(together, duration_s)
+        try:
+            alone += run_lockstep(together, duration_s)
+        except Exception:   # one broken point must not end the sweep: each runs on its own, its row says why
+            for row, _, _ in together:
+                row["norm_pa"], row["norm_total_pa"] = {n: None for n in row["norm_pa"]}, None
+            alone += together
     names = list(w["rig"].chambers)
     for row, exp, plans in alone:
         try:
@@ -560,8 +570,6 @@ def _lockstep_chunk(points: list[tuple[int, int, float]], duration_s: float, pre
     for row, _, _ in prepared:
         row["run_s"] = share
     return [row for row, _, _ in prepared]
-
-
 
 
 def _chunks(points: list, workers: int, engine: str = "points") -> list[list]:
@@ -594,12 +602,15 @@ def _lockstep_grid(spec: SweepSpec, chunks: list[list]) -> list[dict]:
 
 
 def run_sweep(spec: SweepSpec) -> dict:
-    """Run every point over ``spec.workers`` processes; rows in grid order (Hp, then alpha)."""
+    """Run every point, over at most ``spec.workers`` processes; rows in grid order (Hp, then
+    alpha). A lockstep sweep of an experiment that cannot run in lockstep (the reason is in
+    ``timing.lockstep_refused``) runs one loop per point over the workers instead."""
     points = [(hp, spec.hu, a) for hp in spec.hp for a in spec.alpha]
-    chunks = _chunks(points, spec.workers, spec.engine)
+    engine = "points" if spec.lockstep_refused else spec.engine
+    chunks = _chunks(points, spec.workers, engine)
     workers = min(spec.workers, len(chunks))
     t0 = time.perf_counter()
-    if spec.engine == "lockstep":
+    if engine == "lockstep":
         rows = _lockstep_grid(spec, chunks)
     else:
         # spawn: the workers inherit no threads or locks of the caller (a CLI, a test runner)
@@ -608,7 +619,7 @@ def run_sweep(spec: SweepSpec) -> dict:
             rows = [r for chunk in pool.map(_run_chunk, chunks, [spec.duration_s] * len(chunks),
                                             [spec.preview] * len(chunks)) for r in chunk]
     grid_s = time.perf_counter() - t0
-    alone = sum(1 for r in rows if r.pop("alone", False))
+    alone = sum(1 for r in rows if r.pop("alone", False) or (engine == "points" and r["stable"]))
     run_s = sorted(r["run_s"] for r in rows if r["run_s"])
     return {"rig": spec.rig_path, "experiment": spec.exp_path, "duration_s": spec.duration_s, "Hu": spec.hu,
             "preview": spec.preview,
@@ -616,9 +627,10 @@ def run_sweep(spec: SweepSpec) -> dict:
             "norm": {"unit": "Pa", "sampled": NORM_SAMPLING, "total": NORM_TOTAL},
             "points": rows, "best": best_alpha(rows, spec.hp),
             "timing": {"grid_s": grid_s, "points": len(rows), "workers": workers, "chunks": len(chunks),
-                       "chunk_size": len(chunks[0]) if chunks else 0, "engine": spec.engine,
-                       "points_alone": alone if spec.engine == "lockstep" else len(rows),
-                       "point_s_median": run_s[len(run_s) // 2] if run_s else None}}
+                       "chunk_size": len(chunks[0]) if chunks else 0, "engine": engine,
+                       "lockstep_refused": spec.lockstep_refused if spec.engine == "lockstep" else None,
+                       "points_alone": alone,       # points run through a loop of their own
+                       "point_s_median": run_s[len(run_s) // 2] if run_s else None}}   # lockstep: a share
 
 
 def best_alpha(rows: list[dict], hp) -> list[dict]:

@@ -352,8 +352,11 @@ def test_the_array_forms_give_the_scalar_functions_floats_bit_for_bit(valve):
     p_s, p_a, T = 6.0 * KGF_CM2 + P_ATM, P_ATM, 293.15
     p = np.concatenate([rng.uniform(5e4, 8e5, 400), [p_s, p_a, 1.0, p_s * 1.01, p_a * 0.5]])
     u = np.concatenate([rng.uniform(-2.0, 12.0, 400), [5.0, 0.0, 10.0, -1.0, 11.0]])
-    q = ph.valve_mass_flow_array(u, p, p_s, p_a, T, C_max=valve.C_max, C_leak=valve.C_leak, b=valve.b,
-                                 u_min=valve.u_min, u_max=valve.u_max, u_centre=valve.u_centre)
+    c_s, c_e = ph.valve_conductances_array(u, C_max=valve.C_max, C_leak=valve.C_leak, u_min=valve.u_min,
+                                           u_max=valve.u_max, u_centre=valve.u_centre)
+    assert list(zip(c_s.tolist(), c_e.tolist())) == [valve.conductances(float(a)) for a in u]
+    # Eqs. 5-6 as hal.sim.LockstepSim composes them: supply edge in, exhaust edge out
+    q = ph.orifice_mass_flow_array(p_s, p, c_s, valve.b, T) - ph.orifice_mass_flow_array(p, p_a, c_e, valve.b, T)
     assert q.tolist() == [valve.mass_flow(float(a), float(b), p_s, p_a, T) for a, b in zip(u, p)]
     p2 = np.concatenate([rng.uniform(5e4, 8e5, 400), p[400:]])
     C = rng.uniform(0.0, 3e-8, p.size)

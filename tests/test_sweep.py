@@ -144,15 +144,31 @@ def test_a_point_is_the_same_run_as_rtctl_run_fast(grid, tmp_path):
         assert float(row[f"norm_{c}_pa"]) == pytest.approx(float(np.sqrt(np.sum(e ** 2))), rel=1e-9)
 
 
-def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(tmp_path):
-    """A pressure limit 0.008 kgf/cm2 above the step's target: the points that overshoot it
-    trip over_pressure, the others do not. In lockstep, the points a check could trip on run
-    on their own: the same files as one loop per point, fault rows and norms alike."""
-    paper = (ROOT / "config" / "paper.yaml").read_text()
+TRIPS = [
+    # A pressure limit 0.008 kgf/cm2 above the step's target: the points that overshoot it
+    # trip over_pressure, the others do not.
+    ("paper.yaml", ("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge"), "", "over_pressure: "),
+    # The sensors' range ending just above the step's target: a reading the card clips to
+    # its rail trips sensor_range (Safety trips AT the rail: the lockstep check must too).
+    ("paper.yaml", ("pressure_range: [0 kPa abs, 1000 kPa abs]", "pressure_range: [0 kPa abs, 553.5 kPa abs]"), "",
+     "sensor_range: "),
+    # The piston driven 16 mm, past the strut's 15 mm stroke limit (the LVDT, shared by
+    # every point): each point trips 'stroke' at the same tick.
+    ("sim.yaml", ("", ""), "motion: {kind: sinusoid, amplitude_mm: 16.0, frequency_hz: 1.0, start_s: 0.5}\n",
+     "stroke: "),
+]
+
+
+@pytest.mark.parametrize("rig, change, extra, fault", TRIPS, ids=["over_pressure", "sensor_rail", "stroke"])
+def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(rig, change, extra, fault, tmp_path):
+    """In lockstep, the points a check could trip on run on their own: the same files as one
+    loop per point, fault rows and norms alike."""
+    text = (ROOT / "config" / rig).read_text()
+    assert change[0] in text
     tight = tmp_path / "tight.yaml"
-    tight.write_text(paper.replace("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge"))
+    tight.write_text(text.replace(*change))
     exp = tmp_path / "step.yaml"
-    exp.write_text(STEP)
+    exp.write_text(STEP + extra)
     out = {}
     for engine in ("lockstep", "points"):
         out[engine] = tmp_path / engine
@@ -161,11 +177,25 @@ def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(
         assert proc.returncode == 0, proc.stderr[-2000:]
     rows = rows_of(out["lockstep"] / "sweep.csv")
     tripped = [r for r in rows if r["fault"]]
-    assert 0 < len(tripped) < len(rows) and all(r["fault"].startswith("over_pressure: ") for r in tripped)
+    assert tripped and all(r["fault"].startswith(fault) for r in tripped), {r["fault"][:40] for r in rows}
+    assert fault == "stroke: " or len(tripped) < len(rows)          # a mix, but for the shared stroke
     assert all(r["norm_total_pa"] == "inf" for r in tripped)
     assert (out["lockstep"] / "sweep.csv").read_bytes() == (out["points"] / "sweep.csv").read_bytes()
     t = json.loads((out["lockstep"] / "sweep.json").read_text())["timing"]
     assert t["engine"] == "lockstep" and t["points_alone"] == len(tripped)
+
+
+def test_an_experiment_that_cannot_run_in_lockstep_runs_one_loop_per_point(tmp_path):
+    """mpc.solver qp (limit_qp.yaml): the lockstep sweep says why and runs the points engine."""
+    exp = ROOT / "config" / "experiments" / "limit_qp.yaml"
+    out = tmp_path / "out"
+    proc = sweep_cli("--experiment", str(exp), "--hp", "8", "--alpha", "1,2", "--duration", "1", "--workers", "2",
+                     "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    t = json.loads((out / "sweep.json").read_text())["timing"]
+    assert (t["engine"], t["workers"], t["points_alone"]) == ("points", 2, 2)
+    assert "qp" in t["lockstep_refused"]
+    assert all(r["fault"] == "" for r in rows_of(out / "sweep.csv"))
 
 
 def test_a_lockstep_grid_split_over_two_processes_gives_the_same_rows(grid, tmp_path, monkeypatch):
