@@ -154,8 +154,8 @@ TRIPS = [
      "sensor_range: "),
     # The piston driven 16 mm, past the strut's 15 mm stroke limit (the LVDT, shared by
     # every point): each point trips 'stroke' at the same tick.
-    ("sim.yaml", ("", ""), "motion: {kind: sinusoid, amplitude_mm: 16.0, frequency_hz: 1.0, start_s: 0.5}\n",
-     "stroke: "),
+    pytest.param("sim.yaml", ("", ""), "motion: {kind: sinusoid, amplitude_mm: 16.0, frequency_hz: 1.0, start_s: 0.5}\n",
+                 "stroke: ", marks=pytest.mark.slow),
 ]
 
 
@@ -297,6 +297,7 @@ def test_the_list_syntax():
     assert sweep.parse_preview("full") == "full" and sweep.parse_preview("3") == 3
 
 
+@pytest.mark.slow                  # two sweeps of 3 s runs: the default set keeps under 5 minutes
 def test_a_moving_piston_with_velocity_compensation_gives_the_same_rows_in_lockstep(tmp_path):
     """Fig. 15's experiment (the piston driven 2 mm at 1 Hz, velocity compensation on, the
     velocity sensor read every tick) on the paper's rig: the two engines' files are equal."""
