@@ -144,29 +144,44 @@ def test_a_point_is_the_same_run_as_rtctl_run_fast(grid, tmp_path):
         assert float(row[f"norm_{c}_pa"]) == pytest.approx(float(np.sqrt(np.sum(e ** 2))), rel=1e-9)
 
 
+SAFETY = "  overrun_window_max: 200\n"      # config/paper.yaml's last safety key: more go after it
 TRIPS = [
     # A pressure limit 0.008 kgf/cm2 above the step's target: the points that overshoot it
     # trip over_pressure, the others do not.
-    ("paper.yaml", ("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge"), "", "over_pressure: "),
+    ("paper.yaml", [("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge")], "", "over_pressure: "),
     # The sensors' range ending just above the step's target: a reading the card clips to
     # its rail trips sensor_range (Safety trips AT the rail: the lockstep check must too).
-    ("paper.yaml", ("pressure_range: [0 kPa abs, 1000 kPa abs]", "pressure_range: [0 kPa abs, 553.5 kPa abs]"), "",
+    ("paper.yaml", [("pressure_range: [0 kPa abs, 1000 kPa abs]", "pressure_range: [0 kPa abs, 553.5 kPa abs]")], "",
      "sensor_range: "),
     # The piston driven 16 mm, past the strut's 15 mm stroke limit (the LVDT, shared by
     # every point): each point trips 'stroke' at the same tick.
-    pytest.param("sim.yaml", ("", ""), "motion: {kind: sinusoid, amplitude_mm: 16.0, frequency_hz: 1.0, start_s: 0.5}\n",
+    pytest.param("sim.yaml", [], "motion: {kind: sinusoid, amplitude_mm: 16.0, frequency_hz: 1.0, start_s: 0.5}\n",
                  "stroke: ", marks=pytest.mark.slow),
+    # A rate limit (3e5 Pa/s) that the step's fastest responses exceed.
+    pytest.param("paper.yaml", [(SAFETY, SAFETY + "  max_rate_pa_per_s: 3.0e5\n")], "", "sensor_rate: ",
+                 marks=pytest.mark.slow),
+    # No noise: a reading unchanged for 0.2 s while its valve moves 0.1 mV is 'stuck'.
+    pytest.param("paper.yaml", [(SAFETY, SAFETY + "  stuck_time_s: 0.2\n  stuck_valve_move_v: 0.0001\n"),
+                                ("noise_pa: 150.0", "noise_pa: 0.0")], "", "sensor_stuck: ", marks=pytest.mark.slow),
+    # Commands limited to 3.5-6.5 V and a tracking limit of 0.02 kgf/cm2 for 0.15 s: the
+    # points whose valve stays saturated off the setpoint that long trip 'tracking'.
+    pytest.param("paper.yaml", [(SAFETY, SAFETY + "  tracking_error: 0.02 kgf/cm2\n  tracking_time_s: 0.15\n"),
+                                ("limits_v: [0.0, 10.0]", "limits_v: [3.5, 6.5]")], "", "tracking: ",
+                 marks=pytest.mark.slow),
 ]
 
 
-@pytest.mark.parametrize("rig, change, extra, fault", TRIPS, ids=["over_pressure", "sensor_rail", "stroke"])
-def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(rig, change, extra, fault, tmp_path):
+@pytest.mark.parametrize("rig, changes, extra, fault", TRIPS,
+                         ids=["over_pressure", "sensor_rail", "stroke", "sensor_rate", "sensor_stuck", "tracking"])
+def test_points_a_safety_check_trips_on_run_on_their_own_and_give_the_same_rows(rig, changes, extra, fault, tmp_path):
     """In lockstep, the points a check could trip on run on their own: the same files as one
     loop per point, fault rows and norms alike."""
     text = (ROOT / "config" / rig).read_text()
-    assert change[0] in text
+    for a, b in changes:
+        assert a in text
+        text = text.replace(a, b)
     tight = tmp_path / "tight.yaml"
-    tight.write_text(text.replace(*change))
+    tight.write_text(text)
     exp = tmp_path / "step.yaml"
     exp.write_text(STEP + extra)
     out = {}
