@@ -225,6 +225,7 @@ def test_the_stroke_beyond_its_limit_is_a_latched_fault_that_vents(tmp_path):
     assert (d["upper.command_v"][trip + 1:] == 0.0).all() or d["upper.command_v"][-1] == 5.0
 
 
+@pytest.mark.slow                  # a 16 s isolation run: the default set keeps under 5 minutes
 def test_an_accelerometer_on_the_payload_does_as_well_as_the_geophone(tmp_path, shipped):
     _, passive, _ = shipped
     rig = accel_rig(tmp_path)
@@ -240,6 +241,7 @@ def test_an_accelerometer_on_the_payload_does_as_well_as_the_geophone(tmp_path, 
     assert "payload_accel_m_s2" in read_run_data(out / "data.tdms")
 
 
+@pytest.mark.slow                  # a 13 s isolation run: the default set keeps under 5 minutes
 def test_a_block_in_the_reads_does_not_kick_the_valves(tmp_path):
     """Issue 18: after a read blocked for 20 and for 60 ms (a stalled host), the outer loop
     steps its derivatives and filters over the time that passed, so its force feed-forward

@@ -328,6 +328,7 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
 
 
 @needs_chromium
+@pytest.mark.slow                  # a browser on a recorded run: 23 s; the default set keeps under 5 minutes
 def test_the_page_replays_a_recorded_run(isolation_recorded, browser, tmp_path):
     """--run DIR: the whole run at first, a window picked shows its span at a finer grain,
     the summary on the strip, every event, the run's transmissibility; no daemon."""

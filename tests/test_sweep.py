@@ -148,7 +148,8 @@ SAFETY = "  overrun_window_max: 200\n"      # config/paper.yaml's last safety ke
 TRIPS = [
     # A pressure limit 0.008 kgf/cm2 above the step's target: the points that overshoot it
     # trip over_pressure, the others do not.
-    ("paper.yaml", [("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge")], "", "over_pressure: "),
+    pytest.param("paper.yaml", [("max_pressure: 5.8 kgf/cm2 gauge", "max_pressure: 4.608 kgf/cm2 gauge")], "",
+                 "over_pressure: ", marks=pytest.mark.slow),
     # The sensors' range ending just above the step's target: a reading the card clips to
     # its rail trips sensor_range (Safety trips AT the rail: the lockstep check must too).
     ("paper.yaml", [("pressure_range: [0 kPa abs, 1000 kPa abs]", "pressure_range: [0 kPa abs, 553.5 kPa abs]")], "",
