@@ -146,6 +146,14 @@ class SimRig:
         """True when a payload rides on the strut (its motion is computed, not prescribed)."""
         return self.strut is not None
 
+    def substeps(self, dt: float) -> tuple[int, float, float]:
+        """How :meth:`advance` splits ``dt`` (s): the number of steps, each step's length h
+        (s, at most ``step_s``) and the valve spool's lag over one, ``1 - exp(-h / tau)``.
+        Real-time safe."""
+        steps = max(1, math.ceil(dt / self.step_s - 1e-9))
+        h = dt / steps
+        return steps, h, (1.0 - math.exp(-h / self.tau_v) if self.tau_v > 0 else 1.0)
+
     def advance(self, dt: float, chambers: bool = True) -> None:
         """Integrate ``dt`` seconds in steps of at most ``step_s``. Real-time safe.
 
@@ -163,9 +171,7 @@ class SimRig:
         if not chambers and self.strut is not None:
             raise ValueError("advance(chambers=False) needs a held or driven piston: a free payload moves "
                              "with the chambers' pressures")
-        steps = max(1, math.ceil(dt / self.step_s - 1e-9))
-        h = dt / steps
-        lag = 1.0 - math.exp(-h / self.tau_v) if self.tau_v > 0 else 1.0
+        steps, h, lag = self.substeps(dt)
         p_a, T, n, R = self.gas.p_a, self.gas.T, self.gas.n, self.gas.R
         p_s = self.supply_pa
         p, u_cmd, u_sp, stuck = self.p, self.u_cmd, self.u_spool, self.stuck_v

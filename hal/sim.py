@@ -352,7 +352,8 @@ class LockstepSim:
         ch = rig.chambers
         # Every per-chamber constant as a whole (copies, chambers) array: numpy broadcasts a
         # row against the copies at several times the cost of a plain elementwise call.
-        col = lambda f: np.tile(np.array([f(c) for c in ch], dtype=float), (self.copies, 1))
+        full = lambda xs: np.tile(np.array(list(xs), dtype=float), (self.copies, 1))
+        col = lambda f: full(f(c) for c in ch)
         self._valve = dict(C_max=col(lambda c: c.valve.C_max), C_leak=col(lambda c: c.valve.C_leak),
                            u_min=col(lambda c: c.valve.u_min), u_max=col(lambda c: c.valve.u_max),
                            u_centre=col(lambda c: c.valve.u_centre))
@@ -370,7 +371,6 @@ class LockstepSim:
         self.u_cmd = np.tile(np.array(rig.u_cmd, dtype=float), (self.copies, 1))  # V, what the card holds
         self.u_spool = np.tile(np.array(rig.u_spool, dtype=float), (self.copies, 1))
         sc = [c.scaling for c in backend.io.pressures]
-        full = lambda xs: np.tile(np.array(xs, dtype=float), (self.copies, 1))
         self._gain, self._offset = full([x.gain_pa_per_v for x in sc]), full([x.offset_pa for x in sc])
         self._vlo, self._vhi = full([x.min_v for x in sc]), full([x.max_v for x in sc])
         self._lsb = full(backend._lsb)
@@ -410,15 +410,12 @@ class LockstepSim:
         a NaN holds the last one (as :meth:`SimBackend.write`)."""
         u = np.minimum(np.maximum(commands_v, self._ulo), self._uhi)
         np.copyto(self.u_cmd, u, where=u == u)
-        self.backend._apply(self.u_cmd[0].tolist())      # the backend's own rig follows copy 0
 
     def _advance(self, dt: float) -> None:
         """:meth:`hal.rig.SimRig.advance` for every copy's chambers (held or driven piston),
         step for step; the backend's rig moves the clock and the motion."""
         rig = self.rig
-        steps = max(1, math.ceil(dt / rig.step_s - 1e-9))
-        h = dt / steps
-        lag = 1.0 - math.exp(-h / rig.tau_v) if rig.tau_v > 0 else 1.0
+        steps, h, lag = rig.substeps(dt)
         gas = rig.gas
         T, n, R = gas.T, gas.n, gas.R
         geos = [c.geometry for c in rig.chambers]

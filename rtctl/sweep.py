@@ -52,6 +52,8 @@ from __future__ import annotations
 import argparse
 import array
 import csv
+import dataclasses
+import functools
 import json
 import math
 import multiprocessing
@@ -363,7 +365,11 @@ def _run(exp, plans: dict, names: list, duration_s: float, row: dict) -> None:
     if loop.end_reason != "completed":
         row["fault"] = f"ended: {loop.end_reason}"
         return
-    norms = rec.norms(round(cfg.mpc.period_s / period))   # sampled at the MPC period
+    _set_norms(row, names, rec.norms(round(cfg.mpc.period_s / period)))   # sampled at the MPC period
+
+
+def _set_norms(row: dict, names: list, norms: list[float]) -> None:
+    """A completed point's norms into its row: per chamber, and the total (``NORM_TOTAL``)."""
     row["norm_pa"] = dict(zip(names, norms))
     row["norm_total_pa"] = math.sqrt(sum(v * v for v in norms))
 
@@ -499,18 +505,23 @@ def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> l
         backend.close()
     for j, r in enumerate(rows):
         if not trip[j]:
-            norms = [math.sqrt(x) for x in sums[j].tolist()]
-            r["norm_pa"] = dict(zip(names, norms))
-            r["norm_total_pa"] = math.sqrt(sum(v * v for v in norms))
+            _set_norms(r, names, [math.sqrt(x) for x in sums[j].tolist()])
     return [it for j, it in enumerate(items) if trip[j]]
 
 
 def _point_sample(s, shared, pressures) -> None:
-    """One point's Sample: its own pressures, the shared sensors."""
-    s.t_s, s.scan, s.velocity_m_s, s.stroke_m = shared.t_s, shared.scan, shared.velocity_m_s, shared.stroke_m
-    s.payload_velocity_m_s, s.payload_accel_m_s2 = shared.payload_velocity_m_s, shared.payload_accel_m_s2
-    s.base_accel_m_s2 = shared.base_accel_m_s2
+    """One point's Sample: its own pressures, every other field the shared scan's."""
+    from hal.interface import Sample
+
+    for name in _shared_fields(Sample):
+        setattr(s, name, getattr(shared, name))
     s.pressures_pa[:] = pressures.tolist()
+
+
+@functools.cache
+def _shared_fields(cls) -> tuple[str, ...]:
+    """A Sample's fields but the pressures: the time, the scan and the strut's sensors."""
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name != "pressures_pa")
 
 
 # --------------------------------------------------------------------------- the grid

@@ -785,7 +785,8 @@ def test_the_lockstep_sim_gives_each_copy_what_a_sim_of_its_own_gives_bit_for_bi
     """hal.sim.LockstepSim (rtctl sweep's): five copies of the config's rig with its sensor
     noise and 12-bit card, the piston driven through a stroke (the velocity sensor reads
     it), each copy driven by random commands (saturating both ways), against five
-    SimBackends driven alike: the same readings, not close but equal, for 2 s."""
+    SimBackends driven alike: the same chamber pressures and readings, not close but equal,
+    for 2 s."""
     from hal.sim import LockstepSim
 
     motion = Sinusoid(amplitude_m=0.002, frequency_hz=3.0)
@@ -805,6 +806,7 @@ def test_the_lockstep_sim_gives_each_copy_what_a_sim_of_its_own_gives_bit_for_bi
         y = lock.read()
         reads = [s.read() for s in singles]
         assert y.tolist() == [r.pressures_pa for r in reads]
+        assert lock.p.tolist() == [s.rig.p for s in singles]      # the chambers themselves, not only the 12-bit codes
         assert lock.sample.velocity_m_s == reads[0].velocity_m_s and lock.sample.scan == reads[0].scan
         moved += lock.sample.velocity_m_s != 0.0
         u = rng.uniform(-1.0, 11.0, size=(n, len(cfg.chambers)))

@@ -99,7 +99,11 @@ class LiveSource(Store):
         page sends them at once rather than at its next poll; the function that undoes it."""
         with self.lock:
             self._on_frame.add(wake)
-        return lambda: self._on_frame.discard(wake)
+        return lambda: self._forget(wake)
+
+    def _forget(self, wake: Callable[[], None]) -> None:
+        with self.lock:                  # the traces thread copies the set under the lock
+            self._on_frame.discard(wake)
 
     # ------------------------------------------------------------------ what the page asks
     def layout_key(self) -> tuple:
@@ -284,7 +288,7 @@ class LiveSource(Store):
                             try:
                                 wake()
                             except Exception:            # a page going away: its own poll is gone too
-                                self._on_frame.discard(wake)
+                                self._forget(wake)
             except (OSError, TapError) as exc:
                 self._note(gen, f"traces: the tap's connection failed ({exc}); subscribing again")
             finally:
