@@ -9,9 +9,10 @@ one time axis (zoom and pan with Bokeh's tools), beside a column with the transm
 captures (:mod:`rtctl.panel.controls`; on a recorded run, the changes made and the captures
 saved).
 
-The traces come from :meth:`LiveSource.traces` up to ten times a second, streamed into one
-``ColumnDataSource`` (``traces``: ``t`` and a column per channel shown) with a rollover of the window's points;
-the rest four times a second. Bokeh draws everything; no JavaScript of ours but the one line
+The traces come from :meth:`LiveSource.traces` up to ten times a second, as the tap's frames
+come, streamed into one ``ColumnDataSource`` (``traces``: ``t`` and a column per channel shown)
+with a rollover of the window's points; the rest four times a second, the strip's figures at
+most once a second. Bokeh draws everything; no JavaScript of ours but the one line
 that acknowledges an update once it is drawn (the flow control). Not real-time: the panel's
 process (Bokeh's event loop).
 
@@ -19,7 +20,10 @@ What costs the browser: in BokehJS a change of any Div's text lays the whole roo
 (every plot and table measured: about half of a 2-core machine's renderer at the strip's
 four changes a second, measured with Chrome's profiler). So the title and the state strip,
 which change all the time, are a root of their own (``header``), the rest another (``root``),
-and the flow control's counters are ColumnDataSources, which have no view at all.
+and the flow control's counters are ColumnDataSources, which have no view at all. Three
+pages on 2 cores (``benchmarks/bench_panel.py``) drew a tick 0.69 s late at the 95th percentile
+before three changes, 0.23 s after: an update goes with a frame of the tap, never with a poll
+that finds it up to 0.1 s old; the strip's figures once a second; the traces 1 px wide.
 """
 
 from __future__ import annotations
@@ -44,6 +48,9 @@ __all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
 
 TRACE_MS = 100                   # the traces, ten times a second
 SLOW_MS = 250                    # the strip, the events, the transmissibility
+STRIP_S = 1.0                    # the strip's figures at most once a second (a state, a level or a note at once)
+FRAME_GONE_S = 0.25              # no frame of the tap this long: the poll sends what is left
+LINE_PX = 1.0                    # a trace's width: 1 px draws as Skia's hairline (see Page.on_channels)
 DEFAULT_WINDOW_S = 10
 ACK_TIMEOUT_S = 2.0              # an update the page has not acknowledged this long: the next goes anyway
 MAX_REST_S = 1.0                 # the longest rest between two updates (see Page._may_send)
@@ -86,12 +93,16 @@ class Page:
         doc.add_root(self.ack)
         self.build()
         # The traces go out as the tap's bins come in (ten times a second: a block of the
-        # loop's), the poll at TRACE_MS for an update that had to wait for the last one to be
-        # drawn; the strip and the rest at SLOW_MS.
+        # loop's), so that the newest point a page gets is as young as it can be: an update
+        # that may not go yet (the last one not drawn, or its rest not over) waits for the next
+        # frame, which brings younger points, not for a poll. The poll at TRACE_MS sends only
+        # when frames stop coming (a run's last bins, the first window of a page); the strip
+        # and the rest at SLOW_MS.
+        self.frame_at = 0.0
         if getattr(source, "live", False):
-            undo = source.on_frame(lambda: doc.add_next_tick_callback(self.update_traces))
+            undo = source.on_frame(lambda: doc.add_next_tick_callback(self._on_frame))
             doc.on_session_destroyed(lambda ctx: undo())
-        doc.add_periodic_callback(self.update_traces, TRACE_MS)
+        doc.add_periodic_callback(self._poll_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
 
     # ------------------------------------------------------------------ layout
@@ -106,7 +117,7 @@ class Page:
                 for m in root.references():
                     m.name = None
                 self.doc.remove_root(root)
-        self.key, self._strip_html = src.layout_key(), None
+        self.key, self._strip_html, self._strip_news, self._strip_at = src.layout_key(), None, None, 0.0
         self.columns = list(src.columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
         chans = plotted(self.columns)
@@ -234,7 +245,11 @@ class Page:
             if c not in self.lines:
                 g = group_of(c)
                 fig = self.group_fig[g.key]
-                self.lines[c] = (fig.line("t", c, source=self.traces, color=self.colour[c], line_width=1.2), fig)
+                # LINE_PX, not more: Chromium draws a canvas in software (Skia) without a GPU, and
+                # a stroke 1 px wide goes Skia's hairline path, a wider one is stroked into a
+                # polygon first: 1.2 px cost the renderer ~110 ms an update against ~70 ms
+                # (benchmarks/bench_panel.py's page, three pages on 2 cores, 2026-12-22).
+                self.lines[c] = (fig.line("t", c, source=self.traces, color=self.colour[c], line_width=LINE_PX), fig)
         for fig in self.figures:
             shown = [(c, r) for c, (r, f) in self.lines.items() if f is fig]
             fig.visible = bool(shown)
@@ -294,6 +309,14 @@ class Page:
         self.sent += 1
         self.sent_at = time.monotonic()
         self.ping.data = {"n": [self.sent]}
+
+    def _on_frame(self) -> None:
+        self.frame_at = time.monotonic()
+        self.update_traces()
+
+    def _poll_traces(self) -> None:
+        if time.monotonic() - self.frame_at > FRAME_GONE_S:
+            self.update_traces()
 
     def update_traces(self) -> None:
         if not self.source.live or not self.columns or self.pause.active or self.key != self.source.layout_key():
@@ -358,8 +381,14 @@ class Page:
         if s.get("note"):
             parts.append(f"<span style='color:#c62828'><b>{html.escape(s['note'])}</b></span>")
         body = "<div style='font-size:12.5px;line-height:1.5'>" + parts[0] + "<br>" + " ".join(parts[1:]) + "</div>"
-        if body != self._strip_html:
-            self._strip_html = body
+        # A new text lays the header out again in the browser (~10 ms of a renderer on 2 cores):
+        # the figures (time, ticks, counters) at most every STRIP_S; what a user must see at
+        # once (the state, a field turning warn or bad, a new field, the panel's note) at once.
+        news = (s["state"], tuple((label, level) for label, _, level in s["fields"]), s.get("note"))
+        now, urgent = time.monotonic(), news != self._strip_news
+        self._strip_news = news
+        if body != self._strip_html and (urgent or now - self._strip_at >= STRIP_S):
+            self._strip_html, self._strip_at = body, now
             self.strip.text = body
 
     def _update_events(self) -> None:
