@@ -19,8 +19,9 @@ For each run, from its ``summary.json``: the tick's compute time p50 and p99 (re
 compute, write, record: ``timing.compute_us``), the wake latency p99 and the missed ticks.
 Target (issue 19): with three panels, each figure within the run-to-run noise of the runs
 without: its mean no worse than theirs by more than their spread (the ``no panel`` rounds'
-max - min; for the missed ticks at least cyclictest's most lost periods of a round). Better
-than without is within.
+max - min; for the missed ticks at least cyclictest's most lost periods of a round, and at
+least what the no-panel rounds leave open of their rate: a count of k in n rounds bounds the
+rate at chi2(0.95, 2k + 2) / 2n a round, 1.0 for none in 3). Better than without is within.
 
 The page's latency, measured in the browser, once every page streams (built, and two
 updates drawn: a page's first seconds, while BokehJS builds it and takes the whole window,
@@ -50,6 +51,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import chi2
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -84,15 +86,17 @@ STREAMING = """() => { const d = window.Bokeh && Bokeh.documents[0];
   const m = d && d.get_model_by_name('traces'), a = d && d.get_model_by_name('ack');
   return !!(m && a && m.data.t && m.data.t.length && a.data.n[0] >= 2) }"""
 # In the page: every 10 ms, the newest point of the trace, and when it is new its age.
+# The newest point already there when the probe starts is not counted (it came before: its
+# age now is not its age when it came).
 PROBE = """() => {
   window.__lat = [];
-  let last = null;
-  setInterval(() => {
-    const d = window.Bokeh && Bokeh.documents[0];
+  const newest = () => { const d = window.Bokeh && Bokeh.documents[0];
     const m = d && d.get_model_by_name('traces');
-    if (!m || !m.data.t || !m.data.t.length) return;
-    const t = m.data.t[m.data.t.length - 1];
-    if (Number.isFinite(t) && t !== last) { last = t; window.__lat.push([Date.now() / 1000, t]); }
+    return (m && m.data.t && m.data.t.length) ? m.data.t[m.data.t.length - 1] : null; };
+  let last = newest();
+  setInterval(() => {
+    const t = newest();
+    if (t !== null && Number.isFinite(t) && t !== last) { last = t; window.__lat.push([Date.now() / 1000, t]); }
   }, 10);
 }"""
 
@@ -265,8 +269,12 @@ def summarise(plain: list[dict], panels: list[dict], cts: list[int], args) -> di
         a = np.array([r[k] for r in plain], float)
         b = np.array([r[k] for r in panels], float)
         noise = float(a.max() - a.min())
-        if k == "missed_ticks" and cts:                  # the host's own: cyclictest's lost periods
-            noise = max(noise, float(max(cts)))
+        if k == "missed_ticks":
+            if cts:                                      # the host's own: cyclictest's lost periods
+                noise = max(noise, float(max(cts)))
+            # A count's own noise: the no-panel rounds' rate is known only to its Poisson
+            # bound (95 %; none in 3 rounds bounds it at 1.0 a round, the "rule of three").
+            noise = max(noise, float(chi2.ppf(0.95, 2 * (a.sum() + 1)) / 2 / len(a) - a.mean()))
         # a cost: only worse than the runs without by more than their spread counts
         rows[k] = {"no_panel": a.tolist(), "three_panels": b.tolist(), "no_panel_mean": float(a.mean()),
                    "three_panels_mean": float(b.mean()), "noise": noise,

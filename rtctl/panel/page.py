@@ -2,7 +2,8 @@
 
 Laid out top to bottom: the title; the state strip (the state's badge, then the daemon's
 figures: fault, degraded, timing, MPC steps, outer loop, recording, and the panel's own
-problems such as a tap that refused it); the controls (the channels, the window, pause; on a
+problems such as a tap that refused it); the transmissibility's line (what was estimated
+over which span, its peak and the predicted one); the controls (the channels, the window, pause; on a
 recorded run the span of the run shown); then the traces, one plot per unit, every plot on
 one time axis (zoom and pan with Bokeh's tools), beside a column with the transmissibility
 (|T| measured and predicted, its coherence), the events, the tuning form and the triggered
@@ -18,12 +19,14 @@ process (Bokeh's event loop).
 
 What costs the browser: in BokehJS a change of any Div's text lays the whole root out again
 (every plot and table measured: about half of a 2-core machine's renderer at the strip's
-four changes a second, measured with Chrome's profiler). So the title and the state strip,
-which change all the time, are a root of their own (``header``), the rest another (``root``),
-and the flow control's counters are ColumnDataSources, which have no view at all. Three
-pages on 2 cores (``benchmarks/bench_panel.py``) drew a tick 0.69 s late at the 95th percentile
-before three changes, 0.23 s after: an update goes with a frame of the tap, never with a poll
-that finds it up to 0.1 s old; the strip's figures once a second; the traces 1 px wide.
+four changes a second, measured with Chrome's profiler). So the title, the state strip and the
+transmissibility's line, which change all the time, are a root of their own (``header``), the
+rest another (``root``), and the flow control's counters are ColumnDataSources, which have no
+view at all. Three pages on 2 cores (``benchmarks/bench_panel.py``) drew a tick 0.69 s late at
+the 95th percentile before four changes: an update goes with a frame of the tap, never with a
+poll that finds it up to 0.1 s old; the strip's figures once a second; the transmissibility's
+line in the header; the traces 1 px wide (README, "What it costs the run", has the numbers
+after).
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ MAX_REST_S = 1.0                 # the longest rest between two updates (see Pag
 WHOLE = "whole run"
 SIDE_PX = 470
 STRIP_PX = 60                    # three lines of the strip
+TF_NOTE_PX = 20                  # one line: the transmissibility's
 BADGE = {"running": "#2e7d32", "starting": "#1565c0", "degraded": "#ef6c00", "venting": "#ef6c00",
          "fault": "#c62828", "vented": "#546e7a", "ended": "#37474f", "waiting": "#78909c"}
 LEVEL = {"ok": "#2e7d32", "warn": "#ef6c00", "bad": "#c62828", "": "#333"}
@@ -127,7 +131,13 @@ class Page:
         self.state = Div(text="", name="state", width=130)
         self.strip = Div(text="", name="strip", sizing_mode="stretch_width", height=STRIP_PX,
                          styles={"overflow": "hidden"})     # a fixed height: the page does not jump
-        self.header = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width")],
+        # The transmissibility's line (what was estimated, its peak, the predicted peak) changes
+        # with every estimate: here in the header, as the strip, since a Div's change in the
+        # page's root lays every plot and table out again (a trace update behind it waited
+        # ~40-100 ms on 2 cores, every 2 s on each page). One line, the whole text on hover.
+        self.tf_note = Div(text="", name="tf_note", sizing_mode="stretch_width", height=TF_NOTE_PX,
+                           styles={"overflow": "hidden", "white-space": "nowrap", "text-overflow": "ellipsis"})
+        self.header = column([self.title, row(self.state, self.strip, sizing_mode="stretch_width"), self.tf_note],
                              sizing_mode="stretch_width", name="header")
         if not self.columns:                     # no daemon, or no tap yet: the strip alone
             self.lines, self.figures, self.forms = {}, [], []
@@ -200,7 +210,6 @@ class Page:
         self.update_slow()
 
     def _tf_block(self) -> list:
-        self.tf_note = Div(text="", name="tf_note", width=SIDE_PX)
         self.tf_cds = ColumnDataSource({"f": [], "db": [], "coherence": []}, name="tf")
         self.tf_pred = ColumnDataSource({"f": [], "db": []}, name="tf_predicted")
         # Ranges of their own until the first estimate: a DataRange1d without data has BokehJS
@@ -220,7 +229,7 @@ class Page:
         coh.xaxis.axis_label = "frequency, Hz"
         self.tf_figures = (mag, coh)
         self.tf_mag = mag
-        return [self.tf_note, mag, coh]
+        return [mag, coh]
 
     def _events_block(self) -> list:
         self.ev_cds = ColumnDataSource({k: [] for k in ("time", "t_s", "event", "level", "detail")}, name="events")
@@ -404,7 +413,7 @@ class Page:
         if version == self.tf_version:
             return
         self.tf_version = version
-        self.tf_note.text = f"<span style='font-size:12px'>{html.escape(text)}</span>"
+        self.tf_note.text = f"<span style='font-size:12px' title='{html.escape(text)}'>{html.escape(text)}</span>"
         if curve is None:
             return
         self.tf_cds.data = {"f": curve["frequency_hz"], "db": curve["magnitude_db"], "coherence": curve["coherence"]}
