@@ -200,3 +200,18 @@ def test_bad_runs_get_one_line_and_exit_2(random_run, tmp_path, what):
     assert proc.returncode == 2 and "--resolution" in proc.stderr
     proc = rtctl("transmissibility", str(random_run), "--resolution", "0.001")   # one segment: refused
     assert proc.returncode == 2 and "for two averages" in proc.stderr and len(proc.stderr.splitlines()) == 1
+
+
+def test_the_peak_is_taken_where_the_h1_estimate_holds():
+    """A high |T| where the coherence is low (outside the shaker's band: noise over noise) is
+    not the strut's peak; with no frequency coherent enough, every one counts."""
+    from rtctl.analysis.transmissibility import PEAK_MIN_COHERENCE, measured_peak
+
+    f = np.array([1.0, 1.5, 2.0, 24.0])
+    T = 10 ** (np.array([1.0, 2.8, -3.0, 6.7]) / 20)
+    e = {"method": "H1", "frequency_hz": f, "T": T, "coherence": np.array([0.99, 0.99, 0.98, 0.35])}
+    assert measured_peak(e) == pytest.approx({"frequency_hz": 1.5, "magnitude_db": 2.8})
+    e["coherence"] = np.full(4, PEAK_MIN_COHERENCE / 2)
+    assert measured_peak(e) == pytest.approx({"frequency_hz": 24.0, "magnitude_db": 6.7})
+    tones = {"method": "demodulation", "frequency_hz": f, "T": T, "coherence": np.zeros(4)}
+    assert measured_peak(tones)["frequency_hz"] == 24.0

@@ -371,6 +371,26 @@ def _band_rms(sig: np.ndarray, fs: float, band: Sequence[float], y_name: str | N
     return float(np.sqrt(np.sum(P[sel]) * (f[1] - f[0]))) if sel.sum() > 1 else float("nan")
 
 
+#: An H1 estimate's peak is taken where the estimate holds: where its coherence is at least this.
+PEAK_MIN_COHERENCE = 0.8
+
+
+def measured_peak(e: dict) -> dict:
+    """The largest measured |T| of an estimate, and where: {"frequency_hz", "magnitude_db"}.
+
+    For H1, over the frequencies whose coherence is at least :data:`PEAK_MIN_COHERENCE`
+    (every one when none is): outside the excitation's band, the base's own noise over the
+    payload's gives an |T| of no meaning (an external shaker played 0.5-20 Hz, the default
+    band went to 25 Hz, and the peak was +6.7 dB at 24 Hz with coherence 0.35, where the
+    strut's own, +2.8 dB at 1.4 Hz, had 0.99). Tones (demodulation): every tone."""
+    f, T = np.asarray(e["frequency_hz"]), np.asarray(e["T"])
+    if e.get("method") == "H1" and e.get("coherence") is not None:
+        ok = np.asarray(e["coherence"]) >= PEAK_MIN_COHERENCE
+        if ok.any():
+            f, T = f[ok], T[ok]
+    return peak(f, T)
+
+
 def _number(x):
     """A float for JSON: None where it is not finite (strict JSON has no NaN)."""
     return float(x) if x is not None and np.isfinite(x) else None
@@ -395,7 +415,7 @@ def block_of(e: dict, predicted_peak: dict | None, band_rms: tuple[float, float]
         payload_rms = float(np.sqrt(np.mean(np.abs(e["tone_base"] * e["T"]) ** 2 / 2.0)))
     else:
         base_rms, payload_rms = band_rms
-    pk = peak(e["frequency_hz"], e["T"])
+    pk = measured_peak(e)
     return {"kind": e["kind"], "method": e["method"], "window_s": e["window_s"],
             "peak": {k: _number(v) for k, v in pk.items()},
             "predicted_peak": None if predicted_peak is None else {k: _number(v) for k, v in predicted_peak.items()},
@@ -414,7 +434,7 @@ def transmissibility_json(estimates: Sequence[dict]) -> dict:
                      "phase_deg": [float(x) for x in np.degrees(np.angle(T))],
                      "coherence": [float(x) for x in e["coherence"]],
                      "predicted_db": None if pred is None else [float(x) for x in 20 * np.log10(np.abs(pred))],
-                     "peak": peak(e["frequency_hz"], T),
+                     "peak": measured_peak(e),
                      "predicted_peak": _predicted_peak(Path(e["run"]), e["band_hz"], e.get("params")),
                      **({"label": e["label"], "segment": e["segment"]} if "segment" in e else {}),
                      **({"unpredicted": e["params"][UNPREDICTED]} if UNPREDICTED in (e.get("params") or {}) else {})})

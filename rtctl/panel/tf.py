@@ -23,7 +23,8 @@ import numpy as np
 
 from rtctl.analysis.cascade import peak
 from rtctl.analysis.live import TF_KEEP_ROWS, TransmissibilityFeed
-from rtctl.analysis.transmissibility import (NotEstimated, _excitation, _predicted, geophone_of, payload_signal)
+from rtctl.analysis.transmissibility import (NotEstimated, _excitation, _predicted, geophone_of, measured_peak,
+                                             payload_signal)
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled, read_run_data
 
@@ -60,7 +61,7 @@ def curve_of(e: dict, run: Path | None, cascade: dict | None = None) -> Curve:
     lo, hi = e["band_hz"]
     fp = np.geomspace(max(lo, 1e-3), hi, 400)
     Tp = _predicted(Path(run) if run else Path("."), fp, cascade) if cascade is not None else None
-    pk = peak(f, T)
+    pk = measured_peak(e)
     text = (f"{e['method']} of {e['payload_signal']} over base_accel_m_s2, {e['window_s'][0]:.1f} .. "
             f"{e['window_s'][1]:.1f} s" + (f", {e['nperseg'] / e['fs_hz']:.3g} s segments" if "nperseg" in e else "")
             + f": peak {pk['magnitude_db']:+.1f} dB at {pk['frequency_hz']:.2f} Hz")
