@@ -147,8 +147,16 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
     late = [x for x in card_says["late_reads"] if x[0] <= last]
     assert t["late_samples"] == len(late) + len(card_says["late_writes"])
     assert card_says["late_writes"] == [700] and card_says["faults_left"] == {}
-    assert len(late) >= 1 + 1 + 2                            # the drop, the delay, both stops (at least)
-    assert t["missed_ticks"] >= 4 + 2 + 2 * 3                 # drop 3 (+ the late read's), 25 ms, 2 x 35 ms
+    # A late read reports the clocks it missed and hands over no scan of its own, so each costs
+    # its missed clocks + 1. The drop holds scan 300's read for 3 clocks: (303, 3). Scan 500
+    # comes 25 ms late, so the next read finds 502: a late read of 1. A 35 ms stop right after
+    # scan k misses 1 or 2 clocks: the read pending then is answered with k + 1 while the
+    # process is stopped, and the next read comes at k + 3.5 or later, so it finds k + 3 or k + 4.
+    assert t["missed_ticks"] == sum(m + 1 for _, m in late), late
+    delayed = [x for x in late if 501 <= x[0] <= 510]             # 502, or later if the host stalls too
+    assert [303, 3] in late and delayed and delayed[0][1] >= 1, late
+    stops = [x for x in late if x != [303, 3] and x != delayed[0]]
+    assert len(stops) >= 2 and all(m >= 1 for _, m in stops), late       # both stops (host stalls may add)
     assert t["mpc_steps"] + t["mpc_periods_skipped"] == t["mpc_steps_due"]
 
 
