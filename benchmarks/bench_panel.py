@@ -96,7 +96,7 @@ PROBE = """() => {
   let last = newest();
   setInterval(() => {
     const t = newest();
-    if (t !== null && Number.isFinite(t) && t !== last) { last = t; window.__lat.push([Date.now() / 1000, t]); }
+    if (Number.isFinite(t) && t !== last) { last = t; window.__lat.push([Date.now() / 1000, t]); }
   }, 10);
 }"""
 

@@ -32,7 +32,7 @@ class Source:
     def __init__(self, columns=COLUMNS):
         self.columns = list(columns)
         self.state, self.t_s, self.fault, self.note = "running", 0.0, None, None
-        self.bins, self.wakes = [], []
+        self.bins, self.wakes, self.forgotten = [], [], 0
 
     def layout_key(self):
         return (1, tuple(self.columns))
@@ -56,7 +56,10 @@ class Source:
 
     def on_frame(self, wake):
         self.wakes.append(wake)
-        return lambda: None
+        return self._forget
+
+    def _forget(self):
+        self.forgotten += 1
 
     def events_since(self, cursor):
         return [], 0, cursor is None
@@ -157,6 +160,28 @@ def test_the_traces_go_out_with_a_frame_of_the_tap_and_the_poll_sends_only_when_
     clock.t += FRAME_GONE_S
     page._poll_traces()
     assert _sent(page) == 3 and list(page.traces.data["t"])[-1] == 0.4
+
+
+def test_a_frame_of_the_tap_wakes_the_page_on_its_documents_next_tick_and_a_closed_page_forgets(clock):
+    """The source's traces thread calls the wake-up: it may only queue the page's work on the
+    Document's loop (Bokeh's models are not thread-safe), and the page's next tick sends."""
+    from bokeh.server.callbacks import NextTickCallback
+
+    src = Source()
+    page, doc = _page(src)
+    page.channels.value = ["upper.pressure_pa"]
+    assert len(src.wakes) == 1                     # one wake-up per page
+    src.frame(0.1)
+    src.wakes[0]()                                 # as the traces thread does
+    assert _sent(page) == 0                        # nothing sent from that thread
+    queued = [cb for cb in doc.session_callbacks if isinstance(cb, NextTickCallback)]
+    assert len(queued) == 1
+    queued[0].callback()                           # the Document's loop runs it
+    assert _sent(page) == 1 and list(page.traces.data["t"]) == [0.1, 0.1]
+    assert src.forgotten == 0
+    for cb in doc.session_destroyed_callbacks:     # the session ends (the tab closed)
+        cb(None)
+    assert src.forgotten == 1                      # a page gone: its wake-up is dropped
 
 
 def test_a_paused_page_gets_no_traces_and_resumes_with_the_whole_window(clock):

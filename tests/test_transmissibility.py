@@ -167,7 +167,7 @@ def test_the_command_prints_a_table_the_json_and_writes_the_plot(random_run, tmp
     proc = rtctl("transmissibility", str(random_run), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "f Hz" in proc.stdout and "|T| dB" in proc.stdout and "coherence" in proc.stdout
-    assert "peak: " in proc.stdout and "predicted: - (the run has no cascade.json)" in proc.stdout
+    assert "peak (coherence >= 0.8): " in proc.stdout and "predicted: - (the run has no cascade.json)" in proc.stdout
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     proc = rtctl("transmissibility", str(random_run), str(random_run), "--json", "--out", str(out))
     assert proc.returncode == 0, proc.stderr

@@ -461,7 +461,9 @@ def format_table(e: dict, doc: dict) -> str:
         lines.append(f"{f[i]:8.3f} {20 * np.log10(abs(T[i])):8.2f} {np.degrees(np.angle(T[i])):10.1f} "
                      f"{coh[i]:10.3f} {p}")
     pk, pp = doc["peak"], doc["predicted_peak"]
-    lines.append(f"peak: {pk['magnitude_db']:+.2f} dB at {pk['frequency_hz']:.3f} Hz; predicted: "
+    gated = e["method"] == "H1" and bool(np.any(np.asarray(coh) >= PEAK_MIN_COHERENCE))
+    where = f"peak (coherence >= {PEAK_MIN_COHERENCE:g})" if gated else "peak"
+    lines.append(f"{where}: {pk['magnitude_db']:+.2f} dB at {pk['frequency_hz']:.3f} Hz; predicted: "
                  + (f"{pp['magnitude_db']:+.2f} dB at {pp['frequency_hz']:.3f} Hz" if pp else
                     f"- ({doc.get('unpredicted') or 'the run has no cascade.json'})"))
     return "\n".join(lines)
