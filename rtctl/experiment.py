@@ -235,7 +235,16 @@ class StillEx(Strict):
     kind: Literal["still"]
 
 
-ExcitationCfg = Annotated[Union[SineEx, SteppedSineEx, SweptSineEx, RandomEx, CsvEx, StillEx],
+class ExternalEx(_Ex):
+    """On a rig (backend ni): the base is shaken from outside rtctl (the rig's shaker, a
+    building's floor). rtctl plays nothing; the transmissibility is estimated over ``band_hz``,
+    from ``start_s`` (+ the settling) for ``duration_s`` (default: to the run's end)."""
+    kind: Literal["external"]
+    band_hz: Pair
+    duration_s: Positive | None = None
+
+
+ExcitationCfg = Annotated[Union[SineEx, SteppedSineEx, SweptSineEx, RandomEx, CsvEx, StillEx, ExternalEx],
                           Field(discriminator="kind")]
 
 
@@ -525,9 +534,15 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         else:
             profiles[name] = _profile(path, lambda loc, msg: fail(("setpoints", key) + loc[2:], msg), name, items,
                                       merged, hold_after_end=spec.end == "hold")
-    sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k)]
+    external = isinstance(spec.excitation, ExternalEx)
+    if external and rig.backend == "sim":
+        fail(("excitation", "kind"), "'external' is a rig's shaker, outside rtctl (backend ni); on the sim give the "
+                                     "base's motion: sine, stepped_sine, swept_sine, random, csv or still")
+    sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k) and not (k == "excitation" and external)]
     if rig.backend != "sim" and sim_only:
-        fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}")
+        fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}"
+                             + ("; a shaker outside rtctl is excitation: {kind: external, band_hz: [low, high]}"
+                                if sim_only[0] == "excitation" else ""))
     motion: Motion = Held()
     m = spec.motion
     if isinstance(m, HeldMotion):
@@ -612,8 +627,12 @@ def _excitation(spec: Experiment, rig: RigConfig, path: Path, fail) -> BaseMotio
         fail(("excitation",) if e is not None else ("isolation",),
              f"a payload on the strut needs the rig's strut block (payload_kg, damping, stroke limit); "
              f"rig config {rig.path} has none")
-    if e is None or isinstance(e, StillEx):
-        return None
+    if e is None or isinstance(e, (StillEx, ExternalEx)):
+        nyquist = rig.loop.rate_hz / 2.0
+        if isinstance(e, ExternalEx) and not 0 < e.band_hz[0] < e.band_hz[1] < nyquist:
+            fail(("excitation", "band_hz"), f"must be [low, high] in Hz with 0 < low < high < {nyquist:g} "
+                                            f"(half the loop's rate); got {list(e.band_hz)}")
+        return None                          # nothing played by rtctl
     step = (rig.sim.step_s if rig.sim else 5e-4)
     try:
         if isinstance(e, SineEx):

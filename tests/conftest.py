@@ -9,6 +9,14 @@ import sys
 import time
 from pathlib import Path
 
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (a CI that turns red by the draw tells
+# nothing of the change it ran on); RTCTL_HYPOTHESIS=explore draws new ones, for hunting.
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("RTCTL_HYPOTHESIS", "repeatable"))
+
 CHECKOUT = Path(__file__).resolve().parents[1]
 # The processes the tests start (python -m rtctl, the rtctl script) import this checkout's
 # code too, ahead of any installed copy: an edit is tested without a reinstall.
@@ -64,6 +72,50 @@ def signal_after(proc: subprocess.Popen, out: Path, seconds: float, sig=signal.S
         time.sleep(seconds)
         if still_running:
             assert proc.poll() is None, "the run ended before it was signalled"
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=60)
+        return stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def socket_of(out: Path) -> str | None:
+    """The status socket of the run recording into ``out`` (its events.jsonl says), or None yet."""
+    try:
+        text = (out / "events.jsonl").read_text()
+    except FileNotFoundError:
+        return None
+    return next((json.loads(line)["path"] for line in text.splitlines() if '"status_socket"' in line), None)
+
+
+def status_when(proc: subprocess.Popen, out: Path, t_s: float, *, key: str = "t_s", timeout: float = 120.0) -> dict:
+    """The run's status once its own clock (or ``key``, e.g. "tick") has reached ``t_s``: a
+    test times what it does to the run by the run, not by a wall clock that a loaded machine's
+    start-up (seconds at times) shifts against it."""
+    from rtctl.runtime.status import StatusError, query
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the run ended first (exit {proc.returncode})"
+        sock = socket_of(out)
+        if sock is not None:
+            try:
+                st = query(sock, timeout=10)
+                if (st.get(key) or 0) >= t_s:
+                    return st
+            except StatusError:
+                pass
+        time.sleep(0.02)
+    raise AssertionError(f"the run's {key} did not reach {t_s} in {timeout:g} s")
+
+
+def signal_at(proc: subprocess.Popen, out: Path, t_s: float, sig=signal.SIGTERM) -> str:
+    """Once the run's own clock is past ``t_s`` (its status), send ``sig`` and wait for the
+    exit; returns stderr. Always leaves no process behind."""
+    try:
+        status_when(proc, out, t_s)
         proc.send_signal(sig)
         _, stderr = proc.communicate(timeout=60)
         return stderr

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import status_when, wait_for
 from hal.physics import KGF_CM2
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,11 +113,8 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
                                  str(exp), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         try:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and not (out / "data.tdms").exists():
-                time.sleep(0.05)
-            for at in (4.0, 2.0):                  # two stalls of the whole process, 35 ms each
-                time.sleep(at)
+            for at in (390, 590):                  # two stalls of the whole process, 35 ms each, at the
+                status_when(proc, out, at, key="tick")     # card's scans ~400 and ~600: clear of its faults
                 proc.send_signal(signal.SIGSTOP)
                 time.sleep(0.035)
                 proc.send_signal(signal.SIGCONT)
@@ -198,20 +196,20 @@ def test_kill_9_then_rtctl_vent_leaves_the_card_at_the_safe_commands(tmp_path, s
     proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment", str(exp),
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (out / "data.tdms").exists():
-            time.sleep(0.05)
-        time.sleep(2.0)       # filling: the valves are well open when the process dies
+        st = status_when(proc, out, 2.0)  # filling: the valves are well open when the process dies
+        rows_then = st["tick"] - st["missed_ticks"]
         proc.kill()
         proc.wait(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
-    # The data written so far still opens (at most the last 0.1 s lost).
+    # The data written so far still opens, every row up to a status query just before the kill
+    # (the recorder's writer, a process of its own, writes the blocks it was given).
     from rtctl.runtime.record import read_run_data
+    wait_for(lambda: len(read_run_data(out / "data.tdms")["t_s"]) >= rows_then, timeout=10)
     rows = len(read_run_data(out / "data.tdms")["t_s"])
-    assert rows >= 100      # 2 s at 100 Hz, less the 0.1 s block being filled
+    assert rows >= rows_then >= 150, (rows, st)
     # The card held the last commands after the process died: the pressure is still up.
     time.sleep(1.0)
     first = rtctl("vent", "--config", str(cfg), timeout=60)
@@ -269,7 +267,8 @@ def test_the_cascade_isolates_on_the_card_through_nidaqmx(tmp_path):
         cfg = rig_on_card(tmp_path, port, "on_demand")
         exp = tmp_path / "active.yaml"
         exp.write_text(f"kind: experiment\nrig: {cfg}\nname: card-active\nduration_s: 30\n"
-                       "isolation: {skyhook_damping_ratio: 0.3}\n")
+                       "isolation: {skyhook_damping_ratio: 0.3}\n"
+                       "excitation: {kind: external, band_hz: [0.5, 20]}\n")     # the card's shaker: rtctl plays none
         out = tmp_path / "run"
         proc = rtctl("run", "--config", str(cfg), "--experiment", str(exp), "--out", str(out), timeout=180)
     finally:
@@ -279,7 +278,8 @@ def test_the_cascade_isolates_on_the_card_through_nidaqmx(tmp_path):
     assert s["backend"] == "ni" and s["end_reason"] == "completed" and s["faults"] == []
     assert s["timing"]["rate_hz"] == RATE
     iso = s["isolation"]
-    assert iso["outer_loop"]["state"] == "active" and iso["kind"] == "unknown" and iso["method"] == "H1"
+    assert iso["outer_loop"]["state"] == "active" and iso["kind"] == "external" and iso["method"] == "H1"
+    assert iso["band_hz"] == [0.5, 20.0]                     # the shaker's band, as the experiment says
     # skyhook at zeta 0.3: a few dB at most where the passive strut has +15 dB (tests/test_cascade.py)
     assert iso["peak"]["magnitude_db"] < 6.0, iso["peak"]
     assert abs(iso["peak"]["magnitude_db"] - iso["predicted_peak"]["magnitude_db"]) <= 3.0, iso

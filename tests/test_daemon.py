@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from conftest import read_or_empty, signal_after, start_run, wait_for
-from rtctl.runtime.record import read_run_data
+from conftest import read_or_empty, signal_after, signal_at, start_run, wait_for
+from rtctl.runtime.record import controlled, read_run_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -45,14 +45,18 @@ def notify_socket(tmp_path):
     sock.close()
 
 
-def drain(sock, until_s: float) -> list[tuple[float, str]]:
+def drain(sock, proc: subprocess.Popen, timeout_s: float = 60.0) -> list[tuple[float, str]]:
+    """The notifications (time received, text) until the process has exited and the socket
+    holds no more: not a fixed time, which a slow start-up would cut short."""
     got = []
-    deadline = time.monotonic() + until_s
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        exited = proc.poll() is not None
         try:
             got.append((time.monotonic(), sock.recv(4096).decode()))
-        except socket.timeout:
-            pass
+        except socket.timeout:         # 0.2 s without one
+            if exited:
+                break
     return got
 
 
@@ -63,7 +67,7 @@ def test_notify_ready_watchdog_while_healthy_none_after_a_stall_then_stopping(tm
     exp = experiment(tmp_path, "faults:\n  - {kind: read_block, at_s: 2.5, block_s: 3.0}\n")
     proc, out = start(tmp_path, exp, {"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "400000"})
     try:
-        msgs = drain(sock, 6.0)
+        msgs = drain(sock, proc)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
@@ -169,13 +173,14 @@ def test_end_hold_keeps_holding_after_the_profile_until_stopped_then_vents(tmp_p
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: holdend\nduration_s: 1\nend: hold\n"
                    "setpoints:\n  all:\n    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 1}\n")
     proc, out = start(tmp_path, exp)
-    signal_after(proc, out, 3.0, still_running=True)   # well past the experiment's 1 s: holding
+    signal_at(proc, out, 3.0)                   # well past the experiment's 1 s: holding
     assert proc.returncode == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["end_reason"] == "completed" and s["final_state"] == "vented"
     d = read_run_data(out / "data.tdms")
-    held = (d["t_s"] > 1.5) & (d["state"] == 1)
-    assert held.sum() > 1000                  # controlled, running, after the profile's end
+    after = (d["t_s"] > 1.5) & controlled(d["state"])
+    held = after & (d["state"] == 1)
+    assert held.sum() == after.sum() > 1000   # running, every controlled row after the profile's end
     assert abs(d["upper.pressure_pa"][held] - d["upper.setpoint_pa"][held]).mean() < 2000
 
 

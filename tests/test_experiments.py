@@ -121,7 +121,15 @@ BAD_CASCADE = {
     "no duration on a rig": ("rig: RIG\nisolation: {skyhook_damping_ratio: 0.3}\n", "duration_s",
                              "the outer loop runs until its duration"),
     "an excitation on a rig": ("rig: RIG\nduration_s: 5\nisolation: off\n" + SHAKE, "excitation",
-                               "only for the sim backend"),
+                               "a shaker outside rtctl is excitation: {kind: external"),
+    "an external shaker on the sim": ("isolation: off\nduration_s: 5\nexcitation: {kind: external, band_hz: [0.5, 20]}\n",
+                                      "excitation.kind", "on the sim give the base's motion"),
+    "an external band above the loop's Nyquist": ("rig: RIG\nduration_s: 5\nisolation: off\n"
+                                                  "excitation: {kind: external, band_hz: [0.5, 600]}\n",
+                                                  "excitation.band_hz", "0 < low < high < 500"),
+    "an external band upside down": ("rig: RIG\nduration_s: 5\nisolation: off\n"
+                                     "excitation: {kind: external, band_hz: [20, 0.5]}\n",
+                                     "excitation.band_hz", "got [20.0, 0.5]"),
 }
 
 
@@ -146,6 +154,23 @@ def test_isolation_off_reads_as_yaml_off_and_as_a_string(tmp_path):
         path.write_text(f"kind: experiment\nrig: {SIM}\nname: p\nisolation: {off}\n" + SHAKE)
         e = load_experiment(path)
         assert e.isolation is not None and not e.isolation.active and e.free and e.duration_s == pytest.approx(10.0)
+
+
+def test_an_external_shaker_on_a_rig_plays_nothing_and_sets_the_estimates_band_and_window(tmp_path):
+    """On the rig, ``excitation: {kind: external}`` says a shaker outside rtctl moves the base:
+    nothing is played, and the transmissibility is estimated over its band and from its start
+    (the strut's settling after it), not over the default band from the run's start."""
+    from rtctl.analysis.transmissibility import SETTLE_S, _band, window_rule
+    from rtctl.experiment import load_experiment
+
+    path = tmp_path / "exp.yaml"
+    path.write_text(f"kind: experiment\nrig: {RIG}\nname: shaker\nduration_s: 60\nisolation: off\n"
+                    "excitation: {kind: external, band_hz: [0.5, 20], start_s: 2, duration_s: 40}\n")
+    e = load_experiment(path)
+    assert e.base is None and e.free and e.isolation is not None and not e.isolation.active
+    ex = e.spec.model_dump()["excitation"]
+    assert _band(ex, 1000.0) == (0.5, 20.0) and _band(None, 1000.0) == (0.3, 50.0)
+    assert window_rule(ex, 0.0) == (2.0 + SETTLE_S, 42.0, 0.0)
 
 
 def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path):

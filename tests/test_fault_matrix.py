@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import small_tmpfs, wait_for
+from conftest import small_tmpfs, socket_of, wait_for
 from hal.faults import FAULT_KINDS
 from rtctl.runtime.record import STATE_CODES, ending, read_run_data
 
@@ -91,14 +91,6 @@ def stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
-
-
-def socket_of(out: Path) -> str | None:
-    try:
-        text = (out / "events.jsonl").read_text()
-    except FileNotFoundError:
-        return None
-    return next((json.loads(l)["path"] for l in text.splitlines() if '"status_socket"' in l), None)
 
 
 def status_tick(sock: str) -> dict:
@@ -233,11 +225,22 @@ def run_stall(tmp: Path, env: dict) -> None:
     out = tmp / "stall"
     exp = experiment(tmp, "{kind: read_block, at_s: 2.5, block_s: 3.0}", duration="hold", name="stall.yaml")
     proc = rtctl("run", "--sim", "--experiment", str(exp), "--out", str(out), env=env, timeout=60)
-    # min_detect -1: in real time the sim's faults go by its wall clock, so a tick that wakes a
-    # millisecond late reads at 2.5 s already and blocks one tick early (seen in CI: "loop
-    # stalled at tick 2499"; the same one tick of slack as the rows' check below)
-    row = measure(out, start_tick=2500, kind_re="stall", max_detect=2, exit_code=proc.returncode, want_exit=3,
-                  rows_check="stall", min_detect=-1)
+    # In real time the sim's faults go by its own clock (from the backend's start), the ticks'
+    # numbers by the loop's deadlines (from tick 0's end) and a host's stalls skip ticks: the
+    # read that blocks is the first at 2.5 s or later on the sim's clock, which need not be
+    # tick 2500 (CI saw 2499). It is the tick after the last row read before 2.5 s; that row
+    # must be near 2.5 s (the block came when the experiment said), and the supervisor must
+    # name the tick that blocked.
+    d = read_run_data(out / "data.tdms")
+    before = np.flatnonzero(d["t_s"] < 2.5)
+    last = int(d["tick"][before[-1]]) if len(before) else -10
+    skipped = json.loads((out / "summary.json").read_text())["timing"]["missed_ticks"]   # a late wake's, if
+    row = measure(out, start_tick=last + 1, kind_re="stall", max_detect=skipped,            # it ran to the block
+                  exit_code=proc.returncode, want_exit=3, rows_check="stall")
+    if not len(before) or not 2.4 <= d["t_s"][before[-1]] < 2.5:
+        row["ok"] = False
+        row["why"].append(f"the last row before the block at {d['t_s'][before[-1]] if len(before) else None} s, "
+                          "want 2.4 .. 2.5 s")
     s = json.loads((out / "summary.json").read_text())
     row["vent"] = "at the trip"   # the supervisor vents through the backend, then ends the process
     row["note"] = f"read blocks 3 s > stall_timeout_s 0.2 s: {s['faults'][0]['cause']}"

@@ -68,8 +68,8 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     """`rtctl run --sim --fast --duration 14400` of an `end: hold` experiment on a rig that
     rotates every hour: every row is in data-0001.tdms .. data-0005.tdms (each read here by
     npTDMS on its own), `rtctl export` writes exactly those rows, the summary's metrics are
-    the read-back's, and the stop (summary.json stop_s) takes at most 5 s, and at most 3 s
-    more than the stop of a 1-minute run of the same experiment. The sim integrates at 1 ms instead of
+    the read-back's, and the stop (summary.json stop_s) takes at most 10 s, and at most 6 s
+    more than the stop of a 1-minute run of the same experiment (a read-back: ~70 s). The sim integrates at 1 ms instead of
     0.5 ms (sim.step_s) to keep the four simulated hours near 15 minutes here."""
     cfg = rig(tmp_path, "  rotate_every_h: 1\n", step_s="0.001")
     exp = tmp_path / "service.yaml"
@@ -102,9 +102,11 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     vent_rows = int(np.sum(state >= STATE_CODES["venting"])) - 1       # the stopping tick's row is a tick
     assert s["rows"] == s["timing"]["ticks"] + vent_rows
     # the stop does not grow with the run: a stop that read the 2 GB of the four hours back
-    # would take minutes. Seen in CI, 4 hours against 1 minute: 1.22 / 0.70 s, 2.23 / 0.59 s,
-    # 2.05 / 1.29 s (a second more, every time: not yet explained, under the 3 s allowed)
-    assert s["stop_s"] <= 5.0 and s["stop_s"] <= s1["stop_s"] + 3.0, (s["stop_s"], s1["stop_s"])
+    # would take about 70 s (README). Seen in CI, 4 hours against 1 minute: 1.22 / 0.70 s,
+    # 2.23 / 0.59 s, 2.05 / 1.29 s (a second more, every time: not yet explained). The bounds
+    # leave a loaded disk and page cache room (the stop writes the summary and draws the plot
+    # on a shared VM) and still tell a read-back apart by 7x.
+    assert s["stop_s"] <= 10.0 and s["stop_s"] <= s1["stop_s"] + 6.0, (s["stop_s"], s1["stop_s"])
     assert (long_ / "plot.png").is_file()
     # the summary's metrics, incremental, are the read-back's (sums in another order: 1e-9)
     rigc = load_rig(cfg)

@@ -297,7 +297,9 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         # only then), and the acknowledgements keep coming
         taken = int(until(page, "ack", "m.data.n[0] > 3 ? m.data.n[0] : null", 10))
         until(page, "ack", f"m.data.n[0] > {taken}", 10)
-        assert 0 <= js(page, "ping", "m.data.n[0]") - js(page, "ack", "m.data.n[0]") <= 1
+        sent, drawn = page.evaluate("() => { const d = Bokeh.documents[0]; return ['ping', 'ack'].map("
+                                    "n => d.get_model_by_name(n).data.n[0]) }")     # both at one moment
+        assert 0 <= sent - drawn <= 1, (sent, drawn)
         # the events as they come
         until(page, "events", "m.data.detail.some(d => d.includes('starting → running'))", 10)
         assert js(page, "events", "m.data.event.includes('tap_socket')")
@@ -684,7 +686,7 @@ def test_200_bad_clients_on_the_panel_leave_the_run_ticking_and_the_page_served(
     oversized, half-closed and foreign-origin requests on the panel's port while a page
     watches a real-time run: the run completes with no fault and every row, the panel
     still serves the page, and the page's traces still move."""
-    run = Run(tmp_path, STEPS.format(sim=SIM, d=12, s=11), "panel-steps")
+    run = Run(tmp_path, STEPS.format(sim=SIM, d=120, s=119), "panel-steps")   # stopped below, when done
     try:
         with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
             page = opened(browser, panel.url)
@@ -703,8 +705,9 @@ def test_200_bad_clients_on_the_panel_leave_the_run_ticking_and_the_page_served(
             until(page, "traces", f"{SPAN}[2] > {t1}", 10)        # still moving
             assert panel.proc.poll() is None
             assert not page.errors, page.errors
+            assert js(page, "state", "m.text") == "running"
             page.close()
-        summary = run.finished()                                  # completed, no fault, no row lost
+        summary = run.stopped()                                   # a clean stop, no fault, no row lost
     finally:
         run.stop()
     assert len(read_run_data(run.out)["tick"]) == summary["rows"]

@@ -232,14 +232,14 @@ def test_the_law_goes_from_the_gain_law_to_the_qp_and_back_at_mpc_steps_without_
     assert abs(tail["steady_state_error_pa"]) < 1e3              # still tracking after both swaps
 
 
-@pytest.mark.slow                  # an isolation run of 80 s on the fast sim
+@pytest.mark.slow                  # an isolation run on the fast sim, 25 s past a redesign
 def test_by_change_gives_no_predicted_curve_of_a_loop_that_was_redesigned(tmp_path):
     """cascade.json holds the inner loop's design as the run started: after rtctl set mpc.*
     the part's prediction would be of another loop. --by-change gives that part its measured
     curve and says why it has no predicted one; the part before keeps its prediction."""
     rig = quick_rig(tmp_path)
     text = ((ROOT / "config/experiments/isolation_active.yaml").read_text()
-            .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 80"))
+            .replace("rig: ../sim.yaml", f"rig: {rig}").replace("duration_s: 120", "duration_s: 600"))
     exp = tmp_path / "exp.yaml"
     exp.write_text(text)
     out = tmp_path / "run"
@@ -249,6 +249,10 @@ def test_by_change_gives_no_predicted_curve_of_a_loop_that_was_redesigned(tmp_pa
         when(sock, proc, 35.0)
         reply = request(sock, set_line({"mpc.alpha": 2.1}, client="test"), 30.0)
         assert "applied" in reply, reply
+        # The design's child takes a second or two of real time, tens of seconds of the fast
+        # sim's: the change lands when it lands, and the run stops 25 s after it.
+        when(sock, proc, reply["t_s"] + 25.0)
+        proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-2000:]
     by = rtctl("transmissibility", str(out), "--by-change", "--json")

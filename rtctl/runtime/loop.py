@@ -273,6 +273,7 @@ class Loop:
                 if skipped >= 1:                      # skipped, as cyclictest skips them: no burst
                     self.missed_ticks += skipped
                     k += skipped
+                    self.tick = k                     # the heartbeat names the tick now running
                     if not behind and not self._overrun(k, skipped):   # woken late: an overrun of its own
                         self.tick = k
                         break
