@@ -275,7 +275,6 @@ class Loop:
                     k += skipped
                     self.tick = k                     # the heartbeat names the tick now running
                     if not behind and not self._overrun(k, skipped):   # woken late: an overrun of its own
-                        self.tick = k
                         break
             ran = self.ticks_run
             ok = self._tick(k, latency)
