@@ -417,11 +417,11 @@ def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> l
     safety = safety_for(cfg)           # its limits and ranges; the strut's shared sensors go through it
     lim = safety.lim
     full = lambda xs: np.tile(np.array(xs, dtype=float), (P, 1))   # (points, chambers): no broadcasting per tick
-    y_lo = full(np.maximum([a for a, _ in safety._ranges], lim.min_pa))
-    y_hi = full(np.minimum([b for _, b in safety._ranges], lim.max_pa))
-    slack = full(safety._slack)
-    vlo, vhi = full([a for a, _ in safety._valve_ranges]), full([b for _, b in safety._valve_ranges])
-    clo, chi = full([a for a, _ in safety._command_limits]), full([b for _, b in safety._command_limits])
+    y_lo = full(np.maximum([a for a, _ in safety.ranges_pa], lim.min_pa))
+    y_hi = full(np.minimum([b for _, b in safety.ranges_pa], lim.max_pa))
+    slack = full(safety.slack_pa)
+    vlo, vhi = full([a for a, _ in safety.valve_ranges_v]), full([b for _, b in safety.valve_ranges_v])
+    clo, chi = full([a for a, _ in safety.command_limits_v]), full([b for _, b in safety.command_limits_v])
     u_lo_lim, u_hi_lim = full([lo for lo, _ in ctls[0].limits]), full([hi for _, hi in ctls[0].limits])
     vel_gain = np.array([c.vel_gain for c in ctls])
     profiles = ctls[0].profiles
@@ -463,7 +463,7 @@ def run_lockstep(items: list[tuple[dict, object, dict]], duration_s: float) -> l
             u_min_seen = np.where(moved, applied, np.minimum(u_min_seen, applied))
             u_max_seen = np.where(moved, applied, np.maximum(u_max_seen, applied))
             bad |= ~moved & (t - changed_t >= lim.stuck_time_s) & (u_max_seen - u_min_seen >= lim.stuck_valve_move_v)
-            if safety._stroke_range is not None and not safety._check_stroke(k, t, shared.stroke_m):
+            if safety.stroke_range_m is not None and not safety.check_stroke(k, t, shared.stroke_m):
                 trip[:] = True                           # the stroke is every point's: each runs on its own
             t_prev = t
             if k * period >= duration_s:                 # the experiment's end: this tick is not computed

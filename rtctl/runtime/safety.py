@@ -87,14 +87,17 @@ class Safety:
         self._t_prev = math.nan
         self._overruns_in_row = 0
         self._overrun_ticks: list[int] = []
-        self._ranges = [(p.scaling.to_pa(p.scaling.min_v), p.scaling.to_pa(p.scaling.max_v))
+        # The checks' bounds, read-only after this (rtctl.sweep's lockstep engine applies them
+        # to many points at once): each pressure sensor's range (Pa abs) and its rate check's
+        # slack, each valve's range and command limits (V), the LVDT's range (m) or None.
+        self.ranges_pa = [(p.scaling.to_pa(p.scaling.min_v), p.scaling.to_pa(p.scaling.max_v))
                         for p in io.pressures]
-        self._valve_ranges = [(v.min_v, v.max_v) for v in io.valves]
+        self.valve_ranges_v = [(v.min_v, v.max_v) for v in io.valves]
         self._period = 1.0 / io.rate_hz
-        self._slack = [4.0 * (hi - lo) / 4096.0 for lo, hi in self._ranges]   # 4 LSB of a 12-bit card
-        self._command_limits = list(command_limits) if command_limits else list(self._valve_ranges)
+        self.slack_pa = [4.0 * (hi - lo) / 4096.0 for lo, hi in self.ranges_pa]   # 4 LSB of a 12-bit card
+        self.command_limits_v = list(command_limits) if command_limits else list(self.valve_ranges_v)
         st = io.stroke
-        self._stroke_range = tuple(sorted((st.to_si(st.min_v), st.to_si(st.max_v)))) if st is not None else None
+        self.stroke_range_m = tuple(sorted((st.to_si(st.min_v), st.to_si(st.max_v)))) if st is not None else None
         ps = getattr(io, limits.payload_sensor) if limits.payload_sensor else None
         self._payload = None        # the outer loop's sensor: its Sample attribute, role, range (SI)
         if ps is not None:
@@ -154,7 +157,7 @@ class Safety:
             if p != p or p in (math.inf, -math.inf):
                 self.trip(t, tick, "sensor_invalid", f"{name}: pressure reading is {p}")
                 return False
-            lo, hi = self._ranges[i]
+            lo, hi = self.ranges_pa[i]
             if p <= lo or p >= hi:
                 self.trip(t, tick, "sensor_range", f"{name}: reading {p:.0f} Pa abs is at the sensor's range "
                                                     f"limit ({lo:.0f} .. {hi:.0f} Pa abs)")
@@ -170,7 +173,7 @@ class Safety:
             # judge the change over at least one period, and allow for the sensor's noise and
             # a few steps of its 12-bit quantisation.
             if (dt > 0 and c.last_pa == c.last_pa
-                    and abs(p - c.last_pa) > lim.max_rate_pa_per_s * max(dt, self._period) + self._slack[i]):
+                    and abs(p - c.last_pa) > lim.max_rate_pa_per_s * max(dt, self._period) + self.slack_pa[i]):
                 self.trip(t, tick, "sensor_rate", f"{name}: changed {p - c.last_pa:+.0f} Pa in {dt * 1e3:.1f} ms "
                                                    f"(physical max {lim.max_rate_pa_per_s:.3g} Pa/s)")
                 return False
@@ -185,7 +188,7 @@ class Safety:
                               f"{name}: reading unchanged at {p:.0f} Pa abs for {t - c.changed_t:.2f} s while "
                               f"the valve moved {c.u_hi - c.u_lo:.2f} V")
                     return False
-        if self._stroke_range is not None and not self._check_stroke(tick, t, s.stroke_m):
+        if self.stroke_range_m is not None and not self.check_stroke(tick, t, s.stroke_m):
             return False
         if self._payload is not None and self.degraded is None:
             x = getattr(s, self._payload)
@@ -201,12 +204,12 @@ class Safety:
                 self._go(t, "running", f"{self._good} good ticks")
         return True
 
-    def _check_stroke(self, tick: int, t: float, x: float) -> bool:
+    def check_stroke(self, tick: int, t: float, x: float) -> bool:
         """The LVDT: a number, inside its range, and the stroke inside ``max_stroke_m``.
 
         The stroke limit arms once the stroke has been inside it: a rig starts with its
         payload on an end stop (chambers vented) and the run must lift it first."""
-        lo, hi = self._stroke_range
+        lo, hi = self.stroke_range_m
         if x != x or x in (math.inf, -math.inf):
             self.trip(t, tick, "sensor_invalid", f"stroke: reading is {x}")
             return False
@@ -250,7 +253,7 @@ class Safety:
     def check_commands(self, tick: int, t: float, commands_v: Sequence[float]) -> bool:
         """Every command finite and inside its valve's range; False (and tripped) otherwise."""
         for i, u in enumerate(commands_v):
-            lo, hi = self._valve_ranges[i]
+            lo, hi = self.valve_ranges_v[i]
             if not lo <= u <= hi:  # also catches NaN
                 self.trip(t, tick, "command_range", f"{self.names[i]}: command {u} V outside [{lo:g}, {hi:g}] V")
                 return False
@@ -266,7 +269,7 @@ class Safety:
         """
         lim = self.lim
         for i, c in enumerate(self._ch):
-            lo, hi = self._command_limits[i]
+            lo, hi = self.command_limits_v[i]
             u, err = commands_v[i], setpoints_pa[i] - pressures_pa[i]
             saturated = (u >= hi and err > 0) or (u <= lo and err < 0)
             if saturated and abs(err) > lim.tracking_error_pa:
