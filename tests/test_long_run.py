@@ -103,9 +103,13 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     assert s["rows"] == s["timing"]["ticks"] + vent_rows
     # the stop does not grow with the run: a stop that read the 2 GB of the four hours back
     # would take about 70 s (README). Seen in CI, 4 hours against 1 minute: 1.22 / 0.70 s,
-    # 2.23 / 0.59 s, 2.05 / 1.29 s (a second more, every time: not yet explained). The bounds
-    # leave a loaded disk and page cache room (the stop writes the summary and draws the plot
-    # on a shared VM) and still tell a read-back apart by 7x.
+    # 2.23 / 0.59 s, 2.05 / 1.29 s. The second more is the writer's close of data.tdms
+    # (measured 2026-12-22: 0.002 s after a minute, 0.14 s after 20 minutes, the rest of the
+    # stop alike): the writer opens the file the Recorder created with O_TRUNC, so ext4
+    # (auto_da_alloc) writes the file's dirty pages out at its close, and this VM keeps pages
+    # dirty up to 600 s (vm.dirty_expire_centisecs). Bounded by the dirty pages, not the run;
+    # kept, as it puts the run's data on its way to the disk when the run ends. The bounds
+    # leave that and a loaded disk room, and still tell a read-back apart by 7x.
     assert s["stop_s"] <= 10.0 and s["stop_s"] <= s1["stop_s"] + 6.0, (s["stop_s"], s1["stop_s"])
     assert (long_ / "plot.png").is_file()
     # the summary's metrics, incremental, are the read-back's (sums in another order: 1e-9)
