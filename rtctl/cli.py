@@ -41,6 +41,9 @@ def cmd_check(args: argparse.Namespace) -> int:
         extras = [f"{len(e.faults)} fault(s)"] if e.faults else []
         extras += ["piston motion"] if e.spec.motion and not e.free else []
         extras += [f"{e.base.kind} base excitation"] if e.base is not None else []
+        ex = e.spec.excitation
+        extras += [f"the base shaken from outside rtctl, {ex.band_hz[0]:g}-{ex.band_hz[1]:g} Hz"] \
+            if ex is not None and ex.kind == "external" else []
         extras += ["MPC solver qp (DAQP)"] if e.rig.mpc.solver == "qp" else []
         if e.isolation is not None:
             what = (f"the cascade, skyhook {e.isolation.skyhook_n_s_per_m:.0f} N s/m" if e.isolation.active

@@ -171,6 +171,8 @@ def test_an_external_shaker_on_a_rig_plays_nothing_and_sets_the_estimates_band_a
     ex = e.spec.model_dump()["excitation"]
     assert _band(ex, 1000.0) == (0.5, 20.0) and _band(None, 1000.0) == (0.3, 50.0)
     assert window_rule(ex, 0.0) == (2.0 + SETTLE_S, 42.0, 0.0)
+    proc = rtctl("check", str(path), cwd=tmp_path)
+    assert proc.returncode == 0 and "the base shaken from outside rtctl, 0.5-20 Hz" in proc.stdout, proc
 
 
 def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path):
