@@ -405,6 +405,10 @@ class Recording(Strict):
     # decimated record (min/max/mean per 0.1 s) instead of every tick; None: every tick
     # until the disk is full (then the write error vents the run).
     min_free_gb: NonNegative | None = None
+    # How often the writer puts the rows onto the disk itself (fdatasync), seconds: a power
+    # cut or a host crash then loses at most this much of the record. 'none': when the
+    # kernel's writeback does (vm.dirty_expire_centisecs: 30 s by default, longer on some hosts).
+    sync_every_s: Positive | Literal["none"] = 5.0
 
 
 class RigConfig(Strict):
@@ -580,14 +584,15 @@ def _tag_of(member: Any) -> str | None:
 def _user_loc(raw: tuple, data: Any = None) -> tuple:
     """The key path as written in the file: without the tags pydantic adds for unions (a
     discriminated union's tag; a plain union's member, by its class name, ``isolation:
-    IsolationCfg | 'off'``, or its literal; with the file's ``data``, a ``kind:`` union's tag,
+    IsolationCfg | 'off'``, its literal, or a constrained number's ``constrained-float``; with the file's ``data``, a ``kind:`` union's tag,
     ``excitation.sine.amplitude_m_s2`` where the file has ``excitation: {kind: sine, ...}``)."""
     out, node = [], data
     for i, k in enumerate(raw):
         if isinstance(node, dict) and isinstance(k, str) and k not in node and node.get("kind") == k:
             continue                                       # the tag of the node's kind
         if i and isinstance(k, str) and (raw[i - 1] == k or (raw[i - 1] == "model" and k in _MODEL_TAGS)
-                                         or k in _schema_class_names() or k.startswith("literal[")):
+                                         or k in _schema_class_names() or k.startswith("literal[")
+                                         or k.startswith("constrained-")):
             continue                                       # a union's member: not a level of the file
         node = node.get(k) if isinstance(node, dict) else (
             node[k] if isinstance(node, list) and isinstance(k, int) and 0 <= k < len(node) else None)
@@ -684,6 +689,12 @@ def validate(data: Any, schema: type[BaseModel], file: str | Path, node: yaml.No
         # A typo shows as an unknown key and a missing one: name the typo.
         first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         loc, msg = _describe(first, schema, data)
+        # A plain union of a number and words (``Positive | Literal["none"]``): each member
+        # failed; say the words it also takes.
+        words = [e["ctx"]["expected"] for e in errors if e["type"] == "literal_error" and e is not first
+                 and _user_loc(tuple(e["loc"]), data) == loc and "ctx" in e]
+        if words and first["type"] != "literal_error":
+            msg += f" (or {' or '.join(words)})"
         raise ConfigError(file, _fmt(loc), msg, line=line_of(node, loc)) from None
 
 

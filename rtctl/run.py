@@ -420,6 +420,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                             properties={"experiment": exp.spec.name, "rig": cfg.name, "backend": backend_name,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
                             wait_when_full=req.fast, extra=extra, rotation=rotation, min_free_bytes=min_free,
+                            sync_every_s=None if cfg.recording.sync_every_s == "none" else cfg.recording.sync_every_s,
                             observer=_live_analysis(prep, columns, outer),
                             tap=None if tap is None else (tap, tap_path(sock_path), 1.0 / cfg.loop.rate_hz))
     except OSError as exc:
@@ -717,6 +718,7 @@ def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:
     since = rec["decimated_since_tick"]
     return {"files": rec["files"], "rotate_every_h": r.rotate_every_h, "rotate_mb": r.rotate_mb,
             "min_free_gb": r.min_free_gb, "mode": rec["mode"], "free_gb": rec["free_gb"],
+            "sync_every_s": r.sync_every_s, "rows_synced": rec["rows_synced"],
             "decimated": None if since is None else {
                 "since_tick": since, "since_t_s": round(since * period_s, 6), "bins": rec["decimated_bins"],
                 "rows": rec["decimated_rows"], "bin_ticks": block_rows(cfg),

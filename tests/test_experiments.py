@@ -114,6 +114,10 @@ BAD_CASCADE = {
     "a geophone extended above its resonance": ("isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 2}\n"
                                                 + SHAKE, "isolation.geophone_extend_to_hz",
                                                 "below the geophone's natural frequency (1 Hz)"),
+    "a geophone's corner that is neither a number nor none": ("isolation: {skyhook_damping_ratio: 0.3, "
+                                                              "geophone_extend_to_hz: fast}\n" + SHAKE,
+                                                              "isolation.geophone_extend_to_hz",
+                                                              "a valid number, got 'fast' (or 'none')"),
     "a geophone's override that is not a number": ("isolation: off\npayload_velocity: {natural_frequency_hz: fast}\n"
                                                    + SHAKE, "payload_velocity.natural_frequency_hz", "number"),
     "the sim's sensors on a rig": ("rig: RIG\nduration_s: 5\nisolation: off\nsim: {sensors: {stroke: {offset_mm: 1}}}\n",

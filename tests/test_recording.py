@@ -163,9 +163,44 @@ def test_check_and_the_run_say_how_long_the_disk_holds_at_the_measured_rate(tmp_
     assert proc.stdout.splitlines()[0].startswith("recording: data-0001.tdms")
 
 
+def test_the_writer_puts_the_rows_on_the_disk_itself_every_sync_period_and_at_the_end(tmp_path):
+    """fdatasync every ``sync_every_s`` (wall clock) in the writer, and when a file ends: the
+    rows on the disk itself (not only in the kernel's cache, which a power cut loses) as the
+    recording's state says them, all of them once the file is closed; with none, the kernel's
+    writeback is left to it and nothing is said to be synced."""
+    (tmp_path / "a").mkdir()
+    rec = Recorder(tmp_path / "a" / "data.tdms", ["a"], block_rows=100, wait_when_full=True, sync_every_s=0.05)
+    row = [0.0] * len(rec.columns)
+    seen = []
+    for i in range(3000):
+        row[0], row[1] = i * 1e-3, i
+        rec.record(row)
+        if i % 100 == 99:
+            time.sleep(0.02)
+            seen.append((rec.state()["rows_synced"], rec.state()["rows_written"]))
+    assert all(0 <= synced <= written for synced, written in seen), seen
+    assert seen[-1][0] > 0 and len({s for s, _ in seen}) > 3, seen     # synced as it went, more than once
+    rec.close()
+    assert rec.state()["rows_synced"] == rec.written == 3000
+    (tmp_path / "b").mkdir()
+    rec = Recorder(tmp_path / "b" / "data.tdms", ["a"], block_rows=100, wait_when_full=True, sync_every_s=None)
+    for i in range(500):
+        row[0], row[1] = i * 1e-3, i
+        rec.record(row)
+    rec.close()
+    assert rec.written == 500 and rec.state()["rows_synced"] == 0
+    out = tmp_path / "run"
+    proc = rtctl("run", "--sim", "--fast", "--duration", "2", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["recording"]["sync_every_s"] == 5.0 and s["recording"]["rows_synced"] == s["rows"]
+
+
 @pytest.mark.parametrize("value, message", [
     ("  rotate_every_hours: 1\n", "recording.rotate_every_hours: unknown key; allowed here: rotate_every_h, "
-                                  "rotate_mb, min_free_gb"),
+                                  "rotate_mb, min_free_gb, sync_every_s"),
+    ("  sync_every_s: 0\n", "recording.sync_every_s: input should be greater than 0, got 0 (or 'none')"),
+    ("  sync_every_s: never\n", "recording.sync_every_s: input should be a valid number, got 'never' (or 'none')"),
     ("  rotate_mb: .nan\n", "recording.rotate_mb: must be a finite number, got nan"),
     ("  min_free_gb: 5 GB\n", "recording.min_free_gb: input should be a valid number, got '5 GB'"),
     ("  rotate_every_h: 0\n", "recording.rotate_every_h: input should be greater than 0, got 0"),

@@ -42,6 +42,7 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import re
 import shutil
 import signal
@@ -94,11 +95,13 @@ _ERROR, _WRITTEN, _FILLING, _FILLED, _RETURNED = 0, 1, 2, 3, 4      # header slo
 # ... and those only the writer writes, read by the daemon's other threads (status, events):
 # every block written and the file closed; the current file's number (0: one data.tdms);
 # 1 + the first tick of the decimated record (0: every row kept); decimated bins and the rows
-# they hold; the free space last measured, MB (-1: not measured)
-_DONE, _PART, _DECIMATED, _BINS, _BIN_ROWS, _FREE_MB = 5, 6, 7, 8, 9, 10
-_RING0, _RING_MAX = 11, 256                          # the ring: slots 11 .. 11 + pool - 1
+# they hold; the free space last measured, MB (-1: not measured); the rows on the disk itself
+# as of the writer's last fdatasync (every row of the full record, the decimated bins' rows)
+_DONE, _PART, _DECIMATED, _BINS, _BIN_ROWS, _FREE_MB, _SYNCED = 5, 6, 7, 8, 9, 10, 11
+_RING0, _RING_MAX = 12, 256                          # the ring: slots 12 .. 12 + pool - 1
 _HEADER = _RING0 + _RING_MAX
 _TEXT = 512                                          # bytes of error text
+SYNC_EVERY_S = 5.0          # the writer's fdatasync period (recording.sync_every_s), wall clock
 
 
 @dataclass(frozen=True)
@@ -179,9 +182,9 @@ class Recorder:
     def __init__(self, path: str | Path, chambers: Sequence[str], *, block_rows: int,
                  properties: dict | None = None, pool: int = 32, wait_when_full: bool = False,
                  extra: Sequence[str] = (), rotation: Rotation | None = None, min_free_bytes: float | None = None,
-                 observer=None, tap: tuple | None = None) -> None:
+                 observer=None, tap: tuple | None = None, sync_every_s: float | None = SYNC_EVERY_S) -> None:
         self.path = Path(path)
-        self.rotation, self.min_free_bytes = rotation, min_free_bytes
+        self.rotation, self.min_free_bytes, self.sync_every_s = rotation, min_free_bytes, sync_every_s
         self.columns = columns_for(chambers, extra)
         self.width = len(self.columns)
         self.block_rows = int(block_rows)
@@ -205,7 +208,8 @@ class Recorder:
         self._results, results_end = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_writer_main, name="rtctl-recorder", daemon=False, args=(
             self._shm.name, _Plan(self.path, self.columns, self.block_rows, self.pool,
-                                  {k: str(v) for k, v in (properties or {}).items()}, rotation, min_free_bytes),
+                                  {k: str(v) for k, v in (properties or {}).items()}, rotation, min_free_bytes,
+                                  sync_every_s),
             writer_end, results_end, observer, tap))
         self._proc.start()
         writer_end.close()
@@ -312,6 +316,7 @@ class Recorder:
         return {"files": files, "mode": "decimated" if dec else "full",
                 "decimated_since_tick": dec - 1 if dec else None, "rows_written": int(h[_WRITTEN]),
                 "decimated_bins": int(h[_BINS]), "decimated_rows": int(h[_BIN_ROWS]),
+                "rows_synced": int(h[_SYNCED]),
                 "free_gb": None if h[_FREE_MB] < 0 else round(h[_FREE_MB] / 1e3, 3),
                 "min_free_gb": None if self.min_free_bytes is None else self.min_free_bytes / 1e9}
 
@@ -401,6 +406,7 @@ class _Plan:
     props: dict
     rotation: Rotation | None
     min_free_bytes: float | None
+    sync_every_s: float | None = SYNC_EVERY_S
 
 
 def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer, tap=None) -> None:
@@ -565,6 +571,7 @@ class _Files:
         self.fh = self.writer = None
         self.failed = False
         self.pending: list[np.ndarray] = []     # decimated bins not yet written
+        self.synced_at = time.monotonic()
         self.ok = self._open()
 
     @property
@@ -667,10 +674,28 @@ class _Files:
             self.rows_in_file += len(data)
             if len(self.pending) >= DECIMATED_SEGMENT_BINS:
                 self._flush_bins()
-            return
-        if self._put(_segment(self.plan.columns, data, self._declare(GROUP))):
+        elif self._put(_segment(self.plan.columns, data, self._declare(GROUP))):
             self.rows_in_file += len(data)
             self.head[_WRITTEN] += len(data)
+        every = self.plan.sync_every_s
+        if every is not None and time.monotonic() - self.synced_at >= every:
+            self._sync()
+
+    def _sync(self) -> None:
+        """The file's data onto the disk itself (fdatasync), so that a power cut or a crash
+        of the host loses at most ``sync_every_s`` of rows, not what the kernel's writeback
+        still held (up to vm.dirty_expire_centisecs, 30 s by default). In the writer
+        process: the loop never waits for it (the pool of blocks covers a slow disk)."""
+        self.synced_at = time.monotonic()
+        if self.fh is None or self.failed:
+            return
+        try:
+            self.fh.flush()
+            os.fdatasync(self.fh.fileno())
+        except OSError as exc:    # a disk that fails here fails the next write too: one report
+            self._fail(exc)
+            return
+        self.head[_SYNCED] = self.head[_WRITTEN] + self.head[_BIN_ROWS]
 
     def _flush_bins(self) -> None:
         if not self.pending or self.failed:
@@ -685,6 +710,8 @@ class _Files:
             return
         if not self.declared and not self.failed:         # no rows at all: still a valid, empty file
             self._put(self._declare(GROUP))
+        if self.plan.sync_every_s is not None:
+            self._sync()                                  # a part ends on the disk (rotation, the stop)
         try:
             self.fh.close()
         except OSError:  # the buffer a full disk refused: already reported by the flag
