@@ -584,8 +584,9 @@ def _tag_of(member: Any) -> str | None:
 def _user_loc(raw: tuple, data: Any = None) -> tuple:
     """The key path as written in the file: without the tags pydantic adds for unions (a
     discriminated union's tag; a plain union's member, by its class name, ``isolation:
-    IsolationCfg | 'off'``, its literal, or a constrained number's ``constrained-float``; with the file's ``data``, a ``kind:`` union's tag,
-    ``excitation.sine.amplitude_m_s2`` where the file has ``excitation: {kind: sine, ...}``)."""
+    IsolationCfg | 'off'``, its literal, or a constrained number's ``constrained-float``;
+    with the file's ``data``, a ``kind:`` union's tag, ``excitation.sine.amplitude_m_s2``
+    where the file has ``excitation: {kind: sine, ...}``)."""
     out, node = [], data
     for i, k in enumerate(raw):
         if isinstance(node, dict) and isinstance(k, str) and k not in node and node.get("kind") == k:

@@ -538,7 +538,9 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     if external and rig.backend == "sim":
         fail(("excitation", "kind"), "'external' is a rig's shaker, outside rtctl (backend ni); on the sim give the "
                                      "base's motion: sine, stepped_sine, swept_sine, random, csv or still")
-    sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k) and not (k == "excitation" and external)]
+    sim_only = [k for k in ("motion", "excitation", "faults") if getattr(spec, k)]
+    if external:
+        sim_only.remove("excitation")        # the rig's own shaker: for a rig
     if rig.backend != "sim" and sim_only:
         fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}"
                              + ("; a shaker outside rtctl is excitation: {kind: external, band_hz: [low, high]}"
@@ -627,12 +629,14 @@ def _excitation(spec: Experiment, rig: RigConfig, path: Path, fail) -> BaseMotio
         fail(("excitation",) if e is not None else ("isolation",),
              f"a payload on the strut needs the rig's strut block (payload_kg, damping, stroke limit); "
              f"rig config {rig.path} has none")
-    if e is None or isinstance(e, (StillEx, ExternalEx)):
+    if isinstance(e, ExternalEx):            # nothing played by rtctl: only its band to check
         nyquist = rig.loop.rate_hz / 2.0
-        if isinstance(e, ExternalEx) and not 0 < e.band_hz[0] < e.band_hz[1] < nyquist:
+        if not 0 < e.band_hz[0] < e.band_hz[1] < nyquist:
             fail(("excitation", "band_hz"), f"must be [low, high] in Hz with 0 < low < high < {nyquist:g} "
                                             f"(half the loop's rate); got {list(e.band_hz)}")
-        return None                          # nothing played by rtctl
+        return None
+    if e is None or isinstance(e, StillEx):
+        return None
     step = (rig.sim.step_s if rig.sim else 5e-4)
     try:
         if isinstance(e, SineEx):

@@ -67,18 +67,18 @@ def signal_after(proc: subprocess.Popen, out: Path, seconds: float, sig=signal.S
     Returns stderr. ``still_running`` asserts the process had not ended by then. Always
     leaves no process behind.
     """
-    try:
+    with reaped(proc):
         assert wait_for(lambda: (out / "data.tdms").exists()), "the run never started recording"
         time.sleep(seconds)
         if still_running:
             assert proc.poll() is None, "the run ended before it was signalled"
-        proc.send_signal(sig)
-        _, stderr = proc.communicate(timeout=60)
-        return stderr
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        return _signalled(proc, sig)
+
+
+def _signalled(proc: subprocess.Popen, sig) -> str:
+    """Send ``sig``, wait for the exit; stderr."""
+    proc.send_signal(sig)
+    return proc.communicate(timeout=60)[1]
 
 
 def socket_of(out: Path) -> str | None:
@@ -114,15 +114,9 @@ def status_when(proc: subprocess.Popen, out: Path, t_s: float, *, key: str = "t_
 def signal_at(proc: subprocess.Popen, out: Path, t_s: float, sig=signal.SIGTERM) -> str:
     """Once the run's own clock is past ``t_s`` (its status), send ``sig`` and wait for the
     exit; returns stderr. Always leaves no process behind."""
-    try:
+    with reaped(proc):
         status_when(proc, out, t_s)
-        proc.send_signal(sig)
-        _, stderr = proc.communicate(timeout=60)
-        return stderr
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        return _signalled(proc, sig)
 
 
 def read_or_empty(path: Path) -> str:

@@ -168,6 +168,26 @@ def test_an_overrun_is_counted_and_realigned_without_a_burst(tmp_path, monkeypat
     assert loop.ticks_run == 301 - 24                                 # ticks 0..300, less the skipped
 
 
+def test_the_heartbeat_names_the_tick_running_after_skipped_deadlines(tmp_path, monkeypatch):
+    """The supervisor watches Loop.tick and names it in "loop stalled at tick N": while the
+    tick after a skip runs (tick 200 took 25 periods, 201..224 skipped), it is that tick, 225,
+    not the one before the skip."""
+    period = 1 / 200
+    clock = VirtualTime(cost=lambda k: 25 * period if k == 200 else 1e-4)
+    seen, loops = {}, []
+
+    class Watched(clock.install(monkeypatch)):
+        def compute(self, tick, sample):
+            seen[tick] = loops[0].tick                 # what the supervisor would read now
+            return super().compute(tick, sample)
+
+    loop, _ = build(tmp_path, duration=1.5, controller_cls=Watched, backend_wrap=OnDemand, rate=200)
+    loops.append(loop)
+    loop.run()
+    assert loop.missed_ticks == 24 and 201 not in seen
+    assert seen[200] == 200 and seen[225] == 225 and seen[226] == 226
+
+
 def test_a_tick_that_overruns_by_less_than_a_period_delays_the_next_one_without_losing_it(tmp_path, monkeypatch):
     """Guards the late-tick rule: tick 200 takes 1.4 periods. The next deadline has passed by
     then, but not by a whole period: tick 201 runs at once, late by 0.4 period (an overrun, no

@@ -184,7 +184,7 @@ class Recorder:
                  extra: Sequence[str] = (), rotation: Rotation | None = None, min_free_bytes: float | None = None,
                  observer=None, tap: tuple | None = None, sync_every_s: float | None = SYNC_EVERY_S) -> None:
         self.path = Path(path)
-        self.rotation, self.min_free_bytes, self.sync_every_s = rotation, min_free_bytes, sync_every_s
+        self.rotation, self.min_free_bytes = rotation, min_free_bytes
         self.columns = columns_for(chambers, extra)
         self.width = len(self.columns)
         self.block_rows = int(block_rows)
@@ -406,7 +406,7 @@ class _Plan:
     props: dict
     rotation: Rotation | None
     min_free_bytes: float | None
-    sync_every_s: float | None = SYNC_EVERY_S
+    sync_every_s: float | None
 
 
 def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer, tap=None) -> None:
