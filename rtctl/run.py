@@ -43,6 +43,7 @@ from rtctl.runtime.notify import Notifier, NotifyThread
 from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
 from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, columns_for, data_files, disk_budget, \
     strut_columns
+from rtctl.runtime.access import WRITES
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, bind_unix, loop_snapshot, server_path
 from rtctl.runtime.tap import tap_path
@@ -263,13 +264,12 @@ def _cascade_of(prep: Prepared) -> dict | None:
 
 
 def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, ev):
-    """Live tuning of this run (``rtctl.tuning``): None for open-loop valves."""
+    """Live tuning of this run (``rtctl.tuning``): None for open-loop valves; and the writes'
+    rate limit and refusals' record per uid (``rtctl.runtime.access.Limits``), shared by
+    ``set`` and ``capture``."""
     from rtctl.config import load_yaml
+    from rtctl.runtime.access import Limits
     from rtctl.tuning import Tuner
-
-    if not isinstance(ctl, Controller):
-        return None
-    data, _ = load_yaml(prep.exp_path)
 
     def record(rec: dict) -> None:
         (ev.info if rec["accepted"] else ev.warning)("tuning" if rec["accepted"] else "tuning_refused", **rec)
@@ -279,7 +279,24 @@ def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, 
         return loop.tick, loop.tick * loop.period, (safety.state in ("running", "degraded")
                                                     and not loop.done.is_set())
 
-    return Tuner(data, load_rig(prep.rig_path), prep.exp, ctl, prep.plans, clock=clock, record=record)
+    def summed(summary: dict) -> None:           # one uid's refusals past the first few, summed
+        if tuner is not None:
+            tuner.record_summary(summary)
+        else:
+            record({"accepted": False, "tick": loop.tick, "t_s": loop.tick * loop.period, **summary})
+
+    tuner, limits = None, Limits(summed)
+    if isinstance(ctl, Controller):
+        data, _ = load_yaml(prep.exp_path)
+        tuner = Tuner(data, load_rig(prep.rig_path), prep.exp, ctl, prep.plans, clock=clock, record=record,
+                      limits=limits)
+    return tuner, limits
+
+
+def _tuning_group(tuner, prep: Prepared) -> str | None:
+    """Who besides the daemon's user may write: the rig config's ``tuning.group`` (as loaded,
+    before the experiment's overrides, as the tuner reads it)."""
+    return tuner.tuning.group if tuner is not None else load_rig(prep.rig_path).tuning.group
 
 
 def _tuning_handlers(tuner) -> dict:
@@ -304,14 +321,27 @@ def _tuning_handlers(tuner) -> dict:
     return {"get": lambda text, peer: {"values": tuner.values(), "tunable": tuner.tunable()}, "set": set_}
 
 
-def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev) -> dict:
+def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev, limits,
+                      group: str | None) -> dict:
     """The status socket's ``capture {json}`` (arm a trigger; ``{"stop": true}`` disarms) and
-    ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer."""
+    ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer. Arming
+    and stopping are writes: the daemon's user or ``group`` (``tuning.group``), refusals
+    recorded with who tried (``capture_refused``; past the first few of a uid's, summed)."""
+    from rtctl.runtime.access import cut, write_refusal
     from rtctl.runtime.capture import captures_in, check_request
 
     ids = iter(range(1, 1 << 30))
 
+    def refused(peer, text: str, why: str) -> dict:
+        why = cut(f"rtctl capture: {why}", 400)
+        if limits.refused(peer, "capture", why):
+            ev.warning("capture_refused", user=peer.user, uid=peer.uid, pid=peer.pid, request=cut(text), reason=why)
+        return {"refused": why}
+
     def capture(text: str, peer) -> dict:
+        why = write_refusal(peer, group, "arm or stop captures")
+        if why is not None:
+            return refused(peer, text, why)
         try:
             req = json.loads(text) if text.strip() else None
             if isinstance(req, dict) and req.get("stop") is True and len(req) == 1:
@@ -320,7 +350,7 @@ def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: fl
                 return {"stopped": True}
             spec = check_request(req, recorder.columns, rate_hz)
         except ValueError as exc:
-            return {"refused": f"rtctl capture: {exc}"}
+            return refused(peer, text, str(exc))
         rec = {"type": "capture", "id": next(ids), **spec, "armed_by": peer.user, "armed_tick": loop.tick}
         recorder.note(rec)
         ev.info("capture_armed", **{("trigger_level" if k == "level" else k): v for k, v in rec.items() if k != "type"})
@@ -444,7 +474,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
         # 'end: hold' on simulated time: --duration (required there) ends the hold, then the vent.
         vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast))
-    tuner = _tuner(prep, ctl, loop, safety, recorder, ev)
+    tuner, limits = _tuner(prep, ctl, loop, safety, recorder, ev)
 
     def write_summary(summary: dict) -> None:
         try:
@@ -455,6 +485,9 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     def finish(stalled: str | None = None) -> int:
         stop_t0 = time.monotonic()
         ordinary_priority()                     # the read-back and the plot: an ordinary process's work
+        if tuner is not None:                   # a change in hand recorded before the records close
+            tuner.close()
+        limits.flush(final=True)
         recorder.close_data()
         # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
@@ -507,7 +540,9 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                               loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name, run_dir=str(run_dir),
                                             tap=None if tap is None else str(tap_path(sock_path))),
                               handlers={**_tuning_handlers(tuner),
-                                        **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev)})
+                                        **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev, limits,
+                                                            _tuning_group(tuner, prep))},
+                              admit=lambda word, peer: limits.admit(peer, word) if word in WRITES else None)
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
         status = None
@@ -536,7 +571,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         notify.start()
         thread.start()
         try:
-            _wait(loop, safety, ev, prep.duration_s, progress, recording)
+            _wait(loop, safety, ev, prep.duration_s, progress, recording, limits.flush)
         except Exception as exc:  # the main thread's own trouble must not cut the run short of its vent
             ev.error("main_thread", cause=f"{exc.__class__.__name__}: {exc}")
             loop.request_stop(f"internal error: {exc.__class__.__name__}")
@@ -576,7 +611,7 @@ def _keep_off_the_loop_cpu(cpu: int | None, ev) -> None:
 
 
 def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bool | None,
-          recording: RecordingEvents | None = None) -> None:
+          recording: RecordingEvents | None = None, poll=None) -> None:
     """Main thread: log state changes, the recording's and progress while the loop runs
     (never per tick)."""
     seen, fb, last_progress = 0, 0, time.monotonic()
@@ -586,6 +621,8 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
         fb = _log_qp_fallbacks(loop, ev, fb)
         if recording is not None:
             recording.poll()
+        if poll is not None:                    # the refusals' summaries of windows that ended
+            poll()
         now = time.monotonic()
         if tty:
             _progress_bar(loop, duration_s)

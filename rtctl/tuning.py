@@ -24,9 +24,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import os
-import pwd
-import grp
 import threading
 import time
 from dataclasses import dataclass
@@ -34,6 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from rtctl.errors import ConfigError
+from rtctl.runtime.access import Limits, bounded, cut, write_refusal
 from rtctl.runtime.status import Peer, parse_assignment, set_line
 from rtctl.units import format_pressure, parse_pressure
 
@@ -119,10 +117,12 @@ class Tuner:
     plans : the chambers' plans (their velocity gains)
     clock : ``() -> (tick, t_s, running)``: the loop's tick now, and whether it still ticks
     record : called with every change's record (events, the data file, the summary)
+    limits : the refusals' record per uid (:class:`rtctl.runtime.access.Limits`, shared with the
+        daemon's other writes); None: one of its own
     """
 
     def __init__(self, data: dict, rig, exp, controller, plans: dict, *, clock: Callable[[], tuple],
-                 record: Callable[[dict], None]) -> None:
+                 record: Callable[[dict], None], limits: Limits | None = None) -> None:
         self.data, self.rig, self.exp, self.ctl, self.plans = copy.deepcopy(data), rig, exp, controller, plans
         self.clock, self.record = clock, record
         self.tuning = rig.tuning
@@ -133,6 +133,8 @@ class Tuner:
         self.records: list[dict] = []
         self._last_accept = -math.inf
         self._lock = threading.Lock()            # one change at a time
+        self._closed = False                     # the run is stopping (close): no more changes
+        self.limits = Limits(self.record_summary) if limits is None else limits
         #: who controls the tuning: (uid, user, client) of the first accepted change, until
         #: another client takes over explicitly (``take_over``, recorded)
         self.controller: tuple | None = None
@@ -249,6 +251,8 @@ class Tuner:
         with self._lock:
             old = self.values()
             try:
+                if self._closed:
+                    raise ConfigError("rtctl set", "", "the run is stopping: nothing applied")
                 self._may_write(peer)
                 who = (peer.uid, peer.user, client)
                 took = self._control(who, take_over, dry_run)
@@ -274,16 +278,11 @@ class Tuner:
             if swap is not None:
                 self.ctl.keep_qp_counts()
             self.ctl.pending = change
-            deadline = time.monotonic() + 5.0 + self.mpc.period_s * 2
-            while change.tick is None or (swap is not None and self.ctl.swap is not None):
-                _, _, running = self.clock()
-                if not running or time.monotonic() > deadline:
-                    if self.ctl.pending is change:
-                        self.ctl.pending = None
-                    if change.tick is None:
-                        return self._refused(changes, peer, old, "rtctl set: the loop is not ticking: nothing applied",
-                                             False, client)
-                time.sleep(0.001)
+            if not self._taken(change):
+                return self._refused(changes, peer, old, "rtctl set: the loop is not ticking: nothing applied",
+                                     False, client)
+            # Applied at change.tick: recorded now, whatever comes of a swap still due (a run
+            # that stops first has the change in its records, and its swap ticks say None).
             self.data, self.active, self.velocity_compensation, self.mpc = new_data, active, vc, new_mpc
             self._last_accept = time.monotonic()
             if took is not None or self.controller is None:
@@ -292,8 +291,54 @@ class Tuner:
             reply = {"applied": rec["changes"], "tick": change.tick, "t_s": rec["t_s"],
                      "ramp_s": self.tuning.ramp_s, "in_force": self.values()}
             if swap is not None:
+                self._wait(lambda: self.ctl.swap is None, 2.0 + self.mpc.period_s * 2)
                 reply["mpc_swapped_at_tick"] = dict(zip(self.ctl.names, self.ctl.swapped_tick))
             return reply
+
+    def _wait(self, done: Callable[[], bool], timeout_s: float) -> bool:
+        """Poll ``done`` until true (True), the loop stops ticking, the run closes or
+        ``timeout_s`` passes (False)."""
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            if self._closed or not self.clock()[2] or time.monotonic() > deadline:
+                return done()
+            time.sleep(0.001)
+        return True
+
+    def _taken(self, change: "_Change") -> bool:
+        """Whether the loop applied ``change`` (its tick set). Once the loop stops ticking (or
+        in 5 s and two MPC periods) the change is taken back, unless the loop took it first:
+        then its tick comes within the apply's few assignments."""
+        if self._wait(lambda: change.tick is not None, 5.0 + self.mpc.period_s * 2):
+            return True
+        if change.cancel():                      # before the loop took it: nothing of it applies
+            if self.ctl.pending is change:
+                self.ctl.pending = None
+            return False
+        deadline = time.monotonic() + 1.0        # the loop has it: tick is its apply's last line
+        while change.tick is None and time.monotonic() < deadline:
+            time.sleep(0.001)
+        return change.tick is not None
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """The run is stopping (before its records close): no more changes; a change in hand
+        ends (the loop no longer ticks: its wait stops) and is recorded first, within
+        ``timeout_s``. The main thread."""
+        self._closed = True
+        if self._lock.acquire(timeout=timeout_s):
+            self._lock.release()
+
+    def record_summary(self, summary: dict) -> dict:
+        """One record of a uid's refusals summed over a window (:class:`rtctl.runtime.access.Limits`):
+        in the records, events, the data file and the summary as a refused change without values."""
+        tick, t_s, _ = self.clock()
+        rec = {"accepted": False, "dry_run": False, "uid": summary["uid"], "user": summary["user"], "pid": None,
+               "tick": tick, "t_s": t_s, "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "changes": {}, "reason": summary["reason"], "ramp_s": None, "in_force": None, "client": None,
+               "took_over_from": None, **{k: v for k, v in summary.items() if k.startswith("refused_")}}
+        self.records.append(rec)
+        self.record(rec)
+        return rec
 
     def _design(self, mpc) -> list:
         """The new MPC design of every chamber, made in a child process as at the start (the
@@ -330,20 +375,9 @@ class Tuner:
         return [self.plans[n] for n in self.ctl.names]
 
     def _may_write(self, peer: Peer) -> None:
-        if peer.uid == os.geteuid():
-            return
-        group = self.tuning.group
-        if group is not None:
-            try:
-                gid = grp.getgrnam(group).gr_gid
-            except KeyError:
-                gid = None
-            if gid is not None and gid in peer.groups():
-                return
-        who = f"user {peer.user} (uid {peer.uid})"
-        allowed = f"the daemon's user ({_user(os.geteuid())})" + (f" or group {group}" if group else "")
-        raise ConfigError("rtctl set", "", f"{who} may observe but not tune: changes need {allowed} "
-                                           f"(rig config tuning.group)")
+        why = write_refusal(peer, self.tuning.group, "tune")
+        if why is not None:
+            raise ConfigError("rtctl set", "", why)
 
     def _control(self, who: tuple, take_over: bool, dry_run: bool):
         """One client controls the tuning; the others observe. Returns whom ``who`` takes it
@@ -440,7 +474,11 @@ class Tuner:
     # ------------------------------------------------------------------ the records
     def _refused(self, changes: dict, peer: Peer, old: dict, reason: str, dry_run: bool,
                  client: str | None = None) -> dict:
-        self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run, client=client)
+        """The refusal's reply; recorded in full if one of its uid's first in the window, else
+        summed (:class:`rtctl.runtime.access.Limits`)."""
+        reason = cut(reason, 400)
+        if self.limits.refused(peer, "dry_run" if dry_run else "set", reason, summed=dry_run):   # a dry run: summed
+            self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run, client=client)
         return {"refused": reason}
 
     def _record(self, changes: dict, peer: Peer, old: dict, change, *, accepted: bool, reason: str | None = None,
@@ -449,9 +487,10 @@ class Tuner:
         if change is not None:
             tick, t_s = change.tick, change.tick * self.ctl.dt
         now = self.values() if accepted and not dry_run else old
+        changes = bounded(changes)
         rec = {"accepted": accepted, "dry_run": dry_run, "uid": peer.uid, "user": peer.user, "pid": peer.pid,
                "tick": tick, "t_s": t_s, "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "changes": {k: {"old": old.get(k), "new": v if not accepted or dry_run else now.get(k, v)}
+               "changes": {k: {"old": old.get(k), "new": cut(v if not accepted or dry_run else now.get(k, v))}
                            for k, v in changes.items()},
                "reason": reason, "ramp_s": self.tuning.ramp_s if accepted and not dry_run else None,
                "in_force": now if accepted and not dry_run else None,   # the whole set from here on
@@ -462,19 +501,12 @@ class Tuner:
         return rec
 
 
-def _user(uid: int) -> str:
-    try:
-        return pwd.getpwuid(uid).pw_name
-    except KeyError:
-        return str(uid)
-
-
 class _Change:
     """One accepted group, built whole off the loop; ``apply`` runs on the loop thread at the
     start of a tick (``Controller.compute``; with a new design, a tick on which the first
     chamber's MPC step is due: ``at_step``) and sets :attr:`tick` last."""
 
-    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "held", "excitation", "at_step", "tick")
+    __slots__ = ("gains", "vel_gain", "ramp_s", "swap", "held", "excitation", "at_step", "tick", "_claim")
 
     def __init__(self, gains, vel_gain: list[float], ramp_s: float, swap: list | None = None,
                  held: dict[int, float] | None = None, excitation: tuple | None = None) -> None:
@@ -482,9 +514,24 @@ class _Change:
         self.held = list((held or {}).items())
         self.excitation = excitation             # (the sim's BaseMotion, its new scale) or None
         self.at_step = swap is not None
+        #: whoever pops it first has the change: the loop (apply) or the tuner taking it back
+        #: (cancel); one list.pop, atomic under the interpreter lock
+        self._claim = [True]
+
+    def cancel(self) -> bool:
+        """Take the change back before the loop applies it: True, or False when the loop has it."""
+        try:
+            self._claim.pop()
+            return True
+        except IndexError:
+            return False
 
     def apply(self, controller, tick: int) -> None:
         """Real-time safe: a few assignments (the ramps and the swaps run in the ticks that follow)."""
+        try:
+            self._claim.pop()
+        except IndexError:                       # taken back by the tuner (the run stopping)
+            return
         if self.swap is not None:
             controller.swap = list(self.swap)    # each chamber's law at its next MPC step
         if self.gains is not None and controller.outer is not None:

@@ -162,3 +162,14 @@ def json_close(a, b, rel: float = 1e-12, path: str = "") -> None:
 def as_json(x):
     """``x`` as summary.json holds it."""
     return json.loads(json.dumps(x))
+
+
+def children_of(pid: int) -> list[int]:
+    """The child processes of ``pid``, of any of its threads (a design process is the tuner's)."""
+    kids = []
+    for t in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            kids += [int(x) for x in (t / "children").read_text().split()]
+        except OSError:
+            pass
+    return kids

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ended, reaped, start_run, wait_for
+from conftest import children_of, ended, reaped, start_run, wait_for
 from rtctl.runtime.record import read_run_changes, read_run_data
 from rtctl.runtime.status import StatusError, request
 
@@ -354,15 +354,6 @@ def test_a_daemon_killed_mid_design_leaves_no_design_process(tmp_path):
     exp.write_text(f"kind: experiment\nrig: {SIM}\nname: tune-kill\nduration_s: hold\n"
                    "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
     out = tmp_path / "run"
-
-    def children_of(pid: int) -> list[int]:            # of any of its threads (the design's is the tuner's)
-        kids = []
-        for t in Path(f"/proc/{pid}/task").glob("*"):
-            try:
-                kids += [int(x) for x in (t / "children").read_text().split()]
-            except OSError:
-                pass
-        return kids
 
     with reaped(start_run(out, "--sim", "--experiment", str(exp))) as proc:
         assert wait_for(lambda: (out / "events.jsonl").exists() and '"status_socket"' in (out / "events.jsonl").read_text())

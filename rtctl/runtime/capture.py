@@ -272,7 +272,10 @@ def capture_main(args) -> int:
                       f"{c['rows']} rows, by {c['armed_by']}")
             return 0
         if args.stop:
-            request(path, b'capture {"stop": true}\n', 5.0)
+            reply = request(path, b'capture {"stop": true}\n', 5.0)
+            if "refused" in reply:
+                print(f"rtctl: {reply['refused']}", file=sys.stderr)
+                return 2
             print("disarmed")
             return 0
         if args.channel is None or args.level is None:

@@ -163,13 +163,35 @@ def _line(obj: dict) -> bytes:
 
 
 # --------------------------------------------------------------------------- server
+SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)   # Linux >= 4.13; Python names only SO_PEERCRED
+
+
 @dataclass(frozen=True)
 class Peer:
-    """Who is on the other end of a socket (``SO_PEERCRED``)."""
+    """Who is on the other end of a socket: its credentials as the kernel took them at its
+    ``connect()`` (``SO_PEERCRED``: pid, uid, gid; ``SO_PEERGROUPS``: its supplementary
+    groups), read at accept time (:meth:`of`). Never judged by the pid later: the process may
+    have handed its socket to a child and exited, and the pid be another process's now."""
 
     pid: int
     uid: int
     gid: int
+    gids: tuple[int, ...] | None = None      # SO_PEERGROUPS; None: the kernel did not say
+
+    @classmethod
+    def of(cls, sock: socket.socket) -> "Peer":
+        """The peer of a connected Unix socket. Raises OSError."""
+        pid, uid, gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                            struct.calcsize("3i")))
+        gids = None
+        for n in (64, 65536):                    # groups; NGROUPS_MAX is 65536
+            try:
+                raw = sock.getsockopt(socket.SOL_SOCKET, SO_PEERGROUPS, 4 * n)
+            except OSError:                      # ERANGE: more than n groups; ENOPROTOOPT: an old kernel
+                continue
+            gids = struct.unpack(f"{len(raw) // 4}I", raw[:len(raw) // 4 * 4])
+            break
+        return cls(pid, uid, gid, gids)
 
     @property
     def user(self) -> str:
@@ -179,14 +201,10 @@ class Peer:
             return str(self.uid)
 
     def groups(self) -> set[int]:
-        """The peer process's groups as the kernel has them (``/proc/PID/status``), else its
-        user's in the group database."""
-        try:
-            for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-                if line.startswith("Groups:"):
-                    return {self.gid, *map(int, line.split()[1:])}
-        except (OSError, ValueError):
-            pass
+        """The peer's groups: those the kernel took at its connect (``SO_PEERGROUPS``), else its
+        uid's in the group database (``os.getgrouplist`` of its passwd entry)."""
+        if self.gids is not None:
+            return {self.gid, *self.gids}
         try:
             return set(os.getgrouplist(pwd.getpwuid(self.uid).pw_name, self.gid))
         except KeyError:
@@ -194,11 +212,14 @@ class Peer:
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "deadline", "pending")
+    __slots__ = ("sock", "inbuf", "outbuf", "deadline", "pending", "peer")
 
-    def __init__(self, sock: socket.socket, deadline: float) -> None:
-        self.pending = False           # a request in the worker thread: its answer still to come
-        self.sock, self.inbuf, self.outbuf, self.deadline = sock, b"", b"", deadline
+    def __init__(self, sock: socket.socket, deadline: float, peer: "Peer | None") -> None:
+        #: a request in the worker thread: its answer still to come. Meanwhile the socket is
+        #: not watched (extra bytes or a half-close would wake the thread without end) and the
+        #: client keeps its place (never the one a new connection evicts)
+        self.pending = False
+        self.sock, self.inbuf, self.outbuf, self.deadline, self.peer = sock, b"", b"", deadline, peer
 
 
 class StatusServer(threading.Thread):
@@ -213,13 +234,17 @@ class StatusServer(threading.Thread):
 
     def __init__(self, path: str | os.PathLike, snapshot: Callable[[], dict], *,
                  client_timeout_s: float = 2.0, max_request: int = MAX_REQUEST,
-                 max_clients: int = MAX_CLIENTS, handlers: Mapping[str, Callable] | None = None) -> None:
+                 max_clients: int = MAX_CLIENTS, handlers: Mapping[str, Callable] | None = None,
+                 admit: Callable[[str, Peer], str | None] | None = None) -> None:
         super().__init__(name="rtctl-status", daemon=True)
         self.path = Path(path)
         self.snapshot = snapshot
         #: more requests than ``status``: word -> ``f(argument text, Peer) -> dict``; ``set``
         #: (a change, which waits for the loop's tick) runs in a worker thread, one at a time
         self.handlers = dict(handlers or {})
+        #: ``admit(word, peer)``: None, or the one-line refusal of a request over its rate limit
+        #: (:class:`rtctl.runtime.access.Limits`), answered here before any parsing
+        self.admit = admit
         self._done: list = []                    # (fd, reply bytes) from the worker thread
         self._worker = None
         self.client_timeout_s, self.max_request, self.max_clients = client_timeout_s, max_request, max_clients
@@ -276,8 +301,9 @@ class StatusServer(threading.Thread):
         name_thread("rtctl-status")
         while not self._closed:
             timeout = None
-            if self._clients:
-                timeout = max(0.0, min(c.deadline for c in self._clients.values()) - time.monotonic())
+            waiting = [c.deadline for c in self._clients.values() if not c.pending]
+            if waiting:                  # a pending client has no deadline: its answer wakes us
+                timeout = max(0.0, min(waiting) - time.monotonic())
             try:
                 events = self._sel.select(timeout)
             except (OSError, ValueError):  # closed under us
@@ -313,11 +339,46 @@ class StatusServer(threading.Thread):
             except (BlockingIOError, InterruptedError):
                 return
             if len(self._clients) >= self.max_clients:  # the oldest gives way: a new query is served
-                self._drop(min(self._clients, key=lambda fd: self._clients[fd].deadline))
+                self._read_waiting()
+                idle = [fd for fd, c in self._clients.items() if not c.pending]
+                if len(self._clients) >= self.max_clients:
+                    if not idle:                        # ... but a pending change keeps its place
+                        self._busy(conn)
+                        continue
+                    self._drop(min(idle, key=lambda fd: self._clients[fd].deadline))
+            try:                                        # credentials as the kernel took them at connect
+                peer = Peer.of(conn)
+            except OSError:
+                peer = None
             conn.setblocking(False)
             fd = conn.fileno()
-            self._clients[fd] = _Client(conn, time.monotonic() + self.client_timeout_s)
+            self._clients[fd] = _Client(conn, time.monotonic() + self.client_timeout_s, peer)
             self._sel.register(conn, selectors.EVENT_READ, fd)
+
+    def _read_waiting(self) -> None:
+        """Before an idle client gives way: the requests already sent are read (a status
+        answered, a set made pending), so that none is lost to a newcomer."""
+        for fd, c in list(self._clients.items()):
+            if c.pending or c.outbuf:
+                continue
+            try:
+                if c.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT):
+                    self._service(fd, selectors.EVENT_READ)
+            except (BlockingIOError, InterruptedError):
+                pass
+            except Exception:                        # as in run(): one bad connection never ends the server
+                self.errors += 1
+                self._drop(fd)
+
+    def _busy(self, conn: socket.socket) -> None:
+        """Every place is a pending change's: the new connection gets one line and goes."""
+        self.errors += 1
+        try:
+            conn.setblocking(False)
+            conn.send(_line({"error": f"busy: {self.max_clients} requests are being answered; try again"}))
+        except OSError:
+            pass
+        conn.close()
 
     def _service(self, fd: int, mask: int) -> None:
         c = self._clients.get(fd)
@@ -358,11 +419,18 @@ class StatusServer(threading.Thread):
         word, _, arg = req.partition(b" ")
         handler = self.handlers.get(word.decode("ascii", "replace")) if word != b"status" else None
         if handler is not None:
+            peer = c.peer
+            if peer is None:
+                self.errors += 1
+                return _line({"error": "bad request: the peer's credentials are unknown"})
+            if self.admit is not None:
+                why = self.admit(word.decode("ascii", "replace"), peer)
+                if why is not None:              # over its rate limit: refused before any work
+                    self.requests += 1
+                    return _line({"refused": why})
             try:
-                peer = Peer(*struct.unpack("3i", c.sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
-                                                                   struct.calcsize("3i"))))
                 text = arg.decode("utf-8")
-            except (OSError, UnicodeDecodeError) as exc:
+            except UnicodeDecodeError as exc:
                 self.errors += 1
                 return _line({"error": f"bad request: {exc}"})
             if word == b"set":                   # waits for the loop's tick: not in this thread
@@ -397,6 +465,7 @@ class StatusServer(threading.Thread):
         c.pending, c.inbuf = True, b""
         fd = c.sock.fileno()
         sock = c.sock
+        self._sel.unregister(sock)               # not watched until its answer (_deliver)
 
         def done(fut) -> None:
             try:
@@ -420,6 +489,7 @@ class StatusServer(threading.Thread):
             if c is not None and c.sock is sock:
                 c.pending = False
                 c.deadline = time.monotonic() + self.client_timeout_s
+                self._sel.register(sock, selectors.EVENT_READ, fd)   # _flush may wait to write
                 self._reply(c, data)
 
     def _reply(self, c: _Client, data: bytes | None) -> None:

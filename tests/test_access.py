@@ -1,0 +1,420 @@
+"""Who may act on a running rtctl, and what a client can cost it (issue 25, items 1 and 3):
+captures armed or stopped only by a writer; refusals rate-limited per uid and summed into
+bounded records; a pending ``set`` that neither spins the status thread nor loses its place;
+a change recorded at its tick however the run stops; the group check from the credentials the
+kernel took at connect. Run as two real users (tests/test_tuning.py's ensure_users)."""
+
+import json
+import os
+import pwd
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import children_of, reaped, start_run, wait_for
+from rtctl.runtime.access import BURST, IN_FULL, Limits, bounded, cut
+from rtctl.runtime.record import read_run_changes
+from rtctl.runtime.status import Peer, StatusError, query, request, set_line
+from test_tuning import OBSERVER, TUNE_GROUP, TUNER, as_user, ensure_users
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+
+
+def as_user_do(user: str, fn) -> tuple[int, str, str]:
+    """``fn()`` in a process running as ``user`` (its uid, gid and groups; the interpreter
+    here is root's alone, so a fork, not a new one): its return value as the exit status,
+    its stdout and stderr."""
+    pw = pwd.getpwnam(user)
+    pipes = [os.pipe(), os.pipe()]
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            for (r, w), fd in zip(pipes, (1, 2)):
+                os.dup2(w, fd)
+                os.close(r)
+            sys.stdout, sys.stderr = (open(fd, "w", closefd=False) for fd in (1, 2))   # not pytest's capture
+            os.setgroups(os.getgrouplist(user, pw.pw_gid))
+            os.setgid(pw.pw_gid)
+            os.setuid(pw.pw_uid)
+            code = fn()
+        except SystemExit as exc:
+            code = exc.code
+        except BaseException:
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code if isinstance(code, int) else 1)
+    got = []
+    for r, w in pipes:
+        os.close(w)
+    for r, w in pipes:
+        data = b""
+        while chunk := os.read(r, 65536):
+            data += chunk
+        os.close(r)
+        got.append(data.decode())
+    return os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), got[0], got[1]
+
+
+def rtctl_as(user: str, *args) -> subprocess.CompletedProcess:
+    """``rtctl ARGS`` (the command line's main) as ``user``."""
+    import concurrent.futures.process  # noqa: F401  (the interpreter's files are root's: imported first)
+    import rtctl.runtime.capture  # noqa: F401
+    from rtctl.cli import main
+
+    code, out, err = as_user_do(user, lambda: main(list(args)))
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def events(out: Path, name: str) -> list[dict]:
+    return [e for e in map(json.loads, (out / "events.jsonl").read_text().splitlines()) if e["event"] == name]
+
+
+def designing(pid: int) -> bool:
+    """A design process (``rtctl set mpc.*``, spawned) is running under the daemon: a set is
+    pending. (Not the recorder's writer, spawned too, there from the start.)"""
+    for c in set(children_of(pid)) - set(WRITERS.get(pid, ())):
+        try:
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                return True
+        except OSError:
+            pass
+    return False
+
+
+def thread_cpu_s(pid: int, name: str) -> float:
+    """The CPU time (user + system, s) of the daemon's thread called ``name``."""
+    for t in Path(f"/proc/{pid}/task").glob("*"):
+        if (t / "comm").read_text().strip() == name:
+            fields = (t / "stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    raise AssertionError(f"no thread {name}")
+
+
+WRITERS: dict[int, list[int]] = {}     # a daemon's children from its start (the recorder's writer)
+
+
+def running(sock) -> bool:
+    try:
+        return query(sock)["state"] == "running"
+    except StatusError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    """A real-time sim run whose socket the test users reach; tuning.group rtctl-tune, any
+    change accepted at once."""
+    ensure_users()
+    d = Path(tempfile.mkdtemp(prefix="rtctl-access-", dir="/tmp"))
+    d.chmod(0o755)
+    rig = d / "sim.yaml"
+    rig.write_text(SIM.read_text() + f"\ntuning:\n  group: {TUNE_GROUP}\n  min_interval_s: 0\n")
+    exp = d / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {rig}\nname: access\nduration_s: hold\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
+    out = d / "run"
+    with reaped(start_run(out, "--config", str(rig), "--experiment", str(exp), "--duration", "600")) as proc:
+        sock = out / "status.sock"
+        assert wait_for(lambda: running(sock), 60), proc.poll()
+        WRITERS[proc.pid] = children_of(proc.pid)
+        yield proc, out, str(sock)
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def test_capture_armed_or_stopped_by_a_watcher_is_refused_in_one_line_and_recorded(daemon):
+    """Guards: capture (arm) and capture --stop are writes: a user who may only watch gets one
+    line and exit 2, and events.jsonl names who tried; a member of tuning.group may."""
+    proc, out, sock = daemon
+    arm = ["capture", "--socket", sock, "--channel", "upper.setpoint_pa", "--level", "1e9", "--wait", "0"]
+    for args in (arm, ["capture", "--socket", sock, "--stop"]):
+        p = rtctl_as(OBSERVER, *args)
+        assert p.returncode == 2 and p.stdout == "", p
+        assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+        assert f"user {OBSERVER}" in p.stderr and "may observe but not arm or stop captures" in p.stderr
+        assert f"group {TUNE_GROUP}" in p.stderr
+    ok = rtctl_as(TUNER, *arm)
+    assert ok.returncode == 0 and "armed: trigger" in ok.stdout, ok.stderr
+    assert rtctl_as(TUNER, "capture", "--socket", sock, "--stop").returncode == 0
+    assert wait_for(lambda: len(events(out, "capture_refused")) >= 2, 10)
+    refused = events(out, "capture_refused")
+    assert [(e["user"], e["uid"]) for e in refused] == [(OBSERVER, pwd.getpwnam(OBSERVER).pw_uid)] * 2
+    assert '"level": 1000000000.0' in refused[0]["request"] and '"stop": true' in refused[1]["request"]
+    assert [e["armed_by"] for e in events(out, "capture_armed")] == [TUNER]
+    assert [e["user"] for e in events(out, "capture_stopped")] == [TUNER]
+
+
+def test_a_pending_set_keeps_its_place_and_costs_the_status_thread_nothing(daemon):
+    """Guards: while sets wait for their answers (here: the CLI's new MPC design, seconds in a
+    child process, and a second set queued behind it) their sockets are not watched and they
+    keep their places: extra bytes and a half-close do not wake the status thread without end
+    (it ran at 100 % of a core; under 5 % over the wait), and 10 more connections evict idle
+    ones, never a pending set (the CLI got "closed without a reply")."""
+    proc, out, sock = daemon
+    cli = subprocess.Popen([sys.executable, "-m", "rtctl", "set", "--socket", sock, "mpc.alpha=2.2"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with reaped(cli):
+        assert wait_for(lambda: designing(proc.pid), 30), "no design process: the set is not pending"
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(60)
+        s.connect(sock)
+        s.sendall(set_line({"velocity_compensation": False}))      # queued behind the design: pending
+        s.sendall(b"more bytes\nstatus\n")
+        s.shutdown(socket.SHUT_WR)
+        t0, cpu0 = time.monotonic(), thread_cpu_s(proc.pid, "rtctl-status")
+        idle = []
+        for _ in range(10):
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.connect(sock)
+            idle.append(c)
+        assert "state" in query(sock, timeout=10)                 # a new query is still served
+        buf = b""
+        while b"\n" not in buf and (chunk := s.recv(65536)):
+            buf += chunk
+        t1, cpu1 = time.monotonic(), thread_cpu_s(proc.pid, "rtctl-status")
+        s.close()
+        outp, err = cli.communicate(timeout=60)
+        for c in idle:
+            c.close()
+    assert cli.returncode == 0 and "applied at tick" in outp, err
+    assert "applied" in json.loads(buf or b"{}"), buf
+    assert t1 - t0 > 0.2, "the design ended before the wait could be measured"
+    assert (cpu1 - cpu0) / (t1 - t0) < 0.05, (cpu1 - cpu0, t1 - t0)
+
+
+def test_a_peer_that_handed_its_socket_to_a_child_is_judged_by_its_own_groups(daemon):
+    """Guards: the group check is of the credentials the kernel took at connect
+    (SO_PEERGROUPS), not of /proc/PID/status at request time. A watch-only user connects,
+    hands the socket to a child and exits; its pid is then given (ns_last_pid) to a process
+    of a tuning-group member: the child's dry run is still refused."""
+    proc, out, sock = daemon
+    obs, tun = pwd.getpwnam(OBSERVER), pwd.getpwnam(TUNER)
+
+    def drop(pw, user):
+        os.setgroups(os.getgrouplist(user, pw.pw_gid))
+        os.setgid(pw.pw_gid)
+        os.setuid(pw.pw_uid)
+
+    for attempt in range(20):
+        pid_r, pid_w = os.pipe()              # the connecting process's pid
+        go_r, go_w = os.pipe()                # the test lets the child ask
+        res_r, res_w = os.pipe()              # the child's reply
+        a = os.fork()
+        if a == 0:
+            try:
+                for fd in (pid_r, go_w, res_r):
+                    os.close(fd)
+                drop(obs, OBSERVER)
+                s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                s.connect(sock)
+                if os.fork() == 0:            # the child keeps the socket; its parent exits
+                    try:
+                        os.close(pid_w)
+                        if os.read(go_r, 1):
+                            s.sendall(set_line({"mpc.alpha": 2.3}, dry_run=True, take_over=True))
+                            buf = b""
+                            while b"\n" not in buf and (chunk := s.recv(65536)):
+                                buf += chunk
+                            os.write(res_w, buf or b"{}\n")
+                    finally:
+                        os._exit(0)
+                os.write(pid_w, str(os.getpid()).encode())
+            finally:
+                os._exit(0)
+        for fd in (pid_w, res_w, go_r):
+            os.close(fd)
+        pid_a = int(os.read(pid_r, 32))
+        os.close(pid_r)
+        os.waitpid(a, 0)                      # gone, reaped: its pid free
+        Path("/proc/sys/kernel/ns_last_pid").write_text(str(pid_a - 1))
+        hold_r, hold_w = os.pipe()
+        ready_r, ready_w = os.pipe()
+        t = os.fork()
+        if t == 0:                            # a tuning-group member's process, on that pid
+            try:
+                for fd in (go_w, res_r, hold_w, ready_r):
+                    os.close(fd)
+                drop(tun, TUNER)
+                os.write(ready_w, b"x")
+                os.read(hold_r, 1)
+            finally:
+                os._exit(0)
+        os.close(hold_r)
+        os.close(ready_w)
+        os.read(ready_r, 1)                   # it runs as the tuner now
+        os.close(ready_r)
+        try:
+            if t == pid_a:
+                os.write(go_w, b"x")
+                data = b""
+                while chunk := os.read(res_r, 65536):
+                    data += chunk
+                break
+            os.close(go_w)                    # the pid went to another process: again
+            go_w = None
+            while os.read(res_r, 65536):
+                pass
+        finally:
+            os.close(hold_w)
+            os.waitpid(t, 0)
+            os.close(res_r)
+            if go_w is not None:
+                os.close(go_w)
+    else:
+        pytest.fail("the connecting process's pid was never given to the tuner's process")
+    reply = json.loads(data)
+    assert f"user {OBSERVER}" in reply.get("refused", "") and "may observe but not tune" in reply["refused"], reply
+    assert "would_apply" in as_user(TUNER, sock, set_line({"mpc.alpha": 2.3}, dry_run=True, take_over=True))
+
+
+def test_the_group_lookup_is_of_the_uid_without_the_kernels_groups():
+    """Guards: with no SO_PEERGROUPS, a peer's groups are its uid's (os.getgrouplist of its
+    passwd entry), whatever process now has its pid."""
+    ensure_users()
+    obs, tun = pwd.getpwnam(OBSERVER), pwd.getpwnam(TUNER)
+    import grp
+
+    tune = grp.getgrnam(TUNE_GROUP).gr_gid
+    assert tune not in Peer(os.getpid(), obs.pw_uid, obs.pw_gid).groups()    # this pid is root's
+    assert tune in Peer(1, tun.pw_uid, tun.pw_gid).groups()
+    assert Peer(1, obs.pw_uid, obs.pw_gid, (tune,)).groups() == {obs.pw_gid, tune}   # the kernel's, when given
+
+
+def test_refusals_are_summed_per_uid_and_their_values_cut():
+    """Guards: of a uid's refusals in a window the first few are recorded, the rest summed into
+    one bounded record; past the burst a uid is refused at once; values and keys are cut."""
+    now = [0.0]
+    out = []
+    lim = Limits(out.append, clock=lambda: now[0])
+    a, b = Peer(1, 4242, 4242), Peer(1, 4343, 4343)
+    full = [lim.refused(a, "set", f"no {i}" + "x" * 5000) for i in range(1000)]
+    assert full == [True] * IN_FULL + [False] * (1000 - IN_FULL)
+    assert lim.refused(b, "set", "other") is True and out == []     # per uid
+    now[0] = 10.5
+    lim.flush()
+    assert len(out) == 1 and out[0]["uid"] == 4242 and out[0]["refused_times"] == 1000 - IN_FULL
+    assert out[0]["refused_requests"] == {"set": 1000 - IN_FULL} and out[0]["reason"].startswith("refused 995 times in 10 s")
+    assert len(json.dumps(out[0])) < 1000
+    assert [lim.admit(a, "set") for _ in range(BURST)] == [None] * BURST
+    assert "too many requests" in lim.admit(a, "set")
+    now[0] += 1.0
+    assert lim.admit(a, "set") is None                              # refilled at the rate
+    assert len(cut("y" * 8192)) < 250 and cut(1e300) == 1e300
+    assert len(json.dumps(bounded({"k" * 8000: 1, **{f"k{i}": i for i in range(100)}}))) < 2000
+
+
+@pytest.mark.slow                  # a fast-sim run and a design in a child process: ~20 s on 2 loaded cores
+def test_a_stop_between_a_changes_tick_and_its_mpc_swap_records_the_change_and_exits(tmp_path):
+    """Guards: a change applied on its tick is recorded then (events.jsonl, data.tdms, summary),
+    not once every chamber's new law is swapped in: a run that stops in between (here: at the
+    change's tick, the lower chamber's MPC step half a period later, stagger) still records
+    it, the tuner stops waiting, and the process exits (it hung, the worker holding its lock)."""
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(SIM.read_text() + "\ntuning:\n  min_interval_s: 0\n")
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(f"kind: experiment\nrig: {rig}\nname: swap-stop\nduration_s: hold\nmpc: {{stagger: true}}\n"
+                   "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
+    out = tmp_path / "run"
+    # The real Tuner and Loop; only the stop comes at the change's tick (the loop's own
+    # request_stop, from its apply), so that the lower chamber's swap never comes.
+    hook = ("import sys, rtctl.tuning as t, rtctl.runtime.loop as L\n"
+            "loops, init, apply = [], L.Loop.__init__, t._Change.apply\n"
+            "def __init__(self, *a, **k):\n    init(self, *a, **k)\n    loops.append(self)\n"
+            "def stop_at(self, ctl, tick):\n    apply(self, ctl, tick)\n    loops[0].request_stop('test: at the change')\n"
+            "L.Loop.__init__, t._Change.apply = __init__, stop_at\n"
+            "from rtctl.cli import main\nsys.exit(main(sys.argv[1:]))\n")
+    proc = subprocess.Popen([sys.executable, "-c", hook, "run", "--config", str(rig), "--fast", "--experiment",
+                             str(exp), "--duration", "3000", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with reaped(proc):
+        sock = out / "status.sock"
+        assert wait_for(lambda: sock.exists())
+        reply = request(sock, set_line({"mpc.alpha": 2.1}, client="test"), 60.0)
+        replied = time.monotonic()
+        assert "applied" in reply, reply
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the run did not exit after its stop")
+        took = time.monotonic() - replied
+    assert proc.returncode == 0, err[-2000:]
+    assert took <= 5.0, took
+    tick = reply["tick"]
+    assert reply["mpc_swapped_at_tick"] == {"upper": tick, "lower": None}     # the stop came between
+    rec = [e for e in events(out, "tuning")]
+    assert [(r["tick"], r["changes"]) for r in rec] == [(tick, {"mpc.alpha": {"old": 2.0, "new": 2.1}})]
+    assert [(r["accepted"], r["tick"]) for r in read_run_changes(out)] == [(True, tick)]
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(c["accepted"], c["tick"]) for c in summary["changes"]] == [(True, tick)]
+
+
+@pytest.mark.slow                  # a real-time run of ~40 s: the slow set
+def test_a_flood_of_refused_sets_costs_bounded_work_and_disk(tmp_path):
+    """Guards: 10,000 refused sets in about 10 s from a watch-only user leave the run's missed
+    ticks and overruns within a quiet window's of the same run, and events.jsonl holds a few
+    records and one summary per window, not 10,000 (1.27 MB for 2000 before)."""
+    ensure_users()
+    d = Path(tempfile.mkdtemp(prefix="rtctl-flood-", dir="/tmp"))
+    try:
+        d.chmod(0o755)
+        exp = d / "exp.yaml"
+        exp.write_text(f"kind: experiment\nrig: {SIM}\nname: flood\nduration_s: hold\n"
+                       "setpoints:\n  all:\n    - hold: {duration_s: 1}\n")
+        out = d / "run"
+        with reaped(start_run(out, "--sim", "--experiment", str(exp), "--duration", "120")) as proc:
+            sock = str(out / "status.sock")
+            assert wait_for(lambda: running(sock), 60)
+            time.sleep(1.0)
+            q0 = query(sock, timeout=10)
+            time.sleep(10.0)                                   # the quiet window
+            q1 = query(sock, timeout=10)
+            size0 = (out / "events.jsonl").stat().st_size
+            line = set_line({"isolation.position_n_per_m": "x" * 8000})
+
+            def flood() -> int:
+                n, t0 = 0, time.monotonic()
+                while n < 10_000 and time.monotonic() - t0 < 10.0:
+                    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                    s.settimeout(10.0)               # a daemon that stops answering fails the test
+                    s.connect(sock)
+                    s.sendall(line)
+                    while s.recv(65536):
+                        pass
+                    s.close()
+                    n += 1
+                print(n, time.monotonic() - t0)
+                return 0
+
+            code, said, err = as_user_do(OBSERVER, flood)
+            assert code == 0, err
+            sent, secs = said.split()
+            q2 = query(sock, timeout=10)
+            time.sleep(11.0)                                   # the last window's summary comes
+            grown = (out / "events.jsonl").stat().st_size - size0
+            proc.send_signal(signal.SIGTERM)
+            proc.communicate(timeout=120)
+        quiet = {k: q1[k] - q0[k] for k in ("missed_ticks", "overruns")}
+        loud = {k: q2[k] - q1[k] for k in ("missed_ticks", "overruns")}
+        assert int(sent) >= 5000, (sent, secs)
+        for k in quiet:
+            assert loud[k] <= 3 * quiet[k] + 10, (k, loud, quiet)
+        refused = [e for e in events(out, "tuning_refused") if e["uid"] == pwd.getpwnam(OBSERVER).pw_uid]
+        assert len(refused) <= 2 * IN_FULL + 6, len(refused)
+        summed = [e for e in refused if "refused_times" in e]
+        assert summed and sum(e["refused_times"] for e in summed) + len(refused) - len(summed) == int(sent)
+        assert grown < 40_000, grown
+        assert all(len(json.dumps(e)) < 3000 for e in refused)
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
