@@ -12,9 +12,12 @@ accepted changes come at most every ``tuning.min_interval_s``.
 
 Who: observing (``get``) needs the status socket (its group); a change needs the daemon's
 own user or the rig config's ``tuning.group``, decided from the socket's peer credentials
-(``SO_PEERCRED``). Every change, accepted or refused, is recorded with who (uid and user),
-when (tick and time), old and new values and the reason of a refusal: in ``events.jsonl``,
-in the data file itself (group ``changes``) and in ``summary.json`` (``changes``).
+as the kernel took them at connect (:mod:`rtctl.runtime.access`, which also rate-limits every
+``set`` per uid). Every accepted change is recorded at its tick with who (uid and user), when
+(tick and time), old and new values; refusals with the reason, each for the first few of a
+uid's in a window and the rest summed into one record, their values cut to a bounded length:
+in ``events.jsonl``, in the data file itself (group ``changes``) and in ``summary.json``
+(``changes``).
 
 Not real-time: the status server's worker thread.
 """

@@ -8,7 +8,9 @@ experiment, backend) or ``{"error": ...}``, and the server closes the connection
 The daemon adds two more (``handlers``, :mod:`rtctl.tuning`): ``get`` (the tunable
 settings in force) and ``set {json}`` (a group of changes, ``{"changes": {...}, "dry_run":
 bool}``, up to :data:`SET_MAX_REQUEST` bytes), answered from a worker thread once the loop has
-applied it; the caller's peer credentials (``SO_PEERCRED``) go with each.
+applied it; the caller's peer credentials (:class:`Peer`, taken at accept) go with each, and
+a write over its rate limit is refused here first (``admit``, :mod:`rtctl.runtime.access`).
+While a set waits for its answer its socket is not watched and it keeps its place.
 
 The server is one thread blocked in ``selectors`` (epoll) between requests; the reply
 comes from a snapshot function the daemon passes in (:func:`loop_snapshot` builds the
