@@ -327,15 +327,16 @@ def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: fl
     ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer. Arming
     and stopping are writes: the daemon's user or ``group`` (``tuning.group``), refusals
     recorded with who tried (``capture_refused``; past the first few of a uid's, summed)."""
-    from rtctl.runtime.access import cut, write_refusal
+    from rtctl.runtime.access import REASON_CHARS, cut, write_refusal
     from rtctl.runtime.capture import captures_in, check_request
 
     ids = iter(range(1, 1 << 30))
 
     def refused(peer, text: str, why: str) -> dict:
-        why = cut(f"rtctl capture: {why}", 400)
-        if limits.refused(peer, "capture", why):
-            ev.warning("capture_refused", user=peer.user, uid=peer.uid, pid=peer.pid, request=cut(text), reason=why)
+        why = f"rtctl capture: {why}"
+        kept = cut(why, REASON_CHARS)               # the reply says it whole, the record bounded
+        if limits.refused(peer, "capture", kept):
+            ev.warning("capture_refused", user=peer.user, uid=peer.uid, pid=peer.pid, request=cut(text), reason=kept)
         return {"refused": why}
 
     def capture(text: str, peer) -> dict:

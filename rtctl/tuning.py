@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from rtctl.errors import ConfigError
-from rtctl.runtime.access import Limits, bounded, cut, write_refusal
+from rtctl.runtime.access import REASON_CHARS, Limits, bounded, cut, write_refusal
 from rtctl.runtime.status import Peer, parse_assignment, set_line
 from rtctl.units import format_pressure, parse_pressure
 
@@ -479,9 +479,9 @@ class Tuner:
                  client: str | None = None) -> dict:
         """The refusal's reply; recorded in full if one of its uid's first in the window, else
         summed (:class:`rtctl.runtime.access.Limits`)."""
-        reason = cut(reason, 400)
-        if self.limits.refused(peer, "dry_run" if dry_run else "set", reason, summed=dry_run):   # a dry run: summed
-            self._record(changes, peer, old, None, accepted=False, reason=reason, dry_run=dry_run, client=client)
+        kept = cut(reason, REASON_CHARS)          # the reply says it whole, the record bounded
+        if self.limits.refused(peer, "dry_run" if dry_run else "set", kept, summed=dry_run):   # a dry run: summed
+            self._record(changes, peer, old, None, accepted=False, reason=kept, dry_run=dry_run, client=client)
         return {"refused": reason}
 
     def _record(self, changes: dict, peer: Peer, old: dict, change, *, accepted: bool, reason: str | None = None,

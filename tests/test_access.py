@@ -95,12 +95,11 @@ def designing(pid: int) -> bool:
 
 
 def thread_cpu_s(pid: int, name: str) -> float:
-    """The CPU time (user + system, s) of the daemon's thread called ``name``."""
-    for t in Path(f"/proc/{pid}/task").glob("*"):
-        if (t / "comm").read_text().strip() == name:
-            fields = (t / "stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    raise AssertionError(f"no thread {name}")
+    """The CPU time (user + system, s) of the daemon's one thread called ``name``."""
+    found = [t for t in Path(f"/proc/{pid}/task").glob("*") if (t / "comm").read_text().strip() == name]
+    assert len(found) == 1, f"{len(found)} threads called {name}"
+    fields = (found[0] / "stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 WRITERS: dict[int, list[int]] = {}     # a daemon's children from its start (the recorder's writer)
@@ -190,8 +189,10 @@ def test_a_pending_set_keeps_its_place_and_costs_the_status_thread_nothing(daemo
             c.close()
     assert cli.returncode == 0 and "applied at tick" in outp, err
     assert "applied" in json.loads(buf or b"{}"), buf
-    assert t1 - t0 > 0.2, "the design ended before the wait could be measured"
-    assert (cpu1 - cpu0) / (t1 - t0) < 0.05, (cpu1 - cpu0, t1 - t0)
+    # The thread's clock counts in ticks of 10 ms: two of them for its own work meanwhile (the
+    # 10 connections, the query); the spin took more than half the wait.
+    assert t1 - t0 > 0.5, f"the design ended {t1 - t0:.2f} s after: too soon to measure"
+    assert cpu1 - cpu0 < 0.05 * (t1 - t0) + 0.02, (cpu1 - cpu0, t1 - t0)
 
 
 def test_a_peer_that_handed_its_socket_to_a_child_is_judged_by_its_own_groups(daemon):

@@ -27,7 +27,7 @@ import time
 from typing import Any, Callable
 
 __all__ = ["write_refusal", "bounded", "cut", "Limits", "RATE_PER_S", "BURST", "WINDOW_S", "IN_FULL",
-           "VALUE_CHARS", "WRITES"]
+           "VALUE_CHARS", "REASON_CHARS", "WRITES"]
 
 RATE_PER_S = 5.0          # writes per second per uid, sustained
 BURST = 20                # writes a uid may make at once
@@ -36,7 +36,7 @@ IN_FULL = 5               # of a window's refusals, recorded each (the rest summ
 VALUE_CHARS = 200         # a recorded value's text at most (a key's: KEY_CHARS)
 KEY_CHARS = 100
 KEYS = 32                 # keys of one refused group recorded at most
-REASON_CHARS = 400
+REASON_CHARS = 400        # a recorded reason's
 #: the status socket's requests that are writes (rate-limited, checked by write_refusal)
 WRITES = ("set", "capture")
 

@@ -463,7 +463,8 @@ class StatusServer(threading.Thread):
         import concurrent.futures as cf
 
         if self._worker is None:
-            self._worker = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtctl-tune")
+            self._worker = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtctl-tune",
+                                                 initializer=name_thread, initargs=("rtctl-tune",))
         c.pending, c.inbuf = True, b""
         fd = c.sock.fileno()
         sock = c.sock
