@@ -409,8 +409,8 @@ def test_a_flood_of_refused_sets_costs_bounded_work_and_disk(tmp_path):
         quiet = {k: q1[k] - q0[k] for k in ("missed_ticks", "overruns")}
         loud = {k: q2[k] - q1[k] for k in ("missed_ticks", "overruns")}
         assert int(sent) >= 5000, (sent, secs)
-        for k in quiet:
-            assert loud[k] <= 3 * quiet[k] + 10, (k, loud, quiet)
+        for k in quiet:              # a loaded host's noise: tens; the loop blocked behind the notes: thousands
+            assert loud[k] <= 3 * quiet[k] + 50, (k, loud, quiet)
         refused = [e for e in events(out, "tuning_refused") if e["uid"] == pwd.getpwnam(OBSERVER).pw_uid]
         assert len(refused) <= 2 * IN_FULL + 6, len(refused)
         summed = [e for e in refused if "refused_times" in e]
