@@ -35,9 +35,10 @@ def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: b
 
 def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safety:
     """The per-tick checks with the config's limits; with an active outer loop, also the
-    watch on its payload sensor (a failure degrades the run, it does not end it)."""
+    watch on its payload sensor (a failure degrades the run, it does not end it); the share
+    of missed ticks over ``loop.max_missed_share.window_s`` and its bounds."""
     sc, names = cfg.safety, list(cfg.chambers)
-    lim = cfg.limits
+    lim, ms = cfg.limits, cfg.loop.max_missed_share
     return Safety(io_config(cfg), SafetyLimits(
         max_pa=lim.max_pressure, min_pa=lim.min_pressure, max_rate_pa_per_s=sc.max_rate_pa_per_s,
         stuck_time_s=sc.stuck_time_s, stuck_valve_move_v=sc.stuck_valve_move_v,
@@ -46,7 +47,10 @@ def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safet
         tracking_time_s=sc.tracking_time_s,
         max_stroke_m=lim.max_stroke_mm * 1e-3 if lim.max_stroke_mm is not None else None,
         payload_sensor=isolation.sensor if isolation is not None and isolation.active else None,
-        payload_stuck_time_s=sc.payload_stuck_time_s, payload_stuck_stroke_m=sc.payload_stuck_stroke_mm * 1e-3),
+        payload_stuck_time_s=sc.payload_stuck_time_s, payload_stuck_stroke_m=sc.payload_stuck_stroke_mm * 1e-3,
+        missed_window_ticks=max(1, round(ms.window_s * cfg.loop.rate_hz)),
+        missed_share_isolation=(ms.active_isolation.degrade, ms.active_isolation.vent),
+        missed_share_pressure=ms.pressure_only.vent),
         command_limits=[cfg.chambers[n].limits_v for n in names])
 
 

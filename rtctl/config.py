@@ -92,6 +92,37 @@ def overridden(section: Strict, override: Strict) -> Strict:
 
 
 # --------------------------------------------------------------------------- schema
+#: A share of the loop's ticks, 0..1 (1: every tick; a bound of 1 is never passed).
+Share = Annotated[float, Field(gt=0, le=1)]
+
+
+class MissedIsolationCfg(Strict):
+    """With the outer loop on: past ``degrade`` it ramps to the passive strut (the run goes
+    on, degraded), past ``vent`` the run vents (fault ``missed_ticks``)."""
+
+    degrade: Share = 0.2
+    vent: Share = 0.6
+
+
+class MissedPressureCfg(Strict):
+    """Without an active outer loop (setpoints from profiles, the passive strut): past ``vent``
+    the run vents (fault ``missed_ticks``)."""
+
+    vent: Share = 0.6
+
+
+class MissedShareCfg(Strict):
+    """``loop.max_missed_share``: the share of the loop's ticks missed over the last
+    ``window_s``, and the bounds it may not pass, per outer-loop mode (README). Measured on the
+    fast sim (isolation_active.yaml's shaking, read blocks every second): the cascade holds a
+    share of 0.5 in blocks of 250 ms or less and is unstable at 0.5 in blocks of 500 ms (a
+    stroke fault); the passive strut holds 0.8."""
+
+    window_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    active_isolation: MissedIsolationCfg = MissedIsolationCfg()
+    pressure_only: MissedPressureCfg = MissedPressureCfg()
+
+
 class Loop(Strict):
     rate_hz: Annotated[float, Field(gt=0, le=20000)] = 1000.0
     timing: Literal["hardware", "on_demand"] = "on_demand"
@@ -104,6 +135,7 @@ class Loop(Strict):
     helper_priority: Annotated[int, Field(ge=0, le=98)] = 1
     cpu: Annotated[int, Field(ge=0)] | None = None     # pin the loop thread to this CPU
     lock_memory: bool = True
+    max_missed_share: MissedShareCfg = MissedShareCfg()
 
 
 class Gas(Strict):
@@ -746,6 +778,14 @@ def _semantics(cfg: RigConfig, fail) -> None:
         # measured as ~45 missed ticks once a second with spin_us = the period.
         fail(("loop", "spin_us"), f"must be less than half the loop period ({0.5e6 / loop.rate_hz:g} us at "
                                   f"loop.rate_hz {loop.rate_hz:g}), got {loop.spin_us:g}")
+    ms = loop.max_missed_share
+    if ms.window_s * loop.rate_hz < 10:
+        fail(("loop", "max_missed_share", "window_s"), f"must hold at least 10 loop ticks ({10.0 / loop.rate_hz:g} s "
+                                                       f"at loop.rate_hz {loop.rate_hz:g}), got {ms.window_s:g} s")
+    if ms.active_isolation.vent < ms.active_isolation.degrade:
+        fail(("loop", "max_missed_share", "active_isolation", "vent"),
+             f"must be at or above loop.max_missed_share.active_isolation.degrade ({ms.active_isolation.degrade:g}): "
+             f"the outer loop drops first, then the run vents; got {ms.active_isolation.vent:g}")
     if loop.priority and loop.helper_priority >= loop.priority:
         fail(("loop", "helper_priority"), f"must be below loop.priority ({loop.priority}), got {loop.helper_priority}")
     lo, hi = cfg.valve.range_v

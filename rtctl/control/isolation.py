@@ -36,9 +36,11 @@ The inner MPC tracks the setpoints without preview (the future of a feedback set
 unknown). Velocity compensation (Sec. 5.4) is off in the cascade: it would cancel the air
 spring that step 1 keeps.
 
-If the payload sensor fails, :meth:`StrutIsolation.drop` freezes the last force and ramps it
-to zero over ``dropout_ramp_s``: the chambers return to the passive strut's pressures and
-the run goes on (the safety state is then ``degraded``).
+If the payload sensor fails, or the loop misses more of its ticks than the outer loop stands
+(``loop.max_missed_share.active_isolation.degrade``: long holds of the valves make the
+cascade unstable where the passive strut is not), :meth:`StrutIsolation.drop` freezes the
+last force and ramps it to zero over ``dropout_ramp_s``: the chambers return to the passive
+strut's pressures and the run goes on (the safety state is then ``degraded``).
 
 Real-time safe: :meth:`StrutIsolation.update` and the filters' ``step`` (floats only).
 Layering: ``hal`` and ``rtctl.control`` only.
@@ -507,8 +509,8 @@ class StrutIsolation:
         return raw
 
     def drop(self, cause: str) -> None:
-        """The payload sensor failed: freeze the last force and ramp it to zero. Not real-time
-        (called once)."""
+        """The payload sensor failed, or the loop missed too many ticks (``cause`` says which):
+        freeze the last force and ramp it to zero. Not real-time (called once)."""
         if self.state != "active":
             return
         self.state, self.drop_cause = "dropped", cause

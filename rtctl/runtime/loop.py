@@ -12,7 +12,10 @@ profile's time and the record follow the card. Scans the card took but the loop 
 (a late read, a stalled host) are missed ticks; the late read and the jump in the scan
 numbers that follows it are one overrun, not two. A late hardware-timed write is counted
 the same way (an overrun, the commands taken a clock late) and trips only through the
-overrun limits, as a late read does. Whatever
+overrun limits, as a late read does. Every missed tick also goes into the share of the
+last ``loop.max_missed_share.window_s`` missed (:meth:`Safety.note_missed`): past its first
+bound the outer loop ramps to the passive strut (the run goes on, degraded), past its
+second the run vents. Whatever
 ends the run (the experiment's end, a signal, a fault), the loop then vents: every valve
 to its safe command until the pressures fall below the vent level (or the vent time runs
 out), then the rest command (only once the vent is confirmed; otherwise the valves stay at
@@ -224,6 +227,8 @@ class Loop:
             self.overruns += 1
             if gap > 0:
                 self.missed_ticks += gap
+                if not self._missed(k, t, gap):
+                    return False
             return self.safety.note_overrun(k, t, gap)
         self.safety.note_on_time()
         return True
@@ -276,6 +281,8 @@ class Loop:
                     self.tick = k                     # the heartbeat names the tick now running
                     if not behind and not self._overrun(k, skipped):   # woken late: an overrun of its own
                         break
+                    if not self._missed(k, k * period, skipped):
+                        break
             ran = self.ticks_run
             ok = self._tick(k, latency)
             done = now()
@@ -304,6 +311,22 @@ class Loop:
             self.tick = k
         if self.end_reason is None:
             self.end_reason = "fault" if self.safety.fault else "signal"
+
+    def _missed(self, k: int, t: float, missed: int) -> bool:
+        """The ``missed`` ticks before tick ``k`` into the missed-share rule, under the outer
+        loop's bounds while it runs (active, or dropped from active); False when it vents.
+        The first degradation or trip also goes into data.tdms (group ``changes``, a record
+        of type ``safety``). Real-time safe until then."""
+        safety, outer = self.safety, self._outer
+        degraded = safety.degraded
+        go = safety.note_missed(k, t, missed, outer is not None and outer.state != "off")
+        rec = safety.degraded if safety.degraded is not degraded else None
+        if not go and safety.fault is not None and safety.fault.kind == "missed_ticks":
+            rec = safety.fault
+        if rec is not None and self.recorder is not None:
+            self.recorder.note({"type": "safety", "to": safety.state, "t_s": rec.t_s, "tick": rec.tick,
+                                "kind": rec.kind, "cause": rec.cause})
+        return go
 
     def _overrun(self, k: int, missed: int) -> bool:
         self.overruns += 1

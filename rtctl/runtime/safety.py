@@ -8,8 +8,9 @@ States (LinuxCNC estop_latch style: default to safe, latch, re-arm only by a new
                                   degraded ----------'
 
 ``degraded``: the cascade's outer loop lost its payload sensor (NaN, at its range's end, or
-stuck while the stroke moves). The run goes on with the passive strut; like a fault, the
-degradation latches with its first cause. A fault is latched: once tripped, ``fault``
+stuck while the stroke moves), or the loop missed more of its ticks than the outer loop
+stands (:meth:`Safety.note_missed`). The run goes on with the passive strut; like a fault,
+the degradation latches with its first cause. A fault is latched: once tripped, ``fault``
 keeps its first kind and cause until a new ``Safety`` is made for a new run. Every
 transition is kept with its time and cause.
 """
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from hal.interface import SENSOR_ROLES, IoConfig, Sample
+from rtctl.runtime.timing import MissedShare
 
 __all__ = ["SafetyLimits", "Safety", "Transition", "FaultRecord"]
 
@@ -44,6 +46,13 @@ class SafetyLimits:
     payload_sensor: str | None = None          # the outer loop's sensor role, watched while it runs
     payload_stuck_time_s: float = 0.5
     payload_stuck_stroke_m: float = 5e-5
+    # The share of ticks missed over the last missed_window_ticks (loop.max_missed_share; 0:
+    # no such rule): with the outer loop running, past the first bound of missed_share_isolation
+    # the run degrades to the passive strut, past the second it vents; without, past
+    # missed_share_pressure it vents. A bound of 1 is never passed.
+    missed_window_ticks: int = 0
+    missed_share_isolation: tuple[float, float] = (1.0, 1.0)    # (degrade, vent), shares 0..1
+    missed_share_pressure: float = 1.0                          # vent, share 0..1
 
 
 @dataclass(frozen=True)
@@ -112,6 +121,7 @@ class Safety:
         self._payload_since = 0.0
         self._stroke_armed = False
         self._stroke_lo = self._stroke_hi = math.nan
+        self.missed_window = MissedShare(limits.missed_window_ticks) if limits.missed_window_ticks > 0 else None
 
     # ------------------------------------------------------------------ state machine
     def _go(self, t: float, to: str, cause: str) -> None:
@@ -131,8 +141,8 @@ class Safety:
             self._go(t, "venting", cause)
 
     def degrade(self, t: float, tick: int, kind: str, cause: str) -> None:
-        """The outer loop lost its sensor: latch it and go to ``degraded`` (the run goes on).
-        Not real-time safe (allocates; called once)."""
+        """The outer loop lost its sensor, or the loop missed too many ticks for it: latch it
+        and go to ``degraded`` (the run goes on). Not real-time safe (allocates; called once)."""
         if self.degraded is None:
             self.degraded = FaultRecord(t, tick, kind, cause)
         if self.state in ("starting", "running"):
@@ -297,6 +307,29 @@ class Safety:
         if len(ticks) > lim.overrun_window_max:
             self.trip(t, tick, "overrun", f"{len(ticks)} overruns within {lim.overrun_window_ticks} ticks")
             return False
+        return True
+
+    def note_missed(self, tick: int, t: float, missed: int, isolating: bool) -> bool:
+        """The ``missed`` ticks before ``tick`` into the missed-share window; False (and
+        tripped 'missed_ticks') past its vent bound. ``isolating``: the outer loop runs (active,
+        or dropped from active), so its bounds hold, and past the first the run degrades (the
+        loop then ramps the outer loop to the passive strut, :meth:`StrutIsolation.drop`).
+        Real-time safe until it degrades or trips."""
+        w = self.missed_window
+        if w is None:
+            return True
+        share = w.add(tick, missed)
+        lim = self.lim
+        degrade, vent = lim.missed_share_isolation if isolating else (1.0, lim.missed_share_pressure)
+        if share > vent:
+            mode = "active_isolation" if isolating else "pressure_only"
+            self.trip(t, tick, "missed_ticks", f"{w.missed} of the last {w.window} ticks missed (share {share:.3f} > "
+                                               f"loop.max_missed_share.{mode}.vent {vent:g})")
+            return False
+        if share > degrade and self.degraded is None:
+            self.degrade(t, tick, "missed_ticks", f"{w.missed} of the last {w.window} ticks missed (share {share:.3f} "
+                                                  f"> loop.max_missed_share.active_isolation.degrade {degrade:g}): "
+                                                  "the outer loop ramps to the passive strut")
         return True
 
     def note_on_time(self) -> None:

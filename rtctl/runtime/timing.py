@@ -11,8 +11,8 @@ import sys
 import time
 from dataclasses import dataclass
 
-__all__ = ["Histogram", "wait_until", "RealtimeReport", "make_realtime", "release_realtime", "name_thread",
-           "make_helpers_realtime", "ordinary_priority", "restore_priority"]
+__all__ = ["Histogram", "MissedShare", "wait_until", "RealtimeReport", "make_realtime", "release_realtime",
+           "name_thread", "make_helpers_realtime", "ordinary_priority", "restore_priority"]
 
 now = time.monotonic
 
@@ -51,6 +51,50 @@ class Histogram:
     def summary(self) -> dict[str, float]:
         return {"p50": self.percentile(50), "p99": self.percentile(99), "p999": self.percentile(99.9),
                 "max": self.max}
+
+
+class MissedShare:
+    """The share of the loop's clock ticks that were missed over its last ``window_ticks``:
+    a ring of ``buckets`` preallocated counts, each of ``width`` ticks (the window rounded up
+    to whole buckets)::
+
+        share = (ticks missed in the ring's buckets) / (buckets * width)
+
+    The newest bucket fills as the clock goes; the ticks before the first are counted as on
+    time. :meth:`add` is real-time safe and allocation-free: O(1) on a tick after a miss,
+    and at most ``buckets`` steps after a gap however long (the part of a gap older than the
+    window is not counted). Ticks that ran on time need no call: the window moves on at the
+    next miss."""
+
+    __slots__ = ("width", "buckets", "window", "counts", "missed", "_at")
+
+    def __init__(self, window_ticks: int, buckets: int = 50) -> None:
+        self.width = max(1, -(-int(window_ticks) // buckets))     # ticks per bucket
+        self.buckets = -(-int(window_ticks) // self.width)
+        self.window = self.buckets * self.width                    # ticks the share is over
+        self.counts = [0] * self.buckets
+        self.missed = 0                                            # ticks missed inside the window
+        self._at = 0                                               # the newest bucket's number
+
+    def add(self, tick: int, missed: int) -> float:
+        """Ticks ``tick - missed`` .. ``tick - 1`` were missed and ``tick`` runs; the share
+        now (0..1). Real-time safe."""
+        w, nb, c = self.width, self.buckets, self.counts
+        b = tick // w
+        if b > self._at:                          # the window moves on: the buckets it enters start empty
+            for j in range(self._at + 1, min(b, self._at + nb) + 1):
+                i = j % nb
+                self.missed -= c[i]
+                c[i] = 0
+            self._at = b
+        lo = max(tick - missed, (b - nb + 1) * w)  # the missed ticks still inside the window
+        while lo < tick:                          # bucket by bucket: at most nb steps
+            j = lo // w
+            n = min(tick, (j + 1) * w) - lo
+            c[j % nb] += n
+            self.missed += n
+            lo += n
+        return self.missed / self.window
 
 
 def wait_until(deadline: float, spin_s: float, switch_sleep_s: float | None = None,
