@@ -163,37 +163,112 @@ def test_check_and_the_run_say_how_long_the_disk_holds_at_the_measured_rate(tmp_
     assert proc.stdout.splitlines()[0].startswith("recording: data-0001.tdms")
 
 
+# A script that is also every spawned child's __mp_main__ (multiprocessing's spawn imports the
+# parent's main script into the child): in the recorder's writer process it wraps os.fdatasync,
+# so that each real call is logged with the file its fd is open on and that file's size, after
+# the call returned. The recorder's own counter (rows_synced) is what it says; this is what it did.
+SYNC_COUNTER = """
+import json, os, sys, time
+
+_fdatasync = os.fdatasync
+
+
+def _counted(fd):
+    _fdatasync(fd)
+    line = json.dumps(["sync", os.getpid(), os.readlink(f"/proc/self/fd/{fd}"), os.fstat(fd).st_size])
+    with open(os.environ["SYNC_LOG"], "a") as f:
+        f.write(line + "\\n")
+
+
+def mark(what, path):
+    with open(os.environ["SYNC_LOG"], "a") as f:
+        f.write(json.dumps([what, os.getpid(), str(path), 0]) + "\\n")
+
+
+os.fdatasync = _counted
+
+if __name__ == "__main__" and sys.argv[1] == "recorder":          # a Recorder of its own (its writer counted)
+    from rtctl.runtime.record import Recorder
+
+    folder, every = sys.argv[2], None if sys.argv[3] == "none" else float(sys.argv[3])
+    rec = Recorder(os.path.join(folder, "data.tdms"), ["a"], block_rows=100, wait_when_full=True,
+                   sync_every_s=every)
+    row, seen, i = [0.0] * len(rec.columns), [], 0
+    deadline = time.monotonic() + 60.0
+    while i < int(sys.argv[4]) or (every is not None and len({s for s, _ in seen if s}) < 4
+                                   and time.monotonic() < deadline):
+        for _ in range(100):
+            row[0], row[1] = i * 1e-3, i
+            rec.record(row)
+            i += 1
+        while rec.state()["rows_written"] < i and time.monotonic() < deadline:   # the writer has the block
+            time.sleep(0.001)
+        seen.append((rec.state()["rows_synced"], rec.state()["rows_written"]))
+    mark("close", folder)
+    rec.close()
+    print(json.dumps({"seen": seen, "state": rec.state(), "written": rec.written}))
+elif __name__ == "__main__":                                      # rtctl ARGS, its writer counted
+    from rtctl.cli import main
+
+    raise SystemExit(main(sys.argv[1:]))
+"""
+
+
+def synced(log: Path, path: Path) -> list[tuple[str, int]]:
+    """The counter's log: ("sync", size) per real fdatasync on ``path``, ("close", 0) where
+    the recorder was told to close."""
+    out = []
+    for line in read_or_empty(log).splitlines():
+        what, _, name, size = json.loads(line)
+        if (what == "close" and Path(name) == path.parent) or (what == "sync" and Path(name) == path.resolve()):
+            out.append((what, size))
+    return out
+
+
 def test_the_writer_puts_the_rows_on_the_disk_itself_every_sync_period_and_at_the_end(tmp_path):
     """fdatasync every ``sync_every_s`` (wall clock) in the writer, and when a file ends: the
     rows on the disk itself (not only in the kernel's cache, which a power cut loses) as the
     recording's state says them, all of them once the file is closed; with none, the kernel's
-    writeback is left to it and nothing is said to be synced."""
-    (tmp_path / "a").mkdir()
-    rec = Recorder(tmp_path / "a" / "data.tdms", ["a"], block_rows=100, wait_when_full=True, sync_every_s=0.05)
-    row = [0.0] * len(rec.columns)
-    seen = []
-    for i in range(3000):
-        row[0], row[1] = i * 1e-3, i
-        rec.record(row)
-        if i % 100 == 99:
-            time.sleep(0.02)
-            seen.append((rec.state()["rows_synced"], rec.state()["rows_written"]))
-    assert all(0 <= synced <= written for synced, written in seen), seen
-    assert seen[-1][0] > 0 and len({s for s, _ in seen}) > 3, seen     # synced as it went, more than once
-    rec.close()
-    assert rec.state()["rows_synced"] == rec.written == 3000
-    (tmp_path / "b").mkdir()
-    rec = Recorder(tmp_path / "b" / "data.tdms", ["a"], block_rows=100, wait_when_full=True, sync_every_s=None)
-    for i in range(500):
-        row[0], row[1] = i * 1e-3, i
-        rec.record(row)
-    rec.close()
-    assert rec.written == 500 and rec.state()["rows_synced"] == 0
+    writeback is left to it and nothing is said to be synced.
+
+    Guards the sync itself, not the writer's counter: the real os.fdatasync calls in the
+    writer process are counted (SYNC_COUNTER) on data.tdms's own fd, one at least for each
+    count of rows the state said synced while the rows went, and the last one after the
+    file's last byte. With ``os.fdatasync(...)`` in record.py replaced by ``pass`` the
+    counter still counts and this test fails."""
+    script, log = tmp_path / "sync_counter.py", tmp_path / "sync.log"
+    script.write_text(SYNC_COUNTER)
+    env = {**os.environ, "SYNC_LOG": str(log)}
+
+    def recorder(name: str, every: str, rows: int) -> tuple[dict, list]:
+        (tmp_path / name).mkdir()
+        proc = subprocess.run([sys.executable, str(script), "recorder", str(tmp_path / name), every, str(rows)],
+                              capture_output=True, text=True, env=env, timeout=180)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout), synced(log, tmp_path / name / "data.tdms")
+
+    got, calls = recorder("a", "0.05", 3000)
+    seen, data = got["seen"], tmp_path / "a" / "data.tdms"
+    assert all(0 <= s <= w for s, w in seen), seen
+    counts = {s for s, _ in seen if s}
+    assert len(counts) >= 4, seen                                   # synced as it went, more than once
+    close = calls.index(("close", 0))
+    during, at_end = [n for _, n in calls[:close]], [n for _, n in calls[close + 1:]]
+    assert len(during) >= len(counts), (calls, seen)                # each count said synced: a real call
+    assert during == sorted(during) and during[0] > 0, calls
+    assert at_end and at_end[-1] == data.stat().st_size, (calls, data.stat().st_size)   # the file's end too
+    assert got["state"]["rows_synced"] == got["written"] == seen[-1][1] >= 3000
+    got, calls = recorder("b", "none", 500)
+    assert got["written"] == 500 and got["state"]["rows_synced"] == 0
+    assert calls == [("close", 0)], calls                           # none: no call at all
     out = tmp_path / "run"
-    proc = rtctl("run", "--sim", "--fast", "--duration", "2", "--out", str(out))
+    proc = subprocess.run([sys.executable, str(script), "run", "--sim", "--fast", "--duration", "2", "--out",
+                           str(out)], capture_output=True, text=True, env=env, timeout=180)
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["recording"]["sync_every_s"] == 5.0 and s["recording"]["rows_synced"] == s["rows"]
+    calls = synced(log, out / "data.tdms")
+    assert calls and calls[-1] == ("sync", (out / "data.tdms").stat().st_size), calls   # the run's file, at its end
 
 
 @pytest.mark.parametrize("value, message", [
