@@ -9,15 +9,14 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import reaped, start_run, wait_for
+from conftest import reaped, start_run, status_when, wait_for
 from rtctl.runtime.record import controlled, read_run_data
-from rtctl.runtime.status import StatusError, query, request, set_line
+from rtctl.runtime.status import request, set_line
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -32,16 +31,10 @@ def rtctl(*args, timeout=60):
     return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def when(sock: Path, proc, t_s: float) -> float:
-    """Wait until the run's own (simulated) clock is past ``t_s``; that time."""
-    while True:
-        try:
-            now = query(sock, timeout=10)["t_s"]
-            if now >= t_s:
-                return now
-        except StatusError:
-            assert proc.poll() is None, proc.communicate()[1][-2000:]
-        time.sleep(0.01)
+def when(sock: Path, proc, t_s: float, timeout: float = 120.0) -> float:
+    """Wait until the run's own (simulated) clock is past ``t_s``; that time. Fails once
+    ``timeout`` real seconds have passed, or the run has ended, first (conftest's status_when)."""
+    return status_when(proc, sock.parent, t_s, timeout=timeout)["t_s"]
 
 
 def held(sock: Path, **changes) -> dict:
@@ -58,16 +51,22 @@ def quick_rig(tmp_path: Path) -> Path:
 
 @pytest.mark.slow                  # a long fast-sim run: README's command stays under 5 min
 def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path):
+    """``rtctl set setpoints.<chamber>.held``: applied in a ``manual`` segment and after the
+    profile with ``end: hold``, refused in a step, out of the rig's limits, not a pressure or
+    of no chamber; the setpoint recorded from the change's tick. The manual segment lasts
+    200 s of simulated time (some 10 to 20 s of real time on a loaded 2-core machine) for
+    the five requests and the ``rtctl get`` process made in it (a few seconds), and every
+    wait on the run's clock has a deadline."""
     rig = quick_rig(tmp_path)
     exp = tmp_path / "exp.yaml"
     exp.write_text(f"kind: experiment\nrig: {rig}\nname: held\nend: hold\nsim: {{noise_pa: 0}}\n"
                    "mpc: {preview_steps: 16}\n"                         # the full window: a shift register
                    "setpoints:\n"
-                   "  upper:\n    - hold: {duration_s: 1}\n    - manual: {to: 4.5 kgf/cm2 gauge, duration_s: 60}\n"
-                   "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 60}\n"
+                   "  upper:\n    - hold: {duration_s: 1}\n    - manual: {to: 4.5 kgf/cm2 gauge, duration_s: 200}\n"
+                   "    - step: {to: 4.4 kgf/cm2 gauge, duration_s: 20}\n"
                    "  lower:\n    - hold: {duration_s: 2}\n")
     out = tmp_path / "run"
-    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp), "--duration", "150")) as proc:
+    with reaped(start_run(out, "--config", str(rig), "--fast", "--experiment", str(exp), "--duration", "240")) as proc:
         sock = out / "status.sock"
         assert wait_for(lambda: sock.exists())
         when(sock, proc, 6.0)
@@ -84,24 +83,24 @@ def test_a_held_setpoint_moves_in_manual_and_end_hold_and_nowhere_else(tmp_path)
                              (dict(middle="4 kgf/cm2 gauge"), "setpoints.middle.held: no chamber 'middle'")):
             reply = held(sock, **change)
             assert said in reply.get("refused", ""), reply
-        when(sock, proc, 63.0)                                  # the step after the manual segment
+        when(sock, proc, 203.0)                                 # the step after the manual segment
         reply = held(sock, upper="4.1 kgf/cm2 gauge", lower="4.1 kgf/cm2 gauge")
         assert "setpoints.upper.held: chamber upper is not held now" in reply.get("refused", ""), reply
-        when(sock, proc, 123.0)                                 # after the profile: end: hold
+        when(sock, proc, 223.0)                                 # after the profile: end: hold
         last = held(sock, all="4.3 kgf/cm2 gauge")
         assert "applied" in last, last
-        _, err = proc.communicate(timeout=120)                   # --duration 150 ends it
+        _, err = proc.communicate(timeout=300)                   # --duration 240 ends it
     assert proc.returncode == 0, err[-2000:]
     d = read_run_data(out)
     t, tick = d["t_s"], d["tick"].astype(int)
     up, lo = d["upper.setpoint_pa"], d["lower.setpoint_pa"]
     k1, k3 = first["tick"], last["tick"]
     run = controlled(d["state"])                                # ticks of the controller, not the vent
-    before, after = (tick < k1) & (t > 1.5) & run, (tick >= k1) & (t < 60.999) & run
+    before, after = (tick < k1) & (t > 1.5) & run, (tick >= k1) & (t < 200.999) & run
     np.testing.assert_allclose(up[before], gauge(4.5))
     np.testing.assert_allclose(up[after], gauge(4.0))           # from the change's tick, to the segment's end
     np.testing.assert_allclose(lo[(tick >= k1) & (tick < k3) & run], gauge(4.2))
-    np.testing.assert_allclose(up[(t > 61.01) & (t < 120.99)], gauge(4.4))      # the file's step after it
+    np.testing.assert_allclose(up[(t > 201.01) & (t < 220.99)], gauge(4.4))     # the file's step after it
     np.testing.assert_allclose(up[(tick >= k3) & run], gauge(4.3))
     np.testing.assert_allclose(lo[(tick >= k3) & run], gauge(4.3))
     # the MPC sees the new value at its next step, across its horizon: the pressure moves at
@@ -140,7 +139,9 @@ def test_a_manual_segment_without_duration_must_be_last_and_runs_until_stopped(t
 def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_path):
     """#19 item 4, on the sim: ``rtctl set excitation.amplitude_m_s2`` scales the base's shaking
     from the change's tick over tuning.ramp_s (the base's velocity and acceleration carry the
-    ramp's own terms: no jump); what is not the size, or the other kind's key, is refused."""
+    ramp's own terms: no jump); what is not the size, or the other kind's key, is refused.
+    Guards the ramp's length and shape: each period's fitted amplitude on the line from the
+    old size to the new over tuning.ramp_s, within 3 %."""
     exp = tmp_path / "exp.yaml"
     # Long enough for the slow steps of a loaded machine (simulated time runs some 20 times
     # faster than the real seconds of a CLI call); stopped once measured.
@@ -179,10 +180,22 @@ def test_the_sims_excitation_is_resized_while_the_run_goes_without_a_jump(tmp_pa
     assert before == pytest.approx(0.5, rel=0.05) and after == pytest.approx(1.0, rel=0.05)
     ramp = np.abs(a[(t >= t1) & (t < t1 + 1.0)])
     assert ramp.max() < 1.1 * after                              # through the ramp: no spike
-    # ramped over tuning.ramp_s (1 s): half way through, about half way between the two
-    # (a scale set at once would read the full 1.0 m/s^2 there)
-    mid = np.abs(a[(t >= t1 + 0.35) & (t < t1 + 0.7)]).max()
-    assert 0.6 < mid < 0.9, mid
+    # Ramped over tuning.ramp_s (1 s: three periods of the 3 Hz sine) along the ramp's line.
+    # Each period's amplitude is fitted with an envelope linear across the period (exact inside
+    # the ramp, where the base's ramp term 2 s' v adds 0.4 % in quadrature) and must be the
+    # line's at the period's middle within 3 %: a ramp of 1.2 s is 6 % off at its middle, one
+    # of 2 s 17 %, a scale set at once 71 % in its first period.
+    period, w = 1 / 3.0, 2 * np.pi * 3.0
+    fitted, line = [], []
+    for k in range(-3, 9):                                       # a second before, 3 s after
+        lo = t1 + k * period
+        m = (t >= lo) & (t < lo + period)
+        tau = t[m] - (lo + period / 2)
+        sin, cos = np.sin(w * t[m]), np.cos(w * t[m])
+        c = np.linalg.lstsq(np.column_stack([sin, cos, tau * sin, tau * cos]), a[m], rcond=None)[0]
+        fitted.append(float(np.hypot(c[0], c[1])))
+        line.append(0.5 + 0.5 * float(np.clip((lo + period / 2 - t1) / 1.0, 0.0, 1.0)))
+    np.testing.assert_allclose(fitted, line, rtol=0.03)
     summary = json.loads((out / "summary.json").read_text())
     assert [c["accepted"] for c in summary["changes"]] == [False, False, False, True]
 
