@@ -222,6 +222,8 @@ def run_signal(tmp: Path, env: dict, sig: signal.Signals) -> None:
 
 
 def run_stall(tmp: Path, env: dict) -> None:
+    """The loop stall's row. Guards the tick the supervisor names: the read that blocked, after
+    the last row read before the block by no more than the ticks skipped between the two."""
     out = tmp / "stall"
     exp = experiment(tmp, "{kind: read_block, at_s: 2.5, block_s: 3.0}", duration="hold", name="stall.yaml")
     proc = rtctl("run", "--sim", "--experiment", str(exp), "--out", str(out), env=env, timeout=60)
@@ -231,11 +233,15 @@ def run_stall(tmp: Path, env: dict) -> None:
     # tick 2500 (CI saw 2499). It is the tick after the last row read before 2.5 s; that row
     # must be near 2.5 s (the block came when the experiment said), and the supervisor must
     # name the tick that blocked.
+    # The read that blocked may come after the last row by the ticks a late wake skipped just
+    # before it, and only by those: the run's missed ticks less those before that row (each a
+    # tick with no row, up to it), not the missed ticks anywhere in the run.
     d = read_run_data(out / "data.tdms")
     before = np.flatnonzero(d["t_s"] < 2.5)
     last = int(d["tick"][before[-1]]) if len(before) else -10
-    skipped = json.loads((out / "summary.json").read_text())["timing"]["missed_ticks"]   # a late wake's, if
-    row = measure(out, start_tick=last + 1, kind_re="stall", max_detect=skipped,            # it ran to the block
+    missed = json.loads((out / "summary.json").read_text())["timing"]["missed_ticks"]
+    skipped = missed - (last + 1 - int(np.count_nonzero(d["tick"] <= last)))
+    row = measure(out, start_tick=last + 1, kind_re="stall", max_detect=skipped,
                   exit_code=proc.returncode, want_exit=3, rows_check="stall")
     if not len(before) or not 2.4 <= d["t_s"][before[-1]] < 2.5:
         row["ok"] = False
