@@ -99,7 +99,9 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
     test stops the rtctl process twice for 35 ms (SIGSTOP, as a host stalls it). Every row's
     tick is the card's scan (less the first), the run's missed ticks are the scans the card
     took and never handed over, and its late samples are the card's late reads and writes:
-    nothing counted twice, no tick ahead of the card. A late write does not end the run."""
+    nothing counted twice, no tick ahead of the card. A late write does not end the run.
+    Guards each stall's own late read: each stop must have one among the scans the run was at
+    when it was stopped (any two late reads elsewhere do not stand for the stops)."""
     report = tmp_path / "card.json"
     gen = card("--start-at", "work_point", "--drop", "300:3", "--delay", "500:0.025", "--late-write", "700",
                "--report", str(report))
@@ -112,12 +114,14 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
         proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--config", str(cfg), "--experiment",
                                  str(exp), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
+        stopped = []                               # per stop: the run's ticks said just before and after
         try:
             for at in (390, 590):                  # two stalls of the whole process, 35 ms each, at the
-                status_when(proc, out, at, key="tick")     # card's scans ~400 and ~600: clear of its faults
-                proc.send_signal(signal.SIGSTOP)
-                time.sleep(0.035)
+                before = status_when(proc, out, at, key="tick")["tick"]   # card's scans ~400 and ~600:
+                proc.send_signal(signal.SIGSTOP)                          # clear of its faults
+                time.sleep(0.035)                  # the stall's length (SIGSTOP to SIGCONT), not a wait
                 proc.send_signal(signal.SIGCONT)
+                stopped.append((before, status_when(proc, out, 0, key="tick")["tick"]))
             _, stderr = proc.communicate(timeout=120)
         finally:
             if proc.poll() is None:
@@ -154,7 +158,14 @@ def test_the_card_clocks_the_loop_through_injected_faults_and_a_stopped_process(
     delayed = [x for x in late if 501 <= x[0] <= 510]             # 502, or later if the host stalls too
     assert [303, 3] in late and delayed and delayed[0][1] >= 1, late
     stops = [x for x in late if x != [303, 3] and x != delayed[0]]
-    assert len(stops) >= 2 and all(m >= 1 for _, m in stops), late       # both stops (host stalls may add)
+    assert all(m >= 1 for _, m in stops), late                 # the stops' (host stalls may add others)
+    # Each stop's own late read: the read finds k + 3 or k + 4 for a stop after scan k, which is
+    # at or after the tick the status said just before the SIGSTOP and at or before the one it
+    # said after the SIGCONT (it may answer before the loop's first read then); from 2 scans
+    # past the first (a clock's room) to 10 (100 ms) past the second, for a host's own stalls.
+    for before, after in stopped:
+        mine = [x for x in stops if scans[0] + before + 2 <= x[0] <= scans[0] + after + 10]
+        assert mine, (before, after, scans[0], late)
     assert t["mpc_steps"] + t["mpc_periods_skipped"] == t["mpc_steps_due"]
 
 
