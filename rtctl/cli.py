@@ -353,7 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--bind", metavar="ADDR", default="127.0.0.1",
                    help="the address to serve on (default 127.0.0.1; any other needs --allow-remote)")
     c.add_argument("--allow-remote", action="store_true",
-                   help="serve on a --bind address other machines reach (writes then need the token)")
+                   help="serve on a --bind address other machines reach (pages of the bound host:port only)")
+    c.add_argument("--allow-origin", metavar="HOST:PORT", action="append",
+                   help="also take pages of this origin (as the browser's address bar shows the panel; repeatable)")
+    c.add_argument("--certfile", metavar="PEM", help="serve over TLS (https) with this certificate (and --keyfile)")
+    c.add_argument("--keyfile", metavar="PEM", help="the certificate's private key (with --certfile)")
     c.set_defaults(func=cmd_panel)
 
     c = sub.add_parser("sweep", help="Figs. 7-8: tracking-error norm over Hp x alpha on the fast sim, in parallel")

@@ -59,8 +59,9 @@ STEPS = ("kind: experiment\nrig: {sim}\nname: panel-steps\nduration_s: {d}\nsetp
 
 # --------------------------------------------------------------------------- helpers
 class Panel:
-    """``rtctl panel ARGS --port 0`` as a process; ``url`` from its first lines, its stderr
-    kept. Stopped (SIGTERM, then kill) on exit: no process left behind."""
+    """``rtctl panel ARGS --port 0`` as a process; ``url`` (watch, tune, capture) and
+    ``watch_url`` (watch only; a live panel's) from its first lines, ``said`` all of them,
+    its stderr kept. Stopped (SIGTERM, then kill) on exit: no process left behind."""
 
     def __init__(self, *args: str, log: Path) -> None:
         self.log = log
@@ -68,15 +69,16 @@ class Panel:
                                      stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
         lines: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
-        self.url, deadline = None, time.monotonic() + 30
-        while self.url is None and time.monotonic() < deadline:
+        self.said, deadline = [], time.monotonic() + 30
+        while not any(x.startswith("  (") for x in self.said) and time.monotonic() < deadline:
             try:
-                m = re.search(r"http://127\.0\.0\.1:\d+/\?token=[\w-]+", lines.get(timeout=0.5))
+                self.said.append(lines.get(timeout=0.5))
             except queue.Empty:
                 assert self.proc.poll() is None, f"rtctl panel exited: {self.stderr()}"
-                continue
-            self.url = m.group(0) if m else None
-        assert self.url, f"rtctl panel printed no URL: {self.stderr()}"
+        urls = re.findall(r"(?m)^  (watch only: )?(https?://\S+/\?token=[\w-]+)$", "".join(self.said))
+        self.url = next((u for w, u in urls if not w), None)
+        self.watch_url = next((u for w, u in urls if w), None)
+        assert self.url, f"rtctl panel printed no URL: {self.said} {self.stderr()}"
         self.origin = self.url.split("/?")[0]
 
     def stderr(self) -> str:
@@ -132,11 +134,11 @@ def opened(browser, url: str):
     return page
 
 
-def loads_only_from(page, origin: str) -> None:
-    host = origin.split("//")[1]
+def loads_only_from(page, url: str) -> None:
+    host = url.split("//")[1].split("/")[0]
     foreign = [u for u in page.requests if u.split("//")[1].split("/")[0] != host]
     assert page.requests and not foreign, foreign
-    html = urllib.request.urlopen(origin + "/", timeout=10).read().decode()
+    html = urllib.request.urlopen(url, timeout=10).read().decode()
     hosts = {u.split("//")[1].split("/")[0] for u in re.findall(r"https?://[^\s\"'<>)]+", html)}
     assert hosts <= {host}, hosts                           # no CDN: BokehJS comes from the panel
 
@@ -263,7 +265,8 @@ def isolation_recorded(tmp_path_factory):
 @pytest.mark.slow                  # 30 s of real time and a browser: the slow set (.ci/run runs it)
 @needs_chromium
 def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_path):
-    """The traces move, pause holds them, the events come, the transmissibility builds up
+    """The traces move, pause holds them (the run a second on by the strip's clock, no update
+    sent to the page), the events come, the transmissibility builds up
     (rtctl transmissibility's estimate, to the last digit at the end), and the end is said
     with the last data kept; everything the page loads comes from the panel."""
     from rtctl.analysis.transmissibility import estimate, transmissibility_json
@@ -281,9 +284,12 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
         # busy, and Playwright's wait for two still frames before a click can outlast the run)
         page.get_by_role("button", name="pause").click(force=True)
         until(page, "pause", "m.label == 'paused: resume'")            # the server's word: no stream after it
-        held_t = js(page, "traces", SPAN)[2]
-        time.sleep(1.0)
-        assert js(page, "traces", SPAN)[2] == held_t
+        held_t, held_n = js(page, "traces", SPAN)[2], js(page, "ping", "m.data.n[0]")
+        # the run goes on (the strip's own clock, the daemon's t, a second past the held trace's
+        # end) and nothing more of the traces comes: no update sent, none drawn
+        until(page, "strip", f"(() => {{ const t = m.text.match(/ t ([0-9.]+) s /); "
+                             f"return t && Number(t[1]) > {held_t} + 1.0 }})()", 20, show="m.text")
+        assert js(page, "traces", SPAN)[2] == held_t and js(page, "ping", "m.data.n[0]") == held_n
         page.get_by_role("button", name="paused: resume").click(force=True)
         until(page, "traces", f"{SPAN}[2] > {held_t}", 10)
         # the traces move: at least 2 s of the run in the plot, and more a moment later
@@ -321,7 +327,7 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
                     20)
         np.testing.assert_allclose(got, want["magnitude_db"], atol=1e-6)   # the command's estimate
         assert summary["isolation"]["peak"]["magnitude_db"] == pytest.approx(max(got), abs=1e-6)
-        loads_only_from(page, panel.origin)
+        loads_only_from(page, panel.url)
         assert not page.errors, page.errors
         page.close()
     assert panel.proc.returncode == 0
@@ -360,7 +366,7 @@ def test_the_page_replays_a_recorded_run(isolation_recorded, browser, tmp_path):
         mm = np.array(js(page, "traces", "Array.from(m.data.stroke_m)"))
         assert 1500 < len(mm) and np.all(np.abs(mm[np.isfinite(mm)]) < 25)      # in mm, the plot's unit
         assert js(page, "plot:stroke", "m.visible") and not js(page, "plot:valve", "m.visible")
-        loads_only_from(page, panel.origin)
+        loads_only_from(page, panel.url)
         assert not page.errors, page.errors
         page.close()
     assert panel.proc.returncode == 0
@@ -430,7 +436,8 @@ def panel_says(*args: str, env: dict | None = None) -> str:
 
 def test_a_bind_beyond_loopback_needs_allow_remote():
     assert panel_says("--bind", "0.0.0.0") == ("rtctl panel: --bind 0.0.0.0 serves the panel beyond this machine: "
-                                               "give --allow-remote (writes then need the token)")
+                                               "give --allow-remote, or keep it on loopback and reach it through an "
+                                               "SSH tunnel (ssh -L)")
 
 
 @pytest.mark.parametrize("args, says", [
@@ -500,6 +507,128 @@ def test_the_websocket_takes_loopback_origins_only(recorded, tmp_path):
                     panel.origin: 101}
 
 
+def upgrade(port: int, origin: str, host: str | None = None) -> int:
+    """The status of a websocket handshake on the panel's /ws from a page of ``origin``, by a
+    browser that reached the panel as ``host`` (its Host header; default 127.0.0.1:port)."""
+    import http.client
+
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        c.request("GET", "/ws", headers={"Upgrade": "websocket", "Connection": "Upgrade", "Origin": origin,
+                                         "Host": host or f"127.0.0.1:{port}",
+                                         "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Version": "13"})
+        return c.getresponse().status
+    finally:
+        c.close()
+
+
+def test_allow_remote_takes_pages_of_the_bound_host_port_and_the_origins_given_only(recorded, tmp_path):
+    """#25 item 2: --allow-remote no longer takes every origin ("*"): in a browser that reached
+    the panel by this machine's name, a page of another web site, of another port or of a
+    web application on the browser's own loopback is refused at the websocket's handshake;
+    the bound host:port (this machine's name, for 0.0.0.0) and each --allow-origin given are
+    taken. (A page whose origin is the very Host it asked, the panel's own page at whatever
+    name the browser reached it, is same-origin: Tornado takes it, and it needs the token.)
+    The panel says it is plain HTTP and that an SSH tunnel is the way."""
+    with Panel("--run", str(recorded), "--bind", "0.0.0.0", "--allow-remote", "--allow-origin", "rig.lab.example:9443",
+               log=tmp_path / "panel.err") as panel:
+        port = int(panel.origin.rsplit(":", 1)[1])
+        host = f"{socket.gethostname()}:{port}"
+        assert panel.url.startswith(f"http://{host}/?token=")
+        said = {o: upgrade(port, o, host) for o in ("http://evil.example", f"http://evil.example:{port}",
+                                                    "http://127.0.0.1:8888", f"http://{socket.gethostname()}:1",
+                                                    f"http://{host}", "https://rig.lab.example:9443")}
+        printed = "".join(panel.said)
+    assert said == {"http://evil.example": 403, f"http://evil.example:{port}": 403, "http://127.0.0.1:8888": 403,
+                    f"http://{socket.gethostname()}:1": 403, f"http://{host}": 101, "https://rig.lab.example:9443": 101}
+    assert "plain HTTP: the token and the data cross the network in clear; an SSH tunnel (ssh -L" in printed
+    assert "refused a websocket from origin http://evil.example: not this panel's (rtctl panel --allow-origin" \
+        in panel.stderr()
+    from rtctl.panel.server import PanelError, origins_for                 # an origin mistyped: one line
+
+    for bad in ("rig.lab", "http://rig.lab:8765", "rig.lab:99999"):
+        with pytest.raises(PanelError, match=re.escape(f"--allow-origin {bad}: give HOST:PORT")):
+            origins_for("0.0.0.0", 8765, True, [bad])
+
+
+def _self_signed(d: Path, name: str) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 and its key (openssl, as a rig engineer makes one)."""
+    cert, key = d / f"{name}.crt", d / f"{name}.key"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True, timeout=60)
+    return cert, key
+
+
+@pytest.mark.slow                  # two certificates made and a panel over TLS: ~12 s on a loaded 2-core machine
+def test_certfile_and_keyfile_serve_the_panel_over_tls_and_a_bad_pair_is_one_line(recorded, tmp_path):
+    """#25 item 2: --certfile/--keyfile serve the page over https (the certificate checked by
+    the client), plain HTTP no longer answered; a pair that does not load (a key of another
+    certificate, a file that is none, one without the other) is one line and exit 2."""
+    import ssl
+
+    cert, key = _self_signed(tmp_path, "panel")
+    _, other_key = _self_signed(tmp_path, "other")
+    with Panel("--run", str(recorded), "--certfile", str(cert), "--keyfile", str(key), log=tmp_path / "panel.err") as panel:
+        assert panel.url.startswith("https://127.0.0.1:")
+        ctx = ssl.create_default_context(cafile=str(cert))
+        assert urllib.request.urlopen(panel.url, timeout=10, context=ctx).status == 200
+        with pytest.raises(OSError):
+            urllib.request.urlopen(panel.url.replace("https", "http", 1), timeout=10)
+    assert panel_says("--run", str(recorded), "--certfile", str(cert), "--keyfile", str(other_key)) == (
+        f"rtctl panel: --certfile {cert} --keyfile {other_key}: not a certificate and its private key in PEM "
+        f"(KEY_VALUES_MISMATCH)")
+    from rtctl.panel.server import PanelError, _tls_context      # the other bad pairs' lines, in-process
+
+    for certfile, keyfile, says in ((str(recorded / "summary.json"), str(key), "not a certificate and its private key"),
+                                    (str(tmp_path / "none.crt"), str(key), f"--certfile {tmp_path / 'none.crt'}: no such file"),
+                                    (str(cert), None, "give both --certfile PEM and --keyfile PEM (TLS), or neither")):
+        with pytest.raises(PanelError, match=re.escape(says)):
+            _tls_context(certfile, keyfile)
+
+
+def test_a_page_without_the_token_gets_nothing_of_the_rig(recorded, tmp_path):
+    """#25 item 2: every page needs the token, on loopback too (TCP says nothing of who asks,
+    and the status socket lets only its group watch): the page, autoload.js and the metadata
+    are 403 without it or with a wrong one, before any session is made; a client that makes
+    up its own session (bokeh.client's, unsigned) is refused at the websocket; the same
+    client with the session token that a request with the token got pulls the page's
+    document, with the run's traces in it."""
+    from bokeh.client import pull_session
+    from bokeh.client.session import ClientSession
+    from bokeh.util.token import get_session_id
+
+    with Panel("--run", str(recorded), log=tmp_path / "panel.err") as panel:
+        status = {}
+        for path in ("/", "/?token=", "/?token=" + "x" * 32, "/autoload.js?bokeh-autoload-element=x", "/metadata"):
+            try:
+                status[path] = urllib.request.urlopen(panel.origin + path, timeout=10).status
+            except urllib.error.HTTPError as exc:
+                status[path] = exc.code
+        assert set(status.values()) == {403}, status
+        with pytest.raises(OSError, match="HTTP-Error"):
+            pull_session(url=panel.origin)                            # a session id of its own: refused
+        with pytest.raises(OSError, match="HTTP-Error"):
+            pull_session(url=panel.origin, arguments={"token": panel.url.split("token=")[1]})   # even naming it
+        assert wait_for(lambda: panel.stderr().count("refused a websocket request that is not a Bokeh page's: "
+                                                     "Invalid token signature") == 2, 10), panel.stderr()
+        page = urllib.request.urlopen(panel.url, timeout=10).read().decode()
+        token = json.loads(re.search(r'"token":("[^"]+")', page).group(1))
+
+        class Given(ClientSession):                                   # the session the page was given
+            @property
+            def token(self):
+                return token
+
+        got = Given(session_id=get_session_id(token), websocket_url=panel.origin.replace("http", "ws", 1) + "/ws")
+        got.pull()
+        try:
+            traces = got.document.get_model_by_name("traces")
+            assert traces is not None and len(traces.data["t"]) > 1000
+        finally:
+            got.close()
+
+
 @pytest.mark.slow
 @needs_chromium
 def test_a_new_run_on_the_same_socket_starts_the_page_anew(browser, tmp_path):
@@ -541,62 +670,102 @@ def typed(page, css: str, text: str) -> None:
     field.press("Enter")
 
 
+def in_force(run: "Run", key: str):
+    """The value of ``key`` in force, as the daemon says it (``get`` on its status socket)."""
+    from rtctl.runtime.status import request
+
+    return request(run.socket, b"get\n", timeout=5.0)["values"][key]
+
+
 @pytest.mark.slow                  # a real-time daemon and a browser: the slow set (.ci/run)
 @needs_chromium
 def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(browser, tmp_path):
-    """#19 acceptance: through the page, a bad value shows the daemon's one-line error and
-    changes nothing; a page opened without the token is refused and nothing reaches the
-    daemon; the ratio changed reaches events.jsonl, data.tdms and summary.json with the
-    user's name (the panel's process's) and the client 'panel'."""
+    """#19 and #25 acceptance: through the page, a bad value shows the daemon's one-line error
+    and changes nothing (the daemon's own get says so, no wait); a page of the watching URL is
+    refused and nothing reaches the daemon; the ratio changed reaches events.jsonl, data.tdms
+    and summary.json with the user's name (the panel's process's) and the page's own client
+    (its session and address); a second browser session on the same panel is another client:
+    refused while the first controls the tuning, then taking it over, and the two are told
+    apart in all three records."""
     import pwd
 
     from rtctl.runtime.record import read_run_changes
 
     user = pwd.getpwuid(os.geteuid()).pw_name
-    # Long enough for a page that answers slowly (a browser on the run's 2 cores); stopped when done.
-    run = Run(tmp_path, ISOLATION.format(sim=SIM).replace("duration_s: 30", "duration_s: 120"), "panel-isolation")
+    key = "isolation.skyhook_damping_ratio"
+    # Long enough for a page that answers slowly (a browser on the run's 2 cores); stopped when
+    # done. Changes as often as they come (tuning.min_interval_s 0): the takeover below is not
+    # a race with the rate limit.
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(SIM.read_text() + "\ntuning:\n  min_interval_s: 0\n")
+    run = Run(tmp_path, ISOLATION.format(sim=rig).replace("duration_s: 30", "duration_s: 400"), "panel-isolation")
+    value = f"m.data.value[m.data.key.indexOf('{key}')]"
     try:
         with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            # (one page at a time beside the first: three pages that load at once on a busy
+            # 2-core machine each wait for their data longer than the run lasts)
             page = opened(browser, panel.url)
-            watcher = opened(browser, panel.url.split("?")[0])                 # no token: it may watch
             run.start()
-            until(page, "tuning_values", "m.data.key.includes('isolation.skyhook_damping_ratio')", 30)
-            assert js(page, "tuning_values", "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')]") == "0.3"
-            until(watcher, "tuning_values", "m.data.key.length > 0", 20)
+            until(page, "tuning_values", f"m.data.key.includes('{key}')", 60)
+            assert js(page, "tuning_values", value) == "0.3"
+            watcher = opened(browser, panel.watch_url)                         # the watching URL: watch only
+            until(watcher, "tuning_values", "m.data.key.length > 0", 60)       # it watches
             assert "watching only" in js(watcher, "tune_reply", "m.text")
-            typed(watcher, "tune_input", "isolation.skyhook_damping_ratio=0.5")
+            typed(watcher, "tune_input", f"{key}=0.5")
             watcher.locator(".tune_apply button").click(force=True)
-            said = until(watcher, "tune_reply", "m.text.includes('refused: this page') ? m.text : null", 10)
-            assert "refused: this page was opened without the panel's token" in said
-            typed(page, "tune_input", "isolation.skyhook_damping_ratio=abc")
+            said = until(watcher, "tune_reply", "m.text.includes('refused: this page') ? m.text : null", 20)
+            assert "refused: this page was opened with the watching URL" in said
+            assert not watcher.errors, watcher.errors
+            watcher.close()
+            typed(page, "tune_input", f"{key}=abc")
             page.locator(".tune_apply button").click(force=True)
             said = until(page, "tune_reply", "m.text.includes('abc') ? m.text : null", 20, show="m.text")
-            assert "isolation.skyhook_damping_ratio: input should be a valid number, got 'abc'" in said
+            assert f"{key}: input should be a valid number, got 'abc'" in said
             assert "<br" not in said and "\n" not in said
-            time.sleep(1.5)                                                    # the values refresh each second
-            assert js(page, "tuning_values", "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')]") == "0.3"
-            typed(page, "tune_input", "isolation.skyhook_damping_ratio=0.5")
+            assert in_force(run, key) == 0.3                                   # refused: nothing changed
+            typed(page, "tune_input", f"{key}=0.5")
             page.locator(".tune_apply button").click(force=True)
             said = html.unescape(until(page, "tune_reply", "m.text.includes('0.5') ? m.text : null", 30))
-            assert "applied at tick" in said and "isolation.skyhook_damping_ratio: 0.3 -> 0.5" in said
-            until(page, "tuning_values",
-                  "m.data.value[m.data.key.indexOf('isolation.skyhook_damping_ratio')] == '0.5'", 10)
+            assert "applied at tick" in said and f"{key}: 0.3 -> 0.5" in said
+            until(page, "tuning_values", f"{value} == '0.5'", 10)
+            # the second session: another client, refused while the first controls the tuning
+            other = opened(browser, panel.url)
+            until(other, "tuning_values", f"{value} == '0.5'", 60)
+            clients = [re.search(r"recorded as (panel \w{8} from 127\.0\.0\.1)<", js(p, "tune_client", "m.text"))
+                       for p in (page, other)]
+            assert all(clients), [js(p, "tune_client", "m.text") for p in (page, other)]
+            mine, theirs = (c.group(1) for c in clients)
+            assert mine != theirs
+            typed(other, "tune_input", f"{key}=0.6")
+            other.locator(".tune_apply button").click(force=True)
+            said = html.unescape(until(other, "tune_reply", "m.text.includes('controls') ? m.text : null", 20,
+                                       show="m.text"))
+            assert f"{user} ({mine}) controls the tuning of this run" in said
+            assert in_force(run, key) == 0.5
+            other.locator(".tune_take_over input").check(force=True)
+            other.locator(".tune_apply button").click(force=True)
+            said = html.unescape(until(other, "tune_reply", "m.text.includes('0.6') ? m.text : null", 30,
+                                       show="m.text"))
+            assert f"{key}: 0.5 -> 0.6" in said
             summary = run.stopped()
-            assert not page.errors and not watcher.errors, (page.errors, watcher.errors)
+            assert not page.errors and not other.errors, (page.errors, other.errors)
             page.close()
-            watcher.close()
+            other.close()
     finally:
         run.stop()
     events = [json.loads(x) for x in (run.out / "events.jsonl").read_text().splitlines()]
     tuning = [e for e in events if e["event"] in ("tuning", "tuning_refused")]
-    assert [(e["accepted"], e["user"], e["client"]) for e in tuning] == [(False, user, "panel"), (True, user, "panel")]
-    assert tuning[1]["changes"] == {"isolation.skyhook_damping_ratio": {"old": 0.3, "new": 0.5}}
+    assert [(e["accepted"], e["user"], e["client"]) for e in tuning] == \
+        [(False, user, mine), (True, user, mine), (False, user, theirs), (True, user, theirs)]
+    assert tuning[1]["changes"] == {key: {"old": 0.3, "new": 0.5}}
+    assert tuning[3]["changes"] == {key: {"old": 0.5, "new": 0.6}}
+    assert tuning[3]["took_over_from"] == f"{user} ({mine})"
     in_file = read_run_changes(run.out)                                        # data.tdms itself
     assert [(r["accepted"], r["user"], r["client"], r["tick"]) for r in in_file] == \
         [(e["accepted"], e["user"], e["client"], e["tick"]) for e in tuning]
-    assert [(r["accepted"], r["user"], r["tick"]) for r in summary["changes"]] == \
-        [(e["accepted"], e["user"], e["tick"]) for e in tuning]
-    assert "without the token tried to write" in panel.stderr()
+    assert [(r["accepted"], r["user"], r["client"], r["tick"]) for r in summary["changes"]] == \
+        [(e["accepted"], e["user"], e["client"], e["tick"]) for e in tuning]
+    assert "a watch-only page (panel " in panel.stderr() and "tried to write (set): refused" in panel.stderr()
 
 
 @pytest.mark.slow                  # a real-time daemon and a browser: the slow set (.ci/run)

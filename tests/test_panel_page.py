@@ -13,6 +13,7 @@ from bokeh.document import Document  # noqa: E402
 
 from rtctl.panel import page as page_mod  # noqa: E402
 from rtctl.panel.page import FRAME_GONE_S, STRIP_S, Page  # noqa: E402
+from conftest import wait_for  # noqa: E402
 
 COLUMNS = ["t_s", "tick", "upper.setpoint_pa", "upper.pressure_pa", "upper.command_v"]
 
@@ -84,9 +85,9 @@ def clock(monkeypatch):
     return c
 
 
-def _page(source):
+def _page(source, access="watch"):
     doc = Document()
-    return Page(doc, source), doc
+    return Page(doc, source, access), doc
 
 
 def _sent(page):
@@ -202,3 +203,89 @@ def test_a_paused_page_gets_no_traces_and_resumes_with_the_whole_window(clock):
     src.frame(0.4)
     page._on_frame()
     assert _sent(page) == 2 and list(page.traces.data["t"]) == [0.1, 0.1, 0.2, 0.2, 0.3, 0.3, 0.4, 0.4]
+
+
+class Writes(Source):
+    """The source's writes: each request the page would send to the daemon."""
+
+    def __init__(self):
+        super().__init__()
+        self.sent, self.said = [], []
+
+    def request(self, line, timeout):
+        self.sent.append(line)
+        return {"applied": {}, "tick": 1, "t_s": 0.001}
+
+    def say(self, text):
+        self.said.append(text)
+
+
+@pytest.fixture
+def parses(monkeypatch):
+    """How often the tuning field is parsed: calls of the real shlex.split and yaml.safe_load
+    (one given megabytes fails the test at once instead of parsing them for minutes)."""
+    import shlex
+
+    import yaml
+
+    calls = {"shlex": 0, "yaml": 0}
+
+    def counted(name, real):
+        def f(text, *a, **k):
+            calls[name] += 1
+            assert len(text) < 1_000_000, f"{name} was given {len(text)} characters to parse"
+            return real(text, *a, **k)
+        return f
+
+    monkeypatch.setattr(shlex, "split", counted("shlex", shlex.split))
+    monkeypatch.setattr(yaml, "safe_load", counted("yaml", yaml.safe_load))
+    return calls
+
+
+def test_a_20_mb_field_is_refused_before_it_is_parsed(parses):
+    """#25 item 2: a page of the watching URL that sends a 20 MB tuning field is refused in
+    one line with shlex and YAML never called and nothing sent (the field's parse would hold
+    Bokeh's event loop, every page's, for seconds); a page of the tuning URL is refused
+    unparsed too past MAX_FIELD; a field of the usual size is parsed and sent."""
+    from rtctl.panel.controls import MAX_FIELD, NO_TOKEN, TuningForm
+
+    huge = "isolation.skyhook_damping_ratio=" + "'0" * 10_000_000
+    src = Writes()
+    watch = TuningForm(Document(), src, can_write=False, client="panel aaaaaaaa from 192.0.2.7")
+    watch.field.value = huge
+    watch.submit(dry_run=False)
+    assert NO_TOKEN in watch.reply.text and parses == {"shlex": 0, "yaml": 0} and src.sent == []
+    assert src.said == ["a watch-only page (panel aaaaaaaa from 192.0.2.7) tried to write (set): refused"]
+    tune = TuningForm(Document(), src, can_write=True, client="panel bbbbbbbb from 192.0.2.8")
+    tune.field.value = huge
+    tune.submit(dry_run=False)
+    assert f"{len(huge)} characters; at most {MAX_FIELD}" in tune.reply.text
+    assert parses == {"shlex": 0, "yaml": 0} and src.sent == []
+    tune.field.value = "isolation.skyhook_damping_ratio=0.5"
+    tune.submit(dry_run=False)
+    assert parses["shlex"] == 1 and parses["yaml"] == 1
+    assert wait_for(lambda: len(src.sent) == 1, 10)
+    assert b'"client": "panel bbbbbbbb from 192.0.2.8"' in src.sent[0]
+
+
+def test_a_page_without_a_token_holds_one_line_and_nothing_of_the_rig():
+    """A session made without the panel's token (were Bokeh's own refusals bypassed) builds no
+    page: one line, no traces, no callbacks, the source never asked."""
+    class Asked(Source):
+        def layout_key(self):
+            raise AssertionError("the source was asked")
+
+    doc = Document()
+    Page(doc, Asked(), None)
+    assert [r.name for r in doc.roots] == ["no_token"] and not doc.session_callbacks
+
+
+def test_two_sessions_are_two_clients_within_the_tuners_64_characters():
+    """Each page's changes are recorded under its own session and address, told apart, and
+    the longest address still fits the tuner's 64 characters with the session in it."""
+    from rtctl.panel.page import client_of
+
+    a, b = client_of("3fa9c2d1XYZ.sig", "127.0.0.1"), client_of("77e0b5aaXYZ.sig", "127.0.0.1")
+    assert a == "panel 3fa9c2d1 from 127.0.0.1" and a != b
+    v6 = client_of("3fa9c2d1XYZ", "0000:0000:0000:0000:0000:ffff:255.255.255.255")
+    assert len(v6) <= 64 and v6.startswith("panel 3fa9c2d1 from ")

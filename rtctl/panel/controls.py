@@ -4,9 +4,15 @@
 Both go to the daemon's status socket as the command line's requests do (``set {json}``,
 ``capture {json}``), from the panel's process: the daemon checks them as it checks any
 (the same schema, rules, rate limit and one controller at a time; ``SO_PEERCRED`` gives it
-the panel's user, and the client is recorded as ``panel``). Before anything is sent, the page
-must have been opened with the token that ``rtctl panel`` printed (``Page.can_write``): a
-page without it may watch, and each write it tries is refused here in one line. A request
+the panel's user, and the client is the page's own, its Bokeh session and the browser's
+address, ``panel 3fa9c2d1 from 10.0.0.5``: two people on one panel are two clients, each
+recorded as who they are, one controlling the tuning at a time). Before anything of a write
+is looked at, the page must have been opened with the tuning URL that ``rtctl panel``
+printed (``Page.can_write``, its token compared in constant time): a page of the watching
+URL may watch, and each write it tries is refused here in one line, before its field is
+parsed; a field longer than :data:`MAX_FIELD` characters is refused unparsed too (a page
+that sent megabytes would otherwise hold Bokeh's event loop, every page's, in ``shlex``
+and YAML for seconds). A request
 waits in a worker thread of the panel (a group waits for its tick, up to seconds), never in
 Bokeh's event loop; its reply comes back to the page in one line.
 
@@ -29,12 +35,13 @@ from bokeh.models import Button, CheckboxGroup, ColumnDataSource, DataTable, Div
 from rtctl.runtime.capture import EDGES, MODES, captures_in
 from rtctl.runtime.status import parse_assignment, set_line
 
-__all__ = ["TuningForm", "CaptureForm", "NO_TOKEN", "WIDTH"]
+__all__ = ["TuningForm", "CaptureForm", "NO_TOKEN", "MAX_FIELD", "WIDTH"]
 
 WIDTH = 470
-NO_TOKEN = ("refused: this page was opened without the panel's token (the URL that rtctl panel printed): "
-            "it may watch, not tune or capture")
-WATCH_ONLY = "watching only: this page was opened without the panel's token, so its writes are refused"
+MAX_FIELD = 4096                 # the tuning field's characters: a group of changes is a line, not a file
+NO_TOKEN = ("refused: this page was opened with the watching URL, not the tuning one (rtctl panel printed "
+            "both): it may watch, not tune or capture")
+WATCH_ONLY = "watching only: this page was opened with the watching URL, so its writes are refused"
 OK, BAD, MUTED = "#2e7d32", "#c62828", "#555"
 _pool = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="rtctl-panel-write")
 
@@ -61,14 +68,19 @@ class _Form:
     """What the two forms share: the page's document, the write permission, the requests in
     a worker thread with the reply back on the document's own loop."""
 
-    def __init__(self, doc, source, can_write: bool) -> None:
-        self.doc, self.source, self.can_write = doc, source, can_write
+    def __init__(self, doc, source, can_write: bool, client: str = "panel") -> None:
+        self.doc, self.source, self.can_write, self.client = doc, source, can_write, client
+
+    def _may_write(self, reply_div: Div, what: str) -> bool:
+        """Whether this page may write; if not, its one line on the page and the panel's
+        terminal. Checked before anything of the request is read."""
+        if self.can_write:
+            return True
+        reply_div.text = _line(NO_TOKEN, BAD)
+        self.source.say(f"a watch-only page ({self.client}) tried to write ({what}): refused")
+        return False
 
     def _send(self, reply_div: Div, line: bytes, timeout: float, said: Callable[[dict], tuple[str, str]]) -> None:
-        if not self.can_write:
-            reply_div.text = _line(NO_TOKEN, BAD)
-            self.source.say(f"a page without the token tried to write ({line.split(b' ', 1)[0].decode()}): refused")
-            return
         reply_div.text = _line("sent; waiting for the daemon's reply ...", MUTED)
 
         def done(fut) -> None:
@@ -92,8 +104,8 @@ class TuningForm(_Form):
     the field), the field (``KEY=VALUE [KEY=VALUE ...]``, applied together on one tick),
     apply, dry run, take over, and the daemon's reply in one line."""
 
-    def __init__(self, doc, source, can_write: bool) -> None:
-        super().__init__(doc, source, can_write)
+    def __init__(self, doc, source, can_write: bool, client: str = "panel") -> None:
+        super().__init__(doc, source, can_write, client)
         head = Div(text="<b>tuning</b> (rtctl set: checked as the file is, applied on one tick)", width=WIDTH)
         self.values = ColumnDataSource({"key": [], "value": [], "what": []}, name="tuning_values")
         self.table = DataTable(source=self.values, width=WIDTH, height=200, index_position=None,
@@ -103,14 +115,18 @@ class TuningForm(_Form):
                                         TableColumn(field="what", title="", width=200)])
         self.values.selected.on_change("indices", lambda attr, old, new: self._pick(new))
         self.field = TextInput(title="KEY=VALUE, several together: space between", name="tune_input", css_classes=["tune_input"],
-                               placeholder="isolation.skyhook_damping_ratio=0.5", width=WIDTH)
+                               placeholder="isolation.skyhook_damping_ratio=0.5", width=WIDTH,
+                               max_length=MAX_FIELD)
         self.apply = Button(label="apply", name="tune_apply", css_classes=["tune_apply"], button_type="primary", width=90)
         self.dry = Button(label="dry run", name="tune_dry", css_classes=["tune_dry"], width=90)
         self.take_over = CheckboxGroup(labels=["take over the tuning (recorded)"], active=[], name="tune_take_over", css_classes=["tune_take_over"])
         self.reply = Div(text="" if can_write else _line(WATCH_ONLY, MUTED), name="tune_reply", width=WIDTH)
+        self.who = Div(text=_line(f"this page's changes are recorded as {client}", MUTED), name="tune_client",
+                       width=WIDTH)
         self.apply.on_click(lambda: self.submit(dry_run=False))
         self.dry.on_click(lambda: self.submit(dry_run=True))
-        self.block = column([head, self.table, self.field, row(self.apply, self.dry, self.take_over), self.reply],
+        self.block = column([head, self.table, self.field, row(self.apply, self.dry, self.take_over), self.reply,
+                             self.who],
                             width=WIDTH, name="tuning")
         self._shown = None
 
@@ -120,15 +136,22 @@ class TuningForm(_Form):
             self.field.value = f"{k}={v}"          # as JSON: '"4.5 kgf/cm2 gauge"' stays one value
 
     def submit(self, dry_run: bool) -> None:
+        if not self._may_write(self.reply, "set"):
+            return
+        text = self.field.value or ""
+        if len(text) > MAX_FIELD:
+            self.reply.text = _line(f"rtctl set: the field holds {len(text)} characters; at most {MAX_FIELD} "
+                                    f"(KEY=VALUE, several together: space between)", BAD)
+            return
         try:
-            parts = shlex.split(self.field.value or "")
+            parts = shlex.split(text)
             if not parts:
                 raise ValueError("give KEY=VALUE (e.g. isolation.skyhook_damping_ratio=0.5)")
             changes = dict(parse_assignment(p) for p in parts)
         except ValueError as exc:
             self.reply.text = _line(f"rtctl set: {exc}", BAD)
             return
-        line = set_line(changes, dry_run=dry_run, client="panel", take_over=bool(self.take_over.active))
+        line = set_line(changes, dry_run=dry_run, client=self.client, take_over=bool(self.take_over.active))
 
         def said(reply: dict) -> tuple[str, str]:
             if "refused" in reply:
@@ -187,6 +210,8 @@ class CaptureForm(_Form):
         self._shown = None
 
     def submit(self) -> None:
+        if not self._may_write(self.reply, "capture"):
+            return
         num = {}
         for key, w in (("level", self.level), ("pre", self.pre), ("length_s", self.length)):
             try:
@@ -207,6 +232,8 @@ class CaptureForm(_Form):
         self._send(self.reply, b"capture " + json.dumps(req).encode() + b"\n", 5.0, said)
 
     def disarm(self) -> None:
+        if not self._may_write(self.reply, "capture stop"):
+            return
         self._send(self.reply, b'capture {"stop": true}\n', 5.0,
                    lambda reply: ("every trigger disarmed", OK) if reply.get("stopped") else (str(reply), BAD))
 

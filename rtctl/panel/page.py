@@ -47,7 +47,7 @@ from rtctl.panel import tf
 from rtctl.panel.controls import CaptureForm, TuningForm, recorded_block
 from rtctl.panel.traces import GROUPS, WINDOWS_S, default_channels, group_of, plotted, points
 
-__all__ = ["Page", "window_label", "TRACE_MS", "SLOW_MS"]
+__all__ = ["Page", "window_label", "access_of", "client_of", "TRACE_MS", "SLOW_MS", "TUNE", "WATCH"]
 
 TRACE_MS = 100                   # the traces, ten times a second
 SLOW_MS = 250                    # the strip, the events, the transmissibility
@@ -59,6 +59,9 @@ ACK_TIMEOUT_S = 2.0              # an update the page has not acknowledged this 
 MAX_REST_S = 1.0                 # the longest rest between two updates (see Page._may_send)
 WHOLE = "whole run"
 SIDE_PX = 470
+TUNE, WATCH = "tune", "watch"    # what a page's token lets it do
+CLIENT_CHARS = 64                # the tuner keeps a client's name to this many characters
+NO_TOKEN_PAGE = "this page has no token of the panel's: open one of the URLs that rtctl panel printed"
 STRIP_PX = 60                    # three lines of the strip
 TF_NOTE_PX = 20                  # one line: the transmissibility's
 BADGE = {"running": "#2e7d32", "starting": "#1565c0", "degraded": "#ef6c00", "venting": "#ef6c00",
@@ -70,16 +73,39 @@ def window_label(w: float) -> str:
     return f"{w:g} s" if w < 60 else f"{w / 60:g} min"
 
 
+def access_of(given: str | None, tokens: dict[str, str]) -> str | None:
+    """Which of ``tokens`` (``{access: token}``, :mod:`rtctl.panel.server`'s) ``given`` is,
+    compared in constant time with every one of them (the time says nothing of which
+    matched); None for none."""
+    got = None
+    raw = (given or "").encode(errors="replace")
+    for access, token in tokens.items():
+        if secrets.compare_digest(raw, token.encode()):
+            got = access
+    return got
+
+
+def client_of(session_id: str | None, address: str | None) -> str:
+    """The name a page's changes are recorded under (the tuner's ``client``, at most 64
+    characters): its Bokeh session, shortened, and the browser's address, so that two people
+    on one panel are told apart in events.jsonl, data.tdms and summary.json
+    (``panel 3fa9c2d1 from 10.0.0.5``; through an SSH tunnel the address is the tunnel's)."""
+    return f"panel {(session_id or '?')[:8]} from {address or '?'}"[:CLIENT_CHARS]
+
+
 class Page:
     """One browser tab's document over ``source`` (a LiveSource or a ReplaySource).
-    ``token``: the panel's; ``can_write`` says whether this page was opened with it (its
-    writes need it; watching does not)."""
+    ``access``: what the page's token lets it do (``"tune"``: watch, tune, capture;
+    ``"watch"``: watch only; None: nothing, the page holds one line and nothing of the rig);
+    ``client``: the name its changes are recorded under (:func:`client_of`)."""
 
-    def __init__(self, doc, source, token: str | None = None) -> None:
-        self.doc, self.source = doc, source
-        args = getattr(getattr(doc, "session_context", None), "request", None)
-        given = (args.arguments.get("token", [b""])[0].decode(errors="replace") if args is not None else "")
-        self.can_write = bool(token) and secrets.compare_digest(given, token)
+    def __init__(self, doc, source, access: str | None, client: str = "panel") -> None:
+        self.doc, self.source, self.access, self.client = doc, source, access, client
+        self.can_write = access == TUNE
+        if access not in (TUNE, WATCH):
+            doc.title = "rtctl panel"
+            doc.add_root(Div(text=html.escape(NO_TOKEN_PAGE), name="no_token"))
+            return
         doc.title = "rtctl panel"
         self.key, self.root = None, None
         # Flow control: the page says which update it has drawn (the browser copies ``ping``'s
@@ -108,6 +134,16 @@ class Page:
             doc.on_session_destroyed(lambda ctx: undo())
         doc.add_periodic_callback(self._poll_traces, TRACE_MS)
         doc.add_periodic_callback(self.update_slow, SLOW_MS)
+
+    @classmethod
+    def for_session(cls, doc, source, tokens: dict[str, str]) -> "Page":
+        """The page of a session Bokeh's server made: its access from the request's
+        ``?token=`` (:func:`access_of`), its client from the session's id and address."""
+        ctx = doc.session_context
+        req = getattr(ctx, "request", None)
+        given = req.arguments.get("token", [b""])[0].decode(errors="replace") if req is not None else ""
+        address = getattr(req, "remote_ip", None) if req is not None else None
+        return cls(doc, source, access_of(given, tokens), client_of(getattr(ctx, "id", None), address))
 
     # ------------------------------------------------------------------ layout
     def build(self) -> None:
@@ -150,7 +186,7 @@ class Page:
             self._update_strip()
             return
         if src.live:                                   # the writes: rtctl set and rtctl capture
-            self.forms = [TuningForm(self.doc, src, self.can_write),
+            self.forms = [TuningForm(self.doc, src, self.can_write, self.client),
                           CaptureForm(self.doc, src, self.can_write, chans)]
             writes = [f.block for f in self.forms]
         else:                                          # a recorded run: what was changed and captured
