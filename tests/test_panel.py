@@ -708,11 +708,18 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
             run.start()
             until(page, "tuning_values", f"m.data.key.includes('{key}')", 60)
             assert js(page, "tuning_values", value) == "0.3"
+            # every page paused once it shows the values (pause holds the traces only): three
+            # streaming pages on a busy 2-core machine answer Playwright too slowly
+            js(page, "pause", "(m.active = true, true)")
             watcher = opened(browser, panel.watch_url)                         # the watching URL: watch only
             until(watcher, "tuning_values", "m.data.key.length > 0", 60)       # it watches
+            js(watcher, "pause", "(m.active = true, true)")
             assert "watching only" in js(watcher, "tune_reply", "m.text")
-            typed(watcher, "tune_input", f"{key}=0.5")
-            watcher.locator(".tune_apply button").click(force=True)
+            # (the value set on the field's model and the click dispatched to the button: on a
+            # busy machine typing and clicking into a second streaming page, which Playwright
+            # scrolls to and waits on, can outlast its 30 s; the refusal comes before the field is read)
+            js(watcher, "tune_input", f"(m.value = '{key}=0.5', true)")
+            watcher.locator(".tune_apply button").dispatch_event("click")
             said = until(watcher, "tune_reply", "m.text.includes('refused: this page') ? m.text : null", 20)
             assert "refused: this page was opened with the watching URL" in said
             assert not watcher.errors, watcher.errors
@@ -731,19 +738,20 @@ def test_a_skyhook_ratio_changed_through_the_page_is_recorded_with_the_user(brow
             # the second session: another client, refused while the first controls the tuning
             other = opened(browser, panel.url)
             until(other, "tuning_values", f"{value} == '0.5'", 60)
+            js(other, "pause", "(m.active = true, true)")
             clients = [re.search(r"recorded as (panel \w{8} from 127\.0\.0\.1)<", js(p, "tune_client", "m.text"))
                        for p in (page, other)]
             assert all(clients), [js(p, "tune_client", "m.text") for p in (page, other)]
             mine, theirs = (c.group(1) for c in clients)
             assert mine != theirs
-            typed(other, "tune_input", f"{key}=0.6")
-            other.locator(".tune_apply button").click(force=True)
+            js(other, "tune_input", f"(m.value = '{key}=0.6', true)")     # (as the watcher's, above)
+            other.locator(".tune_apply button").dispatch_event("click")
             said = html.unescape(until(other, "tune_reply", "m.text.includes('controls') ? m.text : null", 20,
                                        show="m.text"))
             assert f"{user} ({mine}) controls the tuning of this run" in said
             assert in_force(run, key) == 0.5
-            other.locator(".tune_take_over input").check(force=True)
-            other.locator(".tune_apply button").click(force=True)
+            js(other, "tune_take_over", "(m.active = [0], true)")                # take over the tuning
+            other.locator(".tune_apply button").dispatch_event("click")
             said = html.unescape(until(other, "tune_reply", "m.text.includes('0.6') ? m.text : null", 30,
                                        show="m.text"))
             assert f"{key}: 0.5 -> 0.6" in said
