@@ -102,11 +102,10 @@ class Page:
     def __init__(self, doc, source, access: str | None, client: str = "panel") -> None:
         self.doc, self.source, self.access, self.client = doc, source, access, client
         self.can_write = access == TUNE
+        doc.title = "rtctl panel"
         if access not in (TUNE, WATCH):
-            doc.title = "rtctl panel"
             doc.add_root(Div(text=html.escape(NO_TOKEN_PAGE), name="no_token"))
             return
-        doc.title = "rtctl panel"
         self.key, self.root = None, None
         # Flow control: the page says which update it has drawn (the browser copies ``ping``'s
         # number into ``ack`` after the frame that drew it), and the next goes only then, after
