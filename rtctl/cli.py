@@ -130,7 +130,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise BadInput("give either --sim or --config FILE, not both")
     req = RunRequest(config=args.config, experiment=args.experiment, sim=args.sim, duration_s=args.duration,
                      fast=args.fast, out=args.out, seed=args.seed)
-    return execute(prepare(req))
+    code = execute(prepare(req))
+    if getattr(args, "own_process", False):
+        import signal
+
+        # Vented, the run folder written: a signal between here and the exit has nothing left
+        # to stop, and must not turn the run's exit status into 143 (systemctl stop at the end).
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
+    return code
 
 
 def cmd_vent(args: argparse.Namespace) -> int:
@@ -392,6 +400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # argparse prints its own one-line usage error
         return int(exc.code or 0) and EXIT_BAD_INPUT
     func: Callable[[argparse.Namespace], int] = args.func
+    args.own_process = argv is None          # the process's own command line (not a caller's list)
     try:
         return func(args)
     except (ConfigError, BadInput) as exc:

@@ -56,6 +56,10 @@ FAST_STALL_S = 10.0   # the supervisor's stall timeout on simulated time (see _r
 # envelope, the transmissibility, kept up while the run went: well under a second after a
 # day); past it the summary says the analysis ran out, with everything else in it.
 ANALYSIS_TIMEOUT_S = 20.0
+#: Test-only: a comma-separated list of the stop's points (``StopSignals.POINTS``) at which the
+#: stop waits (up to ``StopSignals.PAUSE_S``) for a signal, so that a test sends one exactly
+#: there. Unset (always, outside the tests), it does nothing.
+STOP_PAUSE_ENV = "RTCTL_TEST_STOP_PAUSE"
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,66 @@ def _write_json(path: Path, data: dict) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+class StopSignals:
+    """SIGTERM and SIGINT once the loop has vented: the stop finishes what it has begun.
+
+    ``systemctl stop`` at an experiment's end, or a second Ctrl-C, comes while the summary
+    and the plot are written; the default action would end the process there (exit 143, no
+    plot, at worst no summary.json). From :meth:`take_over` to :meth:`give_back` a signal
+    is only noted (the handler appends to a list: nothing that can block or re-enter) and
+    recorded in events.jsonl as ``signal_during_stop`` at the stop's next point; the exit
+    status is the run's (README's table). The vent has come before: the loop vents on its
+    way out, whatever signals follow.
+
+    :meth:`at` marks the stop's points (``POINTS``, in order); with ``RTCTL_TEST_STOP_PAUSE``
+    naming one, the stop waits there for a signal (``stop_paused`` in events.jsonl first).
+    """
+
+    POINTS = ("vented", "summary", "analysis", "plot", "written")
+    PAUSE_S = 30.0
+
+    def __init__(self, ev) -> None:
+        self.ev = ev
+        self.point = "vented"
+        self.noted: list[tuple[str, str]] = []        # (signal, point), appended by the handler
+        self._logged = 0
+        self._old: dict = {}
+        self._pause = {x for x in os.environ.get(STOP_PAUSE_ENV, "").split(",") if x}
+
+    def _note(self, signum, _frame) -> None:
+        self.noted.append((signal.Signals(signum).name, self.point))
+
+    def take_over(self, previous: dict) -> None:
+        """From now on a signal is noted, not acted on; ``previous``: the handlers to give back."""
+        self._old = dict(previous)
+        for sig in self._old:
+            signal.signal(sig, self._note)
+
+    def give_back(self) -> None:
+        """The handlers from before the run (the stop is done: its events are written)."""
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+    def at(self, point: str) -> None:
+        """The stop reached ``point``: record the signals noted so far (and, in a test, pause)."""
+        self.log()
+        self.point = point
+        if point in self._pause and threading.current_thread() is threading.main_thread():
+            seen = len(self.noted)
+            self.ev.info("stop_paused", point=point)
+            deadline = time.monotonic() + self.PAUSE_S
+            while len(self.noted) == seen and time.monotonic() < deadline:
+                time.sleep(0.01)                      # a signal wakes the sleep; its handler notes it
+            self.log()
+
+    def log(self) -> None:
+        for name, point in self.noted[self._logged:]:
+            self.ev.warning("signal_during_stop", signal=name, point=point,
+                            cause="the stop finishes what it has begun (summary.json, plot.png): ignored")
+        self._logged = len(self.noted)
 
 
 class Supervisor(threading.Thread):
@@ -454,19 +518,23 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
 
     def finish(stalled: str | None = None) -> int:
         stop_t0 = time.monotonic()
+        stop.at("vented")
         ordinary_priority()                     # the read-back and the plot: an ordinary process's work
         recorder.close_data()
         # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
         # the recorder's analysis, kept up while the run went: what it costs does not grow
         # with the run (rtctl.analysis.live).
+        stop.at("summary")
         summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, pending=True, tuner=tuner)
         write_summary(summary)
         if recorder.written or recorder.state()["decimated_rows"]:
+            stop.at("analysis")
             recorder.collect_analysis(ANALYSIS_TIMEOUT_S)
             summary = _summary(prep, started, backend_name, loop, safety, recorder, stalled, tuner=tuner)
             live = recorder.analysis
             if live is not None:
+                stop.at("plot")
                 try:
                     from rtctl.analysis.report import plot_runs
 
@@ -474,8 +542,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                               loaded=[(summary, live["plot"])])
                 except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
                     ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
+            stop.at("written")
             summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
             write_summary(summary)
+        stop.log()
         recording.poll()
         ev.info("stop", end_reason=summary["end_reason"], final_state=summary["final_state"],
                 rows=summary["rows"], run_dir=str(run_dir), stop_s=summary["stop_s"])
@@ -514,6 +584,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         ev.warning("status_socket", cause=str(exc))
 
     handled = {}
+    stop = StopSignals(ev)
 
     def on_signal(signum, _frame):
         loop.request_stop(signal.Signals(signum).name)
@@ -549,15 +620,19 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         if status is not None:
             status.close()
         supervisor.stop()
-        for sig, old in handled.items():
-            signal.signal(sig, old)
+        stop.take_over(handled)      # the loop has vented: the stop that follows is not cut short
+        if sys.exc_info()[0] is not None:
+            stop.give_back()         # no stop follows: the exception goes on up
         try:
             backend.close()
         except BackendError as exc:
             ev.error("backend_close_failed", cause=str(exc))
-    if loop.rt.notes:
-        ev.warning("realtime", notes=list(loop.rt.notes))
-    return finish()
+    try:
+        if loop.rt.notes:
+            ev.warning("realtime", notes=list(loop.rt.notes))
+        return finish()
+    finally:
+        stop.give_back()
 
 
 def _keep_off_the_loop_cpu(cpu: int | None, ev) -> None:
