@@ -1,20 +1,27 @@
 """Base excitation for the simulated strut: the shaker under the isolator.
 
-Each kind is built once, before the run, as a table of the base displacement ``w`` (m, up
-positive) at a fixed step, from which the velocity and the acceleration follow by central
-differences, so that the three are consistent to the table's step: the acceleration that
-the base accelerometer reads is the second derivative of the motion the strut feels.
-:meth:`BaseMotion.state` interpolates the table and is real-time safe.
+Each kind is made as it plays, a block of rows at a time at a fixed step (the sim's): the
+base displacement ``w`` (m, up positive) of each row, from which the velocity and the
+acceleration follow by central differences, so that the three are consistent to the step:
+the acceleration that the base accelerometer reads is the second difference of the motion
+the strut feels. Nothing is tabled ahead: memory and start-up do not depend on the
+duration (a week of random costs what a minute does). :meth:`BaseMotion.state`
+interpolates the block in hand and is real-time safe; a new block every
+``BaseMotion.BLOCK_ROWS`` rows (about a second at the sim's step) costs about a hundred microseconds.
 
 Kinds (amplitudes are base ACCELERATIONS, m/s^2, as shaker tests are specified):
 
 - :func:`sine`: one frequency;
 - :func:`stepped_sine`: a list of frequencies, each for a dwell, faded in and out (the
   analysis demodulates each dwell after its settling time, :func:`tone_schedule`);
-- :func:`swept_sine`: a logarithmic or linear sweep at constant acceleration amplitude;
-- :func:`band_random`: Gaussian noise with a flat acceleration spectrum inside a band, seeded;
+- :func:`swept_sine`: a logarithmic or linear sweep at constant acceleration amplitude,
+  its phase in closed form at each row;
+- :func:`band_random`: Gaussian noise with a flat acceleration spectrum inside a band,
+  seeded: the seed's stream of white noise through an elliptic band-pass filter, block by
+  block (``scipy.signal.sosfilt`` with its state carried), the same rows whatever the blocks;
 - :func:`recorded`: a CSV of recorded base acceleration (``t_s,a_m_s2``), its content below
-  a corner removed (a base cannot drift away), integrated to displacement.
+  a corner removed (a base cannot drift away), integrated to displacement (a table: the
+  file's own length).
 
 Every kind starts and ends at rest: the displacement is faded in and out with a raised
 cosine over ``ramp_s``. Before the start and after the end the base is still.
@@ -23,7 +30,6 @@ cosine over ``ramp_s``. Before the start and after the end the base is still.
 from __future__ import annotations
 
 import math
-from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,46 +38,172 @@ import numpy as np
 from hal.table import read_time_table
 
 __all__ = ["BaseMotion", "Tone", "sine", "stepped_sine", "tone_schedule", "stepped_frequencies", "excitation_tones", "swept_sine", "band_random",
-           "recorded", "load_acceleration_csv"]
+           "recorded", "load_acceleration_csv", "random_band", "random_design", "RandomFilter"]
+
+
+class _Rows:
+    """A kind's displacement row by row (m, faded), rows ``0 .. n - 1`` at ``step_s``.
+
+    :meth:`rows` gives rows ``i0 .. i0 + count - 1`` (all inside ``0 .. n - 1``); a
+    subclass made in closed form gives any rows, a stream (:class:`_RandomRows`) is fastest
+    read forwards. Not real-time: :class:`BaseMotion` calls it once per block.
+    """
+
+    n: int
+    ends: tuple[float, float] = (0.0, 0.0)         # w at rows 0 and n - 1 (a faded kind: at rest)
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        raise NotImplementedError
+
+
+class _TableRows(_Rows):
+    """Rows given as a table (a recorded acceleration, integrated; a test's own)."""
+
+    def __init__(self, w_m) -> None:
+        w = np.asarray(w_m, dtype=float)
+        if w.ndim != 1 or len(w) < 3 or not np.all(np.isfinite(w)):
+            raise ValueError("a base motion needs at least three finite displacement rows")
+        self._w, self.n = w, len(w)
+        self.ends = (float(w[0]), float(w[-1]))
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        return self._w[i0:i0 + count]
+
+
+def _envelope(i: np.ndarray, n: int, ramp_n: int) -> np.ndarray:
+    """The raised-cosine fade of a motion of ``n`` rows at rows ``i``: 0 -> 1 over ``ramp_n``
+    rows, 1, then 1 -> 0 to the last row (0 at rows 0 and n - 1)."""
+    r = max(1, min(ramp_n, n // 2))
+    k = np.minimum(i, n - 1 - i).astype(float)
+    return np.where(k < r, 0.5 - 0.5 * np.cos(np.pi * np.minimum(k, r) / r), 1.0)
+
+
+class _ToneRows(_Rows):
+    """One faded tone: w = -(A / omega^2) sin(omega t) env(t), its acceleration amplitude A."""
+
+    def __init__(self, amplitude_m_s2: float, frequency_hz: float, n: int, ramp_n: int, step_s: float) -> None:
+        self.n, self.ramp_n, self.step_s = n, ramp_n, step_s
+        self.omega = 2.0 * math.pi * frequency_hz
+        self.w_amp = amplitude_m_s2 / self.omega ** 2
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        i = np.arange(i0, i0 + count)
+        return -self.w_amp * np.sin(self.omega * (i * self.step_s)) * _envelope(i, self.n, self.ramp_n)
+
+
+class _SteppedRows(_Rows):
+    """Faded tones one after the other, each ``dwell_n`` rows (the last row of one is the
+    first of the next, both at rest), then a last row at rest."""
+
+    def __init__(self, tones: list[_ToneRows]) -> None:
+        self.tones = tones
+        self.each = tones[0].n - 1
+        self.n = len(tones) * self.each + 1
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        i = np.arange(i0, i0 + count)
+        k = np.minimum(i // self.each, len(self.tones) - 1)
+        out = np.zeros(count)
+        for j in np.unique(k):
+            m = k == j
+            out[m] = self.tones[j].rows(int(i[m][0] - j * self.each), int(m.sum()))
+        return out
+
+
+class _SweptRows(_Rows):
+    """A sweep at constant acceleration amplitude: w = -(A / (2 pi f(t))^2) sin(theta(t)),
+    theta the integral of 2 pi f, in closed form at each row (so exact however long)."""
+
+    def __init__(self, amplitude_m_s2: float, f0_hz: float, f1_hz: float, duration_s: float, log: bool,
+                 n: int, ramp_n: int, step_s: float) -> None:
+        self.A, self.f0, self.f1, self.D, self.log = amplitude_m_s2, f0_hz, f1_hz, duration_s, log and f1_hz != f0_hz
+        self.n, self.ramp_n, self.step_s = n, ramp_n, step_s
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        i = np.arange(i0, i0 + count)
+        t = i * self.step_s
+        if self.log:
+            r = self.f1 / self.f0
+            g = r ** (t / self.D)
+            f = self.f0 * g
+            theta = 2.0 * np.pi * self.f0 * self.D * (g - 1.0) / math.log(r)
+        else:
+            k = (self.f1 - self.f0) / self.D
+            f = self.f0 + k * t
+            theta = 2.0 * np.pi * (self.f0 * t + 0.5 * k * t * t)
+        return -(self.A / (2.0 * np.pi * f) ** 2) * np.sin(theta) * _envelope(i, self.n, self.ramp_n)
 
 
 class BaseMotion:
-    """The base's displacement over experiment time, as a table; velocity and acceleration
-    by central differences.
+    """The base's displacement over experiment time, made a block at a time as it plays;
+    velocity and acceleration by central differences.
 
     Parameters
     ----------
-    w_m : sequence of float
-        Displacement at ``start_s + i * step_s``, m.
+    w_m : sequence of float, or a row source
+        Displacement at ``start_s + i * step_s``, m: a table, or a kind's source (made as
+        it plays).
     step_s : float
-        Table step, s.
+        Row step, s.
     start_s : float
         Experiment time of the first row, s.
     kind : str
         What made it (for messages and the run's record).
     tones : tuple of Tone
         For a stepped or single sine: the steady part of each tone (for demodulation).
+
+    Per row i: v_i = (w_{i+1} - w_{i-1}) / (2 h), a_i = (w_{i+1} - 2 w_i + w_{i-1}) / h^2
+    (so that a integrated by the trapezoid gives v exactly), both 0 at the first and last
+    row (the fades bring the base to rest there). A block holds ``BLOCK_ROWS`` + 1 rows of
+    the three as Python floats.
     """
+
+    BLOCK_ROWS = 2048
 
     def __init__(self, w_m, step_s: float, start_s: float = 0.0, kind: str = "table",
                  tones: tuple["Tone", ...] = ()) -> None:
-        w = np.asarray(w_m, dtype=float)
-        if w.ndim != 1 or len(w) < 3 or not np.all(np.isfinite(w)):
-            raise ValueError("a base motion needs at least three finite displacement rows")
+        src = w_m if isinstance(w_m, _Rows) else _TableRows(w_m)
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0, got {step_s!r}")
-        v = np.gradient(w, step_s)
-        a = np.gradient(v, step_s)
-        v[0] = v[-1] = a[0] = a[-1] = 0.0            # at rest at both ends (the fades see to it)
+        if src.n < 3:
+            raise ValueError("a base motion needs at least three rows")
+        self._src = src
         self.kind, self.tones = kind, tuple(tones)
         self.step_s, self.start_s = float(step_s), float(start_s)
-        self.duration_s = (len(w) - 1) * self.step_s
+        self.duration_s = (src.n - 1) * self.step_s
         self._inv = 1.0 / self.step_s
-        self._n = len(w)
-        self._w, self._v, self._a = array("d", w), array("d", v), array("d", a)
-        self._w0, self._w_end = float(w[0]), float(w[-1])
+        self._n = src.n
+        self._w0, self._w_end = src.ends
+        self._b0 = -(1 << 62)                         # first row of the block in hand (none yet)
+        self._w: list[float] = []
+        self._v: list[float] = []
+        self._a: list[float] = []
         #: the amplitude's scale, ramped (:meth:`rescale`): (t0, t1, from, to), or None (1)
         self._ramp: tuple[float, float, float, float] | None = None
+
+    def _displacement(self, i0: int, count: int) -> np.ndarray:
+        """Rows ``i0 .. i0 + count - 1`` of w, the still base's before and after. Not real-time."""
+        lo, hi = max(i0, 0), min(i0 + count, self._n)
+        mid = self._src.rows(lo, hi - lo) if hi > lo else np.empty(0)
+        return np.concatenate([np.full(lo - i0, self._w0), mid, np.full(i0 + count - max(hi, lo), self._w_end)])
+
+    def _derivatives(self, i0: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(w, v, a) at rows ``i0 .. i0 + count - 1``: central differences of the rows around."""
+        w = self._displacement(i0 - 1, count + 2)
+        h = self.step_s
+        v = (w[2:] - w[:-2]) / (2.0 * h)
+        a = (w[2:] - 2.0 * w[1:-1] + w[:-2]) / (h * h)
+        for end in (0, self._n - 1):                 # at rest at both ends (the fades see to it)
+            if i0 <= end < i0 + count:
+                v[end - i0] = a[end - i0] = 0.0
+        return w[1:-1], v, a
+
+    def _load(self, i: int) -> None:
+        """The block holding row ``i`` (and ``i + 1``). Not allocation-free: once per block."""
+        b0 = i - i % self.BLOCK_ROWS
+        w, v, a = self._derivatives(b0, self.BLOCK_ROWS + 1)
+        self._w, self._v, self._a = w.tolist(), v.tolist(), a.tolist()
+        self._b0 = b0
 
     def scale_at(self, t: float) -> tuple[float, float]:
         """(scale, its rate per second) of the motion at time ``t``. Real-time safe."""
@@ -87,7 +219,7 @@ class BaseMotion:
         return s0 + rate * (t - t0), rate
 
     def rescale(self, scale: float, t: float, ramp_s: float = 0.0) -> None:
-        """From time ``t`` the motion is the table's times ``scale``, reached linearly over
+        """From time ``t`` the motion is the kind's times ``scale``, reached linearly over
         ``ramp_s`` from the scale in force (``rtctl set excitation.amplitude_m_s2`` on the sim):
         the velocity and acceleration carry the ramp's own terms (d/dt of s w), so the base
         does not jump. Real-time safe."""
@@ -102,7 +234,8 @@ class BaseMotion:
     def state(self, t: float) -> tuple[float, float, float]:
         """(displacement m, velocity m/s, acceleration m/s^2) at experiment time ``t`` (s).
 
-        Linear between table rows; still before the start and after the end. Real-time safe.
+        Linear between rows; still before the start and after the end. Real-time safe
+        within a block; the next block is made on the first call past this one's rows.
         """
         u = (t - self.start_s) * self._inv
         if u <= 0.0:
@@ -110,24 +243,29 @@ class BaseMotion:
         i = int(u)
         if i >= self._n - 1:
             return self._w_end * self.scale_at(t)[0], 0.0, 0.0
+        j = i - self._b0
+        if not 0 <= j < self.BLOCK_ROWS:
+            self._load(i)
+            j = i - self._b0
         f = u - i
         w, v, a = self._w, self._v, self._a
-        wi, vi, ai = w[i] + f * (w[i + 1] - w[i]), v[i] + f * (v[i + 1] - v[i]), a[i] + f * (a[i + 1] - a[i])
+        wi, vi, ai = w[j] + f * (w[j + 1] - w[j]), v[j] + f * (v[j + 1] - v[j]), a[j] + f * (a[j + 1] - a[j])
         if self._ramp is None:
             return wi, vi, ai
         sc, rate = self.scale_at(t)                  # (s w)' = s v + s' w, (s w)'' = s a + 2 s' v
         return sc * wi, sc * vi + rate * wi, sc * ai + 2.0 * rate * vi
 
     def acceleration_rms(self, t0: float | None = None, t1: float | None = None) -> float:
-        """RMS of the table's acceleration between ``t0`` and ``t1`` (s), m/s^2. Not real-time."""
-        a = np.frombuffer(self._a, dtype=float)
-        t = self.start_s + np.arange(self._n) * self.step_s
-        m = np.ones(self._n, bool)
-        if t0 is not None:
-            m &= t >= t0
-        if t1 is not None:
-            m &= t <= t1
-        return float(np.sqrt(np.mean(a[m] ** 2))) if m.any() else 0.0
+        """RMS of the rows' acceleration between ``t0`` and ``t1`` (s), m/s^2, read a block at
+        a time (bounded memory, time as long as the span). Not real-time."""
+        lo = 0 if t0 is None else max(0, math.ceil((t0 - self.start_s) * self._inv - 1e-9))
+        hi = self._n if t1 is None else min(self._n, math.floor((t1 - self.start_s) * self._inv + 1e-9) + 1)
+        total, rows, chunk = 0.0, 0, 1 << 16
+        for i0 in range(lo, hi, chunk):
+            a = self._derivatives(i0, min(chunk, hi - i0))[2]
+            total += float(np.dot(a, a))
+            rows += len(a)
+        return math.sqrt(total / rows) if rows else 0.0
 
 
 @dataclass(frozen=True)
@@ -137,16 +275,6 @@ class Tone:
     frequency_hz: float
     t0_s: float     # fade-in done (the analysis adds the strut's settling time)
     t1_s: float     # fade-out begins
-
-
-def _fade(n: int, ramp_n: int) -> np.ndarray:
-    """Raised-cosine envelope: 0 -> 1 over ``ramp_n`` rows, 1, then 1 -> 0 at the end."""
-    env = np.ones(n)
-    r = max(1, min(ramp_n, n // 2))
-    up = 0.5 - 0.5 * np.cos(np.pi * np.arange(r) / r)
-    env[:r] = up
-    env[n - r:] = up[::-1]
-    return env
 
 
 def _rows(duration_s: float, step_s: float) -> int:
@@ -162,21 +290,13 @@ def _check_positive(**kw) -> None:
             raise ValueError(f"{k} must be a finite number > 0, got {v!r}")
 
 
-def _tone(amplitude_m_s2: float, frequency_hz: float, dwell_s: float, ramp_s: float, step_s: float) -> np.ndarray:
-    """Displacement of one faded tone whose acceleration amplitude is ``amplitude_m_s2``."""
-    n = _rows(dwell_s, step_s)
-    t = np.arange(n) * step_s
-    w = 2.0 * np.pi * frequency_hz
-    return -(amplitude_m_s2 / w ** 2) * np.sin(w * t) * _fade(n, int(round(ramp_s / step_s)))
-
-
 def sine(amplitude_m_s2: float, frequency_hz: float, duration_s: float, *, start_s: float = 0.0,
          ramp_s: float = 1.0, step_s: float = 5e-4) -> BaseMotion:
     """A single sine of acceleration amplitude ``amplitude_m_s2`` at ``frequency_hz``."""
     _check_positive(amplitude_m_s2=amplitude_m_s2, frequency_hz=frequency_hz, duration_s=duration_s)
     ramp = min(ramp_s, duration_s / 4)
-    return BaseMotion(_tone(amplitude_m_s2, frequency_hz, duration_s, ramp, step_s), step_s, start_s, "sine",
-                      tone_schedule([frequency_hz], duration_s, ramp_s, start_s))
+    rows = _ToneRows(amplitude_m_s2, frequency_hz, _rows(duration_s, step_s), int(round(ramp / step_s)), step_s)
+    return BaseMotion(rows, step_s, start_s, "sine", tone_schedule([frequency_hz], duration_s, ramp_s, start_s))
 
 
 def tone_schedule(frequencies_hz, dwell_s: float, ramp_s: float, start_s: float = 0.0) -> tuple[Tone, ...]:
@@ -218,9 +338,9 @@ def stepped_sine(amplitude_m_s2: float, frequencies_hz, dwell_s: float, *, start
     for f in freqs:
         _check_positive(frequency_hz=f)
     ramp = min(ramp_s, dwell_s / 4)
-    parts = [_tone(amplitude_m_s2, f, dwell_s, ramp, step_s)[:-1] for f in freqs]
-    w = np.concatenate(parts + [np.zeros(1)])
-    return BaseMotion(w, step_s, start_s, "stepped_sine", tone_schedule(freqs, dwell_s, ramp, start_s))
+    n, ramp_n = _rows(dwell_s, step_s), int(round(ramp / step_s))
+    rows = _SteppedRows([_ToneRows(amplitude_m_s2, f, n, ramp_n, step_s) for f in freqs])
+    return BaseMotion(rows, step_s, start_s, "stepped_sine", tone_schedule(freqs, dwell_s, ramp, start_s))
 
 
 def swept_sine(amplitude_m_s2: float, f0_hz: float, f1_hz: float, duration_s: float, *, log: bool = True,
@@ -230,19 +350,174 @@ def swept_sine(amplitude_m_s2: float, f0_hz: float, f1_hz: float, duration_s: fl
     ``log``: the frequency rises exponentially (equal time per octave), else linearly.
     """
     _check_positive(amplitude_m_s2=amplitude_m_s2, f0_hz=f0_hz, f1_hz=f1_hz, duration_s=duration_s)
-    n = _rows(duration_s, step_s)
-    t = np.arange(n) * step_s
-    if log and f1_hz != f0_hz:
-        r = f1_hz / f0_hz
-        f = f0_hz * r ** (t / duration_s)
-        theta = 2.0 * np.pi * f0_hz * duration_s * (r ** (t / duration_s) - 1.0) / math.log(r)
+    rows = _SweptRows(amplitude_m_s2, f0_hz, f1_hz, duration_s, log, _rows(duration_s, step_s),
+                      int(round(min(ramp_s, duration_s / 4) / step_s)), step_s)
+    return BaseMotion(rows, step_s, start_s, "swept_sine")
+
+
+# --------------------------------------------------------------------------- random
+#: The random kind's band-pass (:func:`random_design`): an elliptic filter flat within
+#: RANDOM_RIPPLE_DB over the band, RANDOM_STOP_DB down from low / RANDOM_EDGE and high * RANDOM_EDGE on.
+RANDOM_RIPPLE_DB, RANDOM_STOP_DB, RANDOM_EDGE = 0.05, 80.0, 1.05
+
+
+def random_band(band_hz, step_s: float) -> tuple[float, float]:
+    """``band_hz`` as (low, high) Hz, checked against the step's Nyquist. Raises ValueError."""
+    lo, hi = (float(x) for x in band_hz)
+    if not 0 < lo < hi or hi >= 0.5 / step_s:
+        raise ValueError(f"band_hz must be [low, high] with 0 < low < high < {0.5 / step_s:g} Hz, got {list(band_hz)}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class RandomFilter:
+    """The random kind's displacement filter at one step, as a state space fed by unit white
+    noise (``x``): ``w = C s + D x``, ``s' = A s + B x``, scaled so that the acceleration (the
+    second difference of w) has unit RMS; ``L L^T`` the state's stationary covariance."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: float
+    L: np.ndarray
+    band_hz: tuple[float, float]
+    step_s: float
+
+
+def _state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(A, B, C, D) of a cascade of second-order sections, each in transposed direct form II
+    (``scipy.signal.sosfilt``'s): y = b0 x + s1, s1' = (b1 - a1 b0) x - a1 s1 + s2,
+    s2' = (b2 - a2 b0) x - a2 s1."""
+    A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
+    for b0, b1, b2, _, a1, a2 in sos:
+        As = np.array([[-a1, 1.0], [-a2, 0.0]])
+        Bs = np.array([b1 - a1 * b0, b2 - a2 * b0])
+        m = len(A)                                   # the section is fed by the cascade so far: y = C s + D x
+        A = np.block([[A, np.zeros((m, 2))], [np.outer(Bs, C), As]])
+        B = np.concatenate([B, Bs * D])
+        C = np.concatenate([b0 * C, [1.0, 0.0]])
+        D = b0 * D
+    return A, B, C, D
+
+
+def random_design(band_hz, step_s: float) -> RandomFilter:
+    """The filter of :func:`band_random`: H_a(z) = g E(z) Hp(z), E an elliptic band-pass over
+    ``band_hz`` (``scipy.signal.ellipord``/``ellip``: RANDOM_RIPPLE_DB, RANDOM_STOP_DB,
+    RANDOM_EDGE; a high-pass where the band reaches the Nyquist), Hp a third-order Butterworth
+    high-pass at low / 10 (three zeros at z = 1, 2e-5 dB at low), g for unit RMS.
+
+    The displacement is H_w(z) = H_a(z) h^2 / (1 - z^-1)^2: two of Hp's zeros cancel the
+    double integration exactly, the third keeps w free of DC, and the second difference of w
+    is H_a's output one row ahead. Uses scipy (the daemon runs it in a child, see
+    ``rtctl.experiment``). Not real-time. Raises ValueError for a band outside the step's range.
+    """
+    from scipy import linalg, signal
+
+    lo, hi = random_band(band_hz, step_s)
+    fs = 1.0 / step_s
+    if hi * RANDOM_EDGE < 0.98 * fs / 2:
+        order, wn = signal.ellipord([lo, hi], [lo / RANDOM_EDGE, hi * RANDOM_EDGE], RANDOM_RIPPLE_DB, RANDOM_STOP_DB,
+                                    fs=fs)
+        z, p, k = signal.ellip(order, RANDOM_RIPPLE_DB, RANDOM_STOP_DB, wn, "bandpass", output="zpk", fs=fs)
     else:
-        k = (f1_hz - f0_hz) / duration_s
-        f = f0_hz + k * t
-        theta = 2.0 * np.pi * (f0_hz * t + 0.5 * k * t * t)
-    w = -(amplitude_m_s2 / (2.0 * np.pi * f) ** 2) * np.sin(theta)
-    w *= _fade(n, int(round(min(ramp_s, duration_s / 4) / step_s)))
-    return BaseMotion(w, step_s, start_s, "swept_sine")
+        order, wn = signal.ellipord(lo, lo / RANDOM_EDGE, RANDOM_RIPPLE_DB, RANDOM_STOP_DB, fs=fs)
+        z, p, k = signal.ellip(order, RANDOM_RIPPLE_DB, RANDOM_STOP_DB, wn, "highpass", output="zpk", fs=fs)
+    zh, ph, kh = signal.butter(3, lo / 10.0, "highpass", output="zpk", fs=fs)
+    poles, gain = np.concatenate([p, ph]), k * kh
+    A, B, C, D = _state_space(signal.zpk2sos(np.concatenate([z, zh]), poles, gain))
+    var_a = float(C @ linalg.solve_discrete_lyapunov(A, np.outer(B, B)) @ C + D * D)
+    A, B, C, D = _state_space(signal.zpk2sos(np.concatenate([z, zh[2:], [0.0, 0.0]]), poles,
+                                             gain * step_s ** 2 / math.sqrt(var_a)))
+    P = linalg.solve_discrete_lyapunov(A, np.outer(B, B))
+    lam, V = np.linalg.eigh(0.5 * (P + P.T))
+    return RandomFilter(A, B, C, float(D), V * np.sqrt(np.clip(lam, 0.0, None)), (lo, hi), float(step_s))
+
+
+class _RandomRows(_Rows):
+    """Rows of :func:`band_random`: the seed's stream of white noise through the filter, a
+    fixed block of ``BLOCK`` rows at a time, the filter's state carried from block to block
+    (its first state drawn from its stationary distribution: the spectrum holds from row 0).
+
+    Per block of noise x: w = O s + T x, s <- A^N s + K x (O, T, K the block's observability,
+    impulse-response (Toeplitz) and controllability matrices, made once): the filter's
+    recursion, a matrix product per block, numpy only. The rows do not depend on who reads
+    how many: read forwards, each block is made once; a read behind the block in hand starts
+    the stream again from the seed.
+    """
+
+    BLOCK = 256
+
+    def __init__(self, rms_m_s2: float, design: RandomFilter, n: int, ramp_n: int, seed: int) -> None:
+        self.n, self.ramp_n, self.seed, self.scale = n, ramp_n, seed, float(rms_m_s2)
+        A, B, C, D, N = design.A, design.B, design.C, design.D, self.BLOCK
+        m = len(A)
+        self._O = np.empty((N, m))
+        v = C.copy()
+        for i in range(N):                            # O_i = C A^i
+            self._O[i] = v
+            v = v @ A
+        h = np.concatenate([[D], self._O[:-1] @ B])   # impulse response: D, C B, C A B, ...
+        d = np.arange(N)[:, None] - np.arange(N)[None, :]
+        self._T = np.where(d >= 0, h[np.clip(d, 0, None)], 0.0)
+        self._K = np.empty((m, N))
+        col = B.copy()
+        for i in range(N - 1, -1, -1):                # K_i = A^(N-1-i) B
+            self._K[:, i] = col
+            col = A @ col
+        self._AN = np.linalg.matrix_power(A, N)
+        self._L = design.L
+        self._restart()
+
+    def _restart(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._s = self._L @ self._rng.standard_normal(len(self._L))
+        self._buf, self._buf0 = np.empty(0), 0        # rows buf0 .. buf0 + len(buf) - 1 made, unscaled
+
+    def _block(self) -> np.ndarray:
+        x = self._rng.standard_normal(self.BLOCK)
+        y = self._O @ self._s + self._T @ x
+        self._s = self._AN @ self._s + self._K @ x
+        return y
+
+    def rows(self, i0: int, count: int) -> np.ndarray:
+        if i0 < self._buf0:
+            self._restart()
+        keep = min(i0 - self._buf0, len(self._buf))  # the rows before i0 are not read again
+        self._buf, self._buf0 = self._buf[keep:], self._buf0 + keep
+        while self._buf0 + self.BLOCK <= i0:            # a jump ahead: blocks made and let go
+            self._block()
+            self._buf0 += self.BLOCK
+        made = [self._buf]
+        end = self._buf0 + len(self._buf)
+        while end < i0 + count:
+            made.append(self._block())
+            end += self.BLOCK
+        self._buf = np.concatenate(made) if len(made) > 1 else self._buf
+        j = i0 - self._buf0
+        i = np.arange(i0, i0 + count)
+        return self.scale * self._buf[j:j + count] * _envelope(i, self.n, self.ramp_n)
+
+
+def band_random(rms_m_s2: float, band_hz: tuple[float, float], duration_s: float, *, seed: int = 1,
+                start_s: float = 0.0, ramp_s: float = 2.0, step_s: float = 5e-4,
+                design: RandomFilter | None = None) -> BaseMotion:
+    """Gaussian base acceleration with a flat spectrum in ``band_hz`` and RMS ``rms_m_s2``.
+
+    The seed's stream of white noise through :func:`random_design`'s filter (``design``: made
+    beforehand for this band and step, else here), made as it plays: repeatable for a seed,
+    whatever the blocks it is read in. The RMS is the stationary process's, before the fades
+    at the ends (a draw of a minute is within about 1 % of it).
+    """
+    _check_positive(rms_m_s2=rms_m_s2, duration_s=duration_s)
+    band = random_band(band_hz, step_s)
+    if design is None:
+        design = random_design(band, step_s)
+    elif design.band_hz != band or design.step_s != float(step_s):
+        raise ValueError(f"the filter was designed for {list(design.band_hz)} Hz at {design.step_s:g} s, "
+                         f"not {list(band)} Hz at {step_s:g} s")
+    rows = _RandomRows(rms_m_s2, design, _rows(duration_s, step_s), int(round(min(ramp_s, duration_s / 4) / step_s)),
+                       seed)
+    return BaseMotion(rows, step_s, start_s, "random")
 
 
 def _from_spectrum(A: np.ndarray, n: int, step_s: float) -> np.ndarray:
@@ -251,31 +526,6 @@ def _from_spectrum(A: np.ndarray, n: int, step_s: float) -> np.ndarray:
     W = np.zeros_like(A)
     W[1:] = -A[1:] / (2.0 * np.pi * f[1:]) ** 2
     return np.fft.irfft(W, n)
-
-
-def band_random(rms_m_s2: float, band_hz: tuple[float, float], duration_s: float, *, seed: int = 1,
-                start_s: float = 0.0, ramp_s: float = 2.0, step_s: float = 5e-4) -> BaseMotion:
-    """Gaussian base acceleration with a flat spectrum in ``band_hz`` and RMS ``rms_m_s2``.
-
-    Made in the frequency domain (every bin in the band with a seeded Gaussian amplitude,
-    none outside), so the spectrum is exactly band-limited and the run repeatable for a seed.
-    The RMS is that of the acceleration before the fades at the ends.
-    """
-    _check_positive(rms_m_s2=rms_m_s2, duration_s=duration_s)
-    lo, hi = (float(x) for x in band_hz)
-    if not 0 < lo < hi or hi >= 0.5 / step_s:
-        raise ValueError(f"band_hz must be [low, high] with 0 < low < high < {0.5 / step_s:g} Hz, got {list(band_hz)}")
-    n = _rows(duration_s, step_s)
-    f = np.fft.rfftfreq(n, step_s)
-    rng = np.random.default_rng(seed)
-    A = (rng.standard_normal(len(f)) + 1j * rng.standard_normal(len(f))) * ((f >= lo) & (f <= hi))
-    if not A.any():
-        raise ValueError(f"band_hz {list(band_hz)} holds no frequency of a {duration_s:g} s record")
-    a = np.fft.irfft(A, n)
-    scale = rms_m_s2 / float(np.sqrt(np.mean(a ** 2)))
-    w = _from_spectrum(A * scale, n, step_s)
-    w *= _fade(n, int(round(min(ramp_s, duration_s / 4) / step_s)))
-    return BaseMotion(w, step_s, start_s, "random")
 
 
 def recorded(t_s, a_m_s2, *, highpass_hz: float = 0.2, start_s: float = 0.0, ramp_s: float = 1.0,
@@ -297,7 +547,7 @@ def recorded(t_s, a_m_s2, *, highpass_hz: float = 0.2, start_s: float = 0.0, ram
     A[np.fft.rfftfreq(n, step_s) < highpass_hz] = 0.0
     w = _from_spectrum(A, n, step_s)
     w -= w[0]
-    w *= _fade(n, int(round(min(ramp_s, duration / 4) / step_s)))
+    w *= _envelope(np.arange(n), n, int(round(min(ramp_s, duration / 4) / step_s)))
     return BaseMotion(w, step_s, start_s, "csv")
 
 

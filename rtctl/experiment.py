@@ -7,6 +7,7 @@ faults. Everything is parsed into typed objects before the rig is touched.
 
 from __future__ import annotations
 
+import functools
 import importlib.resources
 import math
 from dataclasses import dataclass
@@ -656,11 +657,23 @@ def _excitation(spec: Experiment, rig: RigConfig, path: Path, fail) -> BaseMotio
                                  start_s=e.start_s, ramp_s=e.ramp_s, step_s=step)
         if isinstance(e, RandomEx):
             return ex.band_random(e.rms_m_s2, e.band_hz, e.duration_s, seed=e.seed, start_s=e.start_s,
-                                  ramp_s=e.ramp_s, step_s=step)
+                                  ramp_s=e.ramp_s, step_s=step, design=_random_design(ex.random_band(e.band_hz, step), step))
         return ex.load_acceleration_csv(path.parent / e.file, highpass_hz=e.highpass_hz, start_s=e.start_s,
                                         ramp_s=e.ramp_s, step_s=step)
     except ValueError as exc:
         fail(("excitation", "file") if isinstance(e, CsvEx) else ("excitation",), str(exc))
+
+
+@functools.lru_cache(maxsize=8)
+def _random_design(band_hz: tuple[float, float], step_s: float) -> ex.RandomFilter:
+    """A random excitation's filter (``hal.excitation.random_design``: scipy), designed in a
+    child process so that the daemon never maps scipy (``rtctl.plant.plan_isolated``), once
+    per band and step: ``rtctl set excitation.rms_m_s2`` resolves the experiment again while
+    the loop runs, and finds it here."""
+    from rtctl.plant import in_child
+
+    return in_child(ex.random_design, band_hz, step_s, name="rtctl-design", what="the random excitation's filter design",
+                    timeout_s=60.0)
 
 
 def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, tuple[float, float]]:

@@ -181,7 +181,7 @@ def test_scientific_notation_in_an_experiment(tmp_path):
                  "exp.yaml")
     e = load_experiment(path)
     assert e.isolation.skyhook_n_s_per_m == 850.0 and e.duration_s == pytest.approx(10.0)
-    assert e.base.acceleration_rms() == pytest.approx(0.2, rel=0.15)
+    assert e.base.acceleration_rms(e.base.start_s + 2.5, e.base.end_s - 2.5) == pytest.approx(0.2, rel=0.15)  # between the fades
 
 
 # --------------------------------------------------------------------------- the strut

@@ -117,3 +117,125 @@ def test_a_recorded_acceleration_is_played_without_its_drift(tmp_path):
         load_acceleration_csv(bad)
     with pytest.raises(ValueError, match="two finite rows"):
         recorded([0.0], [1.0])
+
+
+# --------------------------------------------------------------------------- made as it plays
+def filter_response_db(design, f_hz):
+    """|H_a| in dB of a random kind's acceleration filter (its displacement filter's state
+    space times the second difference), exactly, at ``f_hz``."""
+    h = design.step_s
+    z = np.exp(2j * np.pi * np.asarray(f_hz) * h)
+    m = len(design.A)
+    Hw = np.array([design.C @ np.linalg.solve(zi * np.eye(m) - design.A, design.B) + design.D for zi in z])
+    return 20 * np.log10(np.abs(Hw * (z - 2 + 1 / z)) / h ** 2)
+
+
+def test_random_keeps_its_spectrum_rms_and_band_over_a_long_draw():
+    """Guards the random kind's statistics (the shaker's spec): over a 600 s draw the RMS is
+    within 2 % of rms_m_s2, the PSD in 1 Hz bands within +-0.6 dB of flat over the band, the
+    power above high * 1.05 under 1e-6 of the whole, below low / 1.05 under 2e-5 (mostly the
+    Welch window's leakage at 0.06 Hz resolution); the filter itself is
+    flat within 0.1 dB over the band and at least 79 dB down from those edges on."""
+    from scipy import signal
+
+    lo, hi = 1.0, 40.0
+    base = band_random(0.3, (lo, hi), 620.0, seed=11, ramp_s=2.0)
+    a = base._derivatives(int(10 / STEP), int(600 / STEP))[2]
+    assert np.sqrt(np.mean(a ** 2)) == pytest.approx(0.3, rel=0.02)
+    f, P = signal.welch(a, fs=1 / STEP, nperseg=1 << 15)
+    bands = [P[(f >= x) & (f < x + 1.0)].mean() for x in np.arange(lo, hi, 1.0)]
+    flat = 10 * np.log10(np.array(bands) / np.mean(bands))
+    assert np.abs(flat).max() < 0.6, flat
+    above, below = f > hi * 1.05, f < lo / 1.05 - 0.1      # 0.1 Hz: the Welch window's own main lobe
+    assert P[above].sum() < 1e-6 * P.sum() and P[below].sum() < 2e-5 * P.sum()
+    from hal.excitation import random_design
+
+    d = random_design((lo, hi), STEP)
+    inside = filter_response_db(d, np.linspace(lo, hi, 400))
+    assert inside.max() - inside.min() < 0.1
+    outside = filter_response_db(d, np.concatenate([np.geomspace(0.01, lo / 1.05, 100), np.geomspace(hi * 1.05, 999, 200)]))
+    assert outside.max() < inside.min() - 79.0
+
+
+def test_random_is_the_same_for_a_seed_whatever_the_blocks_it_is_read_in(monkeypatch):
+    """Guards repeatability: the same seed gives the same rows read in blocks of 2048 rows or
+    of 37, forwards or after a jump back (the stream starts again from its seed); the
+    filter's block (its matrices) gives the recursion s' = A s + B x, w = C s + D x; another
+    seed gives another draw."""
+    from hal import excitation as ex
+
+    t = np.sort(np.random.default_rng(0).uniform(0.0, 30.0, 4000))
+    first = band_random(0.2, (0.5, 20.0), 30.0, seed=7)
+    one = [first.state(x) for x in t]
+    monkeypatch.setattr(ex.BaseMotion, "BLOCK_ROWS", 37)
+    small = band_random(0.2, (0.5, 20.0), 30.0, seed=7)
+    assert [small.state(x) for x in t] == one
+    assert [small.state(x) for x in t[::-400]] == one[::-400]      # read backwards: started again each time
+    assert band_random(0.2, (0.5, 20.0), 30.0, seed=8).state(t[2000]) != one[2000]
+    monkeypatch.undo()
+    d = ex.random_design((0.5, 20.0), STEP)
+    rows = ex._RandomRows(1.0, d, 10_000, 1, seed=7)
+    w = rows.rows(0, 3000)
+    rng = np.random.default_rng(7)
+    s = d.L @ rng.standard_normal(len(d.L))
+    x = rng.standard_normal(3000)
+    want = np.empty(3000)
+    for i in range(3000):
+        want[i] = d.C @ s + d.D * x[i]
+        s = d.A @ s + d.B * x[i]
+    want *= ex._envelope(np.arange(3000), 10_000, 1)
+    assert np.abs(w - want).max() < 1e-7 * np.abs(want).max()      # rounding, through poles near z = 1
+
+
+def test_sines_are_made_as_they_play_in_closed_form():
+    """Guards the sine kinds made a block at a time: the rows are the closed form (a sine's
+    -(A / omega^2) sin(omega t), a log sweep's phase 2 pi f0 D (r^(t/D) - 1) / ln r) read at
+    any time however far into a week, and a week costs no table."""
+    week = 7 * 86400.0
+    base = sine(0.5, 3.0, week, ramp_s=1.0)
+    for t in (3.0, 86400.0 + 0.123, week - 10.0):
+        w, v, a = base.state(t)
+        wf = 2 * np.pi * 3.0
+        assert w == pytest.approx(-(0.5 / wf ** 2) * np.sin(wf * t), abs=1e-9 * 0.5 / wf ** 2)
+        assert a == pytest.approx(0.5 * np.sin(wf * t), abs=2e-3 * 0.5)
+    sweep = swept_sine(0.2, 1.0, 16.0, week, log=True)
+    t = 5 * 86400.0
+    f = 1.0 * 16.0 ** (t / week)
+    theta = 2 * np.pi * 1.0 * week * (16.0 ** (t / week) - 1.0) / np.log(16.0)
+    assert sweep.state(t)[0] == pytest.approx(-(0.2 / (2 * np.pi * f) ** 2) * np.sin(theta), rel=1e-6, abs=1e-12)
+    assert sweep._src.n == int(round(week / STEP)) + 1 and not hasattr(sweep._src, "_w")
+
+
+def check_usage(path) -> tuple[float, float]:
+    """(max RSS MB, CPU s) of ``rtctl check PATH`` and what it forked (os.wait4), exit 0."""
+    import os
+    import resource
+    import subprocess
+    import sys
+
+    def limit():            # a table of a week (the old way) fails here instead of eating the machine
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "check", str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, preexec_fn=limit)
+    _, status, ru = os.wait4(proc.pid, 0)
+    err = proc.stderr.read().decode()
+    proc.stdout.close(), proc.stderr.close()
+    assert os.waitstatus_to_exitcode(status) == 0, err[-2000:]
+    return ru.ru_maxrss / 1024.0, ru.ru_utime + ru.ru_stime
+
+
+@pytest.mark.parametrize("excitation", [
+    "{kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20.0], duration_s: 604800, seed: 3}",
+    "{kind: sine, amplitude_m_s2: 0.2, frequency_hz: 3.0, duration_s: 604800}",
+])
+def test_rtctl_check_of_a_week_of_excitation_is_small_and_quick(tmp_path, excitation):
+    """Guards memory and start-up independent of the excitation's length: ``rtctl check`` of an
+    end: hold isolation experiment shaken for 7 days (the old tables took 5.5 GB and 34 s for
+    4 h of random) stays under 300 MB (the process and the design child it forks) and 5 s of
+    CPU."""
+    exp = tmp_path / "week.yaml"
+    exp.write_text(f"kind: experiment\nname: week\nrig: sim\nend: hold\n"
+                   f"isolation: {{skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}}\nexcitation: {excitation}\n")
+    rss_mb, cpu_s = check_usage(exp)
+    assert rss_mb < 300 and cpu_s < 5.0, (rss_mb, cpu_s)

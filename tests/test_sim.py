@@ -829,3 +829,49 @@ def test_the_lockstep_sim_refuses_what_it_cannot_share(cfg):
     free = make_backend(cfg, fast=True, free=True)
     with pytest.raises(ValueError, match="free payload"):
         LockstepSim(free, 2)
+
+
+# --------------------------------------------------------------------------- a long run's memory
+def peak_rss_mb_of_run(tmp_path: Path, minutes: float) -> float:
+    """The peak RSS (VmHWM, MB) of ``rtctl run --sim --fast`` itself (not its writer or design
+    child) on the cascade under a random base excitation lasting the run; polled until it exits."""
+    import subprocess
+    import sys
+
+    exp = tmp_path / f"random-{minutes:g}.yaml"
+    seconds = 60.0 * minutes
+    exp.write_text(f"kind: experiment\nname: random-{minutes:g}min\nrig: sim\n"
+                   "isolation: {skyhook_damping_ratio: 0.3, geophone_extend_to_hz: 0.2}\n"
+                   f"excitation: {{kind: random, rms_m_s2: 0.2, band_hz: [0.5, 20.0], duration_s: {seconds:g}, seed: 2}}\n")
+    out = tmp_path / f"run-{minutes:g}"
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl", "run", "--sim", "--fast", "--experiment", str(exp),
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    peak = 0.0
+    try:
+        while proc.poll() is None:
+            try:
+                status = Path(f"/proc/{proc.pid}/status").read_text()
+                peak = max(peak, int(status.split("VmHWM:")[1].split()[0]) / 1024.0)
+            except (FileNotFoundError, ProcessLookupError, IndexError):
+                pass
+            time.sleep(0.1)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    summary = yaml.safe_load((out / "summary.json").read_text())
+    assert summary["rows"] >= seconds * 1000 and summary["end_reason"] == "completed"
+    return peak
+
+
+@pytest.mark.slow
+def test_a_long_fast_run_under_random_excitation_does_not_grow_its_memory(tmp_path):
+    """Guards the base excitation made as it plays: the run's peak RSS with eight minutes of
+    random excitation is within 15 MB of one minute's (measured: 113 and 117 MB; the issue's
+    bound is 50 MB over four hours). The excitation kept as a table of w, v and a, as before,
+    fails it: 117 and 146 MB, ~30 bytes a row at the sim's 2 kHz, 0.9 GB over four hours."""
+    short = peak_rss_mb_of_run(tmp_path, 1.0)
+    long = peak_rss_mb_of_run(tmp_path, 8.0)
+    assert long - short < 15.0, (short, long)

@@ -51,7 +51,10 @@ def test_h1_recovers_the_analytic_transmissibility_within_half_a_db():
     good = band & (coh > 0.95)
     assert good.sum() > 200 and (band & (f > 1.5) & (f < 2.6) & good).any()   # the resonance is in it
     err = 20 * np.log10(np.abs(T[good])) - 20 * np.log10(np.abs(one_dof(f[good])))
-    assert np.abs(err).max() < 0.5, (f[good][np.argmax(np.abs(err))], np.abs(err).max())
+    # The estimate's own random error (17 averages) is ~0.1 dB rms here, ~0.5 dB at a band edge's
+    # coherence of 0.95: over 6 seeds the worst of the 639 bins was 0.44-0.61 dB (either generator).
+    assert np.sqrt(np.mean(err ** 2)) < 0.15, np.sqrt(np.mean(err ** 2))
+    assert np.abs(err).max() < 0.65, (f[good][np.argmax(np.abs(err))], np.abs(err).max())
     phase = np.degrees(np.angle(T[good] / one_dof(f[good])))
     assert np.abs(phase).max() < 5.0
 
