@@ -164,12 +164,13 @@ def cmd_simcard(args: argparse.Namespace) -> int:
     """A simulated PXI-6070E on loopback with the config's chambers behind its channels."""
     from hal.simcard_server import run_simcard
     from rtctl.config import load_rig
-    from rtctl.experiment import default_paths
-    from rtctl.plant import card_plant
+    from rtctl.experiment import default_paths, load_experiment
+    from rtctl.plant import card_plant, card_rig
 
     cfg = load_rig(args.config or default_paths()[0])
     device = cfg.ni.device if cfg.ni else "Dev1"
-    plant = card_plant(cfg, start_at=args.start_at, excitation=args.excitation)
+    exp = load_experiment(args.excitation, card_rig(cfg)) if args.excitation else None
+    plant = card_plant(cfg, start_at=args.start_at, experiment=exp)
     faults = [_timing_fault("--drop", x) for x in args.drop or ()]
     faults += [_timing_fault("--delay", x) for x in args.delay or ()]
     faults += [_timing_fault("--late-write", x) for x in args.late_write or ()]

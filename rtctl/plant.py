@@ -24,7 +24,7 @@ from rtctl.control.linearize import ChamberModel, linearize_chamber
 from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
-__all__ = ["gains_json", "ChamberPlan", "card_plant", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
+__all__ = ["gains_json", "ChamberPlan", "card_plant", "card_rig", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
            "plan", "plan_isolated", "plan_spawned", "in_child", "io_config", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
 
 
@@ -290,31 +290,39 @@ def sim_rig(cfg: RigConfig, motion: Motion | None = None, p_init_pa=None, u_init
                   strut=strut, base=base, sensors=sensor_models_of(cfg))
 
 
-def card_plant(cfg: RigConfig, *, start_at: str = "atmosphere", excitation=None):
+def card_rig(cfg: RigConfig) -> RigConfig:
+    """The rig config as ``rtctl simcard`` simulates it behind the card: the sim backend (its
+    ``sim`` block, or the defaults) on demand. Load an excitation experiment against this one
+    for :func:`card_plant`."""
+    as_sim = cfg.model_copy(update={"backend": "sim", "sim": cfg.sim or SimCfg(),
+                                    "loop": cfg.loop.model_copy(update={"timing": "on_demand"})})
+    as_sim._path = cfg.path
+    return as_sim
+
+
+def card_plant(cfg: RigConfig, *, start_at: str = "atmosphere", experiment=None):
     """What ``rtctl simcard`` puts behind a simulated card's channels: a factory of the
     config's chambers as a :class:`hal.rig.CardPlant` (its ``sim`` block's noise and seed).
 
-    ``start_at``: ``atmosphere`` or ``work_point``. ``excitation``: an experiment file whose
-    base motion the card plays under a payload free on the strut (and its faults of the
-    strut's sensors). Raises ConfigError. Not real-time."""
+    ``start_at``: ``atmosphere`` or ``work_point``. ``experiment``: a loaded experiment
+    (``rtctl.experiment.load_experiment`` against :func:`card_rig`) whose base motion the card
+    plays under a payload free on the strut (and its faults of the strut's sensors); the
+    caller loads it, so this module needs nothing of ``rtctl.experiment`` (which imports it).
+    Raises ConfigError. Not real-time."""
     from hal.rig import CardPlant
-    from rtctl.experiment import load_experiment
 
-    sim = cfg.sim or SimCfg()
-    as_sim = cfg.model_copy(update={"backend": "sim", "sim": sim,
-                                    "loop": cfg.loop.model_copy(update={"timing": "on_demand"})})
-    as_sim._path = cfg.path
+    as_sim = card_rig(cfg)
+    sim = as_sim.sim
     io = io_config(as_sim)  # channel names without the device
     models = chamber_models(cfg) if start_at == "work_point" else None
     names = list(cfg.chambers)
     base, free, faults = None, False, ()
-    if excitation:
+    if experiment is not None:
         # The card plays the shaker: the experiment's base motion under a payload free on the strut,
         # and its faults of the strut's sensors.
-        exp = load_experiment(excitation, as_sim)
-        if not exp.free:
-            raise ConfigError(excitation, "excitation", "gives no excitation (the card's base motion)")
-        base, free, faults = exp.base, True, exp.faults
+        if not experiment.free:
+            raise ConfigError(experiment.path, "excitation", "gives no excitation (the card's base motion)")
+        base, free, faults = experiment.base, True, experiment.faults
 
     def plant():
         # A free payload starts held at its work point (valves at u0), as the sim's runs do;

@@ -70,3 +70,78 @@ def test_nothing_but_the_command_line_imports_the_panel():
         offenders += [f"{path.relative_to(ROOT)}: {n}" for n in _imports(path)
                       if n == "rtctl.panel" or n.startswith("rtctl.panel.") or n.split(".")[0] in ("bokeh", "tornado")]
     assert offenders == []
+
+
+def _module_of(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Every module of ``rtctl`` and ``hal`` and the modules of the two it imports, anywhere in
+    its body (a function's import closes a cycle as surely as the top's, once it runs):
+    ``from a.b import c`` names ``a.b.c`` when that is a module, else ``a.b``; a relative
+    import is resolved against the module's package."""
+    files = {_module_of(p): p for d in (RTCTL, HAL) for p in d.rglob("*.py")}
+    graph = {}
+    for mod, path in files.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(up + ([base] if base else []))
+                for a in node.names:
+                    targets.add(f"{base}.{a.name}" if f"{base}.{a.name}" in files else base)
+        graph[mod] = {t for t in targets if t in files and t != mod}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v), on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_import_graph_is_seen_whole():
+    """The graph below holds the imports that matter: plant's function-level import of hal.rig,
+    experiment's of plant (a graph that missed either could not see the cycle they once made)."""
+    g = _import_graph()
+    assert "hal.rig" in g["rtctl.plant"] and "rtctl.plant" in g["rtctl.experiment"]
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycle_in_rtctl_or_hal():
+    """No module of rtctl or hal imports, at any depth and in any function, a module that
+    imports it back: plant.card_plant once imported rtctl.experiment, which imports plant (the
+    caller now loads the experiment and hands it in)."""
+    assert _cycles(_import_graph()) == []
