@@ -20,7 +20,7 @@ from rtctl.analysis import spectra
 from rtctl.analysis.live import LiveRun, _Median
 from rtctl.analysis.metrics import run_metrics
 from rtctl.analysis.report import PLOT_POINTS, plot_data
-from rtctl.analysis.transmissibility import estimate, summary_block
+from rtctl.analysis.transmissibility import estimate_arrays, summary_block
 from rtctl.config import load_rig
 from rtctl.experiment import load_experiment
 from rtctl.runtime.record import read_run_data
@@ -146,7 +146,7 @@ def test_a_long_h1_is_summed_on_the_read_backs_grid_and_segments(tmp_path):
     got = fed(data, bounds={}, preview_s={}, period_s=1e-3, transmissibility=True, tf_keep_rows=150_000)
     ref = summary_block(run)
     close(got["transmissibility"]["block"], as_json(ref), rel=1e-6)
-    e = estimate(run)
+    e = estimate_arrays(data["t_s"], data["base_accel_m_s2"], data["payload_accel_m_s2"], "payload_accel_m_s2", None)
     live = LiveRun(list(data), bounds={}, preview_s={}, period_s=1e-3, transmissibility=True, tf_keep_rows=150_000)
     rows = np.column_stack([data[c].astype(float) for c in data])
     for i in range(0, len(rows), 100):

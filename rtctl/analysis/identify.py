@@ -23,10 +23,11 @@ import numpy as np
 from scipy.optimize import curve_fit
 
 from rtctl.errors import ConfigError
-from rtctl.analysis.report import load_run
+from rtctl.analysis.report import _no_rows, blocks_of, open_run
 from rtctl.runtime.record import controlled
+from rtctl.runtime.runfolder import RunFolder
 
-__all__ = ["find_steps", "fit_step", "identify", "identify_main"]
+__all__ = ["find_steps", "fit_step", "identify", "identify_main", "MAX_FIT_S"]
 
 KGF_CM2 = 98066.5
 
@@ -56,38 +57,77 @@ def fit_step(t: np.ndarray, p: np.ndarray, du: float, p_b: float) -> dict:
             "rms_residual_pa": float(np.sqrt(np.mean(resid ** 2))), "settled": bool(span >= 4 * T)}
 
 
-def identify(run: str | Path) -> dict:
-    """Every chamber's fitted model from a run folder (see the module docstring)."""
-    run = Path(run)
-    summary, data = load_run(run)
-    resolved = {}
-    if (run / "resolved.json").is_file():
-        resolved = json.loads((run / "resolved.json").read_text())
-    period = resolved.get("rig", {}).get("mpc", {}).get("period_s")
+#: the longest part of a step that is fitted (s): a first-order chamber has settled long before
+#: (T is under a second), and a step held for hours (an ``end: hold``) is read in a bounded piece
+MAX_FIT_S = 60.0
+
+
+def _steps(folder: RunFolder, names: list[str], min_step_v: float = 0.005):
+    """One pass over the run's blocks: per chamber its valve-command steps among the
+    controlled rows (:func:`find_steps` of the controlled command, as one array) as
+    (run row, time, command before, command after), and the smallest time step."""
+    cols = {"t_s", "state"} | {f"{n}.command_v" for n in names}
+    steps = {n: [] for n in names}
+    prev = {n: None for n in names}
+    row, t_prev, min_dt = 0, None, math.inf
+    for b in blocks_of(folder, cols.__contains__):
+        t = b["t_s"]
+        if len(t) > 1 or t_prev is not None:
+            d = np.diff(t) if t_prev is None else np.diff(t, prepend=t_prev)
+            min_dt = min(min_dt, float(d.min())) if len(d) else min_dt
+        t_prev = float(t[-1]) if len(t) else t_prev
+        at = np.nonzero(controlled(b["state"]))[0]
+        for n in names:
+            u = b[f"{n}.command_v"][at]
+            if not len(u):
+                continue
+            full = u if prev[n] is None else np.concatenate([[prev[n]], u])
+            off = 0 if prev[n] is None else 1
+            for i in find_steps(full, min_step_v):
+                j = i - off                                   # the step's row among this block's kept rows
+                steps[n].append((row + int(at[j]), float(t[at[j]]), float(full[i - 1]), float(full[i])))
+            prev[n] = float(u[-1])
+        row += len(t)
+    return steps, min_dt
+
+
+def identify(run: str | Path | RunFolder) -> dict:
+    """Every chamber's fitted model from a run folder (see the module docstring), its rows
+    read in blocks: one pass finds the steps, then each step's rows (0.2 s before it to the
+    next step, at most :data:`MAX_FIT_S` after it) are read and fitted on their own."""
+    folder = open_run(run)
+    run = folder.path
+    summary = folder.summary
+    period = folder.rig.get("mpc", {}).get("period_s")
     if not summary.get("open_loop", False):
         raise ConfigError(run, "", "not an open-loop run: the controller moved the valves, so the steps are not "
                                    "the plant's; record one with an experiment that gives `commands:` (e.g. "
                                    "config/experiments/identify_step.yaml)")
-    t = data["t_s"]
-    in_control = controlled(data["state"])
-    names = [k[: -len(".command_v")] for k in data if k.endswith(".command_v")]
+    if not folder.rows or "t_s" not in folder.columns:
+        raise _no_rows(folder)
+    names = [k[: -len(".command_v")] for k in folder.columns if k.endswith(".command_v")]
+    steps, min_dt = _steps(folder, names)
+    back = int(math.ceil(0.2 / min_dt)) + 1 if math.isfinite(min_dt) and min_dt > 0 else folder.rows
     out = {"run": str(run), "mpc_period_s": period, "chambers": {}}
     for n in names:
-        u, p = data[f"{n}.command_v"][in_control], data[f"{n}.pressure_pa"][in_control]
-        tt = t[in_control]
-        steps = find_steps(u)
-        if not steps:
+        if not steps[n]:
             raise ConfigError(run, "", f"chamber {n}: no valve-command step in the run; record an open-loop step "
                                        "(e.g. config/experiments/identify_step.yaml) and identify that")
         fits = []
-        for j, i in enumerate(steps):
-            end = steps[j + 1] if j + 1 < len(steps) else len(tt)
-            pre = (tt >= tt[i] - 0.2) & (tt < tt[i])
-            if pre.sum() < 5 or end - i < 50:
+        for j, (r, t_s, u_before, u_after) in enumerate(steps[n]):
+            r_end, t_end = (steps[n][j + 1][0], steps[n][j + 1][1]) if j + 1 < len(steps[n]) else (folder.rows, math.inf)
+            t_end = min(t_end, t_s + MAX_FIT_S)
+            r_end = min(r_end, r + int(math.ceil(MAX_FIT_S / min_dt)) + 1) if back < folder.rows else r_end
+            d = folder.rows_between(max(0, r - back), r_end, {"t_s", "state", f"{n}.pressure_pa"}.__contains__)
+            ctl = controlled(d["state"])
+            tt, p = d["t_s"][ctl], d[f"{n}.pressure_pa"][ctl]
+            pre = (tt >= t_s - 0.2) & (tt < t_s)
+            after = (tt >= t_s) & (tt < t_end)
+            if pre.sum() < 5 or after.sum() < 50:
                 continue
             p_b = float(np.mean(p[pre]))
-            fit = fit_step(tt[i:end] - tt[i], p[i:end], float(u[i] - u[i - 1]), p_b)
-            fit.update(t_step_s=float(tt[i]), u_before_v=float(u[i - 1]), p_before_pa=p_b)
+            fit = fit_step(tt[after] - t_s, p[after], u_after - u_before, p_b)
+            fit.update(t_step_s=t_s, u_before_v=u_before, p_before_pa=p_b)
             fits.append(fit)
         if not fits:
             raise ConfigError(run, "", f"chamber {n}: the steps are too short to fit (need 0.2 s before, 50 ticks after)")

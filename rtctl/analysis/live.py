@@ -45,9 +45,8 @@ import numpy as np
 from rtctl.analysis import spectra
 from rtctl.analysis.metrics import cascade_bounds, chamber_figures, segment_metrics
 from rtctl.analysis.report import PLOT_POINTS, plot_channel
-from rtctl.analysis.transmissibility import (SETTLE_S, NotEstimated, _with_settings, _band, _predicted_peak, accel_over_payload, block_of,
-                                             estimate_arrays, h1_result, payload_signal, segment_length, tone_windows,
-                                             tones_result, window_rule)
+from rtctl.analysis.transmissibility import (SETTLE_S, Gridded, NotEstimated, _with_settings, _predicted_peak,
+                                             accel_over_payload, block_of, estimate_arrays, payload_signal, window_rule)
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled, ending
 
@@ -525,7 +524,7 @@ class _Parts:
 class TransmissibilityFeed:
     """The isolation block's measured part as the rows pass: the controlled rows with finite
     base and payload readings kept up to ``keep_rows`` (then ``estimate_arrays``, as the
-    read-back), past that summed on the read-back's grid (:class:`_Gridded`)."""
+    read-back), past that summed on the read-back's grid (:class:`Gridded`)."""
 
     def __init__(self, idx: dict, ex: dict | None, cascade: dict | None, keep_rows: int,
                  geophone: dict | None = None) -> None:
@@ -540,7 +539,7 @@ class TransmissibilityFeed:
         self.n = 0
         self.t_first = self.dt = None
         self.retry_at = -math.inf               # when to try _stream again (an H1 waiting for its segments)
-        self.grid: _Gridded | None = None
+        self.grid: Gridded | None = None
 
     def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
         if self.error is not None:
@@ -575,7 +574,7 @@ class TransmissibilityFeed:
             self.kept, self.n = [(t[i:], x[i:], y[i:])], len(t) - i
             self.retry_at = g0 + 4.5 * (1 << 15) * self.dt + lag
             return
-        self.grid = _Gridded(self.ex, g0, end, lag, self.dt, tones)
+        self.grid = Gridded(self.ex, g0, end, lag, self.dt, tones)
         self.kept = []
         self.grid.push(t, x, y)
 
@@ -608,74 +607,3 @@ class TransmissibilityFeed:
             return {"error": getattr(exc, "message", None) or str(exc)}
         return {"block": block_of(e, _predicted_peak(None, e["band_hz"], self.cascade) if self.cascade else None,
                                   rms)}
-
-
-class _Gridded:
-    """The estimate's grid (``np.arange(g0, stop, dt)``, the samples linearly interpolated
-    onto it, as the read-back) filled as the samples come, into the H1 and band-RMS sums or
-    the tones' fits."""
-
-    def __init__(self, ex: dict | None, g0: float, end: float, lag: float, dt: float, tones: bool) -> None:
-        self.ex, self.g0, self.end, self.lag, self.dt = ex, g0, end, lag, dt
-        self.delta = (g0 + dt) - g0                  # np.arange's own step
-        self.k = 0                                   # the next grid point
-        self.q = (np.empty(0), np.empty(0), np.empty(0))   # samples from the one before the next point
-        self.fs = 1.0 / dt
-        if tones:
-            self.tones = [(f, a, b, spectra.ToneFit(f)) for f, a, b in tone_windows(ex)]
-        else:
-            self.tones = None
-            self.nper = segment_length(1 << 30, self.fs)   # the read-back's for a grid this long: 2^15
-            self.pair = spectra.Welch(self.nper, 3 * self.nper // 4)
-            psd = min(4096, self.nper)
-            self.px, self.py = spectra.Welch(psd, psd // 2, pair=False), spectra.Welch(psd, psd // 2, pair=False)
-        self.last = None
-
-    def push(self, t, x, y) -> None:
-        qt, qx, qy = (np.concatenate([a, b]) for a, b in zip(self.q, (t, x, y)))
-        stop = min(self.end, float(qt[-1]) - self.lag)
-        count = max(0, math.ceil((stop - self.g0) / self.dt) - self.k) if stop > self.g0 else 0
-        g = self.g0 + np.arange(self.k, self.k + count) * self.delta
-        if count and self.k <= 1 <= self.k + count - 1:
-            g[1 - self.k] = self.g0 + self.dt
-        g = g[g < stop]
-        if len(g):
-            xs, ys = np.interp(g, qt, qx), np.interp(g, qt, qy)
-            self._take(g, xs, ys)
-            self.k += len(g)
-            self.last = float(g[-1])
-        nxt = self.g0 + self.k * self.delta
-        i = max(0, int(np.searchsorted(qt, nxt, side="right")) - 1)   # keep the sample before the next point
-        self.q = (qt[i:], qx[i:], qy[i:])
-
-    def _take(self, g, xs, ys) -> None:
-        if self.tones is not None:
-            for f, a, b, fit in self.tones:
-                m = (g >= a) & (g < b)
-                if m.any():
-                    fit.push(g[m], xs[m], ys[m])
-            return
-        self.pair.push(xs, ys)
-        self.px.push(xs)
-        self.py.push(ys)
-
-    def estimate(self, y_name: str, geophone: dict | None = None) -> tuple[dict, tuple | None]:
-        """The estimate's dict (as ``estimate_arrays``'s, without the signals) and the band RMS."""
-        fs, n = self.fs, self.k
-        if n < int(4 * fs):
-            raise NotEstimated(f"the excited part of the run ({self.g0:.1f} .. {self.last or self.g0:.1f} s) is "
-                               f"shorter than 4 s")
-        lo, hi = _band(self.ex, fs)
-        out = {"kind": self.ex["kind"] if self.ex else "unknown", "payload_signal": y_name,
-               "window_s": [float(self.g0), float(self.last)], "fs_hz": fs, "band_hz": [lo, hi]}
-        rms = None
-        if self.tones is not None:
-            out.update(tones_result([(f, fit.result()) for f, _, _, fit in self.tones]))
-        else:
-            T, coh = self.pair.h1()
-            out.update(h1_result(self.pair.frequencies(fs), T, coh, lo, hi, fs, self.nper))
-            rms = (spectra.band_rms(None, fs, (lo, hi), welch=self.px),
-                   spectra.band_rms(None, fs, (lo, hi), partial(accel_over_payload, y_name=y_name, geophone=geophone),
-                                    welch=self.py))
-        out["T"] = out["T"] * accel_over_payload(out["frequency_hz"], y_name, geophone)
-        return out, rms

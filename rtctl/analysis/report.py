@@ -5,7 +5,6 @@ Not real-time: these read the finished run folder.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Sequence, TextIO
@@ -13,85 +12,90 @@ from typing import Sequence, TextIO
 import numpy as np
 
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import (DECIMATED, GROUP, STRUT_COLUMNS, columns_for, controlled, data_files, ending, iter_run_data,
-                                  read_run_data, read_run_decimated)
+from rtctl.runtime.record import DECIMATED, GROUP, STRUT_COLUMNS, columns_for, controlled, ending
+from rtctl.runtime.runfolder import RunFolder
 
-__all__ = ["load_run", "export_csv", "plot_runs", "plot_data", "envelope", "plot_channel"]
+__all__ = ["load_run", "open_run", "blocks_of", "export_csv", "plot_runs", "plot_data", "plot_data_of", "Envelope", "envelope", "plot_channel"]
 
 KGF_CM2 = 98066.5
 
 
-def load_run(run: str | Path, keep=None, decimated_ok: bool = False) -> tuple[dict, dict[str, np.ndarray]]:
+def load_run(run: str | Path | RunFolder, keep=None, decimated_ok: bool = False) -> tuple[dict, dict[str, np.ndarray]]:
     """A run folder's summary and data (every channel, or those ``keep`` accepts: see
     :func:`read_run_data`; a rotated run's files read as one). Raises ConfigError (one line)
     if it is not one; ``decimated_ok``: a run whose whole record is decimated gives no data
-    ({}) instead (its bins: :func:`read_run_decimated`)."""
-    run, where = _run_folder(run)
+    ({}) instead (its bins: :func:`read_run_decimated`). A short run's, or a few channels':
+    the readers of a long run go through :meth:`RunFolder.blocks` (:func:`open_run`)."""
+    folder = open_run(run)
     try:
-        data = read_run_data(run, keep)
+        data = folder.read(keep)
     except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
-        raise ConfigError(where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
+        raise ConfigError(folder.where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
     if not data or "t_s" not in data:
-        if decimated_ok and _decimated_only(run):
-            return _summary_of(run), {}
-        raise ConfigError(where, "", f"holds no '{GROUP}' data (an empty or truncated run" +
-                          (f"; its whole record is decimated: the group '{DECIMATED}')" if _decimated_only(run)
-                           else ")"))
-    return _summary_of(run), data
+        if decimated_ok and _decimated_only(folder):
+            return folder.summary, {}
+        raise _no_rows(folder)
+    return folder.summary, data
 
 
-def _decimated_only(run: Path) -> bool:
-    return ((_summary_of(run).get("recording") or {}).get("decimated") or {}).get("since_tick") == 0
-
-
-def _run_folder(run: str | Path) -> tuple[Path, Path]:
-    """The run folder and what to name in an error about its data (its one file, or itself).
-    Raises ConfigError (one line) if it is not a run folder."""
-    run = Path(run)
-    if not run.is_dir():
-        raise ConfigError(run, "", "not a run folder (" + ("a file, not a directory" if run.exists()
-                                                        else "no such directory") + ")")
-    files = data_files(run)
-    if not files:
-        raise ConfigError(run, "", "not a run folder: it has no data.tdms (or data-0001.tdms, ...)")
-    return run, files[0] if len(files) == 1 else run
-
-
-def _summary_of(run: Path) -> dict:
-    if not (run / "summary.json").is_file():
-        return {}
+def open_run(run: str | Path | RunFolder) -> RunFolder:
+    """The :class:`RunFolder` of ``run``, its data files' metadata read; raises ConfigError (one
+    line) when it is not a run folder or its files are not TDMS."""
+    folder = run if isinstance(run, RunFolder) else RunFolder(run)
+    folder.check()
     try:
-        return json.loads((run / "summary.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(run / "summary.json", "", f"unreadable: {exc}") from None
+        folder.parts
+    except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
+        raise ConfigError(folder.where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
+    return folder
 
 
-def _chambers(data: dict) -> list[str]:
+def _no_rows(folder: RunFolder) -> ConfigError:
+    return ConfigError(folder.where, "", f"holds no '{GROUP}' data (an empty or truncated run" +
+                       (f"; its whole record is decimated: the group '{DECIMATED}')" if _decimated_only(folder)
+                        else ")"))
+
+
+def blocks_of(folder: RunFolder, keep=None, rows: int | None = None, **kw):
+    """:meth:`RunFolder.blocks`, a file that is not TDMS raised as one line (ConfigError)."""
+    it = folder.blocks(keep, rows, **kw)
+    while True:
+        try:
+            block = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
+            raise ConfigError(folder.where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
+        yield block
+
+
+def _decimated_only(folder: RunFolder) -> bool:
+    return ((folder.summary.get("recording") or {}).get("decimated") or {}).get("since_tick") == 0
+
+
+def _chambers(data) -> list[str]:
     return [k[: -len(".pressure_pa")] for k in data if k.endswith(".pressure_pa")]
 
 
-def export_csv(run: str | Path, out: TextIO) -> int:
+#: rows of a block of the CSV: its text (a Python string per value) is the export's memory
+EXPORT_ROWS = 1 << 13
+
+
+def export_csv(run: str | Path | RunFolder, out: TextIO) -> int:
     """Write the run's data as CSV with a header row; returns the number of rows. A rotated
-    run's files are written one after the other, in chunks (a run of days is never held in
-    memory whole). Floats as ``repr`` (they read back exactly), integers as integers."""
-    run, where = _run_folder(run)
-    cols, n = None, 0
-    chunks = iter_run_data(run)
-    while True:
-        try:
-            chunk = next(chunks)
-        except StopIteration:
-            break
-        except Exception as exc:  # npTDMS raises plain exceptions on a file that is not TDMS
-            raise ConfigError(where, "", f"cannot read the TDMS data: {exc.__class__.__name__}: {exc}") from None
-        if cols is None:
-            cols = [c for c in columns_for(_chambers(chunk), STRUT_COLUMNS) if c in chunk]
-            out.write(",".join(cols) + "\n")
+    run's files are written one after the other, in blocks of :data:`EXPORT_ROWS` rows (a
+    run of days is never held in memory: the memory is a block's). Floats as ``repr`` (they
+    read back exactly), integers as integers."""
+    folder = open_run(run)
+    if not folder.rows:
+        raise _no_rows(folder)
+    cols = [c for c in columns_for(_chambers(folder.columns), STRUT_COLUMNS) if c in folder.columns]
+    out.write(",".join(cols) + "\n")
+    n = 0
+    for chunk in blocks_of(folder, cols.__contains__, EXPORT_ROWS):
         text = [list(map(repr if chunk[c].dtype.kind == "f" else str, chunk[c].tolist())) for c in cols]
         out.write("".join(",".join(row) + "\n" for row in zip(*text)))
         n += len(chunk["t_s"])
-    if cols is None:
-        load_run(run, keep=lambda name: False)     # the one line that says why
     return n
 
 
@@ -123,36 +127,123 @@ def plot_channel(name: str) -> bool:
         name.endswith((".pressure_pa", ".setpoint_pa", ".command_v"))
 
 
+class Envelope:
+    """What :func:`plot_data` makes of a run's ``n`` rows, from the rows given in blocks, in
+    order (:meth:`push`): each drawn channel's :func:`envelope` (every bucket's min and max
+    merged over the blocks it spans: value for value the envelope of the whole rows), the
+    zoom (each chamber's pressure and setpoint while controlled) and the vent's first time.
+    ``names``: the channels the blocks hold. Its memory is the buckets', not the run's."""
+
+    def __init__(self, n: int, names, points: int = PLOT_POINTS) -> None:
+        self.n, self.names = int(n), list(names)
+        self.cols = [c for c in self.names if plot_channel(c) and c not in ("t_s", "state")]
+        self.chambers = [c[: -len(".pressure_pa")] for c in self.cols if c.endswith(".pressure_pa")]
+        self.whole = self.n <= points                 # drawn as they are
+        self.kept: dict[str, list] = {c: [] for c in ["t_s"] + self.cols}
+        if not self.whole:
+            self.starts = np.linspace(0, self.n, points // 2, endpoint=False).astype(np.intp)
+            self.t = np.full(len(self.starts), np.nan)
+            self.lo = {c: np.full(len(self.starts), np.nan) for c in self.cols}
+            self.hi = {c: np.full(len(self.starts), np.nan) for c in self.cols}
+        self.zoom = {c: (np.inf, -np.inf) for c in self.chambers}
+        self.i = 0
+        self.vent_t = self.t_last = None
+
+    def push(self, block: dict) -> None:
+        """The next rows (each channel of ``names``, ``t_s`` and ``state`` among them)."""
+        t, state = block["t_s"], block["state"]
+        if not len(t):
+            return
+        a, b = self.i, self.i + len(t)
+        if self.whole:
+            for c in self.kept:
+                self.kept[c].append(block[c])
+        else:
+            k0 = int(np.searchsorted(self.starts, a, side="right")) - 1      # the bucket row a is in
+            k1 = int(np.searchsorted(self.starts, b, side="left"))           # buckets beginning before b
+            first = self.starts[k0:k1]
+            local = np.maximum(first - a, 0)
+            inside = first >= a
+            self.t[k0:k1][inside] = t[first[inside] - a]
+            for c in self.cols:
+                y = block[c]
+                self.lo[c][k0:k1] = np.fmin(self.lo[c][k0:k1], np.fmin.reduceat(y, local))
+                self.hi[c][k0:k1] = np.fmax(self.hi[c][k0:k1], np.fmax.reduceat(y, local))
+        ctl = controlled(state)
+        for c in self.chambers:
+            both = np.concatenate([block[f"{c}.pressure_pa"][ctl], block[f"{c}.setpoint_pa"][ctl]])
+            both = both[np.isfinite(both)]
+            if len(both):
+                lo, hi = self.zoom[c]
+                self.zoom[c] = (min(lo, float(both.min())), max(hi, float(both.max())))
+        if self.vent_t is None:
+            v = np.nonzero(ending(state))[0]
+            if len(v):
+                self.vent_t = float(t[v[0]])
+        self.i, self.t_last = b, float(t[-1])
+
+    def _line(self, c: str) -> tuple[np.ndarray, np.ndarray]:
+        if self.whole:
+            return (np.concatenate(self.kept["t_s"]) if self.kept["t_s"] else np.empty(0),
+                    np.concatenate(self.kept[c]) if self.kept[c] else np.empty(0))
+        return np.repeat(self.t, 2), np.column_stack([self.lo[c], self.hi[c]]).ravel()
+
+    def finish(self, decimated: dict | None = None) -> dict:
+        """:func:`plot_data`'s dict of the rows pushed (and the decimated record, if any)."""
+        dec = decimated if decimated and len(decimated.get("rows", ())) else {}
+        if not self.i and dec and not self.cols:          # a run whose whole record is decimated
+            self.__init__(0, [k[:-4] for k in dec if k.endswith(".min")])
+        tb, stb = (np.repeat(dec["t_s.min"], 2), np.repeat(dec["state.max"], 2)) if dec else (np.empty(0), np.empty(0))
+        lines, finite = {}, {}
+        for c in self.cols:
+            te, ye = self._line(c)
+            yb = np.column_stack([dec[f"{c}.min"], dec[f"{c}.max"]]).ravel() if dec else tb
+            lines[c] = (np.concatenate([te, tb]), np.concatenate([ye, yb])) if dec else (te, ye)
+            finite[c] = bool(np.isfinite(lines[c][1]).any())
+        ctl_b = controlled(stb)
+        zoom = {}
+        for c in self.chambers:
+            lo, hi = self.zoom[c]
+            both = np.concatenate([lines[f"{c}.{k}"][1][len(lines[f"{c}.{k}"][1]) - len(tb):][ctl_b]
+                                   for k in ("pressure_pa", "setpoint_pa")])
+            both = both[np.isfinite(both)]
+            if len(both):
+                lo, hi = min(lo, float(both.min())), max(hi, float(both.max()))
+            zoom[c] = (float(lo), float(hi)) if lo <= hi else None
+        first = self.vent_t
+        if first is None and len(np.nonzero(ending(stb))[0]):
+            first = float(tb[np.nonzero(ending(stb))[0][0]])
+        last = float(dec["t_s.max"][-1]) if dec else self.t_last
+        return {"chambers": self.chambers, "lines": lines, "finite": finite, "zoom": zoom,
+                "vent": (first, last) if first is not None else None}
+
+
 def plot_data(data: dict, decimated: dict | None = None) -> dict:
     """What :func:`plot_runs` draws of one run, from its channels as read back (and its
     decimated record, if any: each bin's min and max, after the rows kept): the chambers,
     each drawn channel's :func:`envelope` (SI units), whether it has a finite value, the
     range of each chamber's pressure and setpoint while controlled (the zoom), and the vent
-    (first and last time). ``rtctl.analysis.live`` keeps the same while a run goes."""
-    dec = decimated if decimated and len(decimated.get("rows", ())) else {}
-    names = list(data) or [k[:-4] for k in dec if k.endswith(".min")]
-    cols = [c for c in names if plot_channel(c) and c not in ("t_s", "state")]
-    t, state = (data["t_s"], data["state"]) if data else (np.empty(0), np.empty(0))
-    tb, stb = (np.repeat(dec["t_s.min"], 2), np.repeat(dec["state.max"], 2)) if dec else (np.empty(0), np.empty(0))
-    lines, finite = {}, {}
-    for c in cols:
-        te, ye = envelope(t, data[c]) if data else (t, t)
-        yb = np.column_stack([dec[f"{c}.min"], dec[f"{c}.max"]]).ravel() if dec else tb
-        lines[c] = (np.concatenate([te, tb]), np.concatenate([ye, yb])) if dec else (te, ye)
-        finite[c] = bool(np.isfinite(lines[c][1]).any())
-    ctl, ctl_b = controlled(state), controlled(stb)
-    zoom = {}
-    chambers = [c[: -len(".pressure_pa")] for c in cols if c.endswith(".pressure_pa")]
-    for c in chambers:
-        both = [data[f"{c}.{k}"][ctl] for k in ("pressure_pa", "setpoint_pa")] if data else []
-        both += [lines[f"{c}.{k}"][1][len(lines[f"{c}.{k}"][1]) - len(tb):][ctl_b] for k in ("pressure_pa", "setpoint_pa")]
-        both = np.concatenate(both)
-        both = both[np.isfinite(both)]
-        zoom[c] = (float(both.min()), float(both.max())) if len(both) else None
-    t_all = np.concatenate([t, tb])
-    vent = np.nonzero(ending(np.concatenate([state, stb])))[0]
-    return {"chambers": chambers, "lines": lines, "finite": finite, "zoom": zoom,
-            "vent": (float(t_all[vent[0]]), float(dec["t_s.max"][-1] if dec else t[-1])) if len(vent) else None}
+    (first and last time). ``rtctl.analysis.live`` keeps the same while a run goes; a run
+    read in pieces: :func:`plot_data_of`."""
+    e = Envelope(len(data["t_s"]) if data else 0, list(data))
+    if data:
+        e.push(data)
+    return e.finish(decimated)
+
+
+def plot_data_of(run: str | Path | RunFolder) -> tuple[dict, dict]:
+    """A run folder's summary and :func:`plot_data`, its rows read a block at a time (the
+    drawn channels only): a run of days costs the memory of a block and of the buckets."""
+    folder = open_run(run)
+    names = [c for c in folder.columns if plot_channel(c)]
+    if not folder.rows or "t_s" not in names:
+        if not _decimated_only(folder):
+            raise _no_rows(folder)
+        return folder.summary, Envelope(0, []).finish(folder.decimated)
+    e = Envelope(folder.rows, names)
+    for block in blocks_of(folder, plot_channel):
+        e.push(block)
+    return folder.summary, e.finish(folder.decimated)
 
 
 def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325.0,
@@ -171,8 +262,8 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
     else:
         loaded = []
         for r in runs:
-            summary, data = load_run(r, plot_channel, decimated_ok=True)
-            loaded.append((Path(r), summary, plot_data(data, read_run_decimated(r))))
+            with RunFolder(r) as folder:
+                loaded.append((Path(r), *plot_data_of(folder)))
     chambers = loaded[0][2]["chambers"]
     # a run on the strut: its stroke, and the outer loop's force, in a panel each
     strut = [c for c in ("stroke_m", "force_n") if any(pd["finite"].get(c) for _, _, pd in loaded)]
@@ -232,13 +323,15 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
 
 
 def export_main(run: str, file: str | None) -> int:
-    if file in (None, "-"):
-        n = export_csv(run, sys.stdout)
-    else:
-        with open(file, "w", newline="", encoding="utf-8") as fh:
-            n = export_csv(run, fh)
-        print(f"{n} rows written to {file}", file=sys.stderr)
-    dec = (_summary_of(Path(run)).get("recording") or {}).get("decimated")
+    folder = RunFolder(run)
+    with folder:
+        if file in (None, "-"):
+            n = export_csv(folder, sys.stdout)
+        else:
+            with open(file, "w", newline="", encoding="utf-8") as fh:
+                n = export_csv(folder, fh)
+            print(f"{n} rows written to {file}", file=sys.stderr)
+    dec = (folder.summary.get("recording") or {}).get("decimated")
     if dec:   # what the CSV does not hold: the bins kept once the disk ran low
         print(f"rtctl: {run}: from tick {dec['since_tick']} on, the run kept a decimated record ({dec['bins']} bins, "
               f"{dec['rows']} rows): not in this CSV; it is the group '{DECIMATED}' of its TDMS files",

@@ -26,15 +26,18 @@ from __future__ import annotations
 import json
 import math
 import sys
+from functools import partial
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from rtctl.analysis.cascade import peak, predict
-from rtctl.analysis.report import load_run
+from rtctl.analysis.spectra import ToneFit, Welch, band_rms
+from rtctl.analysis.report import blocks_of, open_run
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
+from rtctl.runtime.runfolder import RunFolder
 
 __all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", "summary_block", "block_of",
            "window_rule", "tone_windows", "payload_signal", "accel_over_payload", "geophone_of",
@@ -46,16 +49,8 @@ __all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", 
 SETTLE_S = 5.0
 
 
-def _resolved(run: Path) -> dict:
-    try:
-        return json.loads((run / "resolved.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def _excitation(run: Path) -> dict | None:
-    exp = _resolved(run).get("experiment") or {}
-    return exp.get("excitation")
+    return RunFolder(run).excitation
 
 
 def _tones(ex: dict) -> list[tuple[float, float, float]]:
@@ -133,50 +128,120 @@ def segment_length(n: int, fs: float, resolution_hz: float | None = None) -> int
     return min(n, int(2 ** math.floor(math.log2(max(64.0, min(n / 4.5, 2 ** 15))))))
 
 
-def estimate(run: str | Path, *, resolution_hz: float | None = None, band_hz: tuple[float, float] | None = None
-             ) -> dict:
-    """The measured transmissibility of one run.
+def estimate(run: str | Path | RunFolder, *, resolution_hz: float | None = None,
+             band_hz: tuple[float, float] | None = None) -> dict:
+    """The measured transmissibility of one run, its rows read a block at a time.
 
     Returns {"run", "kind", "method", "frequency_hz", "T" (complex), "coherence", "band_hz",
-    "payload_signal", "window_s", "fs_hz", "base", "payload"} (the last two the uniform
-    signals analysed, m/s^2, and for a geophone m/s). Raises ConfigError (one line) when the
-    run lacks what it needs.
+    "payload_signal", "window_s", "fs_hz", "band_rms"} (the base's and the payload's RMS
+    acceleration in the band, m/s^2; None for tones). The numbers of :func:`estimate_arrays`
+    of the whole run (its grid, segments and windows: the H1 sums and the tones' fits added
+    segment by segment, :class:`Gridded`), with a memory that does not grow with the run.
+    Raises ConfigError (one line) when the run lacks what it needs.
     """
-    run = Path(run)
-    _, data = load_run(run)
+    folder = open_run(run)
     try:
-        y_name = payload_signal(data)
-        t = data["t_s"]
-        keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
-        return estimate_arrays(t[keep], data["base_accel_m_s2"][keep], data[y_name][keep], y_name, _excitation(run),
-                               resolution_hz=resolution_hz, band_hz=band_hz, run=str(run),
-                               geophone=geophone_of(run))
+        return _streamed(folder, payload_signal(folder.columns), resolution_hz=resolution_hz, band_hz=band_hz)
     except NotEstimated as exc:
-        raise ConfigError(run, "", str(exc)) from None
+        raise ConfigError(folder.path, "", str(exc)) from None
 
 
-def estimate_by_change(run: str | Path, *, resolution_hz: float | None = None) -> list[dict]:
+class _Median:
+    """The exact median of the values pushed (``np.median``'s), from the count of each distinct
+    value: a run's time steps are a few values (the period and its rounding, a missed tick's
+    multiples), however long the run."""
+
+    def __init__(self) -> None:
+        self.counts: dict[float, int] = {}
+        self.n = 0
+
+    def push(self, v: np.ndarray) -> None:
+        values, counts = np.unique(v, return_counts=True)
+        for x, c in zip(values.tolist(), counts.tolist()):
+            self.counts[x] = self.counts.get(x, 0) + c
+        self.n += len(v)
+
+    def median(self) -> float:
+        keys = sorted(self.counts)
+        cum = np.cumsum([self.counts[k] for k in keys])
+        at = lambda i: keys[int(np.searchsorted(cum, i, side="right"))]      # the i-th smallest (from 0)
+        if self.n % 2:
+            return float(at(self.n // 2))
+        return float(np.mean([at(self.n // 2 - 1), at(self.n // 2)]))
+
+
+def _kept(folder: RunFolder, y_name: str, span: tuple[float, float] = (-math.inf, math.inf)):
+    """The controlled rows with finite base and payload readings inside ``span`` (s), as
+    (t, base, payload) per block."""
+    names = {"t_s", "state", "base_accel_m_s2", y_name}
+    for b in blocks_of(folder, names.__contains__):
+        t, x, y = b["t_s"], b["base_accel_m_s2"], b[y_name]
+        keep = controlled(b["state"]) & np.isfinite(x) & np.isfinite(y) & (t >= span[0]) & (t < span[1])
+        if keep.any():
+            yield t[keep], x[keep], y[keep]
+
+
+def _streamed(folder: RunFolder, y_name: str, *, resolution_hz=None, band_hz=None,
+              span: tuple[float, float] = (-math.inf, math.inf), t_first: float | None = None) -> dict:
+    """:func:`estimate_arrays` of the kept rows inside ``span``, in two passes over the blocks:
+    the rows' count, first and last time and time step (the window and the grid), then the
+    grid filled (:class:`Gridded`). Raises NotEstimated (or ConfigError for --resolution)."""
+    n, first, last, prev, med = 0, None, None, None, _Median()
+    for t, _, _ in _kept(folder, y_name, span):
+        med.push(np.diff(t) if prev is None else np.diff(t, prepend=prev))
+        n += len(t)
+        first = float(t[0]) if first is None else first
+        prev = last = float(t[-1])
+    if n < 100:
+        raise NotEstimated("fewer than 100 controlled rows with finite base and payload readings")
+    ex = folder.excitation
+    t_first = first if t_first is None else t_first
+    start, end, lag = window_rule(ex, t_first)
+    t0, t1 = start, min(end, last - lag)
+    dt = med.median()
+    fs = 1.0 / dt
+    g0, stop = max(t0, t_first), min(t1, last)
+    points = max(0, math.ceil((stop - g0) / dt))              # np.arange(g0, stop, dt)'s length
+    if points < int(4 * fs):
+        raise NotEstimated(f"the excited part of the run ({t0:.1f} .. {t1:.1f} s) is shorter than 4 s")
+    tones = ex is not None and ex["kind"] in ("sine", "stepped_sine")
+    nper = None
+    if not tones:
+        nper = segment_length(points, fs, resolution_hz)
+        if resolution_hz and points < 2 * nper:       # one segment: a coherence of 1, whatever the data
+            raise ConfigError("rtctl transmissibility", "--resolution",
+                              f"{resolution_hz:g} Hz needs {2 * nper / fs:.0f} s of excitation for two averages; "
+                              f"{folder.path} has {points / fs:.0f} s: give at least {2 * fs / points:.3g} Hz")
+    grid = Gridded(ex, g0, end, lag, dt, tones, nper=nper, points=points)
+    for t, x, y in _kept(folder, y_name, span):
+        grid.push(t, x, y)
+    geophone = geophone_of(folder)
+    out, rms = grid.estimate(y_name, geophone, band_hz)
+    return {"run": str(folder.path), **out, "band_rms": rms, "params": folder.cascade,
+            "experiment": folder.summary.get("experiment", folder.path.name), "last_s": last}
+
+
+def estimate_by_change(run: str | Path | RunFolder, *, resolution_hz: float | None = None) -> list[dict]:
     """:func:`estimate` of each parameter set of a run tuned while it ran (``rtctl set``):
     the run split at each accepted change (the data file's ``changes``), each part from the
     end of the change's ramp and the strut's settling (``SETTLE_S``) to the next change. Each
     estimate has ``label`` (the set's keys) and ``params`` (cascade.json with the set in
-    force: its predicted curve). A part too short is left out, said in ``skipped``."""
-    from rtctl.runtime.record import read_run_changes
-
-    run = Path(run)
-    changes = [c for c in read_run_changes(run) if c.get("accepted") and not c.get("dry_run")]
-    _, data = load_run(run)
+    force: its predicted curve). A part too short is left out, said in ``skipped``. Each
+    part is read in blocks (two passes of its rows), as :func:`estimate`."""
+    folder = open_run(run)
+    run = folder.path
+    changes = [c for c in folder.changes if c.get("accepted") and not c.get("dry_run")]
     try:
-        y_name = payload_signal(data)
+        y_name = payload_signal(folder.columns)
     except NotEstimated as exc:
         raise ConfigError(run, "", str(exc)) from None
-    t = data["t_s"]
-    keep = controlled(data["state"]) & np.isfinite(data["base_accel_m_s2"]) & np.isfinite(data[y_name])
-    t, x, y = t[keep], data["base_accel_m_s2"][keep], data[y_name][keep]
-    if not len(t):
+    first = last = None
+    for t, _, _ in _kept(folder, y_name):
+        first, last = float(t[0]) if first is None else first, float(t[-1])
+    if first is None:
         raise ConfigError(run, "", "no controlled rows with finite base and payload readings")
-    base, ex, geo = _cascade(run), _excitation(run), geophone_of(run)
-    starts = [float(t[0])] + [c["t_s"] + (c.get("ramp_s") or 0.0) + SETTLE_S for c in changes]
+    base = folder.cascade
+    starts = [first] + [c["t_s"] + (c.get("ramp_s") or 0.0) + SETTLE_S for c in changes]
     ends = [c["t_s"] for c in changes] + [math.inf]
     settings = [{}] + [c.get("in_force") or {} for c in changes]
     out, skipped = [], []
@@ -184,14 +249,12 @@ def estimate_by_change(run: str | Path, *, resolution_hz: float | None = None) -
     for k, (a, b, st) in enumerate(zip(starts, ends, settings)):
         if k and redesigned is None and any(key.startswith("mpc.") for key in changes[k - 1]["changes"]):
             redesigned = changes[k - 1]["t_s"]
-        sel = (t >= a) & (t < b)
         label = "as started" if k == 0 else ", ".join(f"{key.split('.')[-1]}={changes[k - 1]['changes'][key]['new']}"
                                                       for key in changes[k - 1]["changes"])
         try:
-            e = estimate_arrays(t[sel], x[sel], y[sel], y_name, ex, resolution_hz=resolution_hz, run=str(run),
-                                t_first=a, geophone=geo)
+            e = _streamed(folder, y_name, resolution_hz=resolution_hz, span=(a, b), t_first=a)
         except NotEstimated as exc:
-            skipped.append(f"{label} ({a:.1f} .. {min(b, float(t[-1])):.1f} s): {exc}")
+            skipped.append(f"{label} ({a:.1f} .. {min(b, last):.1f} s): {exc}")
             continue
         e["label"] = f"{run.name}: {label} (from {a:.1f} s)"
         # cascade.json holds the inner loop's design as the run started: after a redesign its
@@ -238,10 +301,10 @@ def accel_over_payload(f: np.ndarray, y_name: str, geophone: dict | None = None)
         return 2j * np.pi * f / geophone_response(f, fn, geophone.get("damping_ratio", 0.7))
 
 
-def geophone_of(run: Path) -> dict | None:
+def geophone_of(run: Path | RunFolder) -> dict | None:
     """The run's geophone as its rig config states it (``payload_velocity``: its
     ``natural_frequency_hz`` and ``damping_ratio``), None where the config gives none."""
-    return (_resolved(Path(run)).get("rig") or {}).get("payload_velocity")
+    return (run if isinstance(run, RunFolder) else RunFolder(run)).rig.get("payload_velocity")
 
 
 class NotEstimated(Exception):
@@ -326,11 +389,83 @@ def h1_result(f, T, coh, lo, hi, fs, nper) -> dict:
     return {"method": "H1", "frequency_hz": f[sel], "T": T[sel], "coherence": coh[sel], "nperseg": nper}
 
 
+class Gridded:
+    """The estimate's grid (``np.arange(g0, stop, dt)``, the samples linearly interpolated
+    onto it, as the read-back) filled as the samples come, into the H1 and band-RMS sums or
+    the tones' fits."""
+
+    def __init__(self, ex: dict | None, g0: float, end: float, lag: float, dt: float, tones: bool,
+                 nper: int | None = None, points: int | None = None) -> None:
+        """``nper``: the H1 segment (default the read-back's for a grid of at least 4.5 x 2^15
+        points, 2^15); ``points``: the grid's length when known (the band RMS's segment is
+        then the read-back's, ``min(points, 4096)``)."""
+        self.ex, self.g0, self.end, self.lag, self.dt = ex, g0, end, lag, dt
+        self.delta = (g0 + dt) - g0                  # np.arange's own step
+        self.k = 0                                   # the next grid point
+        self.q = (np.empty(0), np.empty(0), np.empty(0))   # samples from the one before the next point
+        self.fs = 1.0 / dt
+        if tones:
+            self.tones = [(f, a, b, ToneFit(f)) for f, a, b in tone_windows(ex)]
+        else:
+            self.tones = None
+            self.nper = nper or segment_length(1 << 30, self.fs)   # the read-back's for a grid this long: 2^15
+            self.pair = Welch(self.nper, 3 * self.nper // 4)
+            psd = min(4096, self.nper if points is None else points)
+            self.px, self.py = Welch(psd, psd // 2, pair=False), Welch(psd, psd // 2, pair=False)
+        self.last = None
+
+    def push(self, t, x, y) -> None:
+        qt, qx, qy = (np.concatenate([a, b]) for a, b in zip(self.q, (t, x, y)))
+        stop = min(self.end, float(qt[-1]) - self.lag)
+        count = max(0, math.ceil((stop - self.g0) / self.dt) - self.k) if stop > self.g0 else 0
+        g = self.g0 + np.arange(self.k, self.k + count) * self.delta
+        if count and self.k <= 1 <= self.k + count - 1:
+            g[1 - self.k] = self.g0 + self.dt
+        g = g[g < stop]
+        if len(g):
+            xs, ys = np.interp(g, qt, qx), np.interp(g, qt, qy)
+            self._take(g, xs, ys)
+            self.k += len(g)
+            self.last = float(g[-1])
+        nxt = self.g0 + self.k * self.delta
+        i = max(0, int(np.searchsorted(qt, nxt, side="right")) - 1)   # keep the sample before the next point
+        self.q = (qt[i:], qx[i:], qy[i:])
+
+    def _take(self, g, xs, ys) -> None:
+        if self.tones is not None:
+            for f, a, b, fit in self.tones:
+                m = (g >= a) & (g < b)
+                if m.any():
+                    fit.push(g[m], xs[m], ys[m])
+            return
+        self.pair.push(xs, ys)
+        self.px.push(xs)
+        self.py.push(ys)
+
+    def estimate(self, y_name: str, geophone: dict | None = None, band_hz=None) -> tuple[dict, tuple | None]:
+        """The estimate's dict (as ``estimate_arrays``'s, without the signals) and the band RMS."""
+        fs, n = self.fs, self.k
+        if n < int(4 * fs):
+            raise NotEstimated(f"the excited part of the run ({self.g0:.1f} .. {self.last or self.g0:.1f} s) is "
+                               f"shorter than 4 s")
+        lo, hi = band_hz or _band(self.ex, fs)
+        out = {"kind": self.ex["kind"] if self.ex else "unknown", "payload_signal": y_name,
+               "window_s": [float(self.g0), float(self.last)], "fs_hz": fs, "band_hz": [lo, hi]}
+        rms = None
+        if self.tones is not None:
+            out.update(tones_result([(f, fit.result()) for f, _, _, fit in self.tones], band_hz))
+        else:
+            T, coh = self.pair.h1()
+            out.update(h1_result(self.pair.frequencies(fs), T, coh, lo, hi, fs, self.nper))
+            rms = (band_rms(None, fs, (lo, hi), welch=self.px),
+                   band_rms(None, fs, (lo, hi), partial(accel_over_payload, y_name=y_name, geophone=geophone),
+                                    welch=self.py))
+        out["T"] = out["T"] * accel_over_payload(out["frequency_hz"], y_name, geophone)
+        return out, rms
+
+
 def _cascade(run: Path) -> dict | None:
-    try:
-        return json.loads((run / "cascade.json").read_text())
-    except (OSError, ValueError):
-        return None
+    return RunFolder(run).cascade
 
 
 #: ``params`` of a part of a run with no predicted curve: the reason
@@ -400,11 +535,7 @@ def summary_block(run: Path) -> dict:
     """The ``isolation`` block's measured part for ``summary.json``: peaks and RMS accelerations
     (in the band, from the PSD; for tones, of their fitted amplitudes)."""
     e = estimate(run)
-    rms = None
-    if e["method"] != "demodulation":
-        rms = (_band_rms(e["base"], e["fs_hz"], e["band_hz"]),
-               _band_rms(e["payload"], e["fs_hz"], e["band_hz"], e["payload_signal"], geophone_of(run)))
-    return block_of(e, _predicted_peak(Path(run), e["band_hz"]), rms)
+    return block_of(e, _predicted_peak(Path(run), e["band_hz"], e["params"]), e["band_rms"])
 
 
 def block_of(e: dict, predicted_peak: dict | None, band_rms: tuple[float, float] | None) -> dict:
@@ -482,8 +613,7 @@ def plot(estimates: Sequence[dict], out: str | Path) -> Path:
     for k, e in enumerate(estimates):
         color, f, T = f"C{k}", e["frequency_hz"], e["T"]
         run = Path(e["run"])
-        label = e.get("label") or (json.loads((run / "summary.json").read_text()).get("experiment", run.name)
-                                   if (run / "summary.json").is_file() else run.name)
+        label = e.get("label") or e.get("experiment") or run.name
         style = dict(marker="o", ms=3, lw=1.0) if e["method"] == "demodulation" else dict(lw=1.0)
         ax_m.semilogx(f, 20 * np.log10(np.abs(T)), color=color, label=f"{label}: measured", **style)
         ax_p.semilogx(f, np.degrees(np.angle(T)), color=color, **style)

@@ -3,34 +3,23 @@
 :class:`Store` is the base of :class:`rtctl.panel.live.LiveSource` (a running daemon) and
 :class:`rtctl.panel.replay.ReplaySource` (a recorded run): the page asks either the same
 questions. :class:`EventTail` follows a run's events.jsonl as it is written; :func:`read_events`
-and :func:`read_summary` read a finished run's. Standard library only; thread-safe (a lock).
+and :func:`read_summary` read a finished run's (``rtctl.runtime.runfolder.RunFolder``'s). Thread-safe (a lock).
 """
 
 from __future__ import annotations
 
 import collections
-import json
 import threading
 from pathlib import Path
 
+from rtctl.errors import ConfigError
 from rtctl.panel import strip, tf
+from rtctl.runtime.runfolder import RunFolder, parse_events
 
 __all__ = ["Store", "EventTail", "read_events", "read_summary", "EVENTS_KEPT", "TAIL_BYTES"]
 
 EVENTS_KEPT = 500                # events a page lists
 TAIL_BYTES = 256 * 1024          # of a long events.jsonl, the panel starts from its last part
-
-
-def _parse(lines) -> list[dict]:
-    out = []
-    for line in lines:
-        try:
-            ev = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(ev, dict):
-            out.append(ev)
-    return out
 
 
 class EventTail:
@@ -59,13 +48,13 @@ class EventTail:
         self.partial = lines.pop()
         if skip and lines:
             lines = lines[1:]                 # the first is cut
-        return _parse(lines)
+        return parse_events(lines)
 
 
 def read_events(path: Path) -> list[dict]:
     """Every line of a finished run's events.jsonl."""
     try:
-        return _parse(Path(path).read_bytes().split(b"\n"))
+        return parse_events(Path(path).read_bytes().split(b"\n"))
     except OSError:
         return []
 
@@ -73,10 +62,10 @@ def read_events(path: Path) -> list[dict]:
 def read_summary(run: Path | None) -> dict | None:
     """A run's summary.json, or None (not written yet, or not readable)."""
     try:
-        s = json.loads((Path(run) / "summary.json").read_text()) if run else None
-    except (OSError, ValueError):
+        s = RunFolder(run).summary if run else None
+    except ConfigError:
         return None
-    return s if isinstance(s, dict) else None
+    return s or None
 
 
 class Store:

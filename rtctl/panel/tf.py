@@ -15,7 +15,6 @@ prediction, the recorded run's estimate).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -26,7 +25,8 @@ from rtctl.analysis.live import TF_KEEP_ROWS, TransmissibilityFeed
 from rtctl.analysis.transmissibility import (NotEstimated, _excitation, _predicted, geophone_of, measured_peak,
                                              payload_signal)
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import controlled, read_run_data
+from rtctl.runtime.record import controlled
+from rtctl.runtime.runfolder import RunFolder
 
 __all__ = ["Curve", "channels_for", "LiveTransmissibility", "curve_of", "recorded", "BACKFILL_TICKS"]
 
@@ -47,10 +47,7 @@ def channels_for(columns: Sequence[str]) -> list[str] | None:
 
 
 def _cascade(run: Path | None) -> dict | None:
-    try:
-        return json.loads((Path(run) / "cascade.json").read_text()) if run else None
-    except (OSError, ValueError):
-        return None
+    return RunFolder(run).cascade if run else None
 
 
 def curve_of(e: dict, run: Path | None, cascade: dict | None = None) -> Curve:
@@ -96,14 +93,18 @@ class LiveTransmissibility:
         if self.run is None:
             return 0
         names = list(self.index)
+        n = 0
         try:
-            data = read_run_data(self.run, keep=lambda c: c in self.index)
-            n = int(np.searchsorted(data["tick"], first_tick))
-            rows = np.column_stack([np.asarray(data[c][:n], dtype=float) for c in names])
+            with RunFolder(self.run) as folder:       # a block at a time, up to the tap's first row
+                for block in folder.blocks(self.index.__contains__):
+                    m = int(np.searchsorted(block["tick"], first_tick))
+                    if m:
+                        self.push(np.column_stack([np.asarray(block[c][:m], dtype=float) for c in names]))
+                        n += m
+                    if m < len(block["tick"]):
+                        break
         except (OSError, KeyError, ValueError):
-            return 0
-        for i in range(0, n, 1 << 16):
-            self.push(rows[i:i + (1 << 16)])
+            return n
         return n
 
     def push(self, rows: np.ndarray) -> None:
@@ -122,7 +123,7 @@ class LiveTransmissibility:
         return c, c["text"]
 
 
-def recorded(run: Path) -> tuple[Curve | None, str]:
+def recorded(run: Path | RunFolder) -> tuple[Curve | None, str]:
     """The curve of a recorded run (``rtctl transmissibility RUN``'s estimate), or None and why."""
     from rtctl.analysis.transmissibility import estimate
 
@@ -130,6 +131,6 @@ def recorded(run: Path) -> tuple[Curve | None, str]:
         e = estimate(run)
     except ConfigError as exc:
         return None, f"transmissibility: {getattr(exc, 'message', None) or exc}"
-    c = curve_of(e, run)
+    c = curve_of(e, Path(e["run"]), e.get("params"))
     return c, c["text"]
 

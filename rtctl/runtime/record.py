@@ -39,11 +39,9 @@ from __future__ import annotations
 
 import io
 import json
-import logging
 import math
 import multiprocessing as mp
 import os
-import re
 import shutil
 import signal
 import struct
@@ -51,27 +49,21 @@ import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
-from nptdms import ChannelObject, GroupObject, RootObject, TdmsFile, TdmsWriter
-from nptdms.log import log_manager as _nptdms_log
+from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
 
 from hal.interface import SENSOR_ROLES
+from rtctl.runtime.runfolder import (CHANGES, DATA_FILE, DECIMATED, GROUP, data_files, iter_run_data, part_name,
+                                    read_run_changes, read_run_data, read_run_decimated)
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["Recorder", "Rotation", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data",
            "iter_run_data", "read_run_decimated", "read_run_changes", "CHANGES", "data_files", "part_name", "DATA_FILE", "GROUP", "DECIMATED",
            "STATE_CODES", "controlled", "ending", "segment_bytes", "record_rates", "disk_budget", "budget_line"]
 
-GROUP = "ticks"
-DECIMATED = "decimated"                  # the group of the decimated record
-CHANGES = "changes"                      # the group of the changes of settings (rtctl set)
-DATA_FILE = "data.tdms"                  # a run without rotation; with it, part_name(1), part_name(2), ...
 DECIMATED_SEGMENT_BINS = 10              # bins (blocks) per segment of the decimated record: 1 s
-# npTDMS warns (on stderr, its own handler) about a cut-short last segment; read_run_data
-# handles that.
-_nptdms_log.set_level(logging.ERROR)
 #: Safety state as recorded (the ``state`` channel). ``degraded`` came later: its code is 5, so
 #: that older files read the same; use :func:`controlled` and :func:`ending`, not comparisons.
 STATE_CODES = {"starting": 0, "running": 1, "venting": 2, "vented": 3, "fault": 4, "degraded": 5}
@@ -111,25 +103,6 @@ class Rotation:
 
     every_rows: int | None = None
     every_bytes: int | None = None
-
-
-def part_name(n: int) -> str:
-    """The name of a rotated run's ``n``-th file (from 1): ``data-0001.tdms``."""
-    return f"data-{n:04d}.tdms"
-
-
-_PART_RE = re.compile(r"^data-(\d{4,})\.tdms$")
-
-
-def data_files(run: str | Path) -> list[Path]:
-    """A run's data files, in order: ``data.tdms``, or ``data-0001.tdms``, ``data-0002.tdms``, ...
-    (by number); a file path is itself. Empty when the folder has none."""
-    run = Path(run)
-    if not run.is_dir():
-        return [run] if run.is_file() else []
-    parts = sorted(((int(m.group(1)), p) for p in run.glob("data-*.tdms") if (m := _PART_RE.match(p.name))))
-    single = run / DATA_FILE
-    return ([single] if single.is_file() else []) + [p for _, p in parts]
 
 
 #: Columns recorded after the chambers' when the rig has them: the strut's other sensors
@@ -721,82 +694,6 @@ class _Files:
     def close(self) -> None:
         self._flush_bins()
         self._close_file()
-
-
-# --------------------------------------------------------------------------- reading a run
-def _read_file(path: Path, keep: Callable[[str], bool] | None, group: str = GROUP) -> dict[str, np.ndarray]:
-    """One TDMS file's channels of ``group`` (see :func:`read_run_data`)."""
-    if path.stat().st_size == 0:           # a rotated file a kill -9 caught before its first segment
-        return {}
-    if keep is None:
-        f = TdmsFile.read(str(path))
-        if group not in [g.name for g in f.groups()]:
-            return {}
-        data = {ch.name: ch[:] for ch in f[group].channels()}
-        n = min((len(v) for v in data.values()), default=0)
-        return {k: v[:n] for k, v in data.items()}
-    with TdmsFile.open(str(path)) as f:       # metadata only; each channel read on request
-        if group not in [g.name for g in f.groups()]:
-            return {}
-        chans = f[group].channels()
-        n = min((len(ch) for ch in chans), default=0)                 # the rows every channel has
-        return {ch.name: ch[:n] for ch in chans if keep(ch.name)}
-
-
-def _joined(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    parts = [p for p in parts if p]
-    if len(parts) <= 1:
-        return parts[0] if parts else {}
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-def read_run_data(path: str | Path, keep: Callable[[str], bool] | None = None) -> dict[str, np.ndarray]:
-    """The recorded channels of a run as arrays: ``path`` a run folder (its :func:`data_files`
-    read as one, in order) or one TDMS file. Every channel, or those whose name ``keep``
-    accepts, reading only their data (the memory of a long run's read-back is that of the
-    channels used; each file's metadata is parsed once either way).
-
-    A file cut short (a kill -9, a full disk) can end in a partial segment whose channels
-    hold different lengths: only the complete rows (every channel's, read or not) are returned.
-    The rows of a decimated record are not here: :func:`read_run_decimated`.
-    """
-    return _joined([_read_file(p, keep) for p in data_files(path)])
-
-
-def iter_run_data(path: str | Path, chunk_rows: int = 1 << 18) -> Iterator[dict[str, np.ndarray]]:
-    """A run's rows (every channel) in chunks of at most ``chunk_rows``, file by file: what
-    :func:`read_run_data` returns, without holding a run of days in memory at once."""
-    for p in data_files(path):
-        if p.stat().st_size == 0:
-            continue
-        with TdmsFile.open(str(p)) as f:
-            if GROUP not in [g.name for g in f.groups()]:
-                continue
-            chans = f[GROUP].channels()
-            n = min((len(ch) for ch in chans), default=0)
-            for i in range(0, n, chunk_rows):
-                yield {ch.name: ch[i: min(n, i + chunk_rows)] for ch in chans}
-
-
-def read_run_changes(path: str | Path) -> list[dict]:
-    """The changes of settings recorded in a run's data files (group ``changes``), in order:
-    each the record ``rtctl set`` made (who, when, old and new values, accepted or refused)."""
-    out = []
-    for f in data_files(path):
-        if f.stat().st_size == 0:
-            continue
-        try:
-            tdms = TdmsFile.read(f)
-        except Exception:                        # a file cut short: what it holds of the ticks counts
-            continue
-        if CHANGES in [g.name for g in tdms.groups()]:
-            out += [json.loads(str(r)) for r in tdms[CHANGES]["record"][:]]
-    return out
-
-
-def read_run_decimated(path: str | Path) -> dict[str, np.ndarray]:
-    """The decimated record of a run (``rows`` and ``<column>.min|max|mean`` per bin), or {}."""
-    return _joined([_read_file(p, None, DECIMATED) for p in data_files(path)])
 
 
 # --------------------------------------------------------------------------- the disk budget
