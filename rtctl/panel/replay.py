@@ -78,12 +78,15 @@ class ReplaySource(Store):
     def _keep_bins(self) -> None:
         """One pass over the rows: each channel's min and max in bins of ``bin_rows`` rows."""
         self.bin_rows = max(1, math.ceil(self.rows / BINS))
-        step = self.bin_rows * max(1, (1 << 16) // self.bin_rows)        # whole bins a read
-        parts = []
-        for a in range(0, self.rows, step):
-            block = self.folder.rows_between(a, min(self.rows, a + step))
-            rows = np.column_stack([np.asarray(block[c], dtype=float) for c in self.columns])
-            parts.append(minmax_bins(rows, self.bin_rows))
+        parts, carry = [], np.empty((0, len(self.columns)))
+        for block in self.folder.blocks():      # file by file: whole bins binned, the rest carried on
+            rows = np.concatenate([carry, np.column_stack([np.asarray(block[c], dtype=float) for c in self.columns])])
+            whole = len(rows) // self.bin_rows * self.bin_rows
+            if whole:
+                parts.append(minmax_bins(rows[:whole], self.bin_rows))
+            carry = rows[whole:]
+        if len(carry):
+            parts.append(minmax_bins(carry, self.bin_rows))
         self.bins = np.concatenate(parts)
         self.t_index = self.columns.index("t_s")
         self.t_first, self.t_last = float(self.bins[0, 0, self.t_index]), float(self.bins[-1, 1, self.t_index])
@@ -138,6 +141,7 @@ class ReplaySource(Store):
                 for a in range(i0, i1, piece):
                     block = self.folder.rows_between(a, min(i1, a + piece), set(names).__contains__)
                     out.append(minmax_bins(np.column_stack([np.asarray(block[c], dtype=float) for c in names]), k))
+                self.folder.close()               # a file's metadata is held only while a span is read
                 return (np.concatenate(out) if out else np.empty((0, 2, len(names)))), index
         # a long span: whole kept bins, ``m`` of them to a drawn bin, from the one i0 is in
         m = max(1, round(k / self.bin_rows))
