@@ -456,6 +456,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         stop_t0 = time.monotonic()
         ordinary_priority()                     # the read-back and the plot: an ordinary process's work
         recorder.close_data()
+        close_s = time.monotonic() - stop_t0    # the writer's last blocks, its fdatasync and close
         # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
         # the recorder's analysis, kept up while the run went: what it costs does not grow
@@ -475,6 +476,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                 except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
                     ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
             summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
+            summary["stop_close_s"] = round(close_s, 3)      # of stop_s: the data files' close
             write_summary(summary)
         recording.poll()
         ev.info("stop", end_reason=summary["end_reason"], final_state=summary["final_state"],

@@ -6,9 +6,12 @@ fast sim, rotated, and rotated runs read as the unrotated run of the same experi
 
 import itertools
 import json
+import math
+import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -63,14 +66,13 @@ def summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
-@pytest.mark.slow
-def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_minute(tmp_path):
-    """`rtctl run --sim --fast --duration 14400` of an `end: hold` experiment on a rig that
-    rotates every hour: every row is in data-0001.tdms .. data-0005.tdms (each read here by
-    npTDMS on its own), `rtctl export` writes exactly those rows, the summary's metrics are
-    the read-back's, and the stop (summary.json stop_s) takes at most 10 s, and at most 6 s
-    more than the stop of a 1-minute run of the same experiment (a read-back: ~70 s). The sim integrates at 1 ms instead of
-    0.5 ms (sim.step_s) to keep the four simulated hours near 15 minutes here."""
+@pytest.fixture(scope="module")
+def service_runs(tmp_path_factory):
+    """The one 4-hour run of the module (and a 1-minute run of the same experiment): ``rtctl
+    run --sim --fast --duration 14400`` of the `end: hold` service on a rig that rotates every
+    hour. The sim integrates at 1 ms instead of 0.5 ms (sim.step_s) to keep the four
+    simulated hours near 15 minutes here. (cfg, experiment, 1-minute run, 4-hour run, wall s)."""
+    tmp_path = tmp_path_factory.mktemp("long")
     cfg = rig(tmp_path, "  rotate_every_h: 1\n", step_s="0.001")
     exp = tmp_path / "service.yaml"
     exp.write_text(SERVICE)
@@ -83,6 +85,20 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
                  "--out", str(long_))
     wall = time.monotonic() - started
     assert proc.returncode == 0, proc.stderr[-2000:]
+    yield cfg, exp, short, long_, wall
+    shutil.rmtree(long_, ignore_errors=True)             # 2 GB of the shared /tmp, once read
+
+
+@pytest.mark.slow
+def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_minute(service_runs, tmp_path):
+    """Four hours of an `end: hold` service rotated every hour: every row is in
+    data-0001.tdms .. data-0005.tdms (each read here by npTDMS on its own), `rtctl export`
+    writes exactly those rows, the summary's metrics are the read-back's, and the stop
+    (summary.json stop_s) takes at most 10 s; of it, the data files' close (stop_close_s,
+    bounded by the dirty pages: see below) at most 8 s on its own, and the rest (the
+    summary, the analysis, the plot) at most 1.5x the rest of a 1-minute run's stop (a
+    read-back of the four hours: ~70 s)."""
+    cfg, exp, short, long_, wall = service_runs
     s, s1 = summary(long_), summary(short)
     print(f"\n4 h run: {wall:.0f} s wall; stop {s['stop_s']:.2f} s, after 1 minute {s1['stop_s']:.2f} s")
     assert s["end_reason"] == "completed" and s["faults"] == [] and s["analysis"] == "complete"
@@ -110,7 +126,11 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     # dirty up to 600 s (vm.dirty_expire_centisecs). Bounded by the dirty pages, not the run;
     # kept, as it puts the run's data on its way to the disk when the run ends. The bounds
     # leave that and a loaded disk room, and still tell a read-back apart by 7x.
-    assert s["stop_s"] <= 10.0 and s["stop_s"] <= s1["stop_s"] + 6.0, (s["stop_s"], s1["stop_s"])
+    rest, rest1 = s["stop_s"] - s["stop_close_s"], s1["stop_s"] - s1["stop_close_s"]
+    print(f"stop's close {s['stop_close_s']:.2f} s, after 1 minute {s1['stop_close_s']:.2f} s; the rest "
+          f"{rest:.2f} s, after 1 minute {rest1:.2f} s")
+    assert s["stop_s"] <= 10.0 and 0.0 <= s["stop_close_s"] <= 8.0, (s["stop_s"], s["stop_close_s"])
+    assert rest <= 1.5 * rest1, (rest, rest1)
     assert (long_ / "plot.png").is_file()
     # the summary's metrics, incremental, are the read-back's (sums in another order: 1e-9)
     rigc = load_rig(cfg)
@@ -120,9 +140,14 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     keep = {"t_s", "state"} | {f"{n}.{k}" for n in rigc.chambers for k in ("setpoint_pa", "pressure_pa")}
     json_close(as_json(run_metrics(read_run_data(long_, keep.__contains__), bounds, preview)), s["chambers"], rel=1e-9)
     # rtctl export: the rows of the files, each file's read by npTDMS itself
+    # ... in the memory of the 1-minute run's export (+ 100 MB: a whole-run reading held 884 MB an hour)
     csv = tmp_path / "hours.csv"
-    proc = rtctl("export", str(long_), "--csv", str(csv))
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc1, mb1 = reader_rss("-m", "rtctl", "export", str(short), "--csv", str(tmp_path / "minute.csv"), env=env)
+    proc, mb = reader_rss("-m", "rtctl", "export", str(long_), "--csv", str(csv), env=env)
+    print(f"export: {mb1:.0f} MB after 1 minute, {mb:.0f} MB after 4 hours")
+    assert proc1.returncode == 0 and proc.returncode == 0, proc.stderr[-2000:]
+    assert mb <= mb1 + 100.0, (mb1, mb)
     assert proc.stderr.strip() == f"{s['rows']} rows written to {csv}"
     with open(csv) as fh:
         header = fh.readline().strip().split(",")
@@ -136,7 +161,100 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
                     np.testing.assert_array_equal(got[:, j], group[name][i: i + len(lines)], err_msg=name)
         assert fh.readline() == ""                         # and no row more
     csv.unlink()                                           # 4.5 GB of the shared /tmp, once it passed
-    shutil.rmtree(long_)
+
+
+def reader_rss(*argv, **kw) -> tuple[subprocess.CompletedProcess, float]:
+    """A reader run as a child (``python -m rtctl ...``, or ``python -c CODE``) and its
+    peak resident memory, MB (``ru_maxrss`` of ``os.wait4``)."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        child = subprocess.Popen([sys.executable, *argv], stdout=out, stderr=err, text=True, **kw)
+        _, status, usage = os.wait4(child.pid, 0)
+        out.seek(0), err.seek(0)
+        return (subprocess.CompletedProcess(argv, os.waitstatus_to_exitcode(status), out.read(), err.read()),
+                usage.ru_maxrss / 1024.0)
+
+
+#: the replay as ``rtctl panel --run`` makes it, then the whole run's span and a zoom of 5 s
+#: 1 hour in (the rows under it read on demand), printed as JSON
+REPLAY = """import json, sys
+from rtctl.panel.replay import ReplaySource
+src = ReplaySource(sys.argv[1]).start()
+if src._thread is not None:         # the estimate, then the spans (each reads one file at a time)
+    src._thread.join()
+a, b = src.span_s
+whole, _ = src.span(a, b, ["upper.pressure_pa", "lower.command_v"])
+t0 = min(a + 3600.5, b - 5.0)
+zoom, _ = src.span(t0, t0 + 5.0, ["upper.pressure_pa"])
+print(json.dumps({"span": [a, b], "whole": len(whole), "t0": t0, "zoom": zoom.tolist(), "tf": src.tf_text}))
+"""
+
+
+@pytest.mark.slow
+def test_every_reader_of_four_hours_takes_the_memory_of_one_minute(service_runs, tmp_path):
+    """rtctl plot, transmissibility, identify and panel --run of the 4-hour run each peak
+    within 100 MB of what they take on the 1-minute run (a whole-run reading held 0.7-1.5 GB
+    an hour; rtctl export: the test above), with the results of the whole-run reading: the
+    plot drawn, the replay's zoom the min/max bins of the rows npTDMS reads there, the
+    transmissibility (summed segment by segment) the whole run's estimate to 1e-6 dB;
+    identify refuses this run (not open loop) in the same one line as the 1-minute run's."""
+    from rtctl.panel.traces import POINTS, minmax_bins
+
+    cfg, exp, short, long_, wall = service_runs
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    used = {}
+    procs = {}
+    for name, argv in (("plot", ["-m", "rtctl", "plot", "{run}", "--out", str(tmp_path / "{tag}.png")]),
+                       ("transmissibility", ["-m", "rtctl", "transmissibility", "{run}", "--json"]),
+                       ("identify", ["-m", "rtctl", "identify", "{run}", "--json"]),
+                       ("panel --run", ["-c", REPLAY, "{run}"])):
+        got = {}
+        for tag, run in (("minute", short), ("hours", long_)):
+            args = [a.replace("{run}", str(run)).replace("{tag}", tag) for a in argv]
+            proc, mb = reader_rss(*args, env=env, cwd=ROOT)
+            got[tag] = proc, mb
+        (p1, mb1), (p4, mb4) = got["minute"], got["hours"]
+        used[name], procs[name] = (mb1, mb4), p4
+        assert p4.returncode == p1.returncode, (name, p4.stderr[-1000:])
+        assert mb4 <= mb1 + 100.0, (name, mb1, mb4)
+        if name == "identify":                             # not open loop: one line, the same for both
+            assert p1.returncode == 2 and p4.stderr.replace(str(long_), "RUN") == p1.stderr.replace(str(short), "RUN")
+        else:
+            assert p4.returncode == 0, (name, p4.stderr[-2000:])
+    print("\nMB, 1 minute / 4 hours: " + ", ".join(f"{k} {a:.0f} / {b:.0f}" for k, (a, b) in used.items()))
+    # the transmissibility (the strut's sensors on a still base: the sim's noise over the
+    # base's), summed segment by segment: the whole run's estimate (scipy's, of every
+    # controlled row at once) to 1e-6 dB, 1e-6 degrees and 1e-9 of coherence
+    from rtctl.analysis.transmissibility import estimate_arrays, payload_signal
+    from rtctl.runtime.record import controlled
+
+    got = json.loads(procs["transmissibility"].stdout)["runs"][0]
+    from rtctl.runtime.runfolder import RunFolder
+
+    y_name = payload_signal(RunFolder(long_).columns)
+    d = read_run_data(long_, {"t_s", "state", "base_accel_m_s2", y_name}.__contains__)
+    keep = controlled(d["state"]) & np.isfinite(d["base_accel_m_s2"]) & np.isfinite(d[y_name])
+    ref = estimate_arrays(d["t_s"][keep], d["base_accel_m_s2"][keep], d[y_name][keep], y_name, None,
+                          geophone=json.loads((long_ / "resolved.json").read_text())["rig"].get("payload_velocity"))
+    del d, keep
+    np.testing.assert_array_equal(got["frequency_hz"], ref["frequency_hz"])
+    np.testing.assert_allclose(got["magnitude_db"], 20 * np.log10(np.abs(ref["T"])), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got["phase_deg"], np.degrees(np.angle(ref["T"])), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got["coherence"], ref["coherence"], rtol=0, atol=1e-9)
+    del ref
+    # the plot: the 4 hours' figure drawn, as large as the minute's
+    assert (tmp_path / "hours.png").stat().st_size > 0.5 * (tmp_path / "minute.png").stat().st_size
+    # the replay: the whole run in about POINTS points, and the zoom's bins those of the rows
+    # under it, as npTDMS reads them from the file they are in
+    doc = json.loads(procs["panel --run"].stdout)
+    assert doc["span"][1] > 14_400.0 and POINTS // 4 < doc["whole"] <= POINTS // 2 + 1
+    assert doc["tf"].startswith("H1 of ")                          # the estimate drawn
+    part = TdmsFile.read(data_files(long_)[1])[GROUP]                # the second hour's file
+    t = part["t_s"][:]
+    i0, i1 = np.searchsorted(t, [doc["t0"], doc["t0"] + 5.0], side="left")
+    rows = np.column_stack([t[i0: i1 + 1], part["upper.pressure_pa"][i0: i1 + 1]])
+    want = minmax_bins(rows, max(1, math.ceil(len(rows) / (POINTS // 2))))
+    np.testing.assert_array_equal(np.array(doc["zoom"]), want)
+
 
 
 @pytest.mark.slow

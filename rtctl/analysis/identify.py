@@ -115,7 +115,8 @@ def identify(run: str | Path | RunFolder) -> dict:
                                        "(e.g. config/experiments/identify_step.yaml) and identify that")
         fits = []
         for j, (r, t_s, u_before, u_after) in enumerate(steps[n]):
-            r_end, t_end = (steps[n][j + 1][0], steps[n][j + 1][1]) if j + 1 < len(steps[n]) else (folder.rows, math.inf)
+            nxt = steps[n][j + 1] if j + 1 < len(steps[n]) else (folder.rows, math.inf)
+            r_end, t_end = nxt[0], nxt[1]
             t_end = min(t_end, t_s + MAX_FIT_S)
             r_end = min(r_end, r + int(math.ceil(MAX_FIT_S / min_dt)) + 1) if back < folder.rows else r_end
             d = folder.rows_between(max(0, r - back), r_end, {"t_s", "state", f"{n}.pressure_pa"}.__contains__)

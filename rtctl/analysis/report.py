@@ -15,7 +15,8 @@ from rtctl.errors import ConfigError
 from rtctl.runtime.record import DECIMATED, GROUP, STRUT_COLUMNS, columns_for, controlled, ending
 from rtctl.runtime.runfolder import RunFolder
 
-__all__ = ["load_run", "open_run", "blocks_of", "export_csv", "plot_runs", "plot_data", "plot_data_of", "Envelope", "envelope", "plot_channel"]
+__all__ = ["load_run", "open_run", "blocks_of", "export_csv", "plot_runs", "plot_data", "plot_data_of", "Envelope",
+           "envelope", "plot_channel"]
 
 KGF_CM2 = 98066.5
 

@@ -7,9 +7,9 @@ length); the page shows the whole run from them at first, and a span it picks at
 :data:`rtctl.panel.traces.POINTS` points across, in the tap's min/max bins: a span of up to
 :data:`ON_DEMAND_ROWS` rows (or finer than the kept bins) from the rows under it, read
 from the files on demand a piece at a time (the bins of every row, as before), a longer one
-from the kept bins merged (bins of whole kept bins: the same line at the plotted resolution). events.jsonl and summary.json are the
-folder's. The transmissibility is ``rtctl transmissibility``'s estimate (itself read in
-blocks), in a thread. Not real-time.
+from the kept bins merged (bins of whole kept bins: the same line at the plotted resolution).
+events.jsonl and summary.json are the folder's. The transmissibility is ``rtctl
+transmissibility``'s estimate (itself read in blocks), in a thread. Not real-time.
 """
 
 from __future__ import annotations

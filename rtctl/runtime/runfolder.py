@@ -30,7 +30,8 @@ from nptdms.log import log_manager as _nptdms_log
 
 from rtctl.errors import ConfigError
 
-__all__ = ["RunFolder", "Part", "BLOCK_ROWS", "GROUP", "DECIMATED", "CHANGES", "DATA_FILE", "part_name", "data_files", "parse_events",
+__all__ = ["RunFolder", "Part", "BLOCK_ROWS", "GROUP", "DECIMATED", "CHANGES", "DATA_FILE", "part_name", "data_files",
+           "parse_events",
            "read_run_data", "iter_run_data", "read_run_changes", "read_run_decimated"]
 
 GROUP = "ticks"
