@@ -52,14 +52,21 @@ class Welch:
             return
         k = (n - self.nper) // self.step + 1
         X = self._spectra(self._x, k)
-        self.sxx += (X.real ** 2 + X.imag ** 2).sum(axis=0)
+        self._add(self.sxx, X.real ** 2 + X.imag ** 2)
         if self.pair:
             Y = self._spectra(self._y, k)
-            self.syy += (Y.real ** 2 + Y.imag ** 2).sum(axis=0)
-            self.sxy += (np.conj(X) * Y).sum(axis=0)
+            self._add(self.syy, Y.real ** 2 + Y.imag ** 2)
+            self._add(self.sxy, np.conj(X) * Y)
             self._y = self._y[k * self.step:]
         self._x = self._x[k * self.step:]
         self.count += k
+
+    @staticmethod
+    def _add(total: np.ndarray, rows: np.ndarray) -> None:
+        """Each segment's spectrum added in turn: the sums are the same to the last bit however
+        the samples were split into pushes (a run read in blocks, rotated or not)."""
+        for row in rows:
+            total += row
 
     def _spectra(self, s: np.ndarray, k: int) -> np.ndarray:
         seg = np.lib.stride_tricks.sliding_window_view(s, self.nper)[: (k - 1) * self.step + 1: self.step]
