@@ -79,7 +79,7 @@ class ReplaySource(Store):
         """One pass over the rows: each channel's min and max in bins of ``bin_rows`` rows."""
         self.bin_rows = max(1, math.ceil(self.rows / BINS))
         parts, carry = [], np.empty((0, len(self.columns)))
-        for block in self.folder.blocks():      # file by file: whole bins binned, the rest carried on
+        for block in self.folder.blocks(rows=1 << 13):   # file by file: whole bins binned, the rest carried on
             rows = np.concatenate([carry, np.column_stack([np.asarray(block[c], dtype=float) for c in self.columns])])
             whole = len(rows) // self.bin_rows * self.bin_rows
             if whole:
