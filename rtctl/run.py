@@ -555,6 +555,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
             tuner.close()
         limits.flush(final=True)
         recorder.close_data()
+        close_s = time.monotonic() - stop_t0    # the writer's last blocks, its fdatasync and close
         # First what needs no analysis (end reason, faults, vent, rows, timing): on disk at
         # once, so that a stop cut short (systemd's TimeoutStopSec) still leaves it. Then
         # the recorder's analysis, kept up while the run went: what it costs does not grow
@@ -578,6 +579,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                     ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
             stop.at("written")
             summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
+            summary["stop_close_s"] = round(close_s, 3)      # of stop_s: the data files' close
             write_summary(summary)
         stop.log()
         recording.poll()
