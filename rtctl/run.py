@@ -608,6 +608,7 @@ class RecordingEvents:
     def __init__(self, recorder: Recorder, period_s: float, ev) -> None:
         self.recorder, self.period_s, self.ev = recorder, period_s, ev
         self.files, self.mode = 1, "full"
+        self.notes_dropped = 0
 
     def poll(self) -> None:
         st = self.recorder.state()
@@ -622,6 +623,11 @@ class RecordingEvents:
                                   f"record keeps the rows, min, max and mean of each {self.recorder.block_rows} "
                                   f"ticks from here on")
         self.mode = st["mode"]
+        if st["notes_dropped"] > self.notes_dropped:
+            self.ev.warning("recording_notes_dropped", notes_dropped=st["notes_dropped"],
+                            cause=f"{st['notes_dropped']} notes (records of changes, capture requests) found the "
+                                  f"writer's ring full (it is behind) and were dropped, not waited for")
+            self.notes_dropped = st["notes_dropped"]
 
 
 def _log_qp_fallbacks(loop: Loop, ev, seen: int) -> int:
@@ -718,7 +724,7 @@ def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:
     since = rec["decimated_since_tick"]
     return {"files": rec["files"], "rotate_every_h": r.rotate_every_h, "rotate_mb": r.rotate_mb,
             "min_free_gb": r.min_free_gb, "mode": rec["mode"], "free_gb": rec["free_gb"],
-            "sync_every_s": r.sync_every_s, "rows_synced": rec["rows_synced"],
+            "sync_every_s": r.sync_every_s, "rows_synced": rec["rows_synced"], "notes_dropped": rec["notes_dropped"],
             "decimated": None if since is None else {
                 "since_tick": since, "since_t_s": round(since * period_s, 6), "bins": rec["decimated_bins"],
                 "rows": rec["decimated_rows"], "bin_ticks": block_rows(cfg),

@@ -33,6 +33,17 @@ A run that lasts for days (``recording:`` in the rig config, README "Runs that l
 A write error (disk full, ...) is raised as a flag in the shared memory, which the loop
 reads every tick (:attr:`Recorder.error`) and vents on. Rows recorded after it, or while
 the writer is so far behind that no block is free, are counted in ``dropped``.
+
+Notes (:meth:`Recorder.note`: the changes of settings, the capture requests) come from the
+daemon's other threads (the status server's, the tuner's) and go to the writer through a
+ring of bytes in the same shared memory (:data:`NOTES_BYTES`, 1 MiB), as the blocks do: the
+producer copies a record in under a lock of the producers' own, which the loop thread never
+takes; the loop only reads the ring's write count (one int64) into each block's message, so
+that the writer files the notes made before a block ahead of it. The pipe carries only those
+messages, at most one per block of the pool (24 bytes each, far below its 64 KiB), so the
+loop never waits on it. A note that does not fit in the ring (a writer stalled behind a
+flood) is dropped and counted (``notes_dropped`` in :meth:`Recorder.state`, summary.json
+and a ``recording_notes_dropped`` event), never waited for.
 """
 
 from __future__ import annotations
@@ -47,6 +58,7 @@ import re
 import shutil
 import signal
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
@@ -99,8 +111,17 @@ _ERROR, _WRITTEN, _FILLING, _FILLED, _RETURNED = 0, 1, 2, 3, 4      # header slo
 # as of the writer's last fdatasync (every row of the full record, the decimated bins' rows)
 _DONE, _PART, _DECIMATED, _BINS, _BIN_ROWS, _FREE_MB, _SYNCED = 5, 6, 7, 8, 9, 10, 11
 _RING0, _RING_MAX = 12, 256                          # the ring: slots 12 .. 12 + pool - 1
-_HEADER = _RING0 + _RING_MAX
+# The notes' ring (Recorder.note): bytes written (the producers', under their lock), bytes
+# read (the writer's), notes dropped for want of room (the producers')
+_NOTE_W, _NOTE_R, _NOTE_DROPPED = _RING0 + _RING_MAX, _RING0 + _RING_MAX + 1, _RING0 + _RING_MAX + 2
+_HEADER = _RING0 + _RING_MAX + 3
 _TEXT = 512                                          # bytes of error text
+#: Bytes of the notes' ring, between the error text and the blocks: 16 times the pipe's 64 KiB,
+#: ~130 of the largest refused-set records (8 KB) or ~1000 ordinary ones waiting for a writer
+#: that is behind; each note is its length (4 bytes) and its JSON.
+NOTES_BYTES = 1 << 20
+_NOTE_LEN = struct.Struct("<I")
+_BLOCK_MSG = struct.Struct("qqq")                    # block, rows, the notes' write count at hand-over
 SYNC_EVERY_S = 5.0          # the writer's fdatasync period (recording.sync_every_s), wall clock
 
 
@@ -194,10 +215,11 @@ class Recorder:
         self.wait_when_full = wait_when_full
         first = self.path if rotation is None else self.path.with_name(part_name(1))
         open(first, "wb").close()                # fail here, in one line, if it cannot be created
-        size = 8 * _HEADER + _TEXT + 8 * self.pool * self.block_rows * self.width
+        size = 8 * _HEADER + _TEXT + NOTES_BYTES + 8 * self.pool * self.block_rows * self.width
         self._shm = shared_memory.SharedMemory(create=True, size=size)
         self._head = self._shm.buf[: 8 * _HEADER].cast("q")
-        self._rows = self._shm.buf[8 * _HEADER + _TEXT:].cast("d")
+        self._ring = self._shm.buf[8 * _HEADER + _TEXT: 8 * _HEADER + _TEXT + NOTES_BYTES]
+        self._rows = self._shm.buf[8 * _HEADER + _TEXT + NOTES_BYTES:].cast("d")
         for i in range(_HEADER):
             self._head[i] = 0
         self._head[_FILLING] = -1
@@ -217,7 +239,7 @@ class Recorder:
         if tap is not None:
             tap[0].close()                       # the writer holds its own copy of the socket
         self._free = list(range(self.pool - 1, -1, -1))
-        self._notes: list[bytes] = []            # change records for the writer (note())
+        self._notes_lock = threading.Lock()      # the producers' (note()); never the loop thread's
         self._seen = 0                 # blocks read back from the ring
         self._block = -1
         self._n = 0                    # rows in the current block
@@ -261,16 +283,29 @@ class Recorder:
         if self._n == self.block_rows:
             self._hand_over()
 
-    def note(self, record: dict) -> None:
+    def note(self, record: dict) -> bool:
         """A record of a change of settings (``rtctl.tuning``), to be written into the
-        data file itself (group ``changes``, :func:`read_run_changes`). Any thread: the loop
-        thread sends it with the next block, so the pipe to the writer has one writer."""
-        self._notes.append(json.dumps(record, default=str).encode())
+        data file itself (group ``changes``, :func:`read_run_changes`), or a capture request
+        for the writer's triggers. Any thread but the loop's (the producers share a lock the
+        loop never takes): copied into the notes' ring, never waiting for the writer. False
+        (and counted in ``notes_dropped``) when the ring has no room for it."""
+        raw = json.dumps(record, default=str).encode()
+        item = _NOTE_LEN.pack(len(raw)) + raw
+        with self._notes_lock:
+            if self._closed:
+                return False
+            head, w = self._head, self._head[_NOTE_W]
+            if len(item) > NOTES_BYTES - (w - head[_NOTE_R]):
+                head[_NOTE_DROPPED] += 1
+                return False
+            _ring_put(self._ring, w, item)
+            head[_NOTE_W] = w + len(item)          # after the bytes: the count publishes them
+        return True
 
     def _hand_over(self) -> None:
-        while self._notes:                       # changes of settings first: before their block
-            self._to_writer.send_bytes(self._notes.pop(0))
-        self._to_writer.send_bytes(struct.pack("qq", self._block, self._n))
+        # The notes made so far go before this block (the writer files them first): only
+        # their count is read here, no lock, no copy.
+        self._to_writer.send_bytes(_BLOCK_MSG.pack(self._block, self._n, self._head[_NOTE_W]))
         self.rows += self._n
         self._block, self._n = -1, 0
         self._head[_FILLING] = -1
@@ -316,7 +351,7 @@ class Recorder:
         return {"files": files, "mode": "decimated" if dec else "full",
                 "decimated_since_tick": dec - 1 if dec else None, "rows_written": int(h[_WRITTEN]),
                 "decimated_bins": int(h[_BINS]), "decimated_rows": int(h[_BIN_ROWS]),
-                "rows_synced": int(h[_SYNCED]),
+                "rows_synced": int(h[_SYNCED]), "notes_dropped": int(h[_NOTE_DROPPED]),
                 "free_gb": None if h[_FREE_MB] < 0 else round(h[_FREE_MB] / 1e3, 3),
                 "min_free_gb": None if self.min_free_bytes is None else self.min_free_bytes / 1e9}
 
@@ -332,13 +367,11 @@ class Recorder:
         if self._closed:
             return
         try:
-            while self._notes:
-                self._to_writer.send_bytes(self._notes.pop(0))
             if self._block >= 0 and self._n:
-                self._to_writer.send_bytes(struct.pack("qq", self._block, self._n))
+                self._to_writer.send_bytes(_BLOCK_MSG.pack(self._block, self._n, self._head[_NOTE_W]))
                 self.rows += self._n
                 self._head[_FILLING], self._head[_FILLED] = -1, 0
-            self._to_writer.send_bytes(struct.pack("qq", -1, 0))
+            self._to_writer.send_bytes(_BLOCK_MSG.pack(-1, 0, self._head[_NOTE_W]))
         except (OSError, ValueError):
             pass
         deadline = time.monotonic() + timeout_s
@@ -351,8 +384,10 @@ class Recorder:
             self._set_error(f"recording to {self.path} failed: the writer process ended with {self._proc.exitcode}")
         self._final_error = self.error
         self._final = {"written": int(self._head[_WRITTEN]), "state": self.state()}
-        self._closed = True
+        with self._notes_lock:
+            self._closed = True
         self._to_writer.close()
+        self._ring.release()
         self._head.release()
         self._rows.release()
         self._shm.close()
@@ -482,8 +517,28 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
 
     captures = Captures(plan.path.parent, plan.columns, plan.props)
     width, rows_per_block = len(plan.columns), plan.block_rows
-    rows = np.ndarray((len(shm.buf) - 8 * _HEADER - _TEXT) // 8, dtype=np.float64, buffer=shm.buf,
-                      offset=8 * _HEADER + _TEXT)
+    at = 8 * _HEADER + _TEXT + NOTES_BYTES
+    rows = np.ndarray((len(shm.buf) - at) // 8, dtype=np.float64, buffer=shm.buf, offset=at)
+    ring = shm.buf[8 * _HEADER + _TEXT: at]
+
+    def notes(upto: int) -> None:
+        """The notes in the ring up to byte count ``upto``, in order: a capture's to the
+        triggers, a change's into the file and to the observer; then their room given back."""
+        r = int(head[_NOTE_R])
+        while r < upto:
+            (n,) = _NOTE_LEN.unpack(_ring_get(ring, r, _NOTE_LEN.size))
+            text = _ring_get(ring, r + _NOTE_LEN.size, n).decode("utf-8", "replace")
+            r += _NOTE_LEN.size + n
+            head[_NOTE_R] = r
+            try:
+                rec = json.loads(text)
+            except ValueError:
+                rec = None
+            if isinstance(rec, dict) and rec.get("type") in ("capture", "capture_stop"):
+                captures.request(rec)
+                continue
+            files.note(text)
+            feed.note(text)
 
     def take(block: int, n: int) -> None:
         if n <= 0:
@@ -496,33 +551,41 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
             tap.publish(data)                       # read only, by the tap's thread
         feed(data)
 
-    while True:
-        try:
-            msg = inbox.recv_bytes()
-            if len(msg) != 16:                   # a record (Recorder.note), JSON: a change, or a capture's
-                text = msg.decode()
-                try:
-                    rec = json.loads(text)
-                except ValueError:
-                    rec = None
-                if isinstance(rec, dict) and rec.get("type") in ("capture", "capture_stop"):
-                    captures.request(rec)
-                    continue
-                files.note(text)
-                feed.note(text)
-                continue
-            block, n = struct.unpack("qq", msg)
-        except (EOFError, OSError):        # rtctl is gone (kill -9): save the block it was filling
-            filling, filled = int(head[_FILLING]), int(head[_FILLED])
-            if filling >= 0:
-                take(filling, filled)
-            break
-        if block < 0:
-            break
-        take(block, n)
-        r = int(head[_RETURNED])                 # give the block back: the ring entry first,
-        head[_RING0 + r % plan.pool] = block     # then the count that publishes it
-        head[_RETURNED] = r + 1
+    try:
+        while True:
+            try:
+                block, n, upto = _BLOCK_MSG.unpack(inbox.recv_bytes())
+            except (EOFError, OSError):    # rtctl is gone (kill -9): save the block it was filling
+                notes(int(head[_NOTE_W]))
+                filling, filled = int(head[_FILLING]), int(head[_FILLED])
+                if filling >= 0:
+                    take(filling, filled)
+                break
+            notes(upto)                          # changes of settings first: before their block
+            if block < 0:
+                notes(int(head[_NOTE_W]))        # the stop: any made since
+                break
+            take(block, n)
+            r = int(head[_RETURNED])             # give the block back: the ring entry first,
+            head[_RING0 + r % plan.pool] = block  # then the count that publishes it
+            head[_RETURNED] = r + 1
+    finally:
+        ring.release()
+
+
+def _ring_put(ring, at: int, data: bytes) -> None:
+    """``data`` into the byte ring from byte count ``at`` (wrapping at its end)."""
+    i, size = at % len(ring), len(ring)
+    first = min(len(data), size - i)
+    ring[i:i + first] = data[:first]
+    ring[:len(data) - first] = data[first:]
+
+
+def _ring_get(ring, at: int, n: int) -> bytes:
+    """``n`` bytes of the byte ring from byte count ``at`` (wrapping at its end)."""
+    i, size = at % len(ring), len(ring)
+    first = min(n, size - i)
+    return bytes(ring[i:i + first]) + bytes(ring[:n - first])
 
 
 def _segment(columns: Sequence[str], data: np.ndarray, declare: Sequence = ()) -> list:
