@@ -25,6 +25,7 @@ from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr
 
 from hal.physics import pneumatic_force
 from rtctl.errors import ConfigError
+from rtctl.ranges import check_rig
 from rtctl.units import P_ATM, parse_pressure, parse_pressure_delta
 
 __all__ = ["ConfigError", "RigConfig", "load_rig", "load_yaml", "validate", "check_file"]
@@ -391,6 +392,9 @@ class Tuning(Strict):
     group: str | None = None
     ramp_s: NonNegative = 1.0
     min_interval_s: NonNegative = 1.0
+    # Narrower ranges of tuned values than rtctl.ranges.RANGES' (key -> [min, max], SI as the
+    # key's unit): checked in the files and by rtctl set; a widening is a config error.
+    limits: dict[str, Pair] = {}
 
 
 class Recording(Strict):
@@ -720,6 +724,7 @@ def _semantics(cfg: RigConfig, fail) -> None:
         fail(("mpc", "Hu"), f"must be <= mpc.Hp ({m.Hp}), got {m.Hu}")
     if m.preview_steps > m.Hp:
         fail(("mpc", "preview_steps"), f"must be <= mpc.Hp ({m.Hp}), got {m.preview_steps}")
+    check_rig(cfg, fail)                             # the tuned values' ranges, tuning.limits
     if m.solver == "qp":
         top = cfg.limits.max_pressure - m.qp.pressure_margin
         if m.qp.pressure_margin < 0:

@@ -27,6 +27,7 @@ from rtctl.control.isolation import IsolationGains
 from rtctl.plant import chamber_models, geometry_of
 from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
+from rtctl.ranges import RANGES, refusal
 
 __all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve",
            "setpoint_outside_limits", "SIM_RIGS", "shipped_rig", "rig_named", "sim_rig_named_by"]
@@ -678,6 +679,11 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
     if (iso.skyhook_n_s_per_m is None) == (iso.skyhook_damping_ratio is None):
         fail(loc + ("skyhook_n_s_per_m",), "give skyhook_n_s_per_m (N s/m) or skyhook_damping_ratio "
                                            "(of the strut at its work point), exactly one")
+    for key in RANGES:                                  # the gains' physical ranges (rtctl.ranges)
+        if key.startswith("isolation."):
+            why = refusal(key, getattr(iso, key.split(".", 1)[1]), rig)
+            if why:
+                fail(loc + (key.split(".", 1)[1],), why)
     sensor = iso.sensor or ("payload_velocity" if rig.payload_velocity is not None else "payload_accel")
     if getattr(rig, sensor) is None:
         fail(loc + ("sensor",), f"rig config {rig.path} has no {sensor} sensor (a geophone: payload_velocity, "

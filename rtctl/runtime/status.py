@@ -23,6 +23,7 @@ import json
 import math
 import os
 import pwd
+import re
 import selectors
 import socket
 import stat
@@ -536,6 +537,9 @@ def default_socket(environ: Mapping[str, str] | None = None) -> Path:
 
 
 # --------------------------------------------------------------------------- client
+_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def parse_assignment(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` as ``rtctl set`` (and the panel's tuning form) takes it: the value read as a YAML scalar (``0.5``,
     ``true``, ``4.5 kgf/cm2 gauge``), as the file would give it. Raises ValueError."""
@@ -549,6 +553,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError:
         value = raw
+    if isinstance(value, str) and _EXPONENT.fullmatch(value.strip()):
+        value = float(value)                 # 1e300: a number in YAML 1.2 and JSON (1.1 wants 1.0e+300)
     if isinstance(value, (dict, list)):
         raise ValueError(f"{key}: give one value, not a {type(value).__name__}")
     return key, value
