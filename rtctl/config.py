@@ -413,6 +413,12 @@ class Recording(Strict):
     # cut or a host crash then loses at most this much of the record. 'none': when the
     # kernel's writeback does (vm.dirty_expire_centisecs: 30 s by default, longer on some hosts).
     sync_every_s: Positive | Literal["none"] = 5.0
+    # The triggered captures' own budget (rtctl capture), 10^9 bytes of the run folder: a capture
+    # that would pass it is refused or its trigger stopped, the run goes on. The default (20)
+    # is what a week of heavy use does not meet: 200 of the longest captures a day (60 s at
+    # 1 kHz, 19 channels: 9.1 MB each) for 7 days is 12.8 GB. Captures never take the space
+    # min_free_gb keeps for the run's record either.
+    captures_max_gb: Positive = 20.0
 
 
 class RigConfig(Strict):

@@ -304,10 +304,14 @@ def _tuning_handlers(tuner) -> dict:
     return {"get": lambda text, peer: {"values": tuner.values(), "tunable": tuner.tunable()}, "set": set_}
 
 
-def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev) -> dict:
+def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev,
+                      max_bytes: float | None = None, min_free: float | None = None) -> dict:
     """The status socket's ``capture {json}`` (arm a trigger; ``{"stop": true}`` disarms) and
-    ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer."""
-    from rtctl.runtime.capture import captures_in, check_request
+    ``captures`` (those saved, and the triggers the budget stopped), ``rtctl.runtime.capture``:
+    the triggers run in the writer, within the captures' budget."""
+    from rtctl.runtime.capture import CaptureIndex, budget_refusal, check_request
+
+    index = CaptureIndex(run_dir)
 
     ids = iter(range(1, 1 << 30))
 
@@ -321,13 +325,23 @@ def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: fl
             spec = check_request(req, recorder.columns, rate_hz)
         except ValueError as exc:
             return {"refused": f"rtctl capture: {exc}"}
+        why = budget_refusal(spec, len(recorder.columns), index.read().bytes, max_bytes, run_dir, min_free)
         rec = {"type": "capture", "id": next(ids), **spec, "armed_by": peer.user, "armed_tick": loop.tick}
-        recorder.note(rec)
+        if why is None and not recorder.note(rec):
+            why = "the recorder's writer is behind (its notes' ring is full): nothing armed, try again"
+        if why is not None:
+            ev.warning("capture_refused", user=peer.user, uid=peer.uid, channel=spec["channel"],
+                       rows=spec["length_rows"], count=spec["count"], cause=why)
+            return {"refused": f"rtctl capture: {why}"}
         ev.info("capture_armed", **{("trigger_level" if k == "level" else k): v for k, v in rec.items() if k != "type"})
         return {"armed": rec["id"], "saves_to": str(run_dir / "captures"), **spec}
 
-    return {"capture": capture, "captures": lambda text, peer: {"captures": captures_in(run_dir),
-                                                                 "run_dir": str(run_dir)}}
+    def captures(text: str, peer) -> dict:
+        got = index.read()
+        return {"captures": list(got.captures), "stopped": list(got.stopped), "bytes": got.bytes,
+                "max_bytes": max_bytes, "run_dir": str(run_dir)}
+
+    return {"capture": capture, "captures": captures}
 
 
 def _tap_socket(sock_path: Path, ev) -> "socket.socket | None":
@@ -421,6 +435,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
                             wait_when_full=req.fast, extra=extra, rotation=rotation, min_free_bytes=min_free,
                             sync_every_s=None if cfg.recording.sync_every_s == "none" else cfg.recording.sync_every_s,
+                            captures_max_bytes=cfg.recording.captures_max_gb * 1e9,
                             observer=_live_analysis(prep, columns, outer),
                             tap=None if tap is None else (tap, tap_path(sock_path), 1.0 / cfg.loop.rate_hz))
     except OSError as exc:
@@ -507,7 +522,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                               loop_snapshot(loop, experiment=exp.spec.name, backend=backend_name, run_dir=str(run_dir),
                                             tap=None if tap is None else str(tap_path(sock_path))),
                               handlers={**_tuning_handlers(tuner),
-                                        **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev)})
+                                        **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev,
+                                                            cfg.recording.captures_max_gb * 1e9, min_free)})
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
         status = None
@@ -609,6 +625,9 @@ class RecordingEvents:
         self.recorder, self.period_s, self.ev = recorder, period_s, ev
         self.files, self.mode = 1, "full"
         self.notes_dropped = 0
+        from rtctl.runtime.capture import CaptureIndex
+
+        self.captures, self.stops = CaptureIndex(recorder.path.parent), 0
 
     def poll(self) -> None:
         st = self.recorder.state()
@@ -628,6 +647,10 @@ class RecordingEvents:
                             cause=f"{st['notes_dropped']} notes (records of changes, capture requests) found the "
                                   f"writer's ring full (it is behind) and were dropped, not waited for")
             self.notes_dropped = st["notes_dropped"]
+        stopped = self.captures.read().stopped
+        for s in stopped[self.stops:]:            # a trigger the captures' budget (or min_free_gb) stopped
+            self.ev.warning("capture_over_budget", id=s["stopped"], taken=s["taken"], cause=s["cause"])
+        self.stops = len(stopped)
 
 
 def _log_qp_fallbacks(loop: Loop, ev, seen: int) -> int:

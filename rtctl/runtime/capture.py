@@ -15,12 +15,24 @@ Modes: ``single`` (one capture, then disarmed), ``normal`` (re-armed after each 
 to ``count``), ``auto`` (as normal, and a capture of the last ticks when no trigger came
 within a capture's length: the scope's free-running view). Not real-time: the writer
 process (and, for the request's checks, the status server's thread).
+
+The disk: the captures of a run have a budget of their own (``recording.captures_max_gb``,
+:data:`CAPTURES_MAX_GB` by default), and never take the space ``recording.min_free_gb``
+keeps for the run's own record. A capture that would pass either is refused at arm time
+(:func:`budget_refusal`: a capture's size is known from its length) or, armed for many,
+stopped when it gets there (the trigger disarmed, the cause in the index and, by the
+daemon, in events.jsonl; ``rtctl capture`` says it in one line); the run goes on. The writer
+appends each capture saved, and each stop, to ``captures/index.jsonl``, which
+:class:`CaptureIndex` reads only as it grows: ``captures`` never rereads every capture.json.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +40,18 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["CaptureSpec", "Captures", "check_request", "captures_in", "MAX_CAPTURE_S", "MAX_ARMED"]
+__all__ = ["CaptureSpec", "Captures", "CaptureIndex", "check_request", "captures_in", "capture_bytes",
+           "budget_refusal", "MAX_CAPTURE_S", "MAX_ARMED", "CAPTURES_MAX_GB", "INDEX"]
 
 MAX_CAPTURE_S = 60.0          # the longest capture (its rows are held in the writer)
 MAX_ARMED = 4                 # triggers armed at once
+#: The captures' budget by default, 10^9 bytes (recording.captures_max_gb): a week of heavy
+#: use never meets it. The longest capture (60 s at 1 kHz of the strut's 19 channels, 8 bytes
+#: each) is 9.1 MB; 30 of those a day for 7 days is 1.9 GB, and 200 a day (one every ~7
+#: minutes around the clock) 12.8 GB.
+CAPTURES_MAX_GB = 20.0
+INDEX = "index.jsonl"         # captures/index.jsonl: one line per capture saved, and per stop
+_SEGMENT_OVERHEAD = 4096      # a capture file's TDMS metadata and its capture.json, bytes (at most)
 EDGES = ("rising", "falling", "either")
 MODES = ("single", "normal", "auto")
 
@@ -90,15 +110,97 @@ def check_request(req, columns: Sequence[str], rate_hz: float) -> dict:
             "length_rows": rows, "mode": mode, "count": count}
 
 
+def capture_bytes(rows: int, width: int) -> int:
+    """A capture's bytes on the disk: its rows of float64 and its file's metadata."""
+    return 8 * int(rows) * int(width) + _SEGMENT_OVERHEAD
+
+
+def budget_refusal(spec: dict, width: int, used_bytes: int, max_bytes: float | None, folder: Path,
+                   min_free_bytes: float | None) -> str | None:
+    """Why a capture of ``spec`` (``check_request``'s) cannot be armed (one line), or None: the
+    captures' budget ``max_bytes`` with ``used_bytes`` taken, or the free space of ``folder``'s
+    disk, which keeps ``min_free_bytes`` for the run's record."""
+    need = capture_bytes(spec["length_rows"], width)
+    size = f"a capture of {spec['length_rows']} rows takes {need / 1e6:.1f} MB"
+    if max_bytes is not None and used_bytes + need > max_bytes:
+        return (f"{size}; the captures have {max(0.0, max_bytes - used_bytes) / 1e6:.1f} MB left of their budget "
+                f"(recording.captures_max_gb {max_bytes / 1e9:g}, {used_bytes / 1e6:.1f} MB used): nothing armed")
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return None
+    if free - need < (min_free_bytes or 0.0):
+        return (f"{size}; the disk has {free / 1e9:.3f} GB free, and recording.min_free_gb "
+                f"{(min_free_bytes or 0.0) / 1e9:g} is kept for the run's record: nothing armed")
+    return None
+
+
+class CaptureIndex:
+    """The captures of a run folder as its ``captures/index.jsonl`` says, read only as it
+    grows (its new lines since the last call): what was saved, the bytes they take, the
+    triggers stopped and why. Without an index (a run older than it), their capture.json,
+    read once. Any thread (a lock of its own)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.path = Path(run_dir, "captures", INDEX)
+        self.run_dir = Path(run_dir)
+        self._lock = threading.Lock()
+        self._at = 0
+        self._legacy = None
+        self.captures: list[dict] = []
+        self.stopped: list[dict] = []
+        self.bytes = 0
+
+    def read(self) -> "CaptureIndex":
+        with self._lock:
+            try:
+                size = self.path.stat().st_size
+            except OSError:
+                size = None
+            if size is None:                            # a run older than the index: read once
+                if self._legacy is None:
+                    self._legacy = [c for c in map(_meta, sorted(Path(self.run_dir, "captures").glob(
+                        "capture-*/capture.json"))) if c is not None]
+                    self.captures = list(self._legacy)
+                return self
+            if self._legacy is not None or size < self._at:     # an index now, or a new one: from its start
+                self._legacy, self._at, self.captures, self.stopped, self.bytes = None, 0, [], [], 0
+            if size > self._at:
+                with open(self.path, "rb") as fh:
+                    fh.seek(self._at)
+                    chunk = fh.read(size - self._at)
+                done = chunk.rfind(b"\n") + 1           # whole lines only: the writer may be mid-line
+                for line in chunk[:done].splitlines():
+                    try:
+                        rec = json.loads(line)
+                    except ValueError:
+                        continue
+                    if "stopped" in rec:
+                        self.stopped.append(rec)
+                    else:
+                        self.captures.append(rec)
+                        self.bytes += int(rec.get("bytes") or 0)
+                self._at += done
+            return self
+
+
+def _meta(p: Path) -> dict | None:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+_INDEXES: dict[Path, CaptureIndex] = {}
+_INDEXES_LOCK = threading.Lock()
+
+
 def captures_in(run_dir: str | Path) -> list[dict]:
-    """The captures saved in a run folder (their ``capture.json``), in order."""
-    out = []
-    for p in sorted(Path(run_dir, "captures").glob("capture-*/capture.json")):
-        try:
-            out.append(json.loads(p.read_text()))
-        except (OSError, ValueError):
-            continue
-    return out
+    """The captures saved in a run folder, in order (from its index, read as it grows)."""
+    key = Path(run_dir).absolute()
+    with _INDEXES_LOCK:
+        index = _INDEXES.setdefault(key, CaptureIndex(key))
+    return list(index.read().captures)
 
 
 class _Armed:
@@ -178,15 +280,24 @@ class _Armed:
         self.since = 0
 
 
+class _OverBudget(Exception):
+    """A capture that would pass the captures' budget or eat into min_free_gb: its trigger stops."""
+
+
 class Captures:
     """The writer process's triggers: ``arm(record)`` from a capture request, ``feed(rows)``
-    with every block, captures saved under ``run_dir/captures``."""
+    with every block, captures saved under ``run_dir/captures`` within ``max_bytes`` (None:
+    no budget) and never below ``min_free_bytes`` of free space; each saved, and each
+    trigger stopped by them, appended to the index."""
 
-    def __init__(self, run_dir: Path, columns: Sequence[str], props: dict) -> None:
+    def __init__(self, run_dir: Path, columns: Sequence[str], props: dict, *, max_bytes: float | None = None,
+                 min_free_bytes: float | None = None) -> None:
         self.dir, self.columns, self.props = Path(run_dir) / "captures", list(columns), dict(props)
+        self.max_bytes, self.min_free_bytes = max_bytes, min_free_bytes
         self.index = {c: i for i, c in enumerate(self.columns)}
         self.armed: list[_Armed] = []
-        self.saved = len(captures_in(run_dir))
+        known = CaptureIndex(run_dir).read()
+        self.saved, self.used = len(known.captures), known.bytes
 
     def request(self, rec: dict) -> None:
         """A record from rtctl (``Recorder.note``): ``type`` capture (arm) or capture_stop."""
@@ -212,13 +323,42 @@ class Captures:
             try:
                 if a.feed(rows, self._save):
                     keep.append(a)
+            except _OverBudget as exc:            # the trigger stops; the run and the others go on
+                self._append({"stopped": a.spec.id, "taken": a.taken, "cause": str(exc),
+                              "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
             except OSError:                       # the disk: the capture is lost, the recording goes on
                 pass
         self.armed = keep
 
+    def _append(self, rec: dict) -> None:
+        """One line of the index (the capture saved, or a trigger stopped), whole or not at all."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.dir / INDEX, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, (json.dumps(rec) + "\n").encode())
+        finally:
+            os.close(fd)
+
+    def _room(self, spec: CaptureSpec, rows: int) -> None:
+        """Raises _OverBudget when a capture of ``rows`` would pass the budget or eat into min_free_gb."""
+        need = capture_bytes(rows, len(self.columns))
+        if self.max_bytes is not None and self.used + need > self.max_bytes:
+            raise _OverBudget(f"trigger {spec.id} stopped after {self.saved} captures of the run: the next "
+                              f"({need / 1e6:.1f} MB) would pass the captures' budget (recording.captures_max_gb "
+                              f"{self.max_bytes / 1e9:g}, {self.used / 1e6:.1f} MB used)")
+        try:
+            free = shutil.disk_usage(self.dir.parent).free
+        except OSError:
+            return
+        if free - need < (self.min_free_bytes or 0.0):
+            raise _OverBudget(f"trigger {spec.id} stopped: the next capture ({need / 1e6:.1f} MB) would leave "
+                              f"{max(0.0, free - need) / 1e9:.3f} GB free, below recording.min_free_gb "
+                              f"{(self.min_free_bytes or 0.0) / 1e9:g}, kept for the run's record")
+
     def _save(self, spec: CaptureSpec, data: np.ndarray, trigger_row: int | None, auto: bool) -> None:
         from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
 
+        self._room(spec, len(data))
         self.saved += 1
         folder = self.dir / f"capture-{self.saved:04d}"
         folder.mkdir(parents=True, exist_ok=True)
@@ -236,6 +376,9 @@ class Captures:
                              GroupObject("ticks"),
                              *[ChannelObject("ticks", c, data[:, i]) for i, c in enumerate(self.columns)]])
         (folder / "capture.json").write_text(json.dumps(meta, indent=2) + "\n")
+        meta["bytes"] = sum(p.stat().st_size for p in folder.iterdir())
+        self.used += meta["bytes"]
+        self._append(meta)
 
 
 # --------------------------------------------------------------------------- rtctl capture
@@ -290,7 +433,12 @@ def capture_main(args) -> int:
             return 0
         deadline = time.monotonic() + args.wait
         while time.monotonic() < deadline:
-            got = [c for c in request(path, b"captures\n", 5.0)["captures"] if c["id"] == reply["armed"]]
+            listed = request(path, b"captures\n", 5.0)
+            got = [c for c in listed["captures"] if c["id"] == reply["armed"]]
+            stop = [s for s in listed.get("stopped", []) if s["stopped"] == reply["armed"]]
+            if stop and not got:                 # its first capture would have passed the budget
+                print(f"rtctl: rtctl capture: {stop[0]['cause']}", file=sys.stderr)
+                return 2
             if got:
                 c = got[0]
                 print(Path(reply["saves_to"]) / f"capture-{c['capture']:04d}")

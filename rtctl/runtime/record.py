@@ -198,12 +198,14 @@ class Recorder:
     tap : ``(socket, path, period_s)``: a listening Unix socket (``bind_unix``) on which the
         writer process serves every block to subscribers (:mod:`rtctl.runtime.tap`); this
         process's copy is closed once the writer has it. None: no tap
+    captures_max_bytes : the triggered captures' budget (:mod:`rtctl.runtime.capture`); None: none
     """
 
     def __init__(self, path: str | Path, chambers: Sequence[str], *, block_rows: int,
                  properties: dict | None = None, pool: int = 32, wait_when_full: bool = False,
                  extra: Sequence[str] = (), rotation: Rotation | None = None, min_free_bytes: float | None = None,
-                 observer=None, tap: tuple | None = None, sync_every_s: float | None = SYNC_EVERY_S) -> None:
+                 observer=None, tap: tuple | None = None, sync_every_s: float | None = SYNC_EVERY_S,
+                 captures_max_bytes: float | None = None) -> None:
         self.path = Path(path)
         self.rotation, self.min_free_bytes = rotation, min_free_bytes
         self.columns = columns_for(chambers, extra)
@@ -231,7 +233,7 @@ class Recorder:
         self._proc = ctx.Process(target=_writer_main, name="rtctl-recorder", daemon=False, args=(
             self._shm.name, _Plan(self.path, self.columns, self.block_rows, self.pool,
                                   {k: str(v) for k, v in (properties or {}).items()}, rotation, min_free_bytes,
-                                  sync_every_s),
+                                  sync_every_s, captures_max_bytes),
             writer_end, results_end, observer, tap))
         self._proc.start()
         writer_end.close()
@@ -442,6 +444,7 @@ class _Plan:
     rotation: Rotation | None
     min_free_bytes: float | None
     sync_every_s: float | None
+    captures_max_bytes: float | None = None
 
 
 def _writer_main(shm_name: str, plan: _Plan, inbox, outbox, observer, tap=None) -> None:
@@ -515,7 +518,8 @@ def _serve(files: "_Files", plan: _Plan, shm, head, inbox, feed: _Feed, tap=None
     gone: the block it was filling is saved too)."""
     from rtctl.runtime.capture import Captures
 
-    captures = Captures(plan.path.parent, plan.columns, plan.props)
+    captures = Captures(plan.path.parent, plan.columns, plan.props, max_bytes=plan.captures_max_bytes,
+                        min_free_bytes=plan.min_free_bytes)
     width, rows_per_block = len(plan.columns), plan.block_rows
     at = 8 * _HEADER + _TEXT + NOTES_BYTES
     rows = np.ndarray((len(shm.buf) - at) // 8, dtype=np.float64, buffer=shm.buf, offset=at)
