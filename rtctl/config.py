@@ -25,6 +25,7 @@ from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr
 
 from hal.physics import pneumatic_force
 from rtctl.errors import ConfigError
+from rtctl.ranges import check_rig
 from rtctl.units import P_ATM, parse_pressure, parse_pressure_delta
 
 __all__ = ["ConfigError", "RigConfig", "load_rig", "load_yaml", "validate", "check_file"]
@@ -423,6 +424,9 @@ class Tuning(Strict):
     group: str | None = None
     ramp_s: NonNegative = 1.0
     min_interval_s: NonNegative = 1.0
+    # Narrower ranges of tuned values than rtctl.ranges.RANGES' (key -> [min, max], SI as the
+    # key's unit): checked in the files and by rtctl set; a widening is a config error.
+    limits: dict[str, Pair] = {}
 
 
 class Recording(Strict):
@@ -441,6 +445,12 @@ class Recording(Strict):
     # cut or a host crash then loses at most this much of the record. 'none': when the
     # kernel's writeback does (vm.dirty_expire_centisecs: 30 s by default, longer on some hosts).
     sync_every_s: Positive | Literal["none"] = 5.0
+    # The triggered captures' own budget (rtctl capture), 10^9 bytes of the run folder: a capture
+    # that would pass it is refused or its trigger stopped, the run goes on. The default (20)
+    # is what a week of heavy use does not meet: 200 of the longest captures a day (60 s at
+    # 1 kHz, 19 channels: 9.1 MB each) for 7 days is 12.8 GB. Captures never take the space
+    # min_free_gb keeps for the run's record either.
+    captures_max_gb: Positive = 20.0
 
 
 class RigConfig(Strict):
@@ -752,6 +762,7 @@ def _semantics(cfg: RigConfig, fail) -> None:
         fail(("mpc", "Hu"), f"must be <= mpc.Hp ({m.Hp}), got {m.Hu}")
     if m.preview_steps > m.Hp:
         fail(("mpc", "preview_steps"), f"must be <= mpc.Hp ({m.Hp}), got {m.preview_steps}")
+    check_rig(cfg, fail)                             # the tuned values' ranges, tuning.limits
     if m.solver == "qp":
         top = cfg.limits.max_pressure - m.qp.pressure_margin
         if m.qp.pressure_margin < 0:

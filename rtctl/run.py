@@ -386,13 +386,16 @@ def _tuning_handlers(tuner) -> dict:
 
 
 def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: float, ev, limits,
-                      group: str | None) -> dict:
+                      group: str | None, max_bytes: float | None = None, min_free: float | None = None) -> dict:
     """The status socket's ``capture {json}`` (arm a trigger; ``{"stop": true}`` disarms) and
-    ``captures`` (those saved), ``rtctl.runtime.capture``: the triggers run in the writer. Arming
-    and stopping are writes: the daemon's user or ``group`` (``tuning.group``), refusals
-    recorded with who tried (``capture_refused``; past the first few of a uid's, summed)."""
+    ``captures`` (those saved, and the triggers the budget stopped), ``rtctl.runtime.capture``:
+    the triggers run in the writer, within the captures' budget. Arming and stopping are
+    writes: the daemon's user or ``group`` (``tuning.group``), refusals recorded with who tried
+    (``capture_refused``; past the first few of a uid's, summed)."""
     from rtctl.runtime.access import REASON_CHARS, cut, write_refusal
-    from rtctl.runtime.capture import captures_in, check_request
+    from rtctl.runtime.capture import CaptureIndex, budget_refusal, check_request
+
+    index = CaptureIndex(run_dir)
 
     ids = iter(range(1, 1 << 30))
 
@@ -416,13 +419,21 @@ def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: fl
             spec = check_request(req, recorder.columns, rate_hz)
         except ValueError as exc:
             return refused(peer, text, str(exc))
+        why = budget_refusal(spec, len(recorder.columns), index.read().bytes, max_bytes, run_dir, min_free)
         rec = {"type": "capture", "id": next(ids), **spec, "armed_by": peer.user, "armed_tick": loop.tick}
-        recorder.note(rec)
+        if why is None and not recorder.note(rec):
+            why = "the recorder's writer is behind (its notes' ring is full): nothing armed, try again"
+        if why is not None:
+            return refused(peer, text, why)
         ev.info("capture_armed", **{("trigger_level" if k == "level" else k): v for k, v in rec.items() if k != "type"})
         return {"armed": rec["id"], "saves_to": str(run_dir / "captures"), **spec}
 
-    return {"capture": capture, "captures": lambda text, peer: {"captures": captures_in(run_dir),
-                                                                 "run_dir": str(run_dir)}}
+    def captures(text: str, peer) -> dict:
+        got = index.read()
+        return {"captures": list(got.captures), "stopped": list(got.stopped), "bytes": got.bytes,
+                "max_bytes": max_bytes, "run_dir": str(run_dir)}
+
+    return {"capture": capture, "captures": captures}
 
 
 def _tap_socket(sock_path: Path, ev) -> "socket.socket | None":
@@ -516,6 +527,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                                         "rate_hz": cfg.loop.rate_hz, "started_utc": started.isoformat()},
                             wait_when_full=req.fast, extra=extra, rotation=rotation, min_free_bytes=min_free,
                             sync_every_s=None if cfg.recording.sync_every_s == "none" else cfg.recording.sync_every_s,
+                            captures_max_bytes=cfg.recording.captures_max_gb * 1e9,
                             observer=_live_analysis(prep, columns, outer),
                             tap=None if tap is None else (tap, tap_path(sock_path), 1.0 / cfg.loop.rate_hz))
     except OSError as exc:
@@ -614,7 +626,8 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                                             tap=None if tap is None else str(tap_path(sock_path))),
                               handlers={**_tuning_handlers(tuner),
                                         **_capture_handlers(recorder, loop, run_dir, cfg.loop.rate_hz, ev, limits,
-                                                            _tuning_group(tuner, prep))},
+                                                            _tuning_group(tuner, prep),
+                                                            cfg.recording.captures_max_gb * 1e9, min_free)},
                               admit=lambda word, peer: limits.admit(peer, word) if word in WRITES else None)
         ev.info("status_socket", path=str(status.path))
     except StatusError as exc:
@@ -723,6 +736,10 @@ class RecordingEvents:
     def __init__(self, recorder: Recorder, period_s: float, ev) -> None:
         self.recorder, self.period_s, self.ev = recorder, period_s, ev
         self.files, self.mode = 1, "full"
+        self.notes_dropped = 0
+        from rtctl.runtime.capture import CaptureIndex
+
+        self.captures, self.stops = CaptureIndex(recorder.path.parent), 0
 
     def poll(self) -> None:
         st = self.recorder.state()
@@ -737,6 +754,15 @@ class RecordingEvents:
                                   f"record keeps the rows, min, max and mean of each {self.recorder.block_rows} "
                                   f"ticks from here on")
         self.mode = st["mode"]
+        if st["notes_dropped"] > self.notes_dropped:
+            self.ev.warning("recording_notes_dropped", notes_dropped=st["notes_dropped"],
+                            cause=f"{st['notes_dropped']} notes (records of changes, capture requests) found the "
+                                  f"writer's ring full (it is behind) and were dropped, not waited for")
+            self.notes_dropped = st["notes_dropped"]
+        stopped = self.captures.read().stopped
+        for s in stopped[self.stops:]:            # a trigger the captures' budget (or min_free_gb) stopped
+            self.ev.warning("capture_over_budget", id=s["stopped"], taken=s["taken"], cause=s["cause"])
+        self.stops = len(stopped)
 
 
 def _log_qp_fallbacks(loop: Loop, ev, seen: int) -> int:
@@ -833,7 +859,7 @@ def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:
     since = rec["decimated_since_tick"]
     return {"files": rec["files"], "rotate_every_h": r.rotate_every_h, "rotate_mb": r.rotate_mb,
             "min_free_gb": r.min_free_gb, "mode": rec["mode"], "free_gb": rec["free_gb"],
-            "sync_every_s": r.sync_every_s, "rows_synced": rec["rows_synced"],
+            "sync_every_s": r.sync_every_s, "rows_synced": rec["rows_synced"], "notes_dropped": rec["notes_dropped"],
             "decimated": None if since is None else {
                 "since_tick": since, "since_t_s": round(since * period_s, 6), "bins": rec["decimated_bins"],
                 "rows": rec["decimated_rows"], "bin_ticks": block_rows(cfg),
