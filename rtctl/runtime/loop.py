@@ -100,6 +100,7 @@ class Loop:
         self._applied = [0.0] * self.n   # the commands last written, as the rig holds them
         self._stop = threading.Event()
         self.done = threading.Event()
+        self._safety_note: dict | None = None   # a safety transition's record, for data.tdms
 
     # ------------------------------------------------------------------ control from outside
     def request_stop(self, cause: str) -> None:
@@ -323,10 +324,19 @@ class Loop:
         rec = safety.degraded if safety.degraded is not degraded else None
         if not go and safety.fault is not None and safety.fault.kind == "missed_ticks":
             rec = safety.fault
-        if rec is not None and self.recorder is not None:
-            self.recorder.note({"type": "safety", "to": safety.state, "t_s": rec.t_s, "tick": rec.tick,
-                                "kind": rec.kind, "cause": rec.cause})
+        if rec is not None:
+            self._safety_note = {"type": "safety", "to": safety.state, "t_s": rec.t_s, "tick": rec.tick,
+                                 "kind": rec.kind, "cause": rec.cause}
+        self._note_safety(wait=False)
         return go
+
+    def _note_safety(self, wait: bool) -> None:
+        """The pending safety record into the recorder's notes; from the loop thread without
+        waiting for the notes' lock (another thread may hold it: tried again at the next call,
+        and by the vent, which may wait)."""
+        if self._safety_note is not None and (self.recorder is None or self.recorder.note(self._safety_note, wait=wait)
+                                              or wait):
+            self._safety_note = None
 
     def _overrun(self, k: int, missed: int) -> bool:
         self.overruns += 1
@@ -337,6 +347,7 @@ class Loop:
         """Safe commands until the pressures are below the vent level, then rest. Not real-time."""
         b, s, safety = self.backend, self.s, self.safety
         sys.setswitchinterval(SWITCH_WAIT_S)   # venting: whoever holds the interpreter hands it back fast
+        self._note_safety(wait=True)
         vent_error = None
         try:
             b.vent()

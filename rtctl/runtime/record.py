@@ -258,15 +258,19 @@ class Recorder:
         if self._n == self.block_rows:
             self._hand_over()
 
-    def note(self, record: dict) -> bool:
+    def note(self, record: dict, *, wait: bool = True) -> bool:
         """A record of a change of settings (``rtctl.tuning``), to be written into the
         data file itself (group ``changes``, :func:`read_run_changes`), or a capture request
-        for the writer's triggers. Any thread but the loop's (the producers share a lock the
-        loop never takes): copied into the notes' ring, never waiting for the writer. False
-        (and counted in ``notes_dropped``) when the ring has no room for it."""
+        for the writer's triggers: copied into the notes' ring, never waiting for the writer.
+        False (and counted in ``notes_dropped``) when the ring has no room for it. The
+        producers share a lock; the loop thread (a safety transition, once) passes
+        ``wait=False`` and never waits on it: False, and not counted as dropped, while another
+        thread holds it (the loop tries again later)."""
         raw = json.dumps(record, default=str).encode()
         item = _NOTE_LEN.pack(len(raw)) + raw
-        with self._notes_lock:
+        if not self._notes_lock.acquire(blocking=wait):
+            return False
+        try:
             if self._closed:
                 return False
             head, w = self._head, self._head[_NOTE_W]
@@ -275,7 +279,9 @@ class Recorder:
                 return False
             _ring_put(self._ring, w, item)
             head[_NOTE_W] = w + len(item)          # after the bytes: the count publishes them
-        return True
+            return True
+        finally:
+            self._notes_lock.release()
 
     def _hand_over(self) -> None:
         # The notes made so far go before this block (the writer files them first): only
