@@ -1,7 +1,7 @@
 """A run that lasts for days, end to end (slow): four hours of a service's `end: hold` on the
 fast sim, rotated, and rotated runs read as the unrotated run of the same experiment.
 
-`python -m pytest tests/test_long_run.py -m slow` runs them (README "Runs that last for days").
+`python -m pytest tests/test_long_run.py -m slow` runs them (docs/recording.md).
 """
 
 import itertools
@@ -118,7 +118,7 @@ def test_four_hours_of_end_hold_rotate_keep_every_row_and_stop_as_fast_as_one_mi
     vent_rows = int(np.sum(state >= STATE_CODES["venting"])) - 1       # the stopping tick's row is a tick
     assert s["rows"] == s["timing"]["ticks"] + vent_rows
     # the stop does not grow with the run: a stop that read the 2 GB of the four hours back
-    # would take about 70 s (README). Seen in CI, 4 hours against 1 minute: 1.22 / 0.70 s,
+    # would take about 70 s (docs/recording.md). Seen in CI, 4 hours against 1 minute: 1.22 / 0.70 s,
     # 2.23 / 0.59 s, 2.05 / 1.29 s. The second more is the writer's close of data.tdms
     # (measured 2026-12-22: 0.002 s after a minute, 0.14 s after 20 minutes, the rest of the
     # stop alike): the writer opens the file the Recorder created with O_TRUNC, so ext4

@@ -31,7 +31,7 @@ and multipliers into arrays allocated once too (rtctl.control.daqpcall); what is
 few Python floats. With one valve and one output (every chamber of the rigs) the bounds and
 f are Python arithmetic on G's coefficients, with the horizon's held and single-step
 shortcuts, and no numpy call: a tick comes to the step with cold caches, and there each
-numpy call costs 15-65 us (README, "Cost"); otherwise one product G z, by np.matmul. No
+numpy call costs 15-65 us (docs/qp.md, "Cost"); otherwise one product G z, by np.matmul. No
 call on the step's path releases the interpreter lock (np.matmul, not np.dot: see
 GIL_ROWS), so no other thread of the daemon runs in the middle of a tick. Each law runs a
 few steps on its own model when built and forgets them (:meth:`QpLaw._warm_up`), so that a
@@ -388,7 +388,7 @@ class QpLaw(GainLaw):
     def _fill_siso(self, horizon):
         """:meth:`_fill_general` for nx = nu = ny = 1, in Python floats from G's coefficients
         (:meth:`_siso_rows`) and without numpy: every numpy call costs 15-65 us when a tick
-        comes to it with cold caches (README, "Cost"). With a held or single-step horizon, f's
+        comes to it with cold caches (docs/qp.md, "Cost"). With a held or single-step horizon, f's
         Gamma part is O(1), as in GainLaw._step_siso. Real-time safe."""
         b, x, u, e = self._bmv, self._xm[0], self._up[0], self._e[0]
         for r_hi, r_lo, c_hi, c_lo in self._rows_valve:     # u_max - u0 - u(k-1), u_min - u0 - u(k-1)

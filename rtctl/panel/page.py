@@ -25,7 +25,7 @@ rest another (``root``), and the flow control's counters are ColumnDataSources, 
 view at all. Three pages on 2 cores (``benchmarks/bench_panel.py``) drew a tick 0.69 s late at
 the 95th percentile before four changes: an update goes with a frame of the tap, never with a
 poll that finds it up to 0.1 s old; the strip's figures once a second; the transmissibility's
-line in the header; the traces 1 px wide (README, "What it costs the run", has the numbers
+line in the header; the traces 1 px wide (docs/panel.md, "What it costs the run", has the numbers
 after).
 """
 

@@ -14,7 +14,7 @@ What survives what:
 - ``kill -9`` of both: every block written before, at most the last 0.1 s lost (1 s of a
   decimated record). Each segment is self-contained, so the file opens either way.
 
-A run that lasts for days (``recording:`` in the rig config, README "Runs that last for days"):
+A run that lasts for days (``recording:`` in the rig config, docs/recording.md):
 - rotation: with a :class:`Rotation` the rows go to ``data-0001.tdms``, ``data-0002.tdms``, ...
   (:func:`part_name`), the next file begun between two blocks once this one holds its hours
   of rows or its bytes. Each file starts with the root properties and is a TDMS file of its
