@@ -130,15 +130,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise BadInput("give either --sim or --config FILE, not both")
     req = RunRequest(config=args.config, experiment=args.experiment, sim=args.sim, duration_s=args.duration,
                      fast=args.fast, out=args.out, seed=args.seed)
-    code = execute(prepare(req))
-    if getattr(args, "own_process", False):
-        import signal
-
-        # Vented, the run folder written: a signal between here and the exit has nothing left
-        # to stop, and must not turn the run's exit status into 143 (systemctl stop at the end).
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-    return code
+    # The process's own command line: vented and the run folder written, a signal from then
+    # to the exit has nothing left to stop (systemctl stop at the end): ignored, not exit 143.
+    return execute(prepare(req), exiting=getattr(args, "own_process", False))
 
 
 def cmd_vent(args: argparse.Namespace) -> int:

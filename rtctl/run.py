@@ -202,6 +202,8 @@ class StopSignals:
         self._logged = 0
         self._old: dict = {}
         self._pause = {x for x in os.environ.get(STOP_PAUSE_ENV, "").split(",") if x}
+        self.parts_s: dict[str, float] = {}           # each point's time to the next, s
+        self._t = time.monotonic()
 
     def _note(self, signum, _frame) -> None:
         self.noted.append((signal.Signals(signum).name, self.point))
@@ -212,16 +214,21 @@ class StopSignals:
         for sig in self._old:
             signal.signal(sig, self._note)
 
-    def give_back(self) -> None:
-        """The handlers from before the run (the stop is done: its events are written)."""
+    def give_back(self, ignore: bool = False) -> None:
+        """The handlers from before the run (the stop is done: its events are written);
+        ``ignore``: the signals ignored instead, the process about to exit (a signal from
+        here on has nothing left to stop, and must not make the run's exit status 143)."""
         for sig, old in self._old.items():
-            signal.signal(sig, old)
+            signal.signal(sig, signal.SIG_IGN if ignore else old)
         self._old = {}
 
     def at(self, point: str) -> None:
-        """The stop reached ``point``: record the signals noted so far (and, in a test, pause)."""
+        """The stop reached ``point``: record the signals noted so far (and, in a test, pause);
+        the time from the last point is kept (:attr:`parts_s`, summary.json ``stop_parts_s``)."""
         self.log()
-        self.point = point
+        t = time.monotonic()
+        self.parts_s[self.point] = round(self.parts_s.get(self.point, 0.0) + t - self._t, 3)
+        self.point, self._t = point, t
         if point in self._pause and threading.current_thread() is threading.main_thread():
             seen = len(self.noted)
             self.ev.info("stop_paused", point=point)
@@ -270,8 +277,10 @@ class Supervisor(threading.Thread):
         self._quit.set()
 
 
-def execute(prep: Prepared, *, progress: bool | None = None) -> int:
-    """Open the backend, run, vent, write the run folder. Returns the exit status."""
+def execute(prep: Prepared, *, progress: bool | None = None, exiting: bool = False) -> int:
+    """Open the backend, run, vent, write the run folder. Returns the exit status.
+    ``exiting``: the process ends when this returns (the CLI's own command line), so a
+    signal after the stop is ignored instead of ending it with 143."""
     req, cfg, exp = prep.request, prep.cfg, prep.exp
     names = list(cfg.chambers)
     backend_name = cfg.backend + (" (fast)" if req.fast else "")
@@ -299,7 +308,7 @@ def execute(prep: Prepared, *, progress: bool | None = None) -> int:
             backend=backend_name, chambers=names, rate_hz=cfg.loop.rate_hz, mpc_period_s=cfg.mpc.period_s,
             Hp=cfg.mpc.Hp, Hu=cfg.mpc.Hu, alpha=cfg.mpc.alpha, H=cfg.mpc.H, duration_s=prep.duration_s,
             channels=[f"{c.role}:{c.name}:{c.physical}" for c in backend.channels()])
-    return _run(prep, run_dir, started, backend, backend_name, ev, progress)
+    return _run(prep, run_dir, started, backend, backend_name, ev, progress, exiting)
 
 
 def _describe_run(prep: Prepared, run_dir: Path, started, backend_name: str) -> None:
@@ -369,7 +378,7 @@ def _tuning_handlers(tuner) -> dict:
         refuse = lambda text, peer: {"refused": "rtctl set: this run drives the valves open loop: nothing to tune"}
         return {"get": lambda text, peer: {"values": {}, "tunable": {}}, "set": refuse}
 
-    def set_(text: str, peer) -> dict:
+    def request(text: str) -> dict | None:
         try:
             req = json.loads(text)
         except ValueError:
@@ -377,11 +386,26 @@ def _tuning_handlers(tuner) -> dict:
         if not isinstance(req, dict) or not isinstance(req.get("changes"), dict) or \
                 not all(isinstance(req.get(k, False), bool) for k in ("dry_run", "take_over")) or \
                 not isinstance(req.get("client", "cli"), str):
+            return None
+        return req
+
+    def set_(text: str, peer) -> dict:
+        req = request(text)
+        if req is None:
             return {"refused": 'rtctl set: the request is set {"changes": {KEY: VALUE, ...}, "dry_run": false, '
                                '"client": NAME, "take_over": false}'}
         return tuner.set(req["changes"], peer, dry_run=req.get("dry_run", False), client=req.get("client", "cli"),
                          take_over=req.get("take_over", False))
 
+    def watcher(text: str, peer) -> dict | None:
+        """In the status thread, before the set waits for the tuner: a peer who may only watch
+        is refused there (and recorded, as in Tuner.set), so that it never holds a pending
+        place or the tuner's worker."""
+        req = request(text) or {"changes": {}}
+        return tuner.refuse_watcher(req["changes"], peer, bool(req.get("dry_run", False)),
+                                    str(req.get("client", "cli")))
+
+    set_.quick = watcher
     return {"get": lambda text, peer: {"values": tuner.values(), "tunable": tuner.tunable()}, "set": set_}
 
 
@@ -413,7 +437,9 @@ def _capture_handlers(recorder: Recorder, loop: Loop, run_dir: Path, rate_hz: fl
         try:
             req = json.loads(text) if text.strip() else None
             if isinstance(req, dict) and req.get("stop") is True and len(req) == 1:
-                recorder.note({"type": "capture_stop", "id": None})
+                if not recorder.note({"type": "capture_stop", "id": None}):
+                    return refused(peer, text, "the recorder's writer is behind (its notes' ring is full): "
+                                               "nothing disarmed, try again")
                 ev.info("capture_stopped", user=peer.user, uid=peer.uid)
                 return {"stopped": True}
             spec = check_request(req, recorder.columns, rate_hz)
@@ -502,7 +528,8 @@ def block_rows(cfg: RigConfig) -> int:
     return max(1, int(round(0.1 * cfg.loop.rate_hz)))
 
 
-def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev, progress: bool | None) -> int:
+def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev, progress: bool | None,
+         exiting: bool = False) -> int:
     """With the backend open and the run folder described: the loop and its threads."""
     req, cfg, exp = prep.request, prep.cfg, prep.exp
     names = list(cfg.chambers)
@@ -562,6 +589,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
     def finish(stalled: str | None = None) -> int:
         stop_t0 = time.monotonic()
         stop.at("vented")
+        stop.parts_s.clear()
         ordinary_priority()                     # the read-back and the plot: an ordinary process's work
         if tuner is not None:                   # a change in hand recorded before the records close
             tuner.close()
@@ -592,6 +620,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
             stop.at("written")
             summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
             summary["stop_close_s"] = round(close_s, 3)      # of stop_s: the data files' close
+            summary["stop_parts_s"] = dict(stop.parts_s)     # from each point of the stop to the next
             write_summary(summary)
         stop.log()
         recording.poll()
@@ -683,7 +712,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
             ev.warning("realtime", notes=list(loop.rt.notes))
         return finish()
     finally:
-        stop.give_back()
+        stop.give_back(ignore=exiting)
 
 
 def _keep_off_the_loop_cpu(cpu: int | None, ev) -> None:

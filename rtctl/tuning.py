@@ -382,6 +382,16 @@ class Tuner:
         if why is not None:
             raise ConfigError("rtctl set", "", why)
 
+    def refuse_watcher(self, changes: dict, peer: Peer, dry_run: bool, client: str) -> dict | None:
+        """The refusal of a peer who may not write, recorded as :meth:`set` records it; None
+        for a peer who may. For the status thread: no lock of the tuner's (the values in force
+        read as they stand), so a watcher never waits behind a change being made."""
+        try:
+            self._may_write(peer)
+        except ConfigError as exc:
+            return self._refused(changes, peer, self.values(), str(exc), dry_run, str(client)[:64])
+        return None
+
     def _control(self, who: tuple, take_over: bool, dry_run: bool):
         """One client controls the tuning; the others observe. Returns whom ``who`` takes it
         over from (a description, recorded), or None. Raises ConfigError for another client's

@@ -7,6 +7,7 @@ kernel took at connect. Run as two real users (tests/test_tuning.py's ensure_use
 import json
 import os
 import pwd
+import select
 import shutil
 import signal
 import socket
@@ -159,8 +160,9 @@ def test_a_pending_set_keeps_its_place_and_costs_the_status_thread_nothing(daemo
     """Guards: while sets wait for their answers (here: the CLI's new MPC design, seconds in a
     child process, and a second set queued behind it) their sockets are not watched and they
     keep their places: extra bytes and a half-close do not wake the status thread without end
-    (it ran at 100 % of a core; under 5 % over the wait), and 10 more connections evict idle
-    ones, never a pending set (the CLI got "closed without a reply")."""
+    (it ran at 100 % of a core; under 5 % over the wait), 10 more connections evict idle
+    ones, never a pending set (the CLI got "closed without a reply"), and a watcher's sets
+    are refused while the design runs, never queued behind it."""
     proc, out, sock = daemon
     cli = subprocess.Popen([sys.executable, "-m", "rtctl", "set", "--socket", sock, "mpc.alpha=2.2"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -179,6 +181,13 @@ def test_a_pending_set_keeps_its_place_and_costs_the_status_thread_nothing(daemo
             c.connect(sock)
             idle.append(c)
         assert "state" in query(sock, timeout=10)                 # a new query is still served
+        # a watcher's set is refused by the status thread at once, not queued behind the
+        # design for a place and the tuner's worker (it could fill every place: "busy")
+        watched = [as_user(OBSERVER, sock, set_line({"velocity_compensation": False})) for _ in range(10)]
+        assert all("may observe but not tune" in w.get("refused", "") for w in watched), watched[:2]
+        # answered while the set queued behind the design still waits (the tuner's one worker
+        # answers in order: a watcher's set queued there would come after it)
+        assert not select.select([s], [], [], 0)[0], "the watcher was answered after the pending set"
         buf = b""
         while b"\n" not in buf and (chunk := s.recv(65536)):
             buf += chunk
@@ -402,10 +411,9 @@ def test_a_flood_of_refused_sets_costs_bounded_work_and_disk(tmp_path):
             assert code == 0, err
             sent, secs = said.split()
             q2 = query(sock, timeout=10)
-            time.sleep(11.0)                                   # the last window's summary comes
-            grown = (out / "events.jsonl").stat().st_size - size0
-            proc.send_signal(signal.SIGTERM)
+            proc.send_signal(signal.SIGTERM)                   # the stop writes the last windows' summaries
             proc.communicate(timeout=120)
+            grown = (out / "events.jsonl").stat().st_size - size0    # the flood's, and the stop's few lines
         quiet = {k: q1[k] - q0[k] for k in ("missed_ticks", "overruns")}
         loud = {k: q2[k] - q1[k] for k in ("missed_ticks", "overruns")}
         assert int(sent) >= 5000, (sent, secs)

@@ -889,3 +889,17 @@ def test_200_bad_clients_on_the_panel_leave_the_run_ticking_and_the_page_served(
         run.stop()
     assert len(read_run_data(run.out)["tick"]) == summary["rows"]
     assert panel.proc.returncode == 0 and "Traceback" not in panel.stderr(), panel.stderr()[-3000:]
+
+
+def test_an_encrypted_key_is_one_line_not_a_passphrase_prompt(tmp_path):
+    """#25 item 2: --keyfile with an encrypted key (a passphrase) is one line naming the key,
+    never OpenSSL's prompt on the terminal (which a service's journal would hang on)."""
+    from rtctl.panel.server import PanelError, _tls_context
+
+    cert, key = tmp_path / "rig.crt", tmp_path / "rig.key"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                    "-days", "1", "-subj", "/CN=127.0.0.1", "-passout", "pass:secret", "-keyout", str(key),
+                    "-out", str(cert)], check=True, capture_output=True, timeout=60)
+    assert b"ENCRYPTED" in key.read_bytes()
+    with pytest.raises(PanelError, match=re.escape(f"--keyfile {key}: the key is encrypted (a passphrase)")):
+        _tls_context(str(cert), str(key))

@@ -255,8 +255,12 @@ def _tls_context(certfile: str | None, keyfile: str | None) -> ssl.SSLContext | 
         if not Path(path).is_file():
             raise PanelError(f"{option} {path}: no such file (a PEM file: the certificate, its private key)")
     ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+
+    def _no_passphrase():
+        raise PanelError(f"--keyfile {keyfile}: the key is encrypted (a passphrase); give the panel an "
+                         f"unencrypted key (openssl pkey -in KEY -out KEY.pem), readable by its user only")
     try:
-        ctx.load_cert_chain(certfile, keyfile)
+        ctx.load_cert_chain(certfile, keyfile, password=_no_passphrase)   # never a prompt on the terminal
     except (ssl.SSLError, OSError) as exc:
         why = getattr(exc, "reason", None) or getattr(exc, "strerror", None) or str(exc)
         raise PanelError(f"--certfile {certfile} --keyfile {keyfile}: not a certificate and its private key "

@@ -333,9 +333,10 @@ class Loop:
     def _note_safety(self, wait: bool) -> None:
         """The pending safety record into the recorder's notes; from the loop thread without
         waiting for the notes' lock (another thread may hold it: tried again at the next call,
-        and by the vent, which may wait)."""
+        and by the vent, which may wait). Written or dropped for want of room (counted once),
+        it is done."""
         if self._safety_note is not None and (self.recorder is None or self.recorder.note(self._safety_note, wait=wait)
-                                              or wait):
+                                              is not None or wait):
             self._safety_note = None
 
     def _overrun(self, k: int, missed: int) -> bool:
@@ -347,13 +348,16 @@ class Loop:
         """Safe commands until the pressures are below the vent level, then rest. Not real-time."""
         b, s, safety = self.backend, self.s, self.safety
         sys.setswitchinterval(SWITCH_WAIT_S)   # venting: whoever holds the interpreter hands it back fast
-        self._note_safety(wait=True)
         vent_error = None
         try:
             b.vent()
         except BackendError as exc:
             vent_error = str(exc)
             safety.trip(self.tick * self.period, self.tick, exc.kind, f"vent failed: {exc}")
+        try:                                   # the valves safe first; then a safety record still due
+            self._note_safety(wait=True)
+        except Exception:                      # the vent goes on regardless (the events have it too)
+            self._safety_note = None
         ticks = max(1, int(s.vent_timeout_s / self.period))
         hw, k0, t0 = b.hardware_timed, self.tick, now()
         failures, confirmed, t = 0, False, self.tick * self.period

@@ -258,18 +258,18 @@ class Recorder:
         if self._n == self.block_rows:
             self._hand_over()
 
-    def note(self, record: dict, *, wait: bool = True) -> bool:
+    def note(self, record: dict, *, wait: bool = True) -> bool | None:
         """A record of a change of settings (``rtctl.tuning``), to be written into the
         data file itself (group ``changes``, :func:`read_run_changes`), or a capture request
         for the writer's triggers: copied into the notes' ring, never waiting for the writer.
         False (and counted in ``notes_dropped``) when the ring has no room for it. The
         producers share a lock; the loop thread (a safety transition, once) passes
-        ``wait=False`` and never waits on it: False, and not counted as dropped, while another
+        ``wait=False`` and never waits on it: None, nothing written or counted, while another
         thread holds it (the loop tries again later)."""
         raw = json.dumps(record, default=str).encode()
         item = _NOTE_LEN.pack(len(raw)) + raw
         if not self._notes_lock.acquire(blocking=wait):
-            return False
+            return None
         try:
             if self._closed:
                 return False

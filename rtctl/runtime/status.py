@@ -437,6 +437,14 @@ class StatusServer(threading.Thread):
                 self.errors += 1
                 return _line({"error": f"bad request: {exc}"})
             if word == b"set":                   # waits for the loop's tick: not in this thread
+                quick = getattr(handler, "quick", None)     # ... but a refusal it can give at once
+                try:
+                    answer = None if quick is None else quick(text, peer)
+                except Exception:                # the tuner then answers it, as any set
+                    answer = None
+                if answer is not None:
+                    self.requests += 1
+                    return _line(answer)
                 return self._defer(c, handler, text, peer)
             return self._call(handler, text, peer)
         if req != b"status":
