@@ -26,7 +26,7 @@ import threading
 import time
 from typing import Any, Callable
 
-__all__ = ["write_refusal", "bounded", "cut", "Limits", "RATE_PER_S", "BURST", "WINDOW_S", "IN_FULL",
+__all__ = ["user_name", "write_refusal", "bounded", "cut", "Limits", "RATE_PER_S", "BURST", "WINDOW_S", "IN_FULL",
            "VALUE_CHARS", "REASON_CHARS", "WRITES"]
 
 RATE_PER_S = 5.0          # writes per second per uid, sustained
@@ -41,7 +41,9 @@ REASON_CHARS = 400        # a recorded reason's
 WRITES = ("set", "capture")
 
 
-def _name(uid: int) -> str:
+def user_name(uid: int) -> str:
+    """The user name of ``uid`` (its number when it has none): the one lookup of the
+    status socket's peers (:attr:`rtctl.runtime.status.Peer.user`) and of the refusals."""
     try:
         return pwd.getpwuid(uid).pw_name
     except KeyError:
@@ -60,7 +62,7 @@ def write_refusal(peer, group: str | None, act: str) -> str | None:
             gid = None
         if gid is not None and gid in peer.groups():
             return None
-    allowed = f"the daemon's user ({_name(os.geteuid())})" + (f" or group {group}" if group else "")
+    allowed = f"the daemon's user ({user_name(os.geteuid())})" + (f" or group {group}" if group else "")
     return (f"user {peer.user} (uid {peer.uid}) may observe but not {act}: that needs {allowed} "
             f"(rig config tuning.group)")
 
@@ -168,7 +170,7 @@ class Limits:
         if u.summed:
             span = min(self.window_s, now - u.start)
             since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() - (now - u.start)))
-            rec = {"uid": uid, "user": _name(uid), "refused_times": u.summed, "refused_in_s": round(span, 3),
+            rec = {"uid": uid, "user": user_name(uid), "refused_times": u.summed, "refused_in_s": round(span, 3),
                    "refused_from_utc": since, "refused_requests": dict(u.what),
                    "reason": cut(f"refused {u.summed} times in {span:.0f} s (past the {self.in_full} recorded "
                                  f"each); the last: {u.last}", REASON_CHARS)}

@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from rtctl.runtime.access import user_name
 from rtctl.runtime.timing import name_thread
 
 __all__ = ["StatusServer", "StatusError", "StatusUnavailable", "loop_snapshot", "histogram_summary",
@@ -198,10 +199,7 @@ class Peer:
 
     @property
     def user(self) -> str:
-        try:
-            return pwd.getpwuid(self.uid).pw_name
-        except KeyError:
-            return str(self.uid)
+        return user_name(self.uid)
 
     def groups(self) -> set[int]:
         """The peer's groups: those the kernel took at its connect (``SO_PEERGROUPS``), else its
