@@ -109,3 +109,16 @@ def test_readme_is_a_users_page_with_the_set_up_commands_first():
     first = text.split("```", 2)[1].strip().splitlines()
     assert first == ["pip install . && rtctl run --sim", "pip install '.[test]' && pytest"]
     assert "pip install '.[test]' && pytest\n" in (CHECKOUT / ".ci" / "run").read_text()
+
+
+def test_every_package_of_the_checkout_is_installed_by_pyproject():
+    """``pip install .`` installs only the packages pyproject.toml lists: a package of rtctl/ or
+    hal/ left out of the list works from the checkout (the tests put it first on the path) and
+    is missing on a user's machine (rtctl.platform was: ``rtctl platform`` failed once installed)."""
+    import tomllib
+
+    root = Path(rtctl.__file__).resolve().parent.parent
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for top in ("rtctl", "hal")
+             for p in (root / top).rglob("__init__.py")}
+    assert found <= listed, f"packages not in pyproject.toml's list: {sorted(found - listed)}"
