@@ -17,9 +17,17 @@
 #   cube's centre, 0.1 m above the payload plane, where translations and rotations decouple
 #   (Dehaeze); a uniform disc 0.8 m across and 0.2 m high standing on the payload plane:
 #   I_xx = I_yy = m (3 R^2 + H^2) / 12 = 16.5 kg m^2, I_zz = m R^2 / 2 = 30.5 kg m^2.
+# - The struts' preload turning with them (f/l = 1,079 N / 0.606 m = 0.099 k) and the weight
+#   soften it: the tangent stiffness (`rtctl platform`) is 29,014 N/m along every translation
+#   (against 2k = 36,132), its modes 1.33 Hz (x and y, rocking), 1.39 Hz (z), 1.64 Hz (rx
+#   and ry) and 3.08 Hz (rz) against J^T k J's 1.55 (x, y, z), 2.23 and 3.29 Hz: positive
+#   definite, so the passive hexapod with all six struts stands. The geometry stays the
+#   cube's (its closed form is the point of the comparison).
 # A Stewart platform is statically determinate: with any one strut failed it has rank 5 and
 # the payload is free in one direction (Liu, Zheng & Huang 2006), which `rtctl platform`
-# shows as a mode at 0 Hz. The base frame: x, y horizontal, z up (gravity along -z), metres.
+# shows as a mode at 0 Hz: with a strut vented the hexapod is a mechanism, and no stiffness
+# (tangent or not) holds it; only the all-struts case can be stable. The base frame: x, y
+# horizontal, z up (gravity along -z), metres.
 # The platform cannot be run yet (the platform sim and its outer loops are issue 26's parts 2-3).
 kind: rig
 name: cubic-hexapod

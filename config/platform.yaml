@@ -6,16 +6,34 @@
 #   k = 18,066 N/m by Eq. 4), its oil damper (141 N s/m) and its end stops (+/- 20 mm). The
 #   gas, valve, bleed, MPC, limits and safety blocks are sim.yaml's too.
 # - The geometry is the octo-strut of Liu, Zheng & Huang (J. Sound Vib. 289 (2006) 726-744):
-#   four pairs of struts between two rings. Its dimensions here are ours, sized for today's
-#   strut (not the paper's numbers): both rings 0.6 m in radius (a 1.2 m payload adapter
-#   ring, the size of the common 1194 mm interface), the payload ring 0.35 m above the base
-#   ring, each pair's joints 20 degrees apart. The struts are then 0.436 m long between
-#   their joints and lean 36.6 degrees from vertical (s_z = 0.803).
+#   four pairs of struts between two rings, each payload pair a V over two base pairs. Its
+#   dimensions are ours, chosen for today's strut (not the paper's numbers): the base ring
+#   1.0 m in radius, the payload ring 0.75 m (a 1.5 m payload interface) 0.5 m above it, each
+#   pair's joints 5 degrees apart (87 mm on the base ring, 65 mm on the payload ring). The
+#   struts are then 0.815 m long between their joints (room for the cylinder, whose upper
+#   chamber's V/A is 0.44 m, its rod and two joints) and lean 52.1 degrees from vertical
+#   (s_z = 0.614). Condition number of J 1.93 (2.95 with any one strut out).
+# - Why these: a strut that carries f at length l turns with its load when the payload
+#   moves: a negative stiffness f/l across it (the preload's geometric stiffness, `rtctl
+#   platform`'s tangent stiffness). Today's strut carries 110 kgf at k = 18,066 N/m; at the
+#   first layout (0.6 m rings 0.35 m apart, 20-degree pairs, 0.436 m struts) f/l was 0.137 k:
+#   the tangent modes 0.39 Hz laterally with all eight, and with any one strut vented a
+#   negative eigenvalue (the passive payload falls onto its stops). Here f/l = 0.073 k. With
+#   all eight struts the tangent modes are 1.23 Hz (x and y, rocking), 1.50 Hz (z), 2.10 Hz
+#   (rx and ry) and 2.84 Hz (rz), about today's strut's 1.95 Hz; with any one strut vented
+#   (no force, no stiffness) and the other seven carrying the weight by their minimum-norm
+#   forces (its V partner 220 kgf, inside its chambers' range; the opposite strut none) the
+#   tangent stiffness stays positive definite (least eigenvalue 1,555 N/m): modes 0.42, 1.28,
+#   1.39, 1.70, 2.24, 2.70 Hz, the lowest a sway of x, y, z and rocking together. In a grid of
+#   rings 0.5-1.0 m, heights 0.3-0.7 m, pairs 0-45 degrees and payloads 0.4-1.0 m high, no
+#   geometry with struts shorter than 0.55 m stayed stable with a strut vented, and the
+#   lowest vented mode grows with the struts' length and lean.
 # - The payload: each strut carries today's strut's payload (110 kgf) along its axis when
-#   m g = 8 x 110 kgf x s_z, m = 706.7 kg; 706 kg here, so each strut carries 109.9 kgf
-#   and its work points are today's within 0.1 %. It is a uniform cylinder 1.2 m across and
-#   1.0 m high standing on the payload ring: centre of mass 0.5 m above it (z = 0.85 m),
-#   I_xx = I_yy = m (3 R^2 + H^2) / 12 = 122.4 kg m^2, I_zz = m R^2 / 2 = 127.1 kg m^2.
+#   m g = 8 x 110 kgf x s_z, m = 540.2 kg; 540 kg here, so each strut carries 109.96 kgf
+#   and its work points are today's within 0.05 %. It is a uniform disc 1.5 m across (the
+#   payload ring) and 0.4 m high standing on the payload ring: centre of mass 0.2 m above it
+#   (z = 0.7 m), I_xx = I_yy = m (3 R^2 + H^2) / 12 = 83.1 kg m^2, I_zz = m R^2 / 2 =
+#   151.9 kg m^2. Lower and flatter than a satellite: its rocking is what softens first.
 # The base frame: origin at the centre of the base ring, x toward the middle of the first
 # pair of base joints, z up (gravity along -z); every length in metres.
 # The platform cannot be run yet (the platform sim and its outer loops are issue 26's parts 2-3).
@@ -93,18 +111,18 @@ chambers:
 platform:
   layout:
     kind: octo_strut
-    base_radius_m: 0.6
-    payload_radius_m: 0.6
+    base_radius_m: 1.0
+    payload_radius_m: 0.75
     base_height_m: 0.0
-    payload_height_m: 0.35
-    base_pair_deg: 20.0
-    payload_pair_deg: 20.0
+    payload_height_m: 0.5
+    base_pair_deg: 5.0
+    payload_pair_deg: 5.0
     rotation_deg: 0.0
   payload:
-    mass_kg: 706.0
-    com_m: [0.0, 0.0, 0.85]
-    inertia_kg_m2: [[122.4, 0.0, 0.0], [0.0, 122.4, 0.0], [0.0, 0.0, 127.1]]   # about the centre of mass
-  # point_m: [0.0, 0.0, 0.85]   # P for J, K and M; by default the centre of mass
+    mass_kg: 540.0
+    com_m: [0.0, 0.0, 0.7]
+    inertia_kg_m2: [[83.1, 0.0, 0.0], [0.0, 83.1, 0.0], [0.0, 0.0, 151.9]]   # about the centre of mass
+  # point_m: [0.0, 0.0, 0.7]    # P for J, K and M; by default the centre of mass
   struts:                       # in the layout's order: strut 2k and 2k+1 are the V under payload pair k
     s1: &strut
       lower: s1_lower

@@ -424,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "and each strut failed")
     c.add_argument("config", metavar="CONFIG", help="a rig config with a platform block (config/platform.yaml)")
     c.add_argument("--json", action="store_true", help="print the joints, matrices and modes as JSON")
+    c.add_argument("--out", metavar="FILE.png", help="draw the joints and struts from above and from the side")
     c.set_defaults(func=cmd_platform)
 
     c = sub.add_parser("identify", help="fit K, T and dead time of each chamber from a recorded open-loop step")

@@ -1,7 +1,10 @@
 """``rtctl platform``: the platform's joints, Jacobian, stiffness, mass, modes and static load,
 and each strut failed (issue 26, part 1), held to a computation written out here from what it
 prints (the joints, the payload's mass and inertia, the work points) with numpy and scipy
-alone; and every bad platform config refused in one line naming the file and the key path."""
+alone; the tangent stiffness (the preload's and the weight's geometric stiffness added) and
+each strut vented against central differences of hal.platform's exact wrench; J against the
+sim's exact strut lengths; the geometry picture's coordinates against the printed joints; and
+every bad platform config refused in one line naming the file and the key path."""
 
 import contextlib
 import io
@@ -12,8 +15,15 @@ import numpy as np
 import pytest
 import scipy.linalg
 import yaml
+from PIL import Image
 
+from hal.physics import pneumatic_force
+from hal.platform import Payload, PlatformParameters, PlatformRig, PlatformStrut, rotation_matrix
 from rtctl.cli import main
+from rtctl.plant import bleed_of, gas_of, valve_of
+from rtctl.platform.geometry import gravity_stiffness, preload_stiffness, turned_wrench
+from rtctl.platform.model import load_platform
+from rtctl.platform.picture import drawn_coordinates
 
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORM = ROOT / "config" / "platform.yaml"
@@ -70,7 +80,7 @@ def test_platform_json_equals_an_independent_computation(capsys):
     work points against any slip (a sign, a cross product's order, the point)."""
     out = platform_json(capsys, PLATFORM)
     assert set(out) == {"struts", "payload", "point_m", "jacobian", "singular_values", "condition", "stiffness",
-                        "mass", "modes", "one_strut_failed"}
+                        "mass", "modes", "tangent_stiffness", "tangent_modes", "one_strut_failed", "kinematics_error"}
     assert set(out["struts"][0]) == {"name", "base_m", "payload_m", "stiffness_n_per_m", "damping_n_s_per_m",
                                      "force_n", "work_points_pa"}
     J, K, C, M, k, c = independent(out)
@@ -165,7 +175,7 @@ def test_modes_do_not_depend_on_the_point(capsys, tmp_path):
     moved = tmp_path / "moved.yaml"
     moved.write_text(yaml.safe_dump(data))
     at_com, at_p = platform_json(capsys, PLATFORM), platform_json(capsys, moved)
-    assert at_p["point_m"] == [0.3, -0.2, 0.1] and at_com["point_m"] == [0.0, 0.0, 0.85]
+    assert at_p["point_m"] == [0.3, -0.2, 0.1] and at_com["point_m"] == [0.0, 0.0, 0.7]
     assert not np.allclose(at_com["jacobian"], at_p["jacobian"])
     assert not np.allclose(at_com["mass"], at_p["mass"])
     J, K, _, M, _, _ = independent(at_p)
@@ -215,7 +225,7 @@ def _too_heavy(d):
 
 
 def _inertia_not_positive(d):
-    d["platform"]["payload"]["inertia_kg_m2"] = [[122.4, 0.0, 0.0], [0.0, -5.0, 0.0], [0.0, 0.0, 127.1]]
+    d["platform"]["payload"]["inertia_kg_m2"] = [[83.1, 0.0, 0.0], [0.0, -5.0, 0.0], [0.0, 0.0, 151.9]]
 
 
 def _stroke_past_half_a_chamber(d):
@@ -291,3 +301,239 @@ def test_rtctl_platform_on_a_missing_file_or_a_strut_rig_is_one_line(capsys, tmp
     assert main(["platform", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"rtctl: {path}") and words in err[0], err
+
+
+# --------------------------------------------------------------------------- the tangent stiffness
+class Still:
+    """A base held at a pose about P (m, rad), given to hal.platform as its pose about the
+    base frame's origin: ``p_b = t + P - R(theta) P``."""
+
+    def __init__(self, pose, point) -> None:
+        R = rotation_matrix(pose[3:])
+        self.pose = np.concatenate([pose[:3] + point - R @ point, pose[3:]])
+        self.zero = np.zeros(6)
+
+    def state(self, t):
+        return self.pose, self.zero, self.zero
+
+
+def sim_of(cfg, pf, work_points_pa=None, base=None) -> PlatformRig:
+    """hal.platform's rig of the config's platform, its chambers at the work points (or the given
+    ones), the base still (at ``base``, a :class:`Still`): the sim's exact kinematics and Eq. 3
+    force per strut."""
+    valve, bleed = valve_of(cfg), bleed_of(cfg)
+    struts = tuple(PlatformStrut(n, lo, up, valve, valve, bleed, float(pf.damping_n_s_per_m[i]),
+                                 float(pf.stroke_limit_m[i]))
+                   for i, (n, (lo, up)) in enumerate(zip(pf.names, pf.geometry)))
+    wp = pf.work_points_pa if work_points_pa is None else work_points_pa
+    params = PlatformParameters(pf.base, pf.top, struts, Payload(pf.mass_kg, pf.inertia_kg_m2, pf.com), gas_of(cfg),
+                                np.array(wp, float).T, np.full((2, len(struts)), 5.0), g=pf.g)
+    return PlatformRig(params, step_s=5e-4, valve_time_constant_s=0.0, base=base)
+
+
+def exact_wrench(cfg, pf, X, parts: str, held=None, work_points_pa=None, vented=None, base=None) -> np.ndarray:
+    """The wrench on the payload pushed to pose X about P (hal.platform displace: the chambers
+    sealed on the way, p V^n held), its moment about the moved P, from the sim's joints and axes:
+    ``parts`` "s" the struts' forces (Eq. 3 at the chambers' pressures; ``held``: at these
+    instead, the forces unchanged), "g" the weight, "sg" both; ``vented``: that strut's chambers
+    at atmosphere (no force); ``base``: the base at that pose about P (the payload carried by it
+    first, then pushed to X)."""
+    rig = sim_of(cfg, pf, work_points_pa, None if base is None else Still(np.asarray(base, float), pf.point))
+    rig.displace(X, point_m=pf.point)
+    if held is not None:
+        rig.p[...] = np.array(held, float).T
+    if vented is not None:
+        rig.p[:, vented] = cfg.gas.atmosphere
+    area_l = np.array([g[0].area_m2 for g in pf.geometry])
+    area_u = np.array([g[1].area_m2 for g in pf.geometry])
+    f = pneumatic_force(rig.p[1], rig.p[0], area_u, area_l, cfg.gas.atmosphere)
+    moved = pf.point + np.asarray(X)[:3]
+    joints = np.array(rig.c) + (rig.R @ (pf.top - pf.com).T).T
+    W = np.zeros(6)
+    if "s" in parts:
+        W[:3] += (f[:, None] * rig.axis).sum(axis=0)
+        W[3:] += np.cross(joints - moved, f[:, None] * rig.axis).sum(axis=0)
+    if "g" in parts:
+        w = np.array([0.0, 0.0, -pf.mass_kg * pf.g])
+        W[:3] += w
+        W[3:] += np.cross(np.array(rig.c) - moved, w)
+    return W
+
+
+def differenced(wrench, h: float = 1e-6) -> np.ndarray:
+    """-dW/dX by central differences, column by column."""
+    K = np.zeros((6, 6))
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = h
+        K[:, j] = -(wrench(e) - wrench(-e)) / (2.0 * h)
+    return K
+
+
+@pytest.fixture(scope="module")
+def off_centre(tmp_path_factory) -> Path:
+    """config/platform.yaml about a point P off the centre of mass: the weight's term is not 0."""
+    data = yaml.safe_load(PLATFORM.read_text())
+    data["platform"]["point_m"] = [0.3, -0.2, 0.1]
+    path = tmp_path_factory.mktemp("off") / "off_centre.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+@pytest.mark.parametrize("which", ["platform", "hexapod", "platform off its centre of mass"])
+def test_the_tangent_stiffness_is_the_sims_exact_wrench_differenced(capsys, off_centre, which):
+    """preload_stiffness, gravity_stiffness and the JSON's tangent_stiffness against central
+    differences (1 um, 1 urad) of hal.platform.PlatformRig's exact wrench on the payload: the
+    struts' forces held at their work points (their axes and arms turning), the weight alone,
+    and both with the chambers sealed as the payload moves (Eq. 1): each to 1e-7 of its largest
+    entry; and the base moved instead, the split the prediction needs: K + K_f on the pose
+    relative to the base, turned_wrench(J^T tau) on the base's rotation, K_g on the payload's.
+    The printed K = J^T k J is the tangent minus the two geometric terms, which soften the
+    lateral axes and the rocking; the tangent modes are eig(K_t, M)."""
+    path = {"platform": PLATFORM, "hexapod": HEXAPOD}.get(which, off_centre)
+    cfg, pf = load_platform(path)
+    out = platform_json(capsys, path)
+    wp = pf.work_points_pa
+    K_f = preload_stiffness(pf.base, pf.top, pf.point, pf.force_n)
+    K_g = gravity_stiffness(pf.mass_kg, pf.com, pf.point, pf.g)
+    close(differenced(lambda X: exact_wrench(cfg, pf, X, "s", held=wp)), K_f, rel=1e-7)
+    if which.endswith("centre of mass"):
+        assert np.abs(K_g).max() > 1e3
+        close(differenced(lambda X: exact_wrench(cfg, pf, X, "g")), K_g, rel=1e-7)
+    else:
+        assert np.abs(K_g).max() == 0.0                                  # about the centre of mass
+    K_t = np.array(out["tangent_stiffness"])
+    close(differenced(lambda X: exact_wrench(cfg, pf, X, "sg")), K_t, rel=1e-7)
+    close(K_t, np.array(out["stiffness"]) + K_f + K_g)
+    close(K_t, K_t.T, rel=1e-9)                                           # at equilibrium: symmetric
+    assert K_t[0, 0] < 0.9 * out["stiffness"][0][0]                       # the preload softens the lateral axes
+    # the base moved (the payload held at rest): the relative pose's K + K_f, and the struts'
+    # static wrench turning with the base; K_g not (the payload has not turned)
+    W_s = np.array(out["jacobian"]).T @ np.array([s["force_n"] for s in out["struts"]])
+    close(-differenced(lambda Xb: exact_wrench(cfg, pf, np.zeros(6), "sg", base=Xb)),
+          np.array(out["stiffness"]) + K_f + turned_wrench(W_s), rel=1e-7)
+    M = np.array(out["mass"])
+    f = np.sqrt(scipy.linalg.eigh(0.5 * (K_t + K_t.T), M, eigvals_only=True)) / (2 * np.pi)
+    close([m["frequency_hz"] for m in out["tangent_modes"]], f)
+    for m in out["tangent_modes"]:
+        phi = np.array(m["shape"])
+        close(K_t @ phi, (2 * np.pi * m["frequency_hz"]) ** 2 * (M @ phi), rel=1e-8)
+
+
+def test_any_one_strut_vented_leaves_the_platform_standing_and_the_hexapod_a_mechanism(capsys):
+    """config/platform.yaml with any one strut vented (no force, no stiffness), the other seven
+    carrying the weight by their minimum-norm forces: those forces hold the weight, their chambers
+    carry them, and the tangent stiffness is the sim's exact wrench differenced (the vented
+    strut's chambers at atmosphere, the others sealed at the case's work points) and positive
+    definite: stable, every tangent mode above 0.4 Hz. The hexapod with one strut out is a
+    mechanism: not stable, no tangent modes."""
+    cfg, pf = load_platform(PLATFORM)
+    out = platform_json(capsys, PLATFORM)
+    J, *_ = independent(out)
+    W = np.concatenate([[0, 0, pf.mass_kg * KGF], np.zeros(3)])
+    for i, (f, row) in enumerate(zip(pf.failed, out["one_strut_failed"])):
+        tau = np.array(row["force_n"])
+        assert tau[i] == 0.0 and row["carried"] is True and row["stable"] is True
+        keep = np.arange(len(tau)) != i
+        close(J[keep].T @ tau[keep], W)
+        close(tau[keep], np.linalg.pinv(J[keep].T) @ W)
+        K = differenced(lambda X: exact_wrench(cfg, pf, X, "sg", work_points_pa=f.work_points_pa, vented=i))
+        close(K, f.tangent, rel=1e-7)
+        assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() > 0.0
+        close(row["tangent_modes_hz"], np.sqrt(scipy.linalg.eigh(0.5 * (K + K.T), pf.M, eigvals_only=True))
+              / (2 * np.pi), rel=1e-6)
+        assert min(row["tangent_modes_hz"]) > 0.4
+    for row in platform_json(capsys, HEXAPOD)["one_strut_failed"]:
+        assert row["rank"] == 5 and row["stable"] is False and row["tangent_modes_hz"] is None
+    assert main(["platform", str(PLATFORM)]) == 0
+    assert capsys.readouterr().out.count("  stable") == 8
+
+
+def test_the_first_layout_falls_with_a_strut_vented_and_says_so(capsys, tmp_path):
+    """The layout config/platform.yaml had before (0.6 m rings 0.35 m apart, 20-degree pairs,
+    706 kg, the struts' f/l = 0.137 k): with all eight struts its tangent modes are the review's
+    (0.395 Hz twice, 1.644, 1.758, 2.07 twice, from the sim's wrench), and with any strut vented
+    its tangent stiffness has a negative eigenvalue: ``stable`` false, a negative tangent
+    "frequency" (a divergence), UNSTABLE in the table."""
+    data = yaml.safe_load(PLATFORM.read_text())
+    data["platform"]["layout"].update(base_radius_m=0.6, payload_radius_m=0.6, payload_height_m=0.35,
+                                      base_pair_deg=20.0, payload_pair_deg=20.0)
+    data["platform"]["payload"] = {"mass_kg": 706.0, "com_m": [0.0, 0.0, 0.85],
+                                   "inertia_kg_m2": [[122.4, 0.0, 0.0], [0.0, 122.4, 0.0], [0.0, 0.0, 127.1]]}
+    path = tmp_path / "first.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = platform_json(capsys, path)
+    f = [m["frequency_hz"] for m in out["tangent_modes"]]
+    assert np.allclose(f, [0.395, 0.395, 1.644, 1.758, 2.07, 2.07], atol=6e-4), f
+    for row in out["one_strut_failed"]:
+        assert row["rank"] == 6 and row["stable"] is False and row["tangent_modes_hz"][0] < 0.0
+    assert main(["platform", str(path)]) == 0
+    assert capsys.readouterr().out.count("UNSTABLE: K_t not positive definite") == 8
+
+
+# --------------------------------------------------------------------------- J against the exact lengths
+def test_the_kinematics_error_is_the_sims_exact_strokes_against_j_dx(capsys):
+    """``kinematics_error``: for each axis alone at largest strokes of 5, 10 and 20 mm, the pose
+    printed has max |J X| = that stroke, and the error is the largest difference between
+    hal.platform's exact strokes (PlatformRig.displace) and J X; second order, so four times
+    the error for twice the stroke (within 5 %). The platform's worst is rocking: 4.4 % of a
+    20 mm stroke (0.89 mm), measured; held within a tenth."""
+    cfg, pf = load_platform(PLATFORM)
+    out = platform_json(capsys, PLATFORM)
+    J = np.array(out["jacobian"])
+    rows = out["kinematics_error"]
+    assert [(r["axis"], r["stroke_m"]) for r in rows] == [(a, s) for a in ("x", "y", "z", "rx", "ry", "rz")
+                                                         for s in (0.005, 0.01, 0.02)]
+    for r in rows:
+        X = np.array(r["pose"])
+        assert np.count_nonzero(X) == 1
+        close(np.abs(J @ X).max(), r["stroke_m"])
+        rig = sim_of(cfg, pf)
+        rig.displace(X, point_m=pf.point)
+        close(np.abs(rig.stroke_m - J @ X).max(), r["error_m"], rel=1e-6)
+        close(r["relative"], r["error_m"] / r["stroke_m"])
+    for a in range(6):
+        e5, e10, e20 = (rows[3 * a + k]["error_m"] for k in range(3))
+        assert 3.8 < e10 / e5 < 4.2 and 3.8 < e20 / e10 < 4.2
+    worst = max(rows, key=lambda r: r["relative"])
+    assert worst["axis"] in ("rx", "ry") and worst["stroke_m"] == 0.02
+    assert worst["relative"] == pytest.approx(0.0443, rel=0.1)
+
+
+# --------------------------------------------------------------------------- the picture
+@pytest.mark.parametrize("path", [PLATFORM, HEXAPOD], ids=["platform", "hexapod"])
+def test_the_geometry_picture_draws_the_configs_joints(capsys, tmp_path, path):
+    """``rtctl platform CONFIG --out FILE.png`` writes a PNG of two views, not blank; what it
+    draws (drawn_coordinates) is the printed joints: from above their x, y, from the side their
+    x, z, each strut from its base joint to its payload joint, named, the centre of mass and P."""
+    png = tmp_path / "geometry.png"
+    assert main(["platform", str(path), "--json", "--out", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] >= 1000 and im.size[1] >= 500
+        grey = np.asarray(im.convert("L"), float)
+    assert grey.std() > 5.0 and np.mean(grey < 128) > 0.005               # lines drawn on a white page
+    _, pf = load_platform(path)
+    drawn = drawn_coordinates(pf)
+    a = np.array([s["base_m"] for s in out["struts"]])
+    b = np.array([s["payload_m"] for s in out["struts"]])
+    assert drawn["names"] == [s["name"] for s in out["struts"]]
+    for view, cols in (("top", [0, 1]), ("side", [0, 2])):
+        d = drawn[view]
+        close(d["base"], a[:, cols])
+        close(d["payload"], b[:, cols])
+        close(d["struts"][:, 0], a[:, cols])
+        close(d["struts"][:, 1], b[:, cols])
+        close(d["com"], np.array(out["payload"]["com_m"])[cols])
+        close(d["point"], np.array(out["point_m"])[cols])
+
+
+def test_a_picture_into_a_missing_folder_is_one_line(capsys, tmp_path):
+    """``--out`` into a folder that is not there: exit 2, one line naming the file and the
+    folder, before any table is printed (no traceback from matplotlib)."""
+    png = tmp_path / "nowhere" / "geometry.png"
+    assert main(["platform", str(PLATFORM), "--out", str(png)]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert lines == [f"rtctl: {png}: --out: {png.parent} is not a folder"], captured.err
+    assert captured.out == "" and not png.parent.exists()

@@ -24,6 +24,14 @@ and the excess moved to the other chamber. A strut that carries what today's str
 keeps today's work points. Its stiffness is Eq. 4 at those work points
 (:func:`hal.strut.strut_stiffness`), its damping the oil damper's ``damping_n_s_per_m``.
 
+The tangent stiffness (:func:`rtctl.platform.geometry.tangent_stiffness`): K above plus the
+geometric stiffness of the struts' static forces and of the payload's weight, the stiffness
+the sim's exact wrench has; its modes beside K's. One strut failed is taken out wholly (vented:
+no force, no stiffness): the other struts carry the weight by the minimum-norm forces of their
+J^T (the same rule as all of them), at the work points and Eq. 4 stiffnesses those give; the
+case is ``stable`` when its tangent stiffness is positive definite, and ``carried`` when every
+force is inside its chambers' range (else the pressures clipped at the limits).
+
 Not real-time: computed once. Layering: ``hal``, ``rtctl.config``, ``rtctl.plant`` and
 ``rtctl.control`` below it.
 """
@@ -53,12 +61,21 @@ _FORCE_TOLERANCE = 1e-9
 
 @dataclass(frozen=True)
 class Failed:
-    """The platform with one strut out (its row of J, its k and c gone): rank, condition, modes."""
+    """The platform with one strut out (its row of J, its k and c gone): rank, condition, modes;
+    and the strut out wholly (vented): the others' minimum-norm forces (N, the failed one 0),
+    whether their chambers carry them, the tangent stiffness there, its modes, and whether it
+    is positive definite (False below rank 6: a mechanism, the others' forces and tangent None)."""
 
     strut: str
     rank: int
     condition: float | None
     modes: geo.Modes
+    force_n: np.ndarray | None = None
+    work_points_pa: np.ndarray | None = None      # (n, 2) as Platform's; the failed strut at atmosphere
+    carried: bool | None = None
+    tangent: np.ndarray | None = None
+    tangent_modes: geo.Modes | None = None
+    stable: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -88,6 +105,8 @@ class Platform:
     C: np.ndarray
     M: np.ndarray
     modes: geo.Modes
+    tangent: np.ndarray                           # K_t = K + the preload's and the weight's geometric stiffness
+    tangent_modes: geo.Modes                      # eig(K_t, M), damping from C
     failed: tuple[Failed, ...]
     stroke_limit_m: np.ndarray                    # each strut's end stops at +/- this stroke (for the sim)
     end_stop_stiffness_n_per_m: np.ndarray
@@ -139,25 +158,50 @@ def platform_of(cfg: RigConfig, fail) -> Platform:
                     f"{', '.join(f'{x:.3g}' for x in sv)}): the payload is free in {6 - rank} "
                     f"direction{'s' if rank < 5 else ''} ({'one: ' if rank < 5 else ''}{free}); a platform needs "
                     f"rank 6")
-    tau = geo.min_norm_forces(J, geo.weight_wrench(load.mass_kg, com, point, pf.gravity_m_s2))
+    W = geo.weight_wrench(load.mass_kg, com, point, pf.gravity_m_s2)
+    tau = geo.min_norm_forces(J, W)
     geoms = tuple((geometry_of(cfg, lo), geometry_of(cfg, up)) for lo, up in pairs)
-    wp = np.array([_work_point(cfg, names[i], pairs[i], geoms[i], tau[i], fail) for i in range(len(names))])
+    wp = []
+    for i in range(len(names)):
+        p_l, p_u, ok = _work_point(cfg, pairs[i], geoms[i], tau[i])
+        if not ok:
+            _cannot_carry(cfg, names[i], pairs[i], geoms[i], tau[i], fail)
+        wp.append((p_l, p_u))
+    wp = np.array(wp)
     k = np.array([strut_stiffness(wp[i, 0], wp[i, 1], *geoms[i], cfg.gas.n) for i in range(len(names))])
     c = np.array([pf.struts[n].damping_n_s_per_m for n in names])
     K, C = geo.cartesian_matrix(J, k), geo.cartesian_matrix(J, c)
     M = geo.mass_matrix(load.mass_kg, inertia, com, point)
+    Kf = lambda keep, t: geo.preload_stiffness(a[keep], b[keep], point, t)   # noqa: E731
+    Kg = geo.gravity_stiffness(load.mass_kg, com, point, pf.gravity_m_s2)
+    K_t = K + Kf(slice(None), tau) + Kg
     failed = []
     for i, n in enumerate(names):
-        Ji = np.delete(J, i, axis=0)
+        keep = np.arange(len(names)) != i
+        Ji = J[keep]
         r_i, c_i, _ = geo.rank_and_condition(Ji)
-        failed.append(Failed(n, r_i, c_i, geo.modes(geo.cartesian_matrix(Ji, np.delete(k, i)), M,
-                                                     geo.cartesian_matrix(Ji, np.delete(c, i)))))
+        C_i = geo.cartesian_matrix(Ji, c[keep])
+        fail_i = dict(strut=n, rank=r_i, condition=c_i, modes=geo.modes(geo.cartesian_matrix(Ji, k[keep]), M, C_i))
+        if r_i == 6:                          # the others carry the weight: minimum norm, as all of them do
+            t_i = geo.min_norm_forces(Ji, W)
+            carried = [_work_point(cfg, pairs[j], geoms[j], t) for j, t in zip(np.flatnonzero(keep), t_i)]
+            k_i = np.array([strut_stiffness(p_l, p_u, *geoms[j], cfg.gas.n)
+                            for j, (p_l, p_u, _) in zip(np.flatnonzero(keep), carried)])
+            Kt_i = geo.cartesian_matrix(Ji, k_i) + Kf(keep, t_i) + Kg
+            wp_i = np.insert(np.array([(p_l, p_u) for p_l, p_u, _ in carried]), i, cfg.gas.atmosphere, axis=0)
+            fail_i.update(force_n=np.insert(t_i, i, 0.0), work_points_pa=wp_i, carried=all(ok for *_, ok in carried),
+                          tangent=Kt_i, tangent_modes=geo.modes(_symmetric(Kt_i), M, C_i),
+                          stable=geo.is_positive_definite(Kt_i))
+        else:                                 # a mechanism: no stiffness holds its free direction
+            fail_i.update(stable=False)
+        failed.append(Failed(**fail_i))
     st = [pf.struts[n] for n in names]
     return Platform(names=names, chambers=pairs, geometry=geoms, base=a, top=b, mass_kg=load.mass_kg,
                     inertia_kg_m2=inertia, com=com, point=point, point_is_com=pf.point_m is None,
                     g=pf.gravity_m_s2, J=J, singular_values=sv, condition=cond, force_n=tau, work_points_pa=wp,
                     stiffness_n_per_m=k, damping_n_s_per_m=c, K=K, C=C, M=M, modes=geo.modes(K, M, C),
-                    failed=tuple(failed), stroke_limit_m=np.array([s.stroke_limit_mm * 1e-3 for s in st]),
+                    tangent=K_t, tangent_modes=geo.modes(_symmetric(K_t), M, C), failed=tuple(failed),
+                    stroke_limit_m=np.array([s.stroke_limit_mm * 1e-3 for s in st]),
                     end_stop_stiffness_n_per_m=np.array([s.end_stop_stiffness_n_per_m for s in st]),
                     end_stop_damping_n_s_per_m=np.array([s.end_stop_damping_n_s_per_m for s in st]))
 
@@ -245,7 +289,7 @@ def _free_direction(J: np.ndarray) -> str:
     return describe(v / np.max(np.abs(v)), weights=np.ones(6))
 
 
-AXES = ("x", "y", "z", "rx", "ry", "rz")
+AXES = geo.AXES
 
 
 def describe(shape: np.ndarray, weights: np.ndarray) -> str:
@@ -257,8 +301,9 @@ def describe(shape: np.ndarray, weights: np.ndarray) -> str:
     return " + ".join(parts)
 
 
-def _work_point(cfg: RigConfig, name: str, pair: tuple[str, str], geoms, tau: float, fail) -> tuple[float, float]:
-    """The strut's (p_lower, p_upper), Pa abs, that carry ``tau`` (N) by Eq. 3 (module docstring)."""
+def _work_point(cfg: RigConfig, pair: tuple[str, str], geoms, tau: float) -> tuple[float, float, bool]:
+    """The strut's (p_lower, p_upper), Pa abs, that carry ``tau`` (N) by Eq. 3 (module
+    docstring), and whether they do (False: the pressures clipped at the limits give less)."""
     lower, upper = pair
     g_l, g_u = geoms
     p_a = cfg.gas.atmosphere
@@ -266,12 +311,24 @@ def _work_point(cfg: RigConfig, name: str, pair: tuple[str, str], geoms, tau: fl
     base_l, base_u = cfg.chambers[lower].work_point, cfg.chambers[upper].work_point
     f0 = pneumatic_force(base_u, base_l, g_u.area_m2, g_l.area_m2, p_a)
     p_l, p_u, given = _split(tau - f0, g_l.area_m2, g_u.area_m2, lo, hi, lo, hi, base_l, base_u)
-    if abs(given - (tau - f0)) > _FORCE_TOLERANCE * max(abs(tau), 1.0):
-        f_lo = pneumatic_force(hi, lo, g_u.area_m2, g_l.area_m2, p_a)     # Eq. 3: lower at its least, upper full
-        f_hi = pneumatic_force(lo, hi, g_u.area_m2, g_l.area_m2, p_a)
-        fail(("platform", "payload", "mass_kg"),
-             f"the struts cannot carry {cfg.platform.payload.mass_kg:g} kg: strut {name} would need {tau:.0f} N "
-             f"(Eq. 3), its chambers {lower} and {upper} give {f_lo:.0f} .. {f_hi:.0f} N between "
-             f"{lo:.0f} Pa abs (atmosphere or limits.min_pressure) and "
-             f"limits.max_pressure ({hi:.0f} Pa abs)")
-    return p_l, p_u
+    return p_l, p_u, abs(given - (tau - f0)) <= _FORCE_TOLERANCE * max(abs(tau), 1.0)
+
+
+def _cannot_carry(cfg: RigConfig, name: str, pair: tuple[str, str], geoms, tau: float, fail) -> None:
+    """The one line for a payload the struts cannot carry: strut ``name`` would need ``tau``."""
+    (lower, upper), (g_l, g_u) = pair, geoms
+    p_a = cfg.gas.atmosphere
+    lo, hi = max(p_a, cfg.limits.min_pressure), cfg.limits.max_pressure
+    f_lo = pneumatic_force(hi, lo, g_u.area_m2, g_l.area_m2, p_a)     # Eq. 3: lower at its least, upper full
+    f_hi = pneumatic_force(lo, hi, g_u.area_m2, g_l.area_m2, p_a)
+    fail(("platform", "payload", "mass_kg"),
+         f"the struts cannot carry {cfg.platform.payload.mass_kg:g} kg: strut {name} would need {tau:.0f} N "
+         f"(Eq. 3), its chambers {lower} and {upper} give {f_lo:.0f} .. {f_hi:.0f} N between "
+         f"{lo:.0f} Pa abs (atmosphere or limits.min_pressure) and "
+         f"limits.max_pressure ({hi:.0f} Pa abs)")
+
+
+def _symmetric(K: np.ndarray) -> np.ndarray:
+    """A tangent stiffness's symmetric part (it is symmetric at equilibrium, to rounding; eigh
+    reads one triangle)."""
+    return 0.5 * (K + K.T)

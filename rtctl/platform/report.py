@@ -1,13 +1,24 @@
-"""``rtctl platform CONFIG [--json]``: the platform's joints, J, K, M, modes and static load.
+"""``rtctl platform CONFIG [--json] [--out FILE.png]``: the platform's joints, J, K, M, modes and
+static load, its tangent stiffness and modes, each strut failed, and how linear J is.
 
 The JSON's keys (every length in metres, in the base frame; pressures Pa abs): ``struts``
 ([{name, base_m, payload_m, stiffness_n_per_m, damping_n_s_per_m, force_n, work_points_pa
 ({chamber: Pa abs}, the lower chamber first)}]), ``payload`` ({mass_kg, inertia_kg_m2 (about
 the centre of mass), com_m}), ``point_m`` (P, the point J, K and M are taken about),
-``jacobian`` (n x 6), ``singular_values``, ``condition``, ``stiffness`` (6 x 6), ``mass``
-(6 x 6), ``modes`` ([{frequency_hz, damping_ratio, shape (mass-normalised, about P)}]),
-``one_strut_failed`` ([{strut, rank, condition (null below rank 6), modes_hz}]). A failed
-strut that leaves rank 5 leaves a mode at 0 Hz: the payload's free direction.
+``jacobian`` (n x 6), ``singular_values``, ``condition``, ``stiffness`` (6 x 6, the issue's
+J^T diag(k) J), ``mass`` (6 x 6), ``modes`` ([{frequency_hz, damping_ratio, shape
+(mass-normalised, about P)}]), ``tangent_stiffness`` (6 x 6: K plus the geometric stiffness of
+the struts' static forces and of the weight, :func:`rtctl.platform.geometry.tangent_stiffness`),
+``tangent_modes`` (its modes, as ``modes``), ``one_strut_failed`` ([{strut, rank, condition
+(null below rank 6), modes_hz (K without the strut), tangent_modes_hz (the strut vented, the
+others carrying the weight by their minimum-norm forces; null below rank 6; a negative value
+is a divergence), stable (that tangent stiffness positive definite; false below rank 6: a
+mechanism), carried (those forces inside their chambers' range), force_n (those forces, the
+failed strut 0)}]), ``kinematics_error`` ([{axis, stroke_m, pose, error_m, relative}]: the
+largest difference of J X from the exact strut lengths, each axis alone at largest strokes of
+5, 10 and 20 mm, :func:`rtctl.platform.geometry.kinematics_error`). A failed strut that leaves
+rank 5 leaves a mode at 0 Hz: the payload's free direction. ``--out`` draws the joints and
+struts from above and from the side (:mod:`rtctl.platform.picture`).
 """
 
 from __future__ import annotations
@@ -15,11 +26,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from rtctl.config import RigConfig
-from rtctl.platform.geometry import shape_at
+from rtctl.config import ConfigError, RigConfig
+from rtctl.platform.geometry import AXES, LINEARITY_STROKES_M, kinematics_error, shape_at
 from rtctl.platform.model import Platform, describe, load_platform
 from rtctl.units import format_pressure
 
@@ -41,11 +53,22 @@ def platform_json(pf: Platform) -> dict:
         "condition": pf.condition,
         "stiffness": pf.K.tolist(),
         "mass": pf.M.tolist(),
-        "modes": [{"frequency_hz": float(pf.modes.frequency_hz[j]), "damping_ratio": pf.modes.damping_ratio[j],
-                   "shape": pf.modes.shapes[:, j].tolist()} for j in range(6)],
+        "modes": _modes_json(pf.modes),
+        "tangent_stiffness": pf.tangent.tolist(),
+        "tangent_modes": _modes_json(pf.tangent_modes),
         "one_strut_failed": [{"strut": f.strut, "rank": f.rank, "condition": f.condition,
-                              "modes_hz": f.modes.frequency_hz.tolist()} for f in pf.failed],
+                              "modes_hz": f.modes.frequency_hz.tolist(),
+                              "tangent_modes_hz": (None if f.tangent_modes is None
+                                                   else f.tangent_modes.frequency_hz.tolist()),
+                              "stable": f.stable, "carried": f.carried,
+                              "force_n": None if f.force_n is None else f.force_n.tolist()} for f in pf.failed],
+        "kinematics_error": kinematics_error(pf.base, pf.top, pf.point),
     }
+
+
+def _modes_json(m) -> list[dict]:
+    return [{"frequency_hz": float(m.frequency_hz[j]), "damping_ratio": m.damping_ratio[j],
+             "shape": m.shapes[:, j].tolist()} for j in range(len(m.frequency_hz))]
 
 
 def mode_words(pf: Platform, shape: np.ndarray) -> str:
@@ -97,6 +120,8 @@ def platform_text(cfg: RigConfig, pf: Platform) -> str:
     out.append(f"singular values {' '.join(f'{x:.4f}' for x in pf.singular_values)}; condition number "
                f"{pf.condition:.3f}")
     out += ["", "stiffness K = J^T diag(k) J about P (N/m, N/rad, N m/rad by block):"] + _matrix(pf.K)
+    out += ["", "tangent stiffness K_t = K + K_f + K_g about P: K_f the struts' static forces turning with them, "
+                "K_g the weight's arm turning (the stiffness of the sim's exact wrench):"] + _matrix(pf.tangent)
     out += ["", "mass M about P (kg, kg m, kg m^2 by block):"] + _matrix(pf.M)
     out += ["", "modes, eig(K, M); damping ratio from the diagonal of Phi^T C Phi; shape as shares of the "
                 "kinetic energy at the centre of mass:",
@@ -110,21 +135,55 @@ def platform_text(cfg: RigConfig, pf: Platform) -> str:
     else:
         out.append(f"  the modal damping's off-diagonal terms reach {pf.modes.coupling:.1%} of its diagonal "
                    f"(the struts' damping is not proportional to their stiffness: the ratios above neglect them)")
-    out += ["", "one strut failed (its row out of J, its k and c out of K and C):",
-            f"  {'strut':<8} {'rank':>4} {'condition':>10}  modes [Hz]"]
+    out += ["", "tangent modes, eig(K_t, M) (what the payload rings at; K's modes above leave out K_f and K_g):",
+            f"  {'#':<2} {'f [Hz]':>8} {'zeta':>7} {'K: f [Hz]':>10}  shape"]
+    for j in range(6):
+        z = pf.tangent_modes.damping_ratio[j]
+        out.append(f"  {j + 1:<2} {pf.tangent_modes.frequency_hz[j]:8.3f} {_zeta(z)} {pf.modes.frequency_hz[j]:10.3f}  "
+                   f"{mode_words(pf, pf.tangent_modes.shapes[:, j])}")
+    out += ["", "one strut failed (its row out of J, its k and c out of K and C); tangent: the strut vented (no "
+                "force, no stiffness), the others carrying the weight by their minimum-norm forces:",
+            f"  {'strut':<8} {'rank':>4} {'condition':>10}  {'modes of K [Hz]':<41}  tangent modes [Hz]"]
     for f in pf.failed:
         cond = f"{f.condition:10.3f}" if f.condition is not None else f"{'-':>10}"
         line = f"  {f.strut:<8} {f.rank:>4} {cond}  " + " ".join(f"{x:6.3f}" for x in f.modes.frequency_hz)
         if f.rank < 6:
             free = f.modes.shapes[:, int(np.argmin(f.modes.frequency_hz))]
-            line += f"   a mode at 0 Hz: the payload is free along {mode_words(pf, free)}"
+            line += f"   a mode at 0 Hz: the payload is free along {mode_words(pf, free)} (a mechanism: unstable)"
+        else:
+            line += "  " + " ".join(f"{x:6.3f}" for x in f.tangent_modes.frequency_hz)
+            line += "  stable" if f.stable else "  UNSTABLE: K_t not positive definite (a negative value: a divergence)"
+            if not f.carried:
+                line += "; the others' forces exceed their chambers' range"
         out.append(line)
+    out += ["", "J against the exact strut lengths: the largest |dl_exact - J X| over the struts, each axis alone at "
+                "the pose whose largest stroke is:",
+            "  axis " + "".join(f"{s * 1e3:>17.0f} mm" for s in LINEARITY_STROKES_M)]
+    err = kinematics_error(pf.base, pf.top, pf.point)
+    for axis in AXES:
+        row = [e for e in err if e["axis"] == axis]
+        out.append(f"  {axis:<4} " + "".join(f"{e['error_m'] * 1e3:>10.3f} mm {e['relative']:>6.1%}" for e in row))
     return "\n".join(out)
 
 
+def _zeta(z) -> str:
+    return f"{z:7.4f}" if z is not None else f"{'-':>7}"
+
+
 def platform_main(args: argparse.Namespace) -> int:
-    """``rtctl platform``: 0, or ConfigError (exit 2) for a bad config."""
+    """``rtctl platform``: 0, or ConfigError (exit 2) for a bad config or an ``--out`` that
+    cannot be written."""
+    out = getattr(args, "out", None)
+    if out and not Path(out).resolve().parent.is_dir():
+        raise ConfigError(out, "", f"--out: {Path(out).resolve().parent} is not a folder")
     cfg, pf = load_platform(args.config)
+    if out:
+        from rtctl.platform.picture import draw_platform
+
+        try:
+            draw_platform(pf, out, title=str(cfg.path))
+        except OSError as err:
+            raise ConfigError(out, "", f"--out: cannot write the picture ({err.strerror or err})") from None
     if args.json:
         json.dump(platform_json(pf), sys.stdout, indent=2)
         print()
