@@ -71,11 +71,17 @@ def _platform_line(cfg, path: str) -> str:
     from rtctl.platform import failer, platform_of
 
     pf = platform_of(cfg, failer(path))
-    f = pf.modes.frequency_hz
+    f, ft = pf.modes.frequency_hz, pf.tangent_modes.frequency_hz
     ranks = sorted({x.rank for x in pf.failed})
+    falls = [x.strut for x in pf.failed if not x.stable]
+    which = "any one" if len(falls) == len(pf.failed) else ", ".join(falls)
+    vented = ("stands (tangent stiffness positive definite)" if not falls else
+              f"falls with {which} (rank 5: a mechanism)" if min(ranks) < 6 else
+              f"falls with {which} (tangent stiffness not positive definite)")
     return (f"platform: {len(pf.names)} struts, rank 6 (condition {pf.condition:.2f}), payload {pf.mass_kg:g} kg "
-            f"carried within the pressure limits, modes {f[0]:.2f}-{f[-1]:.2f} Hz; any one strut failed leaves rank "
-            f"{'/'.join(map(str, ranks))} (rtctl platform {path})")
+            f"carried within the pressure limits, modes {f[0]:.2f}-{f[-1]:.2f} Hz (tangent {ft[0]:.2f}-{ft[-1]:.2f} "
+            f"Hz); any one strut failed leaves rank {'/'.join(map(str, ranks))}; one strut vented, the payload "
+            f"{vented} (rtctl platform {path})")
 
 
 def _recording(cfg, outer: bool, out: str | None) -> str:

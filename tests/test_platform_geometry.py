@@ -426,7 +426,7 @@ def test_any_one_strut_vented_leaves_the_platform_standing_and_the_hexapod_a_mec
     carry them, and the tangent stiffness is the sim's exact wrench differenced (the vented
     strut's chambers at atmosphere, the others sealed at the case's work points) and positive
     definite: stable, every tangent mode above 0.4 Hz. The hexapod with one strut out is a
-    mechanism: not stable, no tangent modes."""
+    mechanism: not stable, no tangent modes. ``rtctl check`` says which in its platform line."""
     cfg, pf = load_platform(PLATFORM)
     out = platform_json(capsys, PLATFORM)
     J, *_ = independent(out)
@@ -447,6 +447,10 @@ def test_any_one_strut_vented_leaves_the_platform_standing_and_the_hexapod_a_mec
         assert row["rank"] == 5 and row["stable"] is False and row["tangent_modes_hz"] is None
     assert main(["platform", str(PLATFORM)]) == 0
     assert capsys.readouterr().out.count("  stable") == 8
+    for path, words in ((PLATFORM, "one strut vented, the payload stands (tangent stiffness positive definite)"),
+                        (HEXAPOD, "one strut vented, the payload falls with any one (rank 5: a mechanism)")):
+        assert main(["check", str(path)]) == 0
+        assert words in capsys.readouterr().out
 
 
 def test_the_first_layout_falls_with_a_strut_vented_and_says_so(capsys, tmp_path):
@@ -454,7 +458,7 @@ def test_the_first_layout_falls_with_a_strut_vented_and_says_so(capsys, tmp_path
     706 kg, the struts' f/l = 0.137 k): with all eight struts its tangent modes are the review's
     (0.395 Hz twice, 1.644, 1.758, 2.07 twice, from the sim's wrench), and with any strut vented
     its tangent stiffness has a negative eigenvalue: ``stable`` false, a negative tangent
-    "frequency" (a divergence), UNSTABLE in the table."""
+    "frequency" (a divergence), UNSTABLE in the table, "falls" in ``rtctl check``."""
     data = yaml.safe_load(PLATFORM.read_text())
     data["platform"]["layout"].update(base_radius_m=0.6, payload_radius_m=0.6, payload_height_m=0.35,
                                       base_pair_deg=20.0, payload_pair_deg=20.0)
@@ -469,6 +473,8 @@ def test_the_first_layout_falls_with_a_strut_vented_and_says_so(capsys, tmp_path
         assert row["rank"] == 6 and row["stable"] is False and row["tangent_modes_hz"][0] < 0.0
     assert main(["platform", str(path)]) == 0
     assert capsys.readouterr().out.count("UNSTABLE: K_t not positive definite") == 8
+    assert main(["check", str(path)]) == 0
+    assert "the payload falls with any one (tangent stiffness not positive definite)" in capsys.readouterr().out
 
 
 # --------------------------------------------------------------------------- J against the exact lengths
