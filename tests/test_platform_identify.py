@@ -244,3 +244,5 @@ def test_a_runs_modes_beside_the_predicted_loops(pf):
          found[2]["frequency_hz"], found[2]["damping_ratio"]], abs=6e-4)
     row1 = next(r for r in rows if r.split()[:1] == ["1"])
     assert "not identified: no coherent measurement" in row1
+    stiffer = identify_platform(pf, F, measured, coh, K=1.1 * pf.K)            # the caller's K (a tangent stiffness)
+    assert [m["predicted_frequency_hz"] for m in stiffer] == pytest.approx(np.sqrt(1.1) * pf.modes.frequency_hz)

@@ -24,7 +24,8 @@ predicted mode its natural frequency and damping ratio as the run shows them:
    (the CMIF's enhanced FRF, Shih, Tsuei, Allemang & Brown, MSSP 2 (1988) 367-377) is one
    mode's.
 3. Each modal response is fitted, on its points of multiple coherence at least
-   ``min_coherence`` around its peak, by least squares of the complex residual
+   ``min_coherence`` around its peak (then once more around the fitted natural
+   frequency), by least squares of the complex residual
    (``scipy.optimize.least_squares``) with the single-degree-of-freedom transmissibility::
 
        h(s) = (b1 s + b0) / (s^2 + 2 zeta w_n s + w_n^2)                       (M1)
@@ -66,9 +67,9 @@ from scipy.optimize import least_squares, linear_sum_assignment
 
 from rtctl.platform.geometry import modes             # the platform's own shapes (repeated pairs turned to the axes)
 
-__all__ = ["identify_modes", "identify_platform", "modal_transmissibility", "fit_sdof", "sdof_transmissibility", "half_power_damping",
-           "mass_mac", "identified_modes_json", "identified_modes_text", "CLUSTER_SHARE", "RESOLVED_SHARE",
-           "SEARCH_FACTOR", "MIN_POINTS", "MAX_FIT_ERROR"]
+__all__ = ["identify_modes", "identify_platform", "modal_transmissibility", "fit_sdof", "sdof_transmissibility",
+           "half_power_damping", "mass_mac", "identified_modes_json", "identified_modes_text", "CLUSTER_SHARE",
+           "RESOLVED_SHARE", "SEARCH_FACTOR", "FIT_FACTOR", "MIN_POINTS", "MAX_FIT_ERROR"]
 
 #: Predicted modes whose frequencies differ by less than this share are one cluster (step 2).
 CLUSTER_SHARE = 0.05
@@ -264,7 +265,8 @@ def identify_modes(frequency_hz, T, coherence, M, K, *, C=None, min_coherence: f
     return out
 
 
-def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, min_coherence: float = 0.9) -> list[dict]:
+def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, K=None,
+                      min_coherence: float = 0.9) -> list[dict]:
     """:func:`identify_modes` on a platform's run: ``pf`` the :class:`rtctl.platform.model.Platform`
     (its M, K and C about its point P, the point the run's six-axis accelerations are at),
     ``frequency_hz``, ``T``, ``coherence`` the run's measured 6x6 (``transmissibility6.mimo_h1``'s
@@ -273,10 +275,13 @@ def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, min_c
     platform with its loops, active or passive), each mode also gets the modes identified the
     same way from the prediction, ``predicted_cascade_frequency_hz`` and
     ``predicted_cascade_damping_ratio`` (None where the prediction shows no such mode): eig(K, M)
-    is the passive platform's, the cascade's fit is what the run's loops are predicted to give."""
-    found = identify_modes(frequency_hz, T, coherence, pf.M, pf.K, C=pf.C, min_coherence=min_coherence)
+    is the passive platform's, the cascade's fit is what the run's loops are predicted to give.
+    ``K``: the stiffness the modes are predicted with, ``pf.K`` (J^T diag(k) J) unless given
+    (``rtctl.platform.geometry.tangent_stiffness(pf)``: with the preload's and gravity's terms)."""
+    K = pf.K if K is None else K
+    found = identify_modes(frequency_hz, T, coherence, pf.M, K, C=pf.C, min_coherence=min_coherence)
     if predicted_T is not None:
-        pred = identify_modes(frequency_hz, predicted_T, np.ones((len(frequency_hz), 6)), pf.M, pf.K)
+        pred = identify_modes(frequency_hz, predicted_T, np.ones((len(frequency_hz), 6)), pf.M, K)
         for m, p in zip(found, pred):
             m["predicted_cascade_frequency_hz"] = p["frequency_hz"]
             m["predicted_cascade_damping_ratio"] = p["damping_ratio"]
@@ -294,6 +299,9 @@ def _one(f, h, ok, f_pred, T, shape_dir) -> dict:
     lo, hi = f_pred.min() / SEARCH_FACTOR, f_pred.max() * SEARCH_FACTOR
     empty = {"identified": False, "frequency_hz": None, "damping_ratio": None, "half_power_damping_ratio": None,
              "fit_error": None, "points": 0, "band_hz": None, "shape": None}
+    if not f_pred.min() > 0:
+        return {**empty, "reason": "predicted at 0 Hz: a free direction of the stiffness given (rank below 6), "
+                                   "no resonance to identify"}
     where = np.nonzero(ok & (f >= lo) & (f <= hi))[0]
     span = f"{f[ok].min():.3g}-{f[ok].max():.3g} Hz" if ok.any() else "none"
     if len(where) < MIN_POINTS:
@@ -379,8 +387,9 @@ def identified_modes_text(modes: list[dict], *, title: str | None = None) -> str
                               f"{m['mac']:5.2f} {m['mac_space']:5.2f}")
         else:
             out.append(head + f"not identified: {m['reason']}")
-    pairs = sorted({tuple(m["cluster"]) for m in modes if len(m["cluster"]) > 1})
-    for p in pairs:
-        out.append(f"  modes {', '.join(map(str, p))} are predicted within {CLUSTER_SHARE:.0%} of each other: their "
-                   f"shapes are known as the space they span (MAC 'space'), matched one to one by MAC")
+    clusters = sorted({tuple(m["cluster"]) for m in modes if len(m["cluster"]) > 1})
+    if clusters:
+        out.append(f"  modes {'; '.join(', '.join(map(str, c)) for c in clusters)}: predicted within "
+                   f"{CLUSTER_SHARE:.0%} of each other, their shapes known as the space they span ('space': the "
+                   f"measured shape's MAC against it), matched one to one by MAC")
     return "\n".join(out)
