@@ -11,7 +11,9 @@ the loop writes them. Cases, timed in interleaved rounds in one process pinned t
 
 - ``platform``: ``PlatformRig.advance`` of eight of config/sim.yaml's struts (16 chambers)
   under a 600 kg payload in an octo-strut layout (four mirror pairs around two rings), the
-  base moving in all six axes (a sine per axis through today's ``hal.excitation.BaseMotion``);
+  base moving in all six axes (a sine per axis, hal.excitation.SixAxisMotion: what a
+  platform run plays), each chamber's command its holding command less a position term on
+  its strut's stroke (the loop's part of a tick, two numpy calls) and 0.05 V alternating;
 - ``platform + sensors``: the same with ``PlatformSensors.read`` (every LVDT, stroke rate,
   geophone and two accelerometers, each with its noise stream) each tick;
 - ``strut``: ``hal.rig.SimRig.advance`` of config/sim.yaml's strut, its payload free on the
@@ -27,6 +29,11 @@ Each round times a block of ticks by the wall clock and by the thread's CPU time
 processes lengthen the wall clock's, printed beside it).
 
 Target (issue 26): the platform at least 5,000 ticks/s on one core.
+
+Measured (Python 3.11, numpy 2.4, this 2-core host shared by other jobs): see the commit that
+made the step as it is (git log benchmarks/bench_platform.py); a compiled kernel (numba) would
+take the step from about forty numpy calls and some 200 float operations in Python to one
+call, but it is not a dependency of rtctl: the numpy step meets the target twice over.
 """
 
 from __future__ import annotations
@@ -47,7 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hal.excitation import sine  # noqa: E402
+from hal.excitation import SixAxisMotion, sine  # noqa: E402
 from hal.physics import KGF_CM2, P_ATM, net_mass_flow, orifice_mass_flow  # noqa: E402
 from hal.platform import (Accelerometer, Payload, PlatformParameters, PlatformRig, PlatformSensors,  # noqa: E402
                           PlatformStrut, jacobian)
@@ -61,24 +68,8 @@ SIM_YAML = ROOT / "config" / "sim.yaml"
 TARGET_TICKS_PER_S = 5_000.0
 P0 = 4.4 * KGF_CM2 + P_ATM
 MASS_KG = 600.0
-
-
-class SixAxes:
-    """Six of today's one-axis base motions as one six-axis base (``state(t)`` -> pose,
-    velocity, acceleration, length-6 arrays)."""
-
-    def __init__(self, motions, scale) -> None:
-        self.motions, self.scale = motions, np.asarray(scale, dtype=float)
-        self.out = (np.zeros(6), np.zeros(6), np.zeros(6))
-
-    def state(self, t):
-        x, v, a = self.out
-        for k, m in enumerate(self.motions):
-            x[k], v[k], a[k] = m.state(t)
-        x *= self.scale
-        v *= self.scale
-        a *= self.scale
-        return self.out
+BASE_LEVELS = (0.3, 0.3, 0.3, 3e-3, 3e-3, 3e-3)   # m/s^2, rad/s^2: every stroke inside its stops (under 1 mm)
+POSITION_GAIN_V_PER_M = 5.0                       # each lower chamber's command down, upper's up, per m of stroke
 
 
 def holding_command(valve, bleed, gas, p: float) -> float:
@@ -117,8 +108,8 @@ def octo_platform(cfg, seconds: float):
                                 accelerometers=(Accelerometer("payload_x", "payload", [0.3, 0.0, 0.4], [1, 0, 0]),
                                                 Accelerometer("base_z", "base", [0.4, 0.0, 0.0], [0, 0, 1])))
     step = cfg.sim.step_s
-    base = SixAxes([sine(1.0, f, seconds, step_s=step) for f in (3.1, 3.7, 4.3, 5.3, 6.1, 7.9)],
-                   [1.0, 1.0, 1.0, 1e-2, 1e-2, 1e-2])     # 1 m/s^2 and 0.01 rad/s^2 per axis
+    base = SixAxisMotion([(axis, sine(level, f, seconds, step_s=step)) for axis, level, f in
+                          zip(("x", "y", "z", "rx", "ry", "rz"), BASE_LEVELS, (3.1, 3.7, 4.3, 5.3, 6.1, 7.9))])
     plat = PlatformRig(params, step_s=step, valve_time_constant_s=cfg.sim.valve_time_constant_s, base=base,
                        sensors=sensor_models_of(cfg))
     return plat, u
@@ -134,12 +125,18 @@ def _timed(body, count: int) -> tuple[int, int]:
 
 
 def platform_tick(plat, u, sensors=None):
-    """One tick of the platform: the commands changed, one period advanced (and the sensors read)."""
+    """One tick of the platform as a loop drives it: each chamber's command its holding
+    command, less a position term on its strut's stroke (POSITION_GAIN_V_PER_M: with the
+    valves at fixed commands the platform has no stiffness below its chambers' corner and its
+    rocking drifts onto the stops in a few seconds), plus 0.05 V alternating tick by tick; one
+    period advanced (and the sensors read)."""
     advance, cmd, hi, lo = plat.advance, plat.u_cmd, u + 0.05, u - 0.05
+    gain, term, stroke = np.array([[-POSITION_GAIN_V_PER_M], [POSITION_GAIN_V_PER_M]]), np.empty_like(u), plat.stroke_m
     read = sensors.read if sensors is not None else None
 
     def tick(i: int) -> None:
-        cmd[...] = hi if i & 1 else lo
+        np.multiply(gain, stroke, out=term)
+        np.add(hi if i & 1 else lo, term, out=cmd)
         advance(1e-3)
         if read is not None:
             read()

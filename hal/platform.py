@@ -4,7 +4,8 @@ Each strut is today's strut (``hal.physics``, ``hal.strut``): two chambers under
 (Eqs. 5-11), an optional bleed, the chamber pressures of Eqs. 12-13 at the volumes the
 strut's stroke gives, the air force of Eq. 3 (in gauge pressure), the oil damper and the end
 stops, all acting along the strut's axis. Here the n struts' 2n chambers are integrated at
-once as arrays (the array forms of :mod:`hal.physics`), and the payload is a rigid body:
+once as arrays (the array forms of :mod:`hal.physics`, written in place), and the payload is
+a rigid body:
 
 - Frames: the base frame is the world frame at rest, z up, gravity along -z. The base moves
   in six axes by a base-motion object (``state(t)`` -> pose, velocity, acceleration, three
@@ -24,13 +25,21 @@ once as arrays (the array forms of :mod:`hal.physics`), and the payload is a rig
   momentum ``H = I_w w`` (``H' = tau``, ``w = R I_c^-1 R^T H``: the gyroscopic term is then
   implicit, and with no moment H holds to rounding); the attitude a unit quaternion,
   renormalised every step (R is then orthonormal to rounding).
-- The integrator is SimRig's (``hal.rig``): per step, the forces from the state at the step's
-  start, the chambers by explicit Euler at that stroke and rate, then the payload by
-  semi-implicit Euler (velocity first, position with the new velocity; the attitude turned
-  by the new angular velocity). Sealed and undamped, it gains energy at first order in the
-  step, as SimRig's strut does: about 4 % of the oscillation's energy per second at 0.5 ms,
-  a hundredth of what the oil dampers take. One vertical strut under its payload's centre
-  of mass gives what :class:`hal.rig.SimRig` gives (tests/test_platform_sim.py).
+- The integrator: per step, the forces and the valves' flows from the state at the step's
+  start; the payload by symplectic (semi-implicit) Euler, velocity first and the position
+  with the new velocity, the angular momentum by the moment and the attitude turned by the
+  angular velocity it gives (``w = R I_c^-1 R^T H``) as a unit quaternion; then each chamber:
+  the flows over the step at its start's volume (Eqs. 12-13's first term, explicit Euler) and
+  the step's volume change exactly (Eq. 1, ``p V^n`` held from the volume at the step's start
+  to the one at its end: Eqs. 12-13's second term integrated in closed form). A sealed
+  chamber's pressure is then its stroke's alone, the gas springs are conservative and the
+  whole is a symplectic scheme: sealed and undamped, the platform's energy oscillates within
+  a bound first order in the step (0.3 % of its kinetic energy at 0.5 ms over 8 s) and does
+  not drift, where SimRig's scheme (the chambers by explicit Euler at the step start's
+  stroke rate) gains about 4 % of it a second (tests/test_platform_sim.py). One vertical
+  strut under its payload's centre of mass gives what :class:`hal.rig.SimRig` gives to the
+  two schemes' first-order difference (0.11 mm of a 13 mm stroke at 0.5 ms, half at half the
+  step).
 
 Chambers are held as ``(2, n)`` arrays: row 0 the lower chambers (under the piston: grow as
 the strut extends), row 1 the upper, column i strut i; :attr:`PlatformRig.u_cmd` takes the
@@ -42,19 +51,25 @@ its top joint, through the geophone's own resonance when a :class:`hal.rig.Senso
 gives one) and accelerometers on base or payload at stated points and directions;
 :class:`PlatformSensors` adds each sensor's offset, drift, noise stream of its own and faults.
 
+Speed (benchmarks/bench_platform.py): a step is about forty numpy calls for all the struts at
+once, each on operands of one shape (the lengths, pressures and spools tiled where a
+(3, 2, n) array reads them: a broadcast costs two or three plain calls), writing work arrays
+allocated once (``out=``); the payload's state is plain floats, and the floats the arrays
+need each step are packed straight into their buffers (``struct``).
+
 Layering: ``hal`` only (numpy). Not real-time safe where it says so; ``advance`` allocates
-only numpy's temporaries of the array forms.
+nothing but a stuck valve's targets (once a call) and the end stops' temporaries in contact.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from hal.physics import (ChamberGeometry, Gas, Orifice, ProportionalValve, orifice_mass_flow_array,
-                         pneumatic_force, pressure_rate, valve_conductances_array)
+from hal.physics import RHO0, T0, ChamberGeometry, Gas, Orifice, ProportionalValve
 from hal.rig import SensorModel, SimRig
 from hal.strut import G, StrutMechanics, end_stop_force_array
 
@@ -290,6 +305,9 @@ class PlatformRig:
     (2, n) V (NaN: the valve follows its command), the payload's centre of mass ``c``,
     velocity ``v``, attitude ``R`` (3x3) and angular velocity ``w`` (world frame), and per strut
     ``length_m``, ``stroke_m``, ``stroke_rate_m_s``, ``axis`` (n, 3), current after every call.
+
+    The work arrays are allocated here, once; a step writes them in place (``out=``), and the
+    payload's state is plain floats (arrays of three cost more than they save).
     """
 
     def __init__(self, params: PlatformParameters, *, step_s: float, valve_time_constant_s: float,
@@ -299,77 +317,119 @@ class PlatformRig:
         self.step_s, self.tau_v = float(step_s), float(valve_time_constant_s)
         st, n = params.struts, params.n
         self.n = n
-        pl = params.payload
-        self.gas = params.gas
-        self.supply_pa = params.gas.p_s
+        pl, gas = params.payload, params.gas
+        self.gas = gas
+        self.supply_pa = gas.p_s
         self.m, self.g = pl.mass_kg, params.g
         self._Ic_inv = np.linalg.inv(pl.inertia_kg_m2).tolist()
         self.c0 = pl.com_m
-        self._a = np.ascontiguousarray(params.base_joints_m)
-        self._rb = np.ascontiguousarray(params.payload_joints_m - pl.com_m)   # joints from the centre of mass
+        rb = params.payload_joints_m - pl.com_m                      # the top joints from the centre of mass
         self.rest_length_m = params.rest_lengths_m
         rows = lambda f: np.array([[f(s, s.lower, s.valve_lower) for s in st],         # (2, n): lower, upper
                                    [f(s, s.upper, s.valve_upper) for s in st]], dtype=float)
-        self._V0 = rows(lambda s, g, v: g.volume_m3)
-        self._dVds = rows(lambda s, g, v: g.side * g.area_m2)                  # ChamberGeometry.volume's side x area
-        self._A_d = np.array([s.lower.area_m2 for s in st])
-        self._A_u = np.array([s.upper.area_m2 for s in st])
-        self._c = np.array([s.damping_n_s_per_m for s in st])
+        # The step's numpy calls all take operands of one shape (a broadcast costs two or three
+        # times a plain call): what is read beside a (3, 2, n) array is tiled to that shape.
+        # Kinematics, all struts in one product: the rows of X^T = M^T Z^T are the components of
+        # L_i = c - p_b + R r_i - R_b a_i, of v_B_i = v + w x R r_i, of v_B_i - v_A_i (module
+        # docstring) and L_i three times more; Z^T = [1; r_i; a_i] fixed, M^T (18, 7) written from
+        # the payload's and the base's floats each step straight into its buffer (struct).
+        self._ZT = np.ascontiguousarray(np.vstack([np.ones(n), rb.T, params.base_joints_m.T]))
+        self._Zr = np.ascontiguousarray(np.hstack([np.ones((n, 1)), rb]))        # [1 | r_i]: force and moment
+        self._Mbuf = bytearray(126 * 8)
+        self._MT = np.frombuffer(self._Mbuf).reshape(18, 7)
+        self._pack_M = struct.Struct("126d").pack_into
+        self._XT = np.empty((18, n))
+        self._LT = self._XT[0:3]                                     # L_i, as rows x, y, z
+        self._X9, self._L9 = self._XT[0:9], self._XT[9:18]
+        self._PT = np.empty((9, n))
+        # |L_i|^2 nine times (the lengths tiled for the forces' rows and the chambers' (3, 2, n)),
+        # L_i . v_B_i, L_i . (v_B_i - v_A_i): sums of three rows each of [L; v_B; v_B - v_A] * L
+        self._sum3 = np.vstack([np.tile([1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0], (9, 1)),
+                                [0, 0, 0, 1.0, 1.0, 1.0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1.0, 1.0, 1.0]])
+        self._S = np.empty((11, n))
+        self._LL = np.empty((9, n))                                  # l_i, tiled nine times
+        self._LL3, self._LL6 = self._LL[0:3], self._LL[3:9].reshape(3, 2, n)
+        self.length_m, self.stroke_m = self._LL[0], np.empty(n)
+        self._ET = np.empty((3, n))
+        self.axis = self._ET.T                                       # e_i, (n, 3)
+        # Per strut, the rows the step reads together: the geophone's proof mass (z, z'), the
+        # case's velocity it last saw, the top joint's velocity along the axis, the stroke rate,
+        # 1, the two pressures (and twice more: the chambers' (3, 2, n) tiles). The axial force
+        # is rows 3-7 weighted by _fcoef and summed: Eq. 3 in gauge,
+        # f = p_d A_d - p_u A_u - p_a (A_d - A_u), less the oil damper's c ds/dt.
+        W = self._W = np.zeros((12, n))
+        W[5] = 1.0
+        self.geo_z, self.geo_zd, self._geo_case = W[0], W[1], W[2]
+        self.joint_velocity_m_s, self.stroke_rate_m_s = W[3], W[4]   # e_i . v_B_i (the geophone's case), ds_i/dt
+        self.p = W[6:8]                                              # the chambers' pressures, Pa abs
+        self._P3 = W[6:12].reshape(3, 2, n)                          # p, tiled for the three orifices
+        self.p[...] = params.p_init_pa
+        A_d = np.array([s.lower.area_m2 for s in st])
+        A_u = np.array([s.upper.area_m2 for s in st])
+        self._fcoef = np.array([np.zeros(n), -np.array([s.damping_n_s_per_m for s in st]),
+                                -gas.p_a * (A_d - A_u), A_d, -A_u])
+        self._F5, self._ones35 = np.empty((5, n)), np.ones((3, 5))
+        self._f3 = np.zeros((3, n))                                  # each strut's force, tiled three times
         self._limit = np.array([s.stroke_limit_m for s in st])
         self._limit_min = float(self._limit.min())
         self._k_stop = np.array([s.stop_stiffness_n_per_m for s in st])
         self._c_stop = np.array([s.stop_damping_n_s_per_m for s in st])
-        self._valve = {k: rows(lambda s, g, v, k=k: getattr(v, k))
-                       for k in ("C_max", "C_leak", "u_min", "u_max", "u_centre")}
+        self.force_n = self._f3[0]                                   # each strut's axial force, N (+: pushes)
+        self._FT, self._F34 = np.empty((3, n)), np.empty((3, 4))
+        # The chambers, as (3, 2, n) tiles: volumes (Eqs. 12-13) from the lengths,
+        # V = V0 + dV/ds (l - l_rest).
+        tile = lambda x: np.ascontiguousarray(np.broadcast_to(x, (3, 2, n)))
+        V0, dVds = rows(lambda s, g, v: g.volume_m3), rows(lambda s, g, v: g.side * g.area_m2)
+        self._V0, self._dVds = V0, dVds                              # ChamberGeometry.volume's side x area
+        self._dV3, self._Vl3 = tile(dVds), tile(V0 - dVds * self.rest_length_m)
+        self._V, self._Vn, self._r, self._q = (np.empty((3, 2, n)) for _ in range(4))
+        self._q6n = self._q.reshape(3, 2 * n)
+        self._ones33, self._hk, self._one3 = np.ones((3, 3)), np.empty((3, 2, n)), np.ones((3, 2, n))
+        # The valves' spools, tiled for their two edges: u_spool is the first tile.
+        self._U, self._target, self._tl, self._keep = (np.empty((2, 2, n)) for _ in range(4))
+        # The three orifices of every chamber (valve's supply edge, exhaust edge, bleed), (3, 2, n),
+        # each between the chamber and _O3 (supply, atmosphere, atmosphere): _flows. Each valve
+        # edge's conductance is Eq. 5's C_leak + C_max clip((u - u_c) / (u_max - u_c), 0, 1) (the
+        # supply edge; the exhaust edge's toward u_min), taken as clip(u A + B, C_leak, C_leak +
+        # C_max); every conductance carries orifice_mass_flow's constants and _flows' 1 / (1 - b).
+        k0 = RHO0 * math.sqrt(T0) / math.sqrt(gas.T)                 # orifice_mass_flow's C p_up -> kg/s
+        c_max = rows(lambda s, g, v: v.C_max * k0 / (1.0 - v.b))
+        c_leak = rows(lambda s, g, v: v.C_leak * k0 / (1.0 - v.b))
+        u_c = rows(lambda s, g, v: v.u_centre)
+        slope = np.array([c_max * rows(lambda s, g, v: 1.0 / (v.u_max - v.u_centre)),
+                          -c_max * rows(lambda s, g, v: 1.0 / (v.u_centre - v.u_min))])
+        self._edgeA, self._edgeB = slope, c_leak - u_c * slope
+        self._Clo, self._Chi = tile(c_leak)[:2].copy(), tile(c_leak + c_max)[:2].copy()
+        self._C3, self._b3, self._O3 = np.empty((3, 2, n)), np.empty((3, 2, n)), np.empty((3, 2, n))
+        self._C3[2] = rows(lambda s, g, v: s.bleed.C * k0 / (1.0 - s.bleed.b) if s.bleed is not None else 0.0)
+        self._b3[0] = self._b3[1] = rows(lambda s, g, v: v.b)
+        self._b3[2] = rows(lambda s, g, v: s.bleed.b if s.bleed is not None else 0.0)
+        self._omb3 = 1.0 - 2.0 * self._b3
+        self._O3[0], self._O3[1], self._O3[2] = gas.p_s, gas.p_a, gas.p_a     # _O3[0]: supply_pa at each advance
+        self._up, self._x, self._y = np.empty((3, 2, n)), np.empty((3, 2, n)), np.empty((3, 2, n))
         self.u_cmd = np.array(params.u_init_v, dtype=float)
-        self.u_spool = self.u_cmd.copy()
+        self.u_spool = self._U[0]
+        self.u_spool[...] = self.u_cmd
         self.stuck_v = np.full((2, n), np.nan)
-        # The three orifices of every chamber (supply edge, exhaust edge, bleed) in one call of
-        # orifice_mass_flow_array, stacked (3, 2, n), as hal.sim.LockstepSim does.
-        shape = (3, 2, n)
-        self._p1, self._p2, self._C, self._b = np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape)
-        self._p2[1] = self._p2[2] = params.gas.p_a
-        self.p = self._p1[1]                                         # the chambers' pressures, Pa abs
-        self.p[...] = params.p_init_pa
-        self._C[2] = rows(lambda s, g, v: s.bleed.C if s.bleed is not None else 0.0)
-        self._b[0] = self._b[1] = rows(lambda s, g, v: v.b)
-        self._b[2] = rows(lambda s, g, v: s.bleed.b if s.bleed is not None else 0.0)
-        # Work arrays, allocated once.
-        self._RA = self._a.copy()                                    # R_b a_i, rows
-        self._D = np.empty((n, 3))                                   # R (b_i - c0), rows
-        self._H = np.ones((n, 4))                                    # [1 | D]: one product gives force and moment
-        self._L, self._E2 = np.empty((n, 3)), np.empty((2, n, 3))
-        self._E = self._E2[0]                                        # each strut's unit axis e_i (twice: VV . e)
-        self._VV, self._EV = np.empty((2, n, 3)), np.empty((2, n, 3))   # v_B_i, v_B_i - v_A_i
-        self._ev = np.empty((2, n))                                  # their components along e_i
-        self._RbT, self._ones3 = np.empty((3, 3)), np.ones(3)
-        self._K4 = np.vstack([np.zeros(3), np.eye(3)])               # [c - p_b; I]: H K = c - p_b + D
-        self._W4 = np.zeros((4, 3))                                  # [v; [w]x^T]: H W = v + w x D
-        self._ah = np.hstack([np.ones((n, 1)), self._a])             # [1 | a_i]
-        self._Ah = self._ah.copy()                                   # [1 | R_b a_i]
-        self._RbT_flat = self._RbT.reshape(9)
-        self._Fv = np.empty((n, 3))
-        self.length_m, self.stroke_m = np.empty(n), np.empty(n)
-        self._lcol = self.length_m.reshape(n, 1)
-        self.axis = self._E
-        self.force_n = np.zeros(n)                                   # each strut's axial force, N (+: pushes)
-        self._fcol = self.force_n.reshape(n, 1)
-        self.joint_velocity_m_s = self._ev[0]                        # e_i . v_B_i: what a geophone's case moves at
-        self.stroke_rate_m_s = self._ev[1]
-        self._V, self._dV, self._du, self._q = np.empty((2, n)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n))
-        self._RT = np.empty((3, 3))
-        self._RT_flat = self._RT.reshape(9)
         # Geophones: the proof mass of each strut's, relative to its case (hal.rig.SimRig's).
         self.sensors = dict(sensors or {})
         geo = self.sensors.get("payload_velocity")
         self._geo = ((2.0 * geo.damping_ratio * 2.0 * math.pi * geo.natural_frequency_hz,
                       (2.0 * math.pi * geo.natural_frequency_hz) ** 2) if geo and geo.natural_frequency_hz else None)
-        self._G, self._G2 = np.zeros((2, n)), np.zeros((2, n))      # [z; z'] of each proof mass, and a buffer
-        self.geo_z, self.geo_zd = self._G[0], self._G[1]
-        self._geo_case, self._dv_case = np.zeros(n), np.zeros(n)
+        self._A34, self._G3 = np.zeros((3, 4)), np.empty((3, n))
         self._geo_read = np.zeros(n)                                 # -z' of each proof mass
+        # Accelerometers, all in one product (sensor_values).
+        acc = params.accelerometers
+        self._acc_G = np.zeros((len(acc), 24))
+        for k, a in enumerate(acc):
+            arm = a.point_m - (self.c0 if a.body == "payload" else 0.0)
+            self._acc_G[k, (0 if a.body == "payload" else 12):][:12] = _accelerometer_row(arm, a.direction)
+        self._acc_bodies = (any(a.body == "payload" for a in acc), any(a.body == "base" for a in acc))
+        self._phibuf = bytearray(24 * 8)
+        self._phi = np.frombuffer(self._phibuf)
+        self._pack_phi = struct.Struct("12d").pack_into
         self._truth = {"stroke": np.empty(n), "velocity": np.empty(n), "payload_velocity": np.empty(n),
-                       "accel": np.empty(len(params.accelerometers))}
+                       "accel": np.empty(len(acc))}
         self.t = 0.0
         # The base, and the payload carried rigidly at its rest pose by the base's first pose.
         self.base_pose, self.base_vel, self.base_acc = np.zeros(6), np.zeros(6), np.zeros(6)
@@ -384,15 +444,13 @@ class PlatformRig:
     @property
     def R(self) -> np.ndarray:
         """The payload's attitude from its rest pose, 3x3 (a copy)."""
-        return self._RT.T.copy()
+        return np.array(self._Rl)
 
     def _set_attitude(self, q) -> None:
         w, x, y, z = q
         k = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
         self.q = (w * k, x * k, y * k, z * k)
         self._Rl = _quat_matrix(*self.q)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._Rl
-        self._RT_flat[:] = (r00, r10, r20, r01, r11, r21, r02, r12, r22)    # R^T, for the joints' rows
 
     def _carry(self, X) -> None:
         """The payload at pose ``X`` = [dx dy dz rx ry rz] from its rest pose (about its centre
@@ -435,7 +493,7 @@ class PlatformRig:
         """Set the payload's velocity ``v`` (m/s, its centre of mass) and angular velocity ``w``
         (rad/s), both in the base frame (the angular momentum ``H = R I_c R^T w`` follows). The
         struts' rates follow at once. Not real-time."""
-        R = self._RT.T
+        R = self.R
         self.v = [float(x) for x in v]
         self.w = [float(x) for x in w]
         self.H = (R @ self.params.payload.inertia_kg_m2 @ R.T @ np.asarray(self.w)).tolist()
@@ -453,146 +511,196 @@ class PlatformRig:
 
     # ------------------------------------------------------------------ integration
     def _kinematics(self) -> None:
-        """Every strut's length, axis, stroke and stroke rate, and each top joint's velocity
-        along its axis, from the payload's and the base's current state (module docstring).
-        Real-time safe (writes the work arrays). The joints' arms ride in homogeneous rows
-        ``[1 | r_i]`` so that a translation and a cross product are one small product
-        (numpy's ``dot`` costs a third of ``matmul``'s, a broadcast add three times an add's)."""
-        D, H, L, E, VV, EV, K, W = self._D, self._H, self._L, self._E, self._VV, self._EV, self._K4, self._W4
-        np.dot(self._rb, self._RT, out=D)                            # R (b_i - c0), rows
-        H[:, 1:] = D
-        bp, bv = self.base_pose, self.base_vel
-        if bp[3] or bp[4] or bp[5]:
-            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _quat_matrix(*_quat_exp(bp[3], bp[4], bp[5]))
-            self._RbT_flat[:] = (r00, r10, r20, r01, r11, r21, r02, r12, r22)
-            np.dot(self._a, self._RbT, out=self._RA)
-            RA, Ah = self._RA, self._Ah
-            Ah[:, 1:] = RA
-        else:
-            RA, Ah = self._a, self._ah
-        c = self.c
-        K[0, 0], K[0, 1], K[0, 2] = c[0] - bp[0], c[1] - bp[1], c[2] - bp[2]
-        np.dot(H, K, out=L)
-        L -= RA                                                      # L_i = c - p_b + D_i - R_b a_i
-        EV0 = EV[0]
-        np.multiply(L, L, out=EV0)
-        np.dot(EV0, self._ones3, out=self.length_m)
-        np.sqrt(self.length_m, out=self.length_m)
-        np.divide(L, self._lcol, out=E)
-        self._E2[1] = E
-        np.subtract(self.length_m, self.rest_length_m, out=self.stroke_m)
-        (vx, vy, vz), (wx, wy, wz) = self.v, self.w
-        W[0, 0], W[0, 1], W[0, 2], W[1, 1], W[1, 2], W[2, 0], W[2, 2], W[3, 0], W[3, 1] = \
-            vx, vy, vz, wz, -wy, -wz, wx, wy, -wx
-        VB, VR = VV[0], VV[1]
-        np.dot(H, W, out=VB)                                         # v_B_i = v + w x D_i
-        if bv[0] or bv[1] or bv[2] or bv[3] or bv[4] or bv[5]:
-            vx, vy, vz, wx, wy, wz = bv[0], bv[1], bv[2], bv[3], bv[4], bv[5]
-            W[0, 0], W[0, 1], W[0, 2], W[1, 1], W[1, 2], W[2, 0], W[2, 2], W[3, 0], W[3, 1] = \
-                vx, vy, vz, wz, -wy, -wz, wx, wy, -wx
-            np.dot(Ah, W, out=VR)                                    # v_A_i = v_b + w_b x R_b a_i
-            np.subtract(VB, VR, out=VR)
-        else:
-            VR[...] = VB
-        np.multiply(VV, self._E2, out=EV)
-        np.dot(EV, self._ones3, out=self._ev)                        # e_i . v_B_i, e_i . (v_B_i - v_A_i)
+        """:meth:`_kin` from the rig's attributes, and every strut's axis. Real-time safe."""
+        (cx, cy, cz), (vx, vy, vz), (wx, wy, wz) = self.c, self.v, self.w
+        self._kin(cx, cy, cz, vx, vy, vz, wx, wy, wz, self._Rl, self.base_pose.tolist(), self.base_vel.tolist())
+        np.divide(self._LT, self._LL3, out=self._ET)
 
-    def _strut_forces(self) -> None:
-        """Each strut's axial force (N, + pushes the payload away from the base): Eq. 3 in
-        gauge pressure, the oil damper and the end stops, as :func:`hal.strut.payload_force`
-        adds them. Real-time safe but for numpy's temporaries."""
-        p, s, ds = self.p, self.stroke_m, self.stroke_rate_m_s
-        f = self.force_n
-        f[:] = pneumatic_force(p[1], p[0], self._A_u, self._A_d, self.gas.p_a)
-        f -= self._c * ds
-        st = s.tolist()                                  # in contact with a stop? (else its force is 0)
+    def _kin(self, cx, cy, cz, vx, vy, vz, wx, wy, wz, R, bp, bv) -> None:
+        """Every strut's length, stroke and stroke rate, and each top joint's velocity along
+        its axis, from the payload's state (centre of mass c, velocity v, angular velocity w,
+        attitude R as rows; floats) and the base's (pose bp, velocity bv: six floats each), by
+        the module docstring's exact kinematics. Real-time safe (writes the work arrays; six
+        numpy calls for all the struts)."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        # [w]x R: column k is w x (column k of R)
+        a00, a10, a20 = wy * r20 - wz * r10, wz * r00 - wx * r20, wx * r10 - wy * r00
+        a01, a11, a21 = wy * r21 - wz * r11, wz * r01 - wx * r21, wx * r11 - wy * r01
+        a02, a12, a22 = wy * r22 - wz * r12, wz * r02 - wx * r22, wx * r12 - wy * r02
+        if bp[3] or bp[4] or bp[5]:
+            (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = _quat_matrix(*_quat_exp(bp[3], bp[4], bp[5]))
+        else:
+            s00, s01, s02, s10, s11, s12, s20, s21, s22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+        ux, uy, uz = bv[3], bv[4], bv[5]                             # [w_b]x R_b, as [w]x R
+        if ux or uy or uz:
+            b00, b10, b20 = uy * s20 - uz * s10, uz * s00 - ux * s20, ux * s10 - uy * s00
+            b01, b11, b21 = uy * s21 - uz * s11, uz * s01 - ux * s21, ux * s11 - uy * s01
+            b02, b12, b22 = uy * s22 - uz * s12, uz * s02 - ux * s22, ux * s12 - uy * s02
+        else:
+            b00 = b10 = b20 = b01 = b11 = b21 = b02 = b12 = b22 = 0.0
+        L = (cx - bp[0], r00, r01, r02, -s00, -s01, -s02,            # L_i = c - p_b + R r_i - R_b a_i
+             cy - bp[1], r10, r11, r12, -s10, -s11, -s12,
+             cz - bp[2], r20, r21, r22, -s20, -s21, -s22)
+        self._pack_M(self._Mbuf, 0, *L,
+                     vx, a00, a01, a02, 0.0, 0.0, 0.0,                     # v_B_i = v + w x R r_i
+                     vy, a10, a11, a12, 0.0, 0.0, 0.0,
+                     vz, a20, a21, a22, 0.0, 0.0, 0.0,
+                     vx - bv[0], a00, a01, a02, -b00, -b01, -b02,          # v_B_i - v_A_i, v_A_i = v_b + w_b x R_b a_i
+                     vy - bv[1], a10, a11, a12, -b10, -b11, -b12,
+                     vz - bv[2], a20, a21, a22, -b20, -b21, -b22, *L, *L, *L)
+        S, LL = self._S, self._LL
+        np.dot(self._MT, self._ZT, out=self._XT)
+        np.multiply(self._X9, self._L9, out=self._PT)
+        np.dot(self._sum3, self._PT, out=S)
+        np.sqrt(S[0:9], out=LL)                                      # l_i = |L_i|, tiled
+        np.divide(S[9:11], LL[0:2], out=self._W[3:5])                # e_i . v_B_i, ds_i/dt = e_i . (v_B_i - v_A_i)
+        np.subtract(self.length_m, self.rest_length_m, out=self.stroke_m)
+
+    def _forces(self, R) -> tuple[float, float, float, float, float, float]:
+        """Each strut's axial force (N, + pushes the payload away from the base; ``force_n``):
+        Eq. 3 in gauge pressure, the oil damper and the end stops, as
+        :func:`hal.strut.payload_force` adds them; and their sum on the payload, the force and
+        its moment about the centre of mass (N, N m; ``sum f_i e_i``, ``sum R r_i x f_i e_i``)
+        at attitude ``R`` (rows). Real-time safe but for the stops' temporaries in contact."""
+        f3 = self._f3
+        np.multiply(self._W[3:8], self._fcoef, out=self._F5)
+        np.dot(self._ones35, self._F5, out=f3)
+        st = self.stroke_m.tolist()                      # in contact with a stop? (else its force is 0)
         if max(st) > self._limit_min or min(st) < -self._limit_min:
-            f += end_stop_force_array(s, ds, self._limit, self._k_stop, self._c_stop)
+            f3 += end_stop_force_array(self.stroke_m, self.stroke_rate_m_s, self._limit, self._k_stop, self._c_stop)
+        np.multiply(self._LT, f3, out=self._FT)
+        np.divide(self._FT, self._LL3, out=self._FT)                 # f_i e_i, rows x, y, z
+        np.dot(self._FT, self._Zr, out=self._F34)                   # row j: sum f_i e_ij, sum f_i e_ij r_i
+        (fx, x0, x1, x2), (fy, y0, y1, y2), (fz, z0, z1, z2) = self._F34.tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        return (fx, fy, fz,                                          # sum (R r_i) x f_i e_i
+                r10 * z0 + r11 * z1 + r12 * z2 - (r20 * y0 + r21 * y1 + r22 * y2),
+                r20 * x0 + r21 * x1 + r22 * x2 - (r00 * z0 + r01 * z1 + r02 * z2),
+                r00 * y0 + r01 * y1 + r02 * y2 - (r10 * x0 + r11 * x1 + r12 * x2))
+
+    def _flows(self) -> None:
+        """Each chamber's net mass flow in (kg/s, ``_q``, tiled) at the spools' positions and
+        the chambers' pressures: :func:`hal.physics.valve_conductances_array` and
+        :func:`hal.physics.orifice_mass_flow_array` (Eqs. 5-11) written in place for the three
+        orifices of all 2n chambers at once, their constants folded in ahead (held to those
+        array forms to rounding by tests/test_platform_sim.py). Eq. 11's
+        ``sqrt(1 - x^2)``, ``x = (max(sigma, b) - b) / (1 - b)``, is taken as
+        ``sqrt((1 - sigma') (1 + sigma' - 2 b)) / (1 - b)``, sigma' = max(sigma, b). Real-time safe."""
+        C, x, y, up, O3, P3 = self._C3, self._x, self._y, self._up, self._O3, self._P3
+        E = C[0:2]                                       # the valve's edges, conductance: Eq. 5
+        np.multiply(self._U, self._edgeA, out=E)
+        np.add(E, self._edgeB, out=E)
+        np.maximum(E, self._Clo, out=E)
+        np.minimum(E, self._Chi, out=E)
+        np.maximum(P3, O3, out=up)                       # Eqs. 7-11 for each orifice
+        np.minimum(P3, O3, out=x)
+        np.divide(x, up, out=x)                          # sigma
+        np.maximum(x, self._b3, out=x)
+        np.subtract(self._one3, x, out=y)
+        np.add(x, self._omb3, out=x)
+        np.multiply(x, y, out=x)
+        np.sqrt(x, out=x)
+        np.multiply(x, up, out=x)
+        np.multiply(x, C, out=x)
+        np.subtract(O3, P3, out=y)
+        np.copysign(x, y, out=x)                         # into the chamber: 0 at no drop
+        np.dot(self._ones33, x.reshape(3, -1), out=self._q6n)     # their sum, tiled
 
     def advance(self, dt: float) -> None:
         """Integrate ``dt`` seconds in steps of at most ``step_s`` (module docstring), the valve
-        commands held. Real-time safe but for numpy's temporaries."""
+        commands held. Real-time safe (writes the work arrays; the only temporaries are a
+        stuck valve's targets, once a call, and the end stops' in contact)."""
         if dt <= 0.0:
             return
         steps, h, lag = self.substeps(dt)
         gas = self.gas
-        T, n_poly, R_gas, p_a = gas.T, gas.n, gas.R, gas.p_a
-        p, u_sp, du, V, dV, q = self.p, self.u_spool, self._du, self._V, self._dV, self._q
-        p1, p2, C, b = self._p1, self._p2, self._C, self._b
-        p1[0] = self.supply_pa
+        n_poly = gas.n
+        W, P3, U, q, r, one3 = self._W, self._P3, self._U, self._q, self._r, self._one3
+        V, Vn, dV3, Vl3, LL6 = self._V, self._Vn, self._dV3, self._Vl3, self._LL6
+        P3[1] = P3[2] = self.p                           # the tiles from what p holds now (it may have been set)
+        U[1] = self.u_spool
         stuck = self.stuck_v
         target = self.u_cmd if not np.any(stuck == stuck) else np.where(stuck == stuck, stuck, self.u_cmd)
-        H, Fv, E = self._H, self._Fv, self._E
-        m, mg = self.m, self.m * self.g
-        Ic_inv = self._Ic_inv
-        geophone, base = self._geo, self.base
-        if geophone is not None:
+        tl, keep = self._tl, self._keep
+        self._target[0] = self._target[1] = target
+        np.multiply(self._target, lag, out=tl)           # the spool's lag over a step: u <- (1 - lag) u + lag u_cmd
+        keep.fill(1.0 - lag)
+        self._O3[0] = self.supply_pa
+        hk = self._hk
+        hk.fill(h * n_poly * gas.R * gas.T)              # Eqs. 12-13's flow term over one step, times V
+        np.multiply(dV3, LL6, out=V)                     # the volumes at the step's start
+        V += Vl3
+        geophone = self._geo is not None
+        if geophone:
             # z'' + c z' + k z = -(case acceleration), stepped as SimRig steps it:
             #   z_d <- z_d - dv - h (c z_d + k z),  z <- z + h z_d   (dv: the case's velocity change)
-            # which is [z; z_d] <- M [z; z_d] + [-h; -1] dv, M = [[1 - h^2 k, h (1 - h c)], [-h k, 1 - h c]]
-            c_geo, k_geo = geophone
-            geo_map = np.array([[1.0 - h * h * k_geo, h * (1.0 - h * c_geo)], [-h * k_geo, 1.0 - h * c_geo]])
-            geo_in = np.array([[-h], [-1.0]])
-            G, G2, case, dv_case = self._G, self._G2, self._geo_case, self._dv_case
+            # which is, on the rows [z; z_d; case velocity; joint velocity now] of W, one product.
+            c_geo, k_geo = self._geo
+            self._A34[...] = ((1.0 - h * h * k_geo, h * (1.0 - h * c_geo), h, -h),
+                              (-h * k_geo, 1.0 - h * c_geo, 1.0, -1.0), (0.0, 0.0, 0.0, 1.0))
+            A34, G3, W4 = self._A34, self._G3, W[0:4]
+        m, mg, Ic, base = self.m, self.m * self.g, self._Ic_inv, self.base
+        (cx, cy, cz), (vx, vy, vz), (hx, hy, hz), (wx, wy, wz) = self.c, self.v, self.H, self.w
+        qu, R = self.q, self._Rl
+        bp, bv = self.base_pose.tolist(), self.base_vel.tolist()
+        ax = ay = az = lx = ly = lz = 0.0
         t = self.t
         for _ in range(steps):
-            # the forces from the state at the step's start
-            self._strut_forces()
-            np.multiply(E, self._fcol, out=Fv)
-            (fx, fy, fz), (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.dot(H.T, Fv).tolist()
-            tx, ty, tz = m12 - m21, m20 - m02, m01 - m10              # sum D_i x f_i e_i
-            # the chambers, explicit Euler at the step start's stroke and rate (SimRig's order)
-            np.subtract(target, u_sp, out=du)
-            du *= lag
-            u_sp += du
-            C[0], C[1] = valve_conductances_array(u_sp, **self._valve)
-            p1[2] = p2[0] = p                                          # p is p1[1]
-            q3 = orifice_mass_flow_array(p1, p2, C, b, T)
-            np.subtract(q3[0], q3[1], out=q)           # ProportionalValve.mass_flow,
-            q -= q3[2]                                 # then Orifice.mass_flow (q + -q_b: the same float)
-            np.multiply(self._dVds, self.stroke_m, out=V)
-            V += self._V0
-            np.multiply(self._dVds, self.stroke_rate_m_s, out=dV)
-            dp = pressure_rate(p, q, V, dV, n_poly, R_gas, T)
-            dp *= h
-            dp += p
-            np.maximum(dp, 1.0, out=p)                 # p + h dp/dt, at least 1 Pa (SimRig's)
-            # the payload: Newton-Euler, semi-implicit Euler; the rotation through the angular
-            # momentum about the centre of mass, H = I_w w (dH/dt = tau, which holds the gyroscopic
-            # term w x I_w w implicitly: with no moment H stays what it was, to rounding)
+            # the forces from the state at the step's start; the flows at its pressures
+            fx, fy, fz, tx, ty, tz = self._forces(R)
+            U *= keep
+            U += tl
+            self._flows()
+            # the payload, symplectic Euler: velocity first, the position with the new velocity;
+            # the rotation through the angular momentum about the centre of mass, H = I_w w
+            # (dH/dt = tau holds the gyroscopic term w x I_w w implicitly: with no moment H
+            # stays what it was, to rounding), the attitude turned by the new angular velocity
             ax, ay, az = fx / m, fy / m, (fz - mg) / m
-            v, c = self.v, self.c
-            vx, vy, vz = v[0] + h * ax, v[1] + h * ay, v[2] + h * az
-            self.v = [vx, vy, vz]
-            self.c = [c[0] + h * vx, c[1] + h * vy, c[2] + h * vz]
-            hm = self.H
-            hx, hy, hz = hm[0] + h * tx, hm[1] + h * ty, hm[2] + h * tz
-            self.H = [hx, hy, hz]
-            w0 = self.w
+            vx, vy, vz = vx + h * ax, vy + h * ay, vz + h * az
+            cx, cy, cz = cx + h * vx, cy + h * vy, cz + h * vz
+            hx, hy, hz = hx + h * tx, hy + h * ty, hz + h * tz
+            w0x, w0y, w0z = wx, wy, wz
             if hx or hy or hz:
-                wx, wy, wz = _omega(self._Rl, Ic_inv, hx, hy, hz)       # w = R I_c^-1 R^T H
-                qw, qx, qy, qz = _quat_exp(h * wx, h * wy, h * wz)
-                pw, px, py, pz = self.q
-                self._set_attitude((qw * pw - qx * px - qy * py - qz * pz, qw * px + qx * pw + qy * pz - qz * py,
-                                    qw * py - qx * pz + qy * pw + qz * px, qw * pz + qx * py - qy * px + qz * pw))
-                self.w = list(_omega(self._Rl, Ic_inv, hx, hy, hz))     # at the turned attitude
+                ox, oy, oz = _omega(R, Ic, hx, hy, hz)                 # w = R I_c^-1 R^T H
+                qw, qx, qy, qz = _quat_exp(h * ox, h * oy, h * oz)
+                pw, px, py, pz = qu
+                qw, qx, qy, qz = (qw * pw - qx * px - qy * py - qz * pz, qw * px + qx * pw + qy * pz - qz * py,
+                                  qw * py - qx * pz + qy * pw + qz * px, qw * pz + qx * py - qy * px + qz * pw)
+                k = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+                qu = (qw * k, qx * k, qy * k, qz * k)
+                R = _quat_matrix(*qu)
+                wx, wy, wz = _omega(R, Ic, hx, hy, hz)                 # at the turned attitude
             else:
-                self.w = [0.0, 0.0, 0.0]
-            w1 = self.w
-            alx, aly, alz = (w1[0] - w0[0]) / h, (w1[1] - w0[1]) / h, (w1[2] - w0[2]) / h
-            self.a, self.alpha = [ax, ay, az], [alx, aly, alz]
+                wx = wy = wz = 0.0
+            lx, ly, lz = (wx - w0x) / h, (wy - w0y) / h, (wz - w0z) / h
             t += h
             if base is not None:
                 self.base_pose, self.base_vel, self.base_acc = base.state(t)   # read, never written
-            self._kinematics()
-            if geophone is not None:   # each geophone's proof mass, SimRig's semi-implicit Euler as one map
-                np.subtract(self.joint_velocity_m_s, case, out=dv_case)      # the case's velocity change
-                np.dot(geo_map, G, out=G2)
-                np.multiply(geo_in, dv_case, out=G)
-                G += G2
-                case[:] = self.joint_velocity_m_s
-                np.negative(G[1], out=self._geo_read)
+                bp, bv = self.base_pose.tolist(), self.base_vel.tolist()
+            self._kin(cx, cy, cz, vx, vy, vz, wx, wy, wz, R, bp, bv)
+            # the chambers: the flows over the step at its start's volumes (Eqs. 12-13's first
+            # term, explicit Euler), then the step's volume change, exactly (Eq. 1: p V^n held
+            # from V to V_n), so that a sealed chamber's pressure is its stroke's alone
+            np.multiply(dV3, LL6, out=Vn)
+            Vn += Vl3
+            q *= hk
+            q /= V
+            P3 += q
+            np.divide(V, Vn, out=r)
+            np.power(r, n_poly, out=r)
+            P3 *= r
+            np.maximum(P3, one3, out=P3)                 # at least 1 Pa (SimRig's)
+            V, Vn = Vn, V
+            if geophone:   # each geophone's proof mass, SimRig's semi-implicit Euler as one map
+                np.dot(A34, W4, out=G3)
+                W[0:3] = G3
+        self._V, self._Vn = V, Vn
         self.t = t
+        self.c, self.v, self.H, self.w, self.q, self._Rl = [cx, cy, cz], [vx, vy, vz], [hx, hy, hz], [wx, wy, wz], qu, R
+        self.a, self.alpha = [ax, ay, az], [lx, ly, lz]
+        np.divide(self._LT, self._LL3, out=self._ET)
+        if geophone:
+            np.negative(self.geo_zd, out=self._geo_read)
 
     # ------------------------------------------------------------------ sensors
     def geophone_velocity(self) -> np.ndarray:
@@ -627,18 +735,52 @@ class PlatformRig:
         az += lx * ry - ly * rx + wx * vy - wy * vx
         return ax * ux + ay * uy + az * uz
 
+    def _body_features(self, offset: int, R, a, alpha, w) -> None:
+        """The twelve body-frame features of one body's motion that every accelerometer on it
+        reads linearly (:func:`_accelerometer_row`): ``R^T a``, ``R^T alpha`` and the products
+        of ``R^T w``'s components, into the feature buffer at ``offset``. Real-time safe."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        ax, ay, az = a
+        lx, ly, lz = alpha
+        wx, wy, wz = w
+        ox, oy, oz = r00 * wx + r10 * wy + r20 * wz, r01 * wx + r11 * wy + r21 * wz, r02 * wx + r12 * wy + r22 * wz
+        self._pack_phi(self._phibuf, offset,
+                       r00 * ax + r10 * ay + r20 * az, r01 * ax + r11 * ay + r21 * az, r02 * ax + r12 * ay + r22 * az,
+                       r00 * lx + r10 * ly + r20 * lz, r01 * lx + r11 * ly + r21 * lz, r02 * lx + r12 * ly + r22 * lz,
+                       ox * ox, oy * oy, oz * oz, ox * oy, ox * oz, oy * oz)
+
     def sensor_values(self) -> dict[str, np.ndarray]:
         """The truth each platform sensor measures, SI: ``stroke`` (n, m: the LVDTs),
         ``velocity`` (n, m/s: stroke rates), ``payload_velocity`` (n, m/s: the geophones,
         through their resonance) and ``accel`` (one per :attr:`PlatformParameters.accelerometers`,
-        m/s^2). The arrays are the rig's own, overwritten at the next call. Real-time safe."""
-        out, acc = self._truth, self._truth["accel"]
-        for k, a in enumerate(self.params.accelerometers):
-            acc[k] = self.point_acceleration(a.body, a._point, a._direction)
+        m/s^2: :meth:`point_acceleration` of each, all in one product). The arrays are the
+        rig's own, overwritten at the next call. Real-time safe."""
+        out = self._truth
+        payload, base = self._acc_bodies
+        if payload:
+            self._body_features(0, self._Rl, self.a, self.alpha, self.w)
+        if base:
+            bp, bv, ba = self.base_pose.tolist(), self.base_vel.tolist(), self.base_acc.tolist()
+            Rb = _quat_matrix(*_quat_exp(bp[3], bp[4], bp[5]))
+            self._body_features(96, Rb, ba[0:3], ba[3:6], bv[3:6])
+        if payload or base:
+            np.dot(self._acc_G, self._phi, out=out["accel"])
         out["stroke"][:] = self.stroke_m
         out["velocity"][:] = self.stroke_rate_m_s
         out["payload_velocity"][:] = self.geophone_velocity()
         return out
+
+
+def _accelerometer_row(arm, d) -> list[float]:
+    """What an accelerometer at ``arm`` (m, from the centre of mass or the base's origin, in
+    the body's rest axes) along ``d`` reads per feature of :meth:`PlatformRig._body_features`:
+    with r = R arm, u = R d, the reading ``(a + alpha x r + w x (w x r)) . u`` is
+    ``d . R^T a + (arm x d) . R^T alpha + (w' . arm)(w' . d) - |w'|^2 (arm . d)``, w' = R^T w,
+    linear in the features. Not real-time."""
+    (px, py, pz), (dx, dy, dz) = (float(x) for x in arm), (float(x) for x in d)
+    pd = px * dx + py * dy + pz * dz
+    return [dx, dy, dz, py * dz - pz * dy, pz * dx - px * dz, px * dy - py * dx,
+            px * dx - pd, py * dy - pd, pz * dz - pd, px * dy + py * dx, px * dz + pz * dx, py * dz + pz * dy]
 
 
 def _quat_of(R) -> tuple[float, float, float, float]:
@@ -680,7 +822,7 @@ class PlatformSensors:
 
     def __post_init__(self) -> None:
         from hal.faults import SENSOR_KINDS
-        from hal.sim import _Noise                # one home for a sensor's noise stream
+        from hal.sim import _NOISE_BLOCK, _Noise  # one home for a sensor's noise stream
 
         struts = [s.name for s in self.rig.params.struts]
         names = {"stroke": struts, "velocity": struts, "payload_velocity": struts,
@@ -688,6 +830,14 @@ class PlatformSensors:
         unknown = set(self.noise) - set(names)
         _check(not unknown, f"platform sensor noise names no sensor kind: {sorted(unknown)}; kinds: {list(names)}")
         self._streams = {k: [_Noise(self.seed, f"{k}:{x}") for x in v] for k, v in names.items()}
+        # Each kind's draws as one block (a row per read, a column per sensor), each column
+        # refilled from its sensor's own stream as _Noise refills its block: the same draws,
+        # read for all of a kind's sensors in one call.
+        self._size = _NOISE_BLOCK
+        self._block = {k: np.empty((_NOISE_BLOCK, len(v))) for k, v in names.items()}
+        self._row = dict.fromkeys(names, _NOISE_BLOCK)
+        self._scratch = np.empty(_NOISE_BLOCK)
+        self._draw = {k: np.empty(len(v)) for k, v in names.items()}
         index = {f"{k}:{x}": (k, i) for k, v in names.items() for i, x in enumerate(v)}
         self.faults = tuple(self.faults)
         for f in self.faults:
@@ -701,8 +851,8 @@ class PlatformSensors:
 
     def read(self) -> dict[str, np.ndarray]:
         """Every sensor's reading now, SI, by kind (as :meth:`PlatformRig.sensor_values`;
-        the arrays are overwritten at the next read). Real-time safe (a block refill of a
-        noise stream writes into its block in place)."""
+        the arrays are overwritten at the next read). Real-time safe (a block refill of the
+        noise streams, every 4096 reads, writes into the blocks in place)."""
         rig = self.rig
         out = rig.sensor_values()
         t = rig.t
@@ -711,12 +861,26 @@ class PlatformSensors:
             if m is not None:
                 x += m.offset + m.drift_per_s * t
             sigma = self.noise.get(kind, 0.0)
-            if sigma > 0.0:
-                for k, stream in enumerate(self._streams[kind]):
-                    x[k] += sigma * stream.draw()
+            if sigma > 0.0 and len(x):
+                k = self._row[kind]
+                if k >= self._size:
+                    self._refill(kind)
+                    k = 0
+                self._row[kind] = k + 1
+                z = self._draw[kind]
+                np.multiply(self._block[kind][k], sigma, out=z)
+                x += z
         if self.faults:
             self._apply_faults(out, t)
         return out
+
+    def _refill(self, kind: str) -> None:
+        """The next block of each of ``kind``'s streams (:class:`hal.sim._Noise`'s draws, the
+        block its own draw() would make). Real-time safe (in place)."""
+        block, z = self._block[kind], self._scratch
+        for i, stream in enumerate(self._streams[kind]):
+            stream._rng.standard_normal(out=z)
+            block[:, i] = z
 
     def _apply_faults(self, out: dict, t: float) -> None:
         from hal.sim import SimBackend

@@ -157,16 +157,16 @@ def test_on_the_min_norm_forces_at_their_pressures_the_payload_stays_still(strut
 
 
 # --------------------------------------------------------------------------- one strut = today's strut
-def test_one_vertical_strut_under_its_centre_of_mass_is_todays_strut_sim(cfg, strut_rig):
-    """One vertical strut whose top joint is the payload's centre of mass is a 1-DOF strut:
-    under the same base sine (today's BaseMotion along z) and the same valve steps, its stroke,
-    both chamber pressures and its geophone (config/sim.yaml's 1 Hz one) follow hal.rig.SimRig's
-    to rounding (1e-12 m, 1e-6 Pa, 1e-9 m/s) over 3 s, and the payload neither turns nor
-    moves sideways."""
+def _one_strut_against_simrig(cfg, strut_rig, step_s: float):
+    """One vertical strut whose top joint is the payload's centre of mass, and today's
+    hal.rig.SimRig of the same strut, both at ``step_s``, under the same base sine along z
+    and the same valve steps for 2 s: the largest differences of stroke (m), both pressures
+    (Pa), the geophone and the stroke rate (m/s), the largest stroke, and the platform's
+    sideways/turned pose."""
     rig0, u0 = strut_rig
     models = sensor_models_of(cfg)
     strut = sim_rig(cfg, p_init_pa=P0, u_init_v=u0, free=True, base=sine(2.0, 3.0, 4.0, step_s=rig0.step_s))
-    strut = type(strut)(strut.chambers, strut.gas, step_s=strut.step_s, valve_time_constant_s=strut.tau_v,
+    strut = type(strut)(strut.chambers, strut.gas, step_s=step_s, valve_time_constant_s=strut.tau_v,
                         strut=strut.strut, base=strut.base, sensors=models)
     ch = {c.name: c for c in strut.chambers}
     lo, up, mech = ch["lower"], ch["upper"], strut.strut
@@ -176,12 +176,12 @@ def test_one_vertical_strut_under_its_centre_of_mass_is_todays_strut_sim(cfg, st
     params = PlatformParameters([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.3]], (one,),
                                 Payload(mech.payload_kg, np.eye(3), [0.0, 0.0, 0.3]), strut.gas,
                                 [[P0], [P0]], [[u0], [u0]], g=mech.g)
-    plat = PlatformRig(params, step_s=strut.step_s, valve_time_constant_s=strut.tau_v,
+    plat = PlatformRig(params, step_s=step_s, valve_time_constant_s=strut.tau_v,
                        base=OneAxis(sine(2.0, 3.0, 4.0, step_s=rig0.step_s), 2), sensors=models)
     geo_offset = models["payload_velocity"].offset
-    worst = np.zeros(4)
+    worst, stroke = np.zeros(5), 0.0
     geophone = lambda: strut.sensor_value("payload_velocity") - geo_offset - plat.geophone_velocity()[0]
-    for k in range(3000):
+    for k in range(2000):
         if k % 500 == 0:
             u = u0 + (0.3 if (k // 500) % 2 else -0.2)
             strut.u_cmd[:] = [u, u]
@@ -189,12 +189,31 @@ def test_one_vertical_strut_under_its_centre_of_mass_is_todays_strut_sim(cfg, st
         strut.advance(1e-3)
         plat.advance(1e-3)
         worst = np.maximum(worst, [abs(strut.s_m - plat.stroke_m[0]), abs(strut.p[il] - plat.p[0, 0]),
-                                   abs(strut.p[iu] - plat.p[1, 0]),
-                                   abs(geophone())])
-    assert np.abs(strut.s_m) > 1e-3                                  # it did move
-    assert worst[0] < 1e-12 and worst[1] < 1e-6 and worst[2] < 1e-6 and worst[3] < 1e-9, worst
-    assert plat.stroke_rate_m_s[0] == pytest.approx(strut.v_m_s, abs=1e-12)
-    assert np.abs(plat.pose()[[0, 1, 3, 4, 5]]).max() == 0.0
+                                   abs(strut.p[iu] - plat.p[1, 0]), abs(geophone()),
+                                   abs(strut.v_m_s - plat.stroke_rate_m_s[0])])
+        stroke = max(stroke, abs(strut.s_m))
+    return worst, stroke, np.abs(plat.pose()[[0, 1, 3, 4, 5]]).max()
+
+
+def test_one_vertical_strut_under_its_centre_of_mass_is_todays_strut_sim(cfg, strut_rig):
+    """One vertical strut whose top joint is the payload's centre of mass is a 1-DOF strut:
+    under the same base sine (today's BaseMotion along z) and the same valve steps, its stroke,
+    both chamber pressures, its stroke rate and its geophone (config/sim.yaml's 1 Hz one)
+    follow hal.rig.SimRig's, and the payload neither turns nor moves sideways. The two
+    integrate the same equations by different schemes (the platform's chambers take each
+    step's volume change exactly, SimRig's strut by its stroke rate at the step's start), so
+    they agree to the schemes' first-order error, not to rounding: at the sim's 0.5 ms step
+    within 0.2 mm of the 13 mm stroke, 1 kPa, 3 mm/s of geophone and of stroke rate
+    (measured 0.11 mm, 0.50 / 0.26 kPa, 1.6 / 1.7 mm/s), and at half the step every
+    difference half (0.4-0.6 of it: measured 0.50; a physics difference, a bleed or a damper
+    wrong, would not shrink with the step)."""
+    rig0, _ = strut_rig
+    coarse, stroke, sideways = _one_strut_against_simrig(cfg, strut_rig, rig0.step_s)
+    fine, _, sideways_fine = _one_strut_against_simrig(cfg, strut_rig, rig0.step_s / 2)
+    assert stroke > 1e-2                                             # it did move
+    assert np.all(coarse < [2e-4, 1e3, 1e3, 3e-3, 3e-3]), coarse
+    assert np.all((0.4 < fine / coarse) & (fine / coarse < 0.6)), fine / coarse
+    assert sideways == 0.0 and sideways_fine == 0.0
 
 
 # --------------------------------------------------------------------------- kinematics
@@ -357,12 +376,15 @@ def test_sealed_and_undamped_the_platform_keeps_its_energy_in_all_six_axes(strut
     """The eight struts sealed (valves closed, no leak, no bleed, no oil damping) under the
     off-axis payload at its static pressures, pushed in all six axes and spun: its energy,
     kinetic (m v^2 / 2 + w I_w w / 2) plus the chambers' (p V / (n - 1) at Eq. 1's pressure for
-    the volume, the atmosphere's work on the rods) plus gravity's (m g z), holds to within
-    12 % of the largest kinetic energy over 2 s at the sim's 0.5 ms step (measured 9 %, a
-    steady gain, as hal.rig.SimRig's strut has: the chambers' explicit Euler, about a
-    hundredth of the oil damper's loss), and half the step gives half the gain (first order:
-    the integrator's, not the physics'). A moment arm or a strut axis wrong by a sign makes it
-    grow or fall by the whole of it."""
+    the volume, the atmosphere's work on the rods) plus gravity's (m g z), stays within 1 % of
+    the largest kinetic energy over 8 s at the sim's 0.5 ms step (5 to 15 periods of the six
+    modes; measured 0.31 %, where the old scheme, the chambers by explicit Euler at the step
+    start's stroke rate, gained 28 %: 4 % of the oscillation's energy a second), with no
+    drift (the last second's mean within 0.1 % of the first's: measured 0.007 %, the old
+    scheme 25 %), every sealed chamber's p V^n held to 1e-9 (measured 1e-13; the old scheme
+    1.2e-4) and half the step halving the oscillation (measured 0.50: the symplectic scheme's
+    bounded first-order error, not the physics'). A moment arm or a strut axis wrong by a sign
+    makes the energy grow or fall by the whole of it."""
     rig0, _ = strut_rig
     closed = replace(rig0.chambers[0].valve, C_leak=0.0)
     params, _ = platform(strut_rig, valve_lower=closed, valve_upper=closed, bleed=None, damping_n_s_per_m=0.0)
@@ -370,31 +392,33 @@ def test_sealed_and_undamped_the_platform_keeps_its_energy_in_all_six_axes(strut
     st, gas, m = params.struts[0], params.gas, params.payload.mass_kg
     V0 = np.array([[st.lower.volume_m3], [st.upper.volume_m3]])
     dVds = np.array([[st.lower.area_m2], [-st.upper.area_m2]])
-    gains = []
-    for step in (rig0.step_s, rig0.step_s / 2):
+
+    def run(step: float, seconds: float):
         rig = PlatformRig(params, step_s=step, valve_time_constant_s=rig0.tau_v, base=Still())
         rig.displace([0.002, -0.0015, 0.001, 0.004, -0.003, 0.005])
         rig.set_velocity([0.01, 0.0, -0.005], [0.02, -0.01, 0.03])
         invariant = rig.p * (dVds * rig.stroke_m + V0) ** gas.n            # p V^n of each sealed chamber (Eq. 1)
-
-        def energy():
+        kin, total, sealed = [], [], 0.0
+        for _ in range(int(round(seconds * 1000))):
+            rig.advance(1e-3)
             R, w = rig.R, np.array(rig.w)
             kinetic = 0.5 * m * float(np.dot(rig.v, rig.v)) + 0.5 * w @ (R @ INERTIA @ R.T) @ w
             V = dVds * rig.stroke_m + V0
             chambers = np.sum(invariant * V ** (1.0 - gas.n)) / (gas.n - 1.0)
             rods = np.sum(gas.p_a * (st.lower.area_m2 - st.upper.area_m2) * rig.stroke_m)
-            return kinetic, kinetic + chambers + rods + m * params.g * rig.c[2]
-
-        kin, total = [], []
-        for _ in range(2000):
-            rig.advance(1e-3)
-            k, e = energy()
-            kin.append(k)
-            total.append(e)
+            kin.append(kinetic)
+            total.append(kinetic + chambers + rods + m * params.g * rig.c[2])
+            sealed = max(sealed, float(np.abs(rig.p * V ** gas.n / invariant - 1.0).max()))
         assert np.abs(rig.stroke_m).max() < st.stroke_limit_m           # no stop touched
-        assert np.ptp(total) < 0.12 * max(kin), (step, np.ptp(total), max(kin))
-        gains.append(np.ptp(total))
-    assert 0.4 < gains[1] / gains[0] < 0.6, gains
+        return np.array(total), np.array(kin), sealed
+
+    total, kin, sealed = run(rig0.step_s, 8.0)
+    assert np.ptp(total) < 0.01 * kin.max(), np.ptp(total) / kin.max()
+    assert abs(total[-1000:].mean() - total[:1000].mean()) < 1e-3 * kin.max()
+    assert sealed < 1e-9, sealed
+    half, kin_half, _ = run(rig0.step_s / 2, 2.0)
+    ratio = (np.ptp(half) / kin_half.max()) / (np.ptp(total[:2000]) / kin[:2000].max())
+    assert 0.4 < ratio < 0.6, ratio
 
 
 # --------------------------------------------------------------------------- sensors
@@ -423,7 +447,7 @@ def test_the_accelerometers_read_their_points_acceleration_along_their_turned_di
     scale = np.abs((v1 - v0) / 1e-6).max()
     assert scale > 0.01
     assert reading == pytest.approx(float((v1 - v0) / 1e-6 @ d1), abs=1e-3 * scale)
-    assert rig.sensor_values()["accel"][0] == reading
+    assert rig.sensor_values()["accel"][0] == pytest.approx(reading, rel=1e-12)    # all accelerometers in one product
 
     b = params.accelerometers[1]
     t, h = rig.t, 1e-6
@@ -501,3 +525,89 @@ def test_the_platform_sensors_faults_hit_the_named_sensor_only_while_active(stru
             assert np.array_equal(a[kind], b[kind]), (t, kind)
     with pytest.raises(ValueError, match=r"names sensor 'geophone:s3'.*<kind>:<name>"):
         PlatformSensors(hit.rig, faults=(Fault("sensor_dropout", 0.1, sensor="geophone:s3"),))
+
+
+def test_the_chambers_flows_are_hal_physics_array_forms_in_place(strut_rig):
+    """The platform's step takes every chamber's net inflow in place (its constants folded in
+    ahead, Eq. 11's root as (1 - sigma')(1 + sigma' - 2 b)): it equals hal.physics'
+    valve_conductances_array and orifice_mass_flow_array (supply edge in, exhaust edge and
+    bleed out) to 1e-12 of the flows' scale, for spools across and beyond the valve's range
+    and pressures below the atmosphere, between it and the supply, and above the supply
+    (reversed, choked and unchoked), with valves and bleeds that differ strut by strut."""
+    from hal.physics import Orifice, orifice_mass_flow_array, valve_conductances_array
+
+    params, _ = platform(strut_rig)
+    rig0, _ = strut_rig
+    v0 = rig0.chambers[0].valve
+    struts = tuple(replace(s, valve_lower=replace(v0, C_max=v0.C_max * (1.0 + 0.1 * i), u_centre=4.5 + 0.2 * i),
+                           valve_upper=replace(v0, b=0.2 + 0.02 * i, C_leak=v0.C_leak * (i + 1)),
+                           bleed=None if i == 3 else Orifice(C=2e-9 * (1 + i), b=0.3 + 0.03 * i))
+                   for i, s in enumerate(params.struts))
+    rig = make_rig(strut_rig, replace(params, struts=struts), base=Still())
+    gas, rng = params.gas, np.random.default_rng(5)
+    rows = lambda f: np.array([[f(s, s.valve_lower) for s in struts], [f(s, s.valve_upper) for s in struts]])
+    for _ in range(20):
+        u = rng.uniform(-1.0, 11.0, (2, 8))
+        p = rng.uniform(0.3 * gas.p_a, 1.3 * gas.p_s, (2, 8))
+        u[0, 0], u[1, 0], p[0, 1], p[1, 1], p[0, 2] = 11.0, -1.0, 1.2 * gas.p_s, 0.5 * gas.p_a, gas.p_a
+        rig.u_spool[...] = u
+        rig._U[1] = u
+        rig._P3[...] = p
+        rig._flows()
+        kw = {k: rows(lambda s, v, k=k: getattr(v, k)) for k in ("C_max", "C_leak", "u_min", "u_max", "u_centre")}
+        c_s, c_e = valve_conductances_array(u, **kw)
+        b = rows(lambda s, v: v.b)
+        bleed_C = rows(lambda s, v: s.bleed.C if s.bleed is not None else 0.0)
+        bleed_b = rows(lambda s, v: s.bleed.b if s.bleed is not None else 0.0)
+        q = (orifice_mass_flow_array(gas.p_s, p, c_s, b, gas.T) - orifice_mass_flow_array(p, gas.p_a, c_e, b, gas.T)
+             - orifice_mass_flow_array(p, gas.p_a, bleed_C, bleed_b, gas.T))
+        assert np.any(p > gas.p_s) and np.any(p < gas.p_a) and np.any(u > 10.0) and np.any(u < 0.0)
+        assert np.allclose(rig._q[0], q, rtol=1e-12, atol=1e-12 * np.abs(q).max()), np.abs(rig._q[0] - q).max()
+        assert np.array_equal(rig._q[1], rig._q[0]) and np.array_equal(rig._q[2], rig._q[0])
+
+
+def test_a_dozen_accelerometers_on_both_bodies_each_read_its_points_acceleration(strut_rig):
+    """sensor_values reads all accelerometers in one product of body-frame features: a dozen
+    of them, six on the payload and six on the base at scattered points and directions, the
+    payload ringing in six axes on a base moving in six, each read what point_acceleration
+    computes for it directly, to 1e-12 of the readings' scale."""
+    params, _ = platform(strut_rig)
+    rng = np.random.default_rng(11)
+    units = rng.normal(size=(12, 3))
+    units /= np.linalg.norm(units, axis=1, keepdims=True)
+    points = rng.uniform(-0.5, 0.5, (12, 3)) + [0.0, 0.0, 0.4]
+    acc = tuple(Accelerometer(f"a{k}", "payload" if k < 6 else "base", points[k], units[k]) for k in range(12))
+    rig = make_rig(strut_rig, replace(params, accelerometers=acc),
+                   base=SixAxisSine([1e-3, -1e-3, 5e-4, 1e-3, 2e-3, -1e-3], 3.0))
+    rig.displace([0.002, -0.001, 0.003, 0.004, -0.003, 0.005])
+    for _ in range(3):
+        for _ in range(70):
+            rig.advance(1e-3)
+        got = rig.sensor_values()["accel"]
+        want = np.array([rig.point_acceleration(a.body, a.point_m, a.direction) for a in acc])
+        assert np.abs(want[:6]).min() > 1e-4 and np.abs(want[6:]).min() > 1e-4
+        assert np.allclose(got, want, rtol=0.0, atol=1e-12 * np.abs(want).max()), got - want
+
+
+def test_the_platform_sensors_noise_is_each_sensors_own_stream_bit_for_bit(strut_rig):
+    """PlatformSensors draws each kind's noise for all its sensors at once from blocks, each
+    column refilled from its sensor's own stream: over 4,200 reads (past the 4,096-draw block),
+    every reading is the truth plus sigma times the draws that sensor's own hal.sim._Noise
+    (seeded by the run's seed and its name) gives, bit for bit."""
+    from hal.sim import _Noise
+
+    params, _ = platform(strut_rig)
+    rig = make_rig(strut_rig, params, base=Still())
+    noise = {"stroke": 2e-6, "velocity": 1e-4, "payload_velocity": 2e-5, "accel": 2e-3}
+    sensors = PlatformSensors(rig, noise=noise, seed=7)
+    truth = {k: v.copy() for k, v in rig.sensor_values().items()}
+    names = {"stroke": [s.name for s in params.struts], "accel": [a.name for a in params.accelerometers]}
+    names["velocity"] = names["payload_velocity"] = names["stroke"]
+    streams = {k: [_Noise(7, f"{k}:{x}") for x in v] for k, v in names.items()}
+    for _ in range(4200):
+        got = sensors.read()
+        for kind, x in got.items():
+            want = truth[kind].copy()
+            for i, stream in enumerate(streams[kind]):
+                want[i] += noise[kind] * stream.draw()
+            assert np.array_equal(x, want), kind
