@@ -30,10 +30,14 @@ processes lengthen the wall clock's, printed beside it).
 
 Target (issue 26): the platform at least 5,000 ticks/s on one core.
 
-Measured (Python 3.11, numpy 2.4, this 2-core host shared by other jobs): see the commit that
-made the step as it is (git log benchmarks/bench_platform.py); a compiled kernel (numba) would
-take the step from about forty numpy calls and some 200 float operations in Python to one
-call, but it is not a dependency of rtctl: the numpy step meets the target twice over.
+Measured (Python 3.11, numpy 2.4, on the 2-core development host shared with seven other
+jobs, load 7-8, five runs of the defaults): the platform 6,050-10,300 ticks/s, 9.5-12.8x the
+strut's tick (strut 65,000-123,000; the slow runs are the host's: a numpy call then costs
+0.63 us instead of 0.37), with the sensors 5,200-8,900; the step before this one (hal/platform.py
+at 504a0cb) was 1.45x slower on the same benchmark in the same process. A step is about forty
+numpy calls and some 200 float operations in Python (about half the time each); a compiled
+kernel (numba, not a dependency) would make it one call, some ten to fifty times faster: worth
+it only if the platform must run far faster than its loop (a sweep of many platforms).
 """
 
 from __future__ import annotations

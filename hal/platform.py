@@ -360,6 +360,9 @@ class PlatformRig:
         W = self._W = np.zeros((12, n))
         W[5] = 1.0
         self.geo_z, self.geo_zd, self._geo_case = W[0], W[1], W[2]
+        self._kin_arrays = (self._MT, self._ZT, self._XT, self._X9, self._L9, self._PT, self._sum3, self._S,
+                            self._S[0:9], self._S[9:11], self._LL, self._LL[0:2], W[3:5], self.length_m,
+                            self.rest_length_m, self.stroke_m)
         self.joint_velocity_m_s, self.stroke_rate_m_s = W[3], W[4]   # e_i . v_B_i (the geophone's case), ds_i/dt
         self.p = W[6:8]                                              # the chambers' pressures, Pa abs
         self._P3 = W[6:12].reshape(3, 2, n)                          # p, tiled for the three orifices
@@ -376,6 +379,8 @@ class PlatformRig:
         self._c_stop = np.array([s.stop_damping_n_s_per_m for s in st])
         self.force_n = self._f3[0]                                   # each strut's axial force, N (+: pushes)
         self._FT, self._F34 = np.empty((3, n)), np.empty((3, 4))
+        self._force_arrays = (W[3:8], self._fcoef, self._F5, self._ones35, self._f3, self.stroke_m, self._LT, self._FT,
+                              self._LL3, self._Zr, self._F34)
         # The chambers, as (3, 2, n) tiles: volumes (Eqs. 12-13) from the lengths,
         # V = V0 + dV/ds (l - l_rest).
         tile = lambda x: np.ascontiguousarray(np.broadcast_to(x, (3, 2, n)))
@@ -409,6 +414,9 @@ class PlatformRig:
         self._up, self._x, self._y = np.empty((3, 2, n)), np.empty((3, 2, n)), np.empty((3, 2, n))
         self.u_cmd = np.array(params.u_init_v, dtype=float)
         self.u_spool = self._U[0]
+        self._flow_arrays = (self._C3, self._C3[0:2], self._x, self._x.reshape(3, 2 * n), self._y, self._up, self._O3,
+                             self._P3, self._U, self._edgeA, self._edgeB, self._Clo, self._Chi, self._b3, self._one3,
+                             self._omb3, self._ones33, self._q6n)
         self.u_spool[...] = self.u_cmd
         self.stuck_v = np.full((2, n), np.nan)
         # Geophones: the proof mass of each strut's, relative to its case (hal.rig.SimRig's).
@@ -548,13 +556,13 @@ class PlatformRig:
                      vx - bv[0], a00, a01, a02, -b00, -b01, -b02,          # v_B_i - v_A_i, v_A_i = v_b + w_b x R_b a_i
                      vy - bv[1], a10, a11, a12, -b10, -b11, -b12,
                      vz - bv[2], a20, a21, a22, -b20, -b21, -b22, *L, *L, *L)
-        S, LL = self._S, self._LL
-        np.dot(self._MT, self._ZT, out=self._XT)
-        np.multiply(self._X9, self._L9, out=self._PT)
-        np.dot(self._sum3, self._PT, out=S)
-        np.sqrt(S[0:9], out=LL)                                      # l_i = |L_i|, tiled
-        np.divide(S[9:11], LL[0:2], out=self._W[3:5])                # e_i . v_B_i, ds_i/dt = e_i . (v_B_i - v_A_i)
-        np.subtract(self.length_m, self.rest_length_m, out=self.stroke_m)
+        MT, ZT, XT, X9, L9, PT, sum3, S, S9, S2, LL, LL2, W2, length, rest, stroke = self._kin_arrays
+        np.dot(MT, ZT, out=XT)
+        np.multiply(X9, L9, out=PT)
+        np.dot(sum3, PT, out=S)
+        np.sqrt(S9, out=LL)                                          # l_i = |L_i|, tiled
+        np.divide(S2, LL2, out=W2)                                   # e_i . v_B_i, ds_i/dt = e_i . (v_B_i - v_A_i)
+        np.subtract(length, rest, out=stroke)
 
     def _forces(self, R) -> tuple[float, float, float, float, float, float]:
         """Each strut's axial force (N, + pushes the payload away from the base; ``force_n``):
@@ -562,21 +570,27 @@ class PlatformRig:
         :func:`hal.strut.payload_force` adds them; and their sum on the payload, the force and
         its moment about the centre of mass (N, N m; ``sum f_i e_i``, ``sum R r_i x f_i e_i``)
         at attitude ``R`` (rows). Real-time safe but for the stops' temporaries in contact."""
-        f3 = self._f3
-        np.multiply(self._W[3:8], self._fcoef, out=self._F5)
-        np.dot(self._ones35, self._F5, out=f3)
-        st = self.stroke_m.tolist()                      # in contact with a stop? (else its force is 0)
+        W5, fcoef, F5, ones35, f3, stroke, LT, FT, LL3, Zr, F34 = self._force_arrays
+        np.multiply(W5, fcoef, out=F5)
+        np.dot(ones35, F5, out=f3)
+        st = stroke.tolist()                             # in contact with a stop? (else its force is 0)
         if max(st) > self._limit_min or min(st) < -self._limit_min:
-            f3 += end_stop_force_array(self.stroke_m, self.stroke_rate_m_s, self._limit, self._k_stop, self._c_stop)
-        np.multiply(self._LT, f3, out=self._FT)
-        np.divide(self._FT, self._LL3, out=self._FT)                 # f_i e_i, rows x, y, z
-        np.dot(self._FT, self._Zr, out=self._F34)                   # row j: sum f_i e_ij, sum f_i e_ij r_i
-        (fx, x0, x1, x2), (fy, y0, y1, y2), (fz, z0, z1, z2) = self._F34.tolist()
+            f3 += end_stop_force_array(stroke, self.stroke_rate_m_s, self._limit, self._k_stop, self._c_stop)
+        np.multiply(LT, f3, out=FT)
+        np.divide(FT, LL3, out=FT)                                   # f_i e_i, rows x, y, z
+        np.dot(FT, Zr, out=F34)                                      # row j: sum f_i e_ij, sum f_i e_ij r_i
+        (fx, x0, x1, x2), (fy, y0, y1, y2), (fz, z0, z1, z2) = F34.tolist()
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
         return (fx, fy, fz,                                          # sum (R r_i) x f_i e_i
                 r10 * z0 + r11 * z1 + r12 * z2 - (r20 * y0 + r21 * y1 + r22 * y2),
                 r20 * x0 + r21 * x1 + r22 * x2 - (r00 * z0 + r01 * z1 + r02 * z2),
                 r00 * y0 + r01 * y1 + r02 * y2 - (r10 * x0 + r11 * x1 + r12 * x2))
+
+    def _strut_forces(self) -> None:
+        """Each strut's axial force (``force_n``, N) from the state as it is now (:meth:`_forces`,
+        its sum on the payload left out), for a caller that set the pose and the pressures
+        itself. Real-time safe but for the stops' temporaries in contact."""
+        self._forces(self._Rl)
 
     def _flows(self) -> None:
         """Each chamber's net mass flow in (kg/s, ``_q``, tiled) at the spools' positions and
@@ -586,25 +600,24 @@ class PlatformRig:
         array forms to rounding by tests/test_platform_sim.py). Eq. 11's
         ``sqrt(1 - x^2)``, ``x = (max(sigma, b) - b) / (1 - b)``, is taken as
         ``sqrt((1 - sigma') (1 + sigma' - 2 b)) / (1 - b)``, sigma' = max(sigma, b). Real-time safe."""
-        C, x, y, up, O3, P3 = self._C3, self._x, self._y, self._up, self._O3, self._P3
-        E = C[0:2]                                       # the valve's edges, conductance: Eq. 5
-        np.multiply(self._U, self._edgeA, out=E)
-        np.add(E, self._edgeB, out=E)
-        np.maximum(E, self._Clo, out=E)
-        np.minimum(E, self._Chi, out=E)
+        C, E, x, x6n, y, up, O3, P3, U, eA, eB, c_lo, c_hi, b3, one3, omb3, ones33, q6n = self._flow_arrays
+        np.multiply(U, eA, out=E)                        # the valve's edges, conductance: Eq. 5
+        np.add(E, eB, out=E)
+        np.maximum(E, c_lo, out=E)
+        np.minimum(E, c_hi, out=E)
         np.maximum(P3, O3, out=up)                       # Eqs. 7-11 for each orifice
         np.minimum(P3, O3, out=x)
         np.divide(x, up, out=x)                          # sigma
-        np.maximum(x, self._b3, out=x)
-        np.subtract(self._one3, x, out=y)
-        np.add(x, self._omb3, out=x)
+        np.maximum(x, b3, out=x)
+        np.subtract(one3, x, out=y)
+        np.add(x, omb3, out=x)
         np.multiply(x, y, out=x)
         np.sqrt(x, out=x)
         np.multiply(x, up, out=x)
         np.multiply(x, C, out=x)
         np.subtract(O3, P3, out=y)
         np.copysign(x, y, out=x)                         # into the chamber: 0 at no drop
-        np.dot(self._ones33, x.reshape(3, -1), out=self._q6n)     # their sum, tiled
+        np.dot(ones33, x6n, out=q6n)                     # their sum, tiled
 
     def advance(self, dt: float) -> None:
         """Integrate ``dt`` seconds in steps of at most ``step_s`` (module docstring), the valve
