@@ -284,9 +284,10 @@ def test_the_stroke_rate_and_geophone_are_the_joint_velocities_along_the_axes(st
 # --------------------------------------------------------------------------- what a user would notice
 def test_the_vertical_mode_rings_at_sqrt_k_over_m_with_the_preloads_geometric_stiffness(strut_rig):
     """Pushed 1 mm up and let go, the symmetric platform (centre of mass on its axis) rings in z
-    at sqrt(K_zz / m) / 2 pi within 0.5 % (measured 0.003 %), where K_zz = sum k_i e_iz^2 - sum f_i / l_i (1 - e_iz^2):
-    Eq. 4's stiffness along each strut plus the geometric stiffness of its preload (inclined
-    struts in compression soften the platform). The small-motion J^T diag(k) J alone is 4 % off."""
+    at sqrt(K_zz / m) / 2 pi within 0.5 % (measured 0.012 %; 0.003 % with the old scheme),
+    where K_zz = sum k_i e_iz^2 - sum f_i / l_i (1 - e_iz^2): Eq. 4's stiffness along each
+    strut plus the geometric stiffness of its preload (inclined struts in compression soften
+    the platform). The small-motion J^T diag(k) J alone is 4 % off."""
     params, tau = platform(strut_rig, com=np.array([0.0, 0.0, 0.45]), inertia=np.diag([60.0, 60.0, 90.0]))
     rig = make_rig(strut_rig, params, base=Still())
     ch = {c.name: c for c in strut_rig[0].chambers}
