@@ -1,7 +1,11 @@
 """rtctl.platform.identify: the six suspension modes identified from a measured 6x6 transmissibility.
 
 The platform is config/platform.yaml's (rtctl.platform.model: M, K and the passive C about the
-centre of mass), with modal damping ratios the tests choose; its exact 6x6 transmissibility is
+centre of mass), with modal damping ratios the tests choose (one per predicted frequency, a
+repeated pair sharing one); every band a test measures on is placed by the platform's own
+predicted modes, so that a new shipped geometry moves them with it. identify_modes is tested on
+K = J^T diag(k) J (its modes are rtctl platform's first table), identify_platform on its
+default, the tangent stiffness (the sim's and a rig's). Its exact 6x6 transmissibility is
 computed in closed form, ``T = (K + jwC - w^2 M)^-1 (K + jwC)`` (an active skyhook adds to the
 damping on the left only), and also estimated as a rig would: the platform simulated
 (scipy.signal) from six uncorrelated random base accelerations, T by a plain multi-input H1
@@ -30,11 +34,33 @@ def pf():
     return load_platform(ROOT / "config" / "platform.yaml")[1]
 
 
-def modal_damping(pf, zeta):
-    """The damping matrix whose modal damping is ``diag(2 zeta_j w_j)`` on the platform's shapes:
-    ``C = M Phi diag(2 zeta w) Phi^T M`` (Phi mass-normalised, so Phi^T C Phi is that diagonal)."""
-    phi, w = pf.modes.shapes, 2 * np.pi * pf.modes.frequency_hz
+def modal_damping(pf, zeta, md=None):
+    """The damping matrix whose modal damping is ``diag(2 zeta_j w_j)`` on the shapes of ``md``
+    (the platform's modes of K unless given): ``C = M Phi diag(2 zeta w) Phi^T M`` (Phi
+    mass-normalised, so Phi^T C Phi is that diagonal)."""
+    md = pf.modes if md is None else md
+    phi, w = md.shapes, 2 * np.pi * md.frequency_hz
     return pf.M @ phi @ np.diag(2 * np.asarray(zeta) * w) @ phi.T @ pf.M
+
+
+def per_frequency(f_n, values):
+    """One value per predicted mode from one per distinct predicted frequency (lowest first):
+    the modes of a repeated pair share one, so that the pair stays a pair."""
+    distinct, which = np.unique(np.round(np.asarray(f_n) / np.max(f_n), 6), return_inverse=True)
+    assert len(distinct) == len(values), f"{len(distinct)} distinct predicted frequencies {np.round(f_n, 3)}"
+    return np.asarray(values, float)[which]
+
+
+def pair_band_top(f_n):
+    """Where the x/y pair's search for its peak ends: halfway in log frequency (the geometric
+    mean) to z, the next predicted mode (rtctl.platform.identify's search band)."""
+    assert f_n[1] == pytest.approx(f_n[0], rel=1e-6) and f_n[2] > 1.05 * f_n[1], f_n   # the pair, then z alone
+    return float(np.sqrt(f_n[1] * f_n[2]))
+
+
+def above_the_pairs_peak(f_n):
+    """Halfway between the x/y pair's predicted frequency and the end of its search band."""
+    return 0.5 * (f_n[0] + pair_band_top(f_n))
 
 
 def exact_T(f, M, K, C, C_sky=None):
@@ -59,10 +85,15 @@ def close(found, truth_f, truth_zeta):
 
 
 F = np.arange(0.05, 8.0, 0.004)
-ZETA = [0.04, 0.04, 0.08, 0.10, 0.15, 0.15]          # the x/y pair and the rocking pair keep one damping each
 
 
-def test_passive_modes_from_the_exact_transmissibility_with_noise(pf):
+@pytest.fixture(scope="module")
+def ZETA(pf):
+    """The tests' modal damping: 0.04 on the x/y pair, 0.08 on z, 0.10 on the rocking pair, 0.15 in torsion."""
+    return per_frequency(pf.modes.frequency_hz, [0.04, 0.08, 0.10, 0.15])
+
+
+def test_passive_modes_from_the_exact_transmissibility_with_noise(pf, ZETA):
     """Guards the fit of Eq. M1: on config/platform.yaml's platform with known modal damping
     and 3 % noise on every entry of T, each of the six modes comes out within 1 % in frequency
     and 10 % in damping, matched to its predicted mode with its shape (MAC against its
@@ -85,7 +116,7 @@ def test_the_configs_own_light_damping(pf):
 
 
 @pytest.mark.parametrize("added", [0.3, 0.6])
-def test_active_skyhook_damps_the_poles_not_the_numerator(pf, added):
+def test_active_skyhook_damps_the_poles_not_the_numerator(pf, added, ZETA):
     """Guards the free numerator of Eq. M1: a skyhook adding 0.3 (and 0.6: the modal
     responses then have no resonant peak) to every mode's damping, on the payload's absolute
     velocity, is identified as the poles' damping, passive plus skyhook, within 10 %; the
@@ -97,8 +128,8 @@ def test_active_skyhook_damps_the_poles_not_the_numerator(pf, added):
     close(found, pf.modes.frequency_hz, np.add(ZETA, added))
 
 
-def test_the_degenerate_pair_and_a_split_pair_both_come_out(pf):
-    """Guards the clusters: the symmetric platform's x/y pair (0.704 Hz twice) gives two modes,
+def test_the_degenerate_pair_and_a_split_pair_both_come_out(pf, ZETA):
+    """Guards the clusters: the symmetric platform's x/y pair (a repeated frequency) gives two modes,
     matched one to one to predicted modes 1 and 2, each shape inside their 2-D space; and a
     platform whose struts 1 and 4 are 15 % stiffer and 10 % softer than predicted splits each
     pair, and both of each split pair are found at the true frequencies (the enhanced
@@ -127,37 +158,74 @@ def test_the_degenerate_pair_and_a_split_pair_both_come_out(pf):
     assert all(m["mac_space"] > 0.95 for m in found)
 
 
-def test_a_mode_outside_the_measured_band_is_not_invented(pf):
-    """Guards 'not identified': measured from 1.2 Hz up (or with the coherence below 0.9
-    under 1.2 Hz), the 0.70 Hz pair is reported not identified with the band in the reason,
-    its numbers None, and the four modes inside still identified."""
+def test_a_mode_outside_the_measured_band_is_not_invented(pf, ZETA):
+    """Guards 'not identified' and where each mode is searched: measured only from where the
+    x/y pair's search band ends (the geometric mean of its and z's predicted frequencies) up,
+    or with the coherence below 0.9 under it, the pair is reported not identified, its search
+    band and the coherent band's start in the reason, its numbers None, and the four modes
+    above (z's search band starts there) still identified; measured only up to there, the pair
+    is identified and the four above are not, z's search band starting there."""
     C = modal_damping(pf, ZETA)
-    band = F >= 1.2
+    top = pair_band_top(pf.modes.frequency_hz)
+    band = F >= top
     T = with_noise(exact_T(F[band], pf.M, pf.K, C), 0.03, seed=6)
-    low_coh = np.where(F[:, None] >= 1.2, 0.97, 0.5) * np.ones((1, 6))
+    low_coh = np.where(F[:, None] >= top, 0.97, 0.5) * np.ones((1, 6))
     T_all = with_noise(exact_T(F, pf.M, pf.K, C), 0.03, seed=7)
     for found in (identify_modes(F[band], T, np.full((band.sum(), 6), 0.97), pf.M, pf.K),
                   identify_modes(F, T_all, low_coh, pf.M, pf.K)):
         for m in found[:2]:
             assert not m["identified"] and m["frequency_hz"] is None and m["damping_ratio"] is None
-            assert "1.2" in m["reason"], m["reason"]
+            assert m["reason"].startswith("no coherent measurement"), m["reason"]
+            assert f"coherent points at {F[band][0]:.3g}-" in m["reason"], m["reason"]
+            assert f"searched {pf.modes.frequency_hz[0] / 1.5:.3g}-{top:.3g} Hz" in m["reason"], m["reason"]
         close(found[2:], pf.modes.frequency_hz, ZETA)
         text = identified_modes_text(found)
         assert text.count("not identified") == 2
+    below = F <= top                                       # and measured only up to where z's search starts
+    found = identify_modes(F[below], with_noise(exact_T(F[below], pf.M, pf.K, C), 0.03, seed=8),
+                           np.full((below.sum(), 6), 0.97), pf.M, pf.K)
+    close(found[:2], pf.modes.frequency_hz, ZETA)
+    for m in found[2:]:
+        assert not m["identified"] and m["reason"].startswith("no coherent measurement"), m
+    assert f"searched {top:.3g}-" in found[2]["reason"], found[2]["reason"]
 
 
-def test_a_band_that_starts_above_the_peak_invents_no_mode(pf):
-    """Guards the peak test: measured from 0.8 Hz up, the pair's search band (0.47-1.06 Hz)
-    holds coherent points, but only the pair's falling flank above its 0.704 Hz peak: the
-    pair is not identified (its response largest at the band's edge), not fitted to a tail."""
+def test_a_band_that_starts_above_the_peak_invents_no_mode(pf, ZETA):
+    """Guards the peak test: measured from halfway between the x/y pair's predicted frequency
+    and the end of its search band up, the pair's search band holds coherent points, but only
+    its falling flank above its peak: the pair is not identified (its response largest at the
+    band's edge), not fitted to a tail; z and the modes above are."""
     C = modal_damping(pf, ZETA)
-    band = F >= 0.8
+    band = F >= above_the_pairs_peak(pf.modes.frequency_hz)
     T = with_noise(exact_T(F[band], pf.M, pf.K, C), 0.03, seed=9)
     found = identify_modes(F[band], T, np.full((band.sum(), 6), 0.97), pf.M, pf.K)
     for m in found[:2]:
         assert not m["identified"] and m["frequency_hz"] is None, m
         assert "edge" in m["reason"], m["reason"]
     close(found[2:], pf.modes.frequency_hz, ZETA)
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_the_next_modes_peak_is_not_reported_as_the_pairs(pf, seed):
+    """Guards the search band's bound at the next predicted mode: the x/y pair is predicted
+    16 % under z (z within a factor SEARCH_FACTOR of it), so f/1.5 .. 1.5 f about the pair
+    holds z's resonance. A platform whose strut s1 is half as stiff as predicted (its shapes not quite
+    the predicted ones), in a modal run that damps the pair by 0.6 and leaves z passive,
+    measured from above the pair's frequency as in the test before: the pair's modal response
+    carries z's peak, larger than its own flank, and the pair must not be reported there (with
+    f/1.5 .. 1.5 f it was, at z's frequency); z itself is, within 2 % of the truth."""
+    k = pf.stiffness_n_per_m.copy()
+    k[0] *= 0.5
+    K_true = geo.cartesian_matrix(pf.J, k)
+    C = modal_damping(pf, [0.03] * 6)
+    sky = modal_damping(pf, [0.6, 0.6, 0, 0, 0, 0])                 # the skyhook acts on the predicted shapes
+    truth = geo.modes(K_true, pf.M, C + sky)
+    band = F >= above_the_pairs_peak(pf.modes.frequency_hz)
+    T = with_noise(exact_T(F[band], pf.M, K_true, C, sky), 0.02, seed=seed)
+    found = identify_modes(F[band], T, np.full((band.sum(), 6), 0.97), pf.M, pf.K)
+    for m in found[:2]:
+        assert not m["identified"] and m["frequency_hz"] is None, m
+    assert found[2]["identified"] and abs(found[2]["frequency_hz"] / truth.frequency_hz[2] - 1) < 0.02, found[2]
 
 
 def simulate(pf, C, seconds, fs, seed):
@@ -198,8 +266,8 @@ def test_modes_from_a_simulated_random_run_and_its_h1(pf):
     """Guards the whole chain as a run gives it: the platform simulated from six random base
     inputs, T and coherence by a multi-input H1, the six modes each within 1 % and 10 % of
     the truth, on the points of coherence 0.9 and more; the JSON form holds plain numbers."""
-    zeta = [0.05, 0.05, 0.08, 0.10, 0.12, 0.12]
-    fs, nper = 16.0, 2048            # 128 s segments, 0.008 Hz: a ninth of the pair's half-power band (64 s: +7 % on zeta)
+    zeta = per_frequency(pf.modes.frequency_hz, [0.05, 0.08, 0.10, 0.12])
+    fs, nper = 16.0, 2048            # 128 s segments, 0.008 Hz: a sixteenth of the pair's half-power band
     x, y = simulate(pf, modal_damping(pf, zeta), 4000.0, fs, seed=8)
     f, T, coh = mimo_h1(x, y, fs, nper)
     found = identify_modes(f[1:], T[1:], coh[1:], pf.M, pf.K, C=modal_damping(pf, zeta))
@@ -221,28 +289,34 @@ def test_sdof_form_is_the_base_excited_transmissibility():
 
 
 def test_a_runs_modes_beside_the_predicted_loops(pf):
-    """Guards identify_platform and the table: an active run (skyhook 0.3 per mode) beside its
-    predicted 6x6 gives each mode eig(K, M)'s passive prediction, the loops' predicted one
-    (the same fit on the predicted T) and the identified one, and the table prints all three
-    per mode; an unidentified mode prints its reason in the same row."""
-    sky = modal_damping(pf, [0.3] * 6)
-    predicted = exact_T(F, pf.M, pf.K, pf.C, sky)
+    """Guards identify_platform and the table: an active run (skyhook 0.3 per mode) of the
+    platform as the sim has it (its tangent stiffness) beside its predicted 6x6 gives each mode
+    the passive prediction of its default K, the tangent stiffness (rtctl platform's tangent
+    modes, frequency and damping), the loops' predicted one (the same fit on the predicted T)
+    and the identified one, and the table prints all three per mode; an unidentified mode (the
+    coherence below 0.9 where the pair is searched) prints its reason in the same row; a K
+    given is the one predicted with."""
+    tm = pf.tangent_modes
+    K_t = geo.tangent_stiffness(pf)
+    sky = modal_damping(pf, [0.3] * 6, tm)
+    predicted = exact_T(F, pf.M, K_t, pf.C, sky)
     measured = with_noise(predicted, 0.02, seed=10)
-    coh = np.where(F[:, None] >= 1.2, 0.97, 0.5) * np.ones((1, 6))
+    coh = np.where(F[:, None] >= pair_band_top(tm.frequency_hz), 0.97, 0.5) * np.ones((1, 6))
     found = identify_platform(pf, F, measured, coh, predicted_T=predicted)
-    want = np.add(pf.modes.damping_ratio, 0.3)
+    assert np.allclose([m["predicted_frequency_hz"] for m in found], tm.frequency_hz, rtol=1e-9), found
+    want = np.add(tm.damping_ratio, 0.3)
     for m in found:
         j = m["mode"] - 1
-        assert m["predicted_damping_ratio"] == pytest.approx(pf.modes.damping_ratio[j])
+        assert m["predicted_damping_ratio"] == pytest.approx(tm.damping_ratio[j], rel=1e-9)
         assert m["predicted_cascade_damping_ratio"] == pytest.approx(want[j], rel=0.02)
-    close(found[2:], pf.modes.frequency_hz, want)
+    close(found[2:], tm.frequency_hz, want)
     rows = identified_modes_text(found, title="identified from RUN").splitlines()
     assert rows[0] == "identified from RUN"
     row3 = next(r for r in rows if r.split()[:1] == ["3"])
     assert [float(x) for x in row3.split()[1:7]] == pytest.approx(
-        [pf.modes.frequency_hz[2], pf.modes.damping_ratio[2], pf.modes.frequency_hz[2], want[2],
+        [tm.frequency_hz[2], tm.damping_ratio[2], tm.frequency_hz[2], want[2],
          found[2]["frequency_hz"], found[2]["damping_ratio"]], abs=6e-4)
     row1 = next(r for r in rows if r.split()[:1] == ["1"])
     assert "not identified: no coherent measurement" in row1
-    stiffer = identify_platform(pf, F, measured, coh, K=1.1 * pf.K)            # the caller's K (a tangent stiffness)
+    stiffer = identify_platform(pf, F, measured, coh, K=1.1 * pf.K)            # the caller's K
     assert [m["predicted_frequency_hz"] for m in stiffer] == pytest.approx(np.sqrt(1.1) * pf.modes.frequency_hz)

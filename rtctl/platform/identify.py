@@ -12,7 +12,7 @@ predicted mode its natural frequency and damping ratio as the run shows them:
    freedom (Eq. M1 below). Off its diagonal stays what the prediction does not hold: other
    shapes, non-proportional damping.
 2. Close modes (predicted frequencies within :data:`CLUSTER_SHARE` of each other, as the
-   symmetric octo-strut's x/y pair at 0.70 Hz twice and its rocking pair): their shapes are
+   symmetric octo-strut's x/y pair and its rocking pair, each twice): their shapes are
    known only as the space they span (for a repeated pair, any basis of it is a basis of
    modes). Within such a cluster the block ``B(f) = H[c, c]`` of a lightly damped platform is
    ``V diag(h_k(f)) V^T`` with V orthogonal (the real platform's shapes in that space); V is
@@ -43,15 +43,25 @@ predicted mode its natural frequency and damping ratio as the run shows them:
    identified modes are matched one to one to the predicted ones by the largest total MAC
    (``scipy.optimize.linear_sum_assignment``).
 
-A mode is *identified* only when the run shows it: its search band (the predicted frequency
-/ :data:`SEARCH_FACTOR` .. x :data:`SEARCH_FACTOR`) holds coherent points, the fit has at
-least :data:`MIN_POINTS` of them, its natural frequency lies among them (half of
-MIN_POINTS on either side: nothing extrapolated), its damping ratio is in (0, 1) and its
-relative error at most :data:`MAX_FIT_ERROR`. Else it is reported as not identified, with
-the reason (and no numbers to be read as a mode's); nothing is invented for a mode the run
-did not excite or did not measure. A mode damped so much that its modal response has no
-peak (an active skyhook's zeta of 0.6 and more) is fitted on its search band about the
-predicted frequency, by the same rules.
+A mode is *identified* only when the run shows it: its search band holds coherent points,
+the fit has at least :data:`MIN_POINTS` of them, its natural frequency lies among them (half
+of MIN_POINTS on either side: nothing extrapolated) and inside its search band, its damping
+ratio is in (0, 1) and its relative error at most :data:`MAX_FIT_ERROR`. Else it is reported
+as not identified, with the reason (and no numbers to be read as a mode's); nothing is
+invented for a mode the run did not excite or did not measure. The search band
+(:func:`search_band`) is the predicted frequency / :data:`SEARCH_FACTOR` .. x SEARCH_FACTOR,
+but no further than halfway in log frequency (the geometric mean) to the next predicted
+mode on either side: every frequency is searched for the mode predicted nearest it only.
+Modes closer than a factor SEARCH_FACTOR (config/platform.yaml's x/y pair, 1.23 Hz, is 18 %
+under z, 1.50 Hz) would otherwise each search the other's resonance; where the real
+platform's shapes are not quite the predicted ones (a strut softer than predicted, the pair
+damped heavily by a skyhook and z not) the pair's modal response carries z's peak, larger
+than its own flank, and f/1.5 .. 1.5 f would fit it and report it as the pair's. The fit's
+points still reach SEARCH_FACTOR about its centre (a heavily damped mode needs the width;
+the projection keeps the neighbours out of a modal response), and the natural frequency it
+gives must lie in the search band. A mode damped so much that its modal response has no
+peak (an active skyhook's zeta of 0.6 and more) is fitted about the predicted frequency,
+by the same rules.
 
 Not real-time: reads a finished run's estimate. Layering: numpy, scipy and
 :mod:`rtctl.platform.geometry` (the predicted shapes, as ``rtctl platform`` gives them).
@@ -66,16 +76,19 @@ import scipy.linalg
 from scipy.optimize import least_squares, linear_sum_assignment
 
 from rtctl.platform.geometry import modes             # the platform's own shapes (repeated pairs turned to the axes)
+from rtctl.platform.geometry import tangent_stiffness
 
 __all__ = ["identify_modes", "identify_platform", "modal_transmissibility", "fit_sdof", "sdof_transmissibility",
-           "half_power_damping", "mass_mac", "identified_modes_json", "identified_modes_text", "CLUSTER_SHARE",
-           "RESOLVED_SHARE", "SEARCH_FACTOR", "FIT_FACTOR", "MIN_POINTS", "MAX_FIT_ERROR"]
+           "half_power_damping", "mass_mac", "search_band", "identified_modes_json", "identified_modes_text",
+           "CLUSTER_SHARE", "RESOLVED_SHARE", "SEARCH_FACTOR", "FIT_FACTOR", "MIN_POINTS", "MAX_FIT_ERROR"]
 
 #: Predicted modes whose frequencies differ by less than this share are one cluster (step 2).
 CLUSTER_SHARE = 0.05
 #: A cluster's centroid frequencies closer than this share: the modes are repeated in the run too.
 RESOLVED_SHARE = 0.005
-#: Each mode's peak is looked for between f_predicted / this and f_predicted x this.
+#: Each mode's peak is looked for between f_predicted / this and f_predicted x this (no further
+#: than the geometric mean with the next predicted mode: :func:`search_band`); the fit's points
+#: reach this far about its centre.
 SEARCH_FACTOR = 1.5
 #: The fit's band: the peak's frequency / F .. x F on the coherent points, F = 1 + 3 zeta (the
 #: half-power damping of the search band) but at least this and at most SEARCH_FACTOR.
@@ -177,6 +190,23 @@ def _clusters(f_n: np.ndarray) -> list[list[int]]:
     return out
 
 
+def search_band(f_n: np.ndarray, cluster: list[int]) -> tuple[float, float]:
+    """(lo, hi), Hz: where the peak of the cluster's modes is looked for (module docstring): its
+    predicted frequencies / SEARCH_FACTOR .. x SEARCH_FACTOR, but no further than the geometric
+    mean of its own and the next cluster's predicted frequencies on either side, so that every
+    frequency is searched for the modes predicted nearest it (in log frequency) only. A free
+    direction (0 Hz) or a divergence (below 0) bounds no band."""
+    f_c = f_n[cluster]
+    lo, hi = float(f_c.min()) / SEARCH_FACTOR, float(f_c.max()) * SEARCH_FACTOR
+    others = np.delete(f_n, cluster)
+    below, above = others[(others > 0) & (others < f_c.min())], others[others > f_c.max()]
+    if f_c.min() > 0 and len(below):
+        lo = max(lo, math.sqrt(float(below.max()) * float(f_c.min())))
+    if f_c.min() > 0 and len(above):
+        hi = min(hi, math.sqrt(float(above.min()) * float(f_c.max())))
+    return lo, hi
+
+
 def _real(v: np.ndarray) -> np.ndarray:
     """A complex vector turned by the phase that makes it most real, its real part."""
     angle = 0.5 * np.angle(np.sum(v * v))
@@ -237,14 +267,14 @@ def identify_modes(frequency_hz, T, coherence, M, K, *, C=None, min_coherence: f
     finite = np.all(np.isfinite(T.reshape(len(f), -1)), axis=1) & np.all(np.isfinite(coh), axis=1)
     out: list[dict | None] = [None] * 6
     for cluster in _clusters(f_n):
-        lo, hi = f_n[cluster].min() / SEARCH_FACTOR, f_n[cluster].max() * SEARCH_FACTOR
+        lo, hi = search_band(f_n, cluster)
         moves = np.any(np.diag(M)[:, None] * phi[:, cluster] ** 2 >= _SHARE * np.sum(
             np.diag(M)[:, None] * phi[:, cluster] ** 2, axis=0), axis=1)
         ok = finite & (np.min(np.where(moves, coh, 1.0), axis=1) >= min_coherence)
         B = H[:, cluster][:, :, cluster]
         V, _ = _cluster_basis(f, B, ok & (f >= lo) & (f <= hi))
-        found = [_one(f, np.einsum("a,fab,b->f", V[:, k], B, V[:, k]), ok, f_n[cluster], T, phi[:, cluster] @ V[:, k])
-                 for k in range(len(cluster))]
+        found = [_one(f, np.einsum("a,fab,b->f", V[:, k], B, V[:, k]), ok, f_n[cluster], (lo, hi), T,
+                      phi[:, cluster] @ V[:, k]) for k in range(len(cluster))]
         mac = np.zeros((len(cluster), len(cluster)))
         for k, r in enumerate(found):
             shape = r.pop("shape")
@@ -276,9 +306,12 @@ def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, K=Non
     same way from the prediction, ``predicted_cascade_frequency_hz`` and
     ``predicted_cascade_damping_ratio`` (None where the prediction shows no such mode): eig(K, M)
     is the passive platform's, the cascade's fit is what the run's loops are predicted to give.
-    ``K``: the stiffness the modes are predicted with, ``pf.K`` (J^T diag(k) J) unless given
-    (``rtctl.platform.geometry.tangent_stiffness(pf)``: with the preload's and gravity's terms)."""
-    K = pf.K if K is None else K
+    ``K``: the stiffness the modes are predicted with; unless given, the tangent stiffness
+    ``rtctl.platform.geometry.tangent_stiffness(pf)`` (J^T diag(k) J with the preload's and
+    gravity's geometric terms, Eq. G3: what the sim's exact wrench and a rig have, so its modes
+    are ``rtctl platform``'s tangent modes, 1.23-2.84 Hz on config/platform.yaml against K's
+    1.35-2.91 Hz); ``K=pf.K`` for the issue's J^T diag(k) J."""
+    K = tangent_stiffness(pf) if K is None else K
     found = identify_modes(frequency_hz, T, coherence, pf.M, K, C=pf.C, min_coherence=min_coherence)
     if predicted_T is not None:
         pred = identify_modes(frequency_hz, predicted_T, np.ones((len(frequency_hz), 6)), pf.M, K)
@@ -288,21 +321,24 @@ def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, K=Non
     return found
 
 
-def _one(f, h, ok, f_pred, T, shape_dir) -> dict:
+def _one(f, h, ok, f_pred, band, T, shape_dir) -> dict:
     """One modal response's identification: search, fit, checks, measured shape (see module).
 
-    The fit's band is centred on the response's peak (or, a mode damped so much that its
-    response has no peak inside the search band, on the predicted frequency), then once
-    again on the fitted natural frequency; the mode is identified when at least
-    MIN_POINTS / 2 coherent points lie on either side of it in that band (nothing
-    extrapolated), its damping ratio is in (0, 1) and its fit error at most MAX_FIT_ERROR."""
-    lo, hi = f_pred.min() / SEARCH_FACTOR, f_pred.max() * SEARCH_FACTOR
+    ``band``: the cluster's search band (:func:`search_band`). The fit's band is centred on
+    the response's peak inside the search band (or, a mode damped so much that its response
+    has no peak there, on the predicted frequency), then once again on the fitted natural
+    frequency, on the coherent points within SEARCH_FACTOR of the predicted frequencies; the
+    mode is identified when at least MIN_POINTS / 2 coherent points lie on either side of it
+    in that band (nothing extrapolated), it lies inside the search band (not a neighbour's),
+    its damping ratio is in (0, 1) and its fit error at most MAX_FIT_ERROR."""
+    lo, hi = band
     empty = {"identified": False, "frequency_hz": None, "damping_ratio": None, "half_power_damping_ratio": None,
              "fit_error": None, "points": 0, "band_hz": None, "shape": None}
     if not f_pred.min() > 0:
         return {**empty, "reason": "predicted at 0 Hz: a free direction of the stiffness given (rank below 6), "
                                    "no resonance to identify"}
     where = np.nonzero(ok & (f >= lo) & (f <= hi))[0]
+    reach = np.nonzero(ok & (f >= f_pred.min() / SEARCH_FACTOR) & (f <= f_pred.max() * SEARCH_FACTOR))[0]
     span = f"{f[ok].min():.3g}-{f[ok].max():.3g} Hz" if ok.any() else "none"
     if len(where) < MIN_POINTS:
         return {**empty, "reason": f"no coherent measurement around its predicted {f_pred.mean():.3g} Hz "
@@ -313,7 +349,7 @@ def _one(f, h, ok, f_pred, T, shape_dir) -> dict:
     wide = SEARCH_FACTOR if z_hp is None else min(max(1.0 + 3.0 * z_hp, FIT_FACTOR), SEARCH_FACTOR)
     centre = f[where[k]] if peaked else float(f_pred.mean())
     for _ in range(2):                                         # on the peak, then on the fitted natural frequency
-        use = where[(f[where] >= centre / wide) & (f[where] <= centre * wide)]
+        use = reach[(f[reach] >= centre / wide) & (f[reach] <= centre * wide)]
         if len(use) < MIN_POINTS:
             break
         fit = fit_sdof(f[use], h[use])
@@ -331,6 +367,9 @@ def _one(f, h, ok, f_pred, T, shape_dir) -> dict:
     if side < MIN_POINTS // 2:
         reason = (f"the fitted natural frequency {fn:.3g} Hz has {side} coherent points on one side "
                   f"(at least {MIN_POINTS // 2} each side in {f[use[0]]:.3g}-{f[use[-1]]:.3g} Hz)")
+    elif not lo <= fn <= hi:
+        reason = (f"the fitted natural frequency {fn:.3g} Hz lies outside {lo:.3g}-{hi:.3g} Hz, where its predicted "
+                  f"{f_pred.mean():.3g} Hz is the nearest predicted mode: a neighbour's resonance, not this mode's")
     elif not 0.0 < zeta < 1.0:
         reason = f"the fitted damping ratio {zeta:.3g} is not that of a resonance (0 .. 1)"
     elif fit["fit_error"] > MAX_FIT_ERROR:
