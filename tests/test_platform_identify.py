@@ -312,6 +312,7 @@ def test_a_runs_modes_beside_the_predicted_loops(pf):
     close(found[2:], tm.frequency_hz, want)
     rows = identified_modes_text(found, title="identified from RUN").splitlines()
     assert rows[0] == "identified from RUN"
+    assert rows[1].split()[1:5] == ["predicted,", "passive", "predicted,", "loops"], rows[1]   # not 'eig(K, M)'
     row3 = next(r for r in rows if r.split()[:1] == ["3"])
     assert [float(x) for x in row3.split()[1:7]] == pytest.approx(
         [tm.frequency_hz[2], tm.damping_ratio[2], tm.frequency_hz[2], want[2],

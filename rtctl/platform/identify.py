@@ -404,13 +404,14 @@ def identified_modes_json(modes: list[dict]) -> list[dict]:
 
 def identified_modes_text(modes: list[dict], *, title: str | None = None) -> str:
     """The table of predicted beside identified modes: per mode the predicted frequency and
-    damping ratio, the identified ones with the half-power check, the fit's error and points,
+    damping ratio (eig of the K given and M, the passive C: 'predicted, passive'; with the
+    loops' prediction, its fit beside: 'predicted, loops'), the identified ones with the half-power check, the fit's error and points,
     and the measured shape's MAC (against the mode, against its cluster's space); a mode not
     identified says why."""
     out = [title] if title else []
     cascade = any("predicted_cascade_frequency_hz" in m for m in modes)
     opt = lambda x, spec: "-" if x is None else format(x, spec)
-    out += [f"  {'#':<2} {'predicted eig(K, M)':>19}" + (f" {'predicted, loops':>19}" if cascade else "") +
+    out += [f"  {'#':<2} {'predicted, passive':>19}" + (f" {'predicted, loops':>19}" if cascade else "") +
             f"   {'identified':>17} {'half-power':>10} {'fit err':>8} {'pts':>4} {'MAC':>5} {'space':>5}",
             f"  {'':<2} {'f [Hz]':>10} {'zeta':>8}" + (f" {'f [Hz]':>10} {'zeta':>8}" if cascade else "") +
             f"   {'f [Hz]':>8} {'zeta':>8} {'zeta':>10}"]
