@@ -190,9 +190,23 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_transmissibility(args: argparse.Namespace) -> int:
     from rtctl.analysis.transmissibility import transmissibility_main
+    from rtctl.analysis.transmissibility6 import is_platform_run, platform_main
 
+    if any(is_platform_run(r) for r in args.runs):        # a platform's 6x6, its prediction passed in
+        return platform_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
+                             by_change=args.by_change, predictor=platform_predictor())
     return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
                                  by_change=args.by_change)
+
+
+def platform_predictor():
+    """``rtctl.platform.predict.predict_platform`` (the 6x6 of a platform run's cascade.json), or
+    why there is none: the analysis room below cannot import it."""
+    try:
+        from rtctl.platform.predict import predict_platform
+    except ImportError as exc:
+        return f"no platform prediction in this rtctl ({exc})"
+    return predict_platform
 
 
 def cmd_simcard(args: argparse.Namespace) -> int:

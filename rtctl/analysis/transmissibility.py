@@ -39,8 +39,8 @@ from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
 from rtctl.runtime.runfolder import RunFolder
 
-__all__ = ["h1", "demodulate", "segment_length", "estimate", "estimate_arrays", "summary_block", "block_of",
-           "window_rule", "tone_windows", "payload_signal", "accel_over_payload", "geophone_of",
+__all__ = ["h1", "demodulate", "segment_length", "timeline", "estimate", "estimate_arrays", "summary_block",
+           "block_of", "window_rule", "tone_windows", "payload_signal", "accel_over_payload", "geophone_of",
            "NotEstimated", "transmissibility_json", "format_table", "estimate_by_change",
            "plot", "transmissibility_main"]
 
@@ -170,6 +170,19 @@ class _Median:
         return float(np.mean([at(self.n // 2 - 1), at(self.n // 2)]))
 
 
+def timeline(times) -> tuple[int, float | None, float | None, float | None]:
+    """The rows' count, first and last time and median time step (s) of a run's times given a
+    block at a time (``times``: arrays of t_s), with a memory that does not grow with the run
+    (:class:`_Median`); None for what there is not."""
+    n, first, last, med = 0, None, None, _Median()
+    for t in times:
+        med.push(np.diff(t) if last is None else np.diff(t, prepend=last))
+        n += len(t)
+        first = float(t[0]) if first is None else first
+        last = float(t[-1])
+    return n, first, last, (med.median() if med.n else None)
+
+
 def _kept(folder: RunFolder, y_name: str, span: tuple[float, float] = (-math.inf, math.inf)):
     """The controlled rows with finite base and payload readings inside ``span`` (s), as
     (t, base, payload) per block."""
@@ -186,19 +199,13 @@ def _streamed(folder: RunFolder, y_name: str, *, resolution_hz=None, band_hz=Non
     """:func:`estimate_arrays` of the kept rows inside ``span``, in two passes over the blocks:
     the rows' count, first and last time and time step (the window and the grid), then the
     grid filled (:class:`Gridded`). Raises NotEstimated (or ConfigError for --resolution)."""
-    n, first, last, prev, med = 0, None, None, None, _Median()
-    for t, _, _ in _kept(folder, y_name, span):
-        med.push(np.diff(t) if prev is None else np.diff(t, prepend=prev))
-        n += len(t)
-        first = float(t[0]) if first is None else first
-        prev = last = float(t[-1])
+    n, first, last, dt = timeline(t for t, _, _ in _kept(folder, y_name, span))
     if n < 100:
         raise NotEstimated("fewer than 100 controlled rows with finite base and payload readings")
     ex = folder.excitation
     t_first = first if t_first is None else t_first
     start, end, lag = window_rule(ex, t_first)
     t0, t1 = start, min(end, last - lag)
-    dt = med.median()
     fs = 1.0 / dt
     g0, stop = max(t0, t_first), min(t1, last)
     points = max(0, math.ceil((stop - g0) / dt))              # np.arange(g0, stop, dt)'s length

@@ -1,0 +1,609 @@
+"""The 6x6 transmissibility of a platform run: the payload's six-axis acceleration over the
+base's, from one run with six uncorrelated base inputs, beside the linearised platform's.
+
+The multi-input H1 estimate (Bendat & Piersol, *Random Data*, ch. 7, multiple-input/output
+relationships):
+
+    T(f) = S_yx(f) S_xx(f)^-1
+
+with x the base's six accelerations and y the payload's (``base.x_accel`` ... ``base.rz_accel``,
+``payload.x_accel`` ... ``payload.rz_accel``: m/s^2 and rad/s^2 at the platform's point, as the
+recorder writes them), S_xx = E[X X^H] (6x6) and S_yx = E[Y X^H] (6x6) the cross-spectral
+matrices averaged over Hann-windowed segments overlapping by three quarters (the strut's
+Welch sums, :class:`rtctl.analysis.spectra.Welch`, one per channel), T[:, i, j] payload axis i
+over base axis j. The multiple coherence of output i
+
+    gamma_i^2(f) = (T S_xx T^H)_ii / S_yy,ii
+
+is the share of that output's power the six inputs explain linearly. The estimate needs six
+inputs that are not linearly related at a frequency: where S_xx, normalised to its diagonal
+(the inputs' coherence matrix), has a condition number above :data:`CONDITION_MAX`, that
+frequency is left out (NaN); a run with most of its band left out is refused in one line
+naming the two axes most coherent. The scalar ||T||_F / sqrt(6) (:func:`frobenius_db`) is the
+one Hauge & Campbell and stewart-simscape plot.
+
+The run's rows are read in blocks (``RunFolder.blocks``), put on a uniform grid at the loop
+rate (a missed tick leaves a gap in real time) and summed segment by segment, so the memory
+is that of a segment, not of the run. The prediction is the linearised platform's 6x6 of the
+run's ``cascade.json`` (its ``"platform"`` key) by the ``predictor`` the caller gives: the
+commands (``rtctl.cli``, the run's stop) pass ``rtctl.platform.predict.predict_platform``,
+which this room may not import (``rtctl.platform`` builds on ``rtctl.analysis.cascade``).
+
+Not real-time: reads a finished run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from rtctl.analysis.cascade import peak
+from rtctl.analysis.report import blocks_of, open_run
+from rtctl.analysis.spectra import Welch
+from rtctl.analysis.transmissibility import NotEstimated, _band, segment_length, timeline, window_rule
+from rtctl.errors import ConfigError
+from rtctl.runtime.record import controlled
+from rtctl.runtime.runfolder import RunFolder
+
+__all__ = ["AXES", "BASE_COLUMNS", "PAYLOAD_COLUMNS", "COHERENCE_MIN", "CONDITION_MAX", "MIN_AVERAGES", "Mimo",
+           "CrossSpectra", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
+           "platform_summary_block", "format_table6", "figure6", "plot6", "platform_main"]
+
+#: The six axes at the platform's point, in the base frame: translations (m) then rotations (rad)
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+BASE_COLUMNS = tuple(f"base.{a}_accel" for a in AXES)
+PAYLOAD_COLUMNS = tuple(f"payload.{a}_accel" for a in AXES)
+#: The estimate holds where the output's multiple coherence is at least this (the issue's 0.9):
+#: its peaks are taken there, the plot greys the rest
+COHERENCE_MIN = 0.9
+#: The largest condition number of the inputs' coherence matrix at which T is estimated: above
+#: it two or more base axes move together and S_xx^-1 amplifies the noise without bound
+CONDITION_MAX = 1e3
+#: Averages the default segment leaves (3/4 overlap): the multiple coherence of unrelated
+#: signals is about inputs / averages (6 / 24 = 0.25), and S_xx is singular under 6
+MIN_AVERAGES = 24
+#: Averages below which a --resolution is refused: 2 x the inputs
+FEWEST_AVERAGES = 12
+#: The longest default segment: 2^17 samples (131 s at 1 kHz, 0.0076 Hz), for the passive
+#: platform's lightest mode (0.7 Hz, zeta 0.017: 0.024 Hz wide) on a long run
+MAX_SEGMENT = 1 << 17
+#: The entries the table and summary name: the diagonal and the rocking couplings (x -> ry, y -> rx)
+DIAGONAL = tuple(f"{a}/{a}" for a in AXES)
+COUPLINGS = ("ry/x", "rx/y")
+
+
+def _key(i: int, j: int) -> str:
+    """The entry of payload axis ``i`` over base axis ``j``: "ry/x"."""
+    return f"{AXES[i]}/{AXES[j]}"
+
+
+def _unit(key: str) -> str:
+    """The unit of an entry's magnitude (dB re 1 of it)."""
+    out, inp = (a.startswith("r") for a in key.split("/"))
+    return "" if out == inp else ("rad/m" if out else "m/rad")
+
+
+@dataclass
+class Mimo:
+    """A multi-input H1 estimate: ``frequency_hz`` (nf,), ``T`` (nf, q, p) complex with
+    T[:, i, j] output i over input j, ``coherence`` (nf, q) each output's multiple coherence,
+    ``condition`` (nf,) the condition number of the inputs' coherence matrix (inf where an
+    input has no power; T and the coherence are NaN where it is over :data:`CONDITION_MAX`),
+    ``averages`` and ``nperseg`` of the Welch sums,
+    ``input_coherence`` (nf, p, p) the inputs' ordinary coherences."""
+
+    frequency_hz: np.ndarray
+    T: np.ndarray
+    coherence: np.ndarray
+    condition: np.ndarray
+    averages: int
+    nperseg: int
+    input_coherence: np.ndarray
+
+    @property
+    def estimated(self) -> np.ndarray:
+        """True where T was estimated (the inputs independent enough)."""
+        return self.condition <= CONDITION_MAX
+
+
+class CrossSpectra(Welch):
+    """The strut's Welch segments (Hann, each segment's mean removed, ``nper`` samples,
+    ``noverlap`` with the next) of p inputs and q outputs at once, summed as cross-spectral
+    matrices at the frequency bins ``bins`` only (a band of a long segment: the sums' memory):
+    ``sxx`` (nb, p, p) = sum X X^H, ``syx`` (nb, q, p) = sum Y X^H, ``syy`` (nb, q) = sum |Y|^2."""
+
+    def __init__(self, nper: int, noverlap: int, bins: slice, p: int = 6, q: int = 6) -> None:
+        super().__init__(nper, noverlap, pair=False)
+        self.bins, self.p, self.q = bins, p, q
+        nb = len(range(*bins.indices(self.nper // 2 + 1)))
+        self.sxx = np.zeros((nb, p, p), complex)
+        self.syx = np.zeros((nb, q, p), complex)
+        self.syy = np.zeros((nb, q))
+        self._x = np.empty((0, p + q))
+
+    def push(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
+        """The next rows of the inputs ``x`` (n, p) and outputs ``y`` (n, q); every segment
+        they complete is summed."""
+        self._x = np.concatenate([self._x, np.column_stack([x, y])])
+        n = len(self._x)
+        if n < self.nper:
+            return
+        k = (n - self.nper) // self.step + 1
+        S = np.stack([self._spectra(self._x[:, c], k)[:, self.bins] for c in range(self.p + self.q)], axis=-1)
+        X, Y = S[..., : self.p], S[..., self.p:]                  # (k, nb, p), (k, nb, q)
+        self.sxx += np.einsum("kfi,kfj->fij", X, X.conj())
+        self.syx += np.einsum("kfi,kfj->fij", Y, X.conj())
+        self.syy += np.sum(Y.real ** 2 + Y.imag ** 2, axis=0)
+        self._x = self._x[k * self.step:]
+        self.count += k
+
+    def frequencies(self, fs: float) -> np.ndarray:
+        return super().frequencies(fs)[self.bins]
+
+    def mimo(self, fs: float) -> Mimo:
+        """The H1 estimate of the sums so far (T and the multiple coherence, as above)."""
+        return _solve(self.frequencies(fs), self.sxx, self.syx, self.syy, self.count, self.nper)
+
+
+def _solve(f, sxx, syx, syy, averages: int, nper: int) -> Mimo:
+    """T = S_yx S_xx^-1 and the multiple coherences, where the inputs' coherence matrix
+    R = D^-1/2 S_xx D^-1/2 (D its diagonal) is well conditioned; NaN elsewhere."""
+    d = np.sqrt(np.einsum("fii->fi", sxx).real)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        R = sxx / (d[:, :, None] * d[:, None, :])
+        ok_d = np.all(d > 0, axis=1)
+        R = np.where(ok_d[:, None, None], R, np.eye(sxx.shape[1]))
+        cond = np.where(ok_d, np.linalg.cond(R), np.inf)
+    cond = np.where(np.isfinite(cond), cond, np.inf)
+    good = cond <= CONDITION_MAX
+    T = np.full(syx.shape, np.nan + 0j)
+    coh = np.full(syy.shape, np.nan)
+    if good.any():
+        # T S_xx = S_yx  <=>  S_xx^T T^T = S_yx^T
+        Tg = np.swapaxes(np.linalg.solve(np.swapaxes(sxx[good], 1, 2), np.swapaxes(syx[good], 1, 2)), 1, 2)
+        T[good] = Tg
+        with np.errstate(divide="ignore", invalid="ignore"):
+            coh[good] = np.einsum("fij,fij->fi", syx[good], Tg.conj()).real / syy[good]
+    return Mimo(np.asarray(f), T, coh, cond, int(averages), int(nper), np.abs(R) ** 2)
+
+
+def mimo_h1(x: np.ndarray, y: np.ndarray, fs_hz: float, segment_s: float | None = None,
+            band_hz: tuple[float, float] | None = None) -> Mimo:
+    """The multi-input H1 estimate of ``y`` (N, q) over ``x`` (N, p) sampled at ``fs_hz``:
+    T(f) = S_yx S_xx^-1, Welch sums over Hann segments of ``segment_s`` seconds
+    (default :func:`segment_samples`'s) overlapping by three quarters, at the frequencies
+    inside ``band_hz`` (default every one). Raises NotEstimated when too short."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
+        raise ValueError(f"x and y must be (N, p) and (N, q) of the same N, got {x.shape} and {y.shape}")
+    nper = segment_samples(len(x), fs_hz, None if segment_s is None else 1.0 / segment_s, x.shape[1])
+    w = CrossSpectra(nper, 3 * nper // 4, _bins(nper, fs_hz, band_hz), x.shape[1], y.shape[1])
+    w.push(x, y)
+    return w.mimo(fs_hz)
+
+
+def frobenius_db(T: np.ndarray) -> np.ndarray:
+    """20 log10(||T||_F / sqrt(n)) at each frequency of ``T`` (nf, n, n): the RMS of the n x n
+    entries' magnitudes in dB (0 dB: a rigid platform, T = I)."""
+    T = np.asarray(T)
+    with np.errstate(divide="ignore"):
+        return 20.0 * np.log10(np.sqrt(np.sum(np.abs(T) ** 2, axis=(-2, -1)) / T.shape[-1]))
+
+
+def segment_samples(n: int, fs: float, resolution_hz: float | None = None, inputs: int = 6) -> int:
+    """Samples per segment: ``fs / resolution`` (refused in one line under
+    :data:`FEWEST_AVERAGES`), else the strut's :func:`segment_length` lengthened by powers of
+    two up to :data:`MAX_SEGMENT` while it leaves :data:`MIN_AVERAGES` at 3/4 overlap, or
+    shortened until it does."""
+    averages = lambda m: (n - m) // (m - 3 * m // 4) + 1 if n >= m else 0
+    if resolution_hz:
+        nper, least = int(round(fs / resolution_hz)), max(FEWEST_AVERAGES, 2 * inputs)
+        if averages(nper) < least:          # n >= nper (1 + (least - 1) / 4) at 3/4 overlap
+            raise ConfigError("rtctl transmissibility", "--resolution",
+                              f"{resolution_hz:g} Hz needs {nper * (1 + (least - 1) / 4) / fs:.0f} s of excitation "
+                              f"for {least} averages ({inputs} base inputs); the run has {n / fs:.0f} s: give at "
+                              f"least {fs * (1 + (least - 1) / 4) / n:.3g} Hz")
+        return nper
+    nper = segment_length(n, fs)
+    while 2 * nper <= MAX_SEGMENT and averages(2 * nper) >= MIN_AVERAGES:
+        nper *= 2
+    while nper > 64 and averages(nper) < MIN_AVERAGES:
+        nper //= 2
+    return nper
+
+
+def _bins(nper: int, fs: float, band_hz) -> slice:
+    f = np.fft.rfftfreq(nper, 1.0 / fs)
+    if band_hz is None:
+        return slice(1, len(f))
+    idx = np.flatnonzero((f >= band_hz[0]) & (f <= band_hz[1]))
+    if not len(idx):
+        raise NotEstimated(f"no frequency of the estimate ({fs / nper:.3g} Hz apart) inside "
+                           f"{band_hz[0]:g} .. {band_hz[1]:g} Hz; give a finer --resolution")
+    return slice(int(idx[0]), int(idx[-1]) + 1)
+
+
+# --------------------------------------------------------------------------- a run folder
+def is_platform_run(run: str | Path | RunFolder) -> bool:
+    """Whether ``run`` is a platform's: its rig has a ``platform`` block, or it recorded any
+    of the six-axis columns. False for what is not a run folder (the strut's errors say why)."""
+    folder = run if isinstance(run, RunFolder) else RunFolder(run)
+    try:
+        if not folder.path.is_dir() or not folder.files:
+            return False
+        if folder.rig.get("platform") is not None:
+            return True
+        return any(c in folder.columns for c in BASE_COLUMNS + PAYLOAD_COLUMNS)
+    except Exception:  # npTDMS raises plain exceptions on a file that is not TDMS: the strut's path says so
+        return False
+
+
+class _Grid:
+    """Rows of samples at times ``t`` linearly interpolated, column by column, onto the grid
+    g0 + k dt (k = 0, 1, ...) below ``end`` as they come, each batch of grid rows handed to
+    ``sink``; the sample before the next grid point is kept for the next push."""
+
+    def __init__(self, g0: float, end: float, dt: float, width: int, sink: Callable[[np.ndarray], None]) -> None:
+        self.g0, self.end, self.dt, self.sink = g0, end, dt, sink
+        self.k = 0
+        self.qt, self.qv = np.empty(0), np.empty((0, width))
+
+    def push(self, t: np.ndarray, v: np.ndarray) -> None:
+        qt, qv = np.concatenate([self.qt, t]), np.concatenate([self.qv, v])
+        last = min(float(qt[-1]), self.end)
+        k1 = max(self.k, math.floor((last - self.g0) / self.dt) + 1) if last >= self.g0 else self.k
+        g = self.g0 + np.arange(self.k, k1) * self.dt
+        g = g[(g <= qt[-1]) & (g < self.end)]
+        if len(g):
+            self.sink(np.column_stack([np.interp(g, qt, qv[:, j]) for j in range(qv.shape[1])]))
+            self.k += len(g)
+        i = max(0, int(np.searchsorted(qt, self.g0 + self.k * self.dt, side="right")) - 1)
+        self.qt, self.qv = qt[i:], qv[i:]
+
+
+def _kept(folder: RunFolder, span: tuple[float, float]):
+    """The controlled rows with all twelve readings finite inside ``span`` (s): (t, (n, 12))."""
+    names = ("t_s", "state") + BASE_COLUMNS + PAYLOAD_COLUMNS
+    for b in blocks_of(folder, set(names).__contains__):
+        t = b["t_s"]
+        v = np.column_stack([b[c] for c in BASE_COLUMNS + PAYLOAD_COLUMNS])
+        keep = controlled(b["state"]) & np.all(np.isfinite(v), axis=1) & (t >= span[0]) & (t < span[1])
+        if keep.any():
+            yield t[keep], v[keep]
+
+
+#: The prediction of a platform run: ``f(params, f_hz) -> (nf, 6, 6)`` of its cascade.json
+#: (``rtctl.platform.predict.predict_platform``, which the commands pass in: it lies above this
+#: room), or a string saying why there is none
+Predictor = Callable[[dict, np.ndarray], np.ndarray]
+
+
+def _predict(params: dict | None, f: np.ndarray, predictor: Predictor | str | None
+             ) -> tuple[np.ndarray | None, str | None]:
+    """The predicted 6x6 at ``f`` and None, or None and why not."""
+    if params is None or "platform" not in params:
+        return None, "the run's cascade.json has no 'platform' key"
+    if predictor is None or isinstance(predictor, str):
+        return None, predictor or "no platform prediction given (rtctl.platform.predict.predict_platform)"
+    try:
+        T = np.asarray(predictor(params, f))
+    except Exception as exc:  # another room's model: a failed prediction must not lose the measurement
+        return None, f"the prediction failed: {exc.__class__.__name__}: {exc}"
+    if T.shape != (len(f), 6, 6) or not np.all(np.isfinite(T)):
+        return None, f"the prediction is not a finite (nf, 6, 6) array (shape {T.shape})"
+    return T, None
+
+
+def _db(T) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 20.0 * np.log10(np.abs(T))
+
+
+def _list(a) -> list:
+    """Floats for strict JSON: None where not finite."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, float)]
+
+
+def _peak(f: np.ndarray, T: np.ndarray, ok: np.ndarray | None = None) -> dict | None:
+    """The largest |T| where ``ok`` (every estimated frequency when nowhere), as
+    {"frequency_hz", "magnitude_db"}; None when T is nowhere finite."""
+    fin = np.isfinite(T)
+    sel = fin & ok if ok is not None and np.any(fin & ok) else fin
+    if not sel.any():
+        return None
+    return peak(f[sel], T[sel])
+
+
+def platform_transmissibility(run: str | Path | RunFolder, *, resolution_hz: float | None = None,
+                              band_hz: tuple[float, float] | None = None,
+                              span_s: tuple[float, float] | None = None,
+                              predictor: Predictor | str | None = None) -> dict:
+    """The measured 6x6 transmissibility of one platform run, and the predicted one beside it.
+
+    Parameters
+    ----------
+    run : the run folder (its rows read in blocks, twice: the window and the grid, then the sums)
+    resolution_hz : the frequency resolution, Hz (default: :func:`segment_samples`)
+    band_hz : the frequencies kept, Hz (default the excitation's band)
+    span_s : the part of the run estimated, s from its start (default all): after a strut's
+        failure, say
+    predictor : ``f(params, f_hz) -> (nf, 6, 6)`` of the run's cascade.json where it has a
+        ``"platform"`` key (``rtctl.platform.predict.predict_platform``: the command passes it),
+        or a string saying why there is none; None: no prediction
+
+    Returns the ``--json`` document of the run: ``run``, ``experiment``, ``kind``, ``window_s``,
+    ``fs_hz``, ``nperseg``, ``averages``, ``band_hz``, ``axes``, ``frequency_hz``, ``entries``
+    ({"x/x": {db, phase_deg, coherence}, ... 36, "out/in"}), ``coherence`` (each output's
+    multiple coherence), ``frobenius_db``, ``input_condition``, ``left_out`` (frequencies
+    whose inputs were not independent), ``predicted`` ({entries: {db, phase_deg}, frobenius_db}
+    at ``frequency_hz``, or None with ``unpredicted`` saying why) and ``peaks``. Raises
+    ConfigError (one line) when the run cannot give it."""
+    folder = open_run(run)
+    try:
+        return _platform(folder, resolution_hz, band_hz, span_s or (-math.inf, math.inf), predictor)
+    except NotEstimated as exc:
+        raise ConfigError(folder.path, "", str(exc)) from None
+
+
+def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor) -> dict:
+    missing = [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS if c not in folder.columns]
+    if missing:
+        raise NotEstimated(f"a platform run's 6x6 needs the recorded columns {BASE_COLUMNS[0]} .. "
+                           f"{PAYLOAD_COLUMNS[-1]}; missing: {', '.join(missing)}")
+    ex = folder.excitation
+    if ex is not None and ex["kind"] in ("sine", "stepped_sine", "swept_sine", "launch_sine", "still"):
+        raise NotEstimated(f"a {ex['kind']} excitation shakes at most one axis at a time: the 6x6 needs six "
+                           f"uncorrelated base inputs (excitation kind: random, axis: all)")
+    n, first, last, dt = timeline(t for t, _ in _kept(folder, span))
+    if n < 100:
+        raise NotEstimated("fewer than 100 controlled rows with all twelve six-axis accelerations finite")
+    start, end, lag = window_rule(ex, first if span[0] == -math.inf else max(first, span[0]))
+    fs = 1.0 / dt
+    g0, stop = max(start, first), min(end, last - lag)
+    points = max(0, math.ceil((stop - g0) / dt))
+    if points < int(8 * fs):
+        raise NotEstimated(f"the excited part of the run ({start:.1f} .. {stop:.1f} s) is shorter than 8 s")
+    nper = segment_samples(points, fs, resolution_hz)
+    lo, hi = band_hz or _band(ex, fs)
+    w = CrossSpectra(nper, 3 * nper // 4, _bins(nper, fs, (lo, hi)))
+    grid = _Grid(g0, stop, dt, 12, lambda v: w.push(v[:, :6], v[:, 6:]))
+    for t, v in _kept(folder, span):
+        grid.push(t, v)
+    m = w.mimo(fs)
+    if m.averages < FEWEST_AVERAGES:
+        raise NotEstimated(f"{m.averages} averages of {nper / fs:.1f} s: the 6x6 needs at least {FEWEST_AVERAGES}")
+    _refuse_correlated(m, lo, hi)
+    params = folder.cascade
+    pred, why = _predict(params, m.frequency_hz, predictor)
+    doc = {"run": str(folder.path), "experiment": folder.summary.get("experiment", folder.path.name),
+           "kind": ex["kind"] if ex else "unknown", "method": "H1, 6 inputs",
+           "window_s": [float(g0), float(g0 + (grid.k - 1) * dt)], "fs_hz": fs, "nperseg": nper,
+           "averages": m.averages, "band_hz": [lo, hi], "axes": list(AXES)}
+    doc.update(_curves(m))
+    doc["left_out"] = {"frequencies": int((~m.estimated).sum()), "of": len(m.frequency_hz),
+                       "condition_max": CONDITION_MAX}
+    doc["predicted"] = None if pred is None else _curves_of(pred)
+    if why:
+        doc["unpredicted"] = why
+    doc["peaks"] = _peaks(m, params, (lo, hi), predictor if pred is not None else None)
+    return doc
+
+
+def _refuse_correlated(m: Mimo, lo: float, hi: float) -> None:
+    """One line when most of the band's frequencies have inputs that move together."""
+    bad = ~m.estimated
+    if bad.sum() * 2 <= len(bad):
+        return
+    R = m.input_coherence.copy()
+    R[:, np.arange(6), np.arange(6)] = 0.0
+    R = np.nan_to_num(R)
+    k, i, j = np.unravel_index(int(np.argmax(R)), R.shape)
+    raise NotEstimated(f"the base's six axes are not independent: S_xx is ill-conditioned (its coherence matrix's "
+                       f"condition number over {CONDITION_MAX:g}) at {int(bad.sum())} of the {len(bad)} frequencies "
+                       f"in {lo:g} .. {hi:g} Hz (base {AXES[i]} and {AXES[j]} coherent {R[k, i, j]:.3f} at "
+                       f"{m.frequency_hz[k]:.2f} Hz); the 6x6 needs six uncorrelated base inputs "
+                       f"(excitation kind: random, axis: all)")
+
+
+def _curves_of(T: np.ndarray) -> dict:
+    db, ph = _db(T), np.degrees(np.angle(T))
+    return {"entries": {_key(i, j): {"db": _list(db[:, i, j]), "phase_deg": _list(ph[:, i, j])}
+                        for i in range(6) for j in range(6)},
+            "frobenius_db": _list(frobenius_db(T))}
+
+
+def _curves(m: Mimo) -> dict:
+    c = _curves_of(m.T)
+    for i in range(6):
+        for j in range(6):
+            c["entries"][_key(i, j)]["coherence"] = _list(m.coherence[:, i])
+    return {"frequency_hz": _list(m.frequency_hz), "entries": c["entries"], "frobenius_db": c["frobenius_db"],
+            "coherence": {a: _list(m.coherence[:, i]) for i, a in enumerate(AXES)},
+            "input_condition": _list(np.where(np.isfinite(m.condition), m.condition, np.nan))}
+
+
+def _peaks(m: Mimo, params: dict | None, band, predictor) -> dict:
+    """The diagonal's, the couplings' and ||T||_F's peaks: measured where the output's
+    multiple coherence is at least :data:`COHERENCE_MIN`, predicted on 2000 log-spaced
+    frequencies of the band."""
+    f = m.frequency_hz
+    fp = np.geomspace(max(band[0], f[0]), band[1], 2000)
+    Tp = _predict(params, fp, predictor)[0] if predictor is not None else None
+    out = {}
+    for key in DIAGONAL + COUPLINGS:
+        i, j = (AXES.index(a) for a in key.split("/"))
+        out[key] = {"measured": _peak(f, m.T[:, i, j], m.coherence[:, i] >= COHERENCE_MIN),
+                    "predicted": None if Tp is None else peak(fp, Tp[:, i, j]), "unit": _unit(key)}
+    all_ok = np.all(np.nan_to_num(m.coherence) >= COHERENCE_MIN, axis=1)
+    fro = 10.0 ** (frobenius_db(m.T) / 20.0)
+    out["frobenius"] = {"measured": _peak(f, fro, all_ok),
+                        "predicted": None if Tp is None else peak(fp, 10.0 ** (frobenius_db(Tp) / 20.0)), "unit": ""}
+    out["coherence_min"] = COHERENCE_MIN
+    return out
+
+
+def platform_summary_block(run: str | Path | RunFolder, predictor: Predictor | str | None = None) -> dict:
+    """The ``isolation`` block's measured part of a platform run's summary.json: the six
+    diagonal peaks, the two rocking couplings and ||T||_F's peak (each {frequency_hz,
+    magnitude_db}, measured and predicted by ``predictor``, see :func:`platform_transmissibility`),
+    the window and the band."""
+    d = platform_transmissibility(run, predictor=predictor)
+    return {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
+            "averages": d["averages"], "peaks": d["peaks"]}
+
+
+# --------------------------------------------------------------------------- the command
+def _fmt_peak(p: dict | None) -> str:
+    return f"{p['magnitude_db']:+8.2f} dB at {p['frequency_hz']:7.3f} Hz" if p else f"{'-':>24}"
+
+
+def format_table6(doc: dict) -> str:
+    """The human table of one platform run: the six diagonal peaks, the rocking couplings and
+    ||T||_F / sqrt(6)'s peak, measured and predicted, and how far the estimate holds."""
+    res = doc["fs_hz"] / doc["nperseg"]
+    lines = [f"{doc['run']}: {doc['kind']} excitation, {doc['method']} (payload over base at the platform's point), "
+             f"{doc['averages']} averages of {doc['nperseg'] / doc['fs_hz']:.1f} s ({res:.3g} Hz), "
+             f"{doc['window_s'][0]:.1f} .. {doc['window_s'][1]:.1f} s, "
+             f"{doc['band_hz'][0]:g} .. {doc['band_hz'][1]:g} Hz",
+             f"peaks where the output's multiple coherence >= {COHERENCE_MIN:g}:",
+             f"{'entry':<16} {'unit':<6} {'measured':>24}   {'predicted':>24}"]
+    pk = doc["peaks"]
+    for key in DIAGONAL + COUPLINGS:
+        name = key if key in DIAGONAL else f"{key} ({key.split('/')[1]} -> {key.split('/')[0]})"
+        lines.append(f"{name:<16} {'dB' + (' ' + pk[key]['unit'] if pk[key]['unit'] else ''):<6} "
+                     f"{_fmt_peak(pk[key]['measured'])}   {_fmt_peak(pk[key]['predicted'])}")
+    lines.append(f"{'||T||_F/sqrt(6)':<16} {'dB':<6} {_fmt_peak(pk['frobenius']['measured'])}   "
+                 f"{_fmt_peak(pk['frobenius']['predicted'])}")
+    share = [np.mean(np.nan_to_num(np.asarray(doc["coherence"][a], float)) >= COHERENCE_MIN) for a in AXES]
+    lines.append("multiple coherence >= %g at: " % COHERENCE_MIN +
+                 ", ".join(f"{a} {100 * s:.0f}%" for a, s in zip(AXES, share)) + " of the band's frequencies")
+    lo = doc["left_out"]
+    if lo["frequencies"]:
+        lines.append(f"left out: {lo['frequencies']} of {lo['of']} frequencies where the base's axes move together "
+                     f"(condition number over {lo['condition_max']:g})")
+    if doc.get("unpredicted"):
+        lines.append(f"predicted: - ({doc['unpredicted']})")
+    return "\n".join(lines)
+
+
+def _arr(v) -> np.ndarray:
+    return np.array([np.nan if x is None else x for x in v], float)
+
+
+def plot6(docs: Sequence[dict], out: str | Path) -> Path:
+    """:func:`figure6` of the documents as a PNG file ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig = figure6(docs)
+    out = Path(out)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def figure6(docs: Sequence[dict]):
+    """The 6x6 grid (rows the payload's axis, columns the base's) of :func:`platform_transmissibility`'s
+    documents: |T| in dB over log frequency, the runs overlaid with their names, predicted
+    dashed, where the output's multiple coherence is under :data:`COHERENCE_MIN` greyed; under
+    it ||T||_F / sqrt(6). A matplotlib Figure (Agg); ``fig.axes[6 * i + j]`` is entry i/j."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(15, 15.5))
+    gs = fig.add_gridspec(7, 6, height_ratios=[1] * 6 + [1.5], hspace=0.12, wspace=0.28)
+    axes = [[fig.add_subplot(gs[i, j]) for j in range(6)] for i in range(6)]
+    fro_ax = fig.add_subplot(gs[6, :])
+    handles = []
+    for k, d in enumerate(docs):
+        color, f = f"C{k}", _arr(d["frequency_hz"])
+        name = d.get("experiment") or Path(d["run"]).name
+        for i in range(6):
+            coh = _arr(d["coherence"][AXES[i]])
+            low = ~(coh >= COHERENCE_MIN)
+            for j in range(6):
+                a, e = axes[i][j], d["entries"][_key(i, j)]
+                db = _arr(e["db"])
+                a.semilogx(f, np.where(low, np.nan, db), color=color, lw=0.9)
+                a.semilogx(f, np.where(low, db, np.nan), color="0.75", lw=0.6)
+                if d.get("predicted"):
+                    a.semilogx(f, _arr(d["predicted"]["entries"][_key(i, j)]["db"]), color=color, ls="--", lw=0.8)
+        line, = fro_ax.semilogx(f, _arr(d["frobenius_db"]), color=color, lw=1.0, label=f"{name}: measured")
+        handles.append(line)
+        if d.get("predicted"):
+            p, = fro_ax.semilogx(f, _arr(d["predicted"]["frobenius_db"]), color=color, ls="--", lw=1.0,
+                                 label=f"{name}: predicted")
+            handles.append(p)
+    from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter
+
+    for i in range(6):
+        for j in range(6):
+            a = axes[i][j]
+            ys = np.concatenate([np.asarray(ln.get_ydata(), float) for ln in a.get_lines()])
+            ys = ys[np.isfinite(ys)]
+            if len(ys):                          # 50 dB below the entry's top: a zero's -inf not the scale
+                top = float(ys.max())
+                a.set_ylim(max(float(ys.min()), top - 50.0) - 2.0, top + 5.0)
+            # a few ticks: Agg spends most of a 36-panel figure on log axes' default tick labels
+            a.xaxis.set_major_locator(LogLocator(numticks=4))
+            a.xaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0), numticks=4))
+            a.xaxis.set_minor_formatter(NullFormatter())
+            a.yaxis.set_major_locator(MaxNLocator(4))
+            a.grid(True, which="both", lw=0.3)
+            a.tick_params(labelsize=7)
+            if i == 0:
+                a.set_title(f"base {AXES[j]}", fontsize=10)
+            if j == 0:
+                a.set_ylabel(f"payload {AXES[i]}\ndB", fontsize=10)
+            if i == j:
+                a.axhline(0.0, color="0.5", lw=0.6)
+            if i < 5:
+                a.set_xticklabels([])
+    fro_ax.axhline(0.0, color="0.5", lw=0.6)
+    fro_ax.grid(True, which="both", lw=0.3)
+    fro_ax.set_ylabel("||T||_F / sqrt(6), dB")
+    fro_ax.set_xlabel("frequency, Hz")
+    grey, = fro_ax.plot([], [], color="0.75", lw=0.8, label=f"multiple coherence < {COHERENCE_MIN:g}")
+    fro_ax.legend(handles=handles + [grey], fontsize=9, loc="lower left")
+    fig.suptitle("rtctl transmissibility: payload over base, six axes at the platform's point "
+                 "(rows: payload axis, columns: base axis; dB re 1, rad/m or m/rad)", fontsize=12)
+    fig.subplots_adjust(left=0.06, right=0.98, top=0.95, bottom=0.05)
+    return fig
+
+
+def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None = None,
+                  resolution_hz: float | None = None, by_change: bool = False,
+                  predictor: Predictor | str | None = None) -> int:
+    """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ]`` on
+    platform runs: the peaks' table (or ``{"runs": [...]}`` of :func:`platform_transmissibility`'s
+    documents) and the 6x6 grid plot; ``predictor`` as there."""
+    if resolution_hz is not None and not (resolution_hz > 0 and math.isfinite(resolution_hz)):
+        raise ConfigError("rtctl transmissibility", "--resolution",
+                          f"must be a positive number of Hz, got {resolution_hz}")
+    if by_change:
+        raise ConfigError("rtctl transmissibility", "--by-change",
+                          "is the strut's: a platform run's 6x6 is estimated over the whole run")
+    for r in runs:
+        if not is_platform_run(r):
+            raise ConfigError(r, "", "not a platform run (no six-axis columns base.x_accel ..): a platform's 6x6 "
+                                     "and a strut's transmissibility cannot be overlaid")
+    docs = [platform_transmissibility(r, resolution_hz=resolution_hz, predictor=predictor) for r in runs]
+    path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
+                                                  else "transmissibility-overlay.png")
+    plot6(docs, path)
+    if as_json:
+        json.dump({"runs": docs}, sys.stdout)
+        print()
+    else:
+        for d in docs:
+            print(format_table6(d))
+            print()
+        print(f"plot: {path}")
+    return 0

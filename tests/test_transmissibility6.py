@@ -1,0 +1,286 @@
+"""The 6x6 transmissibility of a platform run (rtctl.analysis.transmissibility6): the
+multi-input H1 estimate against a known coupled six-axis mass-spring-damper, the multiple
+coherence, correlated base inputs refused or left out, and ``rtctl transmissibility`` on a
+platform run folder (table, JSON, plot, one-line errors)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import linalg, signal
+
+from rtctl.analysis.transmissibility6 import (AXES, BASE_COLUMNS, PAYLOAD_COLUMNS, format_table6, frobenius_db,
+                                              figure6, mimo_h1, platform_summary_block, platform_transmissibility)
+from rtctl.runtime import record
+
+REPO = Path(__file__).resolve().parents[1]
+FS = 1000.0
+SECONDS = 120.0
+BAND = (1.0, 60.0)
+# A payload of 100 kg (inertia 10, 10, 12 kg m^2) on struts whose stiffness couples x with
+# ry and y with rx, as an octo-strut's joints above the centre of mass do (config/platform.yaml's
+# K has the same pattern); Rayleigh damping C = a M + b K: modes 4.2 (x 2), 5.6, 7.6 (x 2),
+# 8.7 Hz, zeta 0.12-0.13
+M = np.diag([100.0, 100.0, 100.0, 10.0, 10.0, 12.0])
+K = np.diag([1e5, 1e5, 3e5, 2e4, 2e4, 1.5e4])
+K[0, 4] = K[4, 0] = -2e4
+K[1, 3] = K[3, 1] = 2e4
+RAYLEIGH = (5.0, 3e-3)
+
+
+def modal():
+    """The modes (mass-normalised Phi, Phi^T K Phi = diag(w^2), Phi^T C Phi = diag(d)) and each
+    mode's base-to-payload filter (d s + w^2) / (s^2 + d s + w^2), discretised (Tustin) at FS."""
+    w2, phi = linalg.eigh(K, M)
+    d = RAYLEIGH[0] + RAYLEIGH[1] * w2
+    return phi, [signal.bilinear([d[i], w2[i]], [1.0, d[i], w2[i]], FS) for i in range(6)]
+
+
+def respond(a_base: np.ndarray) -> np.ndarray:
+    """The payload's six accelerations for the base's (N, 6): M X'' + C (X' - Xb') + K (X - Xb) = 0
+    in modal coordinates (u = Phi^-1 Xb, q_i = H_i u_i, X = Phi q), each mode by lfilter."""
+    phi, filters = modal()
+    u = a_base @ np.linalg.inv(phi).T
+    q = np.column_stack([signal.lfilter(b, a, u[:, i]) for i, (b, a) in enumerate(filters)])
+    return q @ phi.T
+
+
+def known(f_hz) -> np.ndarray:
+    """The exact 6x6 of :func:`respond` (its digital filters' responses), (nf, 6, 6)."""
+    phi, filters = modal()
+    H = np.stack([signal.freqz(b, a, worN=np.asarray(f_hz), fs=FS)[1] for b, a in filters], axis=1)
+    return np.einsum("ik,fk,kj->fij", phi, H, np.linalg.inv(phi))
+
+
+def base_inputs(seconds: float, seed: int = 3) -> np.ndarray:
+    """Six independent band-limited random base accelerations (1-60 Hz), 0.5 m/s^2 rms on the
+    translations and 1 rad/s^2 on the rotations (N, 6)."""
+    rng = np.random.default_rng(seed)
+    sos = signal.butter(4, BAND, "bandpass", fs=FS, output="sos")
+    x = np.column_stack([signal.sosfilt(sos, rng.normal(size=int(seconds * FS))) for _ in range(6)])
+    return x / x.std(axis=0) * np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+
+
+def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, drop: tuple[str, ...] = (),
+                       cascade: dict | None = None, seconds: float = SECONDS, block_rows: int = 100) -> Path:
+    """A platform run folder written by the recorder's own writer (rtctl.runtime.record._Files:
+    a segment per block of ``block_rows``, each with its whole metadata; a run at 1 kHz writes
+    blocks of 100 rows, 0.1 s) with the columns a
+    platform run records (two chambers' and the twelve six-axis accelerations, less ``drop``),
+    resolved.json (a platform rig, the six-axis random excitation) and cascade.json if given."""
+    folder.mkdir()
+    cols = record.columns_for(["s1_lower", "s1_upper"]) + [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS
+                                                           if c not in drop]
+    n = len(base)
+    six = dict(zip(BASE_COLUMNS + PAYLOAD_COLUMNS, np.column_stack([base, payload]).T))
+    fill = {"t_s": np.arange(n) / FS, "tick": np.arange(n), "state": np.full(n, record.STATE_CODES["running"])}
+    data = np.column_stack([six[c] if c in six else fill.get(c, np.full(n, 5.3e5)) for c in cols])
+    plan = record._Plan(folder / "data.tdms", cols, block_rows, 32, {"run": folder.name}, None, None, None)
+    files = record._Files(plan, None, np.zeros(record._HEADER, np.int64))
+    for i in range(0, n, block_rows):
+        files.write(data[i:i + block_rows])
+    files.close()
+    ex = {"kind": "random", "axis": "all", "rms_m_s2": 0.5, "rms_rad_s2": 1.0, "band_hz": list(BAND),
+          "duration_s": seconds, "start_s": 0.0, "ramp_s": 1.0, "seed": 3}
+    (folder / "resolved.json").write_text(json.dumps({"rig": {"platform": {"struts": 8}},
+                                                      "experiment": {"excitation": ex}}))
+    if cascade is not None:
+        (folder / "cascade.json").write_text(json.dumps(cascade))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def platform_run(tmp_path_factory):
+    x = base_inputs(SECONDS)
+    # blocks of 1 s: the same file, a tenth of the segments' metadata for npTDMS to parse (the
+    # reading was 4 of this test file's seconds with blocks of 0.1 s)
+    return write_platform_run(tmp_path_factory.mktemp("tf6") / "platform_passive", x, respond(x), block_rows=1000,
+                              cascade={"platform": {"mass": M.tolist(), "stiffness": K.tolist()}})
+
+
+def _arr(v):
+    return np.array([np.nan if a is None else a for a in v], float)
+
+
+def _measured(doc) -> np.ndarray:
+    """The document's 6x6 as complex (nf, 6, 6)."""
+    T = np.empty((len(doc["frequency_hz"]), 6, 6), complex)
+    for i, a in enumerate(AXES):
+        for j, b in enumerate(AXES):
+            e = doc["entries"][f"{a}/{b}"]
+            T[:, i, j] = 10 ** (_arr(e["db"]) / 20) * np.exp(1j * np.radians(_arr(e["phase_deg"])))
+    return T
+
+
+def test_the_run_folders_6x6_is_the_known_coupled_platforms(platform_run):
+    """Guards the estimator itself (T = S_yx S_xx^-1, payload axis over base axis): from one
+    run of six uncorrelated base inputs through a known coupled 6-DOF suspension, every entry
+    where the multiple coherence is >= 0.9 is the exact 6x6 (the couplings x -> ry and y -> rx
+    included). Broken on purpose with S_yx transposed: the worst entry's error was 4.1 x ||T||_F
+    (the bound 0.05)."""
+    doc = platform_transmissibility(platform_run, predictor=lambda p, f: known(f))
+    f = np.array(doc["frequency_hz"])
+    assert f.min() >= BAND[0] and f.max() <= BAND[1] and doc["averages"] >= 24
+    T, Tk = _measured(doc), known(f)
+    coh = np.column_stack([_arr(doc["coherence"][a]) for a in AXES])
+    ok = coh >= 0.9
+    fro = np.sqrt(np.sum(np.abs(Tk) ** 2, axis=(1, 2)))
+    err = np.abs(T - Tk) / fro[:, None, None]                 # each entry against the whole 6x6's size
+    # the estimate's own random error (25 averages, 6 inputs): over seeds 3-5 the worst entry
+    # was 3.0-3.7 % of ||T||_F, the worst bin of the entries below 0.40 dB and 3.7 degrees,
+    # their RMS 0.08 dB and 0.6 degrees
+    assert np.all(err[np.repeat(ok[:, :, None], 6, axis=2)] < 0.05), err.max()
+    for key in ("x/x", "y/y", "z/z", "rx/rx", "ry/ry", "rz/rz", "ry/x", "rx/y"):
+        i, j = (AXES.index(a) for a in key.split("/"))
+        big = ok[:, i] & (np.abs(Tk[:, i, j]) > 0.1 * np.abs(Tk[:, i, j]).max())
+        db = 20 * np.log10(np.abs(T[big, i, j] / Tk[big, i, j]))
+        ph = np.degrees(np.angle(T[big, i, j] / Tk[big, i, j]))
+        assert big.sum() > 100, key
+        assert np.abs(db).max() < 0.5 and np.abs(ph).max() < 4.5, (key, np.abs(db).max(), np.abs(ph).max())
+        assert np.sqrt(np.mean(db ** 2)) < 0.1 and np.sqrt(np.mean(ph ** 2)) < 0.8, key
+    assert np.abs(_arr(doc["frobenius_db"]) - frobenius_db(Tk)).max() < 0.15
+    assert ok.mean() > 0.95                                   # the estimate holds over the band
+    # the peaks: x/x near the lowest mode (4.2 Hz, x with ry), ry/x coupled there too
+    pk = doc["peaks"]
+    for key in ("x/x", "ry/x", "rx/y", "z/z", "frobenius"):
+        m, p = pk[key]["measured"], pk[key]["predicted"]
+        assert abs(m["magnitude_db"] - p["magnitude_db"]) < 0.3 and abs(m["frequency_hz"] - p["frequency_hz"]) < 0.1
+    assert pk["ry/x"]["unit"] == "rad/m" and pk["x/x"]["unit"] == ""
+
+
+def test_an_output_with_noise_of_its_own_loses_its_coherence_alone():
+    """Guards the multiple coherence: independent noise added to one output (payload z) takes
+    that output's coherence down and leaves the other five's and their estimate as they were.
+    Broken on purpose with the coherence over S_yy of the first output: the others' medians
+    were 0.97 to 19.7."""
+    x = base_inputs(60.0, seed=11)
+    y = respond(x)
+    rng = np.random.default_rng(4)
+    y[:, 2] += rng.normal(0.0, 2.0 * y[:, 2].std(), len(y))
+    m = mimo_h1(x[5000:], y[5000:], FS, band_hz=(2.0, 40.0))
+    med = np.median(m.coherence, axis=0)
+    assert med[2] < 0.4, med
+    assert np.all(np.delete(med, 2) > 0.99), med
+    Tk = known(m.frequency_hz)
+    i = AXES.index("ry")
+    assert np.abs(20 * np.log10(np.abs(m.T[:, i, i] / Tk[:, i, i]))).max() < 0.5
+
+
+def test_frobenius_db_of_the_identity_is_zero_and_of_a_known_matrix_its_rms():
+    """Guards ||T||_F / sqrt(6) in dB: a rigid platform (T = I) is 0 dB; a diagonal of 2s 6 dB."""
+    T = np.stack([np.eye(6), 2 * np.eye(6), np.diag([1, 0, 0, 0, 0, 0]) * np.sqrt(6)])
+    assert frobenius_db(T) == pytest.approx([0.0, 20 * np.log10(2.0), 0.0], abs=1e-12)
+
+
+def test_correlated_base_inputs_are_refused_in_one_line(tmp_path):
+    """Guards the S_xx check: a base whose y moves with its x (one input, not two) makes S_xx
+    singular: rtctl transmissibility exits 2 with one line naming the two axes, not a 6x6 of
+    noise. Broken on purpose with the condition check removed (CONDITION_MAX infinite): exit 0
+    and a table of peaks of noise."""
+    x = base_inputs(40.0, seed=5)
+    x[:, 1] = 0.8 * x[:, 0]
+    run = write_platform_run(tmp_path / "correlated", x, respond(x), seconds=40.0)
+    p = subprocess.run([sys.executable, "-m", "rtctl", "transmissibility", str(run)], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr
+    assert "not independent" in lines[0] and "base x and y coherent 1.000" in lines[0] and str(run) in lines[0]
+
+
+def test_inputs_correlated_in_part_of_the_band_are_left_out_there_and_said(tmp_path):
+    """Guards the flag for a partly correlated base: where the base's y is x's copy (50-60 Hz)
+    those frequencies are left out (NaN, counted in left_out and the table) and the rest of the
+    band is the known 6x6. Broken on purpose with the condition limit at 1e12: the 50-60 Hz
+    rows came back as numbers."""
+    x = base_inputs(40.0, seed=6)
+    hi = signal.butter(6, [50.0, 60.0], "bandpass", fs=FS, output="sos")
+    lo = signal.butter(10, 35.0, "lowpass", fs=FS, output="sos")       # -60 dB at 50 Hz
+    x[:, 1] = signal.sosfiltfilt(lo, x[:, 1]) + signal.sosfiltfilt(hi, x[:, 0])   # zero phase: a delay lowers the
+    # coherence a segment sees (by ~ delay / segment: 0.99 with sosfilt), and the copy would pass
+    run = write_platform_run(tmp_path / "partly", x, respond(x), seconds=40.0)
+    doc = platform_transmissibility(run)
+    f = np.array(doc["frequency_hz"])
+    xx = _arr(doc["entries"]["x/x"]["db"])
+    assert np.all(np.isnan(xx[(f > 52) & (f < 58)]))
+    assert doc["left_out"]["frequencies"] >= ((f > 52) & (f < 58)).sum()
+    kept = (f > 2) & (f < 40)
+    assert np.all(np.isfinite(xx[kept]))
+    assert np.abs(xx[kept] - 20 * np.log10(np.abs(known(f[kept])[:, 0, 0]))).max() < 0.5
+
+
+def test_rtctl_transmissibility_on_a_platform_run_writes_the_json_and_the_plot(platform_run, tmp_path):
+    """Guards the command's platform branch: exit 0, the --json document (36 entries "out/in",
+    each with db, phase_deg and coherence on frequency_hz, ||T||_F, the peaks; the prediction's
+    absence said where rtctl.platform.predict is not there) and the 6x6 plot file. Broken on
+    purpose with the dispatch removed: the strut's path, exit 2, 'no base acceleration recorded'."""
+    out = tmp_path / "grid.png"
+    p = subprocess.run([sys.executable, "-m", "rtctl", "transmissibility", str(platform_run), "--json",
+                        "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)["runs"][0]
+    assert {"frequency_hz", "entries", "frobenius_db", "predicted", "peaks", "coherence"} <= set(doc)
+    assert len(doc["entries"]) == 36 and set(doc["entries"]) == {f"{a}/{b}" for a in AXES for b in AXES}
+    n = len(doc["frequency_hz"])
+    assert n > 900 and len(doc["frobenius_db"]) == n
+    assert all(len(e[k]) == n for e in doc["entries"].values() for k in ("db", "phase_deg", "coherence"))
+    assert doc["peaks"]["x/x"]["measured"]["frequency_hz"] == pytest.approx(4.19, abs=0.15)
+    if doc["predicted"] is None:
+        assert doc["unpredicted"]
+    assert out.stat().st_size > 50_000
+
+
+def test_a_given_prediction_lands_in_the_json_table_plot_and_summary(platform_run):
+    """Guards the predicted side: the run's cascade.json has a "platform" key, so the predictor
+    gets it and its 6x6 is the document's predicted entries (at the measured frequencies), the
+    table's predicted peaks beside the measured ones (the diagonal, the couplings x -> ry and
+    y -> rx, ||T||_F), the plot's dashed lines and summary.json's block. Broken on purpose with
+    the predictor's result dropped: the document's predicted was None."""
+    seen = []
+
+    def predictor(params, f):
+        seen.append(params["platform"]["mass"][0][0])
+        return known(f)
+
+    doc = platform_transmissibility(platform_run, predictor=predictor)
+    assert seen and seen[0] == 100.0
+    f = np.array(doc["frequency_hz"])
+    want = 20 * np.log10(np.abs(known(f)[:, 4, 0]))
+    assert _arr(doc["predicted"]["entries"]["ry/x"]["db"]) == pytest.approx(want, abs=1e-9)
+    assert _arr(doc["predicted"]["frobenius_db"]) == pytest.approx(frobenius_db(known(f)), abs=1e-9)
+    table = format_table6(doc).splitlines()
+    for row in ("x/x", "y/y", "z/z", "rx/rx", "ry/ry", "rz/rz", "ry/x (x -> ry)", "rx/y (y -> rx)", "||T||_F/sqrt(6)"):
+        line = next(x for x in table if x.startswith(row))
+        assert line.count(" dB at ") == 2, line                # measured and predicted
+    pk = doc["peaks"]["ry/x"]["predicted"]
+    assert f"{pk['magnitude_db']:+8.2f} dB at {pk['frequency_hz']:7.3f} Hz" in next(x for x in table
+                                                                                  if x.startswith("ry/x"))
+    fig = figure6([doc])                                     # the plot: each entry's predicted curve dashed
+    for i, j in ((4, 0), (0, 0), (3, 1)):
+        dashed = [ln for ln in fig.axes[6 * i + j].get_lines() if ln.get_linestyle() == "--"]
+        assert len(dashed) == 1
+        assert dashed[0].get_ydata() == pytest.approx(20 * np.log10(np.abs(known(f)[:, i, j])), abs=1e-9)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    block = platform_summary_block(platform_run, predictor=predictor)
+    assert block["peaks"] == json.loads(json.dumps(doc["peaks"]))
+    json.dumps(block, allow_nan=False)                       # summary.json is strict JSON
+
+
+def test_a_platform_run_missing_a_column_is_one_line_and_exit_2(tmp_path):
+    """Guards the column check: a platform run without payload.rz_accel is refused in one line
+    naming the column, exit 2. Broken on purpose with the check removed: a KeyError traceback,
+    exit 1."""
+    x = base_inputs(20.0, seed=8)
+    run = write_platform_run(tmp_path / "short", x, respond(x), drop=("payload.rz_accel",), seconds=20.0)
+    p = subprocess.run([sys.executable, "-m", "rtctl", "transmissibility", str(run), "--json"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stdout == ""
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "missing: payload.rz_accel" in lines[0] and str(run) in lines[0]
