@@ -67,12 +67,14 @@ def base_inputs(seconds: float, seed: int = 3) -> np.ndarray:
 
 
 def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, drop: tuple[str, ...] = (),
-                       cascade: dict | None = None, seconds: float = SECONDS, block_rows: int = 100) -> Path:
+                       cascade: dict | None = None, seconds: float = SECONDS, block_rows: int = 100,
+                       rows: np.ndarray | None = None) -> Path:
     """A platform run folder written by the recorder's own writer (rtctl.runtime.record._Files:
     a segment per block of ``block_rows``, each with its whole metadata; a run at 1 kHz writes
     blocks of 100 rows, 0.1 s) with the columns a
     platform run records (two chambers' and the twelve six-axis accelerations, less ``drop``),
-    resolved.json (a platform rig, the six-axis random excitation) and cascade.json if given."""
+    resolved.json (a platform rig, the six-axis random excitation) and cascade.json if given;
+    ``rows``: which rows are written (a mask: the others missed ticks)."""
     folder.mkdir()
     cols = record.columns_for(["s1_lower", "s1_upper"]) + [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS
                                                            if c not in drop]
@@ -80,9 +82,10 @@ def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, d
     six = dict(zip(BASE_COLUMNS + PAYLOAD_COLUMNS, np.column_stack([base, payload]).T))
     fill = {"t_s": np.arange(n) / FS, "tick": np.arange(n), "state": np.full(n, record.STATE_CODES["running"])}
     data = np.column_stack([six[c] if c in six else fill.get(c, np.full(n, 5.3e5)) for c in cols])
+    data = data if rows is None else data[rows]
     plan = record._Plan(folder / "data.tdms", cols, block_rows, 32, {"run": folder.name}, None, None, None)
     files = record._Files(plan, None, np.zeros(record._HEADER, np.int64))
-    for i in range(0, n, block_rows):
+    for i in range(0, len(data), block_rows):
         files.write(data[i:i + block_rows])
     files.close()
     ex = {"kind": "random", "axis": "all", "rms_m_s2": 0.5, "rms_rad_s2": 1.0, "band_hz": list(BAND),
@@ -101,6 +104,14 @@ def platform_run(tmp_path_factory):
     # reading was 4 of this test file's seconds with blocks of 0.1 s)
     return write_platform_run(tmp_path_factory.mktemp("tf6") / "platform_passive", x, respond(x), block_rows=1000,
                               cascade={"platform": {"mass": M.tolist(), "stiffness": K.tolist()}})
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """40 s of the same platform (0.24 Hz bins, 31 averages): for the command's outputs."""
+    x = base_inputs(40.0, seed=12)
+    return write_platform_run(tmp_path_factory.mktemp("tf6") / "platform_short", x, respond(x), block_rows=1000,
+                              seconds=40.0, cascade={"platform": {"mass": M.tolist(), "stiffness": K.tolist()}})
 
 
 def _arr(v):
@@ -214,28 +225,28 @@ def test_inputs_correlated_in_part_of_the_band_are_left_out_there_and_said(tmp_p
     assert np.abs(xx[kept] - 20 * np.log10(np.abs(known(f[kept])[:, 0, 0]))).max() < 0.5
 
 
-def test_rtctl_transmissibility_on_a_platform_run_writes_the_json_and_the_plot(platform_run, tmp_path):
+def test_rtctl_transmissibility_on_a_platform_run_writes_the_json_and_the_plot(short_run, tmp_path):
     """Guards the command's platform branch: exit 0, the --json document (36 entries "out/in",
     each with db, phase_deg and coherence on frequency_hz, ||T||_F, the peaks; the prediction's
     absence said where rtctl.platform.predict is not there) and the 6x6 plot file. Broken on
     purpose with the dispatch removed: the strut's path, exit 2, 'no base acceleration recorded'."""
     out = tmp_path / "grid.png"
-    p = subprocess.run([sys.executable, "-m", "rtctl", "transmissibility", str(platform_run), "--json",
+    p = subprocess.run([sys.executable, "-m", "rtctl", "transmissibility", str(short_run), "--json",
                         "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)["runs"][0]
     assert {"frequency_hz", "entries", "frobenius_db", "predicted", "peaks", "coherence"} <= set(doc)
     assert len(doc["entries"]) == 36 and set(doc["entries"]) == {f"{a}/{b}" for a in AXES for b in AXES}
     n = len(doc["frequency_hz"])
-    assert n > 900 and len(doc["frobenius_db"]) == n
+    assert n > 200 and len(doc["frobenius_db"]) == n
     assert all(len(e[k]) == n for e in doc["entries"].values() for k in ("db", "phase_deg", "coherence"))
-    assert doc["peaks"]["x/x"]["measured"]["frequency_hz"] == pytest.approx(4.19, abs=0.15)
+    assert doc["peaks"]["x/x"]["measured"]["frequency_hz"] == pytest.approx(4.08, abs=0.25)   # x/x's peak, 0.24 Hz bins
     if doc["predicted"] is None:
         assert doc["unpredicted"]
     assert out.stat().st_size > 50_000
 
 
-def test_a_given_prediction_lands_in_the_json_table_plot_and_summary(platform_run):
+def test_a_given_prediction_lands_in_the_json_table_plot_and_summary(short_run):
     """Guards the predicted side: the run's cascade.json has a "platform" key, so the predictor
     gets it and its 6x6 is the document's predicted entries (at the measured frequencies), the
     table's predicted peaks beside the measured ones (the diagonal, the couplings x -> ry and
@@ -247,7 +258,7 @@ def test_a_given_prediction_lands_in_the_json_table_plot_and_summary(platform_ru
         seen.append(params["platform"]["mass"][0][0])
         return known(f)
 
-    doc = platform_transmissibility(platform_run, predictor=predictor)
+    doc = platform_transmissibility(short_run, predictor=predictor)
     assert seen and seen[0] == 100.0
     f = np.array(doc["frequency_hz"])
     want = 20 * np.log10(np.abs(known(f)[:, 4, 0]))
@@ -268,7 +279,7 @@ def test_a_given_prediction_lands_in_the_json_table_plot_and_summary(platform_ru
     import matplotlib.pyplot as plt
 
     plt.close(fig)
-    block = platform_summary_block(platform_run, predictor=predictor)
+    block = platform_summary_block(short_run, predictor=predictor)
     assert block["peaks"] == json.loads(json.dumps(doc["peaks"]))
     json.dumps(block, allow_nan=False)                       # summary.json is strict JSON
 
@@ -284,3 +295,23 @@ def test_a_platform_run_missing_a_column_is_one_line_and_exit_2(tmp_path):
     assert p.returncode == 2 and p.stdout == ""
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "missing: payload.rz_accel" in lines[0] and str(run) in lines[0]
+
+
+def test_missed_ticks_are_put_back_on_the_grid_and_a_span_is_kept_to(tmp_path):
+    """Guards the uniform grid a real-time run needs: a run whose every 37th row is missing (a
+    missed tick leaves a gap in t_s) gives the 6x6 of the same run with every row, and span_s
+    keeps the estimate inside the span (after a strut's failure, say). Broken on purpose with
+    the rows taken as if evenly spaced (no interpolation): the diagonal off by up to 1.4 dB."""
+    x = base_inputs(40.0, seed=9)
+    y = respond(x)
+    gaps = np.ones(len(x), bool)
+    gaps[::37] = False
+    whole = platform_transmissibility(write_platform_run(tmp_path / "whole", x, y, seconds=40.0), span_s=(12.0, 40.0))
+    doc = platform_transmissibility(write_platform_run(tmp_path / "missed", x, y, seconds=40.0, rows=gaps),
+                                    span_s=(12.0, 40.0))
+    assert doc["window_s"][0] >= 12.0 and doc["window_s"] == pytest.approx(whole["window_s"], abs=2e-3)
+    f = np.array(doc["frequency_hz"])
+    sel = (f > 2.0) & (f < 30.0)
+    for a in AXES:
+        got, want = (_arr(d["entries"][f"{a}/{a}"]["db"])[sel] for d in (doc, whole))
+        assert np.abs(got - want).max() < 0.1, a

@@ -472,13 +472,13 @@ def format_table6(doc: dict) -> str:
              f"{doc['window_s'][0]:.1f} .. {doc['window_s'][1]:.1f} s, "
              f"{doc['band_hz'][0]:g} .. {doc['band_hz'][1]:g} Hz",
              f"peaks where the output's multiple coherence >= {COHERENCE_MIN:g}:",
-             f"{'entry':<16} {'unit':<6} {'measured':>24}   {'predicted':>24}"]
+             f"{'entry':<16} {'unit':<9} {'measured':>24}   {'predicted':>24}"]
     pk = doc["peaks"]
     for key in DIAGONAL + COUPLINGS:
         name = key if key in DIAGONAL else f"{key} ({key.split('/')[1]} -> {key.split('/')[0]})"
-        lines.append(f"{name:<16} {'dB' + (' ' + pk[key]['unit'] if pk[key]['unit'] else ''):<6} "
+        lines.append(f"{name:<16} {'dB' + (' ' + pk[key]['unit'] if pk[key]['unit'] else ''):<9} "
                      f"{_fmt_peak(pk[key]['measured'])}   {_fmt_peak(pk[key]['predicted'])}")
-    lines.append(f"{'||T||_F/sqrt(6)':<16} {'dB':<6} {_fmt_peak(pk['frobenius']['measured'])}   "
+    lines.append(f"{'||T||_F/sqrt(6)':<16} {'dB':<9} {_fmt_peak(pk['frobenius']['measured'])}   "
                  f"{_fmt_peak(pk['frobenius']['predicted'])}")
     share = [np.mean(np.nan_to_num(np.asarray(doc["coherence"][a], float)) >= COHERENCE_MIN) for a in AXES]
     lines.append("multiple coherence >= %g at: " % COHERENCE_MIN +
