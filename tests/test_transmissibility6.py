@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from scipy import linalg, signal
 
-from rtctl.analysis.transmissibility6 import (AXES, BASE_COLUMNS, PAYLOAD_COLUMNS, format_table6, frobenius_db,
-                                              figure6, mimo_h1, platform_summary_block, platform_transmissibility)
+from rtctl.analysis.transmissibility6 import (AXES, BASE_COLUMNS, PAYLOAD_COLUMNS, figure6, format_table6,
+                                              frobenius_db, mimo_h1, platform_estimates, platform_summary_block,
+                                              platform_transmissibility, summary_of)
 from rtctl.runtime import record
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,18 +34,18 @@ K[1, 3] = K[3, 1] = 2e4
 RAYLEIGH = (5.0, 3e-3)
 
 
-def modal():
+def modal(k: np.ndarray = K):
     """The modes (mass-normalised Phi, Phi^T K Phi = diag(w^2), Phi^T C Phi = diag(d)) and each
     mode's base-to-payload filter (d s + w^2) / (s^2 + d s + w^2), discretised (Tustin) at FS."""
-    w2, phi = linalg.eigh(K, M)
+    w2, phi = linalg.eigh(k, M)
     d = RAYLEIGH[0] + RAYLEIGH[1] * w2
     return phi, [signal.bilinear([d[i], w2[i]], [1.0, d[i], w2[i]], FS) for i in range(6)]
 
 
-def respond(a_base: np.ndarray) -> np.ndarray:
+def respond(a_base: np.ndarray, k: np.ndarray = K) -> np.ndarray:
     """The payload's six accelerations for the base's (N, 6): M X'' + C (X' - Xb') + K (X - Xb) = 0
     in modal coordinates (u = Phi^-1 Xb, q_i = H_i u_i, X = Phi q), each mode by lfilter."""
-    phi, filters = modal()
+    phi, filters = modal(k)
     u = a_base @ np.linalg.inv(phi).T
     q = np.column_stack([signal.lfilter(b, a, u[:, i]) for i, (b, a) in enumerate(filters)])
     return q @ phi.T
@@ -68,19 +69,21 @@ def base_inputs(seconds: float, seed: int = 3) -> np.ndarray:
 
 def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, drop: tuple[str, ...] = (),
                        cascade: dict | None = None, seconds: float = SECONDS, block_rows: int = 100,
-                       rows: np.ndarray | None = None) -> Path:
+                       rows: np.ndarray | None = None, state: np.ndarray | None = None) -> Path:
     """A platform run folder written by the recorder's own writer (rtctl.runtime.record._Files:
     a segment per block of ``block_rows``, each with its whole metadata; a run at 1 kHz writes
     blocks of 100 rows, 0.1 s) with the columns a
     platform run records (two chambers' and the twelve six-axis accelerations, less ``drop``),
     resolved.json (a platform rig, the six-axis random excitation) and cascade.json if given;
-    ``rows``: which rows are written (a mask: the others missed ticks)."""
+    ``rows``: which rows are written (a mask: the others missed ticks); ``state``: each row's
+    state code (default running)."""
     folder.mkdir()
     cols = record.columns_for(["s1_lower", "s1_upper"]) + [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS
                                                            if c not in drop]
     n = len(base)
     six = dict(zip(BASE_COLUMNS + PAYLOAD_COLUMNS, np.column_stack([base, payload]).T))
-    fill = {"t_s": np.arange(n) / FS, "tick": np.arange(n), "state": np.full(n, record.STATE_CODES["running"])}
+    fill = {"t_s": np.arange(n) / FS, "tick": np.arange(n),
+            "state": np.full(n, record.STATE_CODES["running"]) if state is None else state}
     data = np.column_stack([six[c] if c in six else fill.get(c, np.full(n, 5.3e5)) for c in cols])
     data = data if rows is None else data[rows]
     plan = record._Plan(folder / "data.tdms", cols, block_rows, 32, {"run": folder.name}, None, None, None)
@@ -315,3 +318,31 @@ def test_missed_ticks_are_put_back_on_the_grid_and_a_span_is_kept_to(tmp_path):
     for a in AXES:
         got, want = (_arr(d["entries"][f"{a}/{a}"]["db"])[sel] for d in (doc, whole))
         assert np.abs(got - want).max() < 0.1, a
+
+
+def test_a_run_that_went_degraded_is_estimated_before_and_after_its_strut_failed(tmp_path):
+    """Guards the failed strut's measurement: a run degraded from 25 s on (its suspension then
+    softer: K / 2, every mode 1/sqrt(2) lower) is estimated in two parts, the summary's block
+    carrying the part before (predicted) and under 'degraded' the part after (its own peaks,
+    unpredicted: cascade.json is the intact platform's), the table naming each part. Broken on purpose with
+    degraded_from returning None: one estimate of the whole run, without its parts."""
+    x = base_inputs(60.0, seed=13)
+    t_d = int(25.0 * FS)
+    y = np.concatenate([respond(x)[:t_d], respond(x, K / 2)[t_d:]])
+    state = np.full(len(x), record.STATE_CODES["running"])
+    state[t_d:] = record.STATE_CODES["degraded"]
+    run = write_platform_run(tmp_path / "platform_strut_failed", x, y, seconds=60.0, block_rows=1000, state=state,
+                             cascade={"platform": {}})
+    docs, skipped = platform_estimates(run, predictor=lambda p, f: known(f))
+    assert skipped == [] and [d["part"]["name"] for d in docs] == ["before", "degraded"]
+    block = summary_of(docs, skipped)                        # platform_summary_block(run) of these
+    z_before, z_after = block["peaks"]["z/z"]["measured"], block["degraded"]["peaks"]["z/z"]["measured"]
+    assert block["degraded"]["from_s"] == pytest.approx(25.0)
+    assert block["window_s"][1] < 25.0 and block["degraded"]["window_s"][0] >= 30.0
+    assert z_before["frequency_hz"] == pytest.approx(8.7, abs=0.5)            # the intact platform's z mode
+    assert z_after["frequency_hz"] == pytest.approx(8.7 / np.sqrt(2), abs=0.5)
+    assert block["peaks"]["z/z"]["predicted"] is not None and block["degraded"]["peaks"]["z/z"]["predicted"] is None
+    json.dumps(block, allow_nan=False)
+    assert format_table6(docs[0]).startswith("platform_strut_failed: to 25.0 s, every strut: ")
+    table = format_table6(docs[1])
+    assert table.startswith("platform_strut_failed: degraded from 25.0 s") and "cascade.json predicts" in table

@@ -46,14 +46,15 @@ import numpy as np
 from rtctl.analysis.cascade import peak
 from rtctl.analysis.report import blocks_of, open_run
 from rtctl.analysis.spectra import Welch
-from rtctl.analysis.transmissibility import NotEstimated, _band, segment_length, timeline, window_rule
+from rtctl.analysis.transmissibility import SETTLE_S, NotEstimated, _band, segment_length, timeline, window_rule
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import controlled
+from rtctl.runtime.record import STATE_CODES, controlled
 from rtctl.runtime.runfolder import RunFolder
 
 __all__ = ["AXES", "BASE_COLUMNS", "PAYLOAD_COLUMNS", "COHERENCE_MIN", "CONDITION_MAX", "MIN_AVERAGES", "Mimo",
            "CrossSpectra", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
-           "platform_summary_block", "format_table6", "figure6", "plot6", "platform_main"]
+           "platform_estimates", "degraded_from", "platform_summary_block", "summary_of", "format_table6", "figure6", "plot6",
+           "platform_main"]
 
 #: The six axes at the platform's point, in the base frame: translations (m) then rotations (rad)
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -448,14 +449,73 @@ def _peaks(m: Mimo, params: dict | None, band, predictor) -> dict:
     return out
 
 
+def degraded_from(run: str | Path | RunFolder) -> float | None:
+    """The time (s) of a run's first ``degraded`` row (a strut taken out and held, the platform
+    controlled on without it), or None: the state column read a block at a time."""
+    folder = open_run(run)
+    for b in blocks_of(folder, {"t_s", "state"}.__contains__):
+        at = np.flatnonzero(b["state"] == STATE_CODES["degraded"])
+        if len(at):
+            return float(b["t_s"][at[0]])
+    return None
+
+
+#: why the part of a run after a strut's failure has no predicted 6x6
+INTACT_ONLY = "cascade.json predicts the platform with every strut; this part ran without one"
+
+
+def platform_estimates(run: str | Path | RunFolder, *, resolution_hz: float | None = None,
+                       predictor: Predictor | str | None = None) -> tuple[list[dict], list[str]]:
+    """:func:`platform_transmissibility` of a run, or of its two parts where it went degraded
+    (a strut failed and held): before (to the first degraded row), predicted, and after (from
+    :data:`SETTLE_S` past it: the payload's transient), unpredicted (:data:`INTACT_ONLY`),
+    each with its ``label`` and ``part``; and the parts left out, why (too short). Raises
+    ConfigError when no part can be estimated."""
+    folder = open_run(run)
+    t_d = degraded_from(folder)
+    if t_d is None:
+        return [platform_transmissibility(folder, resolution_hz=resolution_hz, predictor=predictor)], []
+    docs, skipped = [], []
+    for part, span, pred, label in (("before", (-math.inf, t_d), predictor, f"to {t_d:.1f} s, every strut"),
+                                    ("degraded", (t_d + SETTLE_S, math.inf), INTACT_ONLY,
+                                     f"degraded from {t_d:.1f} s (estimated from {t_d + SETTLE_S:.1f} s)")):
+        try:
+            d = platform_transmissibility(folder, resolution_hz=resolution_hz, span_s=span, predictor=pred)
+        except ConfigError as exc:
+            skipped.append(f"{folder.path.name}: {label}: {exc.message}")
+            continue
+        d.update(label=f"{folder.path.name}: {label}", part={"name": part, "degraded_from_s": t_d})
+        docs.append(d)
+    if not docs:
+        raise ConfigError(folder.path, "", "neither part of the run (before and after it went degraded) can be "
+                                           "estimated: " + "; ".join(skipped))
+    return docs, skipped
+
+
+def _block(d: dict) -> dict:
+    return {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
+            "averages": d["averages"], "peaks": d["peaks"]}
+
+
 def platform_summary_block(run: str | Path | RunFolder, predictor: Predictor | str | None = None) -> dict:
     """The ``isolation`` block's measured part of a platform run's summary.json: the six
     diagonal peaks, the two rocking couplings and ||T||_F's peak (each {frequency_hz,
     magnitude_db}, measured and predicted by ``predictor``, see :func:`platform_transmissibility`),
-    the window and the band."""
-    d = platform_transmissibility(run, predictor=predictor)
-    return {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
-            "averages": d["averages"], "peaks": d["peaks"]}
+    the window and the band; for a run that went degraded, those of the part before, and
+    under ``degraded`` ({from_s, and the same keys or ``unestimated``}) those after."""
+    return summary_of(*platform_estimates(run, predictor=predictor))
+
+
+def summary_of(docs: Sequence[dict], skipped: Sequence[str] = ()) -> dict:
+    """:func:`platform_summary_block` of :func:`platform_estimates`' documents and notes."""
+    if "part" not in docs[0]:
+        return _block(docs[0])
+    by = {d["part"]["name"]: d for d in docs}
+    t_d = docs[0]["part"]["degraded_from_s"]
+    out = _block(by["before"]) if "before" in by else {"unestimated": next(s for s in skipped if "every strut" in s)}
+    out["degraded"] = ({"from_s": t_d, **_block(by["degraded"])} if "degraded" in by else
+                       {"from_s": t_d, "unestimated": next(s for s in skipped if "degraded from" in s)})
+    return out
 
 
 # --------------------------------------------------------------------------- the command
@@ -467,7 +527,8 @@ def format_table6(doc: dict) -> str:
     """The human table of one platform run: the six diagonal peaks, the rocking couplings and
     ||T||_F / sqrt(6)'s peak, measured and predicted, and how far the estimate holds."""
     res = doc["fs_hz"] / doc["nperseg"]
-    lines = [f"{doc['run']}: {doc['kind']} excitation, {doc['method']} (payload over base at the platform's point), "
+    lines = [f"{doc.get('label', doc['run'])}: {doc['kind']} excitation, {doc['method']} "
+             f"(payload over base at the platform's point), "
              f"{doc['averages']} averages of {doc['nperseg'] / doc['fs_hz']:.1f} s ({res:.3g} Hz), "
              f"{doc['window_s'][0]:.1f} .. {doc['window_s'][1]:.1f} s, "
              f"{doc['band_hz'][0]:g} .. {doc['band_hz'][1]:g} Hz",
@@ -524,7 +585,7 @@ def figure6(docs: Sequence[dict]):
     handles = []
     for k, d in enumerate(docs):
         color, f = f"C{k}", _arr(d["frequency_hz"])
-        name = d.get("experiment") or Path(d["run"]).name
+        name = d.get("label") or d.get("experiment") or Path(d["run"]).name
         for i in range(6):
             coh = _arr(d["coherence"][AXES[i]])
             low = ~(coh >= COHERENCE_MIN)
@@ -583,7 +644,8 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
                   predictor: Predictor | str | None = None) -> int:
     """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ]`` on
     platform runs: the peaks' table (or ``{"runs": [...]}`` of :func:`platform_transmissibility`'s
-    documents) and the 6x6 grid plot; ``predictor`` as there."""
+    documents, :func:`platform_estimates`: a degraded run's two parts) and the 6x6 grid plot;
+    ``predictor`` as there."""
     if resolution_hz is not None and not (resolution_hz > 0 and math.isfinite(resolution_hz)):
         raise ConfigError("rtctl transmissibility", "--resolution",
                           f"must be a positive number of Hz, got {resolution_hz}")
@@ -594,7 +656,11 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
         if not is_platform_run(r):
             raise ConfigError(r, "", "not a platform run (no six-axis columns base.x_accel ..): a platform's 6x6 "
                                      "and a strut's transmissibility cannot be overlaid")
-    docs = [platform_transmissibility(r, resolution_hz=resolution_hz, predictor=predictor) for r in runs]
+    docs, skipped = [], []
+    for r in runs:
+        got, left = platform_estimates(r, resolution_hz=resolution_hz, predictor=predictor)
+        docs += got
+        skipped += left
     path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
                                                   else "transmissibility-overlay.png")
     plot6(docs, path)
@@ -605,5 +671,7 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
         for d in docs:
             print(format_table6(d))
             print()
+        for note in skipped:
+            print(f"left out: {note}")
         print(f"plot: {path}")
     return 0
