@@ -346,3 +346,17 @@ def test_a_run_that_went_degraded_is_estimated_before_and_after_its_strut_failed
     assert format_table6(docs[0]).startswith("platform_strut_failed: to 25.0 s, every strut: ")
     table = format_table6(docs[1])
     assert table.startswith("platform_strut_failed: degraded from 25.0 s") and "cascade.json predicts" in table
+
+
+def test_a_resolution_the_run_cannot_average_is_refused_in_one_line(short_run):
+    """Guards --resolution on a platform run: 0.05 Hz (20 s segments) in 33 s of excitation
+    leaves under 12 averages (S_xx of six inputs barely invertible), refused naming the option,
+    the seconds it needs and the finest resolution the run allows. Broken on purpose with the
+    check removed: the run was estimated with 3 averages and refused later, without the advice."""
+    from rtctl.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        platform_transmissibility(short_run, resolution_hz=0.05)
+    msg = str(err.value)
+    assert msg.startswith("rtctl transmissibility: --resolution: 0.05 Hz needs 75 s of excitation for 12 averages")
+    assert "the run has 33 s: give at least 0.114 Hz" in msg and "\n" not in msg
