@@ -602,7 +602,9 @@ def figure6(docs: Sequence[dict]):
             p, = fro_ax.semilogx(f, _arr(d["predicted"]["frobenius_db"]), color=color, ls="--", lw=1.0,
                                  label=f"{name}: predicted")
             handles.append(p)
-    from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
+
+    hz = FuncFormatter(lambda v, _: f"{v:g}")       # 1, 2, 5, 10, 20, 50: Hz as numbers, not 2 x 10^0
 
     for i in range(6):
         for j in range(6):
@@ -627,7 +629,13 @@ def figure6(docs: Sequence[dict]):
                 a.axhline(0.0, color="0.5", lw=0.6)
             if i < 5:
                 a.set_xticklabels([])
+            else:
+                a.xaxis.set_major_formatter(hz)
+                a.xaxis.set_minor_formatter(hz)
+                a.tick_params(which="minor", labelsize=6)
     fro_ax.axhline(0.0, color="0.5", lw=0.6)
+    fro_ax.xaxis.set_major_formatter(hz)
+    fro_ax.xaxis.set_minor_formatter(hz)
     fro_ax.grid(True, which="both", lw=0.3)
     fro_ax.set_ylabel("||T||_F / sqrt(6), dB")
     fro_ax.set_xlabel("frequency, Hz")
