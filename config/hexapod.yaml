@@ -126,3 +126,43 @@ sim:
   noise_pa: 150.0          # pressure sensor noise, 1 sigma
   quantise: true           # 12-bit over the sensor range, as the PXI-6070E gives
   seed: 1
+
+# The platform's sensors (rtctl run): each strut's LVDT (its stroke) and a geophone colocated with
+# its top joint (the payload's velocity along the strut's axis), and three triaxial accelerometers
+# on each of base and payload, 120 degrees apart on the joints' ring, from which the recorder
+# estimates each body's six-axis acceleration by least squares (nine readings for six axes: a
+# three-point mount any axis of which a rig's software can solve, with one sensor's redundancy per
+# axis). The scalings are today's strut's (config/sim.yaml): the LVDT +/- 25 mm over +/- 10 V,
+# the geophone 0.25 m/s full scale, the accelerometers 5 m/s^2. On the sim their noise and offsets
+# are sim.sensor_noise's and sim.sensors' (stroke, payload_velocity, payload_accel).
+# The channels go past a PXI-6070E's 16 inputs: a platform rig scans several cards.
+platform_sensors:
+  lvdt: {gain_mm_per_v: 2.5}
+  geophone: {gain_m_s_per_v: 0.025}
+  accelerometer: {gain_m_s2_per_v: 0.5}
+  struts:                       # each strut's two channels
+    s1: {lvdt: ai12, geophone: ai13}
+    s2: {lvdt: ai14, geophone: ai15}
+    s3: {lvdt: ai16, geophone: ai17}
+    s4: {lvdt: ai18, geophone: ai19}
+    s5: {lvdt: ai20, geophone: ai21}
+    s6: {lvdt: ai22, geophone: ai23}
+  accelerometers:               # body, point (m, base frame at rest), direction, channel
+    base_1x: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [1, 0, 0], channel: ai24}
+    base_1y: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [0, 1, 0], channel: ai25}
+    base_1z: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [0, 0, 1], channel: ai26}
+    base_2x: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [1, 0, 0], channel: ai27}
+    base_2y: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [0, 1, 0], channel: ai28}
+    base_2z: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [0, 0, 1], channel: ai29}
+    base_3x: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [1, 0, 0], channel: ai30}
+    base_3y: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [0, 1, 0], channel: ai31}
+    base_3z: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [0, 0, 1], channel: ai32}
+    payload_1x: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [1, 0, 0], channel: ai33}
+    payload_1y: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [0, 1, 0], channel: ai34}
+    payload_1z: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [0, 0, 1], channel: ai35}
+    payload_2x: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [1, 0, 0], channel: ai36}
+    payload_2y: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [0, 1, 0], channel: ai37}
+    payload_2z: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [0, 0, 1], channel: ai38}
+    payload_3x: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [1, 0, 0], channel: ai39}
+    payload_3y: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [0, 1, 0], channel: ai40}
+    payload_3z: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [0, 0, 1], channel: ai41}

@@ -133,3 +133,45 @@ sim:
   noise_pa: 150.0          # pressure sensor noise, 1 sigma
   quantise: true           # 12-bit over the sensor range, as the PXI-6070E gives
   seed: 1
+
+# The platform's sensors (rtctl run): each strut's LVDT (its stroke) and a geophone colocated with
+# its top joint (the payload's velocity along the strut's axis), and three triaxial accelerometers
+# on each of base and payload, 120 degrees apart on the joints' ring, from which the recorder
+# estimates each body's six-axis acceleration by least squares (nine readings for six axes: a
+# three-point mount any axis of which a rig's software can solve, with one sensor's redundancy per
+# axis). The scalings are today's strut's (config/sim.yaml): the LVDT +/- 25 mm over +/- 10 V,
+# the geophone 0.25 m/s full scale, the accelerometers 5 m/s^2. On the sim their noise and offsets
+# are sim.sensor_noise's and sim.sensors' (stroke, payload_velocity, payload_accel).
+# The channels go past a PXI-6070E's 16 inputs: a platform rig scans several cards.
+platform_sensors:
+  lvdt: {gain_mm_per_v: 2.5}
+  geophone: {gain_m_s_per_v: 0.025}
+  accelerometer: {gain_m_s2_per_v: 0.5}
+  struts:                       # each strut's two channels
+    s1: {lvdt: ai16, geophone: ai17}
+    s2: {lvdt: ai18, geophone: ai19}
+    s3: {lvdt: ai20, geophone: ai21}
+    s4: {lvdt: ai22, geophone: ai23}
+    s5: {lvdt: ai24, geophone: ai25}
+    s6: {lvdt: ai26, geophone: ai27}
+    s7: {lvdt: ai28, geophone: ai29}
+    s8: {lvdt: ai30, geophone: ai31}
+  accelerometers:               # body, point (m, base frame at rest), direction, channel
+    base_1x: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [1, 0, 0], channel: ai32}
+    base_1y: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [0, 1, 0], channel: ai33}
+    base_1z: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [0, 0, 1], channel: ai34}
+    base_2x: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [1, 0, 0], channel: ai35}
+    base_2y: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [0, 1, 0], channel: ai36}
+    base_2z: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [0, 0, 1], channel: ai37}
+    base_3x: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [1, 0, 0], channel: ai38}
+    base_3y: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [0, 1, 0], channel: ai39}
+    base_3z: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [0, 0, 1], channel: ai40}
+    payload_1x: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [1, 0, 0], channel: ai41}
+    payload_1y: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [0, 1, 0], channel: ai42}
+    payload_1z: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [0, 0, 1], channel: ai43}
+    payload_2x: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [1, 0, 0], channel: ai44}
+    payload_2y: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [0, 1, 0], channel: ai45}
+    payload_2z: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [0, 0, 1], channel: ai46}
+    payload_3x: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [1, 0, 0], channel: ai47}
+    payload_3y: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [0, 1, 0], channel: ai48}
+    payload_3z: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [0, 0, 1], channel: ai49}

@@ -33,7 +33,10 @@ __all__ = [
     "SensorChannel",
     "SENSOR_ROLES",
     "IoConfig",
+    "PlatformAccelerometerChannel",
+    "PlatformIo",
     "Sample",
+    "PlatformSample",
     "ChannelInfo",
     "Backend",
 ]
@@ -165,6 +168,31 @@ SENSOR_ROLES: dict[str, tuple[str, str, str]] = {
 
 
 @dataclass(frozen=True)
+class PlatformAccelerometerChannel:
+    """One accelerometer of a platform: fixed to ``body`` (``base`` or ``payload``) at
+    ``point_m`` (m, the base frame at rest), sensitive along the unit vector ``direction``,
+    read on ``channel`` (m/s^2, gravity not included)."""
+
+    name: str
+    body: Literal["base", "payload"]
+    point_m: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    channel: SensorChannel
+
+
+@dataclass(frozen=True)
+class PlatformIo:
+    """A platform's sensors besides the pressures, in the order backends scan them: each
+    strut's LVDT (its stroke, m) and colocated geophone (the payload's velocity along the
+    strut's axis at its top joint, m/s), struts in config order, then every accelerometer."""
+
+    struts: tuple[str, ...]
+    lvdt: tuple[SensorChannel, ...]
+    geophone: tuple[SensorChannel, ...]
+    accelerometers: tuple[PlatformAccelerometerChannel, ...] = ()
+
+
+@dataclass(frozen=True)
 class IoConfig:
     """What a backend must know about the wiring and the loop, whichever backend it is.
 
@@ -183,6 +211,7 @@ class IoConfig:
     base_accel: SensorChannel | None = None
     stroke: SensorChannel | None = None
     heartbeat_line: str | None = None
+    platform: PlatformIo | None = None          # a platform's strut sensors and accelerometers
 
     @property
     def chambers(self) -> tuple[str, ...]:
@@ -217,12 +246,25 @@ class Sample:
     stroke_m: float = math.nan
 
 
+@dataclass
+class PlatformSample(Sample):
+    """One scan of a platform (:class:`PlatformIo`): ``pressures_pa`` has the 2n chambers in
+    the config's order; ``strut_stroke_m`` each strut's LVDT (m, its length minus its rest
+    length), ``strut_velocity_m_s`` each strut's colocated geophone (m/s), ``accel_m_s2``
+    every accelerometer in config order (m/s^2), NaN where a sensor failed. The scalar strut
+    fields of :class:`Sample` stay NaN. Allocated once, refilled on every read."""
+
+    strut_stroke_m: list[float] = field(default_factory=list)
+    strut_velocity_m_s: list[float] = field(default_factory=list)
+    accel_m_s2: list[float] = field(default_factory=list)
+
+
 @dataclass(frozen=True)
 class ChannelInfo:
     """One channel the backend drives or reads: its role, name and physical address."""
 
     role: Literal["pressure", "valve", "velocity", "payload_velocity", "payload_accel", "base_accel", "stroke",
-                  "heartbeat"]
+                  "heartbeat", "accel"]
     name: str
     physical: str
 

@@ -15,10 +15,10 @@ from rtctl.control.pressure import Controller, OpenLoop
 from rtctl.control.qplaw import QpSettings
 from rtctl.experiment import LoadedExperiment
 from rtctl.plant import ChamberPlan, geometry_of, io_config, make_backend
-from rtctl.runtime.safety import Safety, SafetyLimits
+from rtctl.runtime.safety import Safety, SafetyLimits, StrutLimits
 from rtctl.runtime.timing import Histogram
 
-__all__ = ["backend_for", "safety_for", "outer_loop_for", "controller_for", "qp_for"]
+__all__ = ["backend_for", "platform_for", "safety_for", "outer_loop_for", "controller_for", "qp_for"]
 
 
 def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: bool) -> Backend:
@@ -31,6 +31,16 @@ def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: b
                         p_init_pa=[plans[n].model.work_point_pa for n in names] if at_wp else None,
                         u_init_v=[plans[n].model.u0_v for n in names] if at_wp else None,
                         free=exp.free and cfg.backend == "sim", base=exp.base)
+
+
+def platform_for(cfg: RigConfig):
+    """The rig's platform (:class:`rtctl.platform.model.Platform`: joints, J, static load),
+    or None for a strut. Raises ConfigError."""
+    if cfg.platform is None:
+        return None
+    from rtctl.platform.model import failer, platform_of     # rtctl.platform imports rtctl.plant
+
+    return platform_of(cfg, failer(cfg.path))
 
 
 def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safety:
@@ -46,18 +56,25 @@ def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safet
         overrun_window_max=sc.overrun_window_max, tracking_error_pa=sc.tracking_error,
         tracking_time_s=sc.tracking_time_s,
         max_stroke_m=lim.max_stroke_mm * 1e-3 if lim.max_stroke_mm is not None else None,
-        payload_sensor=isolation.sensor if isolation is not None and isolation.active else None,
+        payload_sensor=(isolation.sensor if isolation is not None and getattr(isolation, "active", False)
+                        and cfg.platform is None else None),
         payload_stuck_time_s=sc.payload_stuck_time_s, payload_stuck_stroke_m=sc.payload_stuck_stroke_mm * 1e-3,
         missed_window_ticks=max(1, round(ms.window_s * cfg.loop.rate_hz)),
         missed_share_isolation=(ms.active_isolation.degrade, ms.active_isolation.vent),
         missed_share_pressure=ms.pressure_only.vent),
-        command_limits=[cfg.chambers[n].limits_v for n in names])
+        command_limits=[cfg.chambers[n].limits_v for n in names],
+        struts=None if cfg.platform is None else StrutLimits(
+            tuple(cfg.platform.struts), tuple(st.stroke_limit_mm * 1e-3 for st in cfg.platform.struts.values())))
 
 
 def outer_loop_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> StrutIsolation | None:
     """The cascade's outer loop of the strut, or None when the experiment's profiles give the setpoints."""
     if exp.isolation is None:
         return None
+    if exp.rig.platform is not None:          # the platform's outer loop (decentralized or modal)
+        from rtctl.control.platform_loops import platform_outer_loop
+
+        return platform_outer_loop(exp, plans, platform_for(exp.rig))
     cfg, names = exp.rig, list(exp.rig.chambers)
     lo, hi = exp.setpoint_range_pa
 
@@ -84,7 +101,7 @@ def controller_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> Cont
         return OpenLoop(names, profiles, limits, loop_period_s=period)
     return Controller([plans[n] for n in names], profiles, limits, ticks_per_mpc=round(cfg.mpc.period_s / period),
                       loop_period_s=period, H=cfg.mpc.H, du_max=cfg.mpc.max_move_v,
-                      velocity_compensation=exp.velocity_compensation, preview_steps=cfg.mpc.preview_steps,
+                      velocity_compensation=exp.velocity_compensation and cfg.platform is None, preview_steps=cfg.mpc.preview_steps,
                       outer=outer_loop_for(exp, plans), stagger=cfg.mpc.stagger, **qp_for(cfg))
 
 

@@ -80,11 +80,15 @@ def _platform_line(cfg, path: str) -> str:
 
 def _recording(cfg, outer: bool, out: str | None) -> str:
     """The disk budget of a run on ``cfg`` (with the outer loop's force columns if ``outer``)."""
+    from rtctl.assemble import platform_for
     from rtctl.plant import io_config
     from rtctl.run import recording_line
-    from rtctl.runtime.record import columns_for, strut_columns
+    from rtctl.runtime.record import columns_for, platform_columns, strut_columns
 
-    columns = columns_for(list(cfg.chambers), strut_columns(io_config(cfg), True if outer else None))
+    io, pf = io_config(cfg), platform_for(cfg)
+    platform = platform_columns(io, pf.point, True if outer else None) if pf is not None else None
+    columns = columns_for(list(cfg.chambers), strut_columns(io, True if outer else None)
+                          + (platform.names if platform is not None else []))
     return recording_line(cfg, columns, Path(out or "runs"))[0]
 
 
@@ -145,27 +149,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.sim and args.config:
         raise BadInput("give either --sim or --config FILE, not both")
-    if args.config:
-        _refuse_platform(args.config)
     req = RunRequest(config=args.config, experiment=args.experiment, sim=args.sim, duration_s=args.duration,
                      fast=args.fast, out=args.out, seed=args.seed)
     # The process's own command line: vented and the run folder written, a signal from then
     # to the exit has nothing left to stop (systemctl stop at the end): ignored, not exit 143.
     return execute(prepare(req), exiting=getattr(args, "own_process", False))
-
-
-def _refuse_platform(path: str) -> None:
-    """A platform rig cannot be run yet (issue 26: its sim and outer loops): one line, exit 2."""
-    from rtctl.config import line_of, load_rig, load_yaml
-
-    cfg = load_rig(path)
-    if cfg.platform is not None:
-        from rtctl.platform import failer, platform_of
-
-        platform_of(cfg, failer(path))       # a bad platform says what is wrong with it first
-        raise ConfigError(path, "platform", "a platform rig cannot be run yet (the platform's sim and outer loops "
-                                            f"are to come); rtctl platform {path} shows its geometry and modes",
-                          line=line_of(load_yaml(path)[1], ("platform",)))
 
 
 def cmd_vent(args: argparse.Namespace) -> int:

@@ -382,6 +382,45 @@ class PlatformCfg(Strict):
     gravity_m_s2: Positive = 9.80665
 
 
+# The platform's sensors (``platform_sensors:``): each strut's LVDT and colocated geophone, and
+# accelerometers on the base and the payload; the sim's noise and offsets are sim.sensor_noise's
+# and sim.sensors' (stroke, payload_velocity, payload_accel), as the strut's sensors have them.
+def _without_channel(cls: type[Strict], doc: str) -> type[Strict]:
+    return create_model(f"Platform{cls.__name__}", __base__=Strict, __doc__=doc,
+                        **{n: (f.annotation, f) for n, f in cls.model_fields.items() if n != "channel"})
+
+
+PlatformLvdt = _without_channel(Lvdt, "Every strut's LVDT (Lvdt without its channel): s = offset + gain * volts.")
+PlatformGeophone = _without_channel(Geophone, "Every strut's colocated geophone (Geophone without its channel).")
+PlatformAccelerometerScale = _without_channel(Accelerometer, "Every accelerometer's scaling (Accelerometer "
+                                                             "without its channel).")
+
+
+class PlatformStrutChannels(Strict):
+    """One strut's two sensor channels."""
+
+    lvdt: str
+    geophone: str
+
+
+class PlatformAccelerometerCfg(Strict):
+    """An accelerometer fixed to the base or the payload at ``point_m`` (m, the base frame at
+    rest), sensitive along ``direction`` (normalised), on ``channel``."""
+
+    body: Literal["base", "payload"]
+    point_m: Vec3
+    direction: Vec3
+    channel: str
+
+
+class PlatformSensorsCfg(Strict):
+    lvdt: PlatformLvdt                                    # type: ignore[valid-type]
+    geophone: PlatformGeophone                            # type: ignore[valid-type]
+    accelerometer: PlatformAccelerometerScale             # type: ignore[valid-type]
+    struts: Annotated[dict[str, PlatformStrutChannels], Field(min_length=1)]
+    accelerometers: dict[str, PlatformAccelerometerCfg] = {}
+
+
 class Limits(Strict):
     max_pressure: Pressure
     min_pressure: Pressure
@@ -540,6 +579,7 @@ class RigConfig(Strict):
     chambers: Annotated[dict[str, Chamber], Field(min_length=1)]
     strut: Strut | None = None
     platform: PlatformCfg | None = None           # struts under one payload (rtctl.platform)
+    platform_sensors: PlatformSensorsCfg | None = None   # its struts' LVDTs, geophones, accelerometers
     velocity: Velocity | None = None            # the stroke rate ds/dt, for Sec. 5.4's compensation
     payload_velocity: Geophone | None = None
     payload_accel: Accelerometer | None = None
@@ -935,6 +975,7 @@ def _semantics(cfg: RigConfig, fail) -> None:
         if sensor.range_v[0] >= sensor.range_v[1]:
             fail((role, "range_v"), "must be [min, max] with min < max")
     _strut_semantics(cfg, fail)
+    _platform_sensor_semantics(cfg, fail, channels)
     if cfg.ni is not None and cfg.ni.ai_pad_channel is not None and cfg.ni.ai_pad_channel in channels:
         fail(("ni", "ai_pad_channel"), f"channel {cfg.ni.ai_pad_channel!r} is already used by "
                                        f"{_fmt(channels[cfg.ni.ai_pad_channel])}; give a free AI input")
@@ -983,6 +1024,62 @@ def _strut_semantics(cfg: RigConfig, fail) -> None:
              f"the work points carry {carried:.2f} kg at mid-stroke (Eq. 3: (p_lower - p_a) A_lower - "
              f"(p_upper - p_a) A_upper = m g), not {st.payload_kg:g} kg; change the payload, the areas or "
              f"the work points (tolerance {st.balance_tolerance:.0%})")
+
+
+def _platform_sensor_semantics(cfg: RigConfig, fail, channels: dict) -> None:
+    """``platform_sensors``: a platform's; every strut's two channels, each channel once; the
+    scalings' gains not 0; on each body, accelerometers that give its six axes (least squares
+    on a = a_P + alpha x r: rank 6)."""
+    import numpy as np
+
+    ps = cfg.platform_sensors
+    if ps is None:
+        return
+    if cfg.platform is None:
+        fail(("platform_sensors",), "a platform's sensors need its platform block (struts, payload)")
+    for key, gain in (("lvdt", "gain_mm_per_v"), ("geophone", "gain_m_s_per_v"), ("accelerometer", "gain_m_s2_per_v")):
+        sc = getattr(ps, key)
+        if getattr(sc, gain) == 0.0:
+            fail(("platform_sensors", key, gain), "must not be 0 (the sensor's volts would say nothing)")
+        if sc.range_v[0] >= sc.range_v[1]:
+            fail(("platform_sensors", key, "range_v"), "must be [min, max] with min < max")
+    for name in ps.struts:
+        if name not in cfg.platform.struts:
+            fail(("platform_sensors", "struts", name), f"no strut {name!r} in platform.struts (there: "
+                                                       f"{', '.join(cfg.platform.struts)})")
+    for name in cfg.platform.struts:
+        if name not in ps.struts:
+            fail(("platform_sensors", "struts"), f"strut {name!r} has no sensor channels: give "
+                                                 f"{name}: {{lvdt: CHANNEL, geophone: CHANNEL}}")
+    used = [(("platform_sensors", "struts", n, k), getattr(c, k)) for n, c in ps.struts.items() for k in ("lvdt", "geophone")]
+    used += [(("platform_sensors", "accelerometers", n, "channel"), a.channel) for n, a in ps.accelerometers.items()]
+    for loc, chan in used:
+        if chan in channels:
+            fail(loc, f"channel {chan!r} is already used by {_fmt(channels[chan])}")
+        channels[chan] = loc
+    point = cfg.platform.point_m or cfg.platform.payload.com_m
+    for name, a in ps.accelerometers.items():
+        if not sum(x * x for x in a.direction) > 0.0:
+            fail(("platform_sensors", "accelerometers", name, "direction"), "must not be [0, 0, 0] (the axis it "
+                                                                            "is sensitive along)")
+    for body in ("base", "payload"):
+        rows = [_accel_row(a, point) for a in ps.accelerometers.values() if a.body == body]
+        if len(rows) < 6 or np.linalg.matrix_rank(np.array(rows), tol=1e-6) < 6:
+            fail(("platform_sensors", "accelerometers"),
+                 f"the {body}'s accelerometers ({len(rows)}) cannot give its six axes (rank "
+                 f"{np.linalg.matrix_rank(np.array(rows), tol=1e-6) if rows else 0} of 6): give at least six, "
+                 f"e.g. three triaxial ones at three points not on one line")
+
+
+def _accel_row(a: "PlatformAccelerometerCfg", point) -> list[float]:
+    """An accelerometer's row of the rigid body's small motion about ``point``: its reading
+    is d . (a_P + alpha x r) = [d, r x d] . [a_P, alpha], r = its point - P, d its unit axis."""
+    import numpy as np
+
+    d = np.array(a.direction, float)
+    d = d / np.linalg.norm(d)
+    r = np.array(a.point_m, float) - np.array(point, float)
+    return [*d, *np.cross(r, d)]
 
 
 def load_rig(path: str | Path) -> RigConfig:

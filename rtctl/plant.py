@@ -13,8 +13,9 @@ import numpy as np
 
 from hal.faults import Fault
 from hal.excitation import BaseMotion
-from hal.interface import Backend, IoConfig, PressureChannel, PressureScaling, SensorChannel, ValveChannel
-from hal.motion import Motion
+from hal.interface import (Backend, IoConfig, PlatformAccelerometerChannel, PlatformIo, PressureChannel, PressureScaling,
+                           SensorChannel, ValveChannel)
+from hal.motion import Held, Motion
 from hal.physics import KGF_CM2, L_PER_S_BAR, ChamberGeometry, Gas, Orifice, ProportionalValve
 from hal.rig import SensorModel, SimChamber, SimRig
 from hal.sim import SimBackend, SimOptions
@@ -25,7 +26,8 @@ from rtctl.control.pressure import ChamberPlan
 from rtctl.control.mpc import design_mpc, first_order_ss
 
 __all__ = ["gains_json", "ChamberPlan", "card_plant", "card_rig", "gas_of", "valve_of", "bleed_of", "geometry_of", "strut_of", "chamber_models",
-           "plan", "plan_isolated", "plan_spawned", "in_child", "io_config", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
+           "plan", "plan_isolated", "plan_spawned", "in_child", "io_config", "platform_io", "platform_rig",
+           "with_static_work_points", "platform_sensor_noise_of", "sensor_noise_of", "sensor_models_of", "sim_rig", "make_backend", "cascade_params"]
 
 
 def gas_of(cfg: RigConfig) -> Gas:
@@ -244,8 +246,98 @@ def io_config(cfg: RigConfig) -> IoConfig:
         sensors[role] = SensorChannel(prefix + c.channel, gain_per_v=getattr(c, gain_key) * scale,
                                       offset=getattr(c, offset_key) * scale, min_v=c.range_v[0], max_v=c.range_v[1])
     return IoConfig(pressures=tuple(pressures), valves=tuple(valves), rate_hz=cfg.loop.rate_hz,
-                    timing=cfg.loop.timing, **sensors,
+                    timing=cfg.loop.timing, **sensors, platform=platform_io(cfg, prefix),
                     heartbeat_line=(prefix + cfg.ni.heartbeat_line) if cfg.ni and cfg.ni.heartbeat_line else None)
+
+
+def platform_io(cfg: RigConfig, prefix: str = "") -> PlatformIo | None:
+    """A platform's strut sensors and accelerometers as the backends see them (None: not
+    wired, or no platform): ``platform_sensors``, struts in ``platform.struts`` order."""
+    ps = cfg.platform_sensors
+    if ps is None or cfg.platform is None:
+        return None
+    chan = lambda c, gain, offset, sc: SensorChannel(prefix + c, gain_per_v=gain, offset=offset,
+                                                     min_v=sc.range_v[0], max_v=sc.range_v[1])
+    lv, geo, acc = ps.lvdt, ps.geophone, ps.accelerometer
+    struts = tuple(cfg.platform.struts)
+    accels = []
+    for name, a in ps.accelerometers.items():
+        d = np.array(a.direction, float)
+        accels.append(PlatformAccelerometerChannel(name, a.body, tuple(a.point_m), tuple((d / np.linalg.norm(d)).tolist()),
+                                                   chan(a.channel, acc.gain_m_s2_per_v, acc.offset_m_s2, acc)))
+    return PlatformIo(struts=struts,
+                      lvdt=tuple(chan(ps.struts[s].lvdt, lv.gain_mm_per_v * 1e-3, lv.offset_mm * 1e-3, lv) for s in struts),
+                      geophone=tuple(chan(ps.struts[s].geophone, geo.gain_m_s_per_v, geo.offset_m_s, geo) for s in struts),
+                      accelerometers=tuple(accels))
+
+
+def with_static_work_points(cfg: RigConfig) -> RigConfig:
+    """A platform rig with each chamber's ``work_point`` the one its strut's static load gives
+    (:func:`rtctl.platform.model.platform_of`: J^T tau = the payload's weight, Eq. 3), so that
+    the chambers' models, MPC designs, held setpoints and the sim's start are at the pressures
+    that carry the payload; a rig without a platform as it is. Raises ConfigError. Not real-time."""
+    if cfg.platform is None:
+        return cfg
+    from rtctl.platform.model import failer, platform_of     # rtctl.platform imports this module
+
+    pf = platform_of(cfg, failer(cfg.path))
+    chambers = dict(cfg.chambers)
+    for (lower, upper), (p_l, p_u) in zip(pf.chambers, pf.work_points_pa):
+        chambers[lower] = chambers[lower].model_copy(update={"work_point": float(p_l)})
+        chambers[upper] = chambers[upper].model_copy(update={"work_point": float(p_u)})
+    out = cfg.model_copy(update={"chambers": chambers})
+    out._path = cfg.path
+    return out
+
+
+def platform_rig(cfg: RigConfig, p_init_pa=None, u_init_v=None, base=None):
+    """The simulated platform of a config (:class:`hal.platform.PlatformRig`) and each chamber's
+    (strut, row) in it, row 0 the strut's lower chamber. Chambers start at ``p_init_pa`` (default
+    atmosphere) with their valves at ``u_init_v`` (default rest), each a float or one per chamber in
+    the config's order; the base moves by ``base`` (a six-axis motion, None: still). Not real-time."""
+    from hal.platform import Accelerometer, Payload, PlatformParameters, PlatformRig, PlatformStrut
+    from rtctl.platform.model import failer, platform_of
+
+    pf = platform_of(cfg, failer(cfg.path))
+    gas, valve, bleed = gas_of(cfg), valve_of(cfg), bleed_of(cfg)
+    names = list(cfg.chambers)
+    per = lambda x, default: ([default(n) for n in names] if x is None else
+                              list(x) if isinstance(x, (list, tuple)) else [float(x)] * len(names))
+    p0, u0 = per(p_init_pa, lambda n: gas.p_a), per(u_init_v, lambda n: cfg.chambers[n].output.rest_v)
+    where = {}
+    for i, (lower, upper) in enumerate(pf.chambers):
+        where[lower], where[upper] = (i, 0), (i, 1)
+    index = [where[n] for n in names]
+    p_init, u_init = np.zeros((2, len(pf.names))), np.zeros((2, len(pf.names)))
+    for k, (i, r) in enumerate(index):
+        p_init[r, i], u_init[r, i] = p0[k], u0[k]
+    struts = tuple(PlatformStrut(name, lower=g_l, upper=g_u, valve_lower=valve, valve_upper=valve, bleed=bleed,
+                                 damping_n_s_per_m=float(pf.damping_n_s_per_m[i]),
+                                 stroke_limit_m=float(pf.stroke_limit_m[i]),
+                                 stop_stiffness_n_per_m=float(pf.end_stop_stiffness_n_per_m[i]),
+                                 stop_damping_n_s_per_m=float(pf.end_stop_damping_n_s_per_m[i]))
+                   for i, (name, (g_l, g_u)) in enumerate(zip(pf.names, pf.geometry)))
+    pio = platform_io(cfg)
+    accels = () if pio is None else tuple(Accelerometer(a.name, a.body, np.array(a.point_m), np.array(a.direction))
+                                          for a in pio.accelerometers)
+    params = PlatformParameters(base_joints_m=pf.base, payload_joints_m=pf.top, struts=struts,
+                                payload=Payload(pf.mass_kg, pf.inertia_kg_m2, pf.com), gas=gas, p_init_pa=p_init,
+                                u_init_v=u_init, accelerometers=accels, g=pf.g)
+    sim = cfg.sim or SimCfg()
+    models = sensor_models_of(cfg)
+    sensors = {kind: models[role] for kind, role in (("stroke", "stroke"), ("payload_velocity", "payload_velocity"),
+                                                     ("accel", "payload_accel")) if role in models}
+    rig = PlatformRig(params, step_s=sim.step_s, valve_time_constant_s=sim.valve_time_constant_s, base=base,
+                      sensors=sensors)
+    return rig, index
+
+
+def platform_sensor_noise_of(cfg: RigConfig) -> dict[str, float]:
+    """The sim's noise on a platform's sensors, by kind (``hal.platform.PlatformSensors``), 1
+    sigma, SI: the LVDTs the strut's stroke's, the geophones its payload_velocity's, every
+    accelerometer its payload_accel's."""
+    n = sensor_noise_of(cfg)
+    return {"stroke": n["stroke"], "payload_velocity": n["payload_velocity"], "accel": n["payload_accel"]}
 
 
 def sensor_noise_of(cfg: RigConfig) -> dict[str, float]:
@@ -345,6 +437,19 @@ def make_backend(cfg: RigConfig, *, fast: bool = False, motion: Motion | None = 
     over gRPC) takes over the sessions a crashed run left on the device server
     (``rtctl vent`` after a crash)."""
     io = io_config(cfg)
+    if cfg.backend == "sim" and cfg.platform is not None:
+        from hal.platform_sim import PlatformBackend
+
+        sim = cfg.sim or SimCfg()
+        opts = SimOptions(fast=fast, noise_pa=sim.noise_pa, quantise=sim.quantise, seed=sim.seed, faults=faults)
+        if motion is not None and motion != Held():
+            raise ConfigError(cfg.path, "platform", "motion prescribes one strut's stroke: a platform's payload is "
+                                                    "held (no motion, no excitation) or rides free (excitation, isolation)")
+        rig, index = platform_rig(cfg, p_init_pa, u_init_v, base if free else None)
+        return PlatformBackend(io, rig, index, opts, platform_sensor_noise_of(cfg), held=not free)
+    if cfg.platform is not None:
+        raise ConfigError(cfg.path, "backend", "a platform rig runs on the sim only this far (backend: sim): the NI "
+                                               "backend scans one strut's sensors")
     if cfg.backend == "sim":
         sim = cfg.sim or SimCfg()
         opts = SimOptions(fast=fast, noise_pa=sim.noise_pa, quantise=sim.quantise, seed=sim.seed, faults=faults,

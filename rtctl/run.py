@@ -33,16 +33,16 @@ from hal.interface import BackendError
 from rtctl import __version__
 from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
-from rtctl.assemble import backend_for, controller_for, safety_for
+from rtctl.assemble import backend_for, controller_for, platform_for, safety_for
 from rtctl.control.pressure import Controller
 from rtctl.control.qplaw import QpLaw, fallback_cause
 from rtctl.experiment import (LoadedExperiment, default_experiment, default_paths, load_experiment, shipped_rig,
                               sim_rig_named_by)
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.runtime.notify import Notifier, NotifyThread
-from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
+from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated, with_static_work_points
 from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, columns_for, data_files, disk_budget, \
-    strut_columns
+    platform_columns, strut_columns
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, bind_unix, loop_snapshot, server_path
 from rtctl.runtime.tap import tap_path
@@ -91,7 +91,7 @@ def prepare(req: RunRequest) -> Prepared:
     else:
         name = req.sim if isinstance(req.sim, str) else (sim_rig_named_by(req.experiment) if req.experiment else None)
         rig_path = shipped_rig(name) if name else sim_cfg
-    rig = load_rig(rig_path)
+    rig = with_static_work_points(load_rig(rig_path))    # a platform's chambers at the pressures that carry it
     if req.sim and rig.backend != "sim":
         raise ConfigError(rig_path, "backend", f"--sim needs a sim rig config, this one is {rig.backend!r}")
     if req.fast and rig.backend != "sim":
@@ -528,7 +528,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         if note:
             ev.warning("realtime", notes=[note])
     outer = getattr(ctl, "outer", None)
-    extra = strut_columns(io_config(cfg), outer)
+    io = io_config(cfg)
+    pf = platform_for(cfg)
+    platform_cols = platform_columns(io, pf.point, outer) if pf is not None else None
+    extra = strut_columns(io, outer) + (platform_cols.names if platform_cols is not None else [])
     columns = columns_for(names, extra)
     rotation, min_free = recording_plan(cfg)
     sock_path = server_path(exp.spec.name, run_dir)
@@ -563,7 +566,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         priority=0 if req.fast else cfg.loop.priority, cpu=cfg.loop.cpu,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
         # 'end: hold' on simulated time: --duration (required there) ends the hold, then the vent.
-        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast))
+        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast), platform=platform_cols)
     tuner, limits = _tuner(prep, ctl, loop, safety, recorder, ev)
 
     def write_summary(summary: dict) -> None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 from hal.interface import Backend, BackendError, LateSample
 from rtctl.control.pressure import Controller
-from rtctl.runtime.record import STATE_CODES, Recorder
+from rtctl.runtime.record import STATE_CODES, PlatformColumns, Recorder
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.timing import Histogram, RealtimeReport, make_realtime, name_thread, now, release_realtime, wait_until
 
@@ -65,7 +65,7 @@ class Loop:
     """Owns the tick. Build, then :meth:`run` on the loop thread; others may :meth:`request_stop`."""
 
     def __init__(self, backend: Backend, controller: Controller, safety: Safety, recorder: Recorder | None,
-                 settings: LoopSettings) -> None:
+                 settings: LoopSettings, platform: PlatformColumns | None = None) -> None:
         self.backend, self.controller, self.safety, self.recorder = backend, controller, safety, recorder
         self.s = settings
         self.period = 1.0 / settings.rate_hz
@@ -87,11 +87,14 @@ class Loop:
         # (True: an attribute of the outer loop, False: of the sample, name)
         outer = getattr(controller, "outer", None)
         extra = list(getattr(recorder, "columns", ()))[5 + 4 * self.n:]   # a recorder without columns: none
+        self._platform = platform if recorder is not None else None    # a platform's columns fill the rest
+        if self._platform is not None:
+            extra = extra[:len(extra) - len(platform.names)]
         self._extra = [(c.startswith("force"), c) for c in extra]
         if outer is None and any(o for o, _ in self._extra):
             raise ValueError("the recorder has force columns but the controller has no outer loop")
         self._outer = outer
-        self._row = [0.0] * (5 + 4 * self.n + len(self._extra))
+        self._row = [0.0] * (5 + 4 * self.n + len(self._extra) + (len(platform.names) if self._platform else 0))
         self._k_prev = -1                # card-paced: the tick of the last scan, and whether a
         self._late = False               # late read came since (one overrun with the gap it leaves)
         self._started = False
@@ -118,11 +121,13 @@ class Loop:
         for i in range(self.n):
             b = 5 + 4 * i
             r[b], r[b + 1], r[b + 2], r[b + 3] = c.setpoint_pa[i], sample.pressures_pa[i], commands[i], c.u_ff[i]
+        j, outer = 5 + 4 * self.n, self._outer
         if self._extra:
-            j, outer = 5 + 4 * self.n, self._outer
             for of_outer, name in self._extra:
                 r[j] = getattr(outer if of_outer else sample, name)
                 j += 1
+        if self._platform is not None:
+            self._platform.fill(r, j, sample, outer)
         self.recorder.record(r)
 
     def _tick(self, k: int, latency_us: float) -> bool:

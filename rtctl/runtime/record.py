@@ -73,7 +73,7 @@ from rtctl.runtime.runfolder import (CHANGES, DATA_FILE, DECIMATED, GROUP, data_
                                     read_run_changes, read_run_data, read_run_decimated)
 from rtctl.runtime.timing import name_thread
 
-__all__ = ["Recorder", "Rotation", "columns_for", "strut_columns", "STRUT_COLUMNS", "read_run_data",
+__all__ = ["Recorder", "Rotation", "columns_for", "strut_columns", "STRUT_COLUMNS", "PlatformColumns", "platform_columns", "read_run_data",
            "iter_run_data", "read_run_decimated", "read_run_changes", "CHANGES", "data_files", "part_name", "DATA_FILE", "GROUP", "DECIMATED",
            "STATE_CODES", "controlled", "ending", "segment_bytes", "record_rates", "disk_budget", "budget_line"]
 
@@ -145,11 +145,80 @@ def strut_columns(io, outer=None) -> list[str]:
 
 
 def columns_for(chambers: Sequence[str], extra: Sequence[str] = ()) -> list[str]:
-    """The recorded channels, in order: per tick, per chamber, then ``extra`` (of STRUT_COLUMNS)."""
+    """The recorded channels, in order: per tick, per chamber, then ``extra`` (of STRUT_COLUMNS,
+    then a platform's, :class:`PlatformColumns`)."""
     cols = ["t_s", "tick", "state", "velocity_m_s", "latency_us"]
     for c in chambers:
         cols += [f"{c}.setpoint_pa", f"{c}.pressure_pa", f"{c}.command_v", f"{c}.feedforward_v"]
-    return cols + [c for c in STRUT_COLUMNS if c in extra]
+    return cols + [c for c in STRUT_COLUMNS if c in extra] + [c for c in extra if c not in STRUT_COLUMNS]
+
+
+#: The six axes of a platform's estimates, in order: translations (m/s^2), rotations (rad/s^2).
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
+class PlatformColumns:
+    """A platform's recorded columns after the chambers' and how a tick fills them: per strut
+    ``<strut>.stroke`` (m, its LVDT), ``<strut>.geophone`` (m/s) and, with an outer loop,
+    ``<strut>.force`` (N, its ``strut_force_n``); then the base's and the payload's six-axis
+    accelerations at the platform's point ``point_m`` (base frame; m/s^2 and rad/s^2, gravity
+    not in them: the accelerometers read none), ``base.x_accel`` .. ``base.rz_accel``,
+    ``payload.x_accel`` .. ``payload.rz_accel``, as a rig's software estimates them from its
+    accelerometers: least squares on the rigid body's small motion, each reading
+    ``d . (a_P + alpha x r) = [d, r x d] . [a_P, alpha]`` (r the accelerometer's point less
+    P, d its axis), the estimate ``A^+ readings`` through the pseudo-inverse ``A^+`` of each
+    body's rows, computed here once. A failed accelerometer (NaN) makes its body's estimate NaN.
+
+    ``io`` is the run's :class:`hal.interface.IoConfig` (its ``platform``). Not real-time but
+    :meth:`fill`."""
+
+    def __init__(self, io, point_m, *, force: bool = False) -> None:
+        pio = io.platform
+        self.struts = list(pio.struts)
+        self.force = bool(force)
+        self.names = [f"{s}.{k}" for s in self.struts for k in ("stroke", "geophone") + (("force",) if force else ())]
+        self.bodies = []                 # (body, accelerometer indices, the 6 x k estimator as rows)
+        P = np.asarray(point_m, dtype=float)
+        for body in ("base", "payload"):
+            idx = [j for j, a in enumerate(pio.accelerometers) if a.body == body]
+            if not idx:
+                continue
+            rows = []
+            for j in idx:
+                a = pio.accelerometers[j]
+                d = np.asarray(a.direction, dtype=float)
+                rows.append(np.concatenate([d, np.cross(np.asarray(a.point_m, dtype=float) - P, d)]))
+            E = np.linalg.pinv(np.array(rows))
+            self.bodies.append((body, tuple(idx), tuple(tuple(float(x) for x in row) for row in E)))
+            self.names += [f"{body}.{ax}_accel" for ax in AXES]
+
+    def fill(self, row: list, j: int, sample, outer) -> None:
+        """Write this tick's platform columns into ``row`` from index ``j``: the sample's
+        (:class:`hal.interface.PlatformSample`) strokes and geophones, the outer loop's forces
+        (NaN without one), the estimates. Real-time safe (the row filled in place, no list or array made)."""
+        stroke, geo = sample.strut_stroke_m, sample.strut_velocity_m_s
+        force = getattr(outer, "strut_force_n", None) if self.force else None
+        for i in range(len(self.struts)):
+            row[j], row[j + 1] = stroke[i], geo[i]
+            j += 2
+            if self.force:
+                row[j] = force[i] if force is not None else math.nan
+                j += 1
+        acc = sample.accel_m_s2
+        for _, idx, E in self.bodies:
+            for e in E:
+                x = 0.0
+                for w, k in zip(e, idx):
+                    x += w * acc[k]
+                row[j] = x
+                j += 1
+
+
+def platform_columns(io, point_m, outer=None) -> PlatformColumns | None:
+    """The platform's columns of a run on ``io`` (None: not a platform, or its sensors not wired)."""
+    if getattr(io, "platform", None) is None:
+        return None
+    return PlatformColumns(io, point_m, force=outer is not None)
 
 
 class Recorder:

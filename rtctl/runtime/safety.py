@@ -24,7 +24,7 @@ from typing import Sequence
 from hal.interface import SENSOR_ROLES, IoConfig, Sample
 from rtctl.runtime.timing import MissedShare
 
-__all__ = ["SafetyLimits", "Safety", "Transition", "FaultRecord"]
+__all__ = ["SafetyLimits", "StrutLimits", "Safety", "Transition", "FaultRecord"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,15 @@ class SafetyLimits:
 
 
 @dataclass(frozen=True)
+class StrutLimits:
+    """A platform's per-strut checks: each strut's name and the stroke (m) beyond which it is
+    at its end stop (``platform.struts.<strut>.stroke_limit_mm``), in the struts' order."""
+
+    struts: tuple[str, ...]
+    stroke_limit_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class Transition:
     t_s: float
     from_state: str
@@ -80,11 +89,20 @@ class _Chamber:
     off_since: float = math.nan   # tracking: since when off the setpoint with the valve saturated
 
 
+def _inside(ch) -> tuple[float, float]:
+    """A sensor's valid readings (SI): its range, 2 LSB in from each rail (a 12-bit card's top
+    code is full scale less one LSB: a sensor at its rail reads there, so 'at the range's
+    end' allows 2 LSB, as the pressures' rate check does)."""
+    lo, hi = sorted((ch.to_si(ch.min_v), ch.to_si(ch.max_v)))
+    slack = 2.0 * abs(ch.gain_per_v) * (ch.max_v - ch.min_v) / 4096.0
+    return lo + slack, hi - slack
+
+
 class Safety:
     """Per-tick checks of one run. ``check_*`` methods are real-time safe until they trip."""
 
     def __init__(self, io: IoConfig, limits: SafetyLimits,
-                 command_limits: Sequence[tuple[float, float]] | None = None) -> None:
+                 command_limits: Sequence[tuple[float, float]] | None = None, struts: StrutLimits | None = None) -> None:
         self.io, self.lim = io, limits
         self.names = list(io.chambers)
         self.state = "starting"
@@ -110,18 +128,22 @@ class Safety:
         ps = getattr(io, limits.payload_sensor) if limits.payload_sensor else None
         self._payload = None        # the outer loop's sensor: its Sample attribute, role, range (SI)
         if ps is not None:
-            lo_hi = sorted((ps.to_si(ps.min_v), ps.to_si(ps.max_v)))
-            # A 12-bit card's top code is full scale less one LSB: a sensor at its rail reads
-            # there, so 'at the range's end' allows 2 LSB (as the pressures' rate check does)
-            slack = 2.0 * abs(ps.gain_per_v) * (ps.max_v - ps.min_v) / 4096.0
             self._payload = SENSOR_ROLES[limits.payload_sensor][0]
             self._payload_role = limits.payload_sensor
-            self._payload_lo, self._payload_hi = lo_hi[0] + slack, lo_hi[1] - slack
+            self._payload_lo, self._payload_hi = _inside(ps)
         self._payload_last = math.nan
         self._payload_since = 0.0
         self._stroke_armed = False
         self._stroke_lo = self._stroke_hi = math.nan
         self.missed_window = MissedShare(limits.missed_window_ticks) if limits.missed_window_ticks > 0 else None
+        # A platform's struts (io.platform): each LVDT's and geophone's range (SI, 2 LSB in from its
+        # rails, as the payload sensor's) and each strut's end stops; armed once inside them
+        pio = io.platform
+        self.struts = struts if pio is not None else None
+        if self.struts is not None:
+            self._lvdt_range = [_inside(ch) for ch in pio.lvdt]
+            self._geophone_range = [_inside(ch) for ch in pio.geophone]
+            self._strut_armed = [False] * len(pio.struts)
 
     # ------------------------------------------------------------------ state machine
     def _go(self, t: float, to: str, cause: str) -> None:
@@ -200,6 +222,8 @@ class Safety:
                     return False
         if self.stroke_range_m is not None and not self.check_stroke(tick, t, s.stroke_m):
             return False
+        if self.struts is not None and not self.check_struts(tick, t, s):
+            return False
         if self._payload is not None and self.degraded is None:
             x = getattr(s, self._payload)
             if x != self._payload_last and self._payload_lo < x < self._payload_hi:   # a new, valid reading
@@ -233,6 +257,32 @@ class Safety:
                 self._stroke_armed = True     # a payload lifted off its end stop at the start arms it here
             elif self._stroke_armed:
                 self.trip(t, tick, "stroke", f"stroke {x * 1e3:+.2f} mm beyond the limit of +/- {m * 1e3:.2f} mm")
+                return False
+        return True
+
+    def check_struts(self, tick: int, t: float, s) -> bool:
+        """A platform's struts (a :class:`hal.interface.PlatformSample`): each LVDT and geophone
+        a number inside its range, each stroke inside its end stops once it has been (a
+        platform may start with a strut on a stop). False (and tripped, the strut named) on the
+        first that is not. Real-time safe until it trips."""
+        names, limit = self.struts.struts, self.struts.stroke_limit_m
+        stroke, geo = s.strut_stroke_m, s.strut_velocity_m_s
+        for i, name in enumerate(names):
+            for what, x, (lo, hi), unit, k in (("LVDT", stroke[i], self._lvdt_range[i], "mm", 1e3),
+                                               ("geophone", geo[i], self._geophone_range[i], "mm/s", 1e3)):
+                if x != x or x in (math.inf, -math.inf):
+                    self.trip(t, tick, "sensor_invalid", f"strut {name}: {what} reading is {x}")
+                    return False
+                if x <= lo or x >= hi:
+                    self.trip(t, tick, "sensor_range", f"strut {name}: {what} reading {x * k:.2f} {unit} is at the "
+                                                       f"sensor's range limit ({lo * k:.2f} .. {hi * k:.2f} {unit})")
+                    return False
+            x = stroke[i]
+            if abs(x) < limit[i]:
+                self._strut_armed[i] = True
+            elif self._strut_armed[i]:
+                self.trip(t, tick, "stroke", f"strut {name}: stroke {x * 1e3:+.2f} mm at its end stop "
+                                             f"(+/- {limit[i] * 1e3:.2f} mm)")
                 return False
         return True
 
