@@ -333,6 +333,8 @@ class FaultCfg(Strict):
     value_v: float | None = None
     ramp_s: NonNegative | None = None
     sensor: Literal["velocity", "payload_velocity", "payload_accel", "base_accel", "stroke"] | None = None
+    strut: str | None = None              # a platform: the strut whose sensor (stroke, payload_velocity) it hits
+    accelerometer: str | None = None      # a platform: the accelerometer it hits (platform_sensors.accelerometers)
     offset: float | None = None           # sensor_spike on a strut sensor, its SI unit
     rate_per_s: float | None = None       # sensor_drift on a strut sensor, its SI unit per s
 
@@ -619,13 +621,19 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     for i, f in enumerate(spec.faults):
         if f.chamber is not None and f.chamber not in rig.chambers:
             fail(("faults", i, "chamber"), f"no such chamber; chambers: {', '.join(names)}")
-        if f.sensor is not None:
+        sensor = f.sensor
+        if has_platform(rig) and (f.sensor or f.strut or f.accelerometer):
+            sensor = _platform_sensor(f, ("faults", i), rig, fail)
+        elif f.strut is not None or f.accelerometer is not None:
+            fail(("faults", i, "strut" if f.strut is not None else "accelerometer"),
+                 f"a platform's sensors (a rig config with platform:); rig config {rig.path} is one strut: give sensor")
+        elif f.sensor is not None:
             if f.kind not in SENSOR_KINDS:
                 fail(("faults", i, "sensor"), f"fault kind {f.kind!r} cannot hit a sensor; sensor kinds: "
                                               f"{', '.join(SENSOR_KINDS)}")
             if getattr(rig, f.sensor) is None:
                 fail(("faults", i, "sensor"), f"rig config {rig.path} has no {f.sensor} sensor")
-        keys = SENSOR_PARAM_KEYS if f.sensor is not None else FAULT_PARAM_KEYS
+        keys = SENSOR_PARAM_KEYS if sensor is not None else FAULT_PARAM_KEYS
         given = {k: getattr(f, k) for k in (*FAULT_PARAM_KEYS, *SENSOR_PARAM_KEYS) if getattr(f, k) is not None}
         wanted = [k for k, kind in keys.items() if kind == f.kind]
         for k in given:
@@ -636,7 +644,7 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
             fail(("faults", i), f"fault kind {f.kind!r} needs {wanted[0]} ({FAULT_KINDS[f.kind][0]})")
         try:
             faults.append(Fault(f.kind, f.at_s, f.duration_s, f.chamber, given.get(wanted[0]) if wanted else None,
-                                sensor=f.sensor))
+                                sensor=sensor))
         except ValueError as exc:
             fail(("faults", i), str(exc))
     free = spec.excitation is not None or (cascade and rig.backend == "sim")
@@ -669,6 +677,30 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
     return LoadedExperiment(str(path), spec, merged, profiles, motion, tuple(faults), duration,
                             vel_comp and not open_loop and not cascade, open_loop, free=free, base=base,
                             isolation=gains, setpoint_range_pa=window)
+
+
+def _platform_sensor(f: FaultCfg, loc: tuple, rig: RigConfig, fail) -> str:
+    """A platform sensor's fault: its sensor's name as ``hal.platform.PlatformSensors`` names it
+    (``stroke:s3``, ``payload_velocity:s3``, ``accel:base_1x``), checked against the rig."""
+    if f.kind not in SENSOR_KINDS:
+        fail(loc + ("kind",), f"fault kind {f.kind!r} cannot hit a sensor; sensor kinds: {', '.join(SENSOR_KINDS)}")
+    ps = rig.platform_sensors
+    if ps is None:
+        fail(loc, f"rig config {rig.path} has no platform_sensors (its struts' LVDTs, geophones, accelerometers)")
+    if f.accelerometer is not None:
+        if f.sensor is not None or f.strut is not None:
+            fail(loc + ("accelerometer",), "an accelerometer's fault names the accelerometer alone (no sensor, strut)")
+        if f.accelerometer not in ps.accelerometers:
+            fail(loc + ("accelerometer",), f"no accelerometer {f.accelerometer!r} in platform_sensors.accelerometers "
+                                           f"(there: {', '.join(ps.accelerometers)})")
+        return f"accel:{f.accelerometer}"
+    if f.sensor not in ("stroke", "payload_velocity"):
+        fail(loc + ("sensor",), "a platform strut's sensors are stroke (its LVDT) and payload_velocity (its geophone), "
+                                "with strut: NAME; or give accelerometer: NAME")
+    if f.strut not in rig.platform.struts:
+        fail(loc + ("strut",), f"{'give the strut' if f.strut is None else f'no strut {f.strut!r}'}: one of "
+                               f"{', '.join(rig.platform.struts)}")
+    return f"{f.sensor}:{f.strut}"
 
 
 def has_platform(rig: RigConfig) -> bool:

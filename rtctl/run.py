@@ -871,7 +871,31 @@ def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Saf
             "by_change": (live or {}).get("by_change") or [],
             "chambers": live["chambers"] if live is not None else {},
             "qp": loop.controller.qp_counts(),
-            "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None}
+            "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None,
+            "platform": _platform_summary(prep.cfg, loop, safety)}
+
+
+def _platform_summary(cfg: RigConfig, loop: Loop, safety: Safety) -> dict | None:
+    """summary.json's ``platform`` (None for a strut): each strut's chambers, end stops and last
+    stroke (mm, its LVDT), and the strut of the fault that ended the run (its sensor, its stroke,
+    one of its chambers) or None."""
+    if cfg.platform is None:
+        return None
+    s = loop.last_sample
+    strokes = getattr(s, "strut_stroke_m", None) or []
+    struts, of_chamber = [], {}
+    for i, (name, st) in enumerate(cfg.platform.struts.items()):
+        of_chamber[st.lower] = of_chamber[st.upper] = name
+        struts.append({"name": name, "chambers": [st.lower, st.upper], "stroke_limit_mm": st.stroke_limit_mm,
+                       "last_stroke_mm": _finite(strokes[i] * 1e3) if i < len(strokes) else None})
+    fault = safety.fault
+    where = None if fault is None else (safety.fault_strut or next(
+        (of_chamber[c] for c in cfg.chambers if fault.cause.startswith(f"{c}:")), None))
+    return {"struts": struts, "fault_strut": where}
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:

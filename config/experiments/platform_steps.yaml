@@ -11,18 +11,18 @@ kind: experiment
 name: platform_steps
 rig: ../platform.yaml
 description: Hold the platform's work points, then step s1's and s5's chambers (force unchanged).
-duration_s: 4
+duration_s: 3
 end: vent
 setpoints:
   all:
-    - hold: {duration_s: 4}
+    - hold: {duration_s: 3}
   s1_lower: &lower
     - hold: {duration_s: 1}
-    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 1.5}
-    - step: {to: 4.3989 kgf/cm2 gauge, duration_s: 1.5}
+    - step: {to: 4.5 kgf/cm2 gauge, duration_s: 1}
+    - step: {to: 4.3989 kgf/cm2 gauge, duration_s: 1}
   s1_upper: &upper
     - hold: {duration_s: 1}
-    - step: {to: 4.6021 kgf/cm2 gauge, duration_s: 1.5}
-    - step: {to: 4.4021 kgf/cm2 gauge, duration_s: 1.5}
+    - step: {to: 4.6021 kgf/cm2 gauge, duration_s: 1}
+    - step: {to: 4.4021 kgf/cm2 gauge, duration_s: 1}
   s5_lower: *lower
   s5_upper: *upper

@@ -108,6 +108,7 @@ class Safety:
         self.state = "starting"
         self.fault: FaultRecord | None = None
         self.degraded: FaultRecord | None = None   # the outer loop's lost sensor (the run goes on)
+        self.fault_strut: str | None = None        # a platform: the strut whose sensor or stroke tripped
         self.transitions: list[Transition] = []
         self._ch = [_Chamber() for _ in self.names]
         self._good = 0
@@ -268,23 +269,36 @@ class Safety:
         names, limit = self.struts.struts, self.struts.stroke_limit_m
         stroke, geo = s.strut_stroke_m, s.strut_velocity_m_s
         for i, name in enumerate(names):
-            for what, x, (lo, hi), unit, k in (("LVDT", stroke[i], self._lvdt_range[i], "mm", 1e3),
-                                               ("geophone", geo[i], self._geophone_range[i], "mm/s", 1e3)):
-                if x != x or x in (math.inf, -math.inf):
-                    self.trip(t, tick, "sensor_invalid", f"strut {name}: {what} reading is {x}")
-                    return False
-                if x <= lo or x >= hi:
-                    self.trip(t, tick, "sensor_range", f"strut {name}: {what} reading {x * k:.2f} {unit} is at the "
-                                                       f"sensor's range limit ({lo * k:.2f} .. {hi * k:.2f} {unit})")
-                    return False
             x = stroke[i]
+            if not (self._strut_sensor(tick, t, name, "LVDT", x, self._lvdt_range[i], "mm")
+                    and self._strut_sensor(tick, t, name, "geophone", geo[i], self._geophone_range[i], "mm/s")):
+                return False
             if abs(x) < limit[i]:
                 self._strut_armed[i] = True
             elif self._strut_armed[i]:
-                self.trip(t, tick, "stroke", f"strut {name}: stroke {x * 1e3:+.2f} mm at its end stop "
-                                             f"(+/- {limit[i] * 1e3:.2f} mm)")
+                self._strut_trip(name, t, tick, "stroke", f"strut {name}: stroke {x * 1e3:+.2f} mm at its end stop "
+                                                          f"(+/- {limit[i] * 1e3:.2f} mm)")
                 return False
         return True
+
+    def _strut_sensor(self, tick: int, t: float, strut: str, what: str, x: float, valid: tuple, unit: str) -> bool:
+        """One strut sensor's reading ``x`` (SI): a number inside ``valid`` (shown in m/1000 as
+        ``unit``); False (and tripped) otherwise. Real-time safe until it trips."""
+        lo, hi = valid
+        if x != x or x in (math.inf, -math.inf):
+            self._strut_trip(strut, t, tick, "sensor_invalid", f"strut {strut}: {what} reading is {x}")
+            return False
+        if x <= lo or x >= hi:
+            self._strut_trip(strut, t, tick, "sensor_range", f"strut {strut}: {what} reading {x * 1e3:.2f} {unit} is at "
+                                                             f"the sensor's range limit ({lo * 1e3:.2f} .. {hi * 1e3:.2f} "
+                                                             f"{unit})")
+            return False
+        return True
+
+    def _strut_trip(self, strut: str, t: float, tick: int, kind: str, cause: str) -> None:
+        if self.fault is None:
+            self.fault_strut = strut
+        self.trip(t, tick, kind, cause)
 
     def _check_payload_sensor(self, tick: int, t: float, x: float, stroke: float) -> None:
         """The outer loop's sensor: NaN, at its range's end, or stuck while the stroke moves
