@@ -30,7 +30,7 @@ def backend_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan], *, fast: b
     return make_backend(cfg, fast=fast, motion=None if exp.free else exp.motion, faults=exp.faults,
                         p_init_pa=[plans[n].model.work_point_pa for n in names] if at_wp else None,
                         u_init_v=[plans[n].model.u0_v for n in names] if at_wp else None,
-                        free=exp.free and cfg.backend == "sim", base=exp.base)
+                        free=exp.free and cfg.backend == "sim", base=exp.base, platform=platform_for(cfg))
 
 
 def platform_for(cfg: RigConfig):

@@ -271,16 +271,14 @@ def platform_io(cfg: RigConfig, prefix: str = "") -> PlatformIo | None:
                       accelerometers=tuple(accels))
 
 
-def with_static_work_points(cfg: RigConfig) -> RigConfig:
+def with_static_work_points(cfg: RigConfig, pf) -> RigConfig:
     """A platform rig with each chamber's ``work_point`` the one its strut's static load gives
-    (:func:`rtctl.platform.model.platform_of`: J^T tau = the payload's weight, Eq. 3), so that
-    the chambers' models, MPC designs, held setpoints and the sim's start are at the pressures
-    that carry the payload; a rig without a platform as it is. Raises ConfigError. Not real-time."""
-    if cfg.platform is None:
+    (``pf``, the rig's :class:`rtctl.platform.model.Platform`: J^T tau = the payload's weight,
+    Eq. 3), so that the chambers' models, MPC designs, held setpoints and the sim's start are at
+    the pressures that carry the payload; a rig without a platform (``pf`` None) as it is. Not
+    real-time."""
+    if pf is None:
         return cfg
-    from rtctl.platform.model import failer, platform_of     # rtctl.platform imports this module
-
-    pf = platform_of(cfg, failer(cfg.path))
     chambers = dict(cfg.chambers)
     for (lower, upper), (p_l, p_u) in zip(pf.chambers, pf.work_points_pa):
         chambers[lower] = chambers[lower].model_copy(update={"work_point": float(p_l)})
@@ -290,15 +288,15 @@ def with_static_work_points(cfg: RigConfig) -> RigConfig:
     return out
 
 
-def platform_rig(cfg: RigConfig, p_init_pa=None, u_init_v=None, base=None):
-    """The simulated platform of a config (:class:`hal.platform.PlatformRig`) and each chamber's
-    (strut, row) in it, row 0 the strut's lower chamber. Chambers start at ``p_init_pa`` (default
-    atmosphere) with their valves at ``u_init_v`` (default rest), each a float or one per chamber in
-    the config's order; the base moves by ``base`` (a six-axis motion, None: still). Not real-time."""
+def platform_rig(cfg: RigConfig, pf, p_init_pa=None, u_init_v=None, base=None):
+    """The simulated platform of a config (:class:`hal.platform.PlatformRig`) whose
+    :class:`rtctl.platform.model.Platform` is ``pf`` (its joints, payload, struts), and each
+    chamber's (strut, row) in it, row 0 the strut's lower chamber. Chambers start at
+    ``p_init_pa`` (default atmosphere) with their valves at ``u_init_v`` (default rest), each a
+    float or one per chamber in the config's order; the base moves by ``base`` (a six-axis
+    motion, None: still). Not real-time."""
     from hal.platform import Accelerometer, Payload, PlatformParameters, PlatformRig, PlatformStrut
-    from rtctl.platform.model import failer, platform_of
 
-    pf = platform_of(cfg, failer(cfg.path))
     gas, valve, bleed = gas_of(cfg), valve_of(cfg), bleed_of(cfg)
     names = list(cfg.chambers)
     per = lambda x, default: ([default(n) for n in names] if x is None else
@@ -431,9 +429,10 @@ def card_plant(cfg: RigConfig, *, start_at: str = "atmosphere", experiment=None)
 
 def make_backend(cfg: RigConfig, *, fast: bool = False, motion: Motion | None = None,
                  faults: tuple[Fault, ...] = (), p_init_pa=None, u_init_v=None, reclaim: bool = False,
-                 free: bool = False, base: BaseMotion | None = None) -> Backend:
+                 free: bool = False, base: BaseMotion | None = None, platform=None) -> Backend:
     """The backend the config names, not yet opened. ``motion``, ``faults``, the initial
-    state, ``free`` and ``base`` (see :func:`sim_rig`) concern the sim only; ``reclaim`` (NI
+    state, ``free`` and ``base`` (see :func:`sim_rig`) concern the sim only, ``platform`` a
+    platform rig's (its :class:`rtctl.platform.model.Platform`); ``reclaim`` (NI
     over gRPC) takes over the sessions a crashed run left on the device server
     (``rtctl vent`` after a crash)."""
     io = io_config(cfg)
@@ -445,7 +444,9 @@ def make_backend(cfg: RigConfig, *, fast: bool = False, motion: Motion | None = 
         if motion is not None and motion != Held():
             raise ConfigError(cfg.path, "platform", "motion prescribes one strut's stroke: a platform's payload is "
                                                     "held (no motion, no excitation) or rides free (excitation, isolation)")
-        rig, index = platform_rig(cfg, p_init_pa, u_init_v, base if free else None)
+        if platform is None:
+            raise ValueError(f"{cfg.path}: a platform rig's backend needs its platform (rtctl.assemble.platform_for)")
+        rig, index = platform_rig(cfg, platform, p_init_pa, u_init_v, base if free else None)
         return PlatformBackend(io, rig, index, opts, platform_sensor_noise_of(cfg), held=not free)
     if cfg.platform is not None:
         raise ConfigError(cfg.path, "backend", "a platform rig runs on the sim only this far (backend: sim): the NI "

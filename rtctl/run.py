@@ -91,7 +91,8 @@ def prepare(req: RunRequest) -> Prepared:
     else:
         name = req.sim if isinstance(req.sim, str) else (sim_rig_named_by(req.experiment) if req.experiment else None)
         rig_path = shipped_rig(name) if name else sim_cfg
-    rig = with_static_work_points(load_rig(rig_path))    # a platform's chambers at the pressures that carry it
+    rig = load_rig(rig_path)
+    rig = with_static_work_points(rig, platform_for(rig))    # a platform's chambers at the pressures that carry it
     if req.sim and rig.backend != "sim":
         raise ConfigError(rig_path, "backend", f"--sim needs a sim rig config, this one is {rig.backend!r}")
     if req.fast and rig.backend != "sim":
@@ -477,7 +478,7 @@ def _live_analysis(prep: Prepared, columns: list[str], outer) -> "LiveRun":
     preview = {n: cfg.mpc.Hp * cfg.mpc.period_s if prof is not None else 0.0 for n, prof in profiled.items()}
     cascade = _cascade_of(prep)
     return LiveRun(columns, bounds=bounds, preview_s=preview, period_s=1.0 / cfg.loop.rate_hz,
-                   transmissibility=outer is not None or exp.free,
+                   transmissibility=(outer is not None or exp.free) and cfg.platform is None,   # a platform's: 6x6
                    excitation=_as_json(exp.spec.model_dump(warnings=False)).get("excitation"),
                    cascade=None if cascade is None else _as_json(cascade),
                    geophone=_as_json(cfg.payload_velocity.model_dump()) if cfg.payload_velocity is not None else None)
@@ -921,9 +922,10 @@ def _isolation_summary(prep: Prepared, loop: Loop, safety: Safety, measured: dic
     outer = getattr(loop.controller, "outer", None)
     if outer is None and not exp.free:
         return None
+    gains = getattr(outer, "gains", None)           # a platform's outer loop has gains per strut or mode
     out: dict = {"outer_loop": None if outer is None else {
         "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
-        "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
+        "skyhook_n_s_per_m": gains.skyhook_n_s_per_m if gains is not None and gains.active else 0.0,
         "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
     if measured is None:
         out["transmissibility_error"] = "not estimated"

@@ -61,7 +61,7 @@ def test_the_platform_steps_run_tracks_every_chamber(steps):
     more than 1.5 kPa off (RMS) over the run."""
     status, out, summary, data = steps
     assert status == 0 and summary["end_reason"] == "completed" and summary["final_state"] == "vented", summary
-    cfg = with_static_work_points(load_rig(PLATFORM))
+    cfg = with_static_work_points(load_rig(PLATFORM), load_platform(PLATFORM)[1])
     assert set(summary["chambers"]) == set(cfg.chambers) and len(cfg.chambers) == 16
     t, run = data["t_s"], data["state"] == 1
     for name, ch in cfg.chambers.items():
@@ -121,13 +121,13 @@ def test_the_six_axis_estimates_are_the_sims_truth_within_the_noise():
     accelerometers' noise and 12 bits give it through the estimator (measured 0.97-1.09), a
     small share of the motion's RMS. (The estimate is the small-motion one: at 1 rad/s^2 the
     sensors' axes turn enough to give up to 3 times the noise on base.z.)"""
-    cfg = with_static_work_points(load_rig(PLATFORM))
+    cfg = with_static_work_points(load_rig(PLATFORM), load_platform(PLATFORM)[1])
     _, pf = load_platform(PLATFORM)
     m = chamber_models(cfg)
     names = list(cfg.chambers)
     base = six_axis_random(0.5, 0.2, (1.0, 20.0), 3.0, ramp_s=0.2, step_s=cfg.sim.step_s)
     b = make_backend(cfg, fast=True, p_init_pa=[m[n].work_point_pa for n in names],
-                     u_init_v=[m[n].u0_v for n in names], free=True, base=base)
+                     u_init_v=[m[n].u0_v for n in names], free=True, base=base, platform=pf)
     io = io_config(cfg)
     cols = PlatformColumns(io, pf.point)
     row = [0.0] * len(cols.names)
