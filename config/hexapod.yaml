@@ -28,7 +28,7 @@
 # shows as a mode at 0 Hz: with a strut vented the hexapod is a mechanism, and no stiffness
 # (tangent or not) holds it; only the all-struts case can be stable. The base frame: x, y
 # horizontal, z up (gravity along -z), metres.
-# The platform cannot be run yet (the platform sim and its outer loops are issue 26's parts 2-3).
+# `rtctl run --config config/hexapod.yaml --fast --experiment EXPERIMENT` runs it on the sim.
 kind: rig
 name: cubic-hexapod
 backend: sim
@@ -156,21 +156,21 @@ platform_sensors:
     s5: {lvdt: ai20, geophone: ai21}
     s6: {lvdt: ai22, geophone: ai23}
   accelerometers:               # body, point (m, base frame at rest), direction, channel
-    base_1x: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [1, 0, 0], channel: ai24}
-    base_1y: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [0, 1, 0], channel: ai25}
-    base_1z: {body: base, point_m: [0.5000, 0.0000, 0.0], direction: [0, 0, 1], channel: ai26}
-    base_2x: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [1, 0, 0], channel: ai27}
-    base_2y: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [0, 1, 0], channel: ai28}
-    base_2z: {body: base, point_m: [-0.2500, 0.4330, 0.0], direction: [0, 0, 1], channel: ai29}
-    base_3x: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [1, 0, 0], channel: ai30}
-    base_3y: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [0, 1, 0], channel: ai31}
-    base_3z: {body: base, point_m: [-0.2500, -0.4330, 0.0], direction: [0, 0, 1], channel: ai32}
-    payload_1x: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [1, 0, 0], channel: ai33}
-    payload_1y: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [0, 1, 0], channel: ai34}
-    payload_1z: {body: payload, point_m: [0.5000, 0.0000, 0.35], direction: [0, 0, 1], channel: ai35}
-    payload_2x: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [1, 0, 0], channel: ai36}
-    payload_2y: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [0, 1, 0], channel: ai37}
-    payload_2z: {body: payload, point_m: [-0.2500, 0.4330, 0.35], direction: [0, 0, 1], channel: ai38}
-    payload_3x: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [1, 0, 0], channel: ai39}
-    payload_3y: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [0, 1, 0], channel: ai40}
-    payload_3z: {body: payload, point_m: [-0.2500, -0.4330, 0.35], direction: [0, 0, 1], channel: ai41}
+    base_1x: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [1, 0, 0], channel: ai24}
+    base_1y: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [0, 1, 0], channel: ai25}
+    base_1z: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [0, 0, 1], channel: ai26}
+    base_2x: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [1, 0, 0], channel: ai27}
+    base_2y: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [0, 1, 0], channel: ai28}
+    base_2z: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [0, 0, 1], channel: ai29}
+    base_3x: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [1, 0, 0], channel: ai30}
+    base_3y: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [0, 1, 0], channel: ai31}
+    base_3z: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [0, 0, 1], channel: ai32}
+    payload_1x: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [1, 0, 0], channel: ai33}
+    payload_1y: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [0, 1, 0], channel: ai34}
+    payload_1z: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [0, 0, 1], channel: ai35}
+    payload_2x: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [1, 0, 0], channel: ai36}
+    payload_2y: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [0, 1, 0], channel: ai37}
+    payload_2z: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [0, 0, 1], channel: ai38}
+    payload_3x: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [1, 0, 0], channel: ai39}
+    payload_3y: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [0, 1, 0], channel: ai40}
+    payload_3z: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [0, 0, 1], channel: ai41}

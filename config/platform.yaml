@@ -36,7 +36,8 @@
 #   151.9 kg m^2. Lower and flatter than a satellite: its rocking is what softens first.
 # The base frame: origin at the centre of the base ring, x toward the middle of the first
 # pair of base joints, z up (gravity along -z); every length in metres.
-# The platform cannot be run yet (the platform sim and its outer loops are issue 26's parts 2-3).
+# `rtctl run --config config/platform.yaml --fast --experiment EXPERIMENT` runs it on the sim
+# (config/experiments/platform_steps.yaml: its pressure loops alone).
 kind: rig
 name: octo-strut-platform
 backend: sim
@@ -175,21 +176,21 @@ platform_sensors:
     s7: {lvdt: ai28, geophone: ai29}
     s8: {lvdt: ai30, geophone: ai31}
   accelerometers:               # body, point (m, base frame at rest), direction, channel
-    base_1x: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [1, 0, 0], channel: ai32}
-    base_1y: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [0, 1, 0], channel: ai33}
-    base_1z: {body: base, point_m: [0.6000, 0.0000, 0.0], direction: [0, 0, 1], channel: ai34}
-    base_2x: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [1, 0, 0], channel: ai35}
-    base_2y: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [0, 1, 0], channel: ai36}
-    base_2z: {body: base, point_m: [-0.3000, 0.5196, 0.0], direction: [0, 0, 1], channel: ai37}
-    base_3x: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [1, 0, 0], channel: ai38}
-    base_3y: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [0, 1, 0], channel: ai39}
-    base_3z: {body: base, point_m: [-0.3000, -0.5196, 0.0], direction: [0, 0, 1], channel: ai40}
-    payload_1x: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [1, 0, 0], channel: ai41}
-    payload_1y: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [0, 1, 0], channel: ai42}
-    payload_1z: {body: payload, point_m: [0.6000, 0.0000, 0.35], direction: [0, 0, 1], channel: ai43}
-    payload_2x: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [1, 0, 0], channel: ai44}
-    payload_2y: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [0, 1, 0], channel: ai45}
-    payload_2z: {body: payload, point_m: [-0.3000, 0.5196, 0.35], direction: [0, 0, 1], channel: ai46}
-    payload_3x: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [1, 0, 0], channel: ai47}
-    payload_3y: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [0, 1, 0], channel: ai48}
-    payload_3z: {body: payload, point_m: [-0.3000, -0.5196, 0.35], direction: [0, 0, 1], channel: ai49}
+    base_1x: {body: base, point_m: [1.0000, 0.0000, 0.0], direction: [1, 0, 0], channel: ai32}
+    base_1y: {body: base, point_m: [1.0000, 0.0000, 0.0], direction: [0, 1, 0], channel: ai33}
+    base_1z: {body: base, point_m: [1.0000, 0.0000, 0.0], direction: [0, 0, 1], channel: ai34}
+    base_2x: {body: base, point_m: [-0.5000, 0.8660, 0.0], direction: [1, 0, 0], channel: ai35}
+    base_2y: {body: base, point_m: [-0.5000, 0.8660, 0.0], direction: [0, 1, 0], channel: ai36}
+    base_2z: {body: base, point_m: [-0.5000, 0.8660, 0.0], direction: [0, 0, 1], channel: ai37}
+    base_3x: {body: base, point_m: [-0.5000, -0.8660, 0.0], direction: [1, 0, 0], channel: ai38}
+    base_3y: {body: base, point_m: [-0.5000, -0.8660, 0.0], direction: [0, 1, 0], channel: ai39}
+    base_3z: {body: base, point_m: [-0.5000, -0.8660, 0.0], direction: [0, 0, 1], channel: ai40}
+    payload_1x: {body: payload, point_m: [0.7500, 0.0000, 0.5], direction: [1, 0, 0], channel: ai41}
+    payload_1y: {body: payload, point_m: [0.7500, 0.0000, 0.5], direction: [0, 1, 0], channel: ai42}
+    payload_1z: {body: payload, point_m: [0.7500, 0.0000, 0.5], direction: [0, 0, 1], channel: ai43}
+    payload_2x: {body: payload, point_m: [-0.3750, 0.6495, 0.5], direction: [1, 0, 0], channel: ai44}
+    payload_2y: {body: payload, point_m: [-0.3750, 0.6495, 0.5], direction: [0, 1, 0], channel: ai45}
+    payload_2z: {body: payload, point_m: [-0.3750, 0.6495, 0.5], direction: [0, 0, 1], channel: ai46}
+    payload_3x: {body: payload, point_m: [-0.3750, -0.6495, 0.5], direction: [1, 0, 0], channel: ai47}
+    payload_3y: {body: payload, point_m: [-0.3750, -0.6495, 0.5], direction: [0, 1, 0], channel: ai48}
+    payload_3z: {body: payload, point_m: [-0.3750, -0.6495, 0.5], direction: [0, 0, 1], channel: ai49}

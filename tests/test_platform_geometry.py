@@ -273,14 +273,6 @@ def test_the_explicit_joints_give_the_layouts_platform(capsys, tmp_path, joints_
     close(platform_json(capsys, path)["stiffness"], platform_json(capsys, PLATFORM)["stiffness"])
 
 
-def test_a_platform_rig_cannot_be_run_yet_one_line(capsys):
-    """``rtctl run --config config/platform.yaml`` says in one line that a platform cannot be run
-    yet (exit 2), instead of running its sixteen chambers as if they held no payload."""
-    assert main(["run", "--config", str(PLATFORM), "--fast", "--duration", "1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "platform: a platform rig cannot be run yet" in err[0], err
-
-
 def test_a_typo_in_the_layout_names_the_layouts_keys(capsys, tmp_path):
     """A key the layout does not have: one line naming the key path and the keys the layout's
     kind allows (the kind-tagged union resolved to its member, as model.source always was)."""

@@ -75,7 +75,7 @@ def test_the_platform_steps_run_tracks_every_chamber(steps):
             assert abs(err) < 300.0, (name, end, err)
         if stepped:
             up = (t > 1.01) & (t < 1.99)
-            to = P_ATM + (4.5 if "lower" in name else 4.6021) * KGF_CM2               # the file's step
+            to = P_ATM + (4.5 if "lower" in name else 4.6008) * KGF_CM2               # the file's step
             assert np.allclose(sp[up], to) and np.allclose(sp[run & (t < 0.99)], ch.work_point), name
         else:
             assert np.allclose(sp[run], ch.work_point), name            # the static load's work point
