@@ -63,7 +63,7 @@ mpc:                       # Sec. 5.1: the paper's choice
   rho: 1.0
   H: 1.0                   # model-error correction gain (Eq. 38)
   preview_steps: 1         # setpoint lookahead (Eq. 37), MPC steps; Hp = the full window
-  stagger: false           # true: spread the chambers' MPC steps over the period (README)
+  stagger: true            # the twelve chambers' MPC steps spread over the period (README): not all on one tick
   solver: gain             # gain: the paper's law, clipped; qp: the limits inside the optimisation (README)
   qp: {pressure_margin: 0.1 kgf/cm2, slack_weight: 1.0e4, max_iterations: 100}   # used by solver: qp
 

@@ -24,7 +24,6 @@ from typing import Sequence
 
 import numpy as np
 
-from hal.faults import Fault
 from hal.interface import ChannelInfo, IoConfig, PlatformSample
 from hal.platform import PlatformRig, PlatformSensors
 from hal.sim import SimBackend, SimOptions, _quantise
@@ -154,7 +153,7 @@ class PlatformBackend(SimBackend):
             raise ValueError("the channel map's struts and accelerometers must be the platform's, in its order")
         div = float(2 ** options.adc_bits) if options.quantise else math.inf
         lsb = lambda ch: (ch.max_v - ch.min_v) / div
-        # Per kind: (the PlatformSensors kind, the sample's list, its channels with their LSB)
+        # Per kind of PlatformSensors' readings: its channels, each with its LSB (V)
         self._platform = [] if pio is None else [
             ("stroke", [(ch, lsb(ch)) for ch in pio.lvdt]),
             ("payload_velocity", [(ch, lsb(ch)) for ch in pio.geophone]),
@@ -188,7 +187,3 @@ class PlatformBackend(SimBackend):
                     for s, ch in zip(pio.struts, pio.geophone)]
             out += [ChannelInfo("accel", a.name, a.channel.physical) for a in pio.accelerometers]
         return out
-
-    def faults_of_sensors(self) -> tuple[Fault, ...]:
-        """The faults that hit the platform's sensors (the others are the card's and the rig's)."""
-        return self.sensors.faults

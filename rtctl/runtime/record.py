@@ -68,6 +68,7 @@ from typing import Sequence
 import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
 
+from hal.excitation import AXES          # the six axes of a platform's estimates, in order
 from hal.interface import SENSOR_ROLES
 from rtctl.runtime.runfolder import (CHANGES, DATA_FILE, DECIMATED, GROUP, data_files, iter_run_data, part_name,
                                     read_run_changes, read_run_data, read_run_decimated)
@@ -151,10 +152,6 @@ def columns_for(chambers: Sequence[str], extra: Sequence[str] = ()) -> list[str]
     for c in chambers:
         cols += [f"{c}.setpoint_pa", f"{c}.pressure_pa", f"{c}.command_v", f"{c}.feedforward_v"]
     return cols + [c for c in STRUT_COLUMNS if c in extra] + [c for c in extra if c not in STRUT_COLUMNS]
-
-
-#: The six axes of a platform's estimates, in order: translations (m/s^2), rotations (rad/s^2).
-AXES = ("x", "y", "z", "rx", "ry", "rz")
 
 
 class PlatformColumns:
