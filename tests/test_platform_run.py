@@ -260,3 +260,84 @@ def test_a_real_time_platform_run_accounts_for_every_mpc_step(tmp_path):
     assert status == 0 and summary["end_reason"] == "completed", (summary["faults"], tm)
     assert tm["mpc_steps"] + tm["mpc_periods_skipped"] == tm["mpc_steps_due"], tm
     assert 16 * 1199 <= tm["mpc_steps_due"] <= 16 * 1201, tm
+
+
+def held_backend(faults=()):
+    """config/platform.yaml's sim at its static load's work points, the payload held, with ``faults``."""
+    _, pf = load_platform(PLATFORM)
+    cfg = with_static_work_points(load_rig(PLATFORM), pf)
+    m = chamber_models(cfg)
+    names = list(cfg.chambers)
+    return cfg, pf, make_backend(cfg, fast=True, faults=tuple(faults), p_init_pa=[m[n].work_point_pa for n in names],
+                                 u_init_v=[m[n].u0_v for n in names], platform=pf)
+
+
+def test_a_platform_sensors_faults_reach_its_readings_through_the_card():
+    """Faults of the platform's own sensors, from t = 0.1 s: strut s3's geophone reads +0.01 m/s
+    (a spike held 0.2 s: to one LSB of the 0.25 m/s card range), strut s6's LVDT drifts at
+    10 mm/s (the held payload's 0 plus the drift since, to one LSB), accelerometer base_2y reads NaN (and with it every base estimate, the payload's still
+    finite); every other strut's geophone reads the held payload's 0 within noise."""
+    from hal.faults import Fault
+
+    cfg, pf, b = held_backend([Fault("sensor_spike", 0.1, 0.2, param=0.01, sensor="payload_velocity:s3"),
+                               Fault("sensor_drift", 0.1, param=0.01, sensor="stroke:s6"),
+                               Fault("sensor_dropout", 0.1, sensor="accel:base_2y")])
+    cols = PlatformColumns(io_config(cfg), pf.point)
+    row = [0.0] * len(cols.names)
+    lsb = 0.025 * 20 / 4096
+    with b:
+        b.start()
+        for k in range(150):
+            s = b.read()
+            cols.fill(row, 0, s, None)
+            if k == 50:                                  # before the faults
+                assert abs(s.strut_velocity_m_s[2]) < 2 * lsb and not math.isnan(s.accel_m_s2[4])
+        geo = list(s.strut_velocity_m_s)
+    assert abs(geo[2] - 0.01) <= lsb, geo
+    assert all(abs(v) < 3 * lsb for i, v in enumerate(geo) if i != 2), geo
+    assert abs(s.strut_stroke_m[5] - 0.01 * (s.t_s - 0.1)) <= 2.5e-3 * 20 / 4096 and math.isnan(s.accel_m_s2[4])
+    assert all(abs(x) <= 2.5e-3 * 20 / 4096 for i, x in enumerate(s.strut_stroke_m) if i != 5)
+    base = row[cols.names.index("base.x_accel"):cols.names.index("base.x_accel") + 6]
+    payload = row[cols.names.index("payload.x_accel"):cols.names.index("payload.x_accel") + 6]
+    assert all(math.isnan(x) for x in base) and all(math.isfinite(x) for x in payload)
+
+
+def sample_of(strokes_mm, geophones_m_s=0.0):
+    from hal.interface import PlatformSample
+
+    return PlatformSample(t_s=0.0, pressures_pa=[533000.0] * 16, strut_stroke_m=[x * 1e-3 for x in strokes_mm],
+                          strut_velocity_m_s=[geophones_m_s] * 8, accel_m_s2=[0.0] * 18)
+
+
+#: (strokes in mm, one list per tick; geophones m/s) -> the fault's (kind, cause) or None
+STRUT_CHECKS = [
+    ([[0.0] * 8, [0.0] * 3 + [19.9] + [0.0] * 4], 0.0, None),
+    ([[0.0] * 8, [0.0] * 3 + [20.0] + [0.0] * 4], 0.0, ("stroke", "strut s4: stroke +20.00 mm at its end stop (+/- 20.00 mm)")),
+    ([[0.0] * 7 + [-20.3], [0.0] * 7 + [-20.3]], 0.0, None),                 # started on its stop: not armed yet
+    ([[0.0] * 7 + [-20.3], [0.0] * 7 + [-19.0], [0.0] * 7 + [-20.1]], 0.0,
+     ("stroke", "strut s8: stroke -20.10 mm at its end stop (+/- 20.00 mm)")),  # lifted off it, armed, back on it
+    ([[0.0] * 2 + [math.nan] + [0.0] * 5], 0.0, ("sensor_invalid", "strut s3: LVDT reading is nan")),
+    ([[0.0] * 8], 0.25, ("sensor_range", "strut s1: geophone reading 250.00 mm/s is at the sensor's range limit "
+                                         "(-249.76 .. 249.76 mm/s)")),
+]
+
+
+@pytest.mark.parametrize("strokes, geophone, expected", STRUT_CHECKS)
+def test_the_struts_checks(strokes, geophone, expected):
+    """Safety.check_struts over a table of ticks: a stroke at its end stop trips 'stroke' naming
+    the strut once it has been inside (a strut that starts on its stop does not), an LVDT's NaN
+    'sensor_invalid', a geophone at its rail 'sensor_range'; summary's fault_strut is the strut."""
+    from rtctl.assemble import safety_for
+
+    cfg = load_rig(PLATFORM)
+    safety = safety_for(cfg)
+    ok = True
+    for tick, x in enumerate(strokes):
+        ok = safety.check_struts(tick, tick * 1e-3, sample_of(x, geophone))
+        if not ok:
+            break
+    if expected is None:
+        assert ok and safety.fault is None
+    else:
+        assert not ok and (safety.fault.kind, safety.fault.cause) == expected
+        assert safety.fault_strut == expected[1].split()[1].rstrip(":")
