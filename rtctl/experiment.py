@@ -445,6 +445,8 @@ def default_paths() -> tuple[Path, Path]:
 def default_experiment(rig: RigConfig) -> Path:
     """The built-in experiment for a rig: the default on the sim, plain steps on a real rig
     (piston motion and faults are the sim's)."""
+    if has_platform(rig):           # a platform's pressure loops alone, its payload held
+        return _shipped() / "experiments" / "platform_steps.yaml"
     return _shipped() / "experiments" / ("default.yaml" if rig.backend == "sim" else "steps.yaml")
 
 
@@ -599,6 +601,9 @@ def resolve(spec: Experiment, rig: RigConfig, path: str | Path, node=None) -> Lo
         fail((sim_only[0],), f"only for the sim backend; rig config {rig.path} uses backend {rig.backend!r}"
                              + ("; a shaker outside rtctl is excitation: {kind: external, band_hz: [low, high]}"
                                 if sim_only[0] == "excitation" else ""))
+    if spec.motion is not None and has_platform(rig):
+        fail(("motion",), "prescribes one strut's stroke; a platform's payload is held (setpoints alone) or rides "
+                          "free on its struts (excitation, isolation): leave motion out")
     motion: Motion = Held()
     m = spec.motion
     if isinstance(m, HeldMotion):

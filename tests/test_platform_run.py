@@ -341,3 +341,22 @@ def test_the_struts_checks(strokes, geophone, expected):
     else:
         assert not ok and (safety.fault.kind, safety.fault.cause) == expected
         assert safety.fault_strut == expected[1].split()[1].rstrip(":")
+
+
+def test_a_platform_rig_runs_platform_steps_by_default_and_refuses_a_motion(tmp_path, capsys):
+    """Without --experiment a platform rig runs config/experiments/platform_steps.yaml (not the
+    strut's default, whose motion prescribes one strut's stroke); an experiment's motion on a
+    platform is one line naming its key, exit 2, no run folder."""
+    from rtctl.experiment import default_experiment
+
+    assert default_experiment(load_rig(PLATFORM)) == STEPS
+    exp = tmp_path / "exp.yaml"
+    exp.write_text(yaml.safe_dump({"kind": "experiment", "name": "moved", "duration_s": 1,
+                                   "setpoints": {"all": [{"hold": {"duration_s": 1}}]},
+                                   "motion": {"kind": "sinusoid", "amplitude_mm": 1.0, "frequency_hz": 1.0}}))
+    out = tmp_path / "run"
+    assert run_platform(out, exp) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"rtctl: {exp}:") and ": motion: prescribes one strut's stroke" \
+        in lines[0], lines
+    assert not out.exists()
