@@ -20,7 +20,12 @@ __all__ = ["vent_main"]
 def vent_main(config: str) -> int:
     """Vent the rig a config names. Returns 0, or raises ConfigError (exit 2) if it cannot."""
     cfg = load_rig(config)
-    backend = make_backend(cfg, reclaim=True)  # a crashed run's sessions may still be on the server
+    platform = None
+    if cfg.platform is not None:               # a platform's sim: its joints and payload
+        from rtctl.assemble import platform_for
+
+        platform = platform_for(cfg)
+    backend = make_backend(cfg, reclaim=True, platform=platform)  # a crashed run's sessions may still be on the server
     try:
         backend.open()
     except BackendError as exc:

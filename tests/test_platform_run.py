@@ -360,3 +360,12 @@ def test_a_platform_rig_runs_platform_steps_by_default_and_refuses_a_motion(tmp_
     assert len(lines) == 1 and lines[0].startswith(f"rtctl: {exp}:") and ": motion: prescribes one strut's stroke" \
         in lines[0], lines
     assert not out.exists()
+
+
+def test_rtctl_vent_of_a_platform_drives_its_sixteen_valves_safe(capsys):
+    """rtctl vent --config config/platform.yaml (systemd's ExecStopPost after a crash) opens the
+    platform's sim and leaves all sixteen valves at their safe 0 V, exit 0."""
+    assert main(["vent", "--config", str(PLATFORM)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    chambers = list(load_rig(PLATFORM).chambers)
+    assert out[0] == "vented: " + ", ".join(f"{c} valve 0 V" for c in chambers), out
