@@ -28,7 +28,7 @@
 # shows as a mode at 0 Hz: with a strut vented the hexapod is a mechanism, and no stiffness
 # (tangent or not) holds it; only the all-struts case can be stable. The base frame: x, y
 # horizontal, z up (gravity along -z), metres.
-# The platform cannot be run yet (the platform sim and its outer loops are issue 26's parts 2-3).
+# `rtctl run --config config/hexapod.yaml --fast --experiment EXPERIMENT` runs it on the sim.
 kind: rig
 name: cubic-hexapod
 backend: sim
@@ -63,7 +63,7 @@ mpc:                       # Sec. 5.1: the paper's choice
   rho: 1.0
   H: 1.0                   # model-error correction gain (Eq. 38)
   preview_steps: 1         # setpoint lookahead (Eq. 37), MPC steps; Hp = the full window
-  stagger: false           # true: spread the chambers' MPC steps over the period (README)
+  stagger: true            # the twelve chambers' MPC steps spread over the period (README): not all on one tick
   solver: gain             # gain: the paper's law, clipped; qp: the limits inside the optimisation (README)
   qp: {pressure_margin: 0.1 kgf/cm2, slack_weight: 1.0e4, max_iterations: 100}   # used by solver: qp
 
@@ -134,3 +134,43 @@ sim:
   noise_pa: 150.0          # pressure sensor noise, 1 sigma
   quantise: true           # 12-bit over the sensor range, as the PXI-6070E gives
   seed: 1
+
+# The platform's sensors (rtctl run): each strut's LVDT (its stroke) and a geophone colocated with
+# its top joint (the payload's velocity along the strut's axis), and three triaxial accelerometers
+# on each of base and payload, 120 degrees apart on the joints' ring, from which the recorder
+# estimates each body's six-axis acceleration by least squares (nine readings for six axes: a
+# three-point mount any axis of which a rig's software can solve, with one sensor's redundancy per
+# axis). The scalings are today's strut's (config/sim.yaml): the LVDT +/- 25 mm over +/- 10 V,
+# the geophone 0.25 m/s full scale, the accelerometers 5 m/s^2. On the sim their noise and offsets
+# are sim.sensor_noise's and sim.sensors' (stroke, payload_velocity, payload_accel).
+# The channels go past a PXI-6070E's 16 inputs: a platform rig scans several cards.
+platform_sensors:
+  lvdt: {gain_mm_per_v: 2.5}
+  geophone: {gain_m_s_per_v: 0.025}
+  accelerometer: {gain_m_s2_per_v: 0.5}
+  struts:                       # each strut's two channels
+    s1: {lvdt: ai12, geophone: ai13}
+    s2: {lvdt: ai14, geophone: ai15}
+    s3: {lvdt: ai16, geophone: ai17}
+    s4: {lvdt: ai18, geophone: ai19}
+    s5: {lvdt: ai20, geophone: ai21}
+    s6: {lvdt: ai22, geophone: ai23}
+  accelerometers:               # body, point (m, base frame at rest), direction, channel
+    base_1x: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [1, 0, 0], channel: ai24}
+    base_1y: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [0, 1, 0], channel: ai25}
+    base_1z: {body: base, point_m: [0.7649, 0.0000, 0.0], direction: [0, 0, 1], channel: ai26}
+    base_2x: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [1, 0, 0], channel: ai27}
+    base_2y: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [0, 1, 0], channel: ai28}
+    base_2z: {body: base, point_m: [-0.3824, 0.6624, 0.0], direction: [0, 0, 1], channel: ai29}
+    base_3x: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [1, 0, 0], channel: ai30}
+    base_3y: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [0, 1, 0], channel: ai31}
+    base_3z: {body: base, point_m: [-0.3825, -0.6624, 0.0], direction: [0, 0, 1], channel: ai32}
+    payload_1x: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [1, 0, 0], channel: ai33}
+    payload_1y: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [0, 1, 0], channel: ai34}
+    payload_1z: {body: payload, point_m: [0.4472, 0.0000, 0.35], direction: [0, 0, 1], channel: ai35}
+    payload_2x: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [1, 0, 0], channel: ai36}
+    payload_2y: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [0, 1, 0], channel: ai37}
+    payload_2z: {body: payload, point_m: [-0.2236, 0.3873, 0.35], direction: [0, 0, 1], channel: ai38}
+    payload_3x: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [1, 0, 0], channel: ai39}
+    payload_3y: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [0, 1, 0], channel: ai40}
+    payload_3z: {body: payload, point_m: [-0.2236, -0.3873, 0.35], direction: [0, 0, 1], channel: ai41}

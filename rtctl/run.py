@@ -33,16 +33,16 @@ from hal.interface import BackendError
 from rtctl import __version__
 from rtctl.runtime import log
 from rtctl.config import ConfigError, RigConfig, load_rig
-from rtctl.assemble import backend_for, controller_for, safety_for
+from rtctl.assemble import backend_for, controller_for, platform_for, safety_for
 from rtctl.control.pressure import Controller
 from rtctl.control.qplaw import QpLaw, fallback_cause
 from rtctl.experiment import (LoadedExperiment, default_experiment, default_paths, load_experiment, shipped_rig,
                               sim_rig_named_by)
 from rtctl.runtime.loop import Loop, LoopSettings
 from rtctl.runtime.notify import Notifier, NotifyThread
-from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated
+from rtctl.plant import cascade_params, gains_json, io_config, plan_isolated, with_static_work_points
 from rtctl.runtime.record import DATA_FILE, Recorder, Rotation, budget_line, columns_for, data_files, disk_budget, \
-    strut_columns
+    platform_columns, strut_columns
 from rtctl.runtime.safety import Safety
 from rtctl.runtime.status import StatusError, StatusServer, bind_unix, loop_snapshot, server_path
 from rtctl.runtime.tap import tap_path
@@ -92,6 +92,7 @@ def prepare(req: RunRequest) -> Prepared:
         name = req.sim if isinstance(req.sim, str) else (sim_rig_named_by(req.experiment) if req.experiment else None)
         rig_path = shipped_rig(name) if name else sim_cfg
     rig = load_rig(rig_path)
+    rig = with_static_work_points(rig, platform_for(rig))    # a platform's chambers at the pressures that carry it
     if req.sim and rig.backend != "sim":
         raise ConfigError(rig_path, "backend", f"--sim needs a sim rig config, this one is {rig.backend!r}")
     if req.fast and rig.backend != "sim":
@@ -477,7 +478,7 @@ def _live_analysis(prep: Prepared, columns: list[str], outer) -> "LiveRun":
     preview = {n: cfg.mpc.Hp * cfg.mpc.period_s if prof is not None else 0.0 for n, prof in profiled.items()}
     cascade = _cascade_of(prep)
     return LiveRun(columns, bounds=bounds, preview_s=preview, period_s=1.0 / cfg.loop.rate_hz,
-                   transmissibility=outer is not None or exp.free,
+                   transmissibility=(outer is not None or exp.free) and cfg.platform is None,   # a platform's: 6x6
                    excitation=_as_json(exp.spec.model_dump(warnings=False)).get("excitation"),
                    cascade=None if cascade is None else _as_json(cascade),
                    geophone=_as_json(cfg.payload_velocity.model_dump()) if cfg.payload_velocity is not None else None)
@@ -528,7 +529,10 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         if note:
             ev.warning("realtime", notes=[note])
     outer = getattr(ctl, "outer", None)
-    extra = strut_columns(io_config(cfg), outer)
+    io = io_config(cfg)
+    pf = platform_for(cfg)
+    platform_cols = platform_columns(io, pf.point, outer) if pf is not None else None
+    extra = strut_columns(io, outer) + (platform_cols.names if platform_cols is not None else [])
     columns = columns_for(names, extra)
     rotation, min_free = recording_plan(cfg)
     sock_path = server_path(exp.spec.name, run_dir)
@@ -563,7 +567,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
         priority=0 if req.fast else cfg.loop.priority, cpu=cfg.loop.cpu,
         lock_memory=cfg.loop.lock_memory and not req.fast, vent_until_pa=sc.vent_until,
         # 'end: hold' on simulated time: --duration (required there) ends the hold, then the vent.
-        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast))
+        vent_timeout_s=sc.vent_timeout_s, hold_at_end=exp.spec.end == "hold" and not req.fast), platform=platform_cols)
     tuner, limits = _tuner(prep, ctl, loop, safety, recorder, ev)
 
     def write_summary(summary: dict) -> None:
@@ -868,7 +872,31 @@ def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Saf
             "by_change": (live or {}).get("by_change") or [],
             "chambers": live["chambers"] if live is not None else {},
             "qp": loop.controller.qp_counts(),
-            "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None}
+            "isolation": _isolation_summary(prep, loop, safety, live["transmissibility"]) if live is not None else None,
+            "platform": _platform_summary(prep.cfg, loop, safety)}
+
+
+def _platform_summary(cfg: RigConfig, loop: Loop, safety: Safety) -> dict | None:
+    """summary.json's ``platform`` (None for a strut): each strut's chambers, end stops and last
+    stroke (mm, its LVDT), and the strut of the fault that ended the run (its sensor, its stroke,
+    one of its chambers) or None."""
+    if cfg.platform is None:
+        return None
+    s = loop.last_sample
+    strokes = getattr(s, "strut_stroke_m", None) or []
+    struts, of_chamber = [], {}
+    for i, (name, st) in enumerate(cfg.platform.struts.items()):
+        of_chamber[st.lower] = of_chamber[st.upper] = name
+        struts.append({"name": name, "chambers": [st.lower, st.upper], "stroke_limit_mm": st.stroke_limit_mm,
+                       "last_stroke_mm": _finite(strokes[i] * 1e3) if i < len(strokes) else None})
+    fault = safety.fault
+    where = None if fault is None else (safety.fault_strut or next(
+        (of_chamber[c] for c in cfg.chambers if fault.cause.startswith(f"{c}:")), None))
+    return {"struts": struts, "fault_strut": where}
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 def _recording_summary(cfg: RigConfig, rec: dict, period_s: float) -> dict:
@@ -894,9 +922,10 @@ def _isolation_summary(prep: Prepared, loop: Loop, safety: Safety, measured: dic
     outer = getattr(loop.controller, "outer", None)
     if outer is None and not exp.free:
         return None
+    gains = getattr(outer, "gains", None)           # a platform's outer loop has gains per strut or mode
     out: dict = {"outer_loop": None if outer is None else {
         "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
-        "skyhook_n_s_per_m": outer.gains.skyhook_n_s_per_m if outer.gains.active else 0.0,
+        "skyhook_n_s_per_m": gains.skyhook_n_s_per_m if gains is not None and gains.active else 0.0,
         "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
     if measured is None:
         out["transmissibility_error"] = "not estimated"
