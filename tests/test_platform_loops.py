@@ -9,6 +9,7 @@ its modal coordinates q = Phi^T M X (Phi from rtctl.platform.model's eig(K, M)).
 from __future__ import annotations
 
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from platform_harness import Harness, gains, platform  # noqa: E402
+from platform_harness import Harness, gains, platform, six_axis_random  # noqa: E402
 
 from rtctl.control.isolation import StrutIsolation  # noqa: E402
 
@@ -31,6 +32,15 @@ def modal_envelope(h: Harness, seconds: float, windows: int) -> np.ndarray:
 
 
 KICK = [0.002, 0.0, 0.002, 0.0, 0.0, 0.003]     # m, m, m, rad, rad, rad: rings x, z, rz and the ry rocking
+
+
+@pytest.fixture(scope="module")
+def passive_kick() -> np.ndarray:
+    """The passive platform's ringing after KICK: each mode's largest |q| in the seconds
+    0-1, 1-2 and 2-3 after it (three rows)."""
+    h = Harness(gains("decentralized", active=False))
+    h.rig.displace(KICK)
+    return modal_envelope(h, 3.0, 3)
 
 
 # --------------------------------------------------------------------------- decentralized
@@ -71,17 +81,136 @@ def test_decentralized_loops_write_every_chamber_from_their_own_strut():
         assert out.setpoint_pa[h.iu[i]] == pytest.approx(wp[i, 1], abs=1.0)
 
 
-def test_decentralized_skyhook_damps_every_ringing_mode():
+def test_decentralized_skyhook_damps_every_ringing_mode(passive_kick):
     """Decentralized (each strut's skyhook on its own geophone, c_sky 1500 N s/m): a kick
     that rings four of the six modes (x, z, rz, the ry rocking) has died to under 1/2.5 of the passive platform's
     ringing in every one of them 2-3 s after the kick (passive: zeta 0.02-0.06; measured:
     x 0.37, z 0.10, rz 0.23, ry 0.37 of passive)."""
-    out = {}
-    for name, g in (("passive", gains("decentralized", active=False)),
-                    ("active", gains("decentralized", skyhook_n_s_per_m=1500.0))):
-        h = Harness(g)
-        h.rig.displace(KICK)
-        out[name] = modal_envelope(h, 3.0, 3)
+    out = {"passive": passive_kick}
+    h = Harness(gains("decentralized", skyhook_n_s_per_m=1500.0))
+    h.rig.displace(KICK)
+    out["active"] = modal_envelope(h, 3.0, 3)
     ringing = out["passive"][0] > 0.01
     assert ringing.sum() == 4
     assert np.all(out["active"][2][ringing] < out["passive"][2][ringing] / 2.5), (out["active"][2], out["passive"][2])
+
+
+# --------------------------------------------------------------------------- modal
+def skyhook_wrench(pf, zeta, xd):
+    """Eq. M1, computed here: W = -M Phi diag(2 zeta_j w_j) Phi^T M X'."""
+    Phi, M = pf.modes.shapes, pf.M
+    w = 2.0 * np.pi * np.asarray(pf.modes.frequency_hz)
+    return -M @ Phi @ np.diag(2.0 * np.asarray(zeta) * w) @ Phi.T @ M @ xd
+
+
+def at_rest(h: Harness, strokes=None):
+    """The harness's loop started at rest on still geophones (and the given strokes)."""
+    s = h.sample
+    s.strut_stroke_m[:] = [0.0] * 8 if strokes is None else list(strokes)
+    s.strut_velocity_m_s[:] = [0.0] * 8
+    h.outer.start(s)
+    return s
+
+
+def test_modal_estimate_and_wrench_are_the_platforms():
+    """Geophones reading a rigid payload's velocity X' (v = J X', the residual zero): the
+    loop's velocity_estimate is X' (to the high-pass's first step, 0.1 %), and the struts'
+    forces, carried back to the payload (J^T f), are the skyhook wrench of Eq. M1 computed
+    here from rtctl.platform.model's M and modes with different damping ratios per mode
+    (1e-9 relative); the forces are the minimum-norm ones (no part in the null space of J^T)."""
+    zeta = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+    h = Harness(gains("modal", mode_damping=zeta))
+    pf, out = h.pf, h.outer
+    s = at_rest(h)
+    xd = np.array([0.004, -0.003, 0.002, 0.01, -0.008, 0.006])
+    s.strut_velocity_m_s[:] = (pf.J @ xd).tolist()
+    out.update(s, h.dt)
+    est = np.array(out.velocity_estimate)
+    assert est == pytest.approx(xd, rel=1e-3)
+    f = np.array(out.strut_force_n)
+    W = skyhook_wrench(pf, zeta, est)
+    assert pf.J.T @ f == pytest.approx(W, rel=1e-9, abs=1e-9 * np.abs(W).max())
+    null = np.linalg.svd(pf.J.T)[2][6:]
+    assert np.abs(null @ f).max() < 1e-9 * np.abs(f).max()
+    assert out.saturated_ticks == 0 and out.balanced_ticks == 0
+
+
+def test_the_null_space_keeps_a_strut_inside_its_range_with_the_wrench_unchanged():
+    """Strut s1 extended 12 mm (its upper chamber's spring pressure high: little pull left)
+    and asked to pull more than its chambers give while the other seven have room: the loop
+    moves the excess along the null space of J^T (Eq. M3). Every strut's force is given in
+    full (no saturation counted), every setpoint inside its limits, s1 at its pull limit, and
+    the wrench J^T f on the payload is the one asked for (1e-6 relative). Without the
+    balancing, s1's force is clipped and the wrench is not the one asked for."""
+    h = Harness(gains("modal"))
+    pf, out = h.pf, h.outer
+    s = at_rest(h, [0.012] + [0.0] * 7)
+    J = pf.J
+    G = np.linalg.pinv(J.T) @ (-pf.M @ pf.modes.shapes @ np.diag(
+        2.0 * np.array(out.gains.mode_damping) * 2.0 * np.pi * pf.modes.frequency_hz) @ pf.modes.shapes.T @ pf.M)
+    H = J @ np.linalg.pinv(J)
+    lo, up = out.struts[0].lower, out.struts[0].upper
+    from hal.physics import sealed_pressure
+    bu = sealed_pressure(0.012, up.p0_pa, up.geometry, 1.2)
+    bl = sealed_pressure(0.012, lo.p0_pa, lo.geometry, 1.2)
+    f_min = lo.geometry.area_m2 * (lo.lo_pa - bl) + up.geometry.area_m2 * (bu - up.hi_pa)
+    tau = -1.3 * abs(f_min) / H[0, 0] * H[:, 0]                   # s1 pulls 1.3 x what it can
+    xd = np.linalg.lstsq(G, tau, rcond=None)[0]
+    s.strut_velocity_m_s[:] = (J @ xd).tolist()
+    out.update(s, h.dt)
+    f = np.array(out.strut_force_n)
+    asked = G @ np.array(out.velocity_estimate)
+    assert asked[0] < 1.2 * f_min                                  # really beyond s1's range
+    assert out.balanced_ticks == 1 and out.saturated_ticks == 0
+    assert f[0] == pytest.approx(f_min, rel=1e-6)
+    assert J.T @ f == pytest.approx(J.T @ asked, rel=1e-6, abs=1e-6 * np.abs(J.T @ asked).max())
+    sp = np.array(out.setpoint_pa)
+    assert np.all(sp >= lo.lo_pa - 1e-6) and np.all(sp <= lo.hi_pa + 1e-6)
+
+
+def test_modal_skyhook_damps_every_ringing_mode(passive_kick):
+    """Modal skyhook with the default damping ratios (0.5 per mode): the kick's four ringing
+    modes have died to under a third of the passive platform's 1-2 s after the kick
+    (measured: x 0.27, z 0.08, rz 0.09, ry 0.24), with no strut saturated."""
+    out = {"passive": passive_kick}
+    h = Harness(gains("modal"))
+    h.rig.displace(KICK)
+    out["modal"] = modal_envelope(h, 2.0, 2)
+    assert h.outer.saturated_ticks == 0 and h.outer.state == "active"
+    assert not any(h.outer.sensor_dropped)
+    ringing = out["passive"][0] > 0.01
+    assert ringing.sum() == 4
+    assert np.all(out["modal"][1][ringing] < out["passive"][1][ringing] / 3.0), (out["modal"][1], out["passive"][1])
+
+
+@pytest.mark.slow
+def test_six_axis_random_base_active_peaks_far_below_passive():
+    """The acceptance's numbers with the harness's own estimate (tests/platform_harness.py's
+    multi-input H1 from the payload's and base's six-axis accelerations at the centre of
+    mass; the run's is rtctl.analysis.transmissibility6): on 30 s of uncorrelated six-axis
+    random base (0.01 m/s^2, 0.02 rad/s^2 RMS, 0.3-40 Hz), the peak of ||T||_F / sqrt 6 is
+    at least 12 dB lower with the modal loop (default damping ratios) and with the
+    decentralized one (c_sky 1500 N s/m) than passive; above three times the highest mode
+    (7.4 Hz, to 30 Hz) neither is more than 1 dB above passive; the active runs' strokes
+    inside the end stops, their chambers inside the pressure limits. (The passive
+    platform's lowest rocking mode, 0.33 Hz in the sim, grows in the cascade: about 0.12/s
+    from a kick; over longer runs it reaches the end stops. See test_the_passive_platform_
+    holds_its_payload_without_drift for what the passive platform does hold.)"""
+    from platform_harness import frobenius_db
+
+    cfg = platform()[0]
+    runs = {}
+    for name, g in (("passive", gains("decentralized", active=False)), ("modal", gains("modal")),
+                    ("decentralized", gains("decentralized", skyhook_n_s_per_m=1500.0))):
+        h = Harness(g, base=six_axis_random(0.01, 0.02, band_hz=(0.3, 40.0), duration_s=36.0))
+        r = h.run(32.0, every=4)
+        if name != "passive":
+            assert np.abs(r["stroke"]).max() < h.pf.stroke_limit_m.min()
+            assert cfg.limits.min_pressure < r["p"].min() and r["p"].max() < cfg.limits.max_pressure
+        f, db, _ = frobenius_db(r["base"][500:], r["payload"][500:], 250.0, segment_s=6.0)
+        runs[name] = db
+    band, high = (f > 0.3) & (f < 30.0), (f > 3.0 * h.pf.modes.frequency_hz.max()) & (f < 30.0)
+    passive = runs["passive"][band].max()
+    for name in ("modal", "decentralized"):
+        assert passive - runs[name][band].max() >= 12.0, (name, passive, runs[name][band].max())
+        assert (runs[name][high] - runs["passive"][high]).max() <= 1.0, name

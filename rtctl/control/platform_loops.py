@@ -78,7 +78,7 @@ __all__ = ["PlatformGains", "StrutView", "ResidualTest", "PlatformIsolation", "p
 #: The modal skyhook's added damping ratio per suspension mode, by default (six modes).
 DEFAULT_MODE_DAMPING = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
 #: The residual test's defaults: (threshold_m_s, time_s, lowpass_hz).
-DEFAULT_RESIDUAL = (0.002, 0.1, 5.0)
+DEFAULT_RESIDUAL = (0.0005, 0.1, 5.0)
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,15 @@ class PlatformGains(IsolationGains):
     residual_threshold_m_s: float = DEFAULT_RESIDUAL[0]
     residual_time_s: float = DEFAULT_RESIDUAL[1]
     residual_lowpass_hz: float = DEFAULT_RESIDUAL[2]
+
+    def summary(self) -> str:
+        """One line for ``rtctl check``: the platform's outer loop and its gains."""
+        if not self.active:
+            return "the passive platform (each strut's sealed-chamber pressures)"
+        if self.mode == "modal":
+            return (f"the platform's modal loop, added damping ratios {', '.join(f'{z:g}' for z in self.mode_damping)}, "
+                    f"residual test {self.residual_threshold_m_s:g} m/s for {self.residual_time_s:g} s")
+        return f"the platform's decentralized loops, skyhook {self.skyhook_n_s_per_m:.0f} N s/m per strut"
 
 
 class StrutView:
@@ -137,8 +146,9 @@ class ResidualTest:
     threshold_m_s, time_s, lowpass_hz : the test's settings (:class:`PlatformGains`)
     dt : the loop period, s
 
-    :meth:`step` with the readings ``v`` (n, the geophones through their extension, not
-    high-passed: an offset must show) returns the strut to drop (its index) on the tick the
+    :meth:`step` with the readings ``v`` (n, the geophones as they read: neither extended
+    nor high-passed, so that an offset shows whole; every geophone's own resonance is the same
+    filter on each reading, which ``I - J J^+`` passes through) returns the strut to drop (its index) on the tick the
     test decides, else -1. After one drop the test stops: with n - 1 = 7 sensors one
     redundant reading is left, which can tell that a second sensor fails but not which.
     Real-time safe (products into preallocated arrays; the decision, once, reads its ring
@@ -359,6 +369,7 @@ class PlatformIsolation:
         self._ffl = [(Lowpass(gains.feedforward_lowpass_hz, dt), Lowpass(gains.feedforward_lowpass_hz, dt))
                      for _ in range(n)]
         self._v = np.zeros(n)                                     # the readings through the extension
+        self._raw = np.zeros(n)                                   # as they come, for the residual test
         self._vf = np.zeros(n)                                    # and high-passed
         self._xd = np.zeros(6)
         self._tau = np.zeros(n)
@@ -427,7 +438,8 @@ class PlatformIsolation:
             self._ffl[i][0].reset()
             self._ffl[i][1].reset()
         if self.residual is not None:
-            self.residual.reset(self._v)
+            self._raw[:] = [x if x == x else 0.0 for x in sample.strut_velocity_m_s]
+            self.residual.reset(self._raw)
 
     def _at_rest(self, sample) -> None:
         """The velocity path's filters at rest on this sample's readings. Not real-time."""
@@ -573,7 +585,11 @@ class PlatformIsolation:
             vf[i] = self._hp[i].step(x, dt) if not dropped[i] else 0.0
         res = self.residual
         if res is not None and not res.stopped:
-            k = res.step(v, dt)
+            raw = self._raw
+            for i in range(n):                                       # the readings as they come (module docstring)
+                x = gv[i]
+                raw[i] = x if x == x else 0.0
+            k = res.step(raw, dt)
             if k >= 0:
                 d = res.decision
                 self.drop_sensor(k, f"geophone of strut {self.names[k]} failed the residual test: normalised "
