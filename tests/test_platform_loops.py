@@ -214,3 +214,67 @@ def test_six_axis_random_base_active_peaks_far_below_passive():
     for name in ("modal", "decentralized"):
         assert passive - runs[name][band].max() >= 12.0, (name, passive, runs[name][band].max())
         assert (runs[name][high] - runs["passive"][high]).max() <= 1.0, name
+
+
+# --------------------------------------------------------------------------- the residual test
+from hal.faults import Fault  # noqa: E402
+
+FAULT_AT_S = 1.0
+
+
+def shaken_modal(faults=(), seconds=2.5, **kw):
+    """A modal run on the six-axis random base (0.05 m/s^2, 0.1 rad/s^2 RMS, 0.3-40 Hz),
+    with the given geophone faults; returns the harness after ``seconds``."""
+    h = Harness(gains("modal", **kw), base=six_axis_random(0.05, 0.1, band_hz=(0.3, 40.0), duration_s=seconds + 5),
+                faults=faults)
+    h.run(seconds, every=50)
+    return h
+
+
+def test_the_residual_test_raises_no_alarm_on_the_clean_sims_noise():
+    """A clean modal run on the shaken base (its geophones' own noise, 2e-5 m/s, their
+    common offset, the exact kinematics' departure from J): no sensor dropped over 2 s; the
+    normalised residual's RMS stays at least five times below its threshold (measured
+    5.4e-5 m/s against 5e-4; 3e-5 at half this base's level)."""
+    h = Harness(gains("modal"), base=six_axis_random(0.05, 0.1, band_hz=(0.3, 40.0), duration_s=8))
+    worst = h.run(2.0, every=1, record=lambda h: h.outer.residual.rms_m_s)["extra"].max()
+    assert not any(h.outer.sensor_dropped) and h.outer.sensor_drops == 0
+    assert worst < h.outer.residual.threshold_m_s / 5.0, worst
+
+
+@pytest.mark.parametrize("kind, strut, param", [("sensor_spike", "s3", 0.01), ("sensor_spike", "s2", -0.01),
+                                                ("sensor_stuck", "s6", None)],
+                         ids=["offset+0.01-s3", "offset-0.01-s2", "stuck-s6"])
+def test_the_residual_finds_a_failed_geophone_and_the_loop_goes_on_with_seven(kind, strut, param):
+    """A geophone offset by 0.01 m/s (either sign), or stuck, at 1 s in a modal run: the
+    residual test drops that strut's geophone, and only it, within 0.5 s (the octo-strut's
+    symmetry leaves four candidates with the same residual: the faulty reading is the one
+    that stepped, or stopped); the cause names the strut; J^+ is then the other seven's
+    (the dropped column zero) and the loop goes on active, unsaturated, its estimate finite."""
+    fault = Fault(kind, FAULT_AT_S, 100.0 if kind == "sensor_spike" else None, param=param,
+                  sensor=f"payload_velocity:{strut}")
+    h = shaken_modal((fault,))
+    out = h.outer
+    i = h.pf.names.index(strut)
+    assert out.sensor_dropped == [k == i for k in range(8)], out.sensor_dropped
+    assert FAULT_AT_S < out.sensor_drop_t_s[i] <= FAULT_AT_S + 0.5, out.sensor_drop_t_s[i]
+    assert f"strut {strut}" in out.sensor_drop_cause[i] and out.sensor_drops == 1
+    assert np.abs(out._Jp[:, i]).max() < 1e-12                    # J^+ of the other seven
+    assert out._Jp @ h.pf.J == pytest.approx(np.eye(6), abs=1e-9)
+    assert out.state == "active" and out.saturated_ticks == 0
+    assert all(math.isfinite(x) for x in out.velocity_estimate)
+
+
+def test_after_the_drop_the_modal_loop_still_damps(passive_kick):
+    """With s3's geophone offset at 1 s and dropped, a kick given after (at 1.3 s) still
+    dies fast on the seven: each ringing mode's largest |q| 1-2 s after the kick under a
+    third of the passive platform's (as the clean modal loop's, measured 0.08-0.27)."""
+    h = Harness(gains("modal"), faults=(Fault("sensor_spike", FAULT_AT_S, 100.0, param=0.01,
+                                              sensor="payload_velocity:s3"),))
+    h.run(1.3, every=100)
+    assert h.outer.sensor_dropped[2]
+    h.rig.displace(KICK)
+    env = modal_envelope(h, 2.0, 2)[1]
+    ringing = passive_kick[0] > 0.01
+    assert ringing.sum() == 4
+    assert np.all(env[ringing] < passive_kick[1][ringing] / 3.0), (env, passive_kick[1])
