@@ -45,7 +45,9 @@ def cmd_check(args: argparse.Namespace) -> int:
         extras += [f"the base shaken from outside rtctl, {ex.band_hz[0]:g}-{ex.band_hz[1]:g} Hz"] \
             if ex is not None and ex.kind == "external" else []
         extras += ["MPC solver qp (DAQP)"] if e.rig.mpc.solver == "qp" else []
-        if e.isolation is not None:
+        if e.isolation is not None and hasattr(e.isolation, "summary"):    # a platform's outer loop
+            what = e.isolation.summary()
+        elif e.isolation is not None:
             what = (f"the cascade, skyhook {e.isolation.skyhook_n_s_per_m:.0f} N s/m" if e.isolation.active
                     else "the passive strut (isolation off)")
         else:

@@ -25,10 +25,11 @@ from rtctl.config import (ChamberModelCfg, ConfigError, Delta, Geophone, Mpc, No
                           RigConfig, SimCfg, Strict, _fmt, _semantics, line_of, load_rig, load_yaml, overridden, override_of,
                           validate)
 from rtctl.control.isolation import IsolationGains
+from rtctl.control.platform_loops import DEFAULT_MODE_DAMPING, DEFAULT_RESIDUAL, PlatformGains
 from rtctl.plant import chamber_models, geometry_of
 from rtctl.control.profile import Profile, Segment, load_setpoint_csv
 from rtctl.units import parse_pressure
-from rtctl.ranges import RANGES, refusal
+from rtctl.ranges import DAMPING_RATIO_MAX, RANGES, refusal
 
 __all__ = ["Experiment", "LoadedExperiment", "load_experiment", "default_paths", "default_experiment", "resolve",
            "setpoint_outside_limits", "SIM_RIGS", "shipped_rig", "rig_named", "sim_rig_named_by", "six_axis_motion",
@@ -300,8 +301,27 @@ ExcitationCfg = Annotated[Union[SineEx, SteppedSineEx, SweptSineEx, RandomEx, Cs
                                 ExternalEx], Field(discriminator="kind")]
 
 
+class ModeDampingCfg(Strict):
+    """One suspension mode's added damping ratio (the modal skyhook, rtctl.control.platform_loops)."""
+    damping_ratio: NonNegative
+
+
+class ResidualCfg(Strict):
+    """The modal loop's residual test on the geophones (rtctl.control.platform_loops.ResidualTest)."""
+    threshold_m_s: Positive = DEFAULT_RESIDUAL[0]     # on the normalised residual's RMS, m/s
+    time_s: Positive = DEFAULT_RESIDUAL[1]            # how long it must stay above, s
+
+
 class IsolationCfg(Strict):
     """The outer loop's gains (Sec. 3's rate feedback), see ``rtctl.control.isolation``."""
+
+    # strut: one strut's loop (a strut rig's, the default); a platform rig's (platform:) are
+    # decentralized (today's loop on each strut's own sensors) or modal (skyhook per
+    # suspension mode), rtctl.control.platform_loops
+    mode: Literal["strut", "decentralized", "modal"] | None = None
+    active: bool = True                                  # false: the passive strut / platform
+    modes: Annotated[list[ModeDampingCfg], Field(min_length=1)] | None = None   # modal: six, lowest first
+    residual: ResidualCfg | None = None                  # modal: the geophones' residual test
 
     skyhook_n_s_per_m: NonNegative | None = None        # c_sky, or:
     skyhook_damping_ratio: NonNegative | None = None    # c_sky = 2 zeta sqrt(k m), k from Eq. 4
@@ -859,6 +879,18 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
     """The outer loop's gains in SI and its setpoints' range (Pa abs), checked against the rig."""
     iso = spec.isolation
     loc = ("isolation",)
+    if has_platform(rig):
+        return _platform_isolation(iso, rig, fail)
+    if isinstance(iso, IsolationCfg):
+        for key in ("modes", "residual"):
+            if getattr(iso, key) is not None:
+                fail(loc + (key,), f"a platform's modal loop's (a rig config with platform:); rig config {rig.path} "
+                                   f"is one strut: leave it out")
+        if iso.mode not in (None, "strut"):
+            fail(loc + ("mode",), f"{iso.mode} is a platform's outer loop (a rig config with platform:); rig config "
+                                  f"{rig.path} is one strut: give strut or leave it out")
+        if not iso.active:
+            iso = "off"
     if rig.strut is None:
         fail(loc, f"the outer loop needs the rig's strut block (areas, payload); rig config {rig.path} has none")
     if rig.stroke is None:
@@ -923,6 +955,89 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
                           geophone_damping=geo.damping_ratio if geo is not None else 0.7,
                           geophone_extend_to_hz=None if extend == "none" else extend), \
         (iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin))
+
+
+def _platform_isolation(iso, rig: RigConfig, fail) -> tuple[PlatformGains, tuple[float, float]]:
+    """A platform rig's outer loop (``isolation.mode`` decentralized or modal,
+    rtctl.control.platform_loops): its gains in SI and its setpoints' range, checked."""
+    loc = ("isolation",)
+    lim = rig.limits
+    margin = 0.3 * 98066.5
+    if not isinstance(iso, IsolationCfg):            # off: the passive platform
+        return PlatformGains(active=False), (lim.min_pressure + margin, lim.max_pressure - margin)
+    if iso.mode in (None, "strut"):
+        fail(loc + ("mode",), f"rig config {rig.path} is a platform: its outer loop is decentralized (today's "
+                              f"loop on each strut's own sensors) or modal (skyhook per suspension mode), "
+                              f"not {iso.mode or 'the strut default'}")
+    modal = iso.mode == "modal"
+    sky = [k for k in ("skyhook_n_s_per_m", "skyhook_damping_ratio") if getattr(iso, k) is not None]
+    if modal:
+        if sky:
+            fail(loc + (sky[0],), "the modal loop damps each suspension mode: give isolation.modes (six "
+                                  "{damping_ratio: x}), not a strut's skyhook")
+    else:
+        for key in ("modes", "residual"):
+            if getattr(iso, key) is not None:
+                fail(loc + (key,), "the modal loop's (isolation.mode: modal); decentralized runs each strut's own "
+                                   "skyhook: leave it out")
+        if len(sky) != 1 and iso.active:
+            fail(loc + ("skyhook_n_s_per_m",), "give skyhook_n_s_per_m (N s/m) or skyhook_damping_ratio "
+                                               "(of a strut at its work point under its share of the payload), "
+                                               "exactly one")
+    zeta = DEFAULT_MODE_DAMPING
+    if iso.modes is not None:
+        if len(iso.modes) != 6:
+            fail(loc + ("modes",), f"give six modes' damping ratios (one per suspension mode, lowest first as "
+                                   f"rtctl platform lists them), got {len(iso.modes)}")
+        zeta = tuple(m.damping_ratio for m in iso.modes)
+        for j, z in enumerate(zeta):
+            if not z <= DAMPING_RATIO_MAX:
+                fail(loc + ("modes", j, "damping_ratio"), f"must be within 0 .. {DAMPING_RATIO_MAX:g} (an added "
+                                                          f"damping ratio), got {z:g}")
+    if iso.sensor not in (None, "payload_velocity"):
+        fail(loc + ("sensor",), "a platform's outer loops feed back each strut's colocated geophone "
+                                "(payload_velocity)")
+    for key in RANGES:                                  # the gains' physical ranges (rtctl.ranges)
+        if key.startswith("isolation.") and key.split(".", 1)[1] in IsolationCfg.model_fields:
+            value = getattr(iso, key.split(".", 1)[1])
+            why = refusal(key, value, rig) if value is not None else None
+            if why:
+                fail(loc + (key.split(".", 1)[1],), why)
+    c_sky = iso.skyhook_n_s_per_m or 0.0
+    if iso.skyhook_damping_ratio is not None:
+        from rtctl.platform.model import platform_of
+
+        pf = platform_of(rig, lambda where, msg: fail(where, msg))
+        k, m = float(pf.stiffness_n_per_m.mean()), float(pf.force_n.mean()) / pf.g
+        c_sky = 2.0 * iso.skyhook_damping_ratio * math.sqrt(k * m)
+    span = lim.max_pressure - lim.min_pressure
+    if not 0 <= iso.pressure_margin < 0.5 * span:
+        fail(loc + ("pressure_margin",), f"must leave room between the limits ({span / 1e3:.0f} kPa apart), "
+                                         f"got {iso.pressure_margin / 1e3:g} kPa")
+    window = iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin)
+    if iso.setpoint_range is not None and not lim.min_pressure < window[0] < window[1] < lim.max_pressure:
+        fail(loc + ("setpoint_range",), f"must be [low, high] inside the rig's limits ({lim.min_pressure / 1e3:.1f} "
+                                        f".. {lim.max_pressure / 1e3:.1f} kPa abs)")
+    geo = getattr(rig, "payload_velocity", None)
+    fn = geo.natural_frequency_hz if geo is not None else None
+    extend = iso.geophone_extend_to_hz
+    if extend is None and fn is not None:
+        fail(loc + ("geophone_extend_to_hz",), f"the geophones' own resonance ({fn:g} Hz, rig config {rig.path}) "
+                                               f"must be compensated: give the corner to extend them down to, below "
+                                               f"{fn:g} Hz, or 'none'")
+    if extend not in (None, "none") and (fn is None or not extend < fn):
+        fail(loc + ("geophone_extend_to_hz",), f"must lie below the geophones' natural frequency "
+                                               f"(payload_velocity.natural_frequency_hz of rig config {rig.path})")
+    res = iso.residual or ResidualCfg()
+    return PlatformGains(active=iso.active, mode=iso.mode, skyhook_n_s_per_m=c_sky,
+                         relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
+                         position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz,
+                         force_feedforward=iso.force_feedforward, feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
+                         dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
+                         geophone_damping=geo.damping_ratio if geo is not None else 0.7,
+                         geophone_extend_to_hz=None if extend in (None, "none") else extend,
+                         mode_damping=tuple(float(z) for z in zeta), residual_threshold_m_s=res.threshold_m_s,
+                         residual_time_s=res.time_s), window
 
 
 def load_experiment(path: str | Path, rig: RigConfig | None = None) -> LoadedExperiment:

@@ -44,6 +44,8 @@ __all__ = ["Tuner", "TUNABLE", "parse_assignment", "refusal_for"]
 
 #: A chamber's held setpoint: ``setpoints.<chamber>.held`` (or ``setpoints.all.held``).
 HELD = "setpoints.<chamber>.held"
+#: One suspension mode's added damping ratio of a platform's modal loop: ``isolation.modes.<n>.damping_ratio``.
+MODE = "isolation.modes.<n>.damping_ratio"
 #: What may change while the loop runs, with what each is (``rtctl set --help``, README).
 TUNABLE = {
     "isolation.active": "the outer loop on (true) or off (false: the passive strut)",
@@ -53,6 +55,8 @@ TUNABLE = {
     "isolation.position_n_per_m": "k_pos, N/m",
     "isolation.highpass_hz": "the payload velocity's high-pass corner, Hz",
     "isolation.force_feedforward": "the force feed-forward on or off",
+    MODE: "a platform's modal loop: suspension mode n's added damping ratio (n 0-5, "
+                                         "lowest first as rtctl platform lists them), ramped over tuning.ramp_s",
     "velocity_compensation": "Sec. 5.4's velocity feed-forward on or off",
     "mpc.q": "the tracking error's weight, (kgf/cm^2)^-2 (Eq. 36): redesigned, swapped in at an MPC step",
     "mpc.alpha": "the reference trajectory's shape (Eq. 37): redesigned, swapped in at an MPC step",
@@ -97,9 +101,18 @@ def held_chamber(key: str) -> str | None:
     return parts[1] if len(parts) == 3 and parts[0] == "setpoints" and parts[2] == "held" and parts[1] else None
 
 
+def mode_index(key: str) -> int | None:
+    """The mode n of an ``isolation.modes.<n>.damping_ratio`` key (0-5), else None."""
+    parts = key.split(".")
+    if len(parts) == 4 and parts[:2] == ["isolation", "modes"] and parts[3] == "damping_ratio" \
+            and parts[2].isdigit() and int(parts[2]) < 6:
+        return int(parts[2])
+    return None
+
+
 def refusal_for(key: str) -> str | None:
     """Why ``key`` may not change while running (one line), or None when it may."""
-    if key in TUNABLE or held_chamber(key) is not None:
+    if key in TUNABLE or held_chamber(key) is not None or mode_index(key) is not None:
         return None
     head = key.split(".", 1)[0]
     for prefix, why in _NOT_TUNABLE:
@@ -168,6 +181,8 @@ class Tuner:
                         "isolation.position_n_per_m": g.position_n_per_m,
                         "isolation.highpass_hz": g.highpass_hz,
                         "isolation.force_feedforward": g.force_feedforward})
+            if getattr(g, "mode", None) == "modal":            # a platform's modal loop (rtctl.control.platform_loops)
+                out.update({f"isolation.modes.{j}.damping_ratio": z for j, z in enumerate(g.mode_damping)})
         return dict(sorted(out.items()))
 
     def _held_profiles(self) -> list:
@@ -209,9 +224,12 @@ class Tuner:
     def tunable(self) -> dict:
         """What each of this run's tunable keys is (``rtctl get``, the panel's table)."""
         size = self._excitation_size()
-        out = {k: v for k, v in TUNABLE.items() if k != HELD and (not k.startswith("excitation.")
-                                                                   or k == f"excitation.{size}")}
+        out = {k: v for k, v in TUNABLE.items() if k not in (HELD, MODE) and (not k.startswith("excitation.")
+                                                                              or k == f"excitation.{size}")}
         out.update({f"setpoints.{self.ctl.names[i]}.held": TUNABLE[HELD] for i, _ in self._held_profiles()})
+        outer = getattr(self.ctl, "outer", None)
+        if outer is not None and getattr(outer.gains, "mode", None) == "modal":
+            out.update({MODE.replace("<n>", str(j)): TUNABLE[MODE] for j in range(6)})
         return out
 
     def _held(self, changes: dict) -> dict[int, float]:
@@ -430,6 +448,9 @@ class Tuner:
             if key.startswith("isolation.") and outer.state == "dropped":
                 raise ConfigError("rtctl set", key, f"the outer loop dropped out ({outer.drop_cause}): "
                                                     f"the run goes on passive, not tunable")
+            if mode_index(key) is not None and getattr(outer.gains, "mode", None) != "modal":
+                raise ConfigError("rtctl set", key, "only a platform's modal loop (isolation.mode: modal) damps "
+                                                    "each suspension mode; this run's outer loop is not modal")
         data = copy.deepcopy(self.data)
         active = self.active
         for key, value in changes.items():
@@ -454,6 +475,13 @@ class Tuner:
             if not isinstance(node, dict):           # 'off' in the file: the gains start here
                 node = data["isolation"] = {}
             name = key.split(".", 1)[1]
+            j = mode_index(key)
+            if j is not None:                        # one mode's ratio: the file's list, the others as in force
+                modes = node.get("modes")
+                if not isinstance(modes, list) or len(modes) != 6:
+                    modes = node["modes"] = [{"damping_ratio": z} for z in self.ctl.outer.gains.mode_damping]
+                modes[j] = {"damping_ratio": value}
+                continue
             if key in _SKYHOOK:                      # one of the two: the other goes
                 for other in _SKYHOOK:
                     node.pop(other.split(".", 1)[1], None)
@@ -475,8 +503,8 @@ class Tuner:
         outer = self.ctl.outer
         if g is None or not g.active:                # the file's 'off': keep the gains in force, off
             g = outer.gains
-        lo, up = outer.lower, outer.upper
-        if not (lo.T_s == lo.T_s and up.T_s == up.T_s):   # a state-space model has no single T
+        lo, up = getattr(outer, "lower", None), getattr(outer, "upper", None)   # a platform's loop: its own check
+        if lo is not None and not (lo.T_s == lo.T_s and up.T_s == up.T_s):   # a state-space model has no single T
             g = dataclasses.replace(g, force_feedforward=False)
         return dataclasses.replace(g, active=active)
 

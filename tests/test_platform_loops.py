@@ -278,3 +278,149 @@ def test_after_the_drop_the_modal_loop_still_damps(passive_kick):
     ringing = passive_kick[0] > 0.01
     assert ringing.sum() == 4
     assert np.all(env[ringing] < passive_kick[1][ringing] / 3.0), (env, passive_kick[1])
+
+
+# --------------------------------------------------------------------------- the experiment's keys
+from rtctl.cli import main  # noqa: E402
+from rtctl.experiment import load_experiment  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EXCITE = {"kind": "random", "axis": "all", "rms_m_s2": 0.01, "rms_rad_s2": 0.02, "band_hz": [0.3, 40],
+          "duration_s": 10}
+
+
+def experiment_file(tmp_path, isolation, rig="platform.yaml", excitation=EXCITE) -> Path:
+    import yaml
+
+    exp = {"kind": "experiment", "name": "platform_loops", "rig": str(ROOT / "config" / rig), "duration_s": 5,
+           "isolation": isolation}
+    if excitation is not None:
+        exp["excitation"] = excitation
+    path = tmp_path / "exp.yaml"
+    path.write_text(yaml.safe_dump(exp, sort_keys=False))
+    return path
+
+
+def test_a_modal_experiment_resolves_to_the_loops_gains(tmp_path, capsys):
+    """``isolation: {mode: modal, modes: [...six...], residual: {...}}`` on config/platform.yaml
+    passes ``rtctl check`` (exit 0, its line naming the modal loop and its ratios) and resolves
+    to the gains platform_outer_loop builds from: each mode's ratio, the residual's settings;
+    the defaults (0.5 per mode, 5e-4 m/s for 0.1 s) when left out; ``isolation: off`` is the
+    passive platform."""
+    zeta = [0.3, 0.3, 0.6, 0.4, 0.5, 0.5]
+    path = experiment_file(tmp_path, {"mode": "modal", "modes": [{"damping_ratio": z} for z in zeta],
+                                      "residual": {"threshold_m_s": 0.001, "time_s": 0.2}})
+    assert main(["check", str(path)]) == 0
+    assert "modal loop, added damping ratios 0.3, 0.3, 0.6, 0.4, 0.5, 0.5" in capsys.readouterr().out
+    g = load_experiment(path).isolation
+    assert g.mode == "modal" and g.active and g.mode_damping == tuple(zeta)
+    assert (g.residual_threshold_m_s, g.residual_time_s) == (0.001, 0.2)
+    g = load_experiment(experiment_file(tmp_path, {"mode": "modal"})).isolation
+    assert g.mode_damping == (0.5,) * 6 and (g.residual_threshold_m_s, g.residual_time_s) == (5e-4, 0.1)
+    g = load_experiment(experiment_file(tmp_path, {"mode": "decentralized", "skyhook_damping_ratio": 0.3})).isolation
+    assert g.mode == "decentralized" and g.skyhook_n_s_per_m == pytest.approx(2 * 0.3 * math.sqrt(18064 * 1077.7 / 9.80665),
+                                                                            rel=1e-3)
+    g = load_experiment(experiment_file(tmp_path, "off")).isolation
+    assert not g.active and g.mode == "decentralized"
+
+
+BAD = [
+    ("sim.yaml", {"mode": "modal", "skyhook_damping_ratio": 0.3}, None, "isolation.mode",
+     "modal is a platform's outer loop"),
+    ("platform.yaml", {"mode": "strut", "skyhook_damping_ratio": 0.3}, EXCITE, "isolation.mode", "is a platform"),
+    ("platform.yaml", {"skyhook_damping_ratio": 0.3}, EXCITE, "isolation.mode", "is a platform"),
+    ("platform.yaml", {"mode": "modal", "modes": [{"damping_ratio": 0.5}] * 5}, EXCITE, "isolation.modes",
+     "give six modes' damping ratios"),
+    ("platform.yaml", {"mode": "modal", "modes": [{"damping_ratio": 0.5}] * 2 + [{"damping_ratio": -0.1}]
+                       + [{"damping_ratio": 0.5}] * 3}, EXCITE, "isolation.modes[2].damping_ratio", "greater than or equal to 0"),
+    ("platform.yaml", {"mode": "modal", "modes": [{"damping_ratio": 3.0}] * 6}, EXCITE,
+     "isolation.modes[0].damping_ratio", "within 0 .. 2"),
+    ("platform.yaml", {"mode": "decentralized", "skyhook_n_s_per_m": 900, "modes": [{"damping_ratio": 0.5}] * 6},
+     EXCITE, "isolation.modes", "the modal loop's"),
+    ("platform.yaml", {"mode": "modal", "skyhook_n_s_per_m": 900}, EXCITE, "isolation.skyhook_n_s_per_m",
+     "give isolation.modes"),
+    ("platform.yaml", {"mode": "modal", "residual": {"threshold_m_s": 0}}, EXCITE, "isolation.residual.threshold_m_s",
+     "greater than 0"),
+]
+
+
+@pytest.mark.parametrize("rig, isolation, excitation, key, words", BAD,
+                         ids=["strut-rig-modal", "platform-strut", "platform-no-mode", "five-modes", "negative-ratio",
+                              "ratio-too-large", "decentralized-with-modes", "modal-with-skyhook", "zero-threshold"])
+def test_bad_isolation_keys_get_one_line_naming_the_key(tmp_path, capsys, rig, isolation, excitation, key, words):
+    """A strut rig asked for the modal loop, a platform asked for the strut's (or no mode),
+    five modes, a negative or too large damping ratio, modal keys on the decentralized loop
+    (and a strut skyhook on the modal one), a zero residual threshold: ``rtctl check`` prints
+    one line naming the file and the key path, and exits 2."""
+    path = experiment_file(tmp_path, isolation, rig, excitation)
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert str(path) in err and key in err and words in err, err
+
+
+# --------------------------------------------------------------------------- rtctl set
+def test_a_modes_damping_ratio_is_set_live_with_a_ramp_and_a_watcher_may_not(tmp_path):
+    """``rtctl set isolation.modes.3.damping_ratio=0.4`` on a modal run (the Tuner of the
+    run's tuning, the harness's loop ticking in its own thread as the daemon's does): a
+    watcher (uid 65534, not the daemon's user nor in tuning.group) is refused in one line and
+    nothing changes; the daemon's user's change is applied between two ticks and ramps mode
+    3's ratio from 0.5 to 0.4 over tuning.ramp_s (1 s: halfway after half of it), the other
+    modes' left at 0.5; the struts' forces are then Eq. M1's with the new ratios; ``rtctl
+    get`` says 0.4, and the change is recorded with its old and new values. A negative
+    ratio is refused naming the key."""
+    import threading
+
+    import yaml
+
+    from rtctl.config import load_rig
+    from rtctl.runtime.status import Peer
+    from rtctl.tuning import Tuner
+
+    path = experiment_file(tmp_path, {"mode": "modal"})
+    exp = load_experiment(path)
+    h = Harness(exp.isolation)
+    records = []
+    stop = threading.Event()
+    tuner = Tuner(yaml.safe_load(path.read_text()), load_rig(ROOT / "config" / "platform.yaml"), exp, h.ctl,
+                  h.plans, clock=lambda: (h.k, h.k * h.dt, not stop.is_set()), record=records.append)
+    assert "isolation.modes.3.damping_ratio" in tuner.tunable()
+
+    def loop():
+        while not stop.is_set():
+            h.tick()
+
+    watcher = Peer(pid=1, uid=65534, gid=65534)
+    me = Peer(pid=os.getpid(), uid=os.geteuid(), gid=os.getegid())
+    thread = threading.Thread(target=loop)
+    thread.start()
+    try:
+        reply = tuner.set({"isolation.modes.3.damping_ratio": 0.4}, watcher)
+        assert "may observe but not tune" in reply["refused"] and "\n" not in reply["refused"]
+        assert h.outer.mode_damping_in_force == (0.5,) * 6
+        reply = tuner.set({"isolation.modes.3.damping_ratio": 0.4}, me)
+        assert "applied" in reply, reply
+    finally:
+        stop.set()
+        thread.join()
+    tick = records[-1]["tick"]
+    assert records[-1]["changes"]["isolation.modes.3.damping_ratio"] == {"old": 0.5, "new": 0.4}
+    while h.k < tick + 500:
+        h.tick()
+    w = (h.k - tick) * h.dt / 1.0
+    assert 0.0 < w < 1.0
+    z = h.outer.mode_damping_in_force
+    assert z[3] == pytest.approx(0.5 - 0.1 * w, abs=1e-9) and z[:3] + z[4:] == (0.5,) * 5
+    while h.k < tick + 1001:
+        h.tick()
+    assert h.outer.mode_damping_in_force == (0.5, 0.5, 0.5, 0.4, 0.5, 0.5)
+    s = at_rest(h)
+    xd = np.array([0.004, -0.003, 0.002, 0.01, -0.008, 0.006])
+    s.strut_velocity_m_s[:] = (h.pf.J @ xd).tolist()
+    h.outer.update(s, h.dt)
+    W = skyhook_wrench(h.pf, (0.5, 0.5, 0.5, 0.4, 0.5, 0.5), np.array(h.outer.velocity_estimate))
+    assert h.pf.J.T @ np.array(h.outer.strut_force_n) == pytest.approx(W, rel=1e-9, abs=1e-9 * np.abs(W).max())
+    assert tuner.values()["isolation.modes.3.damping_ratio"] == 0.4
+    tuner._last_accept = -math.inf                                  # past tuning.min_interval_s
+    reply = tuner.set({"isolation.modes.2.damping_ratio": -0.1}, me)
+    assert "isolation.modes[2].damping_ratio" in reply["refused"], reply
