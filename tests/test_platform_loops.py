@@ -216,6 +216,21 @@ def test_six_axis_random_base_active_peaks_far_below_passive():
         assert (runs[name][high] - runs["passive"][high]).max() <= 1.0, name
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the passive platform's lowest rocking mode (0.33 Hz in the sim, x with ry) "
+                                       "grows in the cascade (the chambers' MPC loops tracking Eq. 2): about 0.12/s "
+                                       "from a kick; not the outer loop's to mend (issue 26's notes)")
+def test_the_passive_platforms_lowest_mode_dies_out():
+    """Kicked along x, the passive platform's lowest mode (modal coordinate 1) rings smaller
+    in the eighth second than in the first. It does not: it grows about 4 times over 12 s
+    (the oil dampers, zeta 0.017 on it, do not hold the cascade's lag at 0.33 Hz). Any of
+    the active loops damps it (test_decentralized_skyhook_damps_every_ringing_mode)."""
+    h = Harness(gains("decentralized", active=False))
+    h.rig.displace([0.001, 0.0, 0.0, 0.0, 0.0, 0.0])
+    env = modal_envelope(h, 8.0, 8)[:, 0]
+    assert env[7] < env[0], env
+
+
 # --------------------------------------------------------------------------- the residual test
 from hal.faults import Fault  # noqa: E402
 
@@ -424,3 +439,19 @@ def test_a_modes_damping_ratio_is_set_live_with_a_ramp_and_a_watcher_may_not(tmp
     tuner._last_accept = -math.inf                                  # past tuning.min_interval_s
     reply = tuner.set({"isolation.modes.2.damping_ratio": -0.1}, me)
     assert "isolation.modes[2].damping_ratio" in reply["refused"], reply
+
+
+def test_a_decentralized_struts_lost_geophone_leaves_that_strut_passive_and_the_others_on():
+    """Decentralized: strut s5's geophone reads NaN from 0.5 s (a dropout). Its own loop
+    drops out (its force ramped to zero: that strut passive), the platform's outer loop stays
+    active with the other seven, the drop is told (sensor_dropped, the cause naming s5 and
+    the NaN, its time), and no command goes NaN."""
+    h = Harness(gains("decentralized", skyhook_n_s_per_m=1500.0),
+                faults=(Fault("sensor_dropout", 0.5, sensor="payload_velocity:s5"),))
+    h.run(2.0, every=100)
+    out = h.outer
+    assert out.sensor_dropped == [i == 4 for i in range(8)]
+    assert "strut s5" in out.sensor_drop_cause[4] and "NaN" in out.sensor_drop_cause[4]
+    assert 0.5 <= out.sensor_drop_t_s[4] < 0.6
+    assert out.state == "active" and out.loops[4].state == "dropped" and out.strut_force_n[4] == 0.0
+    assert all(math.isfinite(u) for u in h.ctl.commands_v)

@@ -386,11 +386,13 @@ class PlatformIsolation:
 
     @staticmethod
     def _strut_consts(lo: StrutChamber, up: StrutChamber, gains: IsolationGains) -> tuple:
+        """One strut's tick constants as plain floats; no feed-forward for a chamber whose
+        model has no single time constant (a state-space model's T is NaN)."""
         gl, gu = lo.geometry, up.geometry
+        ff = gains.force_feedforward and lo.T_s == lo.T_s and up.T_s == up.T_s
         return (lo.index, up.index, lo.p0_pa, gl.side * gl.area_m2 / gl.volume_m3, up.p0_pa,
                 gu.side * gu.area_m2 / gu.volume_m3, gl.area_m2, gu.area_m2, lo.lo_pa, lo.hi_pa, up.lo_pa, up.hi_pa,
-                lo.T_s / lo.K_pa_per_v if gains.force_feedforward else 0.0,
-                up.T_s / up.K_pa_per_v if gains.force_feedforward else 0.0)
+                lo.T_s / lo.K_pa_per_v if ff else 0.0, up.T_s / up.K_pa_per_v if ff else 0.0)
 
     # ------------------------------------------------------------------ the face of StrutIsolation
     @property
@@ -545,17 +547,28 @@ class PlatformIsolation:
         if self.loops:
             f2 = 0.0
             d2 = 0.0
+            live = False
             for i, (loop, view) in enumerate(zip(self.loops, self.views)):
                 loop.update(view, dt)
                 f = loop.force_n
                 self.strut_force_n[i] = f
                 f2 += f * f
                 d2 += loop.force_demand_n * loop.force_demand_n
+                st = loop.state
+                if st == "dropped" and self.state == "active" and not self.sensor_dropped[i]:
+                    self.sensor_dropped[i] = True              # its own geophone failed: that strut passive
+                    self.sensor_drop_cause[i] = f"strut {self.names[i]}: {loop.drop_cause}"
+                    self.sensor_drop_t_s[i] = self._t
+                    self.sensor_drops += 1
+                live = live or st == "active"
             self.force_n, self.force_demand_n = math.sqrt(f2), math.sqrt(d2)
-            if self.state == "active" and self.loops[0].state == "dropped":
-                self.state, self.drop_cause = "dropped", self.loops[0].drop_cause
-            elif self.state != "dropped":
-                self.state = self.loops[0].state
+            if self.state != "dropped" and not live:        # off after a retune, or every strut's dropped
+                if all(self.sensor_dropped):
+                    self.state, self.drop_cause = "dropped", "every strut's geophone failed"
+                else:
+                    self.state = "off"
+            elif self.state == "off" and live:             # on again (rtctl set isolation.active=true)
+                self.state = "active"
             return
         self._modal(sample, dt)
 
@@ -607,14 +620,15 @@ class PlatformIsolation:
         if state == "active":
             np.dot(self._G, xd, out=tau)                             # tau = (J^T)^+ W (Eq. M2)
             tl = tau.tolist()
-        elif state == "dropped":
+        elif state == "dropped":                                      # the frozen forces ramped out
             left = 1.0 - self._since_drop_s / self.gains.dropout_ramp_s
             left = left if left > 0.0 else 0.0
-            tl = [f * left for f in self._frozen]
+            tl = self._frozen
             self._since_drop_s += dt
             c_rel = k_pos = 0.0
         else:
             tl = None                                                # off: the passive platform
+            left = 0.0
         n_poly = self.n_poly
         lims = self._lim
         bases = self._base_pa
@@ -630,9 +644,10 @@ class PlatformIsolation:
             bases[i] = (base_l, base_u)
             ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
             self._s_prev[i] = s
-            f = 0.0 if tl is None else tl[i]
             if state == "active":
-                f -= c_rel * ds + k_pos * s
+                f = tl[i] - c_rel * ds - k_pos * s
+            else:
+                f = 0.0 if tl is None else tl[i] * left
             F[i] = f
             bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l   # force_range about the spring
             bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
