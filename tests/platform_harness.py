@@ -83,7 +83,7 @@ class Harness:
     """The platform in closed loop on the fast sim, one tick per :meth:`tick`."""
 
     def __init__(self, gains: PlatformGains, *, base=None, faults=(), seed: int = 1, noise=NOISE,
-                 stagger: bool = True) -> None:
+                 stagger: bool = True, sensor_models=None) -> None:
         cfg, pf, plans = platform()
         self.cfg, self.pf, self.plans = cfg, pf, plans
         names = list(cfg.chambers)
@@ -100,7 +100,7 @@ class Harness:
         params = PlatformParameters(pf.base, pf.top, struts, Payload(pf.mass_kg, pf.inertia_kg_m2, pf.com),
                                     gas_of(cfg), pf.work_points_pa.T.copy(), u0, g=pf.g)
         self.rig = PlatformRig(params, step_s=cfg.sim.step_s, valve_time_constant_s=cfg.sim.valve_time_constant_s,
-                               base=base)
+                               base=base, sensors=sensor_models)
         self.sensors = PlatformSensors(self.rig, noise=dict(noise), seed=seed, faults=tuple(faults))
         margin = 0.3 * 98066.5
         exp = SimpleNamespace(rig=cfg, isolation=gains,
