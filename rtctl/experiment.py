@@ -919,6 +919,21 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
         k = strut_stiffness(rig.chambers[lo].work_point, rig.chambers[up].work_point, geometry_of(rig, lo),
                             geometry_of(rig, up), rig.gas.n)
         c_sky = 2.0 * iso.skyhook_damping_ratio * math.sqrt(k * rig.strut.payload_kg)
+    window = _setpoint_window(iso, rig, fail)
+    geo, fn, extend = _geophone_extension(iso, rig, fail, sensor)
+    return IsolationGains(active=True, skyhook_n_s_per_m=c_sky, relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
+                          position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz, sensor=sensor,
+                          integrator_hz=iso.accel_integrator_hz, force_feedforward=iso.force_feedforward,
+                          feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
+                          dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
+                          geophone_damping=geo.damping_ratio if geo is not None else 0.7,
+                          geophone_extend_to_hz=extend), window
+
+
+def _setpoint_window(iso: IsolationCfg, rig: RigConfig, fail) -> tuple[float, float]:
+    """The outer loop's setpoints' range (Pa abs): ``setpoint_range``, or the limits less
+    ``pressure_margin``; checked against the rig's limits and its chambers' work points."""
+    loc = ("isolation",)
     lim = rig.limits
     span = lim.max_pressure - lim.min_pressure
     if not 0 <= iso.pressure_margin < 0.5 * span:
@@ -932,7 +947,14 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
         wp = [c.work_point for c in rig.chambers.values()]
         if not all(lo < w < hi for w in wp):
             fail(loc + ("setpoint_range",), "must hold every chamber's work point")
-    geo = rig.payload_velocity if sensor == "payload_velocity" else None
+    return iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin)
+
+
+def _geophone_extension(iso: IsolationCfg, rig: RigConfig, fail, sensor: str):
+    """(the geophone's config or None, its natural frequency or None, the extension's corner
+    or None): ``geophone_extend_to_hz`` checked against the rig's ``payload_velocity``."""
+    loc = ("isolation",)
+    geo = getattr(rig, "payload_velocity", None) if sensor == "payload_velocity" else None
     fn = geo.natural_frequency_hz if geo is not None else None
     extend = iso.geophone_extend_to_hz
     if extend is None and fn is not None:
@@ -947,14 +969,7 @@ def _isolation(spec: Experiment, rig: RigConfig, fail) -> tuple[IsolationGains, 
         if not extend < fn:
             fail(loc + ("geophone_extend_to_hz",), f"must lie below the geophone's natural frequency "
                                                    f"({fn:g} Hz), got {extend:g} Hz")
-    return IsolationGains(active=True, skyhook_n_s_per_m=c_sky, relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
-                          position_n_per_m=iso.position_n_per_m, highpass_hz=iso.highpass_hz, sensor=sensor,
-                          integrator_hz=iso.accel_integrator_hz, force_feedforward=iso.force_feedforward,
-                          feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
-                          dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
-                          geophone_damping=geo.damping_ratio if geo is not None else 0.7,
-                          geophone_extend_to_hz=None if extend == "none" else extend), \
-        (iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin))
+    return geo, fn, None if extend == "none" else extend
 
 
 def _platform_isolation(iso, rig: RigConfig, fail) -> tuple[PlatformGains, tuple[float, float]]:
@@ -1010,24 +1025,8 @@ def _platform_isolation(iso, rig: RigConfig, fail) -> tuple[PlatformGains, tuple
         pf = platform_of(rig, lambda where, msg: fail(where, msg))
         k, m = float(pf.stiffness_n_per_m.mean()), float(pf.force_n.mean()) / pf.g
         c_sky = 2.0 * iso.skyhook_damping_ratio * math.sqrt(k * m)
-    span = lim.max_pressure - lim.min_pressure
-    if not 0 <= iso.pressure_margin < 0.5 * span:
-        fail(loc + ("pressure_margin",), f"must leave room between the limits ({span / 1e3:.0f} kPa apart), "
-                                         f"got {iso.pressure_margin / 1e3:g} kPa")
-    window = iso.setpoint_range or (lim.min_pressure + iso.pressure_margin, lim.max_pressure - iso.pressure_margin)
-    if iso.setpoint_range is not None and not lim.min_pressure < window[0] < window[1] < lim.max_pressure:
-        fail(loc + ("setpoint_range",), f"must be [low, high] inside the rig's limits ({lim.min_pressure / 1e3:.1f} "
-                                        f".. {lim.max_pressure / 1e3:.1f} kPa abs)")
-    geo = getattr(rig, "payload_velocity", None)
-    fn = geo.natural_frequency_hz if geo is not None else None
-    extend = iso.geophone_extend_to_hz
-    if extend is None and fn is not None:
-        fail(loc + ("geophone_extend_to_hz",), f"the geophones' own resonance ({fn:g} Hz, rig config {rig.path}) "
-                                               f"must be compensated: give the corner to extend them down to, below "
-                                               f"{fn:g} Hz, or 'none'")
-    if extend not in (None, "none") and (fn is None or not extend < fn):
-        fail(loc + ("geophone_extend_to_hz",), f"must lie below the geophones' natural frequency "
-                                               f"(payload_velocity.natural_frequency_hz of rig config {rig.path})")
+    window = _setpoint_window(iso, rig, fail)
+    geo, fn, extend = _geophone_extension(iso, rig, fail, "payload_velocity")
     res = iso.residual or ResidualCfg()
     return PlatformGains(active=iso.active, mode=iso.mode, skyhook_n_s_per_m=c_sky,
                          relative_damping_n_s_per_m=iso.relative_damping_n_s_per_m,
@@ -1035,9 +1034,8 @@ def _platform_isolation(iso, rig: RigConfig, fail) -> tuple[PlatformGains, tuple
                          force_feedforward=iso.force_feedforward, feedforward_lowpass_hz=iso.feedforward_lowpass_hz,
                          dropout_ramp_s=iso.dropout_ramp_s, geophone_hz=fn,
                          geophone_damping=geo.damping_ratio if geo is not None else 0.7,
-                         geophone_extend_to_hz=None if extend in (None, "none") else extend,
-                         mode_damping=tuple(float(z) for z in zeta), residual_threshold_m_s=res.threshold_m_s,
-                         residual_time_s=res.time_s), window
+                         geophone_extend_to_hz=extend, mode_damping=tuple(float(z) for z in zeta),
+                         residual_threshold_m_s=res.threshold_m_s, residual_time_s=res.time_s), window
 
 
 def load_experiment(path: str | Path, rig: RigConfig | None = None) -> LoadedExperiment:
