@@ -68,7 +68,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from hal.physics import ChamberGeometry, sealed_pressure
+from hal.physics import sealed_pressure
 from rtctl.control.isolation import (GeophoneExtension, Highpass, IsolationGains, Lowpass, StrutChamber,
                                      StrutIsolation, _split)
 
