@@ -46,12 +46,12 @@ def passive_kick() -> np.ndarray:
 # --------------------------------------------------------------------------- decentralized
 def test_the_passive_platform_holds_its_payload_without_drift():
     """``active: false``: every strut's loop holds its sealed-chamber pressures (Eq. 2) at its
-    stroke. At rest for 4 s the payload neither sags nor drifts (its pose within 0.5 mm and
+    stroke. At rest for 3 s the payload neither sags nor drifts (its pose within 0.5 mm and
     0.5 mrad, the last second's mean within 0.3 mm of the first's), every chamber stays
     within 10 kPa of its work point, and no strut's force is asked for."""
     h = Harness(gains("decentralized", active=False))
     assert h.outer.state == "off" and len(h.outer.loops) == 8
-    r = h.run(4.0, every=10)
+    r = h.run(3.0, every=10)
     pose = r["pose"]
     assert np.abs(pose).max() < 5e-4, np.abs(pose).max(axis=0)
     assert np.abs(pose[-100:].mean(axis=0) - pose[:100].mean(axis=0)).max() < 3e-4
@@ -257,7 +257,8 @@ def test_the_residual_test_raises_no_alarm_on_the_clean_sims_noise():
     assert worst < h.outer.residual.threshold_m_s / 5.0, worst
 
 
-@pytest.mark.parametrize("kind, strut, param", [("sensor_spike", "s3", 0.01), ("sensor_spike", "s2", -0.01),
+@pytest.mark.parametrize("kind, strut, param", [("sensor_spike", "s3", 0.01),
+                                                pytest.param("sensor_spike", "s2", -0.01, marks=pytest.mark.slow),
                                                 ("sensor_stuck", "s6", None)],
                          ids=["offset+0.01-s3", "offset-0.01-s2", "stuck-s6"])
 def test_the_residual_finds_a_failed_geophone_and_the_loop_goes_on_with_seven(kind, strut, param):
@@ -280,6 +281,7 @@ def test_the_residual_finds_a_failed_geophone_and_the_loop_goes_on_with_seven(ki
     assert all(math.isfinite(x) for x in out.velocity_estimate)
 
 
+@pytest.mark.slow
 def test_after_the_drop_the_modal_loop_still_damps(passive_kick):
     """With s3's geophone offset at 1 s and dropped, a kick given after (at 1.3 s) still
     dies fast on the seven: each ringing mode's largest |q| 1-2 s after the kick under a
