@@ -316,11 +316,41 @@ def _describe_run(prep: Prepared, run_dir: Path, started, backend_name: str) -> 
 
 
 def _cascade_of(prep: Prepared) -> dict | None:
-    """What ``cascade.json`` holds (the transmissibility's prediction), for a run on the strut."""
+    """What ``cascade.json`` holds (the transmissibility's prediction): for a run on the strut,
+    its cascade (``rtctl.plant.cascade_params``); for a platform run with its outer loops, the
+    platform's (``rtctl.platform.predict.platform_cascade_params``: every strut's cascade at its
+    share of the load, the joints, the modes the modal loop acts on)."""
     cfg, exp = prep.cfg, prep.exp
+    if cfg.platform is not None:
+        if exp.isolation is None:
+            return None
+        from rtctl.platform.predict import platform_cascade_params
+
+        return platform_cascade_params(cfg, exp, platform_for(cfg), plans=prep.plans)
     if cfg.strut is None or not (exp.isolation is not None or exp.free):
         return None
     return cascade_params(cfg, prep.plans, isolation=exp.isolation, open_loop=exp.open_loop)
+
+
+def _platform_transmissibility(prep: Prepared, run_dir: Path, ev) -> dict | None:
+    """summary.json's ``transmissibility6`` of a platform run shaken on six axes at once
+    (``excitation: {kind: random, axis: all}``): the diagonal peaks, the rocking couplings and
+    ||T||_F's peak, measured from data.tdms and predicted from cascade.json
+    (``rtctl.analysis.transmissibility6.platform_summary_block``). Read at the stop, block-wise
+    (its cost grows with the run: about 10 s for 240 s at 1 kHz); None for other runs, and a
+    warning (the data are safe) when the estimate cannot be made."""
+    ex = prep.exp.spec.excitation
+    if prep.cfg.platform is None or ex is None or getattr(ex, "kind", None) != "random" \
+            or getattr(ex, "axis", None) != "all":
+        return None
+    from rtctl.analysis.transmissibility6 import platform_summary_block
+    from rtctl.platform.predict import predict_platform
+
+    try:
+        return platform_summary_block(run_dir, predict_platform)
+    except Exception as exc:  # noqa: BLE001 - a run's estimate that cannot be made is said, not fatal
+        ev.warning("transmissibility6_failed", cause=f"{exc.__class__.__name__}: {exc}")
+        return None
 
 
 def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, ev):
@@ -608,6 +638,11 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                               loaded=[(summary, live["plot"])])
                 except Exception as exc:  # the data is safe; a plot that fails is reported, not fatal
                     ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
+            if cfg.platform is not None:
+                stop.at("transmissibility6")
+                six = _platform_transmissibility(prep, run_dir, ev)
+                if six is not None:
+                    summary["transmissibility6"] = six
             stop.at("written")
             summary["stop_s"] = round(time.monotonic() - stop_t0, 3)
             summary["stop_close_s"] = round(close_s, 3)      # of stop_s: the data files' close

@@ -741,10 +741,11 @@ def platform_outer_loop(exp, plans: dict, pf, modes=None) -> PlatformIsolation:
     chambers' plans (``plans``: {chamber: ChamberPlan}, the feed-forward's first-order model)
     and the platform (``pf``: :class:`rtctl.platform.model.Platform`: its J, M, modes and work
     points). ``modes``: the suspension modes the skyhook acts on (``frequency_hz``,
-    mass-normalised ``shapes``), default ``pf.modes`` (of J^T diag(k) J); the modes of the
-    tangent stiffness (with the preload's and gravity's terms) are closer to the sim's where
-    those terms matter (the lowest rocking pair). The chambers in the controller's order (the
-    rig's ``chambers:``). Not real-time."""
+    mass-normalised ``shapes``), default ``pf.tangent_modes``: eig(K_t, M) of the tangent
+    stiffness (J^T diag(k) J with the preload's and the weight's geometric terms), the modes
+    the payload rings at (``pf.modes``, of J^T diag(k) J alone, put the octo-strut's lateral
+    pair 9 % high); the prediction (rtctl.platform.predict) takes the same. The chambers in
+    the controller's order (the rig's ``chambers:``). Not real-time."""
     cfg = exp.rig
     names = list(cfg.chambers)
     lo_pa, hi_pa = exp.setpoint_range_pa
@@ -764,7 +765,7 @@ def platform_outer_loop(exp, plans: dict, pf, modes=None) -> PlatformIsolation:
         struts.append(tuple(pair))
     if not ff_ok:                                  # a state-space model has no single T
         gains = dataclasses.replace(gains, force_feedforward=False)
-    modes = pf.modes if modes is None else modes
+    modes = pf.tangent_modes if modes is None else modes
     return PlatformIsolation(struts, pf.J, pf.M, modes.shapes, 2.0 * math.pi * np.asarray(modes.frequency_hz),
                              gains, n_poly=cfg.gas.n, dt=1.0 / cfg.loop.rate_hz, n_chambers=len(names),
                              names=list(pf.names))
