@@ -24,7 +24,7 @@ from rtctl.analysis import cascade
 from rtctl.experiment import load_experiment
 from rtctl.plant import bleed_of, cascade_params, gas_of, plan, valve_of
 from rtctl.platform.model import load_platform
-from rtctl.platform.predict import dynamic_stiffness, platform_cascade_params, predict_platform, static_wrench_matrices
+from rtctl.platform.predict import dynamic_stiffness, platform_cascade_params, predict_platform
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 EXPERIMENTS = CONFIG / "experiments"
@@ -177,15 +177,19 @@ def exact_wrench(rig: PlatformRig, X, Xb, P) -> np.ndarray:
 
 @pytest.mark.parametrize("which", ["octo", "shipped"])
 def test_the_static_terms_are_the_sims_exact_wrench_differentiated(request, which):
-    """With the chambers' pressures held (so the air gives no stiffness of its own), the wrench
-    on the payload about an off-centre point P changes with the payload's pose by G_rel + G_abs
-    and with the base's pose by G_base - G_rel: central differences of PlatformRig's exact
-    wrench (its kinematics, strut forces and weight) over every axis of both, to 1e-6 of the
-    largest entry. The base's rotation turns the struts' forces, the payload's the weight's arm.
-    On the :data:`TALL` octo-strut and on config/platform.yaml as shipped."""
+    """The static terms of predict's equations are the sim's: at 0 Hz the open-loop platform's
+    air holds nothing (its bleed takes every chamber back to its work point, so its pressures
+    stay where they were) and ``Z X = R Xb`` is the static wrench's alone, Z(0) = K_f + K_g
+    (-dW/dX) and R(0) = K_f + turned_wrench(J^T tau) (dW/dXb), rtctl.platform.geometry's.
+    Central differences of PlatformRig's exact wrench (its kinematics, strut forces and weight)
+    with the chambers' pressures held, over every axis of the payload's pose and the base's,
+    about an off-centre point P (the prediction taken about it): to 1e-6 of the largest entry.
+    The base's rotation turns the struts' forces, the payload's the weight's arm. On the
+    :data:`TALL` octo-strut and on config/platform.yaml as shipped."""
     cfg, pf, params = request.getfixturevalue(which)
     P = np.array([0.1, -0.05, 0.5])
-    G_rel, G_abs, G_base = static_wrench_matrices(pf.base, pf.top, P, pf.force_n, pf.mass_kg, pf.com, pf.g)
+    Z, R = (x[0].real for x in dynamic_stiffness({**params, "platform": {**params["platform"], "point_m": P.tolist()}},
+                                                 [0.0]))
     rig = sim_platform(cfg, pf, params)
     h = 1e-6
     dW_dX, dW_dXb = np.empty((6, 6)), np.empty((6, 6))
@@ -194,11 +198,11 @@ def test_the_static_terms_are_the_sims_exact_wrench_differentiated(request, whic
         d[j] = h
         dW_dX[:, j] = (exact_wrench(rig, d, 0 * d, P) - exact_wrench(rig, -d, 0 * d, P)) / (2 * h)
         dW_dXb[:, j] = (exact_wrench(rig, 0 * d, d, P) - exact_wrench(rig, 0 * d, -d, P)) / (2 * h)
-    scale = np.abs(G_rel).max()
+    scale = np.abs(Z).max()
     assert np.abs(exact_wrench(rig, np.zeros(6), np.zeros(6), P)).max() < 1e-6   # at rest: in balance
-    assert np.abs(dW_dX - (G_rel + G_abs)).max() < 1e-6 * scale
-    assert np.abs(dW_dXb - (G_base - G_rel)).max() < 1e-6 * scale
-    assert np.abs(G_base).max() > 0.1 * scale and np.abs(G_abs).max() > 0.1 * scale   # both matter
+    assert np.abs(dW_dX + Z).max() < 1e-6 * scale
+    assert np.abs(dW_dXb - R).max() < 1e-6 * scale
+    assert np.abs(R - Z).max() > 0.1 * scale      # not the relative pose alone: the weight stays, the base turns the struts
 
 
 # --------------------------------------------------------------------------- against the sim

@@ -10,7 +10,7 @@ today's shape, the outer loop's mode and gains); :func:`predict_platform` turns 
 At each frequency the payload's pose X (about P, absolute) under the base's pose Xb (the base's
 motion at P) solves the linearised Newton-Euler equations about P:
 
-    -w^2 M X = J^T (A o J (X - Xb)) + J^T (G o F) + G_rel (X - Xb) + G_abs X + G_base Xb
+    -w^2 M X = J^T (A o J (X - Xb)) + J^T (G o F) - K_f (X - Xb) - K_g X + K_b Xb
 
 - M the payload's mass matrix about P (:func:`rtctl.platform.geometry.mass_matrix`), J the
   small-motion Jacobian (``dl = J dX``); each strut's stroke is ``J_i (X - Xb)`` (the base's
@@ -18,10 +18,13 @@ motion at P) solves the linearised Newton-Euler equations about P:
 - each strut's axial force ``A_i S_i + G_i F_i`` (:func:`rtctl.analysis.cascade.strut_response`:
   the passive strut through its pressure loop, or through its bleed with the valves held, and
   the force demand F_i through the MPC, valve and chambers);
-- the static terms of the preloaded struts and of gravity (:func:`static_wrench_matrices`): the
-  struts' static forces f_i turning with their axes (which follow the two joints' relative
-  motion, and the base's rotation), the moment arms turning with the payload, and the weight
-  fixed in the base frame while the payload turns;
+- the static terms, :mod:`rtctl.platform.geometry`'s (their one home; tests/test_platform_geometry.py
+  and this module's tests difference them on the sim): K_f the preload's geometric stiffness
+  (:func:`~rtctl.platform.geometry.preload_stiffness`, Eq. G1: the struts' static forces f_i
+  turning with their axes and arms, on the pose relative to the base), K_g the weight's
+  (:func:`~rtctl.platform.geometry.gravity_stiffness`, G2: on the payload's absolute rotation,
+  gravity does not turn with the base) and ``K_b = turned_wrench(J^T tau)`` (the struts' static
+  wrench turning with the base's rotation);
 - the outer loop's demand F (n): ``decentralized``, each strut's own law from its stroke and its
   colocated geophone ``J_i X`` (:func:`rtctl.analysis.cascade.outer_demand`); ``modal``, the
   skyhook per suspension mode, ``F = (J^T)^+ W + per_s o J (X - Xb)`` with
@@ -54,44 +57,10 @@ import numpy as np
 from rtctl.analysis.cascade import frequencies, outer_demand, sensed_velocity, strut_response
 from rtctl.platform import geometry as geo
 
-__all__ = ["MODES", "platform_cascade_params", "static_wrench_matrices", "dynamic_stiffness", "predict_platform"]
+__all__ = ["MODES", "platform_cascade_params", "dynamic_stiffness", "predict_platform"]
 
 #: The outer loop's modes a platform's prediction knows.
 MODES = ("decentralized", "modal")
-
-
-def static_wrench_matrices(a, b, point, forces_n, mass_kg: float, com, g: float):
-    """The wrench on the payload about P (N, N m) that the struts' static forces and the weight
-    add under small poses, as three (6, 6) matrices: ``dW = G_rel (X - Xb) + G_abs X + G_base Xb``.
-
-    With r_i = b_i - P, e_i the strut's axis, l_i its length, f_i its static force (N, + pushes)
-    and ``E_i = [I; [r_i]x]`` (6x3): the relative motion of strut i's ends is
-    ``u_i = E_i^T (X - Xb) - l_i [e_i]x theta_b``, its axis turns by ``(I - e e^T) u_i / l_i``, so
-
-    - ``G_rel = sum f_i / l_i E_i (I - e_i e_i^T) E_i^T`` (the preload's geometric stiffness,
-      negated: inclined struts in compression soften the platform);
-    - ``G_abs``: the rotation block ``sum f_i [e_i]x [r_i]x - m g [z]x [c - P]x`` (the moment
-      arms turning with the payload's rotation theta; the weight at the centre of mass c, fixed
-      along -z);
-    - ``G_base``: the rotation columns ``-sum E_i f_i [e_i]x`` (the base's rotation theta_b
-      turns every strut with it).
-
-    A rigid rotation of base and payload together turns the struts' wrench with them and leaves
-    the weight where it is. ``a``, ``b``: (n, 3) joints (m); ``point``, ``com``: (3,) m;
-    ``forces_n``: (n,); ``g``: m/s^2. Not real-time.
-    """
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    e, length = geo.unit_vectors(a, b)
-    P = np.asarray(point, float)
-    G_rel, G_abs, G_base = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
-    for e_i, l_i, r_i, f_i in zip(e, length, b - P, np.asarray(forces_n, float)):
-        E = np.vstack([np.eye(3), geo.skew(r_i)])
-        G_rel += (f_i / l_i) * E @ (np.eye(3) - np.outer(e_i, e_i)) @ E.T
-        G_abs[3:, 3:] += f_i * geo.skew(e_i) @ geo.skew(r_i)
-        G_base[:, 3:] -= f_i * E @ geo.skew(e_i)
-    rc = np.asarray(com, float) - P
-    G_abs[3:, 3:] -= mass_kg * g * geo.skew([0.0, 0.0, 1.0]) @ geo.skew(rc)
-    return G_rel, G_abs, G_base
 
 
 def predict_platform(params: dict, f_hz) -> np.ndarray:
@@ -117,7 +86,10 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
     P, com = np.array(pl["point_m"], float), np.array(pl["com_m"], float)
     J = geo.jacobian(a, b, P)
     M = geo.mass_matrix(pl["mass_kg"], np.array(pl["inertia_kg_m2"], float), com, P)
-    G_rel, G_abs, G_base = static_wrench_matrices(a, b, P, pl["force_n"], pl["mass_kg"], com, pl["gravity_m_s2"])
+    tau = np.array(pl["force_n"], float)
+    K_f = geo.preload_stiffness(a, b, P, tau)                      # on X - Xb (G1)
+    K_g = geo.gravity_stiffness(pl["mass_kg"], com, P, pl["gravity_m_s2"])   # on X (G2)
+    K_b = geo.turned_wrench(J.T @ tau)                             # on Xb: the struts' wrench turning with the base
     struts = params["struts"]
     iso = params.get("isolation") or {}
     mode = iso.get("mode", "decentralized")
@@ -157,8 +129,8 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
         Dx[:, live] = law @ (V[:, :, None] * Jl)
     JT = J.T
     stiff = JT @ (A[:, :, None] * J)                               # J^T diag(A) J (nf, 6, 6)
-    Z = -(w ** 2)[:, None, None] * M - stiff - JT @ (G[:, :, None] * (Dx + Ds)) - G_rel - G_abs
-    R = -stiff - JT @ (G[:, :, None] * Ds) - G_rel + G_base
+    Z = -(w ** 2)[:, None, None] * M - stiff - JT @ (G[:, :, None] * (Dx + Ds)) + K_f + K_g
+    R = -stiff - JT @ (G[:, :, None] * Ds) + K_f + K_b
     return Z, R
 
 
