@@ -369,12 +369,15 @@ class _Experiment:
         self.open_loop, self.isolation, self.spec = False, gains, type("S", (), {"isolation": _Spec(mode, modes)})()
 
 
-def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
-    """Modal skyhook on the :data:`TALL` octo-strut with the strut's active gains (isolation_active):
+def test_the_modal_loop_damps_each_suspension_mode_it_is_given(shipped):
+    """Modal skyhook on config/platform.yaml with the strut's active gains (isolation_active):
     with every damping ratio 0 (and no relative or position term) it is the passive platform to
-    1e-12; with zeta 0.3 on the vertical mode alone the z/z peak falls at least 6 dB (predicted
-    16.5 -> 4.1 dB) while x/x's moves less than 1 dB; with zeta 0.5 on every mode the peak of
-    ||T||_F / sqrt 6 falls at least 6 dB (20.8 -> 12.9 dB)."""
+    1e-12; with zeta 0.3 on the vertical tangent mode alone the z/z peak falls at least 6 dB
+    (predicted 17.9 -> 4.8 dB) while x/x's moves less than 1 dB; with zeta 0.5 on every mode the
+    peak of ||T||_F / sqrt 6 falls at least 6 dB (17.1 -> 3.2 dB). (On the :data:`TALL` octo-strut,
+    whose tangent lateral-rocking pair is at 0.40 Hz, the strut rig's 1 Hz geophone extended to
+    0.2 Hz leads by 50 degrees there and the same loop softens that pair instead: 20.8 -> 20.5 dB.)"""
+    octo = shipped
     f = np.geomspace(0.15, 30.0, 600)
     zero = modal_params(octo, [0.0] * 6, relative_damping_n_s_per_m=0.0, position_n_per_m=0.0)
     passive = predict_platform({**zero, "isolation": {**zero["isolation"], "active": False}}, f)
@@ -382,7 +385,7 @@ def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
     fro = lambda T: np.max(20 * np.log10(np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6)))
     peak = lambda T, i: np.max(20 * np.log10(np.abs(T[:, i, i])))
     _, pf, _ = octo
-    vertical = int(np.argmax(np.abs(pf.modes.shapes[2])))          # the mode that moves z
+    vertical = int(np.argmax(np.abs(pf.tangent_modes.shapes[2])))  # the tangent mode that moves z
     only = [0.0] * 6
     only[vertical] = 0.3
     T = predict_platform(modal_params(octo, only), f)
@@ -391,12 +394,13 @@ def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
     assert fro(predict_platform(modal_params(octo, [0.5] * 6), f)) < fro(passive) - 6.0
 
 
-def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_rest(octo):
+def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_rest(shipped):
     """A strut held (platform.on_strut_fault: hold) is the open-loop strut with its bleed and no
     demand: every strut held is the open-loop platform to 1e-12. With s3 held the modal loop
     (zeta 0.5) goes on with the seven (rank 6): the peak of ||T||_F / sqrt 6 stays at least 6 dB
-    below the passive platform's (predicted 10.8 against 20.8 dB on the :data:`TALL` one). On
+    below the passive platform's (predicted 3.0 against 17.1 dB on config/platform.yaml). On
     the hexapod the five left have rank 5: one line says so."""
+    octo = shipped
     cfg, pf, open_params = octo
     f = np.geomspace(0.15, 30.0, 600)
     exp = _Experiment(load_experiment(EXPERIMENTS / "isolation_active.yaml").isolation, "modal",
@@ -414,3 +418,40 @@ def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_r
         predict_platform(platform_cascade_params(hex_cfg, exp, hex_pf, held=(hex_pf.names[0],)), f)
     with pytest.raises(ValueError, match="no strut s9"):
         platform_cascade_params(cfg, exp, pf, held=("s9",))
+
+
+def test_the_modal_loop_damps_each_tangent_mode_by_the_ratio_it_is_given(shipped):
+    """The modal loop's shapes and frequencies are the tangent stiffness's (eig(K_t, M), the
+    modes the sim and the rig have, not J^T diag(k) J's), so that in those modal coordinates its
+    skyhook adds to mode k alone 2 zeta_k w_k times the strut's demand-to-force and sensor chain
+    (G V / j w, strut_response and sensed_velocity: the same on every strut of the symmetric
+    octo-strut): on config/platform.yaml with a different ratio on each mode (0.1 .. 0.35), each
+    mode's added dynamic stiffness at its own frequency is j w_k 2 zeta_k w_k times that chain
+    to 1e-6 (the chain's real part, the damping's share, within 15 % of 1 there: 0.89 .. 1.04), and the loop couples no two tangent modes (1e-9 of the diagonal);
+    cascade.json's modes are rtctl platform's tangent modes. A tangent mode that is not one (a
+    divergence, frequency < 0) is refused in one line."""
+    cfg, pf, _ = shipped
+    assert np.ptp(pf.force_n) < 1e-9 * np.max(pf.force_n)                # every strut the same
+    zetas = np.array([0.1, 0.15, 0.2, 0.25, 0.3, 0.35])
+    gains = load_experiment(EXPERIMENTS / "isolation_active.yaml").isolation
+    params = platform_cascade_params(cfg, _Experiment(gains, "modal", [{"damping_ratio": z} for z in zetas]), pf)
+    zero = platform_cascade_params(cfg, _Experiment(gains, "modal", [{"damping_ratio": 0.0}] * 6), pf)
+    tm = pf.tangent_modes
+    assert np.allclose(params["platform"]["modes"]["frequency_hz"], tm.frequency_hz, rtol=1e-12)
+    assert np.allclose(params["platform"]["modes"]["shapes"], tm.shapes, rtol=1e-12)
+    phi, fk = tm.shapes, tm.frequency_hz
+    wk = 2 * np.pi * fk
+    Z, _ = dynamic_stiffness(params, fk)
+    Z0, _ = dynamic_stiffness(zero, fk)
+    s = params["struts"][0]
+    chain = (cascade.strut_response(s, fk).demand * cascade.sensed_velocity(s["isolation"], fk, 1 / s["loop_rate_hz"])
+             / (1j * wk))
+    assert np.all(np.abs(chain.real - 1.0) < 0.15)                        # the damping's share of it
+    for k in range(6):
+        added = phi.T @ (Z[k] - Z0[k]) @ phi                             # the loop in modal coordinates, at w_k
+        assert abs(added[k, k] / (1j * wk[k] * 2 * wk[k]) - zetas[k] * chain[k]) < 1e-6 * zetas[k], k
+        assert np.abs(added - np.diag(np.diag(added))).max() < 1e-9 * abs(added[k, k]), k
+    bad = json.loads(json.dumps(params))
+    bad["platform"]["modes"]["frequency_hz"][0] = -0.3
+    with pytest.raises(ValueError, match="divergence"):
+        dynamic_stiffness(bad, [1.0])

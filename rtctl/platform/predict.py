@@ -30,18 +30,22 @@ motion at P) solves the linearised Newton-Euler equations about P:
   skyhook per suspension mode, ``F = (J^T)^+ W + per_s o J (X - Xb)`` with
   ``W = -M Phi diag(2 zeta_k w_k) Phi^T M X'_hat`` and ``X'_hat = J^+ (V o J X)``, V each
   geophone's chain through its extension and high-pass (:func:`rtctl.analysis.cascade.sensed_velocity`),
-  Phi, w_k the modes of ``rtctl platform`` (``Phi^T M Phi = I``); off (``active: false``) or
-  with the valves held: no demand;
+  Phi, w_k the tangent modes of ``rtctl platform``, ``eig(K_t, M)`` with ``K_t = J^T diag(k) J + K_f
+  + K_g`` (:func:`rtctl.platform.geometry.tangent_stiffness`: the modes the sim and the rig have,
+  ``Phi^T M Phi = I``), so that in modal coordinates the law adds ``2 zeta_k w_k`` to mode k
+  alone (times the struts' demand-to-force and the sensors' chain, near 1 in the modes' band);
+  off (``active: false``) or with the valves held: no demand;
 - a strut ``held`` (``platform.on_strut_fault: hold``, its valves held where they are) is the
   open-loop strut with its bleed and no demand, and the modal loop goes on with J without its
   row (the rest must have rank 6).
 
 The null-space pressure balancing, limits, saturation, a dropped sensor and a velocity
 compensation (Sec. 5.4) are not in the linear model. The static terms matter: on
-config/platform.yaml they take the lateral-rocking modes from the 0.70 Hz of ``J^T diag(k) J``
-to 0.40 Hz, the vertical from 1.83 to 1.64 Hz (with the struts' air springs; the modal loop's
-Phi, w_k are the ones ``cascade.json`` holds). With the valves held and the bleed, the air
-holds nothing at rest and the platform topples: real poles at 1.78 and 0.44 1/s (x/ry, y/rx),
+config/platform.yaml they take the modes from the 1.35 (x2), 1.60, 2.33 (x2), 2.91 Hz of
+``J^T diag(k) J`` to the tangent 1.23 (x2), 1.50, 2.10 (x2), 2.84 Hz; on the first, taller layout
+(tests/test_platform_predict.py's TALL) the lateral-rocking pair from 0.70 to 0.40 Hz, the
+vertical from 1.83 to 1.64 Hz. With the valves held and the bleed, the air holds nothing at
+rest and that platform topples: real poles at 1.78 and 0.44 1/s (x/ry, y/rx),
 0.40 (rz) and 0.11 (z); PlatformRig diverges along x and ry at the fastest one's rate. A
 platform of one vertical strut under its payload's centre of mass is today's strut: its z/z
 entry is :func:`rtctl.analysis.cascade.predict`'s (tests/test_platform_predict.py).
@@ -122,6 +126,10 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
         if not iso.get("modes") or len(iso["modes"]) != len(wk):
             raise ValueError(f"the modal outer loop needs {len(wk)} damping ratios (isolation.modes), got "
                              f"{iso.get('modes')!r}")
+        if not np.all(wk > 0.0):
+            raise ValueError(f"the modal outer loop damps the platform's tangent modes; these are not all modes "
+                             f"(a frequency <= 0 Hz is a divergence or a free direction): "
+                             f"{', '.join(f'{x:.3g}' for x in wk / (2.0 * np.pi))} Hz")
         zeta = np.array([m["damping_ratio"] for m in iso["modes"]], float)
         C_sky = M @ shapes @ np.diag(2.0 * zeta * wk) @ shapes.T @ M
         law = -np.linalg.pinv(Jl.T) @ C_sky @ np.linalg.pinv(Jl)    # demand per sensed strut velocity
@@ -169,7 +177,7 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
         sub._path = cfg.path
         struts.append({"name": name, **cascade_params(sub, plans, isolation=gains, open_loop=open_loop),
                        **({"held": True} if name in held else {})})
-    m = pf.modes
+    m = pf.tangent_modes                  # the modes the sim and the rig have: eig(K_t, M)
     return {"platform": {"names": list(pf.names), "base_m": pf.base.tolist(), "payload_m": pf.top.tolist(),
                          "point_m": pf.point.tolist(), "com_m": pf.com.tolist(), "mass_kg": pf.mass_kg,
                          "inertia_kg_m2": pf.inertia_kg_m2.tolist(), "mass_matrix": pf.M.tolist(),
