@@ -431,6 +431,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("config", metavar="CONFIG", help="a rig config with a platform block (config/platform.yaml)")
     c.add_argument("--json", action="store_true", help="print the joints, matrices and modes as JSON")
     c.add_argument("--out", metavar="FILE.png", help="draw the joints and struts from above and from the side")
+    c.add_argument("--predict", action="store_true", help="the predicted 6x6 transmissibility's peaks: ||T||_F/sqrt6 "
+                                                          "and each diagonal entry, passive, decentralized and modal")
+    c.add_argument("--zeta", metavar="Z", help="with --predict: the damping ratio of the decentralized loop's "
+                                               "skyhook per strut and of the modal loop's per tangent mode "
+                                               "(default 0.3; 0 .. 2)")
     c.set_defaults(func=cmd_platform)
 
     c = sub.add_parser("identify", help="fit K, T and dead time of each chamber from a recorded open-loop step")

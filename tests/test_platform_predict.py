@@ -455,3 +455,92 @@ def test_the_modal_loop_damps_each_tangent_mode_by_the_ratio_it_is_given(shipped
     bad["platform"]["modes"]["frequency_hz"][0] = -0.3
     with pytest.raises(ValueError, match="divergence"):
         dynamic_stiffness(bad, [1.0])
+
+
+# --------------------------------------------------------------------------- rtctl platform --predict
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    from rtctl.cli import main
+
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_rtctl_platform_predict_prints_the_predicted_peaks(capsys, shipped):
+    """``rtctl platform config/platform.yaml --predict --json --zeta 0.4``: exit 0, ``predicted``
+    with that damping ratio, and for the passive platform (outer loop off), the
+    decentralized loop (each strut's skyhook 2 zeta sqrt(k_i f_i / g), the default gains) and
+    the modal loop (zeta on each tangent mode) the peak of ||T||_F / sqrt 6 and of each diagonal
+    entry: each the dB of predict_platform's T at its frequency (to 1e-9 dB), none exceeded on
+    a grid of its own (3000 points over 0.1-100 Hz) by 0.01 dB; the modal loop's Frobenius peak
+    below the passive one's by at least 12 dB (17.1 -> 2.2). Without --zeta the text prints
+    predicted_peaks' numbers of zeta 0.3 in a table, a loop per column."""
+    from rtctl.control.isolation import IsolationGains
+    from rtctl.platform.predict import PlatformLoop, predicted_peaks
+
+    cfg, pf, _ = shipped
+    rc, out, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), "--predict", "--json", "--zeta", "0.4")
+    assert rc == 0, err
+    pred = json.loads(out)["predicted"]
+    assert pred["damping_ratio"] == 0.4 and "jacobian" in json.loads(out)
+    z = 0.4
+    sky = [2 * z * math.sqrt(k * f / pf.g) for k, f in zip(pf.stiffness_n_per_m, pf.force_n)]
+    n = len(pf.names)
+    loops = {"passive": PlatformLoop("decentralized", (IsolationGains(active=False),) * n),
+             "decentralized": PlatformLoop("decentralized", tuple(IsolationGains(active=True, skyhook_n_s_per_m=c)
+                                                                  for c in sky)),
+             "modal": PlatformLoop("modal", (IsolationGains(active=True),) * n, [{"damping_ratio": z}] * 6)}
+    assert set(pred["loops"]) == set(loops)
+    assert pred["loops"]["decentralized"]["skyhook_n_s_per_m"] == pytest.approx(sky, rel=1e-12)
+    grid = np.geomspace(0.1, 100.0, 3000)
+    for name, loop in loops.items():
+        params = platform_cascade_params(cfg, None, pf, loop=loop)
+        got = pred["loops"][name]
+        T = predict_platform(params, grid)
+        peaks = [("frobenius", got["frobenius"], lambda T: np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6))]
+        peaks += [(f"{a}/{a}", got["entries"][f"{a}/{a}"], lambda T, k=k: np.abs(T[:, k, k]))
+                  for k, a in enumerate("x y z rx ry rz".split())]
+        for key, p, of in peaks:
+            at = of(predict_platform(params, [p["frequency_hz"]]))[0]
+            assert abs(20 * np.log10(at) - p["magnitude_db"]) < 1e-9, (name, key)
+            assert np.max(20 * np.log10(of(T))) < p["magnitude_db"] + 0.01, (name, key)
+    fro = {name: pred["loops"][name]["frobenius"]["magnitude_db"] for name in loops}
+    assert fro["modal"] < fro["passive"] - 12.0
+    rc, text, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), "--predict")   # zeta 0.3
+    assert rc == 0, err
+    assert "modal 0.3" in text and "decentralized 0.3" in text
+    pred = predicted_peaks(cfg, pf, 0.3)
+    rows = {line.split()[0]: line for line in text.splitlines()[-7:]}
+    for name, col in zip(("passive", "decentralized", "modal"), range(3)):
+        cells = rows["||T||_F/sqrt6"].split("dB")[col].split()[-1], rows["rz/rz"].split("dB")[col].split()[-1]
+        assert float(cells[0]) == pytest.approx(pred["loops"][name]["frobenius"]["magnitude_db"], abs=0.006)
+        assert float(cells[1]) == pytest.approx(pred["loops"][name]["entries"]["rz/rz"]["magnitude_db"], abs=0.006)
+
+
+@pytest.mark.parametrize("argv", [["--predict", "--zeta", "-0.1"], ["--predict", "--zeta", "nan"],
+                                  ["--predict", "--zeta", "abc"], ["--predict", "--zeta", "2.5"], ["--zeta", "0.3"]])
+def test_a_bad_zeta_is_one_line_and_exit_2(capsys, argv):
+    """``rtctl platform CONFIG --predict --zeta Z`` with Z not a damping ratio from 0 to 2
+    (negative, NaN, not a number, too large), or --zeta without --predict: one line on stderr
+    naming --zeta, exit 2, nothing on stdout."""
+    rc, out, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), *argv)
+    assert rc == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and "--zeta" in err and "Traceback" not in err
+
+
+def test_predict_on_a_platform_that_falls_is_one_line_and_exit_2(capsys, tmp_path):
+    """``rtctl platform CONFIG --predict`` on a platform whose tangent stiffness is not positive
+    definite (the :data:`TALL` octo-strut with its centre of mass raised to 2.5 m: its lateral
+    tangent modes are divergences) has no transmissibility to predict: one line naming the
+    config, 'not positive definite', exit 2, nothing on stdout (rtctl platform alone still
+    shows it)."""
+    doc = yaml.safe_load((CONFIG / "platform.yaml").read_text())
+    doc["platform"].update(TALL)
+    doc["platform"].pop("point_m", None)
+    doc["platform"]["payload"]["com_m"] = [0.0, 0.0, 2.5]
+    path = tmp_path / "top_heavy.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    rc, out, err = run_cli(capsys, "platform", str(path), "--predict")
+    assert rc == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and "not positive definite" in err
+    assert run_cli(capsys, "platform", str(path))[0] == 0

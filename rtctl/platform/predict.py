@@ -55,16 +55,34 @@ Not real-time; numpy only (and the platform's config at :func:`platform_cascade_
 from __future__ import annotations
 
 import dataclasses
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from rtctl.analysis.cascade import frequencies, outer_demand, sensed_velocity, strut_response
 from rtctl.platform import geometry as geo
 
-__all__ = ["MODES", "platform_cascade_params", "dynamic_stiffness", "predict_platform"]
+__all__ = ["MODES", "PEAK_BAND_HZ", "PlatformLoop", "platform_cascade_params", "dynamic_stiffness", "predict_platform",
+           "default_loops", "predicted_peaks"]
 
 #: The outer loop's modes a platform's prediction knows.
 MODES = ("decentralized", "modal")
+#: The band :func:`predicted_peaks` looks for the peaks in, Hz, and its grid's points per decade.
+PEAK_BAND_HZ = (0.1, 100.0)
+_PER_DECADE = 400
+
+
+@dataclass(frozen=True)
+class PlatformLoop:
+    """A platform's outer loop given directly, not by an experiment (``rtctl platform --predict``):
+    its ``mode`` (one of :data:`MODES`), each strut's :class:`rtctl.control.isolation.IsolationGains`
+    (``gains``, config order; the passive platform: ``active=False``), and the modal loop's
+    damping ratio per tangent mode (``modes``, [{damping_ratio}] x 6)."""
+
+    mode: str
+    gains: tuple
+    modes: list | None = None
 
 
 def predict_platform(params: dict, f_hz) -> np.ndarray:
@@ -142,7 +160,7 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
     return Z, R
 
 
-def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
+def platform_cascade_params(cfg, exp, pf, *, plans=None, held=(), loop: PlatformLoop | None = None) -> dict:
     """What :func:`predict_platform` needs of a platform run, as plain JSON (``cascade.json``).
 
     ``cfg``: the rig as run (the experiment's overrides applied); ``exp``: the
@@ -154,7 +172,9 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
     is today's ``cascade.json`` of a strut carrying its share (``payload_kg`` = f_i / g) with
     its two chambers. ``held``: the names of struts held (a strut fault under
     ``platform.on_strut_fault: hold``): each gets ``"held": true``. Raises ValueError for a name
-    that is no strut's. Not real-time (designs the MPC when ``plans`` is None).
+    that is no strut's. ``loop``: a :class:`PlatformLoop` in place of ``exp``'s outer loop (its
+    gains per strut; ``isolation.gains`` is then their list). Not real-time (designs the MPC when
+    ``plans`` is None).
     """
     from rtctl.config import Strut
     from rtctl.plant import cascade_params, plan
@@ -164,9 +184,16 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
         raise ValueError(f"no strut {', '.join(sorted(unknown))} to hold; the platform's: {', '.join(pf.names)}")
     if plans is None:
         plans = plan(_at_work_points(cfg, pf))
-    open_loop = exp is None or exp.open_loop
-    gains = None if exp is None or open_loop else exp.isolation
-    mode, modes = _mode_of(exp)
+    if loop is not None:
+        open_loop, gains, mode, modes = False, loop.gains[0], loop.mode, loop.modes
+        each = tuple(loop.gains)
+        if len(each) != len(pf.names):
+            raise ValueError(f"{len(each)} struts' gains for a platform of {len(pf.names)} struts")
+    else:
+        open_loop = exp is None or exp.open_loop
+        gains = None if exp is None or open_loop else exp.isolation
+        mode, modes = _mode_of(exp)
+        each = (gains,) * len(pf.names)
     struts = []
     for i, name in enumerate(pf.names):
         lower, upper = pf.chambers[i]
@@ -175,7 +202,7 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
         sub = cfg.model_copy(update={"strut": share, "chambers": {lower: cfg.chambers[lower],
                                                                    upper: cfg.chambers[upper]}})
         sub._path = cfg.path
-        struts.append({"name": name, **cascade_params(sub, plans, isolation=gains, open_loop=open_loop),
+        struts.append({"name": name, **cascade_params(sub, plans, isolation=each[i], open_loop=open_loop),
                        **({"held": True} if name in held else {})})
     m = pf.tangent_modes                  # the modes the sim and the rig have: eig(K_t, M)
     return {"platform": {"names": list(pf.names), "base_m": pf.base.tolist(), "payload_m": pf.top.tolist(),
@@ -186,7 +213,74 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
                          "modes": {"frequency_hz": m.frequency_hz.tolist(), "shapes": m.shapes.tolist()}},
             "struts": struts,
             "isolation": None if gains is None else {"mode": mode, "active": gains.active,
-                                                      "gains": dataclasses.asdict(gains), "modes": modes}}
+                                                      "gains": (dataclasses.asdict(gains) if loop is None else
+                                                                [dataclasses.asdict(g) for g in each]),
+                                                      "modes": modes}}
+
+
+def default_loops(pf, zeta: float) -> dict[str, PlatformLoop]:
+    """The three loops ``rtctl platform --predict`` compares, each with the outer loop's default
+    gains (:class:`rtctl.control.isolation.IsolationGains`: the 0.05 Hz high-pass on an ideal
+    geophone, the force feed-forward, no relative damping or position term):
+
+    - ``passive``: the outer loop off, each strut's pressure loop tracking its sealed-chamber
+      pressures (Eq. 2), as ``isolation: off``;
+    - ``decentralized``: each strut's skyhook on its own geophone, ``c_sky,i = 2 zeta sqrt(k_i
+      m_i)`` with k_i its Eq. 4 stiffness and ``m_i = f_i / g`` its share of the weight (the
+      strut's ``skyhook_damping_ratio``);
+    - ``modal``: the skyhook per tangent mode, damping ratio ``zeta`` on each of the six.
+    """
+    from rtctl.control.isolation import IsolationGains
+
+    m = pf.force_n / pf.g
+    sky = 2.0 * zeta * np.sqrt(np.maximum(pf.stiffness_n_per_m * m, 0.0))
+    n = len(pf.names)
+    return {"passive": PlatformLoop("decentralized", (IsolationGains(active=False),) * n),
+            "decentralized": PlatformLoop("decentralized", tuple(IsolationGains(active=True, skyhook_n_s_per_m=float(c))
+                                                                 for c in sky)),
+            "modal": PlatformLoop("modal", (IsolationGains(active=True),) * n, [{"damping_ratio": float(zeta)}] * 6)}
+
+
+def predicted_peaks(cfg, pf, zeta: float, *, band_hz=PEAK_BAND_HZ, plans=None) -> dict:
+    """The predicted peaks of ``||T||_F / sqrt 6`` and of each diagonal entry of the 6x6
+    transmissibility (payload over base at the platform's point P) for the loops of
+    :func:`default_loops`: ``{"damping_ratio", "band_hz", "loops": {name: {"skyhook_n_s_per_m"
+    (per strut, decentralized only), "frobenius": {frequency_hz, magnitude_db}, "entries":
+    {"x/x": {frequency_hz, magnitude_db}, ...}}}}``. Each peak is the largest of
+    :func:`predict_platform` on a grid of :data:`_PER_DECADE` points a decade over ``band_hz``,
+    refined between its grid neighbours (40 steps). ``plans``: as :func:`platform_cascade_params`
+    (None: designed once here for the three). Raises ValueError for a platform whose tangent
+    stiffness is not positive definite (it falls). Not real-time (about half a second a loop)."""
+    from rtctl.plant import plan
+
+    if not geo.is_positive_definite(pf.tangent):
+        raise ValueError(f"the platform's tangent stiffness is not positive definite (tangent modes "
+                         f"{', '.join(f'{x:.3g}' for x in pf.tangent_modes.frequency_hz)} Hz, a negative one a "
+                         f"divergence): it falls, there is no transmissibility to predict")
+    lo, hi = (float(x) for x in band_hz)
+    f = np.geomspace(lo, hi, int(round(_PER_DECADE * math.log10(hi / lo))) + 1)
+    plans = plan(_at_work_points(cfg, pf)) if plans is None else plans
+    measures = [("frobenius", lambda T: np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6.0))]
+    measures += [(f"{a}/{a}", lambda T, k=k: np.abs(T[:, k, k])) for k, a in enumerate(geo.AXES)]
+    out = {"damping_ratio": float(zeta), "band_hz": [lo, hi], "loops": {}}
+    for name, loop in default_loops(pf, zeta).items():
+        params = platform_cascade_params(cfg, None, pf, plans=plans, loop=loop)
+        T = predict_platform(params, f)
+        fine = []
+        for _, of in measures:
+            i = int(np.argmax(of(T)))
+            fine.append(np.geomspace(f[max(i - 1, 0)], f[min(i + 1, len(f) - 1)], 41))
+        Tf = predict_platform(params, np.concatenate(fine)).reshape(len(measures), 41, 6, 6)
+        peaks = {}
+        for (key, of), fk, Tk in zip(measures, fine, Tf):
+            y = of(Tk)
+            j = int(np.argmax(y))
+            peaks[key] = {"frequency_hz": float(fk[j]), "magnitude_db": float(20.0 * np.log10(y[j]))}
+        entry = {"frobenius": peaks.pop("frobenius"), "entries": peaks}
+        if name == "decentralized":
+            entry["skyhook_n_s_per_m"] = [g.skyhook_n_s_per_m for g in loop.gains]
+        out["loops"][name] = entry
+    return out
 
 
 def _mode_of(exp) -> tuple[str, list | None]:

@@ -19,12 +19,20 @@ largest difference of J X from the exact strut lengths, each axis alone at large
 5, 10 and 20 mm, :func:`rtctl.platform.geometry.kinematics_error`). A failed strut that leaves
 rank 5 leaves a mode at 0 Hz: the payload's free direction. ``--out`` draws the joints and
 struts from above and from the side (:mod:`rtctl.platform.picture`).
+
+``--predict`` adds the predicted 6x6 transmissibility's peaks (payload over base at P, the
+linearised platform with each strut's cascade, :func:`rtctl.platform.predict.predicted_peaks`):
+``||T||_F / sqrt 6`` and each diagonal entry, passive, decentralized (each strut's skyhook of
+damping ratio ``--zeta``) and modal (``--zeta`` on each tangent mode), ``--zeta`` 0.3 unless
+given (0 .. 2); the JSON's ``predicted`` holds them ({damping_ratio, band_hz, loops: {passive,
+decentralized, modal: {frobenius, entries: {"x/x": {frequency_hz, magnitude_db}, ...}}}}).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -33,9 +41,13 @@ import numpy as np
 from rtctl.config import ConfigError, RigConfig
 from rtctl.platform.geometry import AXES, LINEARITY_STROKES_M, kinematics_error, shape_at
 from rtctl.platform.model import Platform, describe, load_platform
+from rtctl.ranges import DAMPING_RATIO_MAX
 from rtctl.units import format_pressure
 
-__all__ = ["platform_json", "platform_text", "platform_main", "mode_words"]
+__all__ = ["platform_json", "platform_text", "platform_main", "mode_words", "predicted_text", "DEFAULT_ZETA"]
+
+#: ``--predict``'s damping ratio unless ``--zeta`` gives one.
+DEFAULT_ZETA = 0.3
 
 
 def platform_json(pf: Platform) -> dict:
@@ -170,13 +182,60 @@ def _zeta(z) -> str:
     return f"{z:7.4f}" if z is not None else f"{'-':>7}"
 
 
+def predicted_text(pred: dict) -> str:
+    """``rtctl platform --predict``'s table: each peak as dB at Hz, a loop per column."""
+    z = pred["damping_ratio"]
+    loops = pred["loops"]
+    heads = {"passive": "passive", "decentralized": f"decentralized {z:g}", "modal": f"modal {z:g}"}
+    cell = lambda p: f"{p['magnitude_db']:7.2f} dB @ {p['frequency_hz']:6.3f} Hz"   # noqa: E731
+    lo, hi = pred["band_hz"]
+    out = [f"predicted transmissibility, payload over base at P (the linearised platform, each strut's cascade; "
+           f"peaks over {lo:g}-{hi:g} Hz):",
+           f"passive (outer loop off), decentralized (each strut's skyhook, damping ratio {z:g} of its k and share of "
+           f"the weight), modal (damping ratio {z:g} on each tangent mode); each peak in dB at Hz:",
+           f"  {'':<14}" + "".join(f"{heads[n]:>26}" for n in loops)]
+    out.append(f"  {'||T||_F/sqrt6':<14}" + "".join(f"{cell(l['frobenius']):>26}" for l in loops.values()))
+    for key in AXES:
+        out.append(f"  {key + '/' + key:<14}" + "".join(f"{cell(l['entries'][key + '/' + key]):>26}"
+                                                       for l in loops.values()))
+    return "\n".join(out)
+
+
+def _zeta_of(args: argparse.Namespace) -> float | None:
+    """``--zeta`` checked (ConfigError, one line): None without ``--predict``."""
+    text = getattr(args, "zeta", None)
+    if not getattr(args, "predict", False):
+        if text is not None:
+            raise ConfigError("--zeta", "", "goes with --predict (the predicted loops' damping ratio)")
+        return None
+    if text is None:
+        return DEFAULT_ZETA
+    try:
+        zeta = float(text)
+    except ValueError:
+        zeta = math.nan
+    if not (math.isfinite(zeta) and 0.0 <= zeta <= DAMPING_RATIO_MAX):
+        raise ConfigError(f"--zeta {text}", "", f"the predicted loops' damping ratio is a number from 0 to "
+                                                f"{DAMPING_RATIO_MAX:g}")
+    return zeta
+
+
 def platform_main(args: argparse.Namespace) -> int:
-    """``rtctl platform``: 0, or ConfigError (exit 2) for a bad config or an ``--out`` that
-    cannot be written."""
+    """``rtctl platform``: 0, or ConfigError (exit 2) for a bad config, an ``--out`` that
+    cannot be written, or a bad ``--zeta``."""
     out = getattr(args, "out", None)
+    zeta = _zeta_of(args)
     if out and not Path(out).resolve().parent.is_dir():
         raise ConfigError(out, "", f"--out: {Path(out).resolve().parent} is not a folder")
     cfg, pf = load_platform(args.config)
+    pred = None
+    if zeta is not None:
+        from rtctl.platform.predict import predicted_peaks   # the MPC's design: scipy, at --predict only
+
+        try:
+            pred = predicted_peaks(cfg, pf, zeta)
+        except ValueError as err:                     # a platform that falls: nothing to predict
+            raise ConfigError(cfg.path, "platform", f"--predict: {err}") from None
     if out:
         from rtctl.platform.picture import draw_platform
 
@@ -185,8 +244,10 @@ def platform_main(args: argparse.Namespace) -> int:
         except OSError as err:
             raise ConfigError(out, "", f"--out: cannot write the picture ({err.strerror or err})") from None
     if args.json:
-        json.dump(platform_json(pf), sys.stdout, indent=2)
+        json.dump({**platform_json(pf), **({"predicted": pred} if pred else {})}, sys.stdout, indent=2)
         print()
     else:
         print(platform_text(cfg, pf))
+        if pred:
+            print("\n" + predicted_text(pred))
     return 0
