@@ -33,8 +33,11 @@ motion at P) solves the linearised Newton-Euler equations about P:
   Phi, w_k the tangent modes of ``rtctl platform``, ``eig(K_t, M)`` with ``K_t = J^T diag(k) J + K_f
   + K_g`` (:func:`rtctl.platform.geometry.tangent_stiffness`: the modes the sim and the rig have,
   ``Phi^T M Phi = I``), so that in modal coordinates the law adds ``2 zeta_k w_k`` to mode k
-  alone (times the struts' demand-to-force and the sensors' chain, near 1 in the modes' band);
-  off (``active: false``) or with the valves held: no demand;
+  alone (times the struts' demand-to-force and the sensors' chain, near 1 in the modes' band:
+  a mode near a geophone extension's corner sees its phase lead, and a skyhook there softens
+  the mode as much as it damps it, as the tests' TALL layout's 0.40 Hz pair under the strut
+  rig's 1 Hz geophone extended to 0.2 Hz); off (``active: false``) or with the valves held: no
+  demand;
 - a strut ``held`` (``platform.on_strut_fault: hold``, its valves held where they are) is the
   open-loop strut with its bleed and no demand, and the modal loop goes on with J without its
   row (the rest must have rank 6).
