@@ -24,7 +24,7 @@ from rtctl.analysis import cascade
 from rtctl.experiment import load_experiment
 from rtctl.plant import bleed_of, cascade_params, gas_of, plan, valve_of
 from rtctl.platform.model import load_platform
-from rtctl.platform.predict import dynamic_stiffness, platform_cascade_params, predict_platform, static_wrench_matrices
+from rtctl.platform.predict import dynamic_stiffness, platform_cascade_params, predict_platform
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 EXPERIMENTS = CONFIG / "experiments"
@@ -177,15 +177,19 @@ def exact_wrench(rig: PlatformRig, X, Xb, P) -> np.ndarray:
 
 @pytest.mark.parametrize("which", ["octo", "shipped"])
 def test_the_static_terms_are_the_sims_exact_wrench_differentiated(request, which):
-    """With the chambers' pressures held (so the air gives no stiffness of its own), the wrench
-    on the payload about an off-centre point P changes with the payload's pose by G_rel + G_abs
-    and with the base's pose by G_base - G_rel: central differences of PlatformRig's exact
-    wrench (its kinematics, strut forces and weight) over every axis of both, to 1e-6 of the
-    largest entry. The base's rotation turns the struts' forces, the payload's the weight's arm.
-    On the :data:`TALL` octo-strut and on config/platform.yaml as shipped."""
+    """The static terms of predict's equations are the sim's: at 0 Hz the open-loop platform's
+    air holds nothing (its bleed takes every chamber back to its work point, so its pressures
+    stay where they were) and ``Z X = R Xb`` is the static wrench's alone, Z(0) = K_f + K_g
+    (-dW/dX) and R(0) = K_f + turned_wrench(J^T tau) (dW/dXb), rtctl.platform.geometry's.
+    Central differences of PlatformRig's exact wrench (its kinematics, strut forces and weight)
+    with the chambers' pressures held, over every axis of the payload's pose and the base's,
+    about an off-centre point P (the prediction taken about it): to 1e-6 of the largest entry.
+    The base's rotation turns the struts' forces, the payload's the weight's arm. On the
+    :data:`TALL` octo-strut and on config/platform.yaml as shipped."""
     cfg, pf, params = request.getfixturevalue(which)
     P = np.array([0.1, -0.05, 0.5])
-    G_rel, G_abs, G_base = static_wrench_matrices(pf.base, pf.top, P, pf.force_n, pf.mass_kg, pf.com, pf.g)
+    Z, R = (x[0].real for x in dynamic_stiffness({**params, "platform": {**params["platform"], "point_m": P.tolist()}},
+                                                 [0.0]))
     rig = sim_platform(cfg, pf, params)
     h = 1e-6
     dW_dX, dW_dXb = np.empty((6, 6)), np.empty((6, 6))
@@ -194,11 +198,11 @@ def test_the_static_terms_are_the_sims_exact_wrench_differentiated(request, whic
         d[j] = h
         dW_dX[:, j] = (exact_wrench(rig, d, 0 * d, P) - exact_wrench(rig, -d, 0 * d, P)) / (2 * h)
         dW_dXb[:, j] = (exact_wrench(rig, 0 * d, d, P) - exact_wrench(rig, 0 * d, -d, P)) / (2 * h)
-    scale = np.abs(G_rel).max()
+    scale = np.abs(Z).max()
     assert np.abs(exact_wrench(rig, np.zeros(6), np.zeros(6), P)).max() < 1e-6   # at rest: in balance
-    assert np.abs(dW_dX - (G_rel + G_abs)).max() < 1e-6 * scale
-    assert np.abs(dW_dXb - (G_base - G_rel)).max() < 1e-6 * scale
-    assert np.abs(G_base).max() > 0.1 * scale and np.abs(G_abs).max() > 0.1 * scale   # both matter
+    assert np.abs(dW_dX + Z).max() < 1e-6 * scale
+    assert np.abs(dW_dXb - R).max() < 1e-6 * scale
+    assert np.abs(R - Z).max() > 0.1 * scale      # not the relative pose alone: the weight stays, the base turns the struts
 
 
 # --------------------------------------------------------------------------- against the sim
@@ -365,12 +369,15 @@ class _Experiment:
         self.open_loop, self.isolation, self.spec = False, gains, type("S", (), {"isolation": _Spec(mode, modes)})()
 
 
-def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
-    """Modal skyhook on the :data:`TALL` octo-strut with the strut's active gains (isolation_active):
+def test_the_modal_loop_damps_each_suspension_mode_it_is_given(shipped):
+    """Modal skyhook on config/platform.yaml with the strut's active gains (isolation_active):
     with every damping ratio 0 (and no relative or position term) it is the passive platform to
-    1e-12; with zeta 0.3 on the vertical mode alone the z/z peak falls at least 6 dB (predicted
-    16.5 -> 4.1 dB) while x/x's moves less than 1 dB; with zeta 0.5 on every mode the peak of
-    ||T||_F / sqrt 6 falls at least 6 dB (20.8 -> 12.9 dB)."""
+    1e-12; with zeta 0.3 on the vertical tangent mode alone the z/z peak falls at least 6 dB
+    (predicted 17.9 -> 4.8 dB) while x/x's moves less than 1 dB; with zeta 0.5 on every mode the
+    peak of ||T||_F / sqrt 6 falls at least 6 dB (17.1 -> 3.2 dB). (On the :data:`TALL` octo-strut,
+    whose tangent lateral-rocking pair is at 0.40 Hz, the strut rig's 1 Hz geophone extended to
+    0.2 Hz leads by 50 degrees there and the same loop softens that pair instead: 20.8 -> 20.5 dB.)"""
+    octo = shipped
     f = np.geomspace(0.15, 30.0, 600)
     zero = modal_params(octo, [0.0] * 6, relative_damping_n_s_per_m=0.0, position_n_per_m=0.0)
     passive = predict_platform({**zero, "isolation": {**zero["isolation"], "active": False}}, f)
@@ -378,7 +385,7 @@ def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
     fro = lambda T: np.max(20 * np.log10(np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6)))
     peak = lambda T, i: np.max(20 * np.log10(np.abs(T[:, i, i])))
     _, pf, _ = octo
-    vertical = int(np.argmax(np.abs(pf.modes.shapes[2])))          # the mode that moves z
+    vertical = int(np.argmax(np.abs(pf.tangent_modes.shapes[2])))  # the tangent mode that moves z
     only = [0.0] * 6
     only[vertical] = 0.3
     T = predict_platform(modal_params(octo, only), f)
@@ -387,12 +394,13 @@ def test_the_modal_loop_damps_each_suspension_mode_it_is_given(octo):
     assert fro(predict_platform(modal_params(octo, [0.5] * 6), f)) < fro(passive) - 6.0
 
 
-def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_rest(octo):
+def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_rest(shipped):
     """A strut held (platform.on_strut_fault: hold) is the open-loop strut with its bleed and no
     demand: every strut held is the open-loop platform to 1e-12. With s3 held the modal loop
     (zeta 0.5) goes on with the seven (rank 6): the peak of ||T||_F / sqrt 6 stays at least 6 dB
-    below the passive platform's (predicted 10.8 against 20.8 dB on the :data:`TALL` one). On
+    below the passive platform's (predicted 3.0 against 17.1 dB on config/platform.yaml). On
     the hexapod the five left have rank 5: one line says so."""
+    octo = shipped
     cfg, pf, open_params = octo
     f = np.geomspace(0.15, 30.0, 600)
     exp = _Experiment(load_experiment(EXPERIMENTS / "isolation_active.yaml").isolation, "modal",
@@ -410,3 +418,129 @@ def test_a_held_strut_is_the_open_loop_one_and_the_modal_loop_goes_on_with_the_r
         predict_platform(platform_cascade_params(hex_cfg, exp, hex_pf, held=(hex_pf.names[0],)), f)
     with pytest.raises(ValueError, match="no strut s9"):
         platform_cascade_params(cfg, exp, pf, held=("s9",))
+
+
+def test_the_modal_loop_damps_each_tangent_mode_by_the_ratio_it_is_given(shipped):
+    """The modal loop's shapes and frequencies are the tangent stiffness's (eig(K_t, M), the
+    modes the sim and the rig have, not J^T diag(k) J's), so that in those modal coordinates its
+    skyhook adds to mode k alone 2 zeta_k w_k times the strut's demand-to-force and sensor chain
+    (G V / j w, strut_response and sensed_velocity: the same on every strut of the symmetric
+    octo-strut): on config/platform.yaml with a different ratio on each mode (0.1 .. 0.35), each
+    mode's added dynamic stiffness at its own frequency is j w_k 2 zeta_k w_k times that chain
+    to 1e-6 (the chain's real part, the damping's share, within 15 % of 1 there: 0.89 .. 1.04), and the loop couples no two tangent modes (1e-9 of the diagonal);
+    cascade.json's modes are rtctl platform's tangent modes. A tangent mode that is not one (a
+    divergence, frequency < 0) is refused in one line."""
+    cfg, pf, _ = shipped
+    assert np.ptp(pf.force_n) < 1e-9 * np.max(pf.force_n)                # every strut the same
+    zetas = np.array([0.1, 0.15, 0.2, 0.25, 0.3, 0.35])
+    gains = load_experiment(EXPERIMENTS / "isolation_active.yaml").isolation
+    params = platform_cascade_params(cfg, _Experiment(gains, "modal", [{"damping_ratio": z} for z in zetas]), pf)
+    zero = platform_cascade_params(cfg, _Experiment(gains, "modal", [{"damping_ratio": 0.0}] * 6), pf)
+    tm = pf.tangent_modes
+    assert np.allclose(params["platform"]["modes"]["frequency_hz"], tm.frequency_hz, rtol=1e-12)
+    assert np.allclose(params["platform"]["modes"]["shapes"], tm.shapes, rtol=1e-12)
+    phi, fk = tm.shapes, tm.frequency_hz
+    wk = 2 * np.pi * fk
+    Z, _ = dynamic_stiffness(params, fk)
+    Z0, _ = dynamic_stiffness(zero, fk)
+    s = params["struts"][0]
+    chain = (cascade.strut_response(s, fk).demand * cascade.sensed_velocity(s["isolation"], fk, 1 / s["loop_rate_hz"])
+             / (1j * wk))
+    assert np.all(np.abs(chain.real - 1.0) < 0.15)                        # the damping's share of it
+    for k in range(6):
+        added = phi.T @ (Z[k] - Z0[k]) @ phi                             # the loop in modal coordinates, at w_k
+        assert abs(added[k, k] / (1j * wk[k] * 2 * wk[k]) - zetas[k] * chain[k]) < 1e-6 * zetas[k], k
+        assert np.abs(added - np.diag(np.diag(added))).max() < 1e-9 * abs(added[k, k]), k
+    bad = json.loads(json.dumps(params))
+    bad["platform"]["modes"]["frequency_hz"][0] = -0.3
+    with pytest.raises(ValueError, match="divergence"):
+        dynamic_stiffness(bad, [1.0])
+
+
+# --------------------------------------------------------------------------- rtctl platform --predict
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    from rtctl.cli import main
+
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_rtctl_platform_predict_prints_the_predicted_peaks(capsys, shipped):
+    """``rtctl platform config/platform.yaml --predict --json --zeta 0.4``: exit 0, ``predicted``
+    with that damping ratio, and for the passive platform (outer loop off), the
+    decentralized loop (each strut's skyhook 2 zeta sqrt(k_i f_i / g), the default gains) and
+    the modal loop (zeta on each tangent mode) the peak of ||T||_F / sqrt 6 and of each diagonal
+    entry: each the dB of predict_platform's T at its frequency (to 1e-9 dB), none exceeded on
+    a grid of its own (3000 points over 0.1-100 Hz) by 0.01 dB; the modal loop's Frobenius peak
+    below the passive one's by at least 12 dB (17.1 -> 2.2). Without --zeta the text prints
+    predicted_peaks' numbers of zeta 0.3 in a table, a loop per column."""
+    from rtctl.control.isolation import IsolationGains
+    from rtctl.platform.predict import PlatformLoop, predicted_peaks
+
+    cfg, pf, _ = shipped
+    rc, out, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), "--predict", "--json", "--zeta", "0.4")
+    assert rc == 0, err
+    pred = json.loads(out)["predicted"]
+    assert pred["damping_ratio"] == 0.4 and "jacobian" in json.loads(out)
+    z = 0.4
+    sky = [2 * z * math.sqrt(k * f / pf.g) for k, f in zip(pf.stiffness_n_per_m, pf.force_n)]
+    n = len(pf.names)
+    loops = {"passive": PlatformLoop("decentralized", (IsolationGains(active=False),) * n),
+             "decentralized": PlatformLoop("decentralized", tuple(IsolationGains(active=True, skyhook_n_s_per_m=c)
+                                                                  for c in sky)),
+             "modal": PlatformLoop("modal", (IsolationGains(active=True),) * n, [{"damping_ratio": z}] * 6)}
+    assert set(pred["loops"]) == set(loops)
+    assert pred["loops"]["decentralized"]["skyhook_n_s_per_m"] == pytest.approx(sky, rel=1e-12)
+    grid = np.geomspace(0.1, 100.0, 3000)
+    for name, loop in loops.items():
+        params = platform_cascade_params(cfg, None, pf, loop=loop)
+        got = pred["loops"][name]
+        T = predict_platform(params, grid)
+        peaks = [("frobenius", got["frobenius"], lambda T: np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6))]
+        peaks += [(f"{a}/{a}", got["entries"][f"{a}/{a}"], lambda T, k=k: np.abs(T[:, k, k]))
+                  for k, a in enumerate("x y z rx ry rz".split())]
+        for key, p, of in peaks:
+            at = of(predict_platform(params, [p["frequency_hz"]]))[0]
+            assert abs(20 * np.log10(at) - p["magnitude_db"]) < 1e-9, (name, key)
+            assert np.max(20 * np.log10(of(T))) < p["magnitude_db"] + 0.01, (name, key)
+    fro = {name: pred["loops"][name]["frobenius"]["magnitude_db"] for name in loops}
+    assert fro["modal"] < fro["passive"] - 12.0
+    rc, text, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), "--predict")   # zeta 0.3
+    assert rc == 0, err
+    assert "modal 0.3" in text and "decentralized 0.3" in text
+    pred = predicted_peaks(cfg, pf, 0.3)
+    rows = {line.split()[0]: line for line in text.splitlines()[-7:]}
+    for name, col in zip(("passive", "decentralized", "modal"), range(3)):
+        cells = rows["||T||_F/sqrt6"].split("dB")[col].split()[-1], rows["rz/rz"].split("dB")[col].split()[-1]
+        assert float(cells[0]) == pytest.approx(pred["loops"][name]["frobenius"]["magnitude_db"], abs=0.006)
+        assert float(cells[1]) == pytest.approx(pred["loops"][name]["entries"]["rz/rz"]["magnitude_db"], abs=0.006)
+
+
+@pytest.mark.parametrize("argv", [["--predict", "--zeta", "-0.1"], ["--predict", "--zeta", "nan"],
+                                  ["--predict", "--zeta", "abc"], ["--predict", "--zeta", "2.5"], ["--zeta", "0.3"]])
+def test_a_bad_zeta_is_one_line_and_exit_2(capsys, argv):
+    """``rtctl platform CONFIG --predict --zeta Z`` with Z not a damping ratio from 0 to 2
+    (negative, NaN, not a number, too large), or --zeta without --predict: one line on stderr
+    naming --zeta, exit 2, nothing on stdout."""
+    rc, out, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), *argv)
+    assert rc == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and "--zeta" in err and "Traceback" not in err
+
+
+def test_predict_on_a_platform_that_falls_is_one_line_and_exit_2(capsys, tmp_path):
+    """``rtctl platform CONFIG --predict`` on a platform whose tangent stiffness is not positive
+    definite (the :data:`TALL` octo-strut with its centre of mass raised to 2.5 m: its lateral
+    tangent modes are divergences) has no transmissibility to predict: one line naming the
+    config, 'not positive definite', exit 2, nothing on stdout (rtctl platform alone still
+    shows it)."""
+    doc = yaml.safe_load((CONFIG / "platform.yaml").read_text())
+    doc["platform"].update(TALL)
+    doc["platform"].pop("point_m", None)
+    doc["platform"]["payload"]["com_m"] = [0.0, 0.0, 2.5]
+    path = tmp_path / "top_heavy.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    rc, out, err = run_cli(capsys, "platform", str(path), "--predict")
+    assert rc == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and "not positive definite" in err
+    assert run_cli(capsys, "platform", str(path))[0] == 0

@@ -10,7 +10,7 @@ today's shape, the outer loop's mode and gains); :func:`predict_platform` turns 
 At each frequency the payload's pose X (about P, absolute) under the base's pose Xb (the base's
 motion at P) solves the linearised Newton-Euler equations about P:
 
-    -w^2 M X = J^T (A o J (X - Xb)) + J^T (G o F) + G_rel (X - Xb) + G_abs X + G_base Xb
+    -w^2 M X = J^T (A o J (X - Xb)) + J^T (G o F) - K_f (X - Xb) - K_g X + K_b Xb
 
 - M the payload's mass matrix about P (:func:`rtctl.platform.geometry.mass_matrix`), J the
   small-motion Jacobian (``dl = J dX``); each strut's stroke is ``J_i (X - Xb)`` (the base's
@@ -18,27 +18,37 @@ motion at P) solves the linearised Newton-Euler equations about P:
 - each strut's axial force ``A_i S_i + G_i F_i`` (:func:`rtctl.analysis.cascade.strut_response`:
   the passive strut through its pressure loop, or through its bleed with the valves held, and
   the force demand F_i through the MPC, valve and chambers);
-- the static terms of the preloaded struts and of gravity (:func:`static_wrench_matrices`): the
-  struts' static forces f_i turning with their axes (which follow the two joints' relative
-  motion, and the base's rotation), the moment arms turning with the payload, and the weight
-  fixed in the base frame while the payload turns;
+- the static terms, :mod:`rtctl.platform.geometry`'s (their one home; tests/test_platform_geometry.py
+  and this module's tests difference them on the sim): K_f the preload's geometric stiffness
+  (:func:`~rtctl.platform.geometry.preload_stiffness`, Eq. G1: the struts' static forces f_i
+  turning with their axes and arms, on the pose relative to the base), K_g the weight's
+  (:func:`~rtctl.platform.geometry.gravity_stiffness`, G2: on the payload's absolute rotation,
+  gravity does not turn with the base) and ``K_b = turned_wrench(J^T tau)`` (the struts' static
+  wrench turning with the base's rotation);
 - the outer loop's demand F (n): ``decentralized``, each strut's own law from its stroke and its
   colocated geophone ``J_i X`` (:func:`rtctl.analysis.cascade.outer_demand`); ``modal``, the
   skyhook per suspension mode, ``F = (J^T)^+ W + per_s o J (X - Xb)`` with
   ``W = -M Phi diag(2 zeta_k w_k) Phi^T M X'_hat`` and ``X'_hat = J^+ (V o J X)``, V each
   geophone's chain through its extension and high-pass (:func:`rtctl.analysis.cascade.sensed_velocity`),
-  Phi, w_k the modes of ``rtctl platform`` (``Phi^T M Phi = I``); off (``active: false``) or
-  with the valves held: no demand;
+  Phi, w_k the tangent modes of ``rtctl platform``, ``eig(K_t, M)`` with ``K_t = J^T diag(k) J + K_f
+  + K_g`` (:func:`rtctl.platform.geometry.tangent_stiffness`: the modes the sim and the rig have,
+  ``Phi^T M Phi = I``), so that in modal coordinates the law adds ``2 zeta_k w_k`` to mode k
+  alone (times the struts' demand-to-force and the sensors' chain, near 1 in the modes' band:
+  a mode near a geophone extension's corner sees its phase lead, and a skyhook there softens
+  the mode as much as it damps it, as the tests' TALL layout's 0.40 Hz pair under the strut
+  rig's 1 Hz geophone extended to 0.2 Hz); off (``active: false``) or with the valves held: no
+  demand;
 - a strut ``held`` (``platform.on_strut_fault: hold``, its valves held where they are) is the
   open-loop strut with its bleed and no demand, and the modal loop goes on with J without its
   row (the rest must have rank 6).
 
 The null-space pressure balancing, limits, saturation, a dropped sensor and a velocity
 compensation (Sec. 5.4) are not in the linear model. The static terms matter: on
-config/platform.yaml they take the lateral-rocking modes from the 0.70 Hz of ``J^T diag(k) J``
-to 0.40 Hz, the vertical from 1.83 to 1.64 Hz (with the struts' air springs; the modal loop's
-Phi, w_k are the ones ``cascade.json`` holds). With the valves held and the bleed, the air
-holds nothing at rest and the platform topples: real poles at 1.78 and 0.44 1/s (x/ry, y/rx),
+config/platform.yaml they take the modes from the 1.35 (x2), 1.60, 2.33 (x2), 2.91 Hz of
+``J^T diag(k) J`` to the tangent 1.23 (x2), 1.50, 2.10 (x2), 2.84 Hz; on the first, taller layout
+(tests/test_platform_predict.py's TALL) the lateral-rocking pair from 0.70 to 0.40 Hz, the
+vertical from 1.83 to 1.64 Hz. With the valves held and the bleed, the air holds nothing at
+rest and that platform topples: real poles at 1.78 and 0.44 1/s (x/ry, y/rx),
 0.40 (rz) and 0.11 (z); PlatformRig diverges along x and ry at the fastest one's rate. A
 platform of one vertical strut under its payload's centre of mass is today's strut: its z/z
 entry is :func:`rtctl.analysis.cascade.predict`'s (tests/test_platform_predict.py).
@@ -48,50 +58,34 @@ Not real-time; numpy only (and the platform's config at :func:`platform_cascade_
 from __future__ import annotations
 
 import dataclasses
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from rtctl.analysis.cascade import frequencies, outer_demand, sensed_velocity, strut_response
 from rtctl.platform import geometry as geo
 
-__all__ = ["MODES", "platform_cascade_params", "static_wrench_matrices", "dynamic_stiffness", "predict_platform"]
+__all__ = ["MODES", "PEAK_BAND_HZ", "PlatformLoop", "platform_cascade_params", "dynamic_stiffness", "predict_platform",
+           "default_loops", "predicted_peaks"]
 
 #: The outer loop's modes a platform's prediction knows.
 MODES = ("decentralized", "modal")
+#: The band :func:`predicted_peaks` looks for the peaks in, Hz, and its grid's points per decade.
+PEAK_BAND_HZ = (0.1, 100.0)
+_PER_DECADE = 400
 
 
-def static_wrench_matrices(a, b, point, forces_n, mass_kg: float, com, g: float):
-    """The wrench on the payload about P (N, N m) that the struts' static forces and the weight
-    add under small poses, as three (6, 6) matrices: ``dW = G_rel (X - Xb) + G_abs X + G_base Xb``.
+@dataclass(frozen=True)
+class PlatformLoop:
+    """A platform's outer loop given directly, not by an experiment (``rtctl platform --predict``):
+    its ``mode`` (one of :data:`MODES`), each strut's :class:`rtctl.control.isolation.IsolationGains`
+    (``gains``, config order; the passive platform: ``active=False``), and the modal loop's
+    damping ratio per tangent mode (``modes``, [{damping_ratio}] x 6)."""
 
-    With r_i = b_i - P, e_i the strut's axis, l_i its length, f_i its static force (N, + pushes)
-    and ``E_i = [I; [r_i]x]`` (6x3): the relative motion of strut i's ends is
-    ``u_i = E_i^T (X - Xb) - l_i [e_i]x theta_b``, its axis turns by ``(I - e e^T) u_i / l_i``, so
-
-    - ``G_rel = sum f_i / l_i E_i (I - e_i e_i^T) E_i^T`` (the preload's geometric stiffness,
-      negated: inclined struts in compression soften the platform);
-    - ``G_abs``: the rotation block ``sum f_i [e_i]x [r_i]x - m g [z]x [c - P]x`` (the moment
-      arms turning with the payload's rotation theta; the weight at the centre of mass c, fixed
-      along -z);
-    - ``G_base``: the rotation columns ``-sum E_i f_i [e_i]x`` (the base's rotation theta_b
-      turns every strut with it).
-
-    A rigid rotation of base and payload together turns the struts' wrench with them and leaves
-    the weight where it is. ``a``, ``b``: (n, 3) joints (m); ``point``, ``com``: (3,) m;
-    ``forces_n``: (n,); ``g``: m/s^2. Not real-time.
-    """
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    e, length = geo.unit_vectors(a, b)
-    P = np.asarray(point, float)
-    G_rel, G_abs, G_base = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
-    for e_i, l_i, r_i, f_i in zip(e, length, b - P, np.asarray(forces_n, float)):
-        E = np.vstack([np.eye(3), geo.skew(r_i)])
-        G_rel += (f_i / l_i) * E @ (np.eye(3) - np.outer(e_i, e_i)) @ E.T
-        G_abs[3:, 3:] += f_i * geo.skew(e_i) @ geo.skew(r_i)
-        G_base[:, 3:] -= f_i * E @ geo.skew(e_i)
-    rc = np.asarray(com, float) - P
-    G_abs[3:, 3:] -= mass_kg * g * geo.skew([0.0, 0.0, 1.0]) @ geo.skew(rc)
-    return G_rel, G_abs, G_base
+    mode: str
+    gains: tuple
+    modes: list | None = None
 
 
 def predict_platform(params: dict, f_hz) -> np.ndarray:
@@ -117,7 +111,10 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
     P, com = np.array(pl["point_m"], float), np.array(pl["com_m"], float)
     J = geo.jacobian(a, b, P)
     M = geo.mass_matrix(pl["mass_kg"], np.array(pl["inertia_kg_m2"], float), com, P)
-    G_rel, G_abs, G_base = static_wrench_matrices(a, b, P, pl["force_n"], pl["mass_kg"], com, pl["gravity_m_s2"])
+    tau = np.array(pl["force_n"], float)
+    K_f = geo.preload_stiffness(a, b, P, tau)                      # on X - Xb (G1)
+    K_g = geo.gravity_stiffness(pl["mass_kg"], com, P, pl["gravity_m_s2"])   # on X (G2)
+    K_b = geo.turned_wrench(J.T @ tau)                             # on Xb: the struts' wrench turning with the base
     struts = params["struts"]
     iso = params.get("isolation") or {}
     mode = iso.get("mode", "decentralized")
@@ -150,6 +147,10 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
         if not iso.get("modes") or len(iso["modes"]) != len(wk):
             raise ValueError(f"the modal outer loop needs {len(wk)} damping ratios (isolation.modes), got "
                              f"{iso.get('modes')!r}")
+        if not np.all(wk > 0.0):
+            raise ValueError(f"the modal outer loop damps the platform's tangent modes; these are not all modes "
+                             f"(a frequency <= 0 Hz is a divergence or a free direction): "
+                             f"{', '.join(f'{x:.3g}' for x in wk / (2.0 * np.pi))} Hz")
         zeta = np.array([m["damping_ratio"] for m in iso["modes"]], float)
         C_sky = M @ shapes @ np.diag(2.0 * zeta * wk) @ shapes.T @ M
         law = -np.linalg.pinv(Jl.T) @ C_sky @ np.linalg.pinv(Jl)    # demand per sensed strut velocity
@@ -157,12 +158,12 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
         Dx[:, live] = law @ (V[:, :, None] * Jl)
     JT = J.T
     stiff = JT @ (A[:, :, None] * J)                               # J^T diag(A) J (nf, 6, 6)
-    Z = -(w ** 2)[:, None, None] * M - stiff - JT @ (G[:, :, None] * (Dx + Ds)) - G_rel - G_abs
-    R = -stiff - JT @ (G[:, :, None] * Ds) - G_rel + G_base
+    Z = -(w ** 2)[:, None, None] * M - stiff - JT @ (G[:, :, None] * (Dx + Ds)) + K_f + K_g
+    R = -stiff - JT @ (G[:, :, None] * Ds) + K_f + K_b
     return Z, R
 
 
-def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
+def platform_cascade_params(cfg, exp, pf, *, plans=None, held=(), loop: PlatformLoop | None = None) -> dict:
     """What :func:`predict_platform` needs of a platform run, as plain JSON (``cascade.json``).
 
     ``cfg``: the rig as run (the experiment's overrides applied); ``exp``: the
@@ -174,7 +175,9 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
     is today's ``cascade.json`` of a strut carrying its share (``payload_kg`` = f_i / g) with
     its two chambers. ``held``: the names of struts held (a strut fault under
     ``platform.on_strut_fault: hold``): each gets ``"held": true``. Raises ValueError for a name
-    that is no strut's. Not real-time (designs the MPC when ``plans`` is None).
+    that is no strut's. ``loop``: a :class:`PlatformLoop` in place of ``exp``'s outer loop (its
+    gains per strut; ``isolation.gains`` is then their list). Not real-time (designs the MPC when
+    ``plans`` is None).
     """
     from rtctl.config import Strut
     from rtctl.plant import cascade_params, plan
@@ -184,9 +187,16 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
         raise ValueError(f"no strut {', '.join(sorted(unknown))} to hold; the platform's: {', '.join(pf.names)}")
     if plans is None:
         plans = plan(_at_work_points(cfg, pf))
-    open_loop = exp is None or exp.open_loop
-    gains = None if exp is None or open_loop else exp.isolation
-    mode, modes = _mode_of(exp)
+    if loop is not None:
+        open_loop, gains, mode, modes = False, loop.gains[0], loop.mode, loop.modes
+        each = tuple(loop.gains)
+        if len(each) != len(pf.names):
+            raise ValueError(f"{len(each)} struts' gains for a platform of {len(pf.names)} struts")
+    else:
+        open_loop = exp is None or exp.open_loop
+        gains = None if exp is None or open_loop else exp.isolation
+        mode, modes = _mode_of(exp)
+        each = (gains,) * len(pf.names)
     struts = []
     for i, name in enumerate(pf.names):
         lower, upper = pf.chambers[i]
@@ -195,9 +205,9 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
         sub = cfg.model_copy(update={"strut": share, "chambers": {lower: cfg.chambers[lower],
                                                                    upper: cfg.chambers[upper]}})
         sub._path = cfg.path
-        struts.append({"name": name, **cascade_params(sub, plans, isolation=gains, open_loop=open_loop),
+        struts.append({"name": name, **cascade_params(sub, plans, isolation=each[i], open_loop=open_loop),
                        **({"held": True} if name in held else {})})
-    m = pf.modes
+    m = pf.tangent_modes                  # the modes the sim and the rig have: eig(K_t, M)
     return {"platform": {"names": list(pf.names), "base_m": pf.base.tolist(), "payload_m": pf.top.tolist(),
                          "point_m": pf.point.tolist(), "com_m": pf.com.tolist(), "mass_kg": pf.mass_kg,
                          "inertia_kg_m2": pf.inertia_kg_m2.tolist(), "mass_matrix": pf.M.tolist(),
@@ -206,7 +216,74 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=()) -> dict:
                          "modes": {"frequency_hz": m.frequency_hz.tolist(), "shapes": m.shapes.tolist()}},
             "struts": struts,
             "isolation": None if gains is None else {"mode": mode, "active": gains.active,
-                                                      "gains": dataclasses.asdict(gains), "modes": modes}}
+                                                      "gains": (dataclasses.asdict(gains) if loop is None else
+                                                                [dataclasses.asdict(g) for g in each]),
+                                                      "modes": modes}}
+
+
+def default_loops(pf, zeta: float) -> dict[str, PlatformLoop]:
+    """The three loops ``rtctl platform --predict`` compares, each with the outer loop's default
+    gains (:class:`rtctl.control.isolation.IsolationGains`: the 0.05 Hz high-pass on an ideal
+    geophone, the force feed-forward, no relative damping or position term):
+
+    - ``passive``: the outer loop off, each strut's pressure loop tracking its sealed-chamber
+      pressures (Eq. 2), as ``isolation: off``;
+    - ``decentralized``: each strut's skyhook on its own geophone, ``c_sky,i = 2 zeta sqrt(k_i
+      m_i)`` with k_i its Eq. 4 stiffness and ``m_i = f_i / g`` its share of the weight (the
+      strut's ``skyhook_damping_ratio``);
+    - ``modal``: the skyhook per tangent mode, damping ratio ``zeta`` on each of the six.
+    """
+    from rtctl.control.isolation import IsolationGains
+
+    m = pf.force_n / pf.g
+    sky = 2.0 * zeta * np.sqrt(np.maximum(pf.stiffness_n_per_m * m, 0.0))
+    n = len(pf.names)
+    return {"passive": PlatformLoop("decentralized", (IsolationGains(active=False),) * n),
+            "decentralized": PlatformLoop("decentralized", tuple(IsolationGains(active=True, skyhook_n_s_per_m=float(c))
+                                                                 for c in sky)),
+            "modal": PlatformLoop("modal", (IsolationGains(active=True),) * n, [{"damping_ratio": float(zeta)}] * 6)}
+
+
+def predicted_peaks(cfg, pf, zeta: float, *, band_hz=PEAK_BAND_HZ, plans=None) -> dict:
+    """The predicted peaks of ``||T||_F / sqrt 6`` and of each diagonal entry of the 6x6
+    transmissibility (payload over base at the platform's point P) for the loops of
+    :func:`default_loops`: ``{"damping_ratio", "band_hz", "loops": {name: {"skyhook_n_s_per_m"
+    (per strut, decentralized only), "frobenius": {frequency_hz, magnitude_db}, "entries":
+    {"x/x": {frequency_hz, magnitude_db}, ...}}}}``. Each peak is the largest of
+    :func:`predict_platform` on a grid of :data:`_PER_DECADE` points a decade over ``band_hz``,
+    refined between its grid neighbours (40 steps). ``plans``: as :func:`platform_cascade_params`
+    (None: designed once here for the three). Raises ValueError for a platform whose tangent
+    stiffness is not positive definite (it falls). Not real-time (about half a second a loop)."""
+    from rtctl.plant import plan
+
+    if not geo.is_positive_definite(pf.tangent):
+        raise ValueError(f"the platform's tangent stiffness is not positive definite (tangent modes "
+                         f"{', '.join(f'{x:.3g}' for x in pf.tangent_modes.frequency_hz)} Hz, a negative one a "
+                         f"divergence): it falls, there is no transmissibility to predict")
+    lo, hi = (float(x) for x in band_hz)
+    f = np.geomspace(lo, hi, int(round(_PER_DECADE * math.log10(hi / lo))) + 1)
+    plans = plan(_at_work_points(cfg, pf)) if plans is None else plans
+    measures = [("frobenius", lambda T: np.linalg.norm(T, axis=(1, 2)) / math.sqrt(6.0))]
+    measures += [(f"{a}/{a}", lambda T, k=k: np.abs(T[:, k, k])) for k, a in enumerate(geo.AXES)]
+    out = {"damping_ratio": float(zeta), "band_hz": [lo, hi], "loops": {}}
+    for name, loop in default_loops(pf, zeta).items():
+        params = platform_cascade_params(cfg, None, pf, plans=plans, loop=loop)
+        T = predict_platform(params, f)
+        fine = []
+        for _, of in measures:
+            i = int(np.argmax(of(T)))
+            fine.append(np.geomspace(f[max(i - 1, 0)], f[min(i + 1, len(f) - 1)], 41))
+        Tf = predict_platform(params, np.concatenate(fine)).reshape(len(measures), 41, 6, 6)
+        peaks = {}
+        for (key, of), fk, Tk in zip(measures, fine, Tf):
+            y = of(Tk)
+            j = int(np.argmax(y))
+            peaks[key] = {"frequency_hz": float(fk[j]), "magnitude_db": float(20.0 * np.log10(y[j]))}
+        entry = {"frobenius": peaks.pop("frobenius"), "entries": peaks}
+        if name == "decentralized":
+            entry["skyhook_n_s_per_m"] = [g.skyhook_n_s_per_m for g in loop.gains]
+        out["loops"][name] = entry
+    return out
 
 
 def _mode_of(exp) -> tuple[str, list | None]:
