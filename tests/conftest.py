@@ -231,3 +231,28 @@ def children_of(pid: int) -> list[int]:
         except OSError:
             pass
     return kids
+
+
+import pytest  # noqa: E402  (the fixture below; the helpers above import it where they use it)
+
+
+@pytest.fixture
+def cli(capsys, monkeypatch):
+    """rtctl's command line in this process: ``cli("check", path)`` calls ``rtctl.cli.main``
+    (what ``python -m rtctl`` runs) and gives what a user sees of it, the exit status and the
+    two streams, as ``subprocess.run`` would (``.returncode``, ``.stdout``, ``.stderr``),
+    without a Python start and rtctl's imports per call (about a second each on 2 loaded
+    cores). A test that uses it keeps one real ``python -m rtctl`` call of the same kind
+    beside it (the process's own exit and stderr: a warning or a traceback on its way out)."""
+    from rtctl.cli import main
+
+    def call(*args, cwd: Path | str | None = None) -> subprocess.CompletedProcess:
+        capsys.readouterr()                       # what came before is not this call's
+        with monkeypatch.context() as m:
+            if cwd is not None:
+                m.chdir(cwd)
+            status = main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(list(args), status, out, err)
+
+    return call

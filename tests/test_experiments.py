@@ -19,15 +19,18 @@ def rtctl(*args, **kw):
 
 
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
-def test_every_shipped_experiment_passes_check(path, tmp_path):
-    proc = rtctl("check", str(path), cwd=tmp_path)
+def test_every_shipped_experiment_passes_check(path, tmp_path, cli):
+    """Every shipped experiment checks, exit 0 (the first as the process ``python -m rtctl
+    check``, the others through the same main() in this process: a second of imports each)."""
+    check = rtctl if path == EXPERIMENTS[0] else cli
+    proc = check("check", str(path), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "experiment '" in proc.stdout and "OK against rig config" in proc.stdout
 
 
-def test_every_shipped_rig_config_passes_check(tmp_path):
+def test_every_shipped_rig_config_passes_check(tmp_path, cli):
     for path in (ROOT / "config").glob("*.yaml"):
-        proc = rtctl("check", str(path), cwd=tmp_path)
+        proc = cli("check", str(path), cwd=tmp_path)
         assert proc.returncode == 0 and "rig config" in proc.stdout, (path, proc.stderr)
 
 
@@ -138,13 +141,16 @@ BAD_CASCADE = {
 
 
 @pytest.mark.parametrize("case", list(BAD_CASCADE))
-def test_the_cascades_bad_experiments_are_one_line_exit_2(tmp_path, case):
+def test_the_cascades_bad_experiments_are_one_line_exit_2(tmp_path, case, cli):
+    """Each bad cascade key: exit 2, one line naming the key path and what is allowed (the
+    first case as the process ``python -m rtctl check``, the others through its main() here)."""
     body, keypath, words = BAD_CASCADE[case]
     rig = RIG if body.startswith("rig: RIG") else SIM
     body = body.replace("rig: RIG\n", "")
     path = tmp_path / "exp.yaml"
     path.write_text(f"kind: experiment\nrig: {rig}\nname: bad\n" + body)
-    proc = rtctl("check", str(path), cwd=tmp_path)
+    check = rtctl if case == next(iter(BAD_CASCADE)) else cli
+    proc = check("check", str(path), cwd=tmp_path)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert f" {keypath}: " in proc.stderr and words in proc.stderr, proc.stderr
@@ -160,7 +166,7 @@ def test_isolation_off_reads_as_yaml_off_and_as_a_string(tmp_path):
         assert e.isolation is not None and not e.isolation.active and e.free and e.duration_s == pytest.approx(10.0)
 
 
-def test_an_external_shaker_on_a_rig_plays_nothing_and_sets_the_estimates_band_and_window(tmp_path):
+def test_an_external_shaker_on_a_rig_plays_nothing_and_sets_the_estimates_band_and_window(tmp_path, cli):
     """On the rig, ``excitation: {kind: external}`` says a shaker outside rtctl moves the base:
     nothing is played, and the transmissibility is estimated over its band and from its start
     (the strut's settling after it), not over the default band from the run's start."""
@@ -175,11 +181,11 @@ def test_an_external_shaker_on_a_rig_plays_nothing_and_sets_the_estimates_band_a
     ex = e.spec.model_dump()["excitation"]
     assert _band(ex, 1000.0) == (0.5, 20.0) and _band(None, 1000.0) == (0.3, 50.0)
     assert window_rule(ex, 0.0) == (2.0 + SETTLE_S, 42.0, 0.0)
-    proc = rtctl("check", str(path), cwd=tmp_path)
+    proc = cli("check", str(path), cwd=tmp_path)
     assert proc.returncode == 0 and "the base shaken from outside rtctl, 0.5-20 Hz" in proc.stdout, proc
 
 
-def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path):
+def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path, cli):
     """``mpc:`` in an experiment takes every key of the rig's ``mpc:`` (one declaration, made
     from the rig's), nested ``qp:`` key by key: the keys not given stay the rig's; a bad value
     is refused as in the rig config."""
@@ -198,5 +204,5 @@ def test_an_experiment_overrides_any_mpc_key_and_only_the_keys_it_gives(tmp_path
     assert (m.Hu, m.alpha, m.solver) == (rig.mpc.Hu, rig.mpc.alpha, rig.mpc.solver)
     assert (m.qp.pressure_margin, m.qp.max_iterations) == (rig.mpc.qp.pressure_margin, rig.mpc.qp.max_iterations)
     exp.write_text(exp.read_text().replace("slack_weight: 50.0", "slack_weight: -1.0"))
-    proc = rtctl("check", str(exp))
+    proc = cli("check", str(exp))
     assert proc.returncode == 2 and "mpc.qp.slack_weight" in proc.stderr and "Traceback" not in proc.stderr

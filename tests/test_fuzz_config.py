@@ -120,10 +120,17 @@ def test_as_a_process_a_mutated_experiment_runs_or_exits_2_without_a_traceback(t
         assert s["final_state"] in ("vented", "fault")
 
 
-def test_garbage_and_wrong_yaml_files(tmp_path):
-    for text in ("{", "a: [1, 2", "\t- x", ":", "kind: rig\nname: [", "\x00\x01", "---\n- 1\n- 2\n", "42", ""):
+def test_garbage_and_wrong_yaml_files(tmp_path, cli):
+    """A file that is not YAML, or YAML that is not a mapping: rtctl check exits 2 with one
+    line, no traceback (the first as the process ``python -m rtctl check``, the rest through
+    the same main() in this process)."""
+    for i, text in enumerate(("{", "a: [1, 2", "\t- x", ":", "kind: rig\nname: [", "\x00\x01", "---\n- 1\n- 2\n",
+                              "42", "")):
         path = tmp_path / "bad.yaml"
         path.write_text(text)
-        proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(path)], capture_output=True, text=True)
+        if i == 0:
+            proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(path)], capture_output=True, text=True)
+        else:
+            proc = cli("check", path)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, (text, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, (text, proc.stderr)

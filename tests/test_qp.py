@@ -412,7 +412,7 @@ def test_the_gain_law_with_the_full_preview_trips_where_the_qp_does_not(tmp_path
     assert s["faults"][0]["kind"] == "over_pressure"
 
 
-def test_check_refuses_qp_without_daqp(tmp_path):
+def test_check_refuses_qp_without_daqp(tmp_path, cli):
     """Without the package (hidden from the import), one line naming the key and the install."""
     exp = tmp_path / "e.yaml"
     exp.write_text((EXPS / "limit_qp.yaml").read_text() + f"rig: {SIM}\n")
@@ -427,23 +427,30 @@ def test_check_refuses_qp_without_daqp(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
     assert "mpc.solver" in lines[0] and "pip install daqp" in lines[0]
-    ok = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
-                        timeout=120)
+    ok = cli("check", exp)                           # with daqp importable (this process has it)
     assert ok.returncode == 0, ok.stderr
 
 
-@pytest.mark.parametrize("body, where", [
+BAD_QP = [
     ("mpc: {solver: qpp}", "mpc.solver"),
     ("mpc: {solver: qp, qp: {max_iterations: 0}}", "mpc.qp.max_iterations"),
     ("mpc: {solver: qp, qp: {pressure_margin: 2 kgf/cm2}}", "mpc.qp.pressure_margin"),
     ("mpc: {solver: qp, qp: {slack_weight: -1}}", "mpc.qp.slack_weight"),
-])
-def test_bad_qp_settings_are_one_line_naming_the_key(tmp_path, body, where):
+]
+
+
+@pytest.mark.parametrize("body, where", BAD_QP)
+def test_bad_qp_settings_are_one_line_naming_the_key(tmp_path, body, where, cli):
+    """A bad mpc.solver or mpc.qp key: check exits 2 with one line naming the key (the first
+    as the process ``python -m rtctl check``, the others through its main() in this process)."""
     exp = tmp_path / "e.yaml"
     exp.write_text(f"kind: experiment\nname: e\nrig: {SIM}\n{body}\nsetpoints:\n  all:\n"
                    "    - hold: {duration_s: 1}\n")
-    proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
-                          timeout=120)
+    if body == BAD_QP[0][0]:
+        proc = subprocess.run([sys.executable, "-m", "rtctl", "check", str(exp)], capture_output=True, text=True,
+                              timeout=120)
+    else:
+        proc = cli("check", exp)
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and where in proc.stderr, proc.stderr
 

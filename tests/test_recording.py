@@ -271,7 +271,7 @@ def test_the_writer_puts_the_rows_on_the_disk_itself_every_sync_period_and_at_th
     assert calls and calls[-1] == ("sync", (out / "data.tdms").stat().st_size), calls   # the run's file, at its end
 
 
-@pytest.mark.parametrize("value, message", [
+BAD_RECORDING = [
     ("  rotate_every_hours: 1\n", "recording.rotate_every_hours: unknown key; allowed here: rotate_every_h, "
                                   "rotate_mb, min_free_gb, sync_every_s, captures_max_gb, captures_max_files"),
     ("  captures_max_gb: 0\n", "recording.captures_max_gb: input should be greater than 0, got 0"),
@@ -280,12 +280,19 @@ def test_the_writer_puts_the_rows_on_the_disk_itself_every_sync_period_and_at_th
     ("  rotate_mb: .nan\n", "recording.rotate_mb: must be a finite number, got nan"),
     ("  min_free_gb: 5 GB\n", "recording.min_free_gb: input should be a valid number, got '5 GB'"),
     ("  rotate_every_h: 0\n", "recording.rotate_every_h: input should be greater than 0, got 0"),
-])
-def test_a_bad_recording_block_is_one_line_and_exit_2(tmp_path, value, message):
+]
+
+
+@pytest.mark.parametrize("value, message", BAD_RECORDING)
+def test_a_bad_recording_block_is_one_line_and_exit_2(tmp_path, value, message, cli):
+    """A bad recording key: check and run exit 2 with one line naming the file, its line and
+    the key, and no run folder (the first case as the process ``python -m rtctl``, the others
+    through the same main() in this process: a second of imports a call)."""
     cfg = rig(tmp_path, value)
+    call = rtctl if value == BAD_RECORDING[0][0] else cli
     for args in (["check", str(cfg)], ["run", "--config", str(cfg), "--fast", "--duration", "1",
                                        "--out", str(tmp_path / "run")]):
-        proc = rtctl(*args)
+        proc = call(*args)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr
         assert proc.stderr.strip().splitlines() == [f"rtctl: {cfg}:{len(SIM.read_text().splitlines()) + 3}: {message}"]
     assert not (tmp_path / "run").exists()

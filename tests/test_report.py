@@ -59,7 +59,10 @@ def test_plot_of_one_run_and_an_overlay(runs, tmp_path):
     assert width >= 800 and height >= 600
 
 
-def test_bad_run_folders_are_one_line_exit_2(tmp_path, runs):
+def test_bad_run_folders_are_one_line_exit_2(tmp_path, runs, cli):
+    """export, plot and identify of a missing, an empty, a non-TDMS and a truncated folder:
+    exit 2, one line saying what is wrong. Each command once as the process ``python -m
+    rtctl`` (on the truncated file), the other cases through the same main() in this process."""
     empty = tmp_path / "empty"
     empty.mkdir()
     (tmp_path / "notdms").mkdir()
@@ -70,7 +73,7 @@ def test_bad_run_folders_are_one_line_exit_2(tmp_path, runs):
     for folder, words in ((tmp_path / "nope", "no such directory"), (empty, "no data.tdms"),
                           (tmp_path / "notdms", "cannot read the TDMS data"), (truncated, "")):
         for cmd in (["export", str(folder), "--csv"], ["plot", str(folder)], ["identify", str(folder)]):
-            proc = rtctl(*cmd)
+            proc = (rtctl if folder == truncated else cli)(*cmd)
             assert proc.returncode == 2, (cmd, proc.stdout[-300:], proc.stderr[-1000:])
             assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
             assert words in proc.stderr
