@@ -12,6 +12,7 @@ import yaml
 
 from rtctl.experiment import load_experiment
 from rtctl.soak import REPORT_KEYS, add_arguments, experiment_yaml, soak_main
+from rtctl.soak import main as soak_process_main
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -49,17 +50,26 @@ def test_a_half_minute_soak_passes_and_reports_every_key(tmp_path):
     assert r["file_bytes"] == (out / "data.tdms").stat().st_size > 0
 
 
-@pytest.mark.parametrize("args, words", [
+BAD_SOAK = [
     (["--minutes", "0"], "--minutes"),
     (["--minutes", "nan"], "--minutes"),
     (["--minutes", "abc"], "--minutes"),
     (["--minutes", "1", "--status-every", "-1"], "--status-every"),
     (["--minutes", "1", "--config", str(ROOT / "config" / "rig.yaml")], "the soak runs on the sim"),
     (["--minutes", "1", "--config", "/nonexistent/rig.yaml"], "/nonexistent/rig.yaml"),
-])
-def test_bad_input_is_one_line_and_exit_2(tmp_path, args, words):
+]
+
+
+@pytest.mark.parametrize("args, words", BAD_SOAK)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, words, capsys):
+    """A bad soak option or config: exit 2, the last line names it, no run (the first case as
+    the process ``python -m rtctl.soak``, the others through its main() in this process)."""
     out = tmp_path / "run"
-    proc = soak(*args, "--out", str(out), timeout=60)
+    if args == BAD_SOAK[0][0]:
+        proc = soak(*args, "--out", str(out), timeout=60)
+    else:
+        status = soak_process_main([*args, "--out", str(out)])
+        proc = subprocess.CompletedProcess(args, status, *capsys.readouterr())
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert words in proc.stderr.strip().splitlines()[-1]
     assert not (out / "data.tdms").exists()

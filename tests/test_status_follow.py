@@ -100,14 +100,22 @@ def test_follow_ends_0_with_the_last_status_when_the_daemon_goes(counting):
     assert last.startswith(f"the daemon at {counting.path} is gone") and "its last status: state running" in last
 
 
-@pytest.mark.parametrize("args, says", [
+BAD_FOLLOW = [
     (["--follow", "--interval", "0.01"], "--interval 0.01: give at least 0.05 s"),
     (["--follow", "--count", "0"], "--count 0: give at least 1"),
     (["--count", "3"], "--interval and --count go with --follow"),
     (["--follow", "--json"], "--follow prints tables or lines, not --json"),
-])
-def test_bad_follow_options_are_one_line_exit_2(counting, args, says):
-    p = status("--socket", str(counting.path), *args)
+]
+
+
+@pytest.mark.parametrize("args, says", BAD_FOLLOW)
+def test_bad_follow_options_are_one_line_exit_2(counting, args, says, cli):
+    """A bad --follow option: exit 2, nothing on stdout, one line saying what is allowed (the
+    first as the process ``python -m rtctl status``, the others through its main() here)."""
+    if args == BAD_FOLLOW[0][0]:
+        p = status("--socket", str(counting.path), *args)
+    else:
+        p = cli("status", "--socket", counting.path, *args)
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.strip().splitlines() == [f"rtctl status: {says}"]
 

@@ -187,7 +187,11 @@ def test_the_command_prints_a_table_the_json_and_writes_the_plot(random_run, tmp
 
 
 @pytest.mark.parametrize("what", ["not a folder", "no base sensor"])
-def test_bad_runs_get_one_line_and_exit_2(random_run, tmp_path, what):
+def test_bad_runs_get_one_line_and_exit_2(random_run, tmp_path, what, cli):
+    """Not a run folder, a run without the base's acceleration, a bad --resolution: exit 2,
+    one line (the first case's calls as the process ``python -m rtctl transmissibility``, the
+    second's through its main() in this process)."""
+    rtctl_ = rtctl if what == "not a folder" else cli
     if what == "not a folder":
         target = tmp_path / "nothing"
     else:
@@ -195,13 +199,13 @@ def test_bad_runs_get_one_line_and_exit_2(random_run, tmp_path, what):
 
         d = read_run_data(random_run / "data.tdms")
         target = write_run(tmp_path / "nobase", d["t_s"], {"payload_accel_m_s2": d["payload_accel_m_s2"]}, None)
-    proc = rtctl("transmissibility", str(target))
+    proc = rtctl_("transmissibility", str(target))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert ("not a run folder" if what == "not a folder" else "no base acceleration") in proc.stderr
-    proc = rtctl("transmissibility", str(random_run), "--resolution", "-1")
+    proc = rtctl_("transmissibility", str(random_run), "--resolution", "-1")
     assert proc.returncode == 2 and "--resolution" in proc.stderr
-    proc = rtctl("transmissibility", str(random_run), "--resolution", "0.001")   # one segment: refused
+    proc = rtctl_("transmissibility", str(random_run), "--resolution", "0.001")   # one segment: refused
     assert proc.returncode == 2 and "for two averages" in proc.stderr and len(proc.stderr.splitlines()) == 1
 
 
