@@ -18,7 +18,7 @@ def rtctl(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "rtctl", *args], capture_output=True, text=True, cwd=cwd)
 
 
-def test_gains_json_from_another_folder_has_exactly_the_documented_keys(tmp_path):
+def test_gains_json_from_another_folder_has_exactly_the_documented_keys(tmp_path, cli):
     proc = rtctl("gains", str(SIM), "--json", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -27,7 +27,7 @@ def test_gains_json_from_another_folder_has_exactly_the_documented_keys(tmp_path
     assert set(g) == {"Ts", "A", "B", "C", "Hp", "Hu", "Q", "R", "km", "Psi", "Upsilon", "Theta", "poles", "stable"}
     assert g["Ts"] == 0.05 and g["Hp"] == 16 and g["Hu"] == 3
     # The erratum: the discrete pole is exp(-Ts/T) of the linearised chamber, not -1.39.
-    lin = json.loads(rtctl("linearize", str(SIM), "--json").stdout)["chambers"]["upper"]
+    lin = json.loads(cli("linearize", SIM, "--json").stdout)["chambers"]["upper"]      # (in this process)
     assert g["A"] == [[pytest.approx(math.exp(-0.05 / lin["T"]), rel=1e-9)]]
     assert g["B"] == [[pytest.approx(lin["K"] * (1 - math.exp(-0.05 / lin["T"])), rel=1e-9)]]
     assert len(g["Psi"]) == 16 and len(g["Theta"]) == 16 and len(g["Theta"][0]) == 3
@@ -55,25 +55,28 @@ def test_linearize_json_gives_the_papers_model(tmp_path):
         assert math.copysign(1, m["velocity_gain"]) == sign
 
 
-def test_human_forms_print_a_table():
+def test_human_forms_print_a_table(cli):
+    """linearize's table as the process prints it; gains' through rtctl's main() in this process."""
     lin = rtctl("linearize", str(SIM))
     assert lin.returncode == 0
     assert "4.400 kgf/cm2 gauge" in lin.stdout and "2.21" in lin.stdout
-    gains = rtctl("gains", str(SIM))
+    gains = cli("gains", SIM)
     assert gains.returncode == 0 and "upper: Ts 0.05 s, Hp 16, Hu 3" in gains.stdout and "stable" in gains.stdout
 
 
-def test_a_first_order_model_from_the_rig_and_a_dead_time(tmp_path):
+def test_a_first_order_model_from_the_rig_and_a_dead_time(tmp_path, cli):
+    """A first-order model with a dead time in the rig config: gains and linearize (both through
+    rtctl's main() in this process; the tests above run them as processes) use it."""
     text = SIM.read_text().replace(
         "    model: {source: physics}\n    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0",
         "    model: {source: first_order, K_kgf_cm2_per_v: 2.0, T_s: 0.5, u0_v: 6.1, dead_time_s: 0.1}\n"
         "    limits_v: [0.0, 10.0]\n    sensor: {channel: ai0", 1)
     path = tmp_path / "rig.yaml"
     path.write_text(text)
-    out = json.loads(rtctl("gains", str(path), "--json").stdout)["chambers"]["upper"]
+    out = json.loads(cli("gains", path, "--json").stdout)["chambers"]["upper"]
     assert len(out["A"]) == 3  # one plant state plus two delayed inputs (0.1 s / 0.05 s)
     assert out["A"][0][0] == pytest.approx(math.exp(-0.05 / 0.5))
-    lin = json.loads(rtctl("linearize", str(path), "--json").stdout)["chambers"]["upper"]
+    lin = json.loads(cli("linearize", path, "--json").stdout)["chambers"]["upper"]
     assert lin["u0"] == 6.1 and lin["K"] == pytest.approx(2.0 * KGF_CM2)
 
 

@@ -440,14 +440,24 @@ def test_a_bind_beyond_loopback_needs_allow_remote():
                                                "SSH tunnel (ssh -L)")
 
 
-@pytest.mark.parametrize("args, says", [
+BAD_PANEL = [
     (["--socket", "/tmp/x.sock", "--run", "/tmp"], "not both"),
     (["--run", "/nonexistent/run"], "/nonexistent/run: no such run folder"),
     (["--socket", "/nonexistent/dir/x.sock"], "no folder /nonexistent/dir"),
     (["--port", "70000", "--run", "/tmp"], "--port 70000: give 0..65535"),
-])
-def test_bad_input_is_one_line_and_exit_2(args, says):
-    assert says in panel_says(*args)
+]
+
+
+@pytest.mark.parametrize("args, says", BAD_PANEL)
+def test_bad_input_is_one_line_and_exit_2(args, says, cli):
+    """A bad panel option: exit 2, one line saying what (the first as the process ``python -m
+    rtctl panel``, the others through its main() in this process)."""
+    if args == BAD_PANEL[0][0]:
+        assert says in panel_says(*args)
+    else:
+        proc = cli("panel", *args)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and says in lines[0], (proc.returncode, proc.stderr)
 
 
 def test_a_run_folder_that_is_not_one_and_a_file_for_a_socket(tmp_path):
