@@ -69,20 +69,26 @@ def base_inputs(seconds: float, seed: int = 3) -> np.ndarray:
 
 def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, drop: tuple[str, ...] = (),
                        cascade: dict | None = None, seconds: float = SECONDS, block_rows: int = 100,
-                       rows: np.ndarray | None = None, state: np.ndarray | None = None) -> Path:
+                       rows: np.ndarray | None = None, state: np.ndarray | None = None,
+                       chambers: tuple[str, ...] = ("s1_lower", "s1_upper"), columns: dict | None = None,
+                       excitation: dict | None = None, rig: dict | None = None, fs: float = FS) -> Path:
     """A platform run folder written by the recorder's own writer (rtctl.runtime.record._Files:
     a segment per block of ``block_rows``, each with its whole metadata; a run at 1 kHz writes
     blocks of 100 rows, 0.1 s) with the columns a
     platform run records (two chambers' and the twelve six-axis accelerations, less ``drop``),
     resolved.json (a platform rig, the six-axis random excitation) and cascade.json if given;
     ``rows``: which rows are written (a mask: the others missed ticks); ``state``: each row's
-    state code (default running)."""
+    state code (default running); ``chambers``: whose four columns are written (each ``.pressure_pa``
+    5.3e5 unless ``columns`` gives it); ``columns``: more columns by name (appended, or replacing a
+    chamber's), ``excitation`` and ``rig``: resolved.json's (default the six-axis random and a
+    platform of 8 struts); ``fs``: the rows' rate, Hz."""
     folder.mkdir()
-    cols = record.columns_for(["s1_lower", "s1_upper"]) + [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS
-                                                           if c not in drop]
+    columns = columns or {}
+    cols = record.columns_for(list(chambers)) + [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS if c not in drop]
+    cols += [c for c in columns if c not in cols]
     n = len(base)
-    six = dict(zip(BASE_COLUMNS + PAYLOAD_COLUMNS, np.column_stack([base, payload]).T))
-    fill = {"t_s": np.arange(n) / FS, "tick": np.arange(n),
+    six = {**dict(zip(BASE_COLUMNS + PAYLOAD_COLUMNS, np.column_stack([base, payload]).T)), **columns}
+    fill = {"t_s": np.arange(n) / fs, "tick": np.arange(n),
             "state": np.full(n, record.STATE_CODES["running"]) if state is None else state}
     data = np.column_stack([six[c] if c in six else fill.get(c, np.full(n, 5.3e5)) for c in cols])
     data = data if rows is None else data[rows]
@@ -91,9 +97,9 @@ def write_platform_run(folder: Path, base: np.ndarray, payload: np.ndarray, *, d
     for i in range(0, len(data), block_rows):
         files.write(data[i:i + block_rows])
     files.close()
-    ex = {"kind": "random", "axis": "all", "rms_m_s2": 0.5, "rms_rad_s2": 1.0, "band_hz": list(BAND),
-          "duration_s": seconds, "start_s": 0.0, "ramp_s": 1.0, "seed": 3}
-    (folder / "resolved.json").write_text(json.dumps({"rig": {"platform": {"struts": 8}},
+    ex = excitation or {"kind": "random", "axis": "all", "rms_m_s2": 0.5, "rms_rad_s2": 1.0, "band_hz": list(BAND),
+                        "duration_s": seconds, "start_s": 0.0, "ramp_s": 1.0, "seed": 3}
+    (folder / "resolved.json").write_text(json.dumps({"rig": rig or {"platform": {"struts": 8}},
                                                       "experiment": {"excitation": ex}}))
     if cascade is not None:
         (folder / "cascade.json").write_text(json.dumps(cascade))

@@ -46,7 +46,8 @@ import numpy as np
 from rtctl.analysis.cascade import peak
 from rtctl.analysis.report import blocks_of, open_run
 from rtctl.analysis.spectra import Welch
-from rtctl.analysis.transmissibility import SETTLE_S, NotEstimated, _band, segment_length, timeline, window_rule
+from rtctl.analysis.transmissibility import (SETTLE_S, NotEstimated, _band, _rows_to_show, demodulate, segment_length,
+                                             timeline, window_rule)
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import STATE_CODES, controlled
 from rtctl.runtime.runfolder import RunFolder
@@ -54,7 +55,8 @@ from rtctl.runtime.runfolder import RunFolder
 __all__ = ["AXES", "BASE_COLUMNS", "PAYLOAD_COLUMNS", "COHERENCE_MIN", "CONDITION_MAX", "MIN_AVERAGES", "Mimo",
            "CrossSpectra", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
            "platform_estimates", "degraded_from", "platform_summary_block", "summary_of", "format_table6", "figure6", "plot6",
-           "platform_main"]
+           "platform_main", "SWEEPS", "is_sweep_run", "sweep_of", "sweep_frequency", "sweep_windows",
+           "sweep_transmissibility", "format_sweep", "figure_sweep", "plot_sweep"]
 
 #: The six axes at the platform's point, in the base frame: translations (m) then rotations (rad)
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -360,7 +362,9 @@ def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor) -> dic
     ex = folder.excitation
     if ex is not None and ex["kind"] in ("sine", "stepped_sine", "swept_sine", "launch_sine", "still"):
         raise NotEstimated(f"a {ex['kind']} excitation shakes at most one axis at a time: the 6x6 needs six "
-                           f"uncorrelated base inputs (excitation kind: random, axis: all)")
+                           f"uncorrelated base inputs (excitation kind: random, axis: all)"
+                           + ("; a sweep's column is sweep_transmissibility's (rtctl transmissibility RUN)"
+                              if ex["kind"] in SWEEPS else ""))
     n, first, last, dt = timeline(t for t, _ in _kept(folder, span))
     if n < 100:
         raise NotEstimated("fewer than 100 controlled rows with all twelve six-axis accelerations finite")
@@ -472,6 +476,12 @@ def platform_estimates(run: str | Path | RunFolder, *, resolution_hz: float | No
     each with its ``label`` and ``part``; and the parts left out, why (too short). Raises
     ConfigError when no part can be estimated."""
     folder = open_run(run)
+    if is_sweep_run(folder):
+        if resolution_hz is not None:
+            raise ConfigError("rtctl transmissibility", "--resolution",
+                              f"is the random 6x6's: {folder.path.name} is a sine sweep, demodulated in windows of "
+                              f"whole cycles along it")
+        return [sweep_transmissibility(folder, predictor=predictor)], []
     t_d = degraded_from(folder)
     if t_d is None:
         return [platform_transmissibility(folder, resolution_hz=resolution_hz, predictor=predictor)], []
@@ -508,6 +518,8 @@ def platform_summary_block(run: str | Path | RunFolder, predictor: Predictor | s
 
 def summary_of(docs: Sequence[dict], skipped: Sequence[str] = ()) -> dict:
     """:func:`platform_summary_block` of :func:`platform_estimates`' documents and notes."""
+    if docs[0]["method"] == "tone tracking":
+        return _sweep_block(docs[0])
     if "part" not in docs[0]:
         return _block(docs[0])
     by = {d["part"]["name"]: d for d in docs}
@@ -671,15 +683,460 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
         skipped += left
     path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
                                                   else "transmissibility-overlay.png")
-    plot6(docs, path)
+    sweeps = [d["method"] == "tone tracking" for d in docs]
+    if any(sweeps) and not all(sweeps):
+        raise ConfigError(runs[sweeps.index(False)] if len(docs) == len(runs) else "rtctl transmissibility", "",
+                          "a sine sweep's column and a random run's 6x6 cannot be overlaid: give sweeps or random runs")
+    (plot_sweep if all(sweeps) else plot6)(docs, path)
     if as_json:
         json.dump({"runs": docs}, sys.stdout)
         print()
     else:
         for d in docs:
-            print(format_table6(d))
+            print(format_sweep(d) if d["method"] == "tone tracking" else format_table6(d))
             print()
         for note in skipped:
             print(f"left out: {note}")
         print(f"plot: {path}")
     return 0
+
+
+# --------------------------------------------------------------------------- a sine sweep along one axis
+#: The excitations measured by tone tracking: a log or linear sweep along one axis or direction
+SWEEPS = ("launch_sine", "swept_sine")
+#: The phase (rad) the sweep's chirp turns away from a window's fixed tone at the window's ends:
+#: pi f' (T_w / 2)^2 with f' the sweep's rate (Hz/s), T_w the window (at 2 octaves a minute: 5
+#: cycles at 5 Hz, 23 at 100 Hz)
+SWEEP_PHASE_RAD = 0.1
+#: The rotation each lateral translation rocks the payload about (the table's cross-axis entry)
+ROCKING = {"x": "ry", "y": "rx"}
+
+
+def is_sweep_run(run: str | Path | RunFolder) -> bool:
+    """Whether a run's excitation is a sine sweep (:data:`SWEEPS`)."""
+    folder = open_run(run)
+    ex = folder.excitation
+    return ex is not None and ex.get("kind") in SWEEPS
+
+
+def sweep_of(ex: dict) -> dict:
+    """A sweep's course from its ``resolved.json`` excitation: ``start_s``, ``duration_s``,
+    ``ramp_s`` (the fade in and out, as hal.excitation plays it), ``f0_hz``, ``f1_hz``, ``log``
+    and ``direction`` (the base's unit 6-vector), ``input`` (the axis's name, or "dir")."""
+    from hal import excitation as hx
+
+    if ex["kind"] == "launch_sine":
+        dur = hx.launch_duration_s(ex["f0_hz"], ex["f1_hz"], ex["octaves_per_min"])
+        g, log = hx.launch_direction(ex["axis"], ex.get("direction")), True
+    else:
+        dur, log = float(ex["duration_s"]), ex.get("sweep", "log") == "log" and ex["f1_hz"] != ex["f0_hz"]
+        g = (hx.axis_vector(direction=ex["direction"]) if ex.get("direction") is not None
+             else hx.axis_vector(ex.get("axis") or "z"))
+    hot = np.flatnonzero(np.abs(g) > 1e-12)
+    name = AXES[int(hot[0])] if len(hot) == 1 else "dir"
+    return {"start_s": float(ex.get("start_s", 0.0)), "duration_s": dur,
+            "ramp_s": min(float(ex.get("ramp_s", 1.0)), dur / 4.0), "f0_hz": float(ex["f0_hz"]),
+            "f1_hz": float(ex["f1_hz"]), "log": bool(log), "direction": g.tolist(), "input": name}
+
+
+def sweep_frequency(sw: dict, t) -> np.ndarray:
+    """The sweep's instantaneous frequency (Hz) at experiment times ``t`` (s), as hal.excitation's
+    sweep has it: f0 (f1 / f0)^(u / D) (log) or f0 + (f1 - f0) u / D, u = t - start_s in 0 .. D."""
+    u = np.clip(np.asarray(t, float) - sw["start_s"], 0.0, sw["duration_s"]) / sw["duration_s"]
+    f0, f1 = sw["f0_hz"], sw["f1_hz"]
+    return f0 * (f1 / f0) ** u if sw["log"] else f0 + (f1 - f0) * u
+
+
+def sweep_windows(sw: dict) -> np.ndarray:
+    """The sweep cut into windows (k, 3): (frequency at the window's middle, from, to) s, one after
+    the other from the sweep's start to its end, each as long as :data:`SWEEP_PHASE_RAD` allows
+    at the sweep's rate there, and at least four cycles."""
+    t, end, out = sw["start_s"], sw["start_s"] + sw["duration_s"], []
+    f0, f1, D = sw["f0_hz"], sw["f1_hz"], sw["duration_s"]
+    while t < end - 1e-9:
+        f = float(sweep_frequency(sw, t))
+        rate = abs(f * math.log(f1 / f0) / D if sw["log"] else (f1 - f0) / D)
+        tw = 2.0 * math.sqrt(SWEEP_PHASE_RAD / (math.pi * rate)) if rate > 0 else 16.0 / f
+        tw = max(tw, 4.0 / f)
+        b = min(t + tw, end)
+        if end - b < 0.5 * tw:                    # no sliver at the end
+            b = end
+        out.append((float(sweep_frequency(sw, 0.5 * (t + b))), t, b))
+        t = b
+    return np.array(out)
+
+
+def _sweep_limits(folder: RunFolder) -> tuple[list[str], dict, list[str], tuple[float | None, float | None]]:
+    """The struts recorded (``<strut>.stroke``) with each one's stroke limit (m: its end stops, or
+    limits.max_stroke_mm where lower; None when the rig does not say), the chambers recorded
+    (``<chamber>.pressure_pa``) and the pressure limits (Pa abs)."""
+    rig = folder.rig
+    limits = rig.get("limits") or {}
+    table = (rig.get("platform") or {}).get("struts") or {}
+    struts = [s for s in (table if isinstance(table, dict) else {}) if f"{s}.stroke" in folder.columns]
+    struts += [c[: -len(".stroke")] for c in folder.columns if c.endswith(".stroke") and c[: -len(".stroke")] not in struts]
+    vent = limits.get("max_stroke_mm")
+    lim = {}
+    for s in struts:
+        mm = [v for v in ((table.get(s) or {}).get("stroke_limit_mm") if isinstance(table, dict) else None, vent)
+              if v is not None]
+        lim[s] = min(mm) * 1e-3 if mm else None
+    chambers = [c[: -len(".pressure_pa")] for c in folder.columns if c.endswith(".pressure_pa")]
+    return struts, lim, chambers, (limits.get("min_pressure"), limits.get("max_pressure"))
+
+
+def sweep_transmissibility(run: str | Path | RunFolder, *, predictor: Predictor | str | None = None) -> dict:
+    """A sine sweep along one axis on a platform (``launch_sine``, ``swept_sine``): the payload's
+    six-axis acceleration over the base's along the swept direction, by tone tracking, and every
+    strut's stroke and chamber's pressure against its limits over the sweep.
+
+    The sweep's instantaneous frequency is known from the run's excitation (:func:`sweep_of`):
+    the sweep is cut into windows (:func:`sweep_windows`), and in each the base's acceleration
+    along the direction and each payload axis's are demodulated at the window's frequency over its
+    whole cycles (:func:`rtctl.analysis.transmissibility.demodulate`, the strut's stepped-sine fit), from the
+    fade-in's end and :data:`SETTLE_S` to the fade-out's start; the ratio is that column of the
+    6x6 (the cross-axis entries: ry/x, the payload's rocking under a lateral sweep), its
+    "coherence" the share of the output's variance the tone explains. Each window also holds the
+    largest |stroke| of every strut and the highest and lowest pressure of every chamber (the
+    envelopes, over the whole sweep); the largest over the whole run (its controlled rows) are
+    checked against the limits. The rows are read a block at a time, in one pass (a window's rows
+    kept until it ends: a second or less).
+
+    Returns the ``--json`` document: ``run``, ``experiment``, ``kind``, ``method``, ``sweep``
+    (:func:`sweep_of`), ``input``, ``window_s``, ``fs_hz``, ``band_hz``, ``axes``,
+    ``frequency_hz`` (the windows demodulated), ``entries`` ({"x/x": {db, phase_deg, coherence},
+    "ry/x", ...: each payload axis over the input}), ``predicted`` ({entries: {db, phase_deg}} or
+    None with ``unpredicted``), ``envelope`` ({frequency_hz, t_s, strokes_m {strut: [...]},
+    pressure_max_pa, pressure_min_pa {chamber: [...]}} per window of the whole sweep),
+    ``strokes`` ([{strut, largest_m, t_s, frequency_hz, limit_m, inside}]), ``pressures``
+    ([{chamber, max_pa, min_pa, t_s, inside}]), ``pressure_limits_pa``, ``over_limits`` (one
+    line each), ``within_limits`` and ``peaks``. Raises ConfigError (one line)."""
+    folder = open_run(run)
+    try:
+        return _sweep(folder, predictor)
+    except NotEstimated as exc:
+        raise ConfigError(folder.path, "", str(exc)) from None
+
+
+def _sweep(folder: RunFolder, predictor) -> dict:
+    missing = [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS if c not in folder.columns]
+    if missing:
+        raise NotEstimated(f"a platform sweep needs the recorded columns {BASE_COLUMNS[0]} .. "
+                           f"{PAYLOAD_COLUMNS[-1]}; missing: {', '.join(missing)}")
+    ex = folder.excitation
+    sw = sweep_of(ex)
+    g = np.array(sw["direction"])
+    inp = sw["input"]
+    outs = list(AXES) + (["dir"] if inp == "dir" else [])
+    struts, s_lim, chambers, (p_lo, p_hi) = _sweep_limits(folder)
+    win = sweep_windows(sw)
+    t_fit0 = sw["start_s"] + sw["ramp_s"] + SETTLE_S
+    t_fit1 = sw["start_s"] + sw["duration_s"] - sw["ramp_s"]
+    fitted = [a >= t_fit0 and b <= t_fit1 for _, a, b in win]
+    fits: list[list | None] = [None] * len(win)      # each window's demodulate() per output
+    pending: dict[int, list] = {}                    # a window's rows until it is complete
+    nw = len(win)
+    s_env = np.full((nw, len(struts)), np.nan)
+    hi_env, lo_env = np.full((nw, len(chambers)), np.nan), np.full((nw, len(chambers)), np.nan)
+    s_big = np.full(len(struts), -np.inf)
+    s_at = np.full(len(struts), np.nan)
+    p_max, p_min = np.full(len(chambers), -np.inf), np.full(len(chambers), np.inf)
+    p_at = np.full((len(chambers), 2), np.nan)
+    names = {"t_s", "state", *BASE_COLUMNS, *PAYLOAD_COLUMNS, *(f"{s}.stroke" for s in struts),
+             *(f"{c}.pressure_pa" for c in chambers)}
+    n, first, last, med = 0, None, None, []
+    starts = win[:, 1]
+    for blk in blocks_of(folder, names.__contains__):
+        ok = controlled(blk["state"])
+        t = blk["t_s"][ok]
+        if not len(t):
+            continue
+        n += len(t)
+        first = float(t[0]) if first is None else first
+        med.append(np.median(np.diff(t)) if len(t) > 1 else np.nan)
+        last = float(t[-1])
+        x = np.column_stack([blk[c][ok] for c in BASE_COLUMNS]) @ g
+        pay = np.column_stack([blk[c][ok] for c in PAYLOAD_COLUMNS])
+        y = np.column_stack([pay, pay @ g]) if inp == "dir" else pay
+        fin = np.isfinite(x) & np.all(np.isfinite(y), axis=1)
+        S = np.abs(np.column_stack([blk[f"{s}.stroke"][ok] for s in struts])) if struts else np.empty((len(t), 0))
+        P = np.column_stack([blk[f"{c}.pressure_pa"][ok] for c in chambers]) if chambers else np.empty((len(t), 0))
+        with np.errstate(invalid="ignore"):
+            for j in range(len(struts)):
+                if np.any(np.isfinite(S[:, j])) and np.nanmax(S[:, j]) > s_big[j]:
+                    k = int(np.nanargmax(S[:, j]))
+                    s_big[j], s_at[j] = S[k, j], t[k]
+            for j in range(len(chambers)):
+                if np.any(np.isfinite(P[:, j])):
+                    k, m = int(np.nanargmax(P[:, j])), int(np.nanargmin(P[:, j]))
+                    if P[k, j] > p_max[j]:
+                        p_max[j], p_at[j, 0] = P[k, j], t[k]
+                    if P[m, j] < p_min[j]:
+                        p_min[j], p_at[j, 1] = P[m, j], t[m]
+        k0 = max(0, int(np.searchsorted(starts, t[0], side="right")) - 1)
+        k1 = int(np.searchsorted(starts, t[-1], side="right"))
+        for k in range(k0, k1):
+            _, a, b = win[k]
+            m = (t >= a) & (t < b)
+            if not m.any():
+                continue
+            with np.errstate(invalid="ignore"), _quiet():
+                if struts:
+                    s_env[k] = np.fmax(s_env[k], np.nanmax(S[m], axis=0))
+                if chambers:
+                    hi_env[k] = np.fmax(hi_env[k], np.nanmax(P[m], axis=0))
+                    lo_env[k] = np.fmin(lo_env[k], np.nanmin(P[m], axis=0))
+            if fitted[k]:
+                mf = m & fin
+                pending.setdefault(k, []).append((t[mf], x[mf], y[mf]))
+        for k in [k for k in pending if win[k, 2] <= t[-1]]:
+            fits[k] = _demodulated(win[k, 0], pending.pop(k))
+    for k in list(pending):
+        fits[k] = _demodulated(win[k, 0], pending.pop(k))
+    if n < 100:
+        raise NotEstimated("fewer than 100 controlled rows")
+    got = [(k, fits[k]) for k in range(nw) if fits[k] is not None and all(v is not None for v in fits[k])]
+    if not got:
+        raise NotEstimated(f"no window of the sweep ({sw['start_s']:.1f} .. {sw['start_s'] + sw['duration_s']:.1f} s, "
+                           f"demodulated from {t_fit0:.1f} s) was recorded")
+    f = np.array([win[k, 0] for k, _ in got])
+    T = np.array([[v[0] for v in r] for _, r in got])             # (nf, outputs)
+    coh = np.array([[v[1] for v in r] for _, r in got])
+    key = lambda o: f"{o}/{inp}"
+    entries = {key(o): {"db": _list(_db(T[:, i])), "phase_deg": _list(np.degrees(np.angle(T[:, i]))),
+                        "coherence": _list(coh[:, i])} for i, o in enumerate(outs)}
+    params = folder.cascade
+    Tp, why = _predict(params, f, predictor)
+    predicted = None
+    if Tp is not None:
+        col = Tp @ g
+        col = np.column_stack([col, col @ g]) if inp == "dir" else col
+        predicted = {"entries": {key(o): {"db": _list(_db(col[:, i])), "phase_deg": _list(np.degrees(np.angle(col[:, i])))}
+                                 for i, o in enumerate(outs)}}
+    fs = 1.0 / float(np.nanmedian(med))
+    over = []
+    strokes = []
+    for j, s in enumerate(struts):
+        big = float(s_big[j]) if np.isfinite(s_big[j]) else None
+        inside = None if big is None or s_lim[s] is None else big < s_lim[s]
+        strokes.append({"strut": s, "largest_m": big, "t_s": _num(s_at[j]), "frequency_hz": _in_sweep(sw, s_at[j]),
+                        "limit_m": s_lim[s], "inside": inside})
+        if inside is False:
+            over.append(f"{s}: stroke {big * 1e3:.2f} mm at {s_at[j]:.2f} s{_at_f(sw, s_at[j])}, over its "
+                        f"{s_lim[s] * 1e3:g} mm")
+    pressures = []
+    for j, c in enumerate(chambers):
+        hi, lo = (float(p_max[j]), float(p_min[j])) if np.isfinite(p_max[j]) else (None, None)
+        inside = None if hi is None or p_lo is None or p_hi is None else bool(p_lo < lo and hi < p_hi)
+        pressures.append({"chamber": c, "max_pa": hi, "min_pa": lo, "t_s": [_num(p_at[j, 0]), _num(p_at[j, 1])],
+                          "inside": inside})
+        if inside is False:
+            which, v, at = (("max", hi, p_at[j, 0]) if hi >= p_hi else ("min", lo, p_at[j, 1]))
+            over.append(f"{c}: pressure {v / 1e3:.1f} kPa abs at {at:.2f} s{_at_f(sw, at)}, beyond limits."
+                        f"{which}_pressure {(p_hi if which == 'max' else p_lo) / 1e3:.1f} kPa abs")
+    checked = [d["inside"] for d in strokes + pressures if d["inside"] is not None]
+    main = key(inp)
+    cross = [key(ROCKING[inp])] if inp in ROCKING else []
+    peaks = {}
+    for e in [main] + cross:
+        i = outs.index(e.split("/")[0])
+        peaks[e] = {"measured": _peak(f, T[:, i], coh[:, i] >= COHERENCE_MIN),
+                    "predicted": None if Tp is None else peak(f, (np.column_stack([Tp @ g, (Tp @ g) @ g])
+                                                                  if inp == "dir" else Tp @ g)[:, i])}
+    doc = {"run": str(folder.path), "experiment": folder.summary.get("experiment", folder.path.name),
+           "kind": ex["kind"], "method": "tone tracking", "sweep": sw, "input": inp, "axes": outs,
+           "window_s": [float(win[got[0][0], 1]), float(win[got[-1][0], 2])], "fs_hz": fs,
+           "band_hz": sorted([sw["f0_hz"], sw["f1_hz"]]), "frequency_hz": _list(f), "entries": entries,
+           "predicted": predicted,
+           "envelope": {"frequency_hz": _list(win[:, 0]), "t_s": _list(0.5 * (win[:, 1] + win[:, 2])),
+                        "strokes_m": {s: _list(s_env[:, j]) for j, s in enumerate(struts)},
+                        "pressure_max_pa": {c: _list(hi_env[:, j]) for j, c in enumerate(chambers)},
+                        "pressure_min_pa": {c: _list(lo_env[:, j]) for j, c in enumerate(chambers)}},
+           "strokes": strokes, "pressures": pressures, "pressure_limits_pa": [p_lo, p_hi],
+           "over_limits": over, "within_limits": bool(checked) and all(checked), "peaks": peaks}
+    if why:
+        doc["unpredicted"] = why
+    return doc
+
+
+def _demodulated(f: float, parts: list) -> list | None:
+    """:func:`rtctl.analysis.transmissibility.demodulate` of each output over a window's rows
+    (``parts``: its (t, x, y) pieces, a block's each): [(y_i over x, explained, X), ...]."""
+    t = np.concatenate([p[0] for p in parts])
+    if len(t) < 2:
+        return None
+    x, y = np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+    return [demodulate(t, x, y[:, i], f) for i in range(y.shape[1])]
+
+
+class _quiet:
+    """All-NaN slices (a window a strut's failed LVDT left NaN) give NaN, not a warning."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *a):
+        return self._w.__exit__(*a)
+
+
+def _num(v) -> float | None:
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
+def _in_sweep(sw: dict, t) -> float | None:
+    """The sweep's frequency at time ``t`` when it is inside the sweep, else None."""
+    if t is None or not np.isfinite(t) or not sw["start_s"] <= t <= sw["start_s"] + sw["duration_s"]:
+        return None
+    return float(sweep_frequency(sw, t))
+
+
+def _at_f(sw: dict, t) -> str:
+    f = _in_sweep(sw, t)
+    return f" ({f:.1f} Hz)" if f is not None else " (outside the sweep)"
+
+
+def _sweep_block(d: dict) -> dict:
+    """The summary.json block of a sweep: the swept entry's and the rocking's peaks, each strut's
+    largest stroke and each chamber's pressure range against the limits."""
+    return {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
+            "input": d["input"], "peaks": d["peaks"],
+            "strokes_m": {s["strut"]: s["largest_m"] for s in d["strokes"]},
+            "pressures_pa": {p["chamber"]: [p["min_pa"], p["max_pa"]] for p in d["pressures"]},
+            "within_limits": d["within_limits"], "over_limits": d["over_limits"]}
+
+
+def format_sweep(doc: dict) -> str:
+    """The table of a sweep: frequency, the swept entry in dB (measured, predicted), the rocking
+    coupling, the largest stroke and the pressure range so far; then each limit's verdict."""
+    inp, sw = doc["input"], doc["sweep"]
+    main = f"{inp}/{inp}"
+    cross = f"{ROCKING[inp]}/{inp}" if inp in ROCKING else None
+    f = _arr(doc["frequency_hz"])
+    env = doc["envelope"]
+    fe = _arr(env["frequency_hz"])
+    smax = np.array([_arr(v) for v in env["strokes_m"].values()]).reshape(-1, len(fe))
+    names = list(env["strokes_m"])
+    hi = np.array([_arr(v) for v in env["pressure_max_pa"].values()]).reshape(-1, len(fe))
+    lo = np.array([_arr(v) for v in env["pressure_min_pa"].values()]).reshape(-1, len(fe))
+    lines = [f"{doc.get('label', doc['run'])}: {doc['kind']} along {inp} "
+             f"({', '.join(f'{v:g}' for v in sw['direction'])}), {sw['f0_hz']:g} -> {sw['f1_hz']:g} Hz "
+             f"{'log' if sw['log'] else 'linear'} over {sw['duration_s']:.1f} s from {sw['start_s']:g} s; "
+             f"tone tracking in {len(f)} windows of whole cycles ({doc['window_s'][0]:.1f} .. {doc['window_s'][1]:.1f} s)",
+             f"{'f [Hz]':>8} {main + ' dB':>10} {'predicted':>10}" + (f" {cross + ' dB rad/m':>16}" if cross else "") +
+             f" {'stroke so far':>20} {'pressure so far [kPa abs]':>27}"]
+    pred = doc.get("predicted")
+    for r in _rows_to_show(f, 12):
+        upto = fe <= f[r] + 1e-9
+        with _quiet():
+            s_so = np.nanmax(smax[:, upto], axis=1) if smax.size else np.array([])
+            h_so = np.nanmax(hi[:, upto]) if hi.size else np.nan
+            l_so = np.nanmin(lo[:, upto]) if lo.size else np.nan
+        so = (f"{np.nanmax(s_so) * 1e3:8.2f} mm ({names[int(np.nanargmax(s_so))]})"
+              if s_so.size and np.any(np.isfinite(s_so)) else "-")
+        row = f"{f[r]:8.2f} {_fmt_db(doc['entries'][main]['db'][r]):>10} " \
+              f"{_fmt_db(pred['entries'][main]['db'][r]) if pred else '-':>10}"
+        if cross:
+            row += f" {_fmt_db(doc['entries'][cross]['db'][r]):>16}"
+        row += f" {so:>20} {l_so / 1e3:12.1f} .. {h_so / 1e3:7.1f}" if np.isfinite(h_so) else f" {so:>20} {'-':>27}"
+        lines.append(row)
+    for key, p in doc["peaks"].items():
+        lines.append(f"peak {key}: measured {_fmt_peak(p['measured']).strip()}, predicted {_fmt_peak(p['predicted']).strip()}")
+    lines += _limit_lines(doc)
+    if doc.get("unpredicted"):
+        lines.append(f"predicted: - ({doc['unpredicted']})")
+    return "\n".join(lines)
+
+
+def _fmt_db(v) -> str:
+    return "-" if v is None else f"{v:+.2f}"
+
+
+def _limit_lines(doc: dict) -> list[str]:
+    out = []
+    st = [s for s in doc["strokes"] if s["largest_m"] is not None]
+    if st:
+        big = max(st, key=lambda s: s["largest_m"] / (s["limit_m"] or math.inf) if s["limit_m"] else s["largest_m"])
+        lim = f" of its {big['limit_m'] * 1e3:g} mm" if big["limit_m"] else " (no limit in the rig)"
+        out.append(f"strokes: largest {big['largest_m'] * 1e3:.2f} mm ({big['strut']}{lim}, at {big['t_s']:.2f} s"
+                   f"{_at_f(doc['sweep'], big['t_s'])}) over the run")
+    ps = [p for p in doc["pressures"] if p["max_pa"] is not None]
+    if ps:
+        hi, lo = max(ps, key=lambda p: p["max_pa"]), min(ps, key=lambda p: p["min_pa"])
+        lim = doc["pressure_limits_pa"]
+        out.append(f"pressures: {lo['min_pa'] / 1e3:.1f} kPa abs ({lo['chamber']}) .. {hi['max_pa'] / 1e3:.1f} kPa abs "
+                   f"({hi['chamber']})" + (f", limits {lim[0] / 1e3:.1f} .. {lim[1] / 1e3:.1f} kPa abs"
+                                           if None not in lim else ""))
+    if doc["over_limits"]:
+        out += [f"OVER A LIMIT: {line}" for line in doc["over_limits"]]
+    elif doc["within_limits"]:
+        out.append("every stroke and pressure inside its limits for the whole run")
+    return out
+
+
+def plot_sweep(docs: Sequence[dict], out: str | Path) -> Path:
+    """:func:`figure_sweep` of the documents as a PNG file ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig = figure_sweep(docs)
+    out = Path(out)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def figure_sweep(docs: Sequence[dict]):
+    """Three panels over log frequency: the swept entry's magnitude (measured solid, predicted
+    dashed, the rocking coupling thin), each strut's stroke envelope with its limit, each
+    chamber's pressure envelope with the limits. ``fig.axes``: [magnitude, strokes, pressures]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    fig, (am, ast, ap) = plt.subplots(3, 1, figsize=(10, 11), sharex=True,
+                                      gridspec_kw={"height_ratios": [1.3, 1, 1]})
+    for k, d in enumerate(docs):
+        color, inp = f"C{k}", d["input"]
+        name = d.get("label") or d.get("experiment") or Path(d["run"]).name
+        f = _arr(d["frequency_hz"])
+        main = f"{inp}/{inp}"
+        am.semilogx(f, _arr(d["entries"][main]["db"]), color=color, lw=1.2, label=f"{name}: payload {main}")
+        if d.get("predicted"):
+            am.semilogx(f, _arr(d["predicted"]["entries"][main]["db"]), color=color, ls="--", lw=1.0,
+                        label=f"{name}: predicted")
+        if inp in ROCKING:
+            cross = f"{ROCKING[inp]}/{inp}"
+            am.semilogx(f, _arr(d["entries"][cross]["db"]), color=color, lw=0.6, alpha=0.6,
+                        label=f"{name}: payload {cross} (rad/m)")
+        fe = _arr(d["envelope"]["frequency_hz"])
+        for j, (s, v) in enumerate(d["envelope"]["strokes_m"].items()):
+            ast.semilogx(fe, _arr(v) * 1e3, color=color, lw=0.8, alpha=0.5 + 0.5 * (j == 0),
+                         label=f"{name}: every strut's |stroke|" if j == 0 else None)
+        lims = {s["limit_m"] for s in d["strokes"] if s["limit_m"]}
+        for lim in lims:
+            ast.axhline(lim * 1e3, color="r", lw=1.0, ls=":", label=f"stroke limit {lim * 1e3:g} mm")
+        for j, c in enumerate(d["envelope"]["pressure_max_pa"]):
+            ap.semilogx(fe, _arr(d["envelope"]["pressure_max_pa"][c]) / 1e3, color=color, lw=0.7, alpha=0.6,
+                        label=f"{name}: every chamber's pressure range" if j == 0 else None)
+            ap.semilogx(fe, _arr(d["envelope"]["pressure_min_pa"][c]) / 1e3, color=color, lw=0.7, alpha=0.6)
+        for v in d["pressure_limits_pa"]:
+            if v is not None:
+                ap.axhline(v / 1e3, color="r", lw=1.0, ls=":")
+    hz = FuncFormatter(lambda v, _: f"{v:g}")
+    for a, label in ((am, "payload over base, dB"), (ast, "stroke envelope, mm"), (ap, "pressure envelope, kPa abs")):
+        a.grid(True, which="both", lw=0.3)
+        a.set_ylabel(label)
+        a.legend(fontsize=8, loc="best")
+        a.xaxis.set_major_formatter(hz)
+        a.xaxis.set_minor_formatter(hz)
+        a.tick_params(which="minor", labelsize=7)
+    ap.set_xlabel("frequency along the sweep, Hz")
+    ast.set_ylim(bottom=0.0)
+    fig.suptitle("rtctl transmissibility: a platform's sine sweep (tone tracking), strokes and pressures", fontsize=12)
+    fig.tight_layout()
+    return fig

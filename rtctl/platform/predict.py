@@ -102,14 +102,16 @@ def predict_platform(params: dict, f_hz) -> np.ndarray:
     return np.linalg.solve(Z, R)
 
 
-def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
+def dynamic_stiffness(params: dict, f_hz, *, demand: bool = False) -> tuple[np.ndarray, ...]:
     """The linearised platform's equations ``Z X = R Xb`` at ``f_hz`` (Hz) as (Z, R), each
     (nf, 6, 6) complex (module docstring's equation, X's terms on the left). With the valves
     held, ``f_hz`` may be complex (``s / (2 pi j)``, see :func:`rtctl.analysis.cascade.strut_response`):
     a real s > 0 where ``det Z`` is 0 is a pole that makes the platform diverge. Raises
     ValueError for an outer-loop mode it does not know, a modal loop without its six damping
     ratios or with the struts not held of rank below 6, or a strut without a first-order
-    chamber model."""
+    chamber model. ``demand``: also the outer loop's force demand per strut, ``F = Dx X + Ds (X - Xb)``,
+    as (Z, R, Dx, Ds), Dx and Ds (nf, n, 6) (what :mod:`rtctl.platform.launch` needs for the chambers'
+    pressures)."""
     f = frequencies(f_hz)
     w = 2.0 * np.pi * f
     pl = params["platform"]
@@ -159,6 +161,8 @@ def dynamic_stiffness(params: dict, f_hz) -> tuple[np.ndarray, np.ndarray]:
     stiff = JT @ (A[:, :, None] * J)                               # J^T diag(A) J (nf, 6, 6)
     Z = -(w ** 2)[:, None, None] * M - stiff - JT @ (G[:, :, None] * (Dx + Ds)) - G_rel - G_abs
     R = -stiff - JT @ (G[:, :, None] * Ds) - G_rel + G_base
+    if demand:
+        return Z, R, Dx, Ds
     return Z, R
 
 
