@@ -29,6 +29,12 @@ run's ``cascade.json`` (its ``"platform"`` key) by the ``predictor`` the caller 
 commands (``rtctl.cli``, the run's stop) pass ``rtctl.platform.predict.predict_platform``,
 which this room may not import (``rtctl.platform`` builds on ``rtctl.analysis.cascade``).
 
+A sine sweep along one axis (``launch_sine``, ``swept_sine``: the launch environment's
+equivalent sine) cannot give the 6x6; it gives its column, by tone tracking
+(:func:`sweep_transmissibility`): the payload's six axes over the base's acceleration along the
+sweep, demodulated window by window at the sweep's known instantaneous frequency, and every
+strut's stroke and every chamber's pressure envelope against the rig's limits.
+
 Not real-time: reads a finished run folder.
 """
 
@@ -571,9 +577,13 @@ def _arr(v) -> np.ndarray:
 
 def plot6(docs: Sequence[dict], out: str | Path) -> Path:
     """:func:`figure6` of the documents as a PNG file ``out``."""
+    return _save(figure6(docs), out)
+
+
+def _save(fig, out: str | Path) -> Path:
+    """A figure as the PNG file ``out``, closed."""
     import matplotlib.pyplot as plt
 
-    fig = figure6(docs)
     out = Path(out)
     fig.savefig(out, dpi=90)
     plt.close(fig)
@@ -1079,13 +1089,7 @@ def _limit_lines(doc: dict) -> list[str]:
 
 def plot_sweep(docs: Sequence[dict], out: str | Path) -> Path:
     """:func:`figure_sweep` of the documents as a PNG file ``out``."""
-    import matplotlib.pyplot as plt
-
-    fig = figure_sweep(docs)
-    out = Path(out)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return _save(figure_sweep(docs), out)
 
 
 def figure_sweep(docs: Sequence[dict]):

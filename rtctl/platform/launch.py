@@ -203,7 +203,9 @@ def launch_text(doc: dict) -> str:
                      f"({p['chamber']}, {p['frequency_hz']:4.1f} Hz; {p['min_pa'] / 1e3:.1f}-{p['max_pa'] / 1e3:.1f} "
                      f"kPa abs)  {c['allowed_m_s2'] / g0:6.2f} g ({c['limited_by']})")
     lo, hi = doc["pressure_limits_pa"]
-    verdict = (f"{doc['amplitude_m_s2'] / g0:.2g} g fits with {doc['margin_db']:g} dB to spare" if doc["fits"] else
+    spare = 20.0 * np.log10(min(c["limit_ratio"] for c in doc["cases"]))
+    verdict = (f"{doc['amplitude_m_s2'] / g0:.2g} g fits: {spare:.1f} dB below the first limit (the margin asked: "
+               f"{doc['margin_db']:g} dB)" if doc["fits"] else
                f"{doc['amplitude_m_s2'] / g0:.2g} g does not fit with {doc['margin_db']:g} dB to spare: run at "
                f"{doc['level_g']:.3g} g ({doc['level_m_s2']:.3g} m/s^2)")
     lines.append(f"  pressure limits {lo / 1e3:.1f}-{hi / 1e3:.1f} kPa abs; {verdict}")
