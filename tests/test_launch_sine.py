@@ -262,3 +262,13 @@ def test_the_sweep_is_steady_against_the_platforms_modes(platform):
     _, _, params = platform
     got = sweep_check(params, hx.launch_direction("lateral"), points=2500)
     assert np.all(np.array(got["ratio"]) > 0.93) and np.all(np.array(got["ratio"]) < 1.0)
+
+
+def test_a_resolution_on_a_sweep_is_one_line(lateral_run, capsys):
+    """Guards the command's input: --resolution (the random 6x6's Welch bins) on a sine sweep is
+    refused in one line naming the option and why, exit 2, no plot written."""
+    folder, _ = lateral_run
+    assert main(["transmissibility", str(folder), "--resolution", "0.1", "--out", str(folder / "r.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resolution" in err[0] and "sine sweep" in err[0]
+    assert not (folder / "r.png").exists()
