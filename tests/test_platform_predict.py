@@ -506,11 +506,19 @@ def test_rtctl_platform_predict_prints_the_predicted_peaks(capsys, shipped):
             assert np.max(20 * np.log10(of(T))) < p["magnitude_db"] + 0.01, (name, key)
     fro = {name: pred["loops"][name]["frobenius"]["magnitude_db"] for name in loops}
     assert fro["modal"] < fro["passive"] - 12.0
+    from rtctl.platform.launch import launch_level
+
+    launch = json.loads(out)["launch"]                 # the launch sine's strokes, at --zeta's modal loop
+    want = json.loads(json.dumps(launch_level(cfg, pf, damping_ratio=0.4)))
+    assert launch["damping_ratio"] == 0.4 and launch == want
     rc, text, err = run_cli(capsys, "platform", str(CONFIG / "platform.yaml"), "--predict")   # zeta 0.3
     assert rc == 0, err
     assert "modal 0.3" in text and "decentralized 0.3" in text
     pred = predicted_peaks(cfg, pf, 0.3)
-    rows = {line.split()[0]: line for line in text.splitlines()[-7:]}
+    lines = text.splitlines()
+    top = next(i for i, line in enumerate(lines) if line.startswith("predicted transmissibility"))
+    rows = {line.split()[0]: line for line in lines[top + 3:top + 10]}
+    assert "0.5 g fits" in text and "launch sine 5-100 Hz at 0.5 g" in text   # the launch sine's check below
     for name, col in zip(("passive", "decentralized", "modal"), range(3)):
         cells = rows["||T||_F/sqrt6"].split("dB")[col].split()[-1], rows["rz/rz"].split("dB")[col].split()[-1]
         assert float(cells[0]) == pytest.approx(pred["loops"][name]["frobenius"]["magnitude_db"], abs=0.006)

@@ -232,8 +232,11 @@ def platform_main(args: argparse.Namespace) -> int:
     if zeta is not None:
         from rtctl.platform.predict import predicted_peaks   # the MPC's design: scipy, at --predict only
 
+        from rtctl.platform.launch import launch_level, launch_text
+
         try:
             pred = predicted_peaks(cfg, pf, zeta)
+            launch = launch_level(cfg, pf, damping_ratio=zeta)   # the launch sine's strokes and pressures
         except ValueError as err:                     # a platform that falls: nothing to predict
             raise ConfigError(cfg.path, "platform", f"--predict: {err}") from None
     if out:
@@ -244,10 +247,11 @@ def platform_main(args: argparse.Namespace) -> int:
         except OSError as err:
             raise ConfigError(out, "", f"--out: cannot write the picture ({err.strerror or err})") from None
     if args.json:
-        json.dump({**platform_json(pf), **({"predicted": pred} if pred else {})}, sys.stdout, indent=2)
+        json.dump({**platform_json(pf), **({"predicted": pred, "launch": launch} if pred else {})}, sys.stdout,
+                  indent=2)
         print()
     else:
         print(platform_text(cfg, pf))
         if pred:
-            print("\n" + predicted_text(pred))
+            print("\n" + predicted_text(pred) + "\n\n" + launch_text(launch))
     return 0
