@@ -5,7 +5,7 @@
     python benchmarks/run_all.py --only tick gain_law --out /tmp/r.md --logs /tmp/logs
 
 Runs each script as a subprocess, one after the other (never two at once: they would time
-each other), with ``--json`` where the script has it (bench_tick, bench_cascade, bench_loop) and otherwise
+each other), with ``--json`` where the script has it (bench_tick, bench_cascade, bench_platform_tick, bench_loop) and otherwise
 parsing its printed table (bench_gain_law, bench_sim, bench_ni, bench_sweep). The loop
 benchmark runs four times: 1 kHz and 2 kHz, idle and with ``--hog``. Each figure is written
 with its anchor (what it is compared with in the same run) and the ratio, and PASS/FAIL per
@@ -278,6 +278,51 @@ def cascade(quick: bool, work: Path) -> Result:
     return r
 
 
+def platform_tick(quick: bool, work: Path) -> Result:
+    js = work / "platform_tick.json"
+    r = run("platform tick", ["benchmarks/bench_platform_tick.py", "--json", str(js),
+                              *(["--ticks", "3000", "--rounds", "3", "--run-s", "5", "--plots", "1"] if quick else [])],
+            900)
+    if not js.exists():
+        r.error(f"no --json output (exit {r.rc}): {r.err.strip()[-200:]}")
+        return r
+    j = json.loads(js.read_text())
+    c, fast, plots = j["cases"], j["fast"], j.get("plots", {})
+    checks = {x["check"]: x for x in j["checks"]}
+    costliest = next((x for name, x in checks.items() if name.startswith("modal platform: the costliest")), None)
+    own = next((x for name, x in checks.items() if name.startswith("modal platform own")), None)
+    st = c["strut"]
+    for name, x in c.items():
+        what = {"strut": "strut, skyhook cascade, 2 chambers", "modal": "platform, modal loop, 16 chambers staggered",
+                "decentralized": "platform, decentralized loop, 16 chambers staggered",
+                "held": "platform, payload held (platform_steps), 16 chambers"}.get(name, name)
+        t, s_, o = x["tick"], x["sim_rw"], x["own"]
+        r.add(f"full tick (Loop._tick), {what} (p50 / p99 us; CPU p50 / p99)",
+              f"{t['p50']:.1f} / {t['p99']:.1f}; {x['cpu']['p50']:.1f} / {x['cpu']['p99']:.1f}",
+              f"strut {st['tick']['p50']:.1f} us", f"{x['ratio_to_strut']:.2f}x strut", "info")
+        r.add(f"sim read+write inside the tick, {name} (p50 us: rig integration, sensors)",
+              f"{s_['p50']:.1f} ({x['advance']['p50']:.1f}, {x['sensors']['p50']:.1f})",
+              f"strut {st['sim_rw']['p50']:.1f} us", f"{s_['p50'] / st['sim_rw']['p50']:.2f}x strut", "info")
+        r.add(f"rtctl's own part of the tick, {name} (p50 / p99 us, tick - sim)", f"{o['p50']:.1f} / {o['p99']:.1f}",
+              f"strut {st['own']['p50']:.1f} us", f"{x['own_ratio_to_strut']:.2f}x strut",
+              f"<= 20x strut: {_pf(own['pass'])}" if name == "modal" and own else "info")
+        r.add(f"costliest tick of the MPC period, {name} (p50 us)",
+              f"{x['costliest_p50']:.1f} (tick {x['costliest_phase']} of 50)", f"strut {st['costliest_p50']:.1f} us",
+              f"{x['costliest_p50'] / st['costliest_p50']:.2f}x strut",
+              f"<= 500 us: {_pf(costliest['pass'])}" if name == "modal" and costliest else "info")
+    fc = next((x for name, x in checks.items() if name.startswith("fast modal run")), None)
+    for name, f in fast.items():
+        r.add(f"fast sim run (Loop.run, simulated time), {name}: ticks per wall s (per loop CPU s)",
+              f"{f['ticks_per_s']:,.0f} ({f['ticks_per_cpu_s']:,.0f})", f"strut {fast['strut']['ticks_per_s']:,.0f}",
+              f"{f['ratio_to_strut']:.3f}x strut",
+              f">= 1,000 per CPU s: {_pf(fc['pass'])}" if name == "modal" and fc else "info")
+    for name, p in plots.items():
+        r.add(f"stop's plot (plot_runs), {name} run, {p['panels']} panels: s (median)", f"{p['median_s']:.2f}",
+              f"strut {plots['strut']['median_s']:.2f} s" if "strut" in plots else "-",
+              f"{p['median_s'] / plots['strut']['median_s']:.2f}x strut" if "strut" in plots else "-", "info")
+    return r
+
+
 def ni(quick: bool) -> Result:
     r = run("NI backend", ["benchmarks/bench_ni.py", *(["--rounds", "5"] if quick else [])], 900)
     rows = {}
@@ -424,7 +469,7 @@ def markdown(results: list[Result], mach: dict, quick: bool, started: str, total
     return "\n".join(out) + "\n"
 
 
-ALL = ("gain_law", "tick", "sim", "cascade", "ni", "loop", "sweep")
+ALL = ("gain_law", "tick", "sim", "cascade", "platform_tick", "ni", "loop", "sweep")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -454,6 +499,8 @@ def main(argv: list[str] | None = None) -> int:
                 results.append(sim(args.quick))
             elif what == "cascade":
                 results.append(cascade(args.quick, work))
+            elif what == "platform_tick":
+                results.append(platform_tick(args.quick, work))
             elif what == "ni":
                 results.append(ni(args.quick))
             elif what == "loop":

@@ -497,6 +497,27 @@ class PlatformRig:
         self.p *= (V_old / V_new) ** self.gas.n
         self._geo_case[:] = self.joint_velocity_m_s
 
+    def _pose_state(self) -> tuple:
+        """The payload's state as :meth:`_return_to` puts it back (its volumes' sealing
+        included): after :meth:`displace`, what a held payload returns to each step."""
+        return (tuple(self.c), self.q, self._Rl, tuple(self.v), tuple(self.w), tuple(self.H),
+                self._dVds * self.stroke_m + self._V0, np.empty(self.p.shape), np.empty(self.p.shape))
+
+    def _return_to(self, state: tuple) -> None:
+        """The payload put back to ``state`` (:meth:`_pose_state`), the chambers sealed
+        meanwhile: :meth:`displace` to that pose with the same floats, in place (no
+        rotation, no quaternion, no inertia products: a held payload's per-step cost).
+        Real-time safe (but for the small lists of the state)."""
+        c, q, Rl, v, w, H, V_new, V, r = state
+        np.multiply(self._dVds, self.stroke_m, out=V)
+        V += self._V0
+        self.c, self.q, self._Rl, self.v, self.w, self.H = list(c), q, Rl, list(v), list(w), list(H)
+        self._kinematics()
+        np.divide(V, V_new, out=r)
+        np.power(r, self.gas.n, out=r)
+        self.p *= r
+        self._geo_case[:] = self.joint_velocity_m_s
+
     def set_velocity(self, v, w) -> None:
         """Set the payload's velocity ``v`` (m/s, its centre of mass) and angular velocity ``w``
         (rad/s), both in the base frame (the angular momentum ``H = R I_c R^T w`` follows). The

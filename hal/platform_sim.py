@@ -77,6 +77,7 @@ class _Chambers:
     def __init__(self, rig: PlatformRig, chambers: Sequence[str], index: Sequence[int], held: bool) -> None:
         self.platform, self.held = rig, held
         self._rest = np.zeros(6)
+        self._held = None                        # the held payload's pose state (PlatformRig._pose_state)
         self.chambers = [_Name(c) for c in chambers]
         self.gas = rig.gas
         self.p = _Flat(rig.p, index)
@@ -98,11 +99,16 @@ class _Chambers:
     def advance(self, dt: float) -> None:
         """The rig over ``dt``; a held payload is then put back at its rest pose, its chambers
         sealed meanwhile (:meth:`PlatformRig.displace`: the small volume change of the step
-        undone at ``p V^n`` held), still. Not real-time safe when held (displace allocates)."""
+        undone at ``p V^n`` held), still; after the first step by :meth:`PlatformRig._return_to`,
+        the same floats in place. Real-time safe (but for a few small lists when held)."""
         rig = self.platform
         rig.advance(dt)
         if self.held:
-            rig.displace(self._rest)
+            if self._held is None:               # the first step: displace, and keep the pose it gives
+                rig.displace(self._rest)
+                self._held = rig._pose_state()
+            else:                                # the same floats, in place: 20 us instead of 150
+                rig._return_to(self._held)
             rig.a, rig.alpha = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]     # held: its accelerometers read it still
 
 

@@ -24,6 +24,7 @@ from rtctl.runtime.record import AXES, PlatformColumns, read_run_data
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORM = ROOT / "config" / "platform.yaml"
 STEPS = ROOT / "config" / "experiments" / "platform_steps.yaml"
+MODAL = ROOT / "config" / "experiments" / "platform_modal.yaml"
 STRUTS = [f"s{i}" for i in range(1, 9)]
 
 
@@ -244,22 +245,26 @@ def test_a_fault_on_a_strut_that_is_not_there_is_one_line_exit_2(tmp_path, capsy
 
 @pytest.mark.slow
 def test_a_real_time_platform_run_accounts_for_every_mpc_step(tmp_path):
-    """60 s of platform_steps' work points held on the paced sim at 1 kHz, the sixteen MPCs
-    staggered: the run completes, and its MPC steps plus the periods skipped are the steps due
-    (16 chambers x 1200 periods; the acceptance's accounting, for the modal loop when merged)."""
-    exp = tmp_path / "exp.yaml"
-    exp.write_text(yaml.safe_dump({"kind": "experiment", "name": "platform_rt", "duration_s": 60,
-                                   "mpc": {"stagger": True},
-                                   "setpoints": {"all": [{"hold": {"duration_s": 60}}]}}))
+    """The acceptance's accounting: ``rtctl run --config config/platform.yaml --experiment
+    config/experiments/platform_modal.yaml --duration 60``, paced at 1 kHz on the sim (the
+    payload free on the six-axis random base, the modal outer loop on the eight geophones, the
+    sixteen MPCs staggered): the run completes vented with the outer loop still active, and
+    its MPC steps plus the periods it skipped are the steps due (16 chambers x 1200 periods),
+    the ticks run plus those missed the run's 60,000 periods."""
     out = tmp_path / "run"
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr("rtctl.analysis.report.plot_runs", lambda *a, **k: None)
-        status = main(["run", "--config", str(PLATFORM), "--experiment", str(exp), "--out", str(out)])
+        status = main(["run", "--config", str(PLATFORM), "--experiment", str(MODAL), "--duration", "60",
+                       "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
     tm = summary["timing"]
-    assert status == 0 and summary["end_reason"] == "completed", (summary["faults"], tm)
+    assert status == 0 and summary["end_reason"] == "completed" and summary["final_state"] == "vented", \
+        (summary["faults"], tm)
+    outer = summary["isolation"]["outer_loop"]
+    assert outer["state"] == "active" and outer["dropped"] is None, outer
     assert tm["mpc_steps"] + tm["mpc_periods_skipped"] == tm["mpc_steps_due"], tm
     assert 16 * 1199 <= tm["mpc_steps_due"] <= 16 * 1201, tm
+    assert 59_900 <= tm["ticks"] + tm["missed_ticks"] <= 60_100, tm
 
 
 def held_backend(faults=()):
@@ -270,6 +275,33 @@ def held_backend(faults=()):
     names = list(cfg.chambers)
     return cfg, pf, make_backend(cfg, fast=True, faults=tuple(faults), p_init_pa=[m[n].work_point_pa for n in names],
                                  u_init_v=[m[n].u0_v for n in names], platform=pf)
+
+
+def test_a_held_payload_is_put_back_each_step_with_the_floats_displace_gives():
+    """The held payload's per-step return (PlatformRig._return_to, the sim's fast path) is
+    displace() to its rest pose, float for float: two held platforms, one put back by
+    displace() every step, the valves stepped 0.05 V every 50 ticks, read the same pressures,
+    LVDTs and geophones for 400 ticks, and the payload never leaves its rest pose."""
+    _, _, fast = held_backend()
+    _, _, slow = held_backend()
+    with fast, slow:
+        fast.start()
+        slow.start()
+        u = list(fast.last_commands())
+        p0 = list(fast.read().pressures_pa)
+        slow.read()
+        for k in range(400):
+            slow.rig._held = None                       # the first step's path, every step: displace()
+            a, b = fast.read(), slow.read()
+            assert list(a.pressures_pa) == list(b.pressures_pa), k
+            assert list(a.strut_stroke_m) == list(b.strut_stroke_m) and \
+                list(a.strut_velocity_m_s) == list(b.strut_velocity_m_s), k
+            cmd = [x + 0.05 * ((k // 50) % 2) for x in u]
+            fast.write(cmd)
+            slow.write(cmd)
+        moved = sum(abs(x - y) for x, y in zip(a.pressures_pa, p0)) / len(p0)
+        assert moved > 1e3, moved                        # the valves' steps moved the chambers
+        assert np.abs(fast.platform.pose()).max() < 1e-12 and fast.rig._held is not None
 
 
 def test_a_platform_sensors_faults_reach_its_readings_through_the_card():

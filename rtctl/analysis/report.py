@@ -349,11 +349,14 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, p_atm: float = 101325
     for a in axes:
         a.grid(True, lw=0.3)
         if a.get_legend_handles_labels()[0]:
-            a.legend(loc="best", fontsize=7)
+            a.legend(loc="upper right", fontsize=7)   # not "best": its search over every band's outline costs more than the panel
     axes[-1].set_xlabel("time, s (grey: venting, pressures off the scale)")
     title = ", ".join(s.get("experiment", p.name) for p, s, _ in loaded)
     fig.suptitle(f"rtctl: {title}")
-    fig.tight_layout()
+    # Margins in inches, as tight_layout would leave them for these labels, without its trial
+    # draw of every axis (a second of the platform's eighteen panels; benchmarks/bench_platform_tick.py)
+    h = 2.4 * nrows
+    fig.subplots_adjust(left=1.0 / 10, right=1 - 0.15 / 10, bottom=0.55 / h, top=1 - 0.7 / h, hspace=0.12)
     out = Path(out)
     fig.savefig(out, dpi=110)
     plt.close(fig)
