@@ -205,7 +205,8 @@ def fast_run(name: str, workdir: Path, seconds: float, poll_s: float = 0.05) -> 
     """``Loop.run`` of ``seconds`` of simulated time on its own thread, as ``rtctl run`` runs it:
     ticks of simulated time per second of wall time and of the loop thread's CPU time, counted
     from the first poll after the recorder's writer has written a block (its process's start-up,
-    a second or two on a loaded host, stalls a fast loop once: a run's start, not its rate)."""
+    a second or two on a loaded host, stalls a fast loop once: a run's start, not its rate; a run
+    so short that the writer's first block comes in its second half: the whole run)."""
     loop, rec = build(name, workdir / "fast", seconds)
     loop.backend.open()
     cpu: list[float] = []
@@ -216,6 +217,7 @@ def fast_run(name: str, workdir: Path, seconds: float, poll_s: float = 0.05) -> 
 
     th = threading.Thread(target=run, name="rtctl-loop")
     try:
+        start = time.perf_counter()
         th.start()
         mark = None
         while th.is_alive():
@@ -227,10 +229,11 @@ def fast_run(name: str, workdir: Path, seconds: float, poll_s: float = 0.05) -> 
     finally:
         loop.backend.close()
         rec.close()
-    k0, t0 = mark if mark is not None else (0, end)
+    whole = mark is None or loop.ticks_run - mark[0] < loop.ticks_run // 2
+    k0, t0 = (0, start) if whole else mark        # a run too short for the writer's start: all of it
     ticks, wall = loop.ticks_run - k0, end - t0
     c = cpu[0] if cpu else float("nan")
-    return {"ticks": ticks, "wall_s": wall, "ticks_per_s": ticks / wall if wall > 0 else float("nan"),
+    return {"ticks": ticks, "wall_s": wall, "whole_run": whole, "ticks_per_s": ticks / wall if wall > 0 else float("nan"),
             "all_ticks": loop.ticks_run, "loop_cpu_s": c, "ticks_per_cpu_s": loop.ticks_run / c, "end_reason": loop.end_reason,
             "state": loop.safety.state, "fault": str(loop.safety.fault) if loop.safety.fault else None}
 
@@ -341,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             f["ratio_to_strut"] = f["ticks_per_s"] / fast["strut"]["ticks_per_s"]
             print(f"{name:>13} {f['ticks']:>7} {f['wall_s']:>7.2f} {f['ticks_per_s']:>9,.0f} {f['ratio_to_strut']:>6.3f}x "
                   f"{f['loop_cpu_s']:>10.2f} {f['ticks_per_cpu_s']:>11,.0f}  {f['end_reason']}"
+                  + (" (too short to wait for the writer: the whole run, its start-up included)" if f["whole_run"] else "")
                   + (f" ({f['fault']})" if f["fault"] else ""))
         print("(Loop.run on simulated time on its own thread, as rtctl run --fast runs it, the recorder's writer")
         print(" keeping up; ticks/s from the writer's first block to the end; ticks/cpu s: all the loop thread's)")
