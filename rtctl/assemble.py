@@ -46,7 +46,9 @@ def platform_for(cfg: RigConfig):
 def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safety:
     """The per-tick checks with the config's limits; with an active outer loop, also the
     watch on its payload sensor (a failure degrades the run, it does not end it); the share
-    of missed ticks over ``loop.max_missed_share.window_s`` and its bounds."""
+    of missed ticks over ``loop.max_missed_share.window_s`` and its bounds; a platform's struts'
+    checks, a strut's own fault under ``platform.on_strut_fault`` when the platform runs an
+    outer loop (a pressure-only platform run vents on it)."""
     sc, names = cfg.safety, list(cfg.chambers)
     lim, ms = cfg.limits, cfg.loop.max_missed_share
     return Safety(io_config(cfg), SafetyLimits(
@@ -64,7 +66,10 @@ def safety_for(cfg: RigConfig, isolation: IsolationGains | None = None) -> Safet
         missed_share_pressure=ms.pressure_only.vent),
         command_limits=[cfg.chambers[n].limits_v for n in names],
         struts=None if cfg.platform is None else StrutLimits(
-            tuple(cfg.platform.struts), tuple(st.stroke_limit_mm * 1e-3 for st in cfg.platform.struts.values())))
+            tuple(cfg.platform.struts), tuple(st.stroke_limit_mm * 1e-3 for st in cfg.platform.struts.values()),
+            chambers=tuple((names.index(st.lower), names.index(st.upper)) for st in cfg.platform.struts.values()),
+            # a strut held needs an outer loop to go on without it: a pressure-only run vents
+            on_fault=cfg.platform.on_strut_fault if isolation is not None else "vent"))
 
 
 def outer_loop_for(exp: LoadedExperiment, plans: dict[str, ChamberPlan]) -> StrutIsolation | None:

@@ -380,6 +380,10 @@ class PlatformCfg(Strict):
     payload: PlatformPayload
     point_m: Vec3 | None = None              # P, the point J, K and M are taken about (None: the centre of mass)
     gravity_m_s2: Positive = 9.80665
+    # A strut's fault (its valve stuck, its LVDT or geophone lost, its stroke at a stop): 'hold'
+    # seals that strut (its valves at valve.centre_v) and the run goes on degraded without it (one
+    # strut may fail); 'vent' vents the whole platform.
+    on_strut_fault: Literal["hold", "vent"] = "hold"
 
 
 # The platform's sensors (``platform_sensors:``): each strut's LVDT and colocated geophone, and

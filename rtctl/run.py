@@ -763,9 +763,11 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
     """Main thread: log state changes, the recording's and progress while the loop runs
     (never per tick)."""
     seen, fb, last_progress = 0, 0, time.monotonic()
+    held = [0, False]
     tty = sys.stderr.isatty() if progress is None else progress
     while not loop.done.wait(0.1 if tty else 0.25):
         seen = _log_transitions(safety, ev, seen)
+        _log_held(loop, safety, ev, held)
         fb = _log_qp_fallbacks(loop, ev, fb)
         if recording is not None:
             recording.poll()
@@ -783,7 +785,27 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
     if tty:
         sys.stderr.write("\n")
     _log_transitions(safety, ev, seen)
+    _log_held(loop, safety, ev, held)
     _log_qp_fallbacks(loop, ev, fb)
+
+
+def _log_held(loop: Loop, safety: Safety, ev, seen: list) -> None:
+    """A platform's struts taken out (``platform.on_strut_fault: hold``): one ``strut_held``
+    event each (the strut, its fault's kind and cause, when), and one ``active_isolation_ended``
+    when too few struts were left for the active loop. ``seen``: [struts logged, ended logged],
+    updated."""
+    held = getattr(safety, "held", [])
+    for rec in held[seen[0]:]:
+        ev.warning("strut_held", strut=rec["strut"], t_s=round(rec["t_s"], 4), kind=rec["kind"], cause=rec["cause"],
+                   rule="platform.on_strut_fault: hold: its valves held at their work-point command, the outer "
+                        "loop on without it")
+    seen[0] = len(held)
+    outer = getattr(loop.controller, "outer", None)
+    ended = getattr(outer, "active_ended", None)
+    if ended and not seen[1]:
+        ev.warning("active_isolation_ended", t_s=round(outer.active_ended_t_s, 4), cause=ended,
+                   held="every strut's loop ramped to its passive pressures, the failed strut's valves held")
+        seen[1] = True
 
 
 class RecordingEvents:
@@ -927,7 +949,12 @@ def _platform_summary(cfg: RigConfig, loop: Loop, safety: Safety) -> dict | None
     fault = safety.fault
     where = None if fault is None else (safety.fault_strut or next(
         (of_chamber[c] for c in cfg.chambers if fault.cause.startswith(f"{c}:")), None))
-    return {"struts": struts, "fault_strut": where}
+    outer = getattr(loop.controller, "outer", None)
+    ended = getattr(outer, "active_ended", None)
+    return {"struts": struts, "fault_strut": where, "on_strut_fault": cfg.platform.on_strut_fault,
+            "held_struts": [{"strut": h["strut"], "t_s": h["t_s"], "kind": h["kind"], "cause": h["cause"]}
+                            for h in getattr(safety, "held", [])],
+            "active_isolation_ended": None if not ended else {"t_s": outer.active_ended_t_s, "cause": ended}}
 
 
 def _finite(x: float) -> float | None:

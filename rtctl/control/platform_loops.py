@@ -317,6 +317,11 @@ class PlatformIsolation:
         self.sensor_drop_cause: list = [None] * n
         self.sensor_drop_t_s = [math.nan] * n
         self.sensor_drops = 0
+        #: per strut: taken out, its valves held (:meth:`hold_strut`)
+        self.held = [False] * n
+        #: the one line saying why active isolation ended (fewer than rank 6 left), and when
+        self.active_ended: str | None = None
+        self.active_ended_t_s = math.nan
         self.velocity_estimate = [math.nan] * 6
         self.force_n = self.force_demand_n = 0.0
         self.drop_cause: str | None = None
@@ -470,11 +475,56 @@ class PlatformIsolation:
             self._since_drop_s = 0.0
         self.state, self.drop_cause = "dropped", cause
 
+    def hold_strut(self, i: int, cause: str) -> str | None:
+        """Strut i taken out (its fault, ``platform.on_strut_fault: hold``; its valves held by
+        the controller): no force asked of it from now on. Decentralized: the other struts'
+        loops go on. Modal: ``J`` without row i (the estimate ``X' = J_r^+ v`` and the forces
+        ``(J_r^T)^+ W`` from the rows left, a geophone the residual dropped before kept out
+        too), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
+        the octo-strut) for the balancing; the residual test stops (with seven rows one
+        redundant reading is left: it could tell that a second sensor fails, not which).
+        With fewer than rank 6 left (the hexapod's five) the active loop cannot go on: it
+        ends (:meth:`drop`: every strut's loop ramps to its passive pressures) and the one
+        line saying so is returned (and kept in :attr:`active_ended`; ``cause`` heads the
+        drop's cause); else None. Not real-time safe (once: pseudo-inverses)."""
+        if self.held[i]:
+            return None
+        self.held[i] = True
+        self.strut_force_n[i] = 0.0
+        left = [k for k in range(self.n) if not self.held[k]]
+        rank = int(np.linalg.matrix_rank(self.J[left])) if left else 0
+        if rank < 6:
+            self.active_ended = f"active isolation ended: {len(left)} struts left, rank {rank} < 6"
+            self.active_ended_t_s = self._t
+            if not self.loops:
+                self._F[i] = 0.0
+            if self.state == "active":
+                self.drop(f"{cause}: {self.active_ended}")
+            return self.active_ended
+        if self.loops:
+            return None
+        Jr = self.J.copy()
+        Jr[i] = 0.0
+        self._JTp = np.linalg.pinv(Jr.T)
+        self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))
+        np.dot(self._Z, self._zeta, out=self._G)
+        Je = Jr.copy()
+        Je[[k for k in range(self.n) if self.sensor_dropped[k]]] = 0.0
+        self._Jp[...] = np.linalg.pinv(Je if np.linalg.matrix_rank(Je) == 6 else Jr)
+        _, _, vt = np.linalg.svd(self.J[left].T)
+        null = np.zeros((self.n, len(left) - 6))
+        null[left] = vt[6:].T
+        self._N = [row[:] for row in null.tolist()]
+        self._m = len(left) - 6
+        if self.residual is not None:
+            self.residual.stopped = True
+        return None
+
     def drop_sensor(self, i: int, cause: str) -> bool:
         """Strut i's geophone out of the modal estimate: ``J^+`` from the other rows (False when
         they do not hold rank 6, or in decentralized mode). Real-time safe (a precomputed
         matrix copied in place; the cause formatted once)."""
-        if self.loops or self.sensor_dropped[i] or self._loo[i] is None:
+        if self.loops or self.sensor_dropped[i] or self._loo[i] is None or any(self.held):
             return False
         self._Jp[...] = self._loo[i]
         self.sensor_dropped[i] = True
@@ -549,6 +599,9 @@ class PlatformIsolation:
             d2 = 0.0
             live = False
             for i, (loop, view) in enumerate(zip(self.loops, self.views)):
+                if self.held[i]:                               # taken out: its valves held
+                    self.strut_force_n[i] = 0.0
+                    continue
                 loop.update(view, dt)
                 f = loop.force_n
                 self.strut_force_n[i] = f
@@ -587,7 +640,7 @@ class PlatformIsolation:
         for i in range(n):                                           # the velocity path, per strut
             x = gv[i]
             if x != x:                                               # a geophone lost: out of the estimate
-                if not dropped[i]:
+                if not dropped[i] and not self.held[i]:
                     self.drop_sensor(i, f"geophone of strut {self.names[i]} reads NaN")
                 v[i] = vf[i] = 0.0
                 continue
@@ -644,6 +697,10 @@ class PlatformIsolation:
             bases[i] = (base_l, base_u)
             ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
             self._s_prev[i] = s
+            if self.held[i]:                                           # taken out: no force asked of it
+                F[i] = 0.0
+                lims[i] = (-math.inf, math.inf)
+                continue
             if state == "active":
                 f = tl[i] - c_rel * ds - k_pos * s
             else:

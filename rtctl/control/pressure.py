@@ -120,6 +120,8 @@ class Controller:
         self.u_mpc = [0.0] * n
         self.u_ff = [0.0] * n
         self.commands_v = [0.0] * n
+        #: per chamber the command it is held at (NaN: not held; :meth:`hold`)
+        self.held_v = [math.nan] * n
         #: each chamber's phase in ticks: its step m is due at tick m N + phase
         self.phase = [(i * self.N) // n if stagger and n else 0 for i in range(n)]
         self._next = list(self.phase)            # the tick of each chamber's next due step
@@ -260,16 +262,33 @@ class Controller:
         for i, law in enumerate(self.laws):
             prof = self.profiles[i]
             sp = self.setpoint_pa[i] = prof.value(t) if outer is None else outer.setpoint_pa[i]
+            held = self.held_v[i]
+            if held == held:                                      # held: nothing tracked (hold())
+                sp = self.setpoint_pa[i] = p[i]
             if tick >= nxt[i]:                                    # this chamber's MPC step is due
                 self._mpc_step(i, law, tick, p[i], sp, prof)
             ff = velocity_feedforward(self.vel_gain[i], v)
             if outer is not None:
                 ff += outer.ff_v[i]
             lo, hi = self.limits[i]
-            u = self.u_mpc[i] + ff
-            self.u_ff[i] = ff
+            u = self.u_mpc[i] + ff if held != held else held
+            self.u_ff[i] = ff if held != held else 0.0
             self.commands_v[i] = lo if u < lo else hi if u > hi else u
         return self.commands_v
+
+    def hold(self, i: int, u_v: float | None = None) -> float:
+        """Chamber i's valve held at ``u_v`` (default its work-point command u0, the opening
+        that balances its bleed at its work point) from now on, latched: a strut taken out
+        (``platform.on_strut_fault: hold``). Its MPC steps still run on their schedule (the
+        step counts stay whole) on a setpoint that is the measured pressure, and their output
+        is not applied; its setpoint is recorded as that pressure. Returns the command held.
+        Real-time safe."""
+        lo, hi = self.limits[i]
+        u = self.laws[i].u0[0] if u_v is None else float(u_v)
+        u = lo if u < lo else hi if u > hi else u
+        self.held_v[i] = self.commands_v[i] = u
+        self.u_ff[i] = 0.0
+        return u
 
     def hold_setpoint(self, i: int, pa: float, tick: int) -> bool:
         """``rtctl set setpoints.<chamber>.held``: chamber i's setpoint is ``pa`` (Pa abs) from

@@ -104,6 +104,7 @@ class Loop:
         self._stop = threading.Event()
         self.done = threading.Event()
         self._safety_note: dict | None = None   # a safety transition's record, for data.tdms
+        self._held_n = 0                         # the safety block's held struts applied so far
 
     # ------------------------------------------------------------------ control from outside
     def request_stop(self, cause: str) -> None:
@@ -186,6 +187,8 @@ class Loop:
             self.controller.start(sample, self._applied)
         if not safety.check_sample(k, sample, self._applied):
             return False
+        if len(safety.held) > self._held_n:
+            self._hold_struts()                         # a strut out: its valves held, the rest go on
         if safety.degraded is not None and self._outer is not None and self._outer.state == "active":
             self._outer.drop(safety.degraded.cause)     # the cascade goes on with the passive strut
         if self.recorder is not None and self.recorder.error is not None:
@@ -205,8 +208,29 @@ class Loop:
 
     def _check_commands(self, k: int, sample, commands) -> bool:
         ctl, safety = self.controller, self.safety
-        return (safety.check_commands(k, sample.t_s, commands)
-                and safety.check_tracking(k, sample.t_s, ctl.setpoint_pa, sample.pressures_pa, commands))
+        go = (safety.check_commands(k, sample.t_s, commands)
+              and safety.check_tracking(k, sample.t_s, ctl.setpoint_pa, sample.pressures_pa, commands))
+        if go and len(safety.held) > self._held_n:   # a valve stuck (tracking): held before this write
+            self._hold_struts()
+        return go
+
+    def _hold_struts(self) -> None:
+        """The struts the safety block newly held (``platform.on_strut_fault: hold``): each
+        one's two valves held at their work-point command (:meth:`Controller.hold`, this
+        tick's commands included), the outer loop on without it
+        (:meth:`PlatformIsolation.hold_strut`: with fewer than rank 6 left, it ends active
+        isolation), and a record of type ``safety`` (kind ``strut_held``) into data.tdms.
+        Not real-time safe (once per strut: a pseudo-inverse, a record)."""
+        safety, ctl, outer = self.safety, self.controller, self._outer
+        for rec in safety.held[self._held_n:]:
+            i = rec["index"]
+            held_v = [ctl.hold(c) for c in safety.struts.chambers[i]] if hasattr(ctl, "hold") else []
+            ended = outer.hold_strut(i, f"strut {rec['strut']} held") if hasattr(outer, "hold_strut") else None
+            self._safety_note = {"type": "safety", "to": safety.state, "t_s": rec["t_s"], "tick": rec["tick"],
+                                 "kind": "strut_held", "strut": rec["strut"], "cause": rec["cause"],
+                                 "held_v": held_v, "isolation": ended}
+            self._note_safety(wait=False)
+        self._held_n = len(safety.held)
 
     def _write(self, k: int, commands) -> bool:
         if not self.safety.ok:          # vented from another thread while this tick computed

@@ -10,9 +10,16 @@ States (LinuxCNC estop_latch style: default to safe, latch, re-arm only by a new
 ``degraded``: the cascade's outer loop lost its payload sensor (NaN, at its range's end, or
 stuck while the stroke moves), or the loop missed more of its ticks than the outer loop
 stands (:meth:`Safety.note_missed`). The run goes on with the passive strut; like a fault,
-the degradation latches with its first cause. A fault is latched: once tripped, ``fault``
-keeps its first kind and cause until a new ``Safety`` is made for a new run. Every
-transition is kept with its time and cause.
+the degradation latches with its first cause. On a platform under ``platform.on_strut_fault:
+hold`` a strut's own fault (its LVDT or geophone NaN or at a rail, its stroke at its end stop,
+its valve stuck: a chamber of it off its setpoint with the valve saturated, the tracking
+check) degrades the run too, that strut named (:meth:`Safety.hold_strut`, :attr:`held`): the
+loop then holds the strut's valves and the outer loop goes on without it. One strut may
+fail: a second strut's fault vents, as every fault does under ``vent``. The held strut's
+chambers keep their pressure checks (a pressure past its limits vents the platform).
+
+A fault is latched: once tripped, ``fault`` keeps its first kind and cause until a new
+``Safety`` is made for a new run. Every transition is kept with its time and cause.
 """
 
 from __future__ import annotations
@@ -62,6 +69,10 @@ class StrutLimits:
 
     struts: tuple[str, ...]
     stroke_limit_m: tuple[float, ...]
+    #: each strut's (lower, upper) chamber indices, in the controller's order
+    chambers: tuple[tuple[int, int], ...] = ()
+    #: ``platform.on_strut_fault``: 'hold' (the first strut's fault degrades, holding it) or 'vent'
+    on_fault: str = "vent"
 
 
 @dataclass(frozen=True)
@@ -145,6 +156,14 @@ class Safety:
             self._lvdt_range = [_inside(ch) for ch in pio.lvdt]
             self._geophone_range = [_inside(ch) for ch in pio.geophone]
             self._strut_armed = [False] * len(pio.struts)
+        #: the struts held for their own fault (``on_fault: hold``): each {strut, index, t_s, tick,
+        #: kind, cause}, in order; the loop applies each (:meth:`rtctl.runtime.loop.Loop`)
+        self.held: list[dict] = []
+        n_st = len(self.struts.struts) if self.struts is not None else 0
+        self._held = [False] * n_st
+        self._strut_of = {c: i for i, pair in enumerate(self.struts.chambers) for c in pair} \
+            if self.struts is not None else {}
+        self._held_ch = [False] * len(self.names)   # the held struts' chambers: no tracking check
 
     # ------------------------------------------------------------------ state machine
     def _go(self, t: float, to: str, cause: str) -> None:
@@ -264,41 +283,70 @@ class Safety:
     def check_struts(self, tick: int, t: float, s) -> bool:
         """A platform's struts (a :class:`hal.interface.PlatformSample`): each LVDT and geophone
         a number inside its range, each stroke inside its end stops once it has been (a
-        platform may start with a strut on a stop). False (and tripped, the strut named) on the
-        first that is not. Real-time safe until it trips."""
-        names, limit = self.struts.struts, self.struts.stroke_limit_m
+        platform may start with a strut on a stop). On the first that is not, the strut's
+        fault (:meth:`strut_fault`): held (True, the run goes on degraded; a held strut's
+        sensors and stroke are no longer checked) or tripped (False, the strut named).
+        Real-time safe until it holds or trips."""
+        names, limit, held = self.struts.struts, self.struts.stroke_limit_m, self._held
         stroke, geo = s.strut_stroke_m, s.strut_velocity_m_s
         for i, name in enumerate(names):
+            if held[i]:
+                continue
             x = stroke[i]
-            if not (self._strut_sensor(tick, t, name, "LVDT", x, self._lvdt_range[i], "mm")
-                    and self._strut_sensor(tick, t, name, "geophone", geo[i], self._geophone_range[i], "mm/s")):
-                return False
-            if abs(x) < limit[i]:
-                self._strut_armed[i] = True
-            elif self._strut_armed[i]:
-                self._strut_trip(name, t, tick, "stroke", f"strut {name}: stroke {x * 1e3:+.2f} mm at its end stop "
-                                                          f"(+/- {limit[i] * 1e3:.2f} mm)")
+            bad = (self._strut_sensor(name, "LVDT", x, self._lvdt_range[i], "mm")
+                   or self._strut_sensor(name, "geophone", geo[i], self._geophone_range[i], "mm/s"))
+            if bad is None:
+                if abs(x) < limit[i]:
+                    self._strut_armed[i] = True
+                    continue
+                if not self._strut_armed[i]:
+                    continue
+                bad = ("stroke", f"strut {name}: stroke {x * 1e3:+.2f} mm at its end stop "
+                                 f"(+/- {limit[i] * 1e3:.2f} mm)")
+            if not self.strut_fault(i, t, tick, *bad):
                 return False
         return True
 
-    def _strut_sensor(self, tick: int, t: float, strut: str, what: str, x: float, valid: tuple, unit: str) -> bool:
-        """One strut sensor's reading ``x`` (SI): a number inside ``valid`` (shown in m/1000 as
-        ``unit``); False (and tripped) otherwise. Real-time safe until it trips."""
+    @staticmethod
+    def _strut_sensor(strut: str, what: str, x: float, valid: tuple, unit: str) -> tuple[str, str] | None:
+        """One strut sensor's reading ``x`` (SI): None for a number inside ``valid``, else the
+        fault's (kind, cause) (shown in m/1000 as ``unit``). Real-time safe while None."""
         lo, hi = valid
         if x != x or x in (math.inf, -math.inf):
-            self._strut_trip(strut, t, tick, "sensor_invalid", f"strut {strut}: {what} reading is {x}")
-            return False
+            return "sensor_invalid", f"strut {strut}: {what} reading is {x}"
         if x <= lo or x >= hi:
-            self._strut_trip(strut, t, tick, "sensor_range", f"strut {strut}: {what} reading {x * 1e3:.2f} {unit} is at "
-                                                             f"the sensor's range limit ({lo * 1e3:.2f} .. {hi * 1e3:.2f} "
-                                                             f"{unit})")
-            return False
-        return True
+            return "sensor_range", (f"strut {strut}: {what} reading {x * 1e3:.2f} {unit} is at the sensor's range "
+                                    f"limit ({lo * 1e3:.2f} .. {hi * 1e3:.2f} {unit})")
+        return None
 
-    def _strut_trip(self, strut: str, t: float, tick: int, kind: str, cause: str) -> None:
+    def strut_fault(self, i: int, t: float, tick: int, kind: str, cause: str) -> bool:
+        """Strut i's own fault: under ``on_fault: hold`` the first strut is held
+        (:meth:`hold_strut`, True: the run goes on); a second, or any under ``vent``, trips
+        (False), the strut named. Not real-time safe (allocates; once)."""
+        name = self.struts.struts[i]
+        if self.struts.on_fault == "hold" and self.fault is None:
+            if not self.held:
+                self.hold_strut(i, t, tick, kind, cause)
+                return True
+            first = self.held[0]
+            cause = (f"{cause}; a second strut's fault (strut {first['strut']} held since {first['t_s']:.3f} s): "
+                     f"platform.on_strut_fault: hold takes one strut out, not two")
         if self.fault is None:
-            self.fault_strut = strut
+            self.fault_strut = name
         self.trip(t, tick, kind, cause)
+        return False
+
+    def hold_strut(self, i: int, t: float, tick: int, kind: str, cause: str) -> None:
+        """Latch strut i as held (:attr:`held`) and go to ``degraded`` with it named: its
+        sensors and its chambers' tracking no longer checked, its chambers' pressures still.
+        Not real-time safe (allocates; once)."""
+        name = self.struts.struts[i]
+        self._held[i] = True
+        for c in self.struts.chambers[i] if i < len(self.struts.chambers) else ():
+            self._held_ch[c] = True
+        self.held.append({"strut": name, "index": i, "t_s": t, "tick": tick, "kind": kind, "cause": cause})
+        if self.state in ("starting", "running"):
+            self._go(t, "degraded", f"strut {name} held: {kind}: {cause}")
 
     def _check_payload_sensor(self, tick: int, t: float, x: float, stroke: float) -> None:
         """The outer loop's sensor: NaN, at its range's end, or stuck while the stroke moves
@@ -341,8 +389,10 @@ class Safety:
         drifting sensor the controller follows. False (and tripped) on the first chamber
         that has been so for ``tracking_time_s``. Real-time safe until it trips.
         """
-        lim = self.lim
+        lim, held = self.lim, self._held_ch
         for i, c in enumerate(self._ch):
+            if held[i]:                 # a held strut's chamber: nothing tracked
+                continue
             lo, hi = self.command_limits_v[i]
             u, err = commands_v[i], setpoints_pa[i] - pressures_pa[i]
             saturated = (u >= hi and err > 0) or (u <= lo and err < 0)
@@ -350,9 +400,14 @@ class Safety:
                 if c.off_since != c.off_since:
                     c.off_since = t
                 elif t - c.off_since >= lim.tracking_time_s:
-                    self.trip(t, tick, "tracking", f"{self.names[i]}: {err:+.0f} Pa off the setpoint for "
-                                                    f"{t - c.off_since:.2f} s with the valve saturated at {u:g} V")
-                    return False
+                    cause = (f"{self.names[i]}: {err:+.0f} Pa off the setpoint for {t - c.off_since:.2f} s with the "
+                             f"valve saturated at {u:g} V")
+                    k = self._strut_of.get(i)
+                    if k is None or self.struts.on_fault != "hold":
+                        self.trip(t, tick, "tracking", cause)
+                        return False
+                    if not self.strut_fault(k, t, tick, "tracking", f"strut {self.struts.struts[k]}: {cause}"):
+                        return False
             else:
                 c.off_since = math.nan
         return True

@@ -127,7 +127,13 @@ def loop_snapshot(loop, *, experiment: str, backend: str, run_dir: str | None = 
             "force_saturated_ticks": outer.saturated_ticks,
             "stroke_m": sample.stroke_m if sample is not None else math.nan,
             "payload_velocity_m_s": sample.payload_velocity_m_s if sample is not None else math.nan}
+        platform = {} if getattr(safety, "struts", None) is None else {
+            # a platform's struts taken out (platform.on_strut_fault: hold), and active isolation's end
+            "held_struts": [{"strut": h["strut"], "kind": h["kind"], "cause": h["cause"], "t_s": h["t_s"]}
+                            for h in list(safety.held)],
+            "active_isolation_ended": getattr(outer, "active_ended", None)}
         return {
+            **platform,
             "state": safety.state,
             "fault": None if f is None else {"kind": f.kind, "cause": f.cause, "t_s": f.t_s, "tick": f.tick},
             "degraded": None if d is None else {"kind": d.kind, "cause": d.cause, "t_s": d.t_s, "tick": d.tick},
@@ -772,6 +778,11 @@ def format_status(s: dict) -> str:
     if d:
         lines.append(f"degraded: {d.get('kind')}: {d.get('cause')} (at {_f(d.get('t_s'), '.3f')} s); "
                      f"the outer loop is out, the passive strut goes on")
+    for h in s.get("held_struts") or []:
+        lines.append(f"degraded: strut {h.get('strut')} held (at {_f(h.get('t_s'), '.3f')} s): {h.get('kind')}: "
+                     f"{h.get('cause')}; its valves at their work-point command, the platform goes on without it")
+    if s.get("active_isolation_ended"):
+        lines.append(f"isolation: {s['active_isolation_ended']}: the platform is held passive")
     iso = s.get("isolation")
     if iso:
         stroke = iso.get("stroke_m")
@@ -840,6 +851,8 @@ def format_line(s: dict) -> str:
         fields.append(f"recording={rec.get('mode', 'full')}")
     if d:
         fields.append(f"degraded={d.get('kind')}")
+    if s.get("held_struts"):
+        fields.append(f"held={','.join(h.get('strut') for h in s['held_struts'])}")
     fields.append("fault=-" if not f else f"fault={f.get('kind')}")
     if f:
         fields.append(f"cause={json.dumps(str(f.get('cause')))}")
