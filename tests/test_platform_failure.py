@@ -120,6 +120,23 @@ def test_the_failed_struts_valves_are_held_from_the_fault_on(held):
     assert np.all(data["s3.force"][after] == 0.0)
 
 
+def test_a_lost_lvdt_holds_its_strut(tmp_path):
+    """s6's LVDT lost (NaN) at 0.5 s in a modal run: s6 held at once (kind sensor_invalid, its
+    cause the LVDT's), its NaN stroke no longer checked, the run completes degraded; the other
+    struts' strokes inside their stops."""
+    status, out, summary, events = run(tmp_path, [{"kind": "sensor_dropout", "at_s": 0.5, "sensor": "stroke",
+                                                   "strut": "s6"}], duration_s=1.5)
+    assert status == 0 and summary["end_reason"] == "completed" and summary["faults"] == [], summary
+    (h,) = summary["platform"]["held_struts"]
+    assert h == {"strut": "s6", "t_s": pytest.approx(0.5, abs=2e-3), "kind": "sensor_invalid",
+                 "cause": "strut s6: LVDT reading is nan"}, h
+    data = read_run_data(out / "data.tdms")
+    after = (data["t_s"] > 0.51) & (data["state"] == STATE_CODES["degraded"])
+    assert after.sum() > 900 and np.all(np.isnan(data["s6.stroke"][after]))
+    for s in ("s1", "s2", "s3", "s4", "s5", "s7", "s8"):
+        assert np.all(np.abs(data[f"{s}.stroke"][after]) < 0.020), s
+
+
 def test_a_second_struts_fault_vents_naming_it(tmp_path):
     """With s3 held, s5's LVDT lost (NaN) at 1.2 s vents the platform: one strut may fail; the
     fault names s5 and says s3 was held, summary.json keeps s3 held."""
