@@ -332,25 +332,42 @@ def _cascade_of(prep: Prepared) -> dict | None:
     return cascade_params(cfg, prep.plans, isolation=exp.isolation, open_loop=exp.open_loop)
 
 
-def _platform_transmissibility(prep: Prepared, run_dir: Path, ev) -> dict | None:
+def _platform_transmissibility(prep: Prepared, run_dir: Path, live: dict | None, ev) -> dict | None:
     """summary.json's ``transmissibility6`` of a platform run shaken on six axes at once
     (``excitation: {kind: random, axis: all}``): the diagonal peaks, the rocking couplings and
-    ||T||_F's peak, measured from data.tdms and predicted from cascade.json
-    (``rtctl.analysis.transmissibility6.platform_summary_block``). Read at the stop, block-wise
-    (its cost grows with the run: about 10 s for 240 s at 1 kHz); None for other runs, and a
-    warning (the data are safe) when the estimate cannot be made."""
-    ex = prep.exp.spec.excitation
-    if prep.cfg.platform is None or ex is None or getattr(ex, "kind", None) != "random" \
-            or getattr(ex, "axis", None) != "all":
+    ||T||_F's peak, measured by the recorder's analysis as the rows passed (``live``:
+    ``rtctl.analysis.live.Platform6Feed``, the numbers of
+    ``rtctl.analysis.transmissibility6.platform_summary_block`` on data.tdms, which the stop no
+    longer reads) and predicted from cascade.json; None for other runs, and a warning (the data
+    are safe) when the estimate cannot be made."""
+    if prep.cfg.platform is None or not _six_axis(prep):
         return None
-    from rtctl.analysis.transmissibility6 import platform_summary_block
+    from rtctl.analysis.live import platform6_documents
+    from rtctl.analysis.transmissibility6 import summary_of
     from rtctl.platform.predict import predict_platform
 
     try:
-        return platform_summary_block(run_dir, predict_platform)
+        if live is None or live.get("transmissibility6") is None:
+            raise RuntimeError("the recorder's analysis has no 6x6 sums")
+        return summary_of(*platform6_documents(live["transmissibility6"], run=str(run_dir),
+                                               experiment=prep.exp.spec.name, cascade=_cascade_json(run_dir),
+                                               predictor=predict_platform))
     except Exception as exc:  # noqa: BLE001 - a run's estimate that cannot be made is said, not fatal
         ev.warning("transmissibility6_failed", cause=f"{exc.__class__.__name__}: {exc}")
         return None
+
+
+def _cascade_json(run_dir: Path) -> dict | None:
+    """The run folder's cascade.json as written at the start (None: none)."""
+    path = run_dir / "cascade.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _six_axis(prep: Prepared) -> bool:
+    """A platform run's base shaken on all six axes at once (uncorrelated random): its 6x6."""
+    from rtctl.analysis.live import six_axis
+
+    return six_axis(_as_json(prep.exp.spec.model_dump(warnings=False)).get("excitation"))
 
 
 def _tuner(prep: Prepared, ctl, loop: Loop, safety: Safety, recorder: Recorder, ev):
@@ -511,7 +528,8 @@ def _live_analysis(prep: Prepared, columns: list[str], outer) -> "LiveRun":
                    transmissibility=(outer is not None or exp.free) and cfg.platform is None,   # a platform's: 6x6
                    excitation=_as_json(exp.spec.model_dump(warnings=False)).get("excitation"),
                    cascade=None if cascade is None else _as_json(cascade),
-                   geophone=_as_json(cfg.payload_velocity.model_dump()) if cfg.payload_velocity is not None else None)
+                   geophone=_as_json(cfg.payload_velocity.model_dump()) if cfg.payload_velocity is not None else None,
+                   platform6={"duration_s": prep.duration_s} if cfg.platform is not None and _six_axis(prep) else None)
 
 
 def recording_plan(cfg: RigConfig) -> tuple[Rotation | None, float | None]:
@@ -640,7 +658,7 @@ def _run(prep: Prepared, run_dir: Path, started, backend, backend_name: str, ev,
                     ev.warning("plot_failed", cause=f"{exc.__class__.__name__}: {exc}")
             if cfg.platform is not None:
                 stop.at("transmissibility6")
-                six = _platform_transmissibility(prep, run_dir, ev)
+                six = _platform_transmissibility(prep, run_dir, live, ev)
                 if six is not None:
                     summary["transmissibility6"] = six
             stop.at("written")

@@ -201,9 +201,9 @@ class Run:
     that the panel and its page can be ready first (on a loaded machine, a page takes seconds
     to open). ``start()`` starts it; ``finished()`` waits for its end (starting it if need be)."""
 
-    def __init__(self, d: Path, experiment: str, name: str, fast: bool = False) -> None:
+    def __init__(self, d: Path, experiment: str, name: str, fast: bool = False, rig: tuple = ("--sim",)) -> None:
         d.mkdir(parents=True, exist_ok=True)
-        self.out, self.proc, self.summary, self.fast = d / "run", None, None, fast
+        self.out, self.proc, self.summary, self.fast, self.rig = d / "run", None, None, fast, rig
         self.exp = d / "exp.yaml"
         self.exp.write_text(experiment)
         self.runtime = d / "rt"
@@ -211,7 +211,7 @@ class Run:
         self.socket, self.tap = self.runtime / f"{name}.sock", self.runtime / f"{name}.tap"
 
     def start(self) -> "Run":
-        self.proc = start_run(self.out, "--sim", "--experiment", str(self.exp), *(["--fast"] if self.fast else []),
+        self.proc = start_run(self.out, *self.rig, "--experiment", str(self.exp), *(["--fast"] if self.fast else []),
                               env={"RTCTL_RUNTIME_DIR": str(self.runtime)})
         return self
 
@@ -333,6 +333,81 @@ def test_the_page_watches_a_real_time_isolation_run(isolation_run, browser, tmp_
     assert panel.proc.returncode == 0
     err = panel.stderr()
     assert "traces: subscribed" in err and "transmissibility: subscribed" in err and "Traceback" not in err, err
+
+
+# A platform run (issue 26): config/platform.yaml's modal loop, its base shaken on six axes at
+# once from 0 s; the 6x6's window opens at 5.1 s, the panel's first diagonal a few seconds on.
+# On the fast sim: a real-time platform beside a browser on a loaded 2-core machine overran
+# (20 consecutive overruns at 25 s) - the page is the same for both.
+PLATFORM_RIG = ROOT / "config" / "platform.yaml"
+
+
+def platform_experiment(seconds: float) -> str:
+    import yaml
+
+    exp = yaml.safe_load((ROOT / "config" / "experiments" / "platform_modal.yaml").read_text())
+    exp.update(name="panel-platform", rig=str(PLATFORM_RIG), duration_s=seconds)
+    exp["excitation"].update(start_s=0.0, ramp_s=0.1)
+    return yaml.safe_dump(exp)
+
+
+@pytest.mark.slow                  # a 30 s platform run on the fast sim and a browser: 1-2 min loaded, the slow set
+@needs_chromium
+def test_the_page_shows_a_platforms_diagonal_building_up_and_its_struts(browser, tmp_path):
+    """Guards the platform's page: the six diagonal entries of the 6x6 (payload axis over the
+    same base axis) in six plots, the strut's single curve hidden; each filled as the averages
+    come in (the header's line counts them, and the count or the segment grows between two
+    reads), the predicted entries of cascade.json dashed beside them; the default traces are
+    the chambers' pressures and each strut's stroke (mm) and force. At the end, the six entries are rtctl transmissibility's of the file
+    (1e-6 dB) and the averages summary.json's. Broken on purpose: the page's six plots left hidden (visible false: it fails), the
+    panel subscribing the strut's channels (not an isolation run: no curve, it fails)."""
+    from rtctl.analysis.transmissibility6 import platform_estimates
+
+    run = Run(tmp_path / "pf", platform_experiment(30.0), "panel-platform", fast=True,
+              rig=("--config", str(PLATFORM_RIG)))
+    try:
+        with Panel("--socket", str(run.socket), log=tmp_path / "panel.err") as panel:
+            page = opened(browser, panel.url)
+            run.start()
+            until(page, "state", "m.text == 'running'", 60)
+            for a in ("x", "y", "z", "rx", "ry", "rz"):
+                until(page, f"plot:tf6:{a}", "m.visible", 20)
+            assert not js(page, "plot:tf", "m.visible")
+            assert js(page, "channels", "m.value.includes('s1.stroke') && m.value.includes('s8.force') && "
+                                        "!m.value.includes('s1.geophone')")
+            until(page, "plot:strut_stroke", "m.visible", 20)
+            assert js(page, "plot:strut_force", "m.visible")
+            until(page, "traces", "Array.from(m.data['s1.stroke'] || []).some(Number.isFinite)", 20)
+            stroke_mm = np.array(js(page, "traces", "Array.from(m.data['s1.stroke'])"), float)
+            assert np.all(np.abs(stroke_mm[np.isfinite(stroke_mm)]) < 30)           # mm, the plot's unit
+            note = until(page, "tf_note", "m.text.includes('6x6 transmissibility') ? m.text : null", 40)
+            first = [int(v) for v in re.search(r"(\d+) averages of ([0-9.]+) s", note).groups()[:1]] + \
+                [float(re.search(r"averages of ([0-9.]+) s", note).group(1))]
+            until(page, "tf6", "m.data.f.length > 0 && ['x', 'y', 'z', 'rx', 'ry', 'rz'].every("
+                               "a => Array.from(m.data[a]).some(Number.isFinite))", 20)
+            assert js(page, "tf6_predicted", "m.data.f.length") > 100
+            later = until(page, "tf_note", "(() => { const g = m.text.match(/(\\d+) averages of ([0-9.]+) s/); "
+                                           f"return g && (Number(g[2]) > {first[1]} || Number(g[1]) > {first[0]}) "
+                                           "? [Number(g[1]), Number(g[2])] : null })()", 30, show="m.text")
+            assert later[1] >= first[1]
+            until(page, "state", "m.text == 'ended'", 180)     # 30 s of fast sim beside a browser, loaded
+            summary = run.finished()
+            doc = platform_estimates(run.out)[0][0]            # rtctl transmissibility's document
+            assert summary["transmissibility6"]["averages"] == doc["averages"]
+            n = len(doc["frequency_hz"])
+            until(page, "tf6", f"m.data.f.length == {n}", 30)
+            for a in ("x", "y", "z", "rx", "ry", "rz"):
+                got = np.array(js(page, "tf6", f"Array.from(m.data.{a})"), float)
+                want = np.array([np.nan if v is None else v for v in doc["entries"][f"{a}/{a}"]["db"]], float)
+                np.testing.assert_allclose(got, want, atol=1e-6, err_msg=a)
+            shot = Path(os.environ.get("RTCTL_PANEL_PLATFORM_SCREENSHOT") or tmp_path / "panel-platform.png")
+            page.screenshot(path=str(shot), full_page=True)
+            assert not page.errors, page.errors
+            page.close()
+        err = panel.stderr()
+        assert "transmissibility: subscribed" in err and "base.x_accel" in err and "Traceback" not in err, err
+    finally:
+        run.stop()
 
 
 @needs_chromium

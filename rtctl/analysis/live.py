@@ -19,7 +19,10 @@ does not grow with the run:
 - ``transmissibility``: the isolation block (``rtctl.analysis.transmissibility``): the rows
   are kept for up to ``tf_keep_rows`` (35 min at 1 kHz) and estimated as the read-back
   does; past that, the H1 spectra and the tones' fits are summed as the rows pass
-  (``rtctl.analysis.spectra``), on the grid, segments and windows of the read-back.
+  (``rtctl.analysis.spectra``), on the grid, segments and windows of the read-back;
+- ``transmissibility6``: on a platform shaken on six axes at once, the 6x6 cross-spectral
+  sums of ``rtctl.analysis.transmissibility6`` (:class:`Platform6Feed`), from which the stop
+  makes summary.json's block as ``platform_summary_block`` makes it from the file.
 
 Where the incremental result is the read-back's and where it is not (``tests/test_live.py``):
 kept segments and kept transmissibility rows give the same numbers (the H1 and band RMS in
@@ -38,6 +41,7 @@ from __future__ import annotations
 import json
 import math
 from functools import partial
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -48,9 +52,9 @@ from rtctl.analysis.report import PLOT_POINTS, plot_channel
 from rtctl.analysis.transmissibility import (SETTLE_S, Gridded, NotEstimated, _with_settings, _predicted_peak,
                                              accel_over_payload, block_of, estimate_arrays, payload_signal, window_rule)
 from rtctl.errors import ConfigError
-from rtctl.runtime.record import controlled, ending
+from rtctl.runtime.record import STATE_CODES, controlled, ending
 
-__all__ = ["LiveRun", "TransmissibilityFeed"]
+__all__ = ["LiveRun", "TransmissibilityFeed", "Platform6Feed", "platform6_documents", "six_axis"]
 
 KEEP_BYTES = 64e6             # the setpoint segments kept at once, all chambers
 TF_KEEP_ROWS = 1 << 21        # rows the transmissibility keeps before it sums as they pass
@@ -72,17 +76,22 @@ class LiveRun:
     excitation : the experiment's ``excitation`` as resolved (``resolved.json``), or None
     cascade : the run's ``cascade.json`` parameters (the predicted peak), or None
     geophone : the rig's ``payload_velocity`` as resolved (its own response divided out), or None
+    platform6 : a platform run shaken on six axes at once (:func:`six_axis`): its run's
+        ``duration_s`` ({"duration_s": s or None}), for summary.json's ``transmissibility6``
+        (:class:`Platform6Feed`, the excitation as ``excitation``); None otherwise
     """
 
     def __init__(self, columns: Sequence[str], *, bounds: dict, preview_s: dict, period_s: float,
                  transmissibility: bool = False, excitation: dict | None = None, cascade: dict | None = None,
-                 geophone: dict | None = None,
+                 geophone: dict | None = None, platform6: dict | None = None,
                  keep_bytes: float = KEEP_BYTES, tf_keep_rows: int = TF_KEEP_ROWS, dt_keep: int = DT_KEEP) -> None:
         idx = {c: i for i, c in enumerate(columns)}
         self.metrics = _Metrics(idx, bounds, preview_s, period_s, keep_bytes, dt_keep) if bounds else None
         self.plot = _Plot(columns)
         self.tf = TransmissibilityFeed(idx, excitation, cascade, tf_keep_rows, geophone) if transmissibility else None
         self.parts = _Parts(idx, (excitation, cascade, tf_keep_rows, geophone) if transmissibility else None)
+        self.six = None if platform6 is None else Platform6Feed(idx, excitation, platform6.get("duration_s"),
+                                                                period_s)
 
     def feed(self, rows: np.ndarray) -> None:
         """One block of rows (ticks x columns), in order."""
@@ -92,6 +101,8 @@ class LiveRun:
             self.metrics.feed(rows[ctl])
         if self.tf is not None:
             self.tf.feed(rows, ctl)
+        if self.six is not None:
+            self.six.feed(rows, ctl)
         self.parts.feed(rows, ctl)
 
     def note(self, text: str) -> None:
@@ -100,11 +111,13 @@ class LiveRun:
 
     def finish(self) -> dict:
         """{"chambers": summary.json's, "plot": ``plot_data``'s dict, "transmissibility":
-        {"block": the isolation block's measured part} or {"error": why not}, or None}."""
+        {"block": the isolation block's measured part} or {"error": why not}, or None},
+        "transmissibility6": :meth:`Platform6Feed.finish`'s (None: not a six-axis platform run)."""
         return {"chambers": self.metrics.finish() if self.metrics is not None else {},
                 "plot": self.plot.finish(),
                 "transmissibility": self.tf.finish() if self.tf is not None else None,
-                "by_change": self.parts.finish()}
+                "by_change": self.parts.finish(),
+                "transmissibility6": self.six.finish() if self.six is not None else None}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -607,3 +620,240 @@ class TransmissibilityFeed:
             return {"error": getattr(exc, "message", None) or str(exc)}
         return {"block": block_of(e, _predicted_peak(None, e["band_hz"], self.cascade) if self.cascade else None,
                                   rms)}
+
+
+# --------------------------------------------------------------------------- the platform's 6x6
+def six_axis(ex: dict | None) -> bool:
+    """Whether an experiment's ``excitation`` (as resolved) shakes the base on all six axes at
+    once with uncorrelated random motion: the runs whose 6x6 is estimated."""
+    return ex is not None and ex.get("kind") == "random" and ex.get("axis") == "all"
+
+
+class Platform6Feed:
+    """summary.json's ``transmissibility6`` as the rows pass: the 6x6 cross-spectral sums of
+    ``rtctl.analysis.transmissibility6`` (:class:`CrossSpectra` on its grid, :func:`document`
+    of them), the numbers of ``platform_summary_block`` on the finished file without reading it.
+
+    The read-back chooses its segment from the run's length once it has read it; here the
+    length is planned at the start (the excitation's window to the run's ``duration_s``) and
+    the sums are kept for every power of two its rule (``segment_samples``) can give from 8 s
+    of window up to the plan's: at the end the rule of the length the run had picks one of
+    them (a run stopped early, the part before a strut failed). A run that goes ``degraded``
+    is split as ``platform_estimates`` splits it: the part before its first degraded row and
+    the part from :data:`SETTLE_S` after it, each with its own window and sums.
+
+    Where it is the read-back's and where not (``tests/test_platform_live.py``): the same grid
+    points, segments and bins, the sums added in another order (1e-12); the time step is the
+    median of the part's first second of rows (of the rows before the window's start when
+    longer), the read-back's the whole part's (the same on the sim's clock; on a jittering
+    clock the grids part by that difference).
+
+    ``idx``: the recorded columns' indices; ``ex``: the experiment's excitation as resolved;
+    ``duration_s``: the run's (None: until the excitation ends, or the longest segment);
+    ``period_s``: the loop's."""
+
+    def __init__(self, idx: dict, ex: dict | None, duration_s: float | None, period_s: float) -> None:
+        from rtctl.analysis.transmissibility6 import BASE_COLUMNS, PAYLOAD_COLUMNS
+
+        missing = [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS if c not in idx]
+        self.error = (f"a platform run's 6x6 needs the recorded columns {BASE_COLUMNS[0]} .. "
+                      f"{PAYLOAD_COLUMNS[-1]}; missing: {', '.join(missing)}") if missing else None
+        self.cols = [idx[c] for c in BASE_COLUMNS + PAYLOAD_COLUMNS] if not missing else []
+        self.ist = idx.get("state", 2)
+        self.ex, self.duration_s, self.period_s = ex, duration_s, period_s
+        self.parts = [_Part6(ex, -math.inf, duration_s, period_s)]
+        self.degraded_s: float | None = None
+
+    def feed(self, rows: np.ndarray, ctl: np.ndarray) -> None:
+        if self.error is not None:
+            return
+        t, v = rows[:, 0], rows[:, self.cols]
+        keep = ctl & np.all(np.isfinite(v), axis=1)
+        if self.degraded_s is None:
+            at = np.flatnonzero(rows[:, self.ist] == STATE_CODES["degraded"])
+            if len(at):
+                self.degraded_s = t_d = float(t[at[0]])
+                before = keep & (t < t_d)
+                self.parts[0].push(t[before], v[before])
+                self.parts.append(_Part6(self.ex, t_d + SETTLE_S, self.duration_s, self.period_s))
+        last = self.parts[-1]
+        keep &= t >= last.span0
+        if keep.any():
+            last.push(t[keep], v[keep])
+
+    def finish(self) -> dict:
+        """The sums' estimate of the run so far, as :func:`platform6_documents` takes it:
+        {"error": why none} or {"excitation", "degraded_from_s", "parts": [{"name": 'whole',
+        'before' or 'degraded', "mimo": the :class:`Mimo` of the segment the read-back's rule
+        picks, or "error": why not, and the grid's "window_s", "fs_hz", "band_hz"}]}."""
+        if self.error is not None:
+            return {"error": self.error}
+        names = ["whole"] if self.degraded_s is None else ["before", "degraded"]
+        parts = []
+        for name, p in zip(names, self.parts):
+            m, facts = p.mimo()
+            parts.append({"name": name, **facts, **({"error": str(m)} if isinstance(m, Exception) else {"mimo": m})})
+        return {"excitation": self.ex, "degraded_from_s": self.degraded_s, "parts": parts}
+
+
+def platform6_documents(result: dict, *, run: str, experiment: str, cascade: dict | None,
+                        predictor) -> tuple[list[dict], list[str]]:
+    """``transmissibility6.platform_estimates``' documents and notes of a :meth:`Platform6Feed.finish`
+    (the prediction of ``cascade`` by ``predictor``, as there); raises ConfigError (one line)
+    when no part can be estimated."""
+    from rtctl.analysis.transmissibility6 import INTACT_ONLY, document
+
+    if "error" in result:
+        raise ConfigError(run, "", result["error"])
+    docs, skipped = [], []
+    t_d = result["degraded_from_s"]
+    for part in result["parts"]:
+        name = part["name"]
+        label = None if name == "whole" else f"to {t_d:.1f} s, every strut" if name == "before" else \
+            f"degraded from {t_d:.1f} s (estimated from {t_d + SETTLE_S:.1f} s)"
+        try:
+            if "error" in part:
+                raise NotEstimated(part["error"])
+            d = document(part["mimo"], run=run, experiment=experiment, ex=result["excitation"],
+                         window_s=part["window_s"], fs=part["fs_hz"], band_hz=part["band_hz"], params=cascade,
+                         predictor=INTACT_ONLY if name == "degraded" else predictor)
+        except NotEstimated as exc:
+            if name == "whole":
+                raise ConfigError(run, "", str(exc)) from None
+            skipped.append(f"{Path(run).name}: {label}: {exc}")
+            continue
+        if name != "whole":
+            d.update(label=f"{Path(run).name}: {label}", part={"name": name, "degraded_from_s": t_d})
+        docs.append(d)
+    if not docs:
+        raise ConfigError(run, "", "neither part of the run (before and after it went degraded) can be "
+                                   "estimated: " + "; ".join(skipped))
+    return docs, skipped
+
+
+class _Part6:
+    """One part of a platform run (from ``span0`` s): its rows put on the read-back's grid
+    (``transmissibility6._Grid``) and summed by a :class:`CrossSpectra` per candidate segment
+    length. Rows are held back until a later one comes (and ``lag`` behind the newest), so that
+    the grid never passes where the read-back's ends (``min(end, last - lag)``)."""
+
+    DT_ROWS_S = 1.0             # the part's first second of rows measures its time step
+
+    def __init__(self, ex: dict | None, span0: float, duration_s: float | None, period_s: float) -> None:
+        from rtctl.analysis.transmissibility import _band
+
+        self.ex, self.span0, self.duration_s, self.period_s = ex, span0, duration_s, period_s
+        self.band = _band(ex, 1.0 / period_s)
+        self.first = self.last = None
+        self.n = 0
+        self.pending_t: list = []
+        self.pending_v: list = []
+        self.grid = None
+        self.sums: dict[int, object] = {}
+
+    def push(self, t: np.ndarray, v: np.ndarray) -> None:
+        if not len(t):
+            return
+        if self.first is None:
+            self.first = float(t[0])
+            self.start, self.end, self.lag = window_rule(self.ex, self.first if self.span0 == -math.inf
+                                                         else max(self.first, self.span0))
+            self.g0 = max(self.start, self.first)
+        self.last = float(t[-1])
+        self.n += len(t)
+        self.pending_t.append(t)
+        self.pending_v.append(v)
+        if self.grid is None:
+            tt = np.concatenate(self.pending_t)
+            if tt[-1] < max(self.g0, self.first + self.DT_ROWS_S) or len(tt) < 2:
+                return
+            self._begin(float(np.median(np.diff(tt))))
+        self._release(self.last - self.lag, hold=True)
+
+    def _begin(self, dt: float) -> None:
+        from rtctl.analysis.transmissibility6 import MAX_SEGMENT, CrossSpectra, _Grid, _bins, segment_samples
+
+        self.dt = dt
+        fs = 1.0 / dt
+        plan_end = self.end if self.duration_s is None else min(self.end, self.duration_s)
+        planned = MAX_SEGMENT if not math.isfinite(plan_end) else \
+            segment_samples(max(1, math.ceil((plan_end - self.g0) / dt)), fs)
+        least = segment_samples(int(8 * fs), fs)
+        p = least
+        while p <= max(planned, least):
+            try:
+                self.sums[p] = CrossSpectra(p, 3 * p // 4, _bins(p, fs, self.band))
+            except NotEstimated:            # a segment too short to hold a frequency of the band
+                pass
+            p *= 2
+        self.planned = planned
+
+        def sink(rows: np.ndarray) -> None:
+            for w in self.sums.values():
+                w.push(rows[:, :6], rows[:, 6:])
+
+        self.grid = _Grid(self.g0, self.end, dt, 12, sink)
+
+    def _release(self, upto: float, hold: bool) -> None:
+        """The pending rows before ``upto`` onto the grid (``hold``: always keep the newest)."""
+        t, v = np.concatenate(self.pending_t), np.concatenate(self.pending_v)
+        k = int(np.searchsorted(t, upto, side="left"))
+        if hold:
+            k = min(k, len(t) - 1)
+        if k > 0:
+            self.grid.push(t[:k], v[:k])
+        self.pending_t, self.pending_v = [t[k:]], [v[k:]]
+
+    def mimo(self):
+        """(Mimo of the segment the read-back would choose for the rows so far, facts), or
+        (NotEstimated, {}) while they do not suffice. The rows held back are counted as the
+        read-back counts them (the grid's end at the last row, ``lag`` before it)."""
+        from rtctl.analysis.transmissibility6 import _Grid, segment_samples
+
+        if self.n < 100:
+            return NotEstimated("fewer than 100 controlled rows with all twelve six-axis accelerations finite"), {}
+        if self.grid is None:
+            return NotEstimated(f"the excited part of the run (from {self.g0:.1f} s) has not begun"), {}
+        stop = min(self.end, self.last - self.lag)
+        fs, dt = 1.0 / self.dt, self.dt
+        points = max(0, math.ceil((stop - self.g0) / dt))
+        if points < int(8 * fs):
+            return NotEstimated(f"the excited part of the run ({self.start:.1f} .. {stop:.1f} s) is shorter than "
+                                f"8 s"), {}
+        nper = min(segment_samples(points, fs), max(self.sums))
+        # the held-back rows through a copy of the grid and of the chosen sums: the live sums go on
+        w = self.sums.get(nper) or self.sums[max(self.sums)]
+        w2 = _copy_sums(w)
+        g2 = _Grid(self.g0, stop, dt, 12, lambda r: w2.push(r[:, :6], r[:, 6:]))
+        g2.k, g2.qt, g2.qv = self.grid.k, self.grid.qt, self.grid.qv
+        t, v = np.concatenate(self.pending_t), np.concatenate(self.pending_v)
+        if len(t):
+            g2.push(t, v)
+        return w2.mimo(fs), {"window_s": (self.g0, self.g0 + (g2.k - 1) * dt), "fs_hz": fs, "band_hz": self.band,
+                   "planned_nperseg": self.planned}
+
+    def best(self):
+        """(Mimo, facts) of the longest segment with enough averages so far (the panel's view
+        of the estimate building up), or (NotEstimated, {})."""
+        from rtctl.analysis.transmissibility6 import FEWEST_AVERAGES
+
+        if self.grid is None:
+            return NotEstimated(f"the excited part of the run (from {getattr(self, 'g0', 0.0):.1f} s) has not "
+                                f"begun"), {}
+        fs = 1.0 / self.dt
+        for nper in sorted(self.sums, reverse=True):
+            if self.sums[nper].count >= FEWEST_AVERAGES:
+                m = self.sums[nper].mimo(fs)
+                return m, {"window_s": (self.g0, self.g0 + (self.grid.k - 1) * self.dt), "fs_hz": fs,
+                           "band_hz": self.band, "planned_nperseg": self.planned}
+        have = max((w.count for w in self.sums.values()), default=0)
+        return NotEstimated(f"{have} averages so far, {FEWEST_AVERAGES} needed"), {}
+
+
+def _copy_sums(w):
+    """A copy of a :class:`CrossSpectra`'s sums and its samples not yet in a segment."""
+    import copy
+
+    c = copy.copy(w)
+    c.sxx, c.syx, c.syy, c._x = w.sxx.copy(), w.syx.copy(), w.syy.copy(), w._x.copy()
+    return c

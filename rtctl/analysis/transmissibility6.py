@@ -53,7 +53,7 @@ from rtctl.runtime.runfolder import RunFolder
 
 __all__ = ["AXES", "BASE_COLUMNS", "PAYLOAD_COLUMNS", "COHERENCE_MIN", "CONDITION_MAX", "MIN_AVERAGES", "Mimo",
            "CrossSpectra", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
-           "platform_estimates", "degraded_from", "platform_summary_block", "summary_of", "format_table6", "figure6", "plot6",
+           "platform_estimates", "document", "degraded_from", "platform_summary_block", "summary_of", "format_table6", "figure6", "plot6",
            "platform_main"]
 
 #: The six axes at the platform's point, in the base frame: translations (m) then rotations (rad)
@@ -260,7 +260,9 @@ class _Grid:
         last = min(float(qt[-1]), self.end)
         k1 = max(self.k, math.floor((last - self.g0) / self.dt) + 1) if last >= self.g0 else self.k
         g = self.g0 + np.arange(self.k, k1) * self.dt
-        g = g[(g <= qt[-1]) & (g < self.end)]
+        # the window's end is exclusive, to a millionth of a step: a point on it by the step's
+        # last bit (the median of t_s's differences) is not counted, whichever part's median
+        g = g[(g <= qt[-1]) & (g < self.end - 1e-6 * self.dt)]
         if len(g):
             self.sink(np.column_stack([np.interp(g, qt, qv[:, j]) for j in range(qv.shape[1])]))
             self.k += len(g)
@@ -376,15 +378,26 @@ def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor) -> dic
     grid = _Grid(g0, stop, dt, 12, lambda v: w.push(v[:, :6], v[:, 6:]))
     for t, v in _kept(folder, span):
         grid.push(t, v)
-    m = w.mimo(fs)
+    return document(w.mimo(fs), run=str(folder.path), experiment=folder.summary.get("experiment", folder.path.name),
+                    ex=ex, window_s=(g0, g0 + (grid.k - 1) * dt), fs=fs, band_hz=(lo, hi), params=folder.cascade,
+                    predictor=predictor)
+
+
+def document(m: Mimo, *, run: str, experiment: str, ex: dict | None, window_s: tuple[float, float], fs: float,
+             band_hz: tuple[float, float], params: dict | None, predictor: Predictor | str | None) -> dict:
+    """:func:`platform_transmissibility`'s document of the sums ``m`` (``CrossSpectra.mimo``) over
+    the grid ``window_s`` (its first and last point, s) at ``fs``: refused (NotEstimated) under
+    :data:`FEWEST_AVERAGES` or where the base's axes move together; the prediction of
+    ``params`` (cascade.json) beside it. The read-back and the recorder's live sums
+    (``rtctl.analysis.live``) share it."""
+    nper, (lo, hi) = m.nperseg, band_hz
     if m.averages < FEWEST_AVERAGES:
         raise NotEstimated(f"{m.averages} averages of {nper / fs:.1f} s: the 6x6 needs at least {FEWEST_AVERAGES}")
     _refuse_correlated(m, lo, hi)
-    params = folder.cascade
     pred, why = _predict(params, m.frequency_hz, predictor)
-    doc = {"run": str(folder.path), "experiment": folder.summary.get("experiment", folder.path.name),
+    doc = {"run": run, "experiment": experiment,
            "kind": ex["kind"] if ex else "unknown", "method": "H1, 6 inputs",
-           "window_s": [float(g0), float(g0 + (grid.k - 1) * dt)], "fs_hz": fs, "nperseg": nper,
+           "window_s": [float(window_s[0]), float(window_s[1])], "fs_hz": fs, "nperseg": nper,
            "averages": m.averages, "band_hz": [lo, hi], "axes": list(AXES)}
     doc.update(_curves(m))
     doc["left_out"] = {"frequencies": int((~m.estimated).sum()), "of": len(m.frequency_hz),

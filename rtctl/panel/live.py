@@ -315,7 +315,7 @@ class LiveSource(Store):
             if sub is None:
                 self._sleep(self.retry_s)
                 continue
-            est = tf.LiveTransmissibility(sub.columns, run)
+            est = tf.live_for(sub.columns, run)
             self.say(f"transmissibility: subscribed to the tap {sub.path} ({', '.join(chans)} at the full rate)")
             next_at = time.monotonic() + 1.0
             try:
@@ -335,7 +335,7 @@ class LiveSource(Store):
                 self._estimate(est)
             self._sleep(0.5)
 
-    def _estimate(self, est: tf.LiveTransmissibility) -> float:
+    def _estimate(self, est) -> float:
         """The curve so far into the page's hands; when to estimate again (at most 5 % of a core)."""
         t0 = time.monotonic()
         try:

@@ -43,7 +43,7 @@ from bokeh.models import (ColumnDataSource, CustomJS, DataRange1d, DataTable, Di
 from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
 
-from rtctl.panel import tf
+from rtctl.panel import tf, tf6
 from rtctl.panel.controls import CaptureForm, TuningForm, recorded_block
 from rtctl.panel.traces import GROUPS, WINDOWS_S, default_channels, group_of, plotted, points
 
@@ -190,9 +190,12 @@ class Page:
             writes = [f.block for f in self.forms]
         else:                                          # a recorded run: what was changed and captured
             self.forms, writes = [], [recorded_block(src.run, src.summary)]
-        side = column([*self._tf_block(), *self._events_block(), *writes], width=SIDE_PX)
+        side = column([*self._tf_block(), *self._tf6_block(), *self._events_block(), *writes], width=SIDE_PX)
+        six = tf6.is_platform(self.columns)
         for fig in self.tf_figures:
-            fig.visible = tf.channels_for(self.columns) is not None
+            fig.visible = not six and tf.channels_for(self.columns) is not None
+        for fig in self.tf6_figures:
+            fig.visible = six
         self.channels = MultiChoice(title="channels", options=chans, value=default_channels(self.columns),
                                     name="channels", sizing_mode="stretch_width")
         self.channels.on_change("value", lambda attr, old, new: self.on_channels())
@@ -237,9 +240,11 @@ class Page:
         traces = column(self.figures, sizing_mode="stretch_width")
         self.root = column([row(controls, sizing_mode="stretch_width"), *([self.span] if not src.live else []),
                             row(traces, side, sizing_mode="stretch_width")], sizing_mode="stretch_width", name="root")
+        # the lines made before the roots go in: each renderer added to a model of the document
+        # has Bokeh collect the document's models again (a platform's 32 default lines: 8 s)
+        self.on_channels(load=False)
         self.doc.add_root(self.header)
         self.doc.add_root(self.root)
-        self.on_channels(load=False)
         if not src.live:
             self.load_span()
         self.update_slow()
@@ -265,6 +270,24 @@ class Page:
         self.tf_figures = (mag, coh)
         self.tf_mag = mag
         return [mag, coh]
+
+    def _tf6_block(self) -> list:
+        """A platform's six diagonal entries of the 6x6 (payload axis i over base axis i), two
+        a row: the measured H1 so far and the predicted dashed (:mod:`rtctl.panel.tf6`)."""
+        self.tf6_cds = ColumnDataSource({"f": [], **{a: [] for a in tf6.AXES}}, name="tf6")
+        self.tf6_pred = ColumnDataSource({"f": [], **{a: [] for a in tf6.AXES}}, name="tf6_predicted")
+        self.tf6_figures = []
+        for a in tf6.AXES:
+            fig = figure(x_axis_type="log", height=150, width=SIDE_PX // 2, title=f"payload {a} / base {a}",
+                         x_range=Range1d(0.3, 30.0), y_range=Range1d(-40.0, 30.0), y_axis_label="dB",
+                         tools="pan,wheel_zoom,box_zoom,reset,save", name=f"plot:tf6:{a}", visible=False)
+            fig.line("f", a, source=self.tf6_cds, color="#1f77b4", line_width=1.3)
+            fig.line("f", a, source=self.tf6_pred, color="#d62728", line_dash="dashed", line_width=1.1)
+            fig.add_layout(Span(location=0, dimension="width", line_color="#999", line_width=0.8))
+            fig.title.text_font_size = "9pt"
+            fig.xaxis.major_label_text_font_size = fig.yaxis.major_label_text_font_size = "7pt"
+            self.tf6_figures.append(fig)
+        return [row(self.tf6_figures[k: k + 2]) for k in range(0, 6, 2)]
 
     def _events_block(self) -> list:
         self.ev_cds = ColumnDataSource({k: [] for k in ("time", "t_s", "event", "level", "detail")}, name="events")
@@ -405,7 +428,7 @@ class Page:
         self.key = key
         self.cursor, self.ev_cursor, self.ev_rows, self.tf_version = None, None, [], None
         self.traces.data = {k: [] for k in self.traces.data}
-        for cds in (self.ev_cds, self.tf_cds, self.tf_pred):
+        for cds in (self.ev_cds, self.tf_cds, self.tf_pred, self.tf6_cds, self.tf6_pred):
             cds.data = {k: [] for k in cds.data}
         for form in self.forms:
             form.reset()
@@ -451,6 +474,9 @@ class Page:
         self.tf_note.text = f"<span style='font-size:12px' title='{html.escape(text)}'>{html.escape(text)}</span>"
         if curve is None:
             return
+        if curve.get("six"):
+            self._update_tf6(version, curve)
+            return
         self.tf_cds.data = {"f": curve["frequency_hz"], "db": curve["magnitude_db"], "coherence": curve["coherence"]}
         db = [curve["magnitude_db"]]
         if curve["predicted_hz"] is not None:
@@ -462,3 +488,20 @@ class Page:
             self.tf_version_ranged = version
             self.tf_mag.x_range.update(start=float(f[0]), end=float(f[-1]))
             self.tf_mag.y_range.update(start=float(db.min()) - 3.0, end=float(db.max()) + 3.0)
+
+    def _update_tf6(self, version, curve: dict) -> None:
+        """A platform's six diagonal entries of the estimate so far, the predicted beside them;
+        the ranges once, from the first estimate (the user may zoom after)."""
+        self.tf6_cds.data = {"f": curve["frequency_hz"], **curve["diagonal_db"]}
+        dbs = list(curve["diagonal_db"].values())
+        if curve["predicted_hz"] is not None:
+            self.tf6_pred.data = {"f": curve["predicted_hz"], **curve["predicted_db"]}
+            dbs += list(curve["predicted_db"].values())
+        f = curve["frequency_hz"]
+        db = np.concatenate(dbs)
+        db = db[np.isfinite(db)]
+        if len(f) and len(db) and self.tf_version_ranged is None:
+            self.tf_version_ranged = version
+            for fig in self.tf6_figures:
+                fig.x_range.update(start=float(f[0]), end=float(f[-1]))
+                fig.y_range.update(start=max(float(db.min()), float(db.max()) - 60.0) - 3.0, end=float(db.max()) + 3.0)

@@ -28,7 +28,8 @@ from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
 from rtctl.runtime.runfolder import RunFolder
 
-__all__ = ["Curve", "channels_for", "LiveTransmissibility", "curve_of", "recorded", "BACKFILL_TICKS"]
+__all__ = ["Curve", "channels_for", "LiveTransmissibility", "live_for", "backfill", "curve_of", "recorded",
+           "BACKFILL_TICKS"]
 
 BACKFILL_TICKS = TF_KEEP_ROWS    # a run this long so far (ticks) is read back for the estimate
 
@@ -38,8 +39,13 @@ Curve = dict
 
 
 def channels_for(columns: Sequence[str]) -> list[str] | None:
-    """The tap channels the estimate needs (state, base, payload sensor), or None when the run
-    records no base and payload sensors (not an isolation run)."""
+    """The tap channels the estimate needs (state, base, payload sensor; a platform's state and
+    twelve six-axis accelerations), or None when the run records no base and payload sensors
+    (not an isolation run)."""
+    from rtctl.panel import tf6
+
+    if tf6.is_platform(columns):
+        return list(tf6.CHANNELS)
     try:
         return ["state", "base_accel_m_s2", payload_signal(columns)]
     except NotEstimated:
@@ -90,22 +96,7 @@ class LiveTransmissibility:
         """The run's rows before the tap's first (``first_tick``), read from its data.tdms
         (the writer writes a block before the tap sends it), so that the estimate is the whole
         run's, whenever the panel began. The number of rows read (0: none, or no run folder)."""
-        if self.run is None:
-            return 0
-        names = list(self.index)
-        n = 0
-        try:
-            with RunFolder(self.run) as folder:       # a block at a time, up to the tap's first row
-                for block in folder.blocks(self.index.__contains__):
-                    m = int(np.searchsorted(block["tick"], first_tick))
-                    if m:
-                        self.push(np.column_stack([np.asarray(block[c][:m], dtype=float) for c in names]))
-                        n += m
-                    if m < len(block["tick"]):
-                        break
-        except (OSError, KeyError, ValueError):
-            return n
-        return n
+        return backfill(self, first_tick)
 
     def push(self, rows: np.ndarray) -> None:
         """A block of the tap's rows (ticks x the subscription's columns)."""
@@ -123,9 +114,44 @@ class LiveTransmissibility:
         return c, c["text"]
 
 
+def backfill(est, first_tick: float) -> int:
+    """The rows of ``est``'s run (``est.run``) before the tap's first (``first_tick``), read
+    from its data.tdms a block at a time into ``est.push`` in ``est.index``'s columns: the rows
+    read (0: none, or no run folder)."""
+    if est.run is None:
+        return 0
+    names = list(est.index)
+    n = 0
+    try:
+        with RunFolder(est.run) as folder:       # a block at a time, up to the tap's first row
+            for block in folder.blocks(est.index.__contains__):
+                m = int(np.searchsorted(block["tick"], first_tick))
+                if m:
+                    est.push(np.column_stack([np.asarray(block[c][:m], dtype=float) for c in names]))
+                    n += m
+                if m < len(block["tick"]):
+                    break
+    except (OSError, KeyError, ValueError):
+        return n
+    return n
+
+
+def live_for(columns: Sequence[str], run: Path | None):
+    """The live estimate for a subscription's ``columns``: the platform's six diagonal entries
+    (:class:`rtctl.panel.tf6.LiveTransmissibility6`) or the strut's curve."""
+    from rtctl.panel import tf6
+
+    return tf6.LiveTransmissibility6(columns, run) if tf6.is_platform(columns) else LiveTransmissibility(columns, run)
+
+
 def recorded(run: Path | RunFolder) -> tuple[Curve | None, str]:
-    """The curve of a recorded run (``rtctl transmissibility RUN``'s estimate), or None and why."""
+    """The curve of a recorded run (``rtctl transmissibility RUN``'s estimate; a platform's
+    six diagonal entries, :func:`rtctl.panel.tf6.recorded`), or None and why."""
     from rtctl.analysis.transmissibility import estimate
+    from rtctl.panel import tf6
+
+    if tf6.is_platform(RunFolder(run).columns if not isinstance(run, RunFolder) else run.columns):
+        return tf6.recorded(run)
 
     try:
         e = estimate(run)

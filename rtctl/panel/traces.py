@@ -52,6 +52,12 @@ GROUPS = (
     Group("accel", "acceleration", "m/s²", 1.0, lambda c: c.endswith("_m_s2")),
     Group("velocity", "velocity", "m/s", 1.0, lambda c: c.endswith("_m_s")),
     Group("stroke", "stroke", "mm", 1e3, lambda c: c.endswith("_m")),
+    # a platform's (rtctl.runtime.record.PlatformColumns): per strut its LVDT, geophone, force;
+    # the six-axis estimates at the platform's point
+    Group("strut_stroke", "strut stroke (LVDT)", "mm", 1e3, lambda c: c.endswith(".stroke")),
+    Group("strut_force", "strut force (outer loop)", "N", 1.0, lambda c: c.endswith(".force")),
+    Group("geophone", "strut geophone", "m/s", 1.0, lambda c: c.endswith(".geophone")),
+    Group("six_axis", "six-axis acceleration", "m/s², rad/s²", 1.0, lambda c: c.endswith("_accel")),
     Group("timing", "wake latency", "µs", 1.0, lambda c: c.endswith("_us")),
     Group("other", "state code and other channels", "", 1.0, lambda c: True),
 )
@@ -69,11 +75,14 @@ def plotted(columns: Sequence[str]) -> list[str]:
 
 def default_channels(columns: Sequence[str]) -> list[str]:
     """What the page shows at first: per chamber its setpoint, pressure and command; on a
-    strut, the outer loop's force demand and force. The rest (the strut's sensors, the wake
+    strut, the outer loop's force demand and force; on a platform, each chamber's pressure
+    and each strut's stroke and force (three plots too). The rest (the strut's sensors, the wake
     latency, ...) is a click away in the channel chooser. Three plots, not seven: a browser
     on the rig's 2 cores repaints every plot at each update, and with the seven of every
     unit it drew a tick 0.4-1.4 s late at the 95th percentile, with three 0.18-0.20 s
     (``benchmarks/bench_panel.py``, one page)."""
+    if any(c.endswith(".stroke") for c in columns):      # a platform: 16 chambers, 8 struts
+        return [c for c in plotted(columns) if c.endswith((".pressure_pa", ".stroke", ".force"))]
     keep = ("setpoint_pa", "pressure_pa", "command_v")
     return [c for c in plotted(columns) if c.rsplit(".", 1)[-1] in keep or c in ("force_demand_n", "force_n")]
 

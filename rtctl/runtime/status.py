@@ -127,6 +127,8 @@ def loop_snapshot(loop, *, experiment: str, backend: str, run_dir: str | None = 
             "force_saturated_ticks": outer.saturated_ticks,
             "stroke_m": sample.stroke_m if sample is not None else math.nan,
             "payload_velocity_m_s": sample.payload_velocity_m_s if sample is not None else math.nan}
+        if strut is not None and hasattr(outer, "strut_force_n"):   # a platform: its struts, one entry each
+            strut["struts"] = platform_struts(outer, sample)
         return {
             "state": safety.state,
             "fault": None if f is None else {"kind": f.kind, "cause": f.cause, "t_s": f.t_s, "tick": f.tick},
@@ -153,6 +155,21 @@ def loop_snapshot(loop, *, experiment: str, backend: str, run_dir: str | None = 
         }
 
     return snapshot
+
+
+def platform_struts(outer, sample) -> list[dict]:
+    """A platform's struts as the status gives them (``isolation.struts``), in config order:
+    each strut's ``name``, ``stroke_m`` (its LVDT), ``geophone_m_s`` (its colocated geophone),
+    ``force_n`` (the axial force its outer loop asks for) and ``sensor_dropped`` (its geophone
+    left out of the modal estimate by the residual test). Copies of the loop's lists."""
+    n = len(outer.strut_force_n)
+    nan = [math.nan] * n
+    stroke = list(getattr(sample, "strut_stroke_m", None) or nan)
+    geophone = list(getattr(sample, "strut_velocity_m_s", None) or nan)
+    names = list(getattr(outer, "names", None) or [f"s{i + 1}" for i in range(n)])
+    return [{"name": names[i], "stroke_m": stroke[i], "geophone_m_s": geophone[i], "force_n": f,
+             "sensor_dropped": bool(dropped)}
+            for i, (f, dropped) in enumerate(zip(list(outer.strut_force_n), list(outer.sensor_dropped)))]
 
 
 def _finite(x: Any) -> Any:
@@ -778,6 +795,13 @@ def format_status(s: dict) -> str:
         lines.append(f"isolation: outer loop {iso.get('outer_loop')}   force {_f(iso.get('force_n'), '.1f')} N "
                      f"(demand {_f(iso.get('force_demand_n'), '.1f')} N, saturated {iso.get('force_saturated_ticks')} "
                      f"ticks)   stroke {_f(None if stroke is None else stroke * 1e3, '.2f')} mm")
+        if iso.get("struts"):
+            mm = lambda v: None if v is None else v * 1e3
+            lines.append(f"{'strut':<10} {'stroke mm':>10} {'geophone mm/s':>14} {'force N':>10}  geophone")
+            for st in iso["struts"]:
+                lines.append(f"{st.get('name'):<10} {_f(mm(st.get('stroke_m')), '10.2f')} "
+                             f"{_f(mm(st.get('geophone_m_s')), '14.3f')} {_f(st.get('force_n'), '10.1f')}  "
+                             f"{'DROPPED' if st.get('sensor_dropped') else 'in use'}")
     rec = s.get("recording")
     if rec:
         files = rec.get("files") or ["-"]
