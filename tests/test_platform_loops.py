@@ -1,9 +1,10 @@
 """The outer loops of a platform (rtctl.control.platform_loops) in closed loop on the fast sim.
 
-The harness (tests/platform_harness.py) ticks hal.platform's sim of config/platform.yaml (eight
-of today's struts under 706 kg) with the real Controller (16 MPC loops, staggered) and the
-outer loop; the oracles are the platform's own: its payload's pose, its chambers' pressures,
-its modal coordinates q = Phi^T M X (Phi from rtctl.platform.model's eig(K, M)).
+The harness (tests/platform_harness.py) ticks hal.platform's sim of config/platform.yaml (its
+struts under its payload, as rtctl.platform.model loads them) with the real Controller (16 MPC
+loops, staggered) and the outer loop; the oracles are the platform's own: its payload's pose,
+its chambers' pressures, its modal coordinates q = Phi^T M X (Phi from rtctl.platform.model's
+tangent modes, eig(K_t, M): what the payload rings at and what the modal loop acts on).
 """
 
 from __future__ import annotations
@@ -23,10 +24,10 @@ from rtctl.control.isolation import StrutIsolation  # noqa: E402
 
 
 def modal_envelope(h: Harness, seconds: float, windows: int) -> np.ndarray:
-    """The largest |q_j| of each mode in each of ``windows`` equal windows over ``seconds``."""
+    """The largest |q_j| of each tangent mode in each of ``windows`` equal windows over ``seconds``."""
     pf = h.pf
     r = h.run(seconds, every=10)
-    q = r["pose"] @ (pf.M @ pf.modes.shapes)
+    q = r["pose"] @ (pf.M @ pf.tangent_modes.shapes)
     per = len(q) // windows
     return np.array([np.abs(q[k * per:(k + 1) * per]).max(axis=0) for k in range(windows)])
 
@@ -34,13 +35,21 @@ def modal_envelope(h: Harness, seconds: float, windows: int) -> np.ndarray:
 KICK = [0.002, 0.0, 0.002, 0.0, 0.0, 0.003]     # m, m, m, rad, rad, rad: rings x, z, rz and the ry rocking
 
 
+def kicked_modes() -> np.ndarray:
+    """The tangent modes KICK puts a share into (its modal coordinates q0 = Phi^T M KICK at
+    least a tenth of the largest): on the octo-strut x, z, the ry rocking and rz."""
+    pf = platform()[1]
+    q0 = np.abs(pf.tangent_modes.shapes.T @ pf.M @ np.array(KICK))
+    return q0 >= 0.1 * q0.max()
+
+
 @pytest.fixture(scope="module")
 def passive_kick() -> np.ndarray:
     """The passive platform's ringing after KICK: each mode's largest |q| in the seconds
-    0-1, 1-2 and 2-3 after it (three rows)."""
+    0-1 and 1-2 after it (two rows)."""
     h = Harness(gains("decentralized", active=False))
     h.rig.displace(KICK)
-    return modal_envelope(h, 3.0, 3)
+    return modal_envelope(h, 2.0, 2)
 
 
 # --------------------------------------------------------------------------- decentralized
@@ -83,23 +92,27 @@ def test_decentralized_loops_write_every_chamber_from_their_own_strut():
 
 def test_decentralized_skyhook_damps_every_ringing_mode(passive_kick):
     """Decentralized (each strut's skyhook on its own geophone, c_sky 1500 N s/m): a kick
-    that rings four of the six modes (x, z, rz, the ry rocking) has died to under 1/2.5 of the passive platform's
-    ringing in every one of them 2-3 s after the kick (passive: zeta 0.02-0.06; measured:
-    x 0.37, z 0.10, rz 0.23, ry 0.37 of passive)."""
-    out = {"passive": passive_kick}
+    that rings four of the six tangent modes (x, z, rz, the ry rocking) has died to under
+    1/2.5 of the passive platform's ringing in every one of them 1-2 s after the kick
+    (passive: zeta 0.04-0.07; measured: x 0.06, z 0.07, ry 0.17, rz 0.24 of passive; a third
+    of the skyhook, 500 N s/m, gives 0.33, 0.24, 0.22, 0.16, a tenth 0.70, 0.66, 0.44, 0.21).
+    Not later: by 2 s the passive rz mode (2.84 Hz at zeta 0.073 on config/platform.yaml)
+    has died to the size of the active payload's slow return through its geophones'
+    0.05 Hz high-pass (c/(k tau) of the kick), which the largest |q| then compares."""
     h = Harness(gains("decentralized", skyhook_n_s_per_m=1500.0))
     h.rig.displace(KICK)
-    out["active"] = modal_envelope(h, 3.0, 3)
-    ringing = out["passive"][0] > 0.01
+    active = modal_envelope(h, 2.0, 2)
+    ringing = kicked_modes()
     assert ringing.sum() == 4
-    assert np.all(out["active"][2][ringing] < out["passive"][2][ringing] / 2.5), (out["active"][2], out["passive"][2])
+    assert np.all(active[1][ringing] < passive_kick[1][ringing] / 2.5), (active[1], passive_kick[1])
 
 
 # --------------------------------------------------------------------------- modal
 def skyhook_wrench(pf, zeta, xd):
-    """Eq. M1, computed here: W = -M Phi diag(2 zeta_j w_j) Phi^T M X'."""
-    Phi, M = pf.modes.shapes, pf.M
-    w = 2.0 * np.pi * np.asarray(pf.modes.frequency_hz)
+    """Eq. M1, computed here on the platform's tangent modes (Phi, w_j of eig(K_t, M)):
+    W = -M Phi diag(2 zeta_j w_j) Phi^T M X'."""
+    Phi, M = pf.tangent_modes.shapes, pf.M
+    w = 2.0 * np.pi * np.asarray(pf.tangent_modes.frequency_hz)
     return -M @ Phi @ np.diag(2.0 * np.asarray(zeta) * w) @ Phi.T @ M @ xd
 
 
@@ -116,7 +129,8 @@ def test_modal_estimate_and_wrench_are_the_platforms():
     """Geophones reading a rigid payload's velocity X' (v = J X', the residual zero): the
     loop's velocity_estimate is X' (to the high-pass's first step, 0.1 %), and the struts'
     forces, carried back to the payload (J^T f), are the skyhook wrench of Eq. M1 computed
-    here from rtctl.platform.model's M and modes with different damping ratios per mode
+    here from rtctl.platform.model's M and tangent modes (the loop's default: what the payload
+    rings at) with different damping ratios per mode
     (1e-9 relative); the forces are the minimum-norm ones (no part in the null space of J^T)."""
     zeta = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
     h = Harness(gains("modal", mode_damping=zeta))
@@ -146,13 +160,12 @@ def test_the_null_space_keeps_a_strut_inside_its_range_with_the_wrench_unchanged
     pf, out = h.pf, h.outer
     s = at_rest(h, [0.012] + [0.0] * 7)
     J = pf.J
-    G = np.linalg.pinv(J.T) @ (-pf.M @ pf.modes.shapes @ np.diag(
-        2.0 * np.array(out.gains.mode_damping) * 2.0 * np.pi * pf.modes.frequency_hz) @ pf.modes.shapes.T @ pf.M)
+    G = np.linalg.pinv(J.T) @ skyhook_wrench(pf, out.gains.mode_damping, np.eye(6))
     H = J @ np.linalg.pinv(J)
     lo, up = out.struts[0].lower, out.struts[0].upper
     from hal.physics import sealed_pressure
-    bu = sealed_pressure(0.012, up.p0_pa, up.geometry, 1.2)
-    bl = sealed_pressure(0.012, lo.p0_pa, lo.geometry, 1.2)
+    bu = sealed_pressure(0.012, up.p0_pa, up.geometry, h.cfg.gas.n)
+    bl = sealed_pressure(0.012, lo.p0_pa, lo.geometry, h.cfg.gas.n)
     f_min = lo.geometry.area_m2 * (lo.lo_pa - bl) + up.geometry.area_m2 * (bu - up.hi_pa)
     tau = -1.3 * abs(f_min) / H[0, 0] * H[:, 0]                   # s1 pulls 1.3 x what it can
     xd = np.linalg.lstsq(G, tau, rcond=None)[0]
@@ -171,14 +184,14 @@ def test_the_null_space_keeps_a_strut_inside_its_range_with_the_wrench_unchanged
 def test_modal_skyhook_damps_every_ringing_mode(passive_kick):
     """Modal skyhook with the default damping ratios (0.5 per mode): the kick's four ringing
     modes have died to under a third of the passive platform's 1-2 s after the kick
-    (measured: x 0.27, z 0.08, rz 0.09, ry 0.24), with no strut saturated."""
+    (measured: x 0.06, z 0.07, ry 0.17, rz 0.19), with no strut saturated."""
     out = {"passive": passive_kick}
     h = Harness(gains("modal"))
     h.rig.displace(KICK)
     out["modal"] = modal_envelope(h, 2.0, 2)
     assert h.outer.saturated_ticks == 0 and h.outer.state == "active"
     assert not any(h.outer.sensor_dropped)
-    ringing = out["passive"][0] > 0.01
+    ringing = kicked_modes()
     assert ringing.sum() == 4
     assert np.all(out["modal"][1][ringing] < out["passive"][1][ringing] / 3.0), (out["modal"][1], out["passive"][1])
 
@@ -190,44 +203,59 @@ def test_six_axis_random_base_active_peaks_far_below_passive():
     mass; the run's is rtctl.analysis.transmissibility6): on 30 s of uncorrelated six-axis
     random base (0.01 m/s^2, 0.02 rad/s^2 RMS, 0.3-40 Hz), the peak of ||T||_F / sqrt 6 is
     at least 12 dB lower with the modal loop (default damping ratios) and with the
-    decentralized one (c_sky 1500 N s/m) than passive; above three times the highest mode
-    (7.4 Hz, to 30 Hz) neither is more than 1 dB above passive; the active runs' strokes
-    inside the end stops, their chambers inside the pressure limits. (The passive
-    platform's lowest rocking mode, 0.33 Hz in the sim, grows in the cascade: about 0.12/s
-    from a kick; over longer runs it reaches the end stops. See test_the_passive_platform_
-    holds_its_payload_without_drift for what the passive platform does hold.)"""
+    decentralized one (c_sky 1500 N s/m) than passive (measured 12.8 and 13.7 dB); above three
+    times the highest tangent mode (8.5 Hz on config/platform.yaml, to 30 Hz) each loop's mean
+    excess over passive is its predicted one (rtctl.platform.predict with the same gains)
+    within 0.5 dB: the skyhook's own price up there, which this geometry's prediction puts
+    at 0.67 dB modal and 0.94 dB decentralized on the band's mean (up to 0.81 and 1.12 dB),
+    measured 0.79 and 1.16 dB (the 30 s estimate's single bins scatter +-0.6 dB about it);
+    every run's strokes inside the end stops, its chambers inside the pressure limits (the
+    passive platform's too: on this geometry its lowest mode dies out, test_the_passive_
+    platforms_lowest_mode_dies_out)."""
     from platform_harness import frobenius_db
 
-    cfg = platform()[0]
-    runs = {}
+    from rtctl.platform.predict import PlatformLoop, platform_cascade_params, predict_platform
+
+    cfg, pf = platform()[:2]
+    runs, loops = {}, {}
     for name, g in (("passive", gains("decentralized", active=False)), ("modal", gains("modal")),
                     ("decentralized", gains("decentralized", skyhook_n_s_per_m=1500.0))):
         h = Harness(g, base=six_axis_random(0.01, 0.02, band_hz=(0.3, 40.0), duration_s=36.0))
         r = h.run(32.0, every=4)
-        if name != "passive":
-            assert np.abs(r["stroke"]).max() < h.pf.stroke_limit_m.min()
-            assert cfg.limits.min_pressure < r["p"].min() and r["p"].max() < cfg.limits.max_pressure
+        assert np.abs(r["stroke"]).max() < pf.stroke_limit_m.min(), name
+        assert cfg.limits.min_pressure < r["p"].min() and r["p"].max() < cfg.limits.max_pressure, name
         f, db, _ = frobenius_db(r["base"][500:], r["payload"][500:], 250.0, segment_s=6.0)
         runs[name] = db
-    band, high = (f > 0.3) & (f < 30.0), (f > 3.0 * h.pf.modes.frequency_hz.max()) & (f < 30.0)
+        loops[name] = PlatformLoop(g.mode, (g,) * len(pf.names),
+                                   [{"damping_ratio": z} for z in g.mode_damping] if g.mode == "modal" else None)
+    band, high = (f > 0.3) & (f < 30.0), (f > 3.0 * pf.tangent_modes.frequency_hz.max()) & (f < 30.0)
+    predicted = {}
+    for name, loop in loops.items():
+        T = predict_platform(platform_cascade_params(cfg, None, pf, loop=loop), f[high])
+        predicted[name] = 10.0 * np.log10(np.sum(np.abs(T) ** 2, axis=(1, 2)) / 6.0)
     passive = runs["passive"][band].max()
     for name in ("modal", "decentralized"):
         assert passive - runs[name][band].max() >= 12.0, (name, passive, runs[name][band].max())
-        assert (runs[name][high] - runs["passive"][high]).max() <= 1.0, name
+        excess = (runs[name][high] - runs["passive"][high]).mean()
+        expected = (predicted[name] - predicted["passive"]).mean()
+        assert abs(excess - expected) <= 0.5, (name, excess, expected)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the passive platform's lowest rocking mode (0.33 Hz in the sim, x with ry) "
-                                       "grows in the cascade (the chambers' MPC loops tracking Eq. 2): about 0.12/s "
-                                       "from a kick; not the outer loop's to mend (issue 26's notes)")
 def test_the_passive_platforms_lowest_mode_dies_out():
-    """Kicked along x, the passive platform's lowest mode (modal coordinate 1) rings smaller
-    in the eighth second than in the first. It does not: it grows about 4 times over 12 s
-    (the oil dampers, zeta 0.017 on it, do not hold the cascade's lag at 0.33 Hz). Any of
-    the active loops damps it (test_decentralized_skyhook_damps_every_ringing_mode)."""
+    """Kicked along x (1 mm), the passive platform's lowest tangent mode (modal coordinate 1:
+    1.23 Hz, x with ry, on config/platform.yaml) dies out under the chambers' MPC loops
+    tracking Eq. 2: from the kick's first second to its fifth at least as fast as the
+    struts' oil dampers alone make it (its damping ratio from C, 0.036: e^(-zeta w 4 s) =
+    0.33; measured 0.16), and in the eighth second it rings smaller than in the first
+    (measured 0.07; the sensors' and pressures' noise keeps it ringing at about 0.1 of the
+    kick). On the first geometry (706 kg, 0.33 Hz) the cascade's lag grew it about 0.12/s."""
     h = Harness(gains("decentralized", active=False))
     h.rig.displace([0.001, 0.0, 0.0, 0.0, 0.0, 0.0])
     env = modal_envelope(h, 8.0, 8)[:, 0]
+    m = h.pf.tangent_modes
+    decay = math.exp(-m.damping_ratio[0] * 2.0 * math.pi * m.frequency_hz[0] * 4.0)
+    assert env[4] < env[0] * decay, (env, decay)
     assert env[7] < env[0], env
 
 
@@ -285,14 +313,15 @@ def test_the_residual_finds_a_failed_geophone_and_the_loop_goes_on_with_seven(ki
 def test_after_the_drop_the_modal_loop_still_damps(passive_kick):
     """With s3's geophone offset at 1 s and dropped, a kick given after (at 1.3 s) still
     dies fast on the seven: each ringing mode's largest |q| 1-2 s after the kick under a
-    third of the passive platform's (as the clean modal loop's, measured 0.08-0.27)."""
+    third of the passive platform's (measured x 0.08, z 0.06, ry 0.11, rz 0.27; the clean
+    modal loop's 0.06-0.19)."""
     h = Harness(gains("modal"), faults=(Fault("sensor_spike", FAULT_AT_S, 100.0, param=0.01,
                                               sensor="payload_velocity:s3"),))
     h.run(1.3, every=100)
     assert h.outer.sensor_dropped[2]
     h.rig.displace(KICK)
     env = modal_envelope(h, 2.0, 2)[1]
-    ringing = passive_kick[0] > 0.01
+    ringing = kicked_modes()
     assert ringing.sum() == 4
     assert np.all(env[ringing] < passive_kick[1][ringing] / 3.0), (env, passive_kick[1])
 
@@ -335,8 +364,9 @@ def test_a_modal_experiment_resolves_to_the_loops_gains(tmp_path, capsys):
     g = load_experiment(experiment_file(tmp_path, {"mode": "modal"})).isolation
     assert g.mode_damping == (0.5,) * 6 and (g.residual_threshold_m_s, g.residual_time_s) == (5e-4, 0.1)
     g = load_experiment(experiment_file(tmp_path, {"mode": "decentralized", "skyhook_damping_ratio": 0.3})).isolation
-    assert g.mode == "decentralized" and g.skyhook_n_s_per_m == pytest.approx(2 * 0.3 * math.sqrt(18064 * 1077.7 / 9.80665),
-                                                                            rel=1e-3)
+    pf = platform()[1]                              # c_sky = 2 zeta sqrt(k_i m_i), m_i = f_i / g: each strut's share
+    assert g.mode == "decentralized"
+    assert [g.skyhook_n_s_per_m] * 8 == pytest.approx(2 * 0.3 * np.sqrt(pf.stiffness_n_per_m * pf.force_n / pf.g), rel=1e-6)
     g = load_experiment(experiment_file(tmp_path, "off")).isolation
     assert not g.active and g.mode == "decentralized"
 
