@@ -762,11 +762,12 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
           recording: RecordingEvents | None = None, poll=None) -> None:
     """Main thread: log state changes, the recording's and progress while the loop runs
     (never per tick)."""
-    seen, fb, last_progress = 0, 0, time.monotonic()
+    seen, fb, drops, last_progress = 0, 0, [], time.monotonic()
     tty = sys.stderr.isatty() if progress is None else progress
     while not loop.done.wait(0.1 if tty else 0.25):
         seen = _log_transitions(safety, ev, seen)
         fb = _log_qp_fallbacks(loop, ev, fb)
+        _log_sensor_drops(loop, ev, drops)
         if recording is not None:
             recording.poll()
         if poll is not None:                    # the refusals' summaries of windows that ended
@@ -784,6 +785,26 @@ def _wait(loop: Loop, safety: Safety, ev, duration_s: float | None, progress: bo
         sys.stderr.write("\n")
     _log_transitions(safety, ev, seen)
     _log_qp_fallbacks(loop, ev, fb)
+    _log_sensor_drops(loop, ev, drops)
+
+
+def _sensor_drops(outer) -> list[dict]:
+    """The geophones a platform's modal loop dropped from its estimate (the residual test):
+    [{strut, t_s, cause}] in the struts' order; [] for any other outer loop."""
+    if not getattr(outer, "sensor_drops", 0):
+        return []
+    return [{"strut": outer.names[i], "t_s": round(outer.sensor_drop_t_s[i], 4), "cause": outer.sensor_drop_cause[i]}
+            for i, d in enumerate(outer.sensor_dropped)     # the loop thread sets the flag, then the cause, the time
+            if d and outer.sensor_drop_cause[i] is not None and math.isfinite(outer.sensor_drop_t_s[i])]
+
+
+def _log_sensor_drops(loop: Loop, ev, logged: list) -> None:
+    """One ``sensor_dropped`` event per geophone the modal loop dropped since the last call
+    (``logged``: the struts already told, appended to)."""
+    for d in _sensor_drops(getattr(loop.controller, "outer", None)):
+        if d["strut"] not in logged:
+            logged.append(d["strut"])
+            ev.warning("sensor_dropped", **d)
 
 
 class RecordingEvents:
@@ -961,7 +982,8 @@ def _isolation_summary(prep: Prepared, loop: Loop, safety: Safety, measured: dic
     out: dict = {"outer_loop": None if outer is None else {
         "state": outer.state, "force_saturated_ticks": outer.saturated_ticks, "ticks": loop.ticks_run,
         "skyhook_n_s_per_m": gains.skyhook_n_s_per_m if gains is not None and gains.active else 0.0,
-        "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause}}}
+        "dropped": None if safety.degraded is None else {"t_s": safety.degraded.t_s, "cause": safety.degraded.cause},
+        "sensors_dropped": _sensor_drops(outer)}}
     if measured is None:
         out["transmissibility_error"] = "not estimated"
     elif "error" in measured:

@@ -15,7 +15,9 @@ excitation:
   rms_m_s2: 0.05           # each translation, RMS over the band
   rms_rad_s2: 0.1          # each rotation
   band_hz: [0.3, 20.0]     # the modes: rtctl platform config/platform.yaml (tangent 1.23-2.84 Hz)
-  duration_s: 300
+  duration_s: 300          # 32 averages of 32.8 s (0.0305 Hz): the passive lateral pair is ~0.1 Hz wide
+                           # at half power (2 zeta f = 0.09 Hz at 1.23 Hz): 60 s leave its peak under 0.9
+                           # coherence; tests/test_platform_acceptance.py holds the numbers
   seed: 1
   start_s: 1.0
   ramp_s: 2.0

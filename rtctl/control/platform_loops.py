@@ -48,9 +48,11 @@ setpoints and force feed-forward every tick, one of two ways (``isolation.mode``
     payload motion reads +d on both and nothing elsewhere), so that an offset +d on strut 1
     and -d on strut 3 give the same readings. Within such a group the test asks which
     sensor's own reading changed the way a sensor fails: it stopped (stuck: its reading
-    flat since the onset while the other seven's prediction of it moved), or it stepped
-    while the other seven's prediction of it did not (an offset). The residual finds it, the
-    reading's own history names it.
+    flat since the onset while the other seven's prediction of it moved), or it jumped from
+    one tick to the next while the other seven's prediction of it did not (an offset: the
+    payload's velocity cannot jump, and its motion, as large as the offset over the decision's
+    window on a shaken base, moves the reading and its prediction alike). The residual finds
+    it, the reading's own history names it.
 
 Every filter steps over the time since the tick before (``dt``), as the strut's loop's do.
 :meth:`PlatformIsolation.update` is real-time safe: numpy products into preallocated arrays,
@@ -245,7 +247,6 @@ class ResidualTest:
         before = max(1, min(int(round(0.05 / self.dt)), L - since - 1))
         idx_after = [(now - 1 - m) % L for m in range(since)]
         idx_before = [(now - 1 - since - m) % L for m in range(before)]
-        tail = idx_after[:max(1, min(since, int(round(0.05 / self.dt))))]
         best, how, score = cand[0], "", -math.inf
         flat = []
         for i in cand:
@@ -255,11 +256,15 @@ class ResidualTest:
         if len(flat) == 1:
             best, how = flat[0], "its reading stopped (stuck) while the other sensors' prediction of it moved"
         else:
-            for i in cand:                                          # the reading stepped, its prediction did not
-                step_v = abs(float(self.buf_v[i, tail].mean() - self.buf_v[i, idx_before].mean()))
-                step_p = abs(float(self.buf_p[i, tail].mean() - self.buf_p[i, idx_before].mean()))
-                if step_v - step_p > score:
-                    best, score = i, step_v - step_p
+            # the reading jumped, its prediction did not: the largest change from one tick to the
+            # next (a payload's velocity cannot jump; its motion moves both alike, and at 1 Hz
+            # moves them as much as the offset over the window, which a step of means took for one)
+            ticks = idx_before[::-1] + idx_after[::-1]
+            for i in cand:
+                jump_v = float(np.abs(np.diff(self.buf_v[i, ticks])).max())
+                jump_p = float(np.abs(np.diff(self.buf_p[i, ticks])).max())
+                if jump_v - jump_p > score:
+                    best, score = i, jump_v - jump_p
             how = "its reading stepped away from what the other sensors predict for it"
         self.decision = {"strut": best, "residual_m_s": rms, "candidates": cand, "how": how,
                          "onset_s": self.onset * self.dt}
