@@ -18,7 +18,9 @@ ALLOWED = {
     "control": set(),
     "runtime": {"control"},
     "analysis": {"control", "runtime"},
-    "panel": {"control", "runtime", "analysis"},
+    # the panel may also draw a platform's prediction (rtctl.platform.predict: numpy and scipy;
+    # rtctl.platform imports no panel, test_nothing_but_the_command_line_imports_the_panel)
+    "panel": {"control", "runtime", "analysis", "platform"},
 }
 
 

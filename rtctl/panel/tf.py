@@ -27,6 +27,7 @@ from rtctl.analysis.transmissibility import (NotEstimated, _excitation, _predict
 from rtctl.errors import ConfigError
 from rtctl.runtime.record import controlled
 from rtctl.runtime.runfolder import RunFolder
+from rtctl.panel.tf6 import backfill  # its one home (the platform's estimate and the strut's share it)
 
 __all__ = ["Curve", "channels_for", "LiveTransmissibility", "live_for", "backfill", "curve_of", "recorded",
            "BACKFILL_TICKS"]
@@ -112,28 +113,6 @@ class LiveTransmissibility:
             return None, f"transmissibility: {why} (it builds up as the run goes)"
         c = curve_of(e, self.run, self.cascade)
         return c, c["text"]
-
-
-def backfill(est, first_tick: float) -> int:
-    """The rows of ``est``'s run (``est.run``) before the tap's first (``first_tick``), read
-    from its data.tdms a block at a time into ``est.push`` in ``est.index``'s columns: the rows
-    read (0: none, or no run folder)."""
-    if est.run is None:
-        return 0
-    names = list(est.index)
-    n = 0
-    try:
-        with RunFolder(est.run) as folder:       # a block at a time, up to the tap's first row
-            for block in folder.blocks(est.index.__contains__):
-                m = int(np.searchsorted(block["tick"], first_tick))
-                if m:
-                    est.push(np.column_stack([np.asarray(block[c][:m], dtype=float) for c in names]))
-                    n += m
-                if m < len(block["tick"]):
-                    break
-    except (OSError, KeyError, ValueError):
-        return n
-    return n
 
 
 def live_for(columns: Sequence[str], run: Path | None):

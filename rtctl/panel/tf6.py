@@ -105,8 +105,6 @@ class LiveTransmissibility6:
     def backfill(self, first_tick: float) -> int:
         """The run's rows before the tap's first (``first_tick``), read from its data.tdms, so
         that the estimate is the whole run's whenever the panel began; the rows read."""
-        from rtctl.panel.tf import backfill
-
         return backfill(self, first_tick)
 
     def push(self, rows: np.ndarray) -> None:
@@ -154,3 +152,25 @@ def recorded(run: Path | RunFolder) -> tuple[dict | None, str]:
     c = curve_of(f, diag, coh, averages=d["averages"], nperseg=d["nperseg"], fs_hz=d["fs_hz"],
                  window_s=d["window_s"], predicted=pred, what=d.get("label") or d["method"])
     return c, c["text"]
+
+
+def backfill(est, first_tick: float) -> int:
+    """The rows of ``est``'s run (``est.run``) before the tap's first (``first_tick``), read
+    from its data.tdms a block at a time into ``est.push`` in ``est.index``'s columns: the rows
+    read (0: none, or no run folder)."""
+    if est.run is None:
+        return 0
+    names = list(est.index)
+    n = 0
+    try:
+        with RunFolder(est.run) as folder:       # a block at a time, up to the tap's first row
+            for block in folder.blocks(est.index.__contains__):
+                m = int(np.searchsorted(block["tick"], first_tick))
+                if m:
+                    est.push(np.column_stack([np.asarray(block[c][:m], dtype=float) for c in names]))
+                    n += m
+                if m < len(block["tick"]):
+                    break
+    except (OSError, KeyError, ValueError):
+        return n
+    return n
