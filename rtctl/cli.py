@@ -190,7 +190,8 @@ def cmd_transmissibility(args: argparse.Namespace) -> int:
 
     if any(is_platform_run(r) for r in args.runs):        # a platform's 6x6, its prediction passed in
         return platform_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
-                             by_change=args.by_change, predictor=platform_predictor())
+                             by_change=args.by_change, predictor=platform_predictor(),
+                             identifier=platform_identifier())
     return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
                                  by_change=args.by_change)
 
@@ -203,6 +204,31 @@ def platform_predictor():
     except ImportError as exc:
         return f"no platform prediction in this rtctl ({exc})"
     return predict_platform
+
+
+def platform_identifier():
+    """The six modes of a platform run identified from its measured 6x6 beside the predicted ones
+    (``rtctl.platform.identify.identify_platform`` on the platform of the run's own rig.yaml, K
+    its tangent stiffness, beside the run's predicted 6x6 when there is one), as a
+    ``transmissibility6.ModeIdentifier``; or why there is none: the analysis room below cannot
+    import it."""
+    from rtctl.analysis.transmissibility6 import ModeIdentifier
+
+    try:
+        from rtctl.platform.identify import identified_modes_json, identified_modes_text, identify_platform
+        from rtctl.platform.model import load_platform
+    except ImportError as exc:
+        return f"no modes' identification in this rtctl ({exc})"
+
+    def identify(run_dir: Path, f, T, coherence, predicted_T):
+        rig = Path(run_dir) / "rig.yaml"
+        if not rig.is_file():
+            raise FileNotFoundError(f"{rig} is not there: the predicted modes are the platform of the run's rig")
+        pf = load_platform(rig)[1]
+        return identified_modes_json(identify_platform(pf, f, T, coherence, predicted_T=predicted_T))
+
+    return ModeIdentifier(identify, lambda modes: identified_modes_text(
+        modes, title="the six modes identified from the run beside the predicted (K: the tangent stiffness):"))
 
 
 def cmd_simcard(args: argparse.Namespace) -> int:

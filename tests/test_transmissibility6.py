@@ -366,3 +366,83 @@ def test_a_resolution_the_run_cannot_average_is_refused_in_one_line(short_run):
     msg = str(err.value)
     assert msg.startswith("rtctl transmissibility: --resolution: 0.05 Hz needs 75 s of excitation for 12 averages")
     assert "the run has 33 s: give at least 0.114 Hz" in msg and "\n" not in msg
+
+
+# --------------------------------------------------------------------------- the modes identified from a run
+MODES_FS = 16.0            # the suspension's modes are 1.2-2.9 Hz: 16 rows a second hold them, and write fast
+MODES_ZETA = 0.15
+
+
+def platform_modes_run(folder: Path, seconds: float, seed: int) -> Path:
+    """A platform run folder of config/platform.yaml's platform (its rig.yaml the shipped file)
+    whose payload answers the six uncorrelated random base inputs as the linear platform of
+    its tangent stiffness with the modal damping MODES_ZETA on every tangent mode does
+    (relative coordinates z = X - X_b: M z'' + C z' + K_t z = -M a_b, payload -M^-1 (K_t z + C z'),
+    1 % sensor noise): the modes known, rtctl platform's tangent modes with zeta 0.15."""
+    from rtctl.platform.geometry import tangent_stiffness
+    from rtctl.platform.model import load_platform
+
+    pf = load_platform(REPO / "config" / "platform.yaml")[1]
+    K_t, tm = tangent_stiffness(pf), pf.tangent_modes
+    phi, w = tm.shapes, 2 * np.pi * tm.frequency_hz
+    C = pf.M @ phi @ np.diag(2 * MODES_ZETA * w) @ phi.T @ pf.M
+    Minv = np.linalg.inv(pf.M)
+    A = np.block([[np.zeros((6, 6)), np.eye(6)], [-Minv @ K_t, -Minv @ C]])
+    B = np.vstack([np.zeros((6, 6)), -np.eye(6)])
+    Cy = np.hstack([-Minv @ K_t, -Minv @ C])
+    sys_d = signal.cont2discrete((A, B, Cy, np.zeros((6, 6))), 1 / MODES_FS, method="foh")
+    rng = np.random.default_rng(seed)
+    n = int(seconds * MODES_FS)
+    x = signal.sosfilt(signal.butter(4, 6.0, fs=MODES_FS, output="sos"), rng.standard_normal((n, 6)), axis=0)
+    _, y, _ = signal.dlsim(sys_d, x)
+    noisy = lambda s: s + 0.01 * np.std(s, axis=0) * rng.standard_normal(s.shape)
+    ex = {"kind": "random", "axis": "all", "rms_m_s2": 0.5, "rms_rad_s2": 1.0, "band_hz": [0.2, 6.0],
+          "duration_s": seconds, "start_s": 0.0, "ramp_s": 1.0, "seed": seed}
+    run = write_platform_run(folder, noisy(x), noisy(y), seconds=seconds, block_rows=1000, excitation=ex,
+                             fs=MODES_FS)
+    (run / "rig.yaml").write_text((REPO / "config" / "platform.yaml").read_text())
+    return run
+
+
+def test_a_platform_runs_six_modes_identified_beside_the_predicted(tmp_path, cli, monkeypatch):
+    """Guards the identification's wiring into rtctl transmissibility (issue 26 section 4: the six
+    modes identified from a run beside rtctl platform's): on a run of config/platform.yaml's
+    platform with known modes (its tangent modes, zeta 0.15 each), --json's modes_identified
+    gives each predicted mode (rtctl platform's tangent frequencies) identified within 1 % in
+    frequency and 10 % in damping, and the table prints them after the peaks; a run too short
+    to resolve them (60 s: 4 s segments, 0.25 Hz apart) says per mode that it is not
+    identified, and why (the 1.2 Hz pair). The 6x6 grid's plot (6 s a call on this host) is not
+    what is guarded here: left out. Broken on purpose with the command's identifier not passed
+    (platform_main's identifier=None): modes_identified missing (KeyError) and no table."""
+    from rtctl.analysis import transmissibility6
+    from rtctl.platform.model import load_platform
+
+    monkeypatch.setattr(transmissibility6, "plot6", lambda docs, out: Path(out))
+
+    tm = load_platform(REPO / "config" / "platform.yaml")[1].tangent_modes
+    run = platform_modes_run(tmp_path / "platform_modes", 1500.0, seed=8)
+    p = cli("transmissibility", run, "--json")
+    assert p.returncode == 0, p.stderr
+    modes = json.loads(p.stdout)["runs"][0]["modes_identified"]
+    assert [m["mode"] for m in modes] == [1, 2, 3, 4, 5, 6]
+    for m, f_n in zip(modes, tm.frequency_hz):
+        assert m["predicted_frequency_hz"] == pytest.approx(f_n, rel=1e-9)
+        assert m["identified"], m
+        assert m["frequency_hz"] == pytest.approx(f_n, rel=0.01), m
+        assert m["damping_ratio"] == pytest.approx(MODES_ZETA, rel=0.10), m
+    text = cli("transmissibility", run).stdout
+    assert text.index("the six modes identified") > text.index("||T||_F/sqrt(6)"), text
+    row3 = next(r for r in text.splitlines() if r.split()[:1] == ["3"])
+    assert float(row3.split()[1]) == pytest.approx(tm.frequency_hz[2], abs=6e-4)
+    assert float(row3.split()[3]) == pytest.approx(modes[2]["frequency_hz"], abs=6e-4), row3
+
+    short = platform_modes_run(tmp_path / "platform_short_modes", 60.0, seed=9)
+    p = cli("transmissibility", short, "--json")
+    assert p.returncode == 0, p.stderr
+    modes = json.loads(p.stdout)["runs"][0]["modes_identified"]
+    assert len(modes) == 6 and not any(m["identified"] for m in modes[:2]), modes
+    assert all(m["frequency_hz"] is None and m["damping_ratio"] is None and m["reason"] for m in modes[:2]), modes
+    rows = cli("transmissibility", short).stdout.splitlines()
+    for m in modes[:2]:
+        row = next(r for r in rows if r.split()[:1] == [str(m["mode"])])
+        assert row.endswith("not identified: " + m["reason"]), row

@@ -59,7 +59,7 @@ from rtctl.runtime.record import STATE_CODES, controlled
 from rtctl.runtime.runfolder import RunFolder
 
 __all__ = ["AXES", "BASE_COLUMNS", "PAYLOAD_COLUMNS", "COHERENCE_MIN", "CONDITION_MAX", "MIN_AVERAGES", "Mimo",
-           "CrossSpectra", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
+           "CrossSpectra", "ModeIdentifier", "mimo_h1", "frobenius_db", "is_platform_run", "platform_transmissibility",
            "platform_estimates", "document", "degraded_from", "platform_summary_block", "summary_of", "format_table6",
            "figure6", "plot6", "platform_main", "SWEEPS", "is_sweep_run", "sweep_of", "sweep_frequency", "sweep_windows",
            "sweep_transmissibility", "format_sweep", "figure_sweep", "plot_sweep"]
@@ -295,6 +295,19 @@ def _kept(folder: RunFolder, span: tuple[float, float]):
 Predictor = Callable[[dict, np.ndarray], np.ndarray]
 
 
+@dataclass(frozen=True)
+class ModeIdentifier:
+    """The six suspension modes of a platform run identified from its measured 6x6, beside the
+    predicted ones (``rtctl.platform.identify.identify_platform``, which the command passes in:
+    it lies above this room). ``identify(run_dir, frequency_hz, T, coherence, predicted_T)``
+    gives the modes as JSON values (one dict per predicted mode; a mode the run cannot show
+    ``identified: false`` with its ``reason``), ``predicted_T`` the run's predicted 6x6 at the
+    same frequencies or None; ``text(modes)`` their table."""
+
+    identify: Callable[[Path, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None], list[dict]]
+    text: Callable[[list[dict]], str]
+
+
 def _predict(params: dict | None, f: np.ndarray, predictor: Predictor | str | None
              ) -> tuple[np.ndarray | None, str | None]:
     """The predicted 6x6 at ``f`` and None, or None and why not."""
@@ -334,7 +347,8 @@ def _peak(f: np.ndarray, T: np.ndarray, ok: np.ndarray | None = None) -> dict | 
 def platform_transmissibility(run: str | Path | RunFolder, *, resolution_hz: float | None = None,
                               band_hz: tuple[float, float] | None = None,
                               span_s: tuple[float, float] | None = None,
-                              predictor: Predictor | str | None = None) -> dict:
+                              predictor: Predictor | str | None = None,
+                              identifier: ModeIdentifier | str | None = None) -> dict:
     """The measured 6x6 transmissibility of one platform run, and the predicted one beside it.
 
     Parameters
@@ -347,22 +361,27 @@ def platform_transmissibility(run: str | Path | RunFolder, *, resolution_hz: flo
     predictor : ``f(params, f_hz) -> (nf, 6, 6)`` of the run's cascade.json where it has a
         ``"platform"`` key (``rtctl.platform.predict.predict_platform``: the command passes it),
         or a string saying why there is none; None: no prediction
+    identifier : the modes' identification (:class:`ModeIdentifier`: the command passes
+        ``rtctl.platform.identify``'s), or a string saying why there is none; None: none (and
+        no ``modes_identified`` key)
 
     Returns the ``--json`` document of the run: ``run``, ``experiment``, ``kind``, ``window_s``,
     ``fs_hz``, ``nperseg``, ``averages``, ``band_hz``, ``axes``, ``frequency_hz``, ``entries``
     ({"x/x": {db, phase_deg, coherence}, ... 36, "out/in"}), ``coherence`` (each output's
     multiple coherence), ``frobenius_db``, ``input_condition``, ``left_out`` (frequencies
     whose inputs were not independent), ``predicted`` ({entries: {db, phase_deg}, frobenius_db}
-    at ``frequency_hz``, or None with ``unpredicted`` saying why) and ``peaks``. Raises
-    ConfigError (one line) when the run cannot give it."""
+    at ``frequency_hz``, or None with ``unpredicted`` saying why), ``peaks`` and, with an
+    ``identifier``, ``modes_identified`` (the six modes identified beside the predicted ones,
+    or None with ``modes_unidentified`` saying why). Raises ConfigError (one line) when the
+    run cannot give it."""
     folder = open_run(run)
     try:
-        return _platform(folder, resolution_hz, band_hz, span_s or (-math.inf, math.inf), predictor)
+        return _platform(folder, resolution_hz, band_hz, span_s or (-math.inf, math.inf), predictor, identifier)
     except NotEstimated as exc:
         raise ConfigError(folder.path, "", str(exc)) from None
 
 
-def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor) -> dict:
+def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor, identifier=None) -> dict:
     missing = [c for c in BASE_COLUMNS + PAYLOAD_COLUMNS if c not in folder.columns]
     if missing:
         raise NotEstimated(f"a platform run's 6x6 needs the recorded columns {BASE_COLUMNS[0]} .. "
@@ -390,11 +409,12 @@ def _platform(folder: RunFolder, resolution_hz, band_hz, span, predictor) -> dic
         grid.push(t, v)
     return document(w.mimo(fs), run=str(folder.path), experiment=folder.summary.get("experiment", folder.path.name),
                     ex=ex, window_s=(g0, g0 + (grid.k - 1) * dt), fs=fs, band_hz=(lo, hi), params=folder.cascade,
-                    predictor=predictor)
+                    predictor=predictor, identifier=identifier)
 
 
 def document(m: Mimo, *, run: str, experiment: str, ex: dict | None, window_s: tuple[float, float], fs: float,
-             band_hz: tuple[float, float], params: dict | None, predictor: Predictor | str | None) -> dict:
+             band_hz: tuple[float, float], params: dict | None, predictor: Predictor | str | None,
+             identifier: ModeIdentifier | str | None = None) -> dict:
     """:func:`platform_transmissibility`'s document of the sums ``m`` (``CrossSpectra.mimo``) over
     the grid ``window_s`` (its first and last point, s) at ``fs``: refused (NotEstimated) under
     :data:`FEWEST_AVERAGES` or where the base's axes move together; the prediction of
@@ -416,7 +436,22 @@ def document(m: Mimo, *, run: str, experiment: str, ex: dict | None, window_s: t
     if why:
         doc["unpredicted"] = why
     doc["peaks"] = _peaks(m, params, (lo, hi), predictor if pred is not None else None)
+    if identifier is not None:
+        doc["modes_identified"], why = _identified(identifier, run, m, pred)
+        if why:
+            doc["modes_unidentified"] = why
     return doc
+
+
+def _identified(identifier: ModeIdentifier | str, run: str, m: Mimo, pred: np.ndarray | None
+                ) -> tuple[list[dict] | None, str | None]:
+    """The modes identified from ``m`` beside the prediction ``pred``, and None; or None and why not."""
+    if isinstance(identifier, str):
+        return None, identifier
+    try:
+        return identifier.identify(Path(run), m.frequency_hz, m.T, m.coherence, pred), None
+    except Exception as exc:  # noqa: BLE001 - another room's fit: a failed one must not lose the measurement
+        return None, f"the identification failed: {exc.__class__.__name__}: {exc}"
 
 
 def _refuse_correlated(m: Mimo, lo: float, hi: float) -> None:
@@ -488,12 +523,14 @@ INTACT_ONLY = "cascade.json predicts the platform with every strut; this part ra
 
 
 def platform_estimates(run: str | Path | RunFolder, *, resolution_hz: float | None = None,
-                       predictor: Predictor | str | None = None) -> tuple[list[dict], list[str]]:
+                       predictor: Predictor | str | None = None,
+                       identifier: ModeIdentifier | str | None = None) -> tuple[list[dict], list[str]]:
     """:func:`platform_transmissibility` of a run, or of its two parts where it went degraded
     (a strut failed and held): before (to the first degraded row), predicted, and after (from
     :data:`SETTLE_S` past it: the payload's transient), unpredicted (:data:`INTACT_ONLY`),
-    each with its ``label`` and ``part``; and the parts left out, why (too short). Raises
-    ConfigError when no part can be estimated."""
+    each with its ``label`` and ``part``; and the parts left out, why (too short). The modes
+    are identified (``identifier``) on the whole run or the part before only: the predicted
+    ones are the intact platform's. Raises ConfigError when no part can be estimated."""
     folder = open_run(run)
     if is_sweep_run(folder):
         if resolution_hz is not None:
@@ -503,13 +540,17 @@ def platform_estimates(run: str | Path | RunFolder, *, resolution_hz: float | No
         return [sweep_transmissibility(folder, predictor=predictor)], []
     t_d = degraded_from(folder)
     if t_d is None:
-        return [platform_transmissibility(folder, resolution_hz=resolution_hz, predictor=predictor)], []
+        return [platform_transmissibility(folder, resolution_hz=resolution_hz, predictor=predictor,
+                                          identifier=identifier)], []
     docs, skipped = [], []
-    for part, span, pred, label in (("before", (-math.inf, t_d), predictor, f"to {t_d:.1f} s, every strut"),
-                                    ("degraded", (t_d + SETTLE_S, math.inf), INTACT_ONLY,
-                                     f"degraded from {t_d:.1f} s (estimated from {t_d + SETTLE_S:.1f} s)")):
+    after = None if identifier is None else INTACT_ONLY
+    for part, span, pred, ident, label in (("before", (-math.inf, t_d), predictor, identifier,
+                                            f"to {t_d:.1f} s, every strut"),
+                                           ("degraded", (t_d + SETTLE_S, math.inf), INTACT_ONLY, after,
+                                            f"degraded from {t_d:.1f} s (estimated from {t_d + SETTLE_S:.1f} s)")):
         try:
-            d = platform_transmissibility(folder, resolution_hz=resolution_hz, span_s=span, predictor=pred)
+            d = platform_transmissibility(folder, resolution_hz=resolution_hz, span_s=span, predictor=pred,
+                                          identifier=ident)
         except ConfigError as exc:
             skipped.append(f"{folder.path.name}: {label}: {exc.message}")
             continue
@@ -684,11 +725,12 @@ def figure6(docs: Sequence[dict]):
 
 def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None = None,
                   resolution_hz: float | None = None, by_change: bool = False,
-                  predictor: Predictor | str | None = None) -> int:
+                  predictor: Predictor | str | None = None, identifier: ModeIdentifier | str | None = None) -> int:
     """``rtctl transmissibility RUN [RUN ...] [--json] [--out PNG] [--resolution HZ]`` on
-    platform runs: the peaks' table (or ``{"runs": [...]}`` of :func:`platform_transmissibility`'s
-    documents, :func:`platform_estimates`: a degraded run's two parts) and the 6x6 grid plot;
-    ``predictor`` as there."""
+    platform runs: the peaks' table and under it the modes identified beside the predicted
+    ones (or ``{"runs": [...]}`` of :func:`platform_transmissibility`'s documents, with
+    ``modes_identified``; :func:`platform_estimates`: a degraded run's two parts) and the 6x6
+    grid plot; ``predictor`` and ``identifier`` as there."""
     if resolution_hz is not None and not (resolution_hz > 0 and math.isfinite(resolution_hz)):
         raise ConfigError("rtctl transmissibility", "--resolution",
                           f"must be a positive number of Hz, got {resolution_hz}")
@@ -701,7 +743,7 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
                                      "and a strut's transmissibility cannot be overlaid")
     docs, skipped = [], []
     for r in runs:
-        got, left = platform_estimates(r, resolution_hz=resolution_hz, predictor=predictor)
+        got, left = platform_estimates(r, resolution_hz=resolution_hz, predictor=predictor, identifier=identifier)
         docs += got
         skipped += left
     path = Path(out) if out else Path(runs[0]) / ("transmissibility.png" if len(runs) == 1
@@ -717,6 +759,10 @@ def platform_main(runs: Sequence[str], *, as_json: bool = False, out: str | None
     else:
         for d in docs:
             print(format_sweep(d) if d["method"] == "tone tracking" else format_table6(d))
+            if d.get("modes_identified") is not None and isinstance(identifier, ModeIdentifier):
+                print(identifier.text(d["modes_identified"]))
+            elif "modes_unidentified" in d:
+                print(f"modes identified: - ({d['modes_unidentified']})")
             print()
         for note in skipped:
             print(f"left out: {note}")
