@@ -46,7 +46,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             if ex is not None and ex.kind == "external" else []
         extras += ["MPC solver qp (DAQP)"] if e.rig.mpc.solver == "qp" else []
         if e.isolation is not None and hasattr(e.isolation, "summary"):    # a platform's outer loop
-            what = e.isolation.summary()
+            what = _without_residual(e.isolation, len(e.rig.platform.struts))
         elif e.isolation is not None:
             what = (f"the cascade, skyhook {e.isolation.skyhook_n_s_per_m:.0f} N s/m" if e.isolation.active
                     else "the passive strut (isolation off)")
@@ -66,6 +66,16 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(platform)
     print(_recording(cfg, False, args.out))
     return EXIT_OK
+
+
+def _without_residual(gains, struts: int) -> str:
+    """A platform outer loop's line (``PlatformGains.summary``), without the residual test where
+    the modal loop has none: the residual (I - J J^+) v needs more geophones than the six axes
+    (PlatformIsolation builds its ResidualTest for more than six struts only)."""
+    what = gains.summary()
+    if gains.active and gains.mode == "modal" and struts <= 6:
+        what = what.split(", residual test")[0] + f", no residual test ({struts} struts: no redundant reading)"
+    return what
 
 
 def _platform_line(cfg, path: str) -> str:
