@@ -74,7 +74,7 @@ from hal.rig import SensorModel, SimRig
 from hal.strut import G, StrutMechanics, end_stop_force_array
 
 __all__ = ["PlatformStrut", "Payload", "Accelerometer", "PlatformParameters", "PlatformRig", "PlatformSensors",
-           "rotation_matrix", "rotation_vector", "jacobian"]
+           "rotation_matrix", "rotation_vector", "jacobian", "accelerometer_row"]
 
 _STOP = {f.name: f.default for f in fields(StrutMechanics)}   # the end stops' defaults: one home
 
@@ -803,6 +803,17 @@ class PlatformRig:
         out["velocity"][:] = self.stroke_rate_m_s
         out["payload_velocity"][:] = self.geophone_velocity()
         return out
+
+
+def accelerometer_row(point_m, direction, about_m) -> list[float]:
+    """An accelerometer's row of the rigid body's small motion about the point ``about_m``: at
+    ``point_m`` along ``direction`` (normalised here) it reads
+    ``d . (a_P + alpha x r) = [d, r x d] . [a_P, alpha]``, r = point - P: the first six features
+    of :func:`_accelerometer_row` (the body at rest, no rate). The recorder's six-axis estimate
+    and the config's check of it use this. Not real-time."""
+    d = np.asarray(direction, dtype=float)
+    arm = np.asarray(point_m, dtype=float) - np.asarray(about_m, dtype=float)
+    return _accelerometer_row(arm, d / np.linalg.norm(d))[:6]
 
 
 def _accelerometer_row(arm, d) -> list[float]:

@@ -1076,14 +1076,11 @@ def _platform_sensor_semantics(cfg: RigConfig, fail, channels: dict) -> None:
 
 
 def _accel_row(a: "PlatformAccelerometerCfg", point) -> list[float]:
-    """An accelerometer's row of the rigid body's small motion about ``point``: its reading
-    is d . (a_P + alpha x r) = [d, r x d] . [a_P, alpha], r = its point - P, d its unit axis."""
-    import numpy as np
+    """An accelerometer's row of the rigid body's small motion about ``point``
+    (:func:`hal.platform.accelerometer_row`: [d, r x d])."""
+    from hal.platform import accelerometer_row
 
-    d = np.array(a.direction, float)
-    d = d / np.linalg.norm(d)
-    r = np.array(a.point_m, float) - np.array(point, float)
-    return [*d, *np.cross(r, d)]
+    return accelerometer_row(a.point_m, a.direction, point)
 
 
 def load_rig(path: str | Path) -> RigConfig:

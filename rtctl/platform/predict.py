@@ -302,11 +302,8 @@ def _mode_of(exp) -> tuple[str, list | None]:
 
 def _at_work_points(cfg, pf):
     """The rig config with every chamber's work point at the platform's (Pa abs), so that the
-    chambers' linear models and MPC designs are the ones of the pressures the struts carry."""
-    chambers = dict(cfg.chambers)
-    for (lower, upper), (p_lower, p_upper) in zip(pf.chambers, pf.work_points_pa):
-        chambers[lower] = chambers[lower].model_copy(update={"work_point": float(p_lower)})
-        chambers[upper] = chambers[upper].model_copy(update={"work_point": float(p_upper)})
-    out = cfg.model_copy(update={"chambers": chambers})
-    out._path = cfg.path
-    return out
+    chambers' linear models and MPC designs are the ones of the pressures the struts carry
+    (:func:`rtctl.plant.with_static_work_points`)."""
+    from rtctl.plant import with_static_work_points
+
+    return with_static_work_points(cfg, pf)

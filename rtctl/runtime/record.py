@@ -69,6 +69,7 @@ import numpy as np
 from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
 
 from hal.excitation import AXES          # the six axes of a platform's estimates, in order
+from hal.platform import accelerometer_row   # [d, r x d]: the small-motion row of one accelerometer
 from hal.interface import SENSOR_ROLES
 from rtctl.runtime.runfolder import (CHANGES, DATA_FILE, DECIMATED, GROUP, data_files, iter_run_data, part_name,
                                     read_run_changes, read_run_data, read_run_decimated)
@@ -180,11 +181,8 @@ class PlatformColumns:
             idx = [j for j, a in enumerate(pio.accelerometers) if a.body == body]
             if not idx:
                 continue
-            rows = []
-            for j in idx:
-                a = pio.accelerometers[j]
-                d = np.asarray(a.direction, dtype=float)
-                rows.append(np.concatenate([d, np.cross(np.asarray(a.point_m, dtype=float) - P, d)]))
+            rows = [accelerometer_row(pio.accelerometers[j].point_m, pio.accelerometers[j].direction, P)
+                    for j in idx]
             E = np.linalg.pinv(np.array(rows))
             self.bodies.append((body, tuple(idx), tuple(tuple(float(x) for x in row) for row in E)))
             self.names += [f"{body}.{ax}_accel" for ax in AXES]
