@@ -28,11 +28,15 @@ from rtctl.plant import chamber_models, with_static_work_points
 from rtctl.platform import load_platform
 from rtctl.runtime.record import STATE_CODES, read_run_changes, read_run_data
 from rtctl.runtime.status import format_status
+from rtctl.runtime.status import loop_snapshot as real_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORM = ROOT / "config" / "platform.yaml"
 HEXAPOD = ROOT / "config" / "hexapod.yaml"
 STRUCK = {"kind": "valve_stuck", "at_s": 0.5, "chamber": "s3_lower", "value_v": 5.0}   # s3's valve stuck closed
+#: Each run's own status at its end, by run folder: what rtctl status answers from the run's loop
+#: (rtctl.runtime.status.loop_snapshot, as rtctl.run gives it to its status socket) once it stopped
+FINAL_STATUS: dict = {}
 
 
 def run(tmp_path: Path, faults: list, *, rig: Path = PLATFORM, mode: str = "modal", duration_s: float = 2.0,
@@ -48,10 +52,18 @@ def run(tmp_path: Path, faults: list, *, rig: Path = PLATFORM, mode: str = "moda
                        "duration_s": duration_s, "seed": 1, "start_s": 0.1, "ramp_s": 0.2},
         "faults": faults}))
     out = tmp_path / name
+    snapshots = []
+
+    def keep(*a, **k):                         # the run's own status snapshot, as its socket answers
+        snapshots.append(real_snapshot(*a, **k))
+        return snapshots[-1]
+
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr("rtctl.analysis.report.plot_runs", lambda *a, **k: None)
         mp.setattr("rtctl.run._platform_transmissibility", lambda *a, **k: None)   # the stop's 6x6: not read here
+        mp.setattr("rtctl.run.loop_snapshot", keep)
         status = main(["run", "--config", str(rig), "--fast", "--experiment", str(exp), "--out", str(out)])
+    FINAL_STATUS[out] = snapshots[-1]() if snapshots else None
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     return status, out, json.loads((out / "summary.json").read_text()), events
 
@@ -66,7 +78,8 @@ def test_the_strut_failed_run_completes_degraded_with_the_strut_named(held):
     """s3's stuck valve: the run completes (exit 0, vented), degraded from s3's hold on, s3
     named with its fault's cause in summary.json (platform.held_struts), events.jsonl (one
     strut_held, the state's move to degraded), data.tdms (the state channel degraded from
-    the hold to the vent, a safety record of kind strut_held) and the status's text; no fault.
+    the hold to the vent, a safety record of kind strut_held) and the run's own status (its
+    held_struts, and rtctl status's text of it, from the run's loop as its socket answers); no fault.
     rtctl.analysis.transmissibility6.degraded_from finds the hold's time."""
     status, out, summary, events = held
     assert status == 0 and summary["end_reason"] == "completed" and summary["final_state"] == "vented", summary
@@ -89,8 +102,12 @@ def test_the_strut_failed_run_completes_degraded_with_the_strut_named(held):
     (note,) = [c for c in read_run_changes(out) if c.get("type") == "safety"]
     assert note["kind"] == "strut_held" and note["strut"] == "s3" and note["cause"] == h["cause"], note
     assert degraded_from(out) == pytest.approx(h["t_s"], abs=1.5e-3)
-    text = format_status({"state": "degraded", "held_struts": [h], "experiment": "x", "backend": "sim"})
-    assert "strut s3 held" in text and h["cause"] in text
+    final = FINAL_STATUS[out]                  # the run's own status record, as rtctl status reads it
+    assert final is not None and final["state"] == "vented", final
+    assert final["held_struts"] == [{"strut": "s3", "kind": h["kind"], "cause": h["cause"], "t_s": h["t_s"]}]
+    assert final["active_isolation_ended"] is None
+    text = format_status(final)
+    assert f"degraded: strut s3 held (at {h['t_s']:.3f} s): {h['kind']}: {h['cause']}" in text, text
     tm = summary["timing"]
     assert tm["mpc_steps"] + tm["mpc_periods_skipped"] == tm["mpc_steps_due"]   # the held MPCs still counted
 
