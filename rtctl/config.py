@@ -712,6 +712,8 @@ def _model_at(cls: Any, loc: tuple) -> Any:
         cls = _unwrap(cls)
         if typing.get_origin(cls) in (Union, types.UnionType):  # a tagged union: pick the tag's model
             members = [m for m in typing.get_args(cls) if _tag_of(m) == key]
+            # a plain union (``isolation: IsolationCfg | "off"``): pydantic names the member by its class
+            members = members or [m for m in typing.get_args(cls) if getattr(_unwrap(m), "__name__", None) == key]
             if not members:
                 return None
             cls = members[0]
