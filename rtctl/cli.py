@@ -217,28 +217,14 @@ def platform_predictor():
 
 
 def platform_identifier():
-    """The six modes of a platform run identified from its measured 6x6 beside the predicted ones
-    (``rtctl.platform.identify.identify_platform`` on the platform of the run's own rig.yaml, K
-    its tangent stiffness, beside the run's predicted 6x6 when there is one), as a
-    ``transmissibility6.ModeIdentifier``; or why there is none: the analysis room below cannot
-    import it."""
-    from rtctl.analysis.transmissibility6 import ModeIdentifier
-
+    """``rtctl.platform.identify.run_identifier()`` (the six modes of a platform run identified
+    from its measured 6x6 beside the predicted ones), or why there is none: the analysis room
+    below cannot import it."""
     try:
-        from rtctl.platform.identify import identified_modes_json, identified_modes_text, identify_platform
-        from rtctl.platform.model import load_platform
+        from rtctl.platform.identify import run_identifier
     except ImportError as exc:
         return f"no modes' identification in this rtctl ({exc})"
-
-    def identify(run_dir: Path, f, T, coherence, predicted_T):
-        rig = Path(run_dir) / "rig.yaml"
-        if not rig.is_file():
-            raise FileNotFoundError(f"{rig} is not there: the predicted modes are the platform of the run's rig")
-        pf = load_platform(rig)[1]
-        return identified_modes_json(identify_platform(pf, f, T, coherence, predicted_T=predicted_T))
-
-    return ModeIdentifier(identify, lambda modes: identified_modes_text(
-        modes, title="the six modes identified from the run beside the predicted (K: the tangent stiffness):"))
+    return run_identifier()
 
 
 def cmd_simcard(args: argparse.Namespace) -> int:

@@ -338,12 +338,14 @@ def _platform_transmissibility(prep: Prepared, run_dir: Path, live: dict | None,
     ||T||_F's peak, measured by the recorder's analysis as the rows passed (``live``:
     ``rtctl.analysis.live.Platform6Feed``, the numbers of
     ``rtctl.analysis.transmissibility6.platform_summary_block`` on data.tdms, which the stop no
-    longer reads) and predicted from cascade.json; None for other runs, and a warning (the data
+    longer reads) and predicted from cascade.json, and the six modes identified from them beside
+    the predicted (``modes_identified``); None for other runs, and a warning (the data
     are safe) when the estimate cannot be made."""
     if prep.cfg.platform is None or not _six_axis(prep):
         return None
     from rtctl.analysis.live import platform6_documents
     from rtctl.analysis.transmissibility6 import summary_of
+    from rtctl.platform.identify import run_identifier
     from rtctl.platform.predict import predict_platform
 
     try:
@@ -351,7 +353,7 @@ def _platform_transmissibility(prep: Prepared, run_dir: Path, live: dict | None,
             raise RuntimeError("the recorder's analysis has no 6x6 sums")
         return summary_of(*platform6_documents(live["transmissibility6"], run=str(run_dir),
                                                experiment=prep.exp.spec.name, cascade=_cascade_json(run_dir),
-                                               predictor=predict_platform))
+                                               predictor=predict_platform, identifier=run_identifier()))
     except Exception as exc:  # noqa: BLE001 - a run's estimate that cannot be made is said, not fatal
         ev.warning("transmissibility6_failed", cause=f"{exc.__class__.__name__}: {exc}")
         return None

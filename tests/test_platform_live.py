@@ -201,13 +201,19 @@ def fast_run(tmp_path_factory):
 def test_a_platform_runs_summary_6x6_is_the_files_without_reading_it(fast_run):
     """Guards the run's stop end to end: summary.json's transmissibility6 of a fast-sim modal
     run of config/platform.yaml is platform_summary_block's of its data.tdms (to 1e-9: peaks
-    measured and predicted by rtctl.platform.predict), with no warning. Broken on purpose with
-    the stop's prediction left out (predictor None): the predicted peaks are None, it fails."""
+    measured and predicted by rtctl.platform.predict, and the six modes identified beside the
+    predicted ones by rtctl.platform.identify), with no warning. Broken on purpose with the
+    stop's prediction left out (predictor None): the predicted peaks are None, it fails; with
+    the stop's identifier left out: no modes_identified, it fails."""
+    from rtctl.platform.identify import run_identifier
     from rtctl.platform.predict import predict_platform
 
     out, summary, _ = fast_run
     assert summary["end_reason"] == "completed" and "transmissibility6" in summary, summary.get("analysis")
-    want = platform_summary_block(out, predict_platform)
+    want = platform_summary_block(out, predict_platform, run_identifier())
+    modes = summary["transmissibility6"]["modes_identified"]
+    assert [m["mode"] for m in modes] == [1, 2, 3, 4, 5, 6], modes
+    assert all(m["identified"] or m["reason"] for m in modes), modes
     json_close(summary["transmissibility6"], want, rel=REL)
     assert summary["transmissibility6"]["window_s"][0] == pytest.approx(5.1)
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]

@@ -697,9 +697,10 @@ class Platform6Feed:
 
 
 def platform6_documents(result: dict, *, run: str, experiment: str, cascade: dict | None,
-                        predictor) -> tuple[list[dict], list[str]]:
+                        predictor, identifier=None) -> tuple[list[dict], list[str]]:
     """``transmissibility6.platform_estimates``' documents and notes of a :meth:`Platform6Feed.finish`
-    (the prediction of ``cascade`` by ``predictor``, as there); raises ConfigError (one line)
+    (the prediction of ``cascade`` by ``predictor``, and the modes identified by ``identifier``
+    on the whole run or the part before a strut failed, as there); raises ConfigError (one line)
     when no part can be estimated."""
     from rtctl.analysis.transmissibility6 import INTACT_ONLY, document
 
@@ -716,7 +717,8 @@ def platform6_documents(result: dict, *, run: str, experiment: str, cascade: dic
                 raise NotEstimated(part["error"])
             d = document(part["mimo"], run=run, experiment=experiment, ex=result["excitation"],
                          window_s=part["window_s"], fs=part["fs_hz"], band_hz=part["band_hz"], params=cascade,
-                         predictor=INTACT_ONLY if name == "degraded" else predictor)
+                         predictor=INTACT_ONLY if name == "degraded" else predictor,
+                         identifier=(INTACT_ONLY if identifier is not None else None) if name == "degraded" else identifier)
         except NotEstimated as exc:
             if name == "whole":
                 raise ConfigError(run, "", str(exc)) from None

@@ -563,17 +563,29 @@ def platform_estimates(run: str | Path | RunFolder, *, resolution_hz: float | No
 
 
 def _block(d: dict) -> dict:
-    return {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
-            "averages": d["averages"], "peaks": d["peaks"]}
+    out = {"kind": d["kind"], "method": d["method"], "window_s": d["window_s"], "band_hz": d["band_hz"],
+           "averages": d["averages"], "peaks": d["peaks"]}
+    if "modes_identified" in d:              # each mode's frequency and damping, identified and predicted
+        out["modes_identified"] = None if d["modes_identified"] is None else [
+            {k: m.get(k) for k in ("mode", "identified", "frequency_hz", "damping_ratio", "predicted_frequency_hz",
+                                   "predicted_damping_ratio", "predicted_cascade_frequency_hz",
+                                   "predicted_cascade_damping_ratio", "reason") if k in m}
+            for m in d["modes_identified"]]
+        if "modes_unidentified" in d:
+            out["modes_unidentified"] = d["modes_unidentified"]
+    return out
 
 
-def platform_summary_block(run: str | Path | RunFolder, predictor: Predictor | str | None = None) -> dict:
+def platform_summary_block(run: str | Path | RunFolder, predictor: Predictor | str | None = None,
+                           identifier: ModeIdentifier | str | None = None) -> dict:
     """The ``isolation`` block's measured part of a platform run's summary.json: the six
     diagonal peaks, the two rocking couplings and ||T||_F's peak (each {frequency_hz,
     magnitude_db}, measured and predicted by ``predictor``, see :func:`platform_transmissibility`),
     the window and the band; for a run that went degraded, those of the part before, and
-    under ``degraded`` ({from_s, and the same keys or ``unestimated``}) those after."""
-    return summary_of(*platform_estimates(run, predictor=predictor))
+    under ``degraded`` ({from_s, and the same keys or ``unestimated``}) those after; with an
+    ``identifier``, ``modes_identified`` (each mode's frequency and damping ratio identified and
+    predicted, or why not)."""
+    return summary_of(*platform_estimates(run, predictor=predictor, identifier=identifier))
 
 
 def summary_of(docs: Sequence[dict], skipped: Sequence[str] = ()) -> dict:

@@ -80,6 +80,7 @@ from rtctl.platform.geometry import tangent_stiffness
 
 __all__ = ["identify_modes", "identify_platform", "modal_transmissibility", "fit_sdof", "sdof_transmissibility",
            "half_power_damping", "mass_mac", "search_band", "identified_modes_json", "identified_modes_text",
+           "run_identifier", "RUN_TITLE",
            "CLUSTER_SHARE", "RESOLVED_SHARE", "SEARCH_FACTOR", "FIT_FACTOR", "MIN_POINTS", "MAX_FIT_ERROR"]
 
 #: Predicted modes whose frequencies differ by less than this share are one cluster (step 2).
@@ -319,6 +320,32 @@ def identify_platform(pf, frequency_hz, T, coherence, *, predicted_T=None, K=Non
             m["predicted_cascade_frequency_hz"] = p["frequency_hz"]
             m["predicted_cascade_damping_ratio"] = p["damping_ratio"]
     return found
+
+
+#: The title of a run's modes' table (rtctl transmissibility RUN, under the peaks)
+RUN_TITLE = "the six modes identified from the run beside the predicted (K: the tangent stiffness):"
+
+
+def run_identifier():
+    """A platform run's modes identification for ``rtctl.analysis.transmissibility6`` (its
+    ``ModeIdentifier``, which that room cannot build: it may not import this one):
+    :func:`identify_platform` on the platform of the run folder's own ``rig.yaml`` (the rig as
+    the run copied it at its start), K its tangent stiffness, beside the run's predicted 6x6
+    when there is one, as JSON values (:func:`identified_modes_json`); the table
+    :func:`identified_modes_text`. ``rtctl transmissibility RUN`` and the run's summary.json use it."""
+    from pathlib import Path
+
+    from rtctl.analysis.transmissibility6 import ModeIdentifier
+    from rtctl.platform.model import load_platform
+
+    def identify(run_dir, f, T, coherence, predicted_T):
+        rig = Path(run_dir) / "rig.yaml"
+        if not rig.is_file():
+            raise FileNotFoundError(f"{rig} is not there: the predicted modes are the platform of the run's rig")
+        pf = load_platform(rig)[1]
+        return identified_modes_json(identify_platform(pf, f, T, coherence, predicted_T=predicted_T))
+
+    return ModeIdentifier(identify, lambda modes: identified_modes_text(modes, title=RUN_TITLE))
 
 
 def _one(f, h, ok, f_pred, band, T, shape_dir) -> dict:
