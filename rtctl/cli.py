@@ -46,7 +46,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             if ex is not None and ex.kind == "external" else []
         extras += ["MPC solver qp (DAQP)"] if e.rig.mpc.solver == "qp" else []
         if e.isolation is not None and hasattr(e.isolation, "summary"):    # a platform's outer loop
-            what = e.isolation.summary()
+            what = _without_residual(e.isolation, len(e.rig.platform.struts))
         elif e.isolation is not None:
             what = (f"the cascade, skyhook {e.isolation.skyhook_n_s_per_m:.0f} N s/m" if e.isolation.active
                     else "the passive strut (isolation off)")
@@ -66,6 +66,16 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(platform)
     print(_recording(cfg, False, args.out))
     return EXIT_OK
+
+
+def _without_residual(gains, struts: int) -> str:
+    """A platform outer loop's line (``PlatformGains.summary``), without the residual test where
+    the modal loop has none: the residual (I - J J^+) v needs more geophones than the six axes
+    (PlatformIsolation builds its ResidualTest for more than six struts only)."""
+    what = gains.summary()
+    if gains.active and gains.mode == "modal" and struts <= 6:
+        what = what.split(", residual test")[0] + f", no residual test ({struts} struts: no redundant reading)"
+    return what
 
 
 def _platform_line(cfg, path: str) -> str:
@@ -190,7 +200,8 @@ def cmd_transmissibility(args: argparse.Namespace) -> int:
 
     if any(is_platform_run(r) for r in args.runs):        # a platform's 6x6, its prediction passed in
         return platform_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
-                             by_change=args.by_change, predictor=platform_predictor())
+                             by_change=args.by_change, predictor=platform_predictor(),
+                             identifier=platform_identifier())
     return transmissibility_main(args.runs, as_json=args.json, out=args.out, resolution_hz=args.resolution,
                                  by_change=args.by_change)
 
@@ -203,6 +214,17 @@ def platform_predictor():
     except ImportError as exc:
         return f"no platform prediction in this rtctl ({exc})"
     return predict_platform
+
+
+def platform_identifier():
+    """``rtctl.platform.identify.run_identifier()`` (the six modes of a platform run identified
+    from its measured 6x6 beside the predicted ones), or why there is none: the analysis room
+    below cannot import it."""
+    try:
+        from rtctl.platform.identify import run_identifier
+    except ImportError as exc:
+        return f"no modes' identification in this rtctl ({exc})"
+    return run_identifier()
 
 
 def cmd_simcard(args: argparse.Namespace) -> int:
