@@ -266,3 +266,51 @@ def test_the_residual_names_the_offset_geophone_while_the_payload_moves():
                 if got != strut or not (2.0 <= at <= 2.0 + FOUND_WITHIN_S):
                     wrong.append((strut, offset, round(float(phase), 2), got, at))
     assert not wrong, wrong
+
+
+@pytest.mark.slow
+def test_a_failed_strut_leaves_the_run_degraded_and_well_below_passive(runs, tmp_path):
+    """Guards the acceptance's 'platform_strut_failed': the shipped run (modal, s3_lower's valve
+    stuck at 150 s) completes (exit 0) degraded with the strut named (summary.json's
+    platform.held_struts, the strut_held event), and from the hold on the peak of ||T||_F / sqrt 6
+    (summary.json's transmissibility6, its degraded part) stays at least 6 dB under the passive
+    run's. Measured: the hold 0.35 s after the fault (s3 at its stop), +9.09 dB at 19.5 Hz after
+    against 17.53 passive."""
+    status, summary, events, _ = runs.get("passive")
+    passive = summary["transmissibility6"]["peaks"]["frobenius"]["measured"]["magnitude_db"]
+    out = tmp_path / "strut_failed"
+    status, summary, events = _run(out, EXPERIMENTS / "platform_strut_failed.yaml")
+    assert status == 0 and summary["end_reason"] == "completed", summary["transitions"]
+    assert "degraded" in [t["to"] for t in summary["transitions"]]
+    held = summary["platform"]["held_struts"]
+    assert [h["strut"] for h in held] == ["s3"] and held[0]["t_s"] > 150.0
+    assert any(e.get("event") == "strut_held" and "s3" in json.dumps(e) for e in events)
+    after = summary["transmissibility6"]["degraded"]
+    assert after["from_s"] == pytest.approx(held[0]["t_s"], abs=0.01)
+    peak = after["peaks"]["frobenius"]["measured"]["magnitude_db"]
+    assert peak <= passive - 6.0, (peak, passive)
+
+
+@pytest.mark.slow
+def test_the_launch_sine_keeps_every_stroke_and_pressure_inside_its_limits(tmp_path):
+    """Guards the acceptance's 'platform_launch_sine': the shipped run (modal, the lateral sweep
+    5-100 Hz at 0.5 g, 2 octaves a minute) completes, every strut's stroke and every chamber's
+    pressure stays inside its limits for the whole sweep (rtctl transmissibility's sweep
+    envelopes: largest stroke 3.10 of 20 mm, chambers 523.9-541.5 kPa abs), and the payload's
+    lateral acceleration over the base's follows the prediction within 1 dB from 5.5 to 90 Hz
+    (measured within 0.4)."""
+    from rtctl.analysis.transmissibility6 import sweep_transmissibility
+
+    out = tmp_path / "launch"
+    status, summary, _ = _run(out, EXPERIMENTS / "platform_launch_sine.yaml")
+    assert status == 0 and summary["end_reason"] == "completed", summary["transitions"]
+    doc = sweep_transmissibility(out, predictor=predict_platform)
+    assert doc["within_limits"] and doc["over_limits"] == []
+    assert len(doc["strokes"]) == 8 and all(s["inside"] and s["largest_m"] < s["limit_m"] for s in doc["strokes"])
+    assert max(s["largest_m"] for s in doc["strokes"]) > 1e-3          # the sweep moved the struts
+    assert len(doc["pressures"]) == 16 and all(p["inside"] for p in doc["pressures"])
+    f = np.asarray(doc["frequency_hz"], float)
+    band = (f >= 5.5) & (f <= 90.0)
+    measured = np.asarray(doc["entries"]["x/x"]["db"], float)[band]
+    predicted = np.asarray(doc["predicted"]["entries"]["x/x"]["db"], float)[band]
+    assert band.sum() > 100 and np.nanmax(np.abs(measured - predicted)) < 1.0
