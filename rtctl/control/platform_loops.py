@@ -73,7 +73,7 @@ from rtctl.control.isolation import (GeophoneExtension, Highpass, IsolationGains
                                      StrutIsolation, _split)
 
 __all__ = ["PlatformGains", "StrutView", "ResidualTest", "PlatformIsolation", "platform_outer_loop",
-           "modal_damping_gain", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
+           "modal_damping_gain", "held_modes", "VALVE_FAULT_KINDS", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
 
 #: The modal skyhook's added damping ratio per suspension mode, by default (six modes).
 DEFAULT_MODE_DAMPING = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
@@ -135,6 +135,45 @@ def modal_damping_gain(M: np.ndarray, shapes: np.ndarray, omega: np.ndarray) -> 
     the modes; ``omega``: their natural frequencies, rad/s. Not real-time."""
     Mphi = np.asarray(M, float) @ np.asarray(shapes, float)
     return np.stack([-2.0 * omega[j] * np.outer(Mphi[:, j], Mphi[:, j]) for j in range(len(omega))], axis=2)
+
+
+#: The kinds of a strut's fault whose valve does not obey its held command (the safety block's
+#: tracking check: a chamber off its setpoint with its valve saturated, a valve stuck): that
+#: strut's held modes are the vented strut's (:func:`held_modes`).
+VALVE_FAULT_KINDS = ("tracking",)
+
+
+def held_modes(pf, i: int, kind: str | None = None):
+    """The suspension modes the platform ``pf`` (:class:`rtctl.platform.model.Platform`) has
+    with strut i held (``platform.on_strut_fault: hold``) for a fault of ``kind`` (the safety
+    block's), as :class:`rtctl.platform.geometry.Modes`; None when they are no modes (the
+    rest not of rank 6, or not stable). The outer loop's skyhook and the prediction
+    (:func:`rtctl.platform.predict.platform_cascade_params`) both take these.
+
+    The physics decides, by what the held strut's chambers do:
+
+    - its own sensor lost or its stroke at a stop (any kind but :data:`VALVE_FAULT_KINDS`):
+      its two valves obey the held work-point commands u0 (the opening that balances each
+      chamber's bleed at its work point), so each chamber is a gas spring about its work
+      pressure (Eq. 4 over the modes' band: the bleed's time constant, about 3 s from the 45 kPa
+      in 0.35 s a chamber 400 kPa over atmosphere drains, puts its corner a decade below the
+      lowest mode) that still carries its static force. The strut keeps its
+      row of K and its preload; it loses only its active part (no force asked of it). The
+      modes are the whole platform's tangent modes, ``pf.tangent_modes``.
+    - its valve stuck (``tracking``: one chamber off its setpoint with its valve saturated):
+      that chamber does not hold u0; stuck closed it drains through its bleed to atmosphere
+      (45 kPa in 0.35 s measured), stuck open it fills. The strut no longer carries its
+      static force and its stiffness goes with the chamber's pressure: the other struts take
+      the weight by their minimum-norm forces and the modes are those of the platform with
+      the strut out wholly, ``pf.failed[i].tangent_modes`` (config/platform.yaml without s3:
+      0.421, 1.281, 1.386, 1.698, 2.238, 2.695 Hz, where the eight struts' are 1.23 (x2),
+      1.50, 2.10 (x2), 2.84 Hz). Not real-time."""
+    if kind not in VALVE_FAULT_KINDS:
+        return pf.tangent_modes
+    f = pf.failed[i]
+    if f.tangent_modes is None or not f.stable or f.rank < 6:
+        return None
+    return f.tangent_modes
 
 
 class ResidualTest:
@@ -289,6 +328,8 @@ class PlatformIsolation:
     dt : the loop period, s
     n_chambers : the controller's chambers
     names : the struts' names (for the records)
+    held_modes : per strut, the suspension modes (shapes, omega) the platform has with that
+        strut held for a valve fault (:func:`held_modes`; None: the modes above)
 
     The outputs (preallocated, read by the controller, the recorder and the status):
     ``setpoint_pa``, ``ff_v`` (per chamber), ``strut_force_n`` (per strut, N, the force each
@@ -302,7 +343,7 @@ class PlatformIsolation:
 
     def __init__(self, struts: Sequence[tuple[StrutChamber, StrutChamber]], J: np.ndarray, M: np.ndarray,
                  shapes: np.ndarray, omega: np.ndarray, gains: PlatformGains, *, n_poly: float, dt: float,
-                 n_chambers: int, names: Sequence[str] | None = None) -> None:
+                 n_chambers: int, names: Sequence[str] | None = None, held_modes: Sequence | None = None) -> None:
         self.struts = [_Strut(lo, up) for lo, up in struts]
         n = len(self.struts)
         self.n, self.names = n, list(names) if names is not None else [f"s{i + 1}" for i in range(n)]
@@ -349,7 +390,10 @@ class PlatformIsolation:
             Ji[i] = 0.0
             self._loo.append(np.linalg.pinv(Ji) if np.linalg.matrix_rank(Ji) == 6 else None)
         self._JTp = np.linalg.pinv(J.T)                           # (n, 6): the minimum-norm forces
+        self._M = np.asarray(M, float)
         self._B = np.ascontiguousarray(modal_damping_gain(M, shapes, np.asarray(omega, float)))
+        #: per strut, the modes (shapes, omega) its hold for a valve fault leaves (None: the same)
+        self._held_modes = list(held_modes) if held_modes is not None else [None] * n
         self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))   # (n, 6, 6): tau per zeta
         self._G = np.zeros((n, 6))                                # tau = G X', G = (J^T)^+ B zeta
         _, sv, vt = np.linalg.svd(J.T)
@@ -475,12 +519,15 @@ class PlatformIsolation:
             self._since_drop_s = 0.0
         self.state, self.drop_cause = "dropped", cause
 
-    def hold_strut(self, i: int, cause: str) -> str | None:
+    def hold_strut(self, i: int, cause: str, kind: str | None = None) -> str | None:
         """Strut i taken out (its fault, ``platform.on_strut_fault: hold``; its valves held by
         the controller): no force asked of it from now on. Decentralized: the other struts'
         loops go on. Modal: ``J`` without row i (the estimate ``X' = J_r^+ v`` and the forces
         ``(J_r^T)^+ W`` from the rows left, a geophone the residual dropped before kept out
-        too), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
+        too) and the skyhook rebuilt on the modes the held strut leaves (:func:`held_modes` by
+        the fault's ``kind``: the whole platform's for a sensor or a stop, the platform
+        without the strut's for a valve fault; Eq. M1 in those modes' coordinates adds
+        ``2 zeta_j w_j`` to mode j alone), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
         the octo-strut) for the balancing; the residual test stops (with seven rows one
         redundant reading is left: it could tell that a second sensor fails, not which).
         With fewer than rank 6 left (the hexapod's five) the active loop cannot go on: it
@@ -505,6 +552,9 @@ class PlatformIsolation:
             return None
         Jr = self.J.copy()
         Jr[i] = 0.0
+        hm = self._held_modes[i] if kind in VALVE_FAULT_KINDS else None
+        if hm is not None:
+            self._B = np.ascontiguousarray(modal_damping_gain(self._M, hm[0], np.asarray(hm[1], float)))
         self._JTp = np.linalg.pinv(Jr.T)
         self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))
         np.dot(self._Z, self._zeta, out=self._G)
@@ -823,6 +873,9 @@ def platform_outer_loop(exp, plans: dict, pf, modes=None) -> PlatformIsolation:
     if not ff_ok:                                  # a state-space model has no single T
         gains = dataclasses.replace(gains, force_feedforward=False)
     modes = pf.tangent_modes if modes is None else modes
+    vented = [held_modes(pf, i, VALVE_FAULT_KINDS[0]) for i in range(len(pf.names))]
     return PlatformIsolation(struts, pf.J, pf.M, modes.shapes, 2.0 * math.pi * np.asarray(modes.frequency_hz),
                              gains, n_poly=cfg.gas.n, dt=1.0 / cfg.loop.rate_hz, n_chambers=len(names),
-                             names=list(pf.names))
+                             names=list(pf.names),
+                             held_modes=[None if m is None else (m.shapes, 2.0 * math.pi * np.asarray(m.frequency_hz))
+                                         for m in vented])

@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtctl.analysis.cascade import frequencies, outer_demand, sensed_velocity, strut_response
+from rtctl.control.platform_loops import held_modes
 from rtctl.platform import geometry as geo
 
 __all__ = ["MODES", "PEAK_BAND_HZ", "PlatformLoop", "platform_cascade_params", "dynamic_stiffness", "predict_platform",
@@ -178,8 +179,11 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=(), loop: Platform
     chamber linearised at the platform's work point (the static solver's). Each strut's entry
     is today's ``cascade.json`` of a strut carrying its share (``payload_kg`` = f_i / g) with
     its two chambers. ``held``: the names of struts held (a strut fault under
-    ``platform.on_strut_fault: hold``): each gets ``"held": true``. Raises ValueError for a name
-    that is no strut's. ``loop``: a :class:`PlatformLoop` in place of ``exp``'s outer loop (its
+    ``platform.on_strut_fault: hold``), or {name: the fault's kind}: each gets ``"held": true``,
+    and with one strut held the modal loop's modes are those it leaves
+    (:func:`rtctl.control.platform_loops.held_modes`, the loop's own: the whole platform's for a
+    sensor or a stop, the platform without that strut's for a valve fault). Raises ValueError
+    for a name that is no strut's. ``loop``: a :class:`PlatformLoop` in place of ``exp``'s outer loop (its
     gains per strut; ``isolation.gains`` is then their list). Not real-time (designs the MPC when
     ``plans`` is None).
     """
@@ -211,7 +215,11 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=(), loop: Platform
         sub._path = cfg.path
         struts.append({"name": name, **cascade_params(sub, plans, isolation=each[i], open_loop=open_loop),
                        **({"held": True} if name in held else {})})
+    kinds = dict(held) if isinstance(held, dict) else dict.fromkeys(held)
     m = pf.tangent_modes                  # the modes the sim and the rig have: eig(K_t, M)
+    if len(kinds) == 1:                   # the modes the held strut leaves (the loop's rule)
+        (name, kind), = kinds.items()
+        m = held_modes(pf, pf.names.index(name), kind) or m
     return {"platform": {"names": list(pf.names), "base_m": pf.base.tolist(), "payload_m": pf.top.tolist(),
                          "point_m": pf.point.tolist(), "com_m": pf.com.tolist(), "mass_kg": pf.mass_kg,
                          "inertia_kg_m2": pf.inertia_kg_m2.tolist(), "mass_matrix": pf.M.tolist(),

@@ -225,7 +225,7 @@ class Loop:
         for rec in safety.held[self._held_n:]:
             i = rec["index"]
             held_v = [ctl.hold(c) for c in safety.struts.chambers[i]] if hasattr(ctl, "hold") else []
-            ended = outer.hold_strut(i, f"strut {rec['strut']} held") if hasattr(outer, "hold_strut") else None
+            ended = outer.hold_strut(i, f"strut {rec['strut']} held", rec["kind"]) if hasattr(outer, "hold_strut") else None
             self._safety_note = {"type": "safety", "to": safety.state, "t_s": rec["t_s"], "tick": rec["tick"],
                                  "kind": "strut_held", "strut": rec["strut"], "cause": rec["cause"],
                                  "held_v": held_v, "isolation": ended}
