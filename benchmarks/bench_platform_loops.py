@@ -18,7 +18,9 @@ medians over the rounds, by the thread's CPU time:
   on every tick, so that the null-space least squares (Eq. M3) runs each time (its worst case).
 
 Each is printed in microseconds per tick and as a ratio to ``strut`` in the same run, so
-that runs on a loaded host compare.
+that runs on a loaded host compare, beside the most memory one update holds at once beyond what
+it started with (tracemalloc's peak, largest over ``--alloc-ticks`` ticks after the timing: the
+transient allocation per tick; a few float objects when the tick writes into preallocated lists).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import math
 import statistics
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -116,6 +119,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--alloc-ticks", type=int, default=500)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     pinned = pin_one_core()
@@ -134,12 +138,27 @@ def main(argv=None) -> int:
     finally:
         gc.enable()
     us = {name: statistics.median(x) for name, x in times.items()}
-    print(f"outer loop per tick, {args.ticks} ticks x {args.rounds} rounds, {pinned} (thread CPU time, medians)")
+    held = {}
+    tracemalloc.start()
+    try:
+        for name, update in cases:
+            peak = 0
+            for k in range(min(args.alloc_ticks, args.ticks)):
+                before = tracemalloc.get_traced_memory()[0]
+                tracemalloc.reset_peak()
+                update(k)
+                peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
+            held[name] = peak
+    finally:
+        tracemalloc.stop()
+    print(f"outer loop per tick, {args.ticks} ticks x {args.rounds} rounds, {pinned} (thread CPU time, medians; "
+          f"bytes: tracemalloc's peak per update, largest of {args.alloc_ticks})")
     for name, x in us.items():
-        print(f"  {name:18s} {x:8.1f} us   {x / us['strut']:5.1f} x strut")
+        print(f"  {name:18s} {x:8.1f} us   {x / us['strut']:5.1f} x strut   {held[name]:6d} B held per tick")
     print(f"  (the null-space least squares ran on {bal.balanced_ticks} of the last case's {args.ticks * args.rounds} ticks)")
     if args.json:
         args.json.write_text(json.dumps({"us_per_tick": us, "ratio_to_strut": {k: v / us["strut"] for k, v in us.items()},
+                                         "bytes_held_per_tick": held,
                                          "ticks": args.ticks, "rounds": args.rounds}, indent=2))
     return 0
 

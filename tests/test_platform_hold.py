@@ -75,3 +75,47 @@ def test_a_held_struts_modal_loop_damps_each_mode_it_leaves_by_its_ratio(kind, v
     params = platform_cascade_params(cfg, exp, pf, plans=platform()[2], held={"s3": kind})
     assert np.array_equal(params["platform"]["modes"]["frequency_hz"], m.frequency_hz.tolist())
     assert np.array_equal(params["platform"]["modes"]["shapes"], m.shapes.tolist())
+
+
+def test_the_modal_tick_allocates_nothing_that_lasts_beyond_a_few_floats():
+    """The modal tick (PlatformIsolation.update: the estimate, the residual test, the skyhook,
+    the eight struts' split and feed-forward) writes into preallocated float lists element by
+    element: after 300 ticks of warm-up, on each of 400 ticks with fresh readings (a
+    payload moving within every strut's range, so the null-space balancing does not run;
+    the geophones a rigid payload's, so the residual test runs), the most memory the update
+    holds at once beyond what it started with (tracemalloc's peak) is under 256 bytes (a
+    handful of float objects: the residual test's numpy max held ~1 kB, the lists per tick,
+    the per-strut tuples and the generator of the force norm ~500 bytes more on their own),
+    and the setpoints are all set."""
+    import tracemalloc
+
+    outer, s = modal_loop()
+    _, pf, _ = platform()
+    t = np.arange(400) * 1e-3
+    xd = np.array([0.004, 0.003, 0.002, 0.01, 0.008, 0.006])[:, None] * np.sin(2 * np.pi * 1.3 * t + np.arange(6)[:, None])
+    V = (pf.J @ xd).T.tolist()                                 # a rigid payload's geophones: the residual test runs
+    S = (0.002 * np.sin(2 * np.pi * 0.9 * t)[:, None] * np.ones(8)).tolist()
+
+    def fresh(k):
+        s.strut_velocity_m_s[:] = V[k % 400]
+        s.strut_stroke_m[:] = S[k % 400]
+
+    for k in range(300):
+        fresh(k)
+        outer.update(s, 1e-3)
+    held = []
+    tracemalloc.start()
+    try:
+        for k in range(300, 700):
+            fresh(k)
+            before = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            outer.update(s, 1e-3)
+            held.append(tracemalloc.get_traced_memory()[1] - before)
+    finally:
+        tracemalloc.stop()
+    assert outer.state == "active" and outer.balanced_ticks == 0
+    assert not outer.residual.stopped and not any(outer.sensor_dropped)
+    assert all(math.isfinite(p) for p in outer.setpoint_pa) and any(f != 0.0 for f in outer.strut_force_n)
+    assert max(held) < 256, (max(held), sorted(held)[len(held) // 2])
+

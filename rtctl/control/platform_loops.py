@@ -246,8 +246,10 @@ class ResidualTest:
         np.multiply(r, self.loo, out=self.pred)
         np.subtract(v, self.pred, out=self.pred)                   # the leave-one-out prediction
         j = self.k % self.L
-        self.buf_v[:, j] = v
-        self.buf_p[:, j] = self.pred
+        bv, bp, pred = self.buf_v, self.buf_p, self.pred
+        for i in range(self.n):                                    # element-wise: no view per tick
+            bv[i, j] = v.item(i)
+            bp[i, j] = pred.item(i)
         self.k += 1
         np.multiply(r, self.inv_sd, out=rn)
         np.multiply(rn, rn, out=rn)
@@ -256,7 +258,11 @@ class ResidualTest:
         rn -= ms
         rn *= b
         ms += rn                                                   # ms: the low-passed square
-        worst = float(ms.max())
+        worst = 0.0
+        for i in range(self.n):                                    # the largest, without numpy's reduction's
+            x = ms.item(i)                                         # ~1 kB of temporaries a tick
+            if x > worst:
+                worst = x
         rms = math.sqrt(worst) if worst > 0.0 else 0.0
         self.rms_m_s = rms
         thr = self.threshold_m_s
@@ -423,10 +429,12 @@ class PlatformIsolation:
         self._xd = np.zeros(6)
         self._tau = np.zeros(n)
         self._s_prev = [math.nan] * n
-        self._dp = [(0.0, 0.0) for _ in range(n)]
+        # per strut, preallocated float lists the tick writes element by element (no tuples)
+        self._dp_l, self._dp_u = [0.0] * n, [0.0] * n             # last tick's pressure steps, Pa
         self._F = [0.0] * n
-        self._lim = [(0.0, 0.0)] * n                              # each strut's force range, N
-        self._base_pa = [(0.0, 0.0)] * n                          # each strut's air spring (Eq. 2), Pa abs
+        self._tl = [0.0] * n                                      # tau = G X' as floats
+        self._lim_lo, self._lim_hi = [0.0] * n, [0.0] * n         # each strut's force range, N
+        self._base_l, self._base_u = [0.0] * n, [0.0] * n         # each strut's air spring (Eq. 2), Pa abs
         self._consts = [self._strut_consts(st.lower, st.upper, gains) for st in self.struts]
         self.saturated_ticks_own = 0
         self.balanced_ticks = 0                                   # ticks the null space moved forces
@@ -485,7 +493,7 @@ class PlatformIsolation:
             p_l, p_u, _ = _split(0.0, k[6], k[7], k[8], k[9], k[10], k[11], base_l, base_u)
             self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
             self._s_prev[i] = s
-            self._dp[i] = (p_l - base_l, p_u - base_u)
+            self._dp_l[i], self._dp_u[i] = p_l - base_l, p_u - base_u
             self._ffl[i][0].reset()
             self._ffl[i][1].reset()
         if self.residual is not None:
@@ -716,13 +724,16 @@ class PlatformIsolation:
         xd = self._xd
         np.dot(self._Jp, vf, out=xd)                                 # X' = J^+ v (Eq. M1)
         ve = self.velocity_estimate
-        ve[0], ve[1], ve[2], ve[3], ve[4], ve[5] = xd.tolist()
+        for j in range(6):                                           # element-wise: no list per tick
+            ve[j] = xd.item(j)
         tau = self._tau
         F = self._F
         c_rel, k_pos = self._fb
         if state == "active":
             np.dot(self._G, xd, out=tau)                             # tau = (J^T)^+ W (Eq. M2)
-            tl = tau.tolist()
+            tl = self._tl
+            for i in range(n):
+                tl[i] = tau.item(i)
         elif state == "dropped":                                      # the frozen forces ramped out
             left = 1.0 - self._since_drop_s / self.gains.dropout_ramp_s
             left = left if left > 0.0 else 0.0
@@ -733,9 +744,10 @@ class PlatformIsolation:
             tl = None                                                # off: the passive platform
             left = 0.0
         n_poly = self.n_poly
-        lims = self._lim
-        bases = self._base_pa
+        lim_lo, lim_hi = self._lim_lo, self._lim_hi
+        bases_l, bases_u = self._base_l, self._base_u
         outside = False
+        d2 = 0.0
         for i in range(n):
             (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._consts[i]
             s = strokes[i]
@@ -744,35 +756,38 @@ class PlatformIsolation:
                 s = s_prev if s_prev == s_prev else 0.0
             base_l = p0_l * (1.0 + e_l * s) ** -n_poly                 # Eq. 2 at the measured stroke
             base_u = p0_u * (1.0 + e_u * s) ** -n_poly
-            bases[i] = (base_l, base_u)
+            bases_l[i] = base_l
+            bases_u[i] = base_u
             ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
             self._s_prev[i] = s
             if self.held[i]:                                           # taken out: no force asked of it
                 F[i] = 0.0
-                lims[i] = (-math.inf, math.inf)
+                lim_lo[i], lim_hi[i] = -math.inf, math.inf
                 continue
             if state == "active":
                 f = tl[i] - c_rel * ds - k_pos * s
             else:
                 f = 0.0 if tl is None else tl[i] * left
             F[i] = f
+            d2 += f * f
             bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l   # force_range about the spring
             bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
             shift = a_l * (bl - base_l) - a_u * (bu - base_u)
             f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u) + shift
             f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u) + shift
-            lims[i] = (f_min, f_max)
+            lim_lo[i] = f_min
+            lim_hi[i] = f_max
             if f < f_min or f > f_max:
                 outside = True
-        demand = math.sqrt(sum(f * f for f in F))
+        demand = math.sqrt(d2)
         if outside and self._m > 0:
-            self._balance(F, lims)                                   # Eq. M3
+            self._balance(F, lim_lo, lim_hi)                         # Eq. M3
             self.balanced_ticks += 1
         f2 = 0.0
         sp, ff = self.setpoint_pa, self.ff_v
         for i in range(n):
             (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._consts[i]
-            base_l, base_u = bases[i]
+            base_l, base_u = bases_l[i], bases_u[i]
             f = F[i]
             p_l = base_l + 0.5 * f / a_l                               # split_force's usual case
             p_u = base_u - 0.5 * f / a_u
@@ -789,14 +804,15 @@ class PlatformIsolation:
             sp[i_u] = p_u
             dp_l, dp_u = p_l - base_l, p_u - base_u
             if tk_l or tk_u:                                           # force_feedforward, low-passed
-                pl, pu = self._dp[i]
+                pl, pu = self._dp_l[i], self._dp_u[i]
                 lp_l, lp_u = self._ffl[i]
                 ff[i_l] = lp_l.step(tk_l * (dp_l - pl) / dt, dt)
                 ff[i_u] = lp_u.step(tk_u * (dp_u - pu) / dt, dt)
-            self._dp[i] = (dp_l, dp_u)
+            self._dp_l[i] = dp_l
+            self._dp_u[i] = dp_u
         self.force_n, self.force_demand_n = math.sqrt(f2), demand
 
-    def _balance(self, F: list, lims: list) -> None:
+    def _balance(self, F: list, lim_lo: list, lim_hi: list) -> None:
         """Eq. M3: ``F + N z`` with z the least squares that brings the struts outside their
         force range to its edge (three passes of the active set: a strut the shift pushes out
         joins); the wrench ``J^T F`` is unchanged. Real-time safe for a null space of one or
@@ -807,7 +823,7 @@ class PlatformIsolation:
             rows, rhs = [], []
             for i in range(n):
                 g = F[i] + sum(N[i][j] * z[j] for j in range(m))
-                lo, hi = lims[i]
+                lo, hi = lim_lo[i], lim_hi[i]
                 if g < lo:
                     rows.append(N[i]), rhs.append(lo - F[i])
                 elif g > hi:
