@@ -1,6 +1,7 @@
 """A strut held (platform.on_strut_fault: hold) in the platform's modal outer loop
 (rtctl.control.platform_loops): the modes its skyhook acts on after the hold, the same as the
-prediction's (rtctl.platform.predict), and the modal tick's allocation.
+prediction's (rtctl.platform.predict), the modal tick's allocation, and the hold's record for
+data.tdms when the recorder's notes' lock is busy (rtctl.runtime.loop).
 
 The outer loop is built as rtctl run builds it (platform_outer_loop on config/platform.yaml's
 platform and chamber plans) and driven with a PlatformSample's fields; no sim is needed for
@@ -23,6 +24,8 @@ from platform_harness import PlatformSampleLike, gains, platform  # noqa: E402
 
 from rtctl.control.platform_loops import held_modes, platform_outer_loop  # noqa: E402
 from rtctl.platform.predict import platform_cascade_params  # noqa: E402
+from rtctl.runtime.loop import PENDING_NOTES, Loop, LoopSettings  # noqa: E402
+from rtctl.runtime.record import Recorder, read_run_changes  # noqa: E402
 
 ZETAS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35)
 
@@ -119,3 +122,81 @@ def test_the_modal_tick_allocates_nothing_that_lasts_beyond_a_few_floats():
     assert all(math.isfinite(p) for p in outer.setpoint_pa) and any(f != 0.0 for f in outer.strut_force_n)
     assert max(held) < 256, (max(held), sorted(held)[len(held) // 2])
 
+
+# --------------------------------------------------------------------------- the hold's record
+# A real Loop over a real Recorder (its writer process, its data.tdms); the backend, controller,
+# outer loop and safety block are stand-ins holding only what the loop's hold and missed-tick
+# paths read, so that this thread can hold the notes' lock across them.
+class _Safety:
+    """What Loop._hold_struts and Loop._missed read of rtctl.runtime.safety.Safety."""
+
+    def __init__(self) -> None:
+        self.held, self.state, self.degraded, self.fault = [], "running", None, None
+        self.struts = SimpleNamespace(chambers=[(0,)] * 8)
+        self.next = None                     # what note_missed does on its next call
+
+    def note_missed(self, k, t, missed, outer_on) -> bool:
+        kind, cause = self.next
+        rec = SimpleNamespace(t_s=t, tick=k, kind=kind, cause=cause)
+        if kind == "missed_ticks":           # past the second bound: the trip
+            self.fault, self.state = rec, "fault"
+            return False
+        self.degraded, self.state = rec, "degraded"
+        return True
+
+
+def _loop(tmp_path):
+    rec = Recorder(tmp_path / "data.tdms", ["a"], block_rows=10, pool=4, wait_when_full=False)
+    outer = SimpleNamespace(state="active", hold_strut=lambda i, cause, kind: None)
+    ctl = SimpleNamespace(names=["a"], outer=outer, hold=lambda c: 2.5)
+    backend = SimpleNamespace(hardware_timed=False)
+    safety = _Safety()
+    return Loop(backend, ctl, safety, rec, LoopSettings(rate_hz=1000.0, duration_s=None)), safety, rec
+
+
+def _hold(loop, safety, i, t):
+    safety.held.append({"strut": f"s{i + 1}", "index": i, "t_s": t, "tick": int(t * 1e3), "kind": "tracking",
+                        "cause": f"strut s{i + 1}: valve stuck"})
+    loop._hold_struts()
+
+
+def test_a_held_struts_record_survives_a_busy_lock_and_the_transitions_after_it(tmp_path):
+    """With the recorder's notes' lock held by another producer, a strut held (s3 at 1.0 s),
+    then a degradation (missed ticks past the first bound at 1.5 s) and the trip (past the
+    second at 2.0 s) each leave their record pending; once the lock is free the next tick's
+    try writes all three, in order, into data.tdms's changes (the held strut's record was
+    replaced by the degradation's and lost). The loop never waited on the lock."""
+    loop, safety, rec = _loop(tmp_path)
+    rec._notes_lock.acquire()
+    try:
+        _hold(loop, safety, 2, 1.0)
+        safety.next = ("missed_share", "missed 5 % of the last 1 s")
+        assert loop._missed(1500, 1.5, 3)
+        safety.next = ("missed_ticks", "missed 20 % of the last 1 s")
+        assert not loop._missed(2000, 2.0, 40)
+        assert read_run_changes(tmp_path) == []
+    finally:
+        rec._notes_lock.release()
+    loop._note_safety(wait=False)
+    rec.close()
+    got = [(r["kind"], r.get("strut"), r["t_s"]) for r in read_run_changes(tmp_path)]
+    assert got == [("strut_held", "s3", 1.0), ("missed_share", None, 1.5), ("missed_ticks", None, 2.0)]
+    assert loop.safety_notes_dropped == 0
+
+
+def test_the_pending_queue_is_bounded_and_counts_what_it_drops(tmp_path):
+    """Past PENDING_NOTES records pending at once (the lock held throughout), the newest are
+    dropped and counted (safety_notes_dropped), the first PENDING_NOTES all reach data.tdms
+    in order when the vent's try (which may wait) comes."""
+    loop, safety, rec = _loop(tmp_path)
+    rec._notes_lock.acquire()
+    try:
+        for i in range(PENDING_NOTES + 3):
+            _hold(loop, safety, i % 8, 0.1 * (i + 1))
+    finally:
+        rec._notes_lock.release()
+    assert loop.safety_notes_dropped == 3
+    loop._note_safety(wait=True)
+    rec.close()
+    got = [r["t_s"] for r in read_run_changes(tmp_path)]
+    assert got == [0.1 * (i + 1) for i in range(PENDING_NOTES)]

@@ -46,6 +46,10 @@ __all__ = ["LoopSettings", "Loop"]
 # interval of 100 us let them break into the spin: 2 kHz ticks started up to 60 us late.)
 SWITCH_WAIT_S = 20e-6
 SWITCH_TICK_S = 5e-3
+#: The safety records waiting for the recorder's notes' lock (a ring, preallocated): a run has
+#: few transitions (a degradation, a held strut, a trip); beyond this many pending at once the
+#: newest are dropped and counted (:attr:`Loop.safety_notes_dropped`).
+PENDING_NOTES = 8
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,11 @@ class Loop:
         self._applied = [0.0] * self.n   # the commands last written, as the rig holds them
         self._stop = threading.Event()
         self.done = threading.Event()
-        self._safety_note: dict | None = None   # a safety transition's record, for data.tdms
+        # the safety transitions' records waiting for data.tdms (a ring of PENDING_NOTES)
+        self._notes: list = [None] * PENDING_NOTES
+        self._notes_head = 0                     # the oldest pending record's slot
+        self._notes_n = 0                        # records pending
+        self.safety_notes_dropped = 0            # records dropped for want of a slot
         self._held_n = 0                         # the safety block's held struts applied so far
 
     # ------------------------------------------------------------------ control from outside
@@ -189,6 +197,8 @@ class Loop:
             return False
         if len(safety.held) > self._held_n:
             self._hold_struts()                         # a strut out: its valves held, the rest go on
+        if self._notes_n:
+            self._note_safety(wait=False)               # a safety record still pending: try again
         if safety.degraded is not None and self._outer is not None and self._outer.state == "active":
             self._outer.drop(safety.degraded.cause)     # the cascade goes on with the passive strut
         if self.recorder is not None and self.recorder.error is not None:
@@ -226,9 +236,9 @@ class Loop:
             i = rec["index"]
             held_v = [ctl.hold(c) for c in safety.struts.chambers[i]] if hasattr(ctl, "hold") else []
             ended = outer.hold_strut(i, f"strut {rec['strut']} held", rec["kind"]) if hasattr(outer, "hold_strut") else None
-            self._safety_note = {"type": "safety", "to": safety.state, "t_s": rec["t_s"], "tick": rec["tick"],
-                                 "kind": "strut_held", "strut": rec["strut"], "cause": rec["cause"],
-                                 "held_v": held_v, "isolation": ended}
+            self._pend_note({"type": "safety", "to": safety.state, "t_s": rec["t_s"], "tick": rec["tick"],
+                             "kind": "strut_held", "strut": rec["strut"], "cause": rec["cause"],
+                             "held_v": held_v, "isolation": ended})
             self._note_safety(wait=False)
         self._held_n = len(safety.held)
 
@@ -354,19 +364,34 @@ class Loop:
         if not go and safety.fault is not None and safety.fault.kind == "missed_ticks":
             rec = safety.fault
         if rec is not None:
-            self._safety_note = {"type": "safety", "to": safety.state, "t_s": rec.t_s, "tick": rec.tick,
-                                 "kind": rec.kind, "cause": rec.cause}
+            self._pend_note({"type": "safety", "to": safety.state, "t_s": rec.t_s, "tick": rec.tick,
+                             "kind": rec.kind, "cause": rec.cause})
         self._note_safety(wait=False)
         return go
 
+    def _pend_note(self, record: dict) -> None:
+        """A safety transition's record queued for data.tdms behind those still pending (none
+        is replaced by a later one); with every slot of the ring taken it is dropped and
+        counted in :attr:`safety_notes_dropped` (the events have it). Real-time safe (a slot
+        of a preallocated list)."""
+        if self._notes_n >= PENDING_NOTES:
+            self.safety_notes_dropped += 1
+            return
+        self._notes[(self._notes_head + self._notes_n) % PENDING_NOTES] = record
+        self._notes_n += 1
+
     def _note_safety(self, wait: bool) -> None:
-        """The pending safety record into the recorder's notes; from the loop thread without
-        waiting for the notes' lock (another thread may hold it: tried again at the next call,
-        and by the vent, which may wait). Written or dropped for want of room (counted once),
-        it is done."""
-        if self._safety_note is not None and (self.recorder is None or self.recorder.note(self._safety_note, wait=wait)
-                                              is not None or wait):
-            self._safety_note = None
+        """The pending safety records, oldest first, into the recorder's notes; from the loop
+        thread without waiting for the notes' lock (another thread may hold it: the rest stay
+        pending, tried again on the next tick and by the vent, which may wait). Each written
+        or dropped for want of room in the recorder (counted there) is done."""
+        while self._notes_n:
+            rec = self._notes[self._notes_head]
+            if self.recorder is not None and self.recorder.note(rec, wait=wait) is None and not wait:
+                return                                 # the lock is busy: later
+            self._notes[self._notes_head] = None
+            self._notes_head = (self._notes_head + 1) % PENDING_NOTES
+            self._notes_n -= 1
 
     def _overrun(self, k: int, missed: int) -> bool:
         self.overruns += 1
@@ -386,7 +411,7 @@ class Loop:
         try:                                   # the valves safe first; then a safety record still due
             self._note_safety(wait=True)
         except Exception:                      # the vent goes on regardless (the events have it too)
-            self._safety_note = None
+            self._notes_n = 0
         ticks = max(1, int(s.vent_timeout_s / self.period))
         hw, k0, t0 = b.hardware_timed, self.tick, now()
         failures, confirmed, t = 0, False, self.tick * self.period
