@@ -200,3 +200,61 @@ def test_the_pending_queue_is_bounded_and_counts_what_it_drops(tmp_path):
     rec.close()
     got = [r["t_s"] for r in read_run_changes(tmp_path)]
     assert got == [0.1 * (i + 1) for i in range(PENDING_NOTES)]
+
+
+# --------------------------------------------------------------------------- a verdict it cannot drop
+def seven_strut_loop():
+    """config/platform.yaml's modal loop on seven of its struts (s3 left out): J's rows of s1,
+    s5 and s7 are then needed (leverage 1: rank 5 without any of them), the other four share
+    the one redundant reading."""
+    cfg, pf, plans = platform()
+    eight, _ = modal_loop()
+    keep = [i for i in range(8) if i != 2]
+    from rtctl.control.platform_loops import PlatformIsolation
+    outer = PlatformIsolation([(eight.struts[i].lower, eight.struts[i].upper) for i in keep], pf.J[keep], pf.M,
+                              pf.tangent_modes.shapes, 2.0 * math.pi * pf.tangent_modes.frequency_hz,
+                              gains("modal"), n_poly=cfg.gas.n, dt=1e-3, n_chambers=16,
+                              names=[pf.names[i] for i in keep])
+    sample = PlatformSampleLike(7, 16)
+    outer.start(sample)
+    return outer, sample
+
+
+def test_a_residual_verdict_on_a_strut_that_cannot_be_dropped_holds_that_strut(tmp_path):
+    """On seven struts (s3 out) the needed rows (s1, s5, s7) have no leave-one-out estimate
+    and are no candidates of the residual test (their geophones' faults do not show in it);
+    when the test's verdict names a strut whose leave-one-out is refused (here s2's taken
+    away, as a geometry whose rest loses rank would), the verdict is not lost: the loop records
+    it (sensor_fault_strut, the cause naming the residual and the needed row, the time), the
+    failing geophone is out of this tick's estimate, and the runtime loop takes the strut out
+    through the safety block (a strut fault of kind geophone_residual: held under
+    on_strut_fault: hold, the run degraded with the cause)."""
+    outer, s = seven_strut_loop()
+    needed = [i for i in range(7) if outer._loo[i] is None]
+    assert [outer.names[i] for i in needed] == ["s1", "s5", "s7"]
+    assert not any(outer.residual.live[i] for i in needed)
+    k = outer.names.index("s2")
+    outer._loo[k] = None
+    for tick in range(1000):
+        s.strut_velocity_m_s[k] = 0.01 if tick >= 200 else 0.0   # s2's geophone steps 0.01 m/s at 0.2 s
+        outer.update(s, 1e-3)
+        if outer.sensor_fault_strut >= 0:
+            break
+    assert outer.sensor_fault_strut == k and not any(outer.sensor_dropped)
+    assert "residual test" in outer.sensor_fault_cause and "its row is needed" in outer.sensor_fault_cause
+    assert 0.2 < outer.sensor_fault_t_s < 0.7
+
+    loop, safety, rec = _loop(tmp_path)
+    faults = []
+
+    def strut_fault(i, t, tick, kind, cause):
+        faults.append((i, kind, cause))
+        return True
+
+    safety.strut_fault = strut_fault
+    safety.check_sample = lambda k, sample, applied: True
+    safety.ok = True
+    loop._outer, loop._started = outer, True
+    assert loop._check(900, SimpleNamespace(t_s=0.9))
+    rec.close()
+    assert faults == [(k, "geophone_residual", outer.sensor_fault_cause)] and outer.sensor_fault_strut == -1

@@ -364,6 +364,12 @@ class PlatformIsolation:
         self.sensor_drop_cause: list = [None] * n
         self.sensor_drop_t_s = [math.nan] * n
         self.sensor_drops = 0
+        #: the strut whose geophone the residual test found at fault but could not drop (the
+        #: other rows without it not of rank 6): -1 if none; the loop holds it (the safety
+        #: block's strut fault, kind ``geophone_residual``) with :attr:`sensor_fault_cause`
+        self.sensor_fault_strut = -1
+        self.sensor_fault_cause: str | None = None
+        self.sensor_fault_t_s = math.nan
         #: per strut: taken out, its valves held (:meth:`hold_strut`)
         self.held = [False] * n
         #: the one line saying why active isolation ended (fewer than rank 6 left), and when
@@ -716,9 +722,14 @@ class PlatformIsolation:
             k = res.step(raw, dt)
             if k >= 0:
                 d = res.decision
-                self.drop_sensor(k, f"geophone of strut {self.names[k]} failed the residual test: normalised "
-                                    f"residual {d['residual_m_s']:.4f} m/s over {res.threshold_m_s:g} m/s for "
-                                    f"{res.time_s:g} s; {d['how']}")
+                cause = (f"geophone of strut {self.names[k]} failed the residual test: normalised "
+                         f"residual {d['residual_m_s']:.4f} m/s over {res.threshold_m_s:g} m/s for "
+                         f"{res.time_s:g} s; {d['how']}")
+                if not self.drop_sensor(k, cause):              # no estimate without its row: hold it
+                    self.sensor_fault_cause = (f"{cause}; its row is needed (the other struts' rows are not of "
+                                               f"rank 6 without it): the strut is taken out")
+                    self.sensor_fault_t_s = self._t
+                    self.sensor_fault_strut = k
                 vf[k] = 0.0
         state = self.state
         xd = self._xd

@@ -195,6 +195,11 @@ class Loop:
             self.controller.start(sample, self._applied)
         if not safety.check_sample(k, sample, self._applied):
             return False
+        outer = self._outer
+        if outer is not None and getattr(outer, "sensor_fault_strut", -1) >= 0:
+            i, outer.sensor_fault_strut = outer.sensor_fault_strut, -1   # the residual's verdict, undroppable
+            if not safety.strut_fault(i, sample.t_s, k, "geophone_residual", outer.sensor_fault_cause):
+                return False                            # on_strut_fault: vent, or a second strut: tripped
         if len(safety.held) > self._held_n:
             self._hold_struts()                         # a strut out: its valves held, the rest go on
         if self._notes_n:
