@@ -928,7 +928,8 @@ def _summary(prep: Prepared, started, backend_name: str, loop: Loop, safety: Saf
     timing = {"rate_hz": prep.cfg.loop.rate_hz, "sched": loop.rt.sched, "ticks": loop.ticks_run,
               "missed_ticks": loop.missed_ticks, "overruns": loop.overruns, "late_samples": loop.late_samples,
               **loop.controller.mpc_counts(), "wake_latency_us": loop.wake.summary(), "compute_us": loop.compute.summary(),
-              "realtime_notes": list(loop.rt.notes)}
+              "realtime_notes": list(loop.rt.notes),
+              "safety_notes_dropped": getattr(loop, "safety_notes_dropped", 0)}
     analysis = ("none: no rows recorded" if not (recorder.written or rec["decimated_rows"])
                 else "pending: the recorder's analysis" if pending
                 else f"failed: {recorder.analysis_error}" if live is None else "complete")

@@ -49,12 +49,13 @@ def loop_damping(outer) -> np.ndarray:
     return J.T @ outer._G @ outer._Jp @ J
 
 
-@pytest.mark.parametrize("kind, vented", [("tracking", True), ("sensor_invalid", False)])
+@pytest.mark.parametrize("kind, vented", [("tracking", True), ("stroke", True), ("sensor_invalid", False),
+                                          (None, False)])
 def test_a_held_struts_modal_loop_damps_each_mode_it_leaves_by_its_ratio(kind, vented):
     """With s3 held the modal skyhook acts on the modes the held strut leaves: for a valve
-    fault (tracking: its chamber drains, the strut out wholly) the platform without s3's
-    tangent modes (0.42 .. 2.70 Hz), for a lost sensor (its valves obey u0, a sealed spring
-    carrying its load) the eight struts' tangent modes; in those modes' coordinates the loop's
+    stuck or a stroke at its stop (a chamber drains, the strut out wholly) the platform without
+    s3's tangent modes (0.42 .. 2.70 Hz), for a lost sensor or no kind given (its valves obey
+    u0, a sealed spring carrying its load) the eight struts' tangent modes; in those modes' coordinates the loop's
     damping matrix is diagonal, -2 zeta_j w_j on mode j (1e-9 of the diagonal), with a
     different ratio on each mode. The prediction (platform_cascade_params(held={'s3': kind}))
     takes the same modes."""
@@ -258,3 +259,19 @@ def test_a_residual_verdict_on_a_strut_that_cannot_be_dropped_holds_that_strut(t
     assert loop._check(900, SimpleNamespace(t_s=0.9))
     rec.close()
     assert faults == [(k, "geophone_residual", outer.sensor_fault_cause)] and outer.sensor_fault_strut == -1
+
+
+def test_a_stuck_valves_run_records_the_hold_and_counts_no_lost_record(tmp_path):
+    """End to end (rtctl run --fast, config/platform.yaml, modal, s3_lower's valve stuck
+    closed at 0.5 s): the run completes degraded with s3 held (kind stroke, its chamber drained
+    onto its stop: the skyhook now on the modes without s3), data.tdms's changes hold its strut_held record, and summary.json's
+    timing says no safety record was dropped (safety_notes_dropped 0)."""
+    from test_platform_failure import STRUCK, run
+
+    status, out, summary, _ = run(tmp_path, [STRUCK])
+    assert status == 0, summary.get("faults")
+    assert [h["strut"] for h in summary["platform"]["held_struts"]] == ["s3"]
+    assert summary["platform"]["held_struts"][0]["kind"] == "stroke"     # it drains onto its stop first
+    held = [r for r in read_run_changes(out) if r.get("kind") == "strut_held"]
+    assert [r["strut"] for r in held] == ["s3"]
+    assert summary["timing"]["safety_notes_dropped"] == 0

@@ -73,7 +73,7 @@ from rtctl.control.isolation import (GeophoneExtension, Highpass, IsolationGains
                                      StrutIsolation, _split)
 
 __all__ = ["PlatformGains", "StrutView", "ResidualTest", "PlatformIsolation", "platform_outer_loop",
-           "modal_damping_gain", "held_modes", "VALVE_FAULT_KINDS", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
+           "modal_damping_gain", "held_modes", "SENSOR_FAULT_KINDS", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
 
 #: The modal skyhook's added damping ratio per suspension mode, by default (six modes).
 DEFAULT_MODE_DAMPING = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
@@ -137,10 +137,16 @@ def modal_damping_gain(M: np.ndarray, shapes: np.ndarray, omega: np.ndarray) -> 
     return np.stack([-2.0 * omega[j] * np.outer(Mphi[:, j], Mphi[:, j]) for j in range(len(omega))], axis=2)
 
 
-#: The kinds of a strut's fault whose valve does not obey its held command (the safety block's
-#: tracking check: a chamber off its setpoint with its valve saturated, a valve stuck): that
-#: strut's held modes are the vented strut's (:func:`held_modes`).
-VALVE_FAULT_KINDS = ("tracking",)
+#: The kinds of a strut's fault that leave its valves obeying their held commands: its own
+#: LVDT or geophone lost (NaN, at a rail) or failing the residual test. Every other kind (the
+#: tracking check's valve stuck, its stroke at an end stop) says its chambers do not hold their
+#: pressures: that strut's held modes are the vented strut's (:func:`held_modes`).
+SENSOR_FAULT_KINDS = ("sensor_invalid", "sensor_range", "geophone_residual")
+
+
+def _drains(kind: str | None) -> bool:
+    """A strut held for a fault of ``kind`` is taken as vented (:func:`held_modes`)."""
+    return kind is not None and kind not in SENSOR_FAULT_KINDS
 
 
 def held_modes(pf, i: int, kind: str | None = None):
@@ -152,23 +158,26 @@ def held_modes(pf, i: int, kind: str | None = None):
 
     The physics decides, by what the held strut's chambers do:
 
-    - its own sensor lost or its stroke at a stop (any kind but :data:`VALVE_FAULT_KINDS`):
-      its two valves obey the held work-point commands u0 (the opening that balances each
+    - its own sensor lost (:data:`SENSOR_FAULT_KINDS`; ``kind`` None, the prediction's held
+      strut, is taken so too): its two valves obey the held work-point commands u0 (the opening that balances each
       chamber's bleed at its work point), so each chamber is a gas spring about its work
       pressure (Eq. 4 over the modes' band: the bleed's time constant, about 3 s from the 45 kPa
       in 0.35 s a chamber 400 kPa over atmosphere drains, puts its corner a decade below the
       lowest mode) that still carries its static force. The strut keeps its
       row of K and its preload; it loses only its active part (no force asked of it). The
       modes are the whole platform's tangent modes, ``pf.tangent_modes``.
-    - its valve stuck (``tracking``: one chamber off its setpoint with its valve saturated):
-      that chamber does not hold u0; stuck closed it drains through its bleed to atmosphere
-      (45 kPa in 0.35 s measured), stuck open it fills. The strut no longer carries its
+    - any other kind: its valve stuck (``tracking``: one chamber off its setpoint with its
+      valve saturated) or its stroke at an end stop (``stroke``: a strut whose valves held its
+      pressures would not get there; in platform_strut_failed s3_lower's valve stuck closed
+      drops s3 onto its stop before the tracking check fires): a chamber does not hold u0;
+      stuck closed it drains through its bleed to atmosphere (45 kPa in 0.35 s measured),
+      stuck open it fills. The strut no longer carries its
       static force and its stiffness goes with the chamber's pressure: the other struts take
       the weight by their minimum-norm forces and the modes are those of the platform with
       the strut out wholly, ``pf.failed[i].tangent_modes`` (config/platform.yaml without s3:
       0.421, 1.281, 1.386, 1.698, 2.238, 2.695 Hz, where the eight struts' are 1.23 (x2),
       1.50, 2.10 (x2), 2.84 Hz). Not real-time."""
-    if kind not in VALVE_FAULT_KINDS:
+    if not _drains(kind):
         return pf.tangent_modes
     f = pf.failed[i]
     if f.tangent_modes is None or not f.stable or f.rank < 6:
@@ -335,7 +344,7 @@ class PlatformIsolation:
     n_chambers : the controller's chambers
     names : the struts' names (for the records)
     held_modes : per strut, the suspension modes (shapes, omega) the platform has with that
-        strut held for a valve fault (:func:`held_modes`; None: the modes above)
+        strut held for a fault that drains it (:func:`held_modes`; None: the modes above)
 
     The outputs (preallocated, read by the controller, the recorder and the status):
     ``setpoint_pa``, ``ff_v`` (per chamber), ``strut_force_n`` (per strut, N, the force each
@@ -539,8 +548,8 @@ class PlatformIsolation:
         loops go on. Modal: ``J`` without row i (the estimate ``X' = J_r^+ v`` and the forces
         ``(J_r^T)^+ W`` from the rows left, a geophone the residual dropped before kept out
         too) and the skyhook rebuilt on the modes the held strut leaves (:func:`held_modes` by
-        the fault's ``kind``: the whole platform's for a sensor or a stop, the platform
-        without the strut's for a valve fault; Eq. M1 in those modes' coordinates adds
+        the fault's ``kind``: the whole platform's for its own sensor, the platform without
+        the strut's for a valve stuck or a stroke at its stop; Eq. M1 in those modes' coordinates adds
         ``2 zeta_j w_j`` to mode j alone), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
         the octo-strut) for the balancing; the residual test stops (with seven rows one
         redundant reading is left: it could tell that a second sensor fails, not which).
@@ -566,7 +575,7 @@ class PlatformIsolation:
             return None
         Jr = self.J.copy()
         Jr[i] = 0.0
-        hm = self._held_modes[i] if kind in VALVE_FAULT_KINDS else None
+        hm = self._held_modes[i] if _drains(kind) else None
         if hm is not None:
             self._B = np.ascontiguousarray(modal_damping_gain(self._M, hm[0], np.asarray(hm[1], float)))
         self._JTp = np.linalg.pinv(Jr.T)
@@ -900,7 +909,7 @@ def platform_outer_loop(exp, plans: dict, pf, modes=None) -> PlatformIsolation:
     if not ff_ok:                                  # a state-space model has no single T
         gains = dataclasses.replace(gains, force_feedforward=False)
     modes = pf.tangent_modes if modes is None else modes
-    vented = [held_modes(pf, i, VALVE_FAULT_KINDS[0]) for i in range(len(pf.names))]
+    vented = [held_modes(pf, i, "tracking") for i in range(len(pf.names))]
     return PlatformIsolation(struts, pf.J, pf.M, modes.shapes, 2.0 * math.pi * np.asarray(modes.frequency_hz),
                              gains, n_poly=cfg.gas.n, dt=1.0 / cfg.loop.rate_hz, n_chambers=len(names),
                              names=list(pf.names),

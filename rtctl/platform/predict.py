@@ -181,8 +181,9 @@ def platform_cascade_params(cfg, exp, pf, *, plans=None, held=(), loop: Platform
     its two chambers. ``held``: the names of struts held (a strut fault under
     ``platform.on_strut_fault: hold``), or {name: the fault's kind}: each gets ``"held": true``,
     and with one strut held the modal loop's modes are those it leaves
-    (:func:`rtctl.control.platform_loops.held_modes`, the loop's own: the whole platform's for a
-    sensor or a stop, the platform without that strut's for a valve fault). Raises ValueError
+    (:func:`rtctl.control.platform_loops.held_modes`, the loop's own: the whole platform's for its
+    own sensor or no kind, the platform without that strut's for a valve stuck or a stroke at
+    its stop). Raises ValueError
     for a name that is no strut's. ``loop``: a :class:`PlatformLoop` in place of ``exp``'s outer loop (its
     gains per strut; ``isolation.gains`` is then their list). Not real-time (designs the MPC when
     ``plans`` is None).
