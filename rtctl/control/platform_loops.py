@@ -159,24 +159,25 @@ def held_modes(pf, i: int, kind: str | None = None):
     The physics decides, by what the held strut's chambers do:
 
     - its own sensor lost (:data:`SENSOR_FAULT_KINDS`; ``kind`` None, the prediction's held
-      strut, is taken so too): its two valves obey the held work-point commands u0 (the opening that balances each
-      chamber's bleed at its work point), so each chamber is a gas spring about its work
-      pressure (Eq. 4 over the modes' band: the bleed's time constant, about 3 s from the 45 kPa
-      in 0.35 s a chamber 400 kPa over atmosphere drains, puts its corner a decade below the
-      lowest mode) that still carries its static force. The strut keeps its
-      row of K and its preload; it loses only its active part (no force asked of it). The
-      modes are the whole platform's tangent modes, ``pf.tangent_modes``.
+      strut, is taken so too): its two valves obey the held work-point commands u0 (the
+      opening that balances each chamber's bleed at its work point), so each chamber is a gas
+      spring about its work pressure (Eq. 4 over the modes' band: the bleed's time constant,
+      about 3 s from the 45 kPa in 0.35 s a chamber 400 kPa over atmosphere drains, puts its
+      corner a decade below the lowest mode) that still carries its static force. The strut
+      keeps its row of K and its preload; it loses only its active part (no force asked of
+      it). The modes are the whole platform's tangent modes, ``pf.tangent_modes``.
     - any other kind: its valve stuck (``tracking``: one chamber off its setpoint with its
       valve saturated) or its stroke at an end stop (``stroke``: a strut whose valves held its
       pressures would not get there; in platform_strut_failed s3_lower's valve stuck closed
       drops s3 onto its stop before the tracking check fires): a chamber does not hold u0;
       stuck closed it drains through its bleed to atmosphere (45 kPa in 0.35 s measured),
-      stuck open it fills. The strut no longer carries its
-      static force and its stiffness goes with the chamber's pressure: the other struts take
-      the weight by their minimum-norm forces and the modes are those of the platform with
-      the strut out wholly, ``pf.failed[i].tangent_modes`` (config/platform.yaml without s3:
-      0.421, 1.281, 1.386, 1.698, 2.238, 2.695 Hz, where the eight struts' are 1.23 (x2),
-      1.50, 2.10 (x2), 2.84 Hz). Not real-time."""
+      stuck open it fills. The strut no longer carries its static force and its stiffness goes
+      with the chamber's pressure: the other struts take the weight by their minimum-norm
+      forces and the modes are those of the platform with the strut out wholly,
+      ``pf.failed[i].tangent_modes`` (config/platform.yaml without s3: 0.421, 1.281, 1.386,
+      1.698, 2.238, 2.695 Hz, where the eight struts' are 1.23 (x2), 1.50, 2.10 (x2), 2.84
+      Hz). The held chamber that still holds u0 (the other one of the strut) is not in this
+      model: it is the approximation's. Not real-time."""
     if not _drains(kind):
         return pf.tangent_modes
     f = pf.failed[i]
@@ -413,7 +414,7 @@ class PlatformIsolation:
         self._JTp = np.linalg.pinv(J.T)                           # (n, 6): the minimum-norm forces
         self._M = np.asarray(M, float)
         self._B = np.ascontiguousarray(modal_damping_gain(M, shapes, np.asarray(omega, float)))
-        #: per strut, the modes (shapes, omega) its hold for a valve fault leaves (None: the same)
+        #: per strut, the modes (shapes, omega) its hold for a fault that drains it leaves (None: the same)
         self._held_modes = list(held_modes) if held_modes is not None else [None] * n
         self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))   # (n, 6, 6): tau per zeta
         self._G = np.zeros((n, 6))                                # tau = G X', G = (J^T)^+ B zeta
@@ -549,10 +550,11 @@ class PlatformIsolation:
         ``(J_r^T)^+ W`` from the rows left, a geophone the residual dropped before kept out
         too) and the skyhook rebuilt on the modes the held strut leaves (:func:`held_modes` by
         the fault's ``kind``: the whole platform's for its own sensor, the platform without
-        the strut's for a valve stuck or a stroke at its stop; Eq. M1 in those modes' coordinates adds
-        ``2 zeta_j w_j`` to mode j alone), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
-        the octo-strut) for the balancing; the residual test stops (with seven rows one
-        redundant reading is left: it could tell that a second sensor fails, not which).
+        the strut's for a valve stuck or a stroke at its stop; Eq. M1 in those modes'
+        coordinates adds ``2 zeta_j w_j`` to mode j alone), the null space of ``J_r^T`` over
+        the struts left (8 - 1 - 6 = 1 dimension on the octo-strut) for the balancing; the
+        residual test stops (with seven rows one redundant reading is left: it could tell that
+        a second sensor fails, not which).
         With fewer than rank 6 left (the hexapod's five) the active loop cannot go on: it
         ends (:meth:`drop`: every strut's loop ramps to its passive pressures) and the one
         line saying so is returned (and kept in :attr:`active_ended`; ``cause`` heads the
