@@ -75,7 +75,7 @@ from rtctl.control.isolation import (GeophoneExtension, Highpass, IsolationGains
                                      StrutIsolation, _split)
 
 __all__ = ["PlatformGains", "StrutView", "ResidualTest", "PlatformIsolation", "platform_outer_loop",
-           "modal_damping_gain", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
+           "modal_damping_gain", "held_modes", "SENSOR_FAULT_KINDS", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
 
 #: The modal skyhook's added damping ratio per suspension mode, by default (six modes).
 DEFAULT_MODE_DAMPING = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
@@ -137,6 +137,55 @@ def modal_damping_gain(M: np.ndarray, shapes: np.ndarray, omega: np.ndarray) -> 
     the modes; ``omega``: their natural frequencies, rad/s. Not real-time."""
     Mphi = np.asarray(M, float) @ np.asarray(shapes, float)
     return np.stack([-2.0 * omega[j] * np.outer(Mphi[:, j], Mphi[:, j]) for j in range(len(omega))], axis=2)
+
+
+#: The kinds of a strut's fault that leave its valves obeying their held commands: its own
+#: LVDT or geophone lost (NaN, at a rail) or failing the residual test. Every other kind (the
+#: tracking check's valve stuck, its stroke at an end stop) says its chambers do not hold their
+#: pressures: that strut's held modes are the vented strut's (:func:`held_modes`).
+SENSOR_FAULT_KINDS = ("sensor_invalid", "sensor_range", "geophone_residual")
+
+
+def _drains(kind: str | None) -> bool:
+    """A strut held for a fault of ``kind`` is taken as vented (:func:`held_modes`)."""
+    return kind is not None and kind not in SENSOR_FAULT_KINDS
+
+
+def held_modes(pf, i: int, kind: str | None = None):
+    """The suspension modes the platform ``pf`` (:class:`rtctl.platform.model.Platform`) has
+    with strut i held (``platform.on_strut_fault: hold``) for a fault of ``kind`` (the safety
+    block's), as :class:`rtctl.platform.geometry.Modes`; None when they are no modes (the
+    rest not of rank 6, or not stable). The outer loop's skyhook and the prediction
+    (:func:`rtctl.platform.predict.platform_cascade_params`) both take these.
+
+    The physics decides, by what the held strut's chambers do:
+
+    - its own sensor lost (:data:`SENSOR_FAULT_KINDS`; ``kind`` None, the prediction's held
+      strut, is taken so too): its two valves obey the held work-point commands u0 (the
+      opening that balances each chamber's bleed at its work point), so each chamber is a gas
+      spring about its work pressure (Eq. 4 over the modes' band: the bleed's time constant,
+      about 3 s from the 45 kPa in 0.35 s a chamber 400 kPa over atmosphere drains, puts its
+      corner a decade below the lowest mode) that still carries its static force. The strut
+      keeps its row of K and its preload; it loses only its active part (no force asked of
+      it). The modes are the whole platform's tangent modes, ``pf.tangent_modes``.
+    - any other kind: its valve stuck (``tracking``: one chamber off its setpoint with its
+      valve saturated) or its stroke at an end stop (``stroke``: a strut whose valves held its
+      pressures would not get there; in platform_strut_failed s3_lower's valve stuck closed
+      drops s3 onto its stop before the tracking check fires): a chamber does not hold u0;
+      stuck closed it drains through its bleed to atmosphere (45 kPa in 0.35 s measured),
+      stuck open it fills. The strut no longer carries its static force and its stiffness goes
+      with the chamber's pressure: the other struts take the weight by their minimum-norm
+      forces and the modes are those of the platform with the strut out wholly,
+      ``pf.failed[i].tangent_modes`` (config/platform.yaml without s3: 0.421, 1.281, 1.386,
+      1.698, 2.238, 2.695 Hz, where the eight struts' are 1.23 (x2), 1.50, 2.10 (x2), 2.84
+      Hz). The held chamber that still holds u0 (the other one of the strut) is not in this
+      model: it is the approximation's. Not real-time."""
+    if not _drains(kind):
+        return pf.tangent_modes
+    f = pf.failed[i]
+    if f.tangent_modes is None or not f.stable or f.rank < 6:
+        return None
+    return f.tangent_modes
 
 
 class ResidualTest:
@@ -209,8 +258,10 @@ class ResidualTest:
         np.multiply(r, self.loo, out=self.pred)
         np.subtract(v, self.pred, out=self.pred)                   # the leave-one-out prediction
         j = self.k % self.L
-        self.buf_v[:, j] = v
-        self.buf_p[:, j] = self.pred
+        bv, bp, pred = self.buf_v, self.buf_p, self.pred
+        for i in range(self.n):                                    # element-wise: no view per tick
+            bv[i, j] = v.item(i)
+            bp[i, j] = pred.item(i)
         self.k += 1
         np.multiply(r, self.inv_sd, out=rn)
         np.multiply(rn, rn, out=rn)
@@ -219,7 +270,11 @@ class ResidualTest:
         rn -= ms
         rn *= b
         ms += rn                                                   # ms: the low-passed square
-        worst = float(ms.max())
+        worst = 0.0
+        for i in range(self.n):                                    # the largest, without numpy's reduction's
+            x = ms.item(i)                                         # ~1 kB of temporaries a tick
+            if x > worst:
+                worst = x
         rms = math.sqrt(worst) if worst > 0.0 else 0.0
         self.rms_m_s = rms
         thr = self.threshold_m_s
@@ -294,6 +349,8 @@ class PlatformIsolation:
     dt : the loop period, s
     n_chambers : the controller's chambers
     names : the struts' names (for the records)
+    held_modes : per strut, the suspension modes (shapes, omega) the platform has with that
+        strut held for a fault that drains it (:func:`held_modes`; None: the modes above)
 
     The outputs (preallocated, read by the controller, the recorder and the status):
     ``setpoint_pa``, ``ff_v`` (per chamber), ``strut_force_n`` (per strut, N, the force each
@@ -307,7 +364,7 @@ class PlatformIsolation:
 
     def __init__(self, struts: Sequence[tuple[StrutChamber, StrutChamber]], J: np.ndarray, M: np.ndarray,
                  shapes: np.ndarray, omega: np.ndarray, gains: PlatformGains, *, n_poly: float, dt: float,
-                 n_chambers: int, names: Sequence[str] | None = None) -> None:
+                 n_chambers: int, names: Sequence[str] | None = None, held_modes: Sequence | None = None) -> None:
         self.struts = [_Strut(lo, up) for lo, up in struts]
         n = len(self.struts)
         self.n, self.names = n, list(names) if names is not None else [f"s{i + 1}" for i in range(n)]
@@ -322,6 +379,12 @@ class PlatformIsolation:
         self.sensor_drop_cause: list = [None] * n
         self.sensor_drop_t_s = [math.nan] * n
         self.sensor_drops = 0
+        #: the strut whose geophone the residual test found at fault but could not drop (the
+        #: other rows without it not of rank 6): -1 if none; the loop holds it (the safety
+        #: block's strut fault, kind ``geophone_residual``) with :attr:`sensor_fault_cause`
+        self.sensor_fault_strut = -1
+        self.sensor_fault_cause: str | None = None
+        self.sensor_fault_t_s = math.nan
         #: per strut: taken out, its valves held (:meth:`hold_strut`)
         self.held = [False] * n
         #: the one line saying why active isolation ended (fewer than rank 6 left), and when
@@ -354,7 +417,10 @@ class PlatformIsolation:
             Ji[i] = 0.0
             self._loo.append(np.linalg.pinv(Ji) if np.linalg.matrix_rank(Ji) == 6 else None)
         self._JTp = np.linalg.pinv(J.T)                           # (n, 6): the minimum-norm forces
+        self._M = np.asarray(M, float)
         self._B = np.ascontiguousarray(modal_damping_gain(M, shapes, np.asarray(omega, float)))
+        #: per strut, the modes (shapes, omega) its hold for a fault that drains it leaves (None: the same)
+        self._held_modes = list(held_modes) if held_modes is not None else [None] * n
         self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))   # (n, 6, 6): tau per zeta
         self._G = np.zeros((n, 6))                                # tau = G X', G = (J^T)^+ B zeta
         _, sv, vt = np.linalg.svd(J.T)
@@ -384,10 +450,12 @@ class PlatformIsolation:
         self._xd = np.zeros(6)
         self._tau = np.zeros(n)
         self._s_prev = [math.nan] * n
-        self._dp = [(0.0, 0.0) for _ in range(n)]
+        # per strut, preallocated float lists the tick writes element by element (no tuples)
+        self._dp_l, self._dp_u = [0.0] * n, [0.0] * n             # last tick's pressure steps, Pa
         self._F = [0.0] * n
-        self._lim = [(0.0, 0.0)] * n                              # each strut's force range, N
-        self._base_pa = [(0.0, 0.0)] * n                          # each strut's air spring (Eq. 2), Pa abs
+        self._tl = [0.0] * n                                      # tau = G X' as floats
+        self._lim_lo, self._lim_hi = [0.0] * n, [0.0] * n         # each strut's force range, N
+        self._base_l, self._base_u = [0.0] * n, [0.0] * n         # each strut's air spring (Eq. 2), Pa abs
         self._consts = [self._strut_consts(st.lower, st.upper, gains) for st in self.struts]
         self.saturated_ticks_own = 0
         self.balanced_ticks = 0                                   # ticks the null space moved forces
@@ -446,7 +514,7 @@ class PlatformIsolation:
             p_l, p_u, _ = _split(0.0, k[6], k[7], k[8], k[9], k[10], k[11], base_l, base_u)
             self.setpoint_pa[lo.index], self.setpoint_pa[up.index] = p_l, p_u
             self._s_prev[i] = s
-            self._dp[i] = (p_l - base_l, p_u - base_u)
+            self._dp_l[i], self._dp_u[i] = p_l - base_l, p_u - base_u
             self._ffl[i][0].reset()
             self._ffl[i][1].reset()
         if self.residual is not None:
@@ -480,14 +548,18 @@ class PlatformIsolation:
             self._since_drop_s = 0.0
         self.state, self.drop_cause = "dropped", cause
 
-    def hold_strut(self, i: int, cause: str) -> str | None:
+    def hold_strut(self, i: int, cause: str, kind: str | None = None) -> str | None:
         """Strut i taken out (its fault, ``platform.on_strut_fault: hold``; its valves held by
         the controller): no force asked of it from now on. Decentralized: the other struts'
         loops go on. Modal: ``J`` without row i (the estimate ``X' = J_r^+ v`` and the forces
         ``(J_r^T)^+ W`` from the rows left, a geophone the residual dropped before kept out
-        too), the null space of ``J_r^T`` over the struts left (8 - 1 - 6 = 1 dimension on
-        the octo-strut) for the balancing; the residual test stops (with seven rows one
-        redundant reading is left: it could tell that a second sensor fails, not which).
+        too) and the skyhook rebuilt on the modes the held strut leaves (:func:`held_modes` by
+        the fault's ``kind``: the whole platform's for its own sensor, the platform without
+        the strut's for a valve stuck or a stroke at its stop; Eq. M1 in those modes'
+        coordinates adds ``2 zeta_j w_j`` to mode j alone), the null space of ``J_r^T`` over
+        the struts left (8 - 1 - 6 = 1 dimension on the octo-strut) for the balancing; the
+        residual test stops (with seven rows one redundant reading is left: it could tell that
+        a second sensor fails, not which).
         With fewer than rank 6 left (the hexapod's five) the active loop cannot go on: it
         ends (:meth:`drop`: every strut's loop ramps to its passive pressures) and the one
         line saying so is returned (and kept in :attr:`active_ended`; ``cause`` heads the
@@ -510,6 +582,9 @@ class PlatformIsolation:
             return None
         Jr = self.J.copy()
         Jr[i] = 0.0
+        hm = self._held_modes[i] if _drains(kind) else None
+        if hm is not None:
+            self._B = np.ascontiguousarray(modal_damping_gain(self._M, hm[0], np.asarray(hm[1], float)))
         self._JTp = np.linalg.pinv(Jr.T)
         self._Z = np.ascontiguousarray(np.einsum("ik,kjm->ijm", self._JTp, self._B))
         np.dot(self._Z, self._zeta, out=self._G)
@@ -663,21 +738,29 @@ class PlatformIsolation:
             k = res.step(raw, dt)
             if k >= 0:
                 d = res.decision
-                self.drop_sensor(k, f"geophone of strut {self.names[k]} failed the residual test: normalised "
-                                    f"residual {d['residual_m_s']:.4f} m/s over {res.threshold_m_s:g} m/s for "
-                                    f"{res.time_s:g} s; {d['how']}")
+                cause = (f"geophone of strut {self.names[k]} failed the residual test: normalised "
+                         f"residual {d['residual_m_s']:.4f} m/s over {res.threshold_m_s:g} m/s for "
+                         f"{res.time_s:g} s; {d['how']}")
+                if not self.drop_sensor(k, cause):              # no estimate without its row: hold it
+                    self.sensor_fault_cause = (f"{cause}; its row is needed (the other struts' rows are not of "
+                                               f"rank 6 without it): the strut is taken out")
+                    self.sensor_fault_t_s = self._t
+                    self.sensor_fault_strut = k
                 vf[k] = 0.0
         state = self.state
         xd = self._xd
         np.dot(self._Jp, vf, out=xd)                                 # X' = J^+ v (Eq. M1)
         ve = self.velocity_estimate
-        ve[0], ve[1], ve[2], ve[3], ve[4], ve[5] = xd.tolist()
+        for j in range(6):                                           # element-wise: no list per tick
+            ve[j] = xd.item(j)
         tau = self._tau
         F = self._F
         c_rel, k_pos = self._fb
         if state == "active":
             np.dot(self._G, xd, out=tau)                             # tau = (J^T)^+ W (Eq. M2)
-            tl = tau.tolist()
+            tl = self._tl
+            for i in range(n):
+                tl[i] = tau.item(i)
         elif state == "dropped":                                      # the frozen forces ramped out
             left = 1.0 - self._since_drop_s / self.gains.dropout_ramp_s
             left = left if left > 0.0 else 0.0
@@ -688,9 +771,10 @@ class PlatformIsolation:
             tl = None                                                # off: the passive platform
             left = 0.0
         n_poly = self.n_poly
-        lims = self._lim
-        bases = self._base_pa
+        lim_lo, lim_hi = self._lim_lo, self._lim_hi
+        bases_l, bases_u = self._base_l, self._base_u
         outside = False
+        d2 = 0.0
         for i in range(n):
             (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._consts[i]
             s = strokes[i]
@@ -699,35 +783,38 @@ class PlatformIsolation:
                 s = s_prev if s_prev == s_prev else 0.0
             base_l = p0_l * (1.0 + e_l * s) ** -n_poly                 # Eq. 2 at the measured stroke
             base_u = p0_u * (1.0 + e_u * s) ** -n_poly
-            bases[i] = (base_l, base_u)
+            bases_l[i] = base_l
+            bases_u[i] = base_u
             ds = (s - s_prev) / dt if s_prev == s_prev else 0.0
             self._s_prev[i] = s
             if self.held[i]:                                           # taken out: no force asked of it
                 F[i] = 0.0
-                lims[i] = (-math.inf, math.inf)
+                lim_lo[i], lim_hi[i] = -math.inf, math.inf
                 continue
             if state == "active":
                 f = tl[i] - c_rel * ds - k_pos * s
             else:
                 f = 0.0 if tl is None else tl[i] * left
             F[i] = f
+            d2 += f * f
             bl = lo_l if base_l < lo_l else hi_l if base_l > hi_l else base_l   # force_range about the spring
             bu = lo_u if base_u < lo_u else hi_u if base_u > hi_u else base_u
             shift = a_l * (bl - base_l) - a_u * (bu - base_u)
             f_max = a_l * (hi_l - bl) + a_u * (bu - lo_u) + shift
             f_min = a_l * (lo_l - bl) + a_u * (bu - hi_u) + shift
-            lims[i] = (f_min, f_max)
+            lim_lo[i] = f_min
+            lim_hi[i] = f_max
             if f < f_min or f > f_max:
                 outside = True
-        demand = math.sqrt(sum(f * f for f in F))
+        demand = math.sqrt(d2)
         if outside and self._m > 0:
-            self._balance(F, lims)                                   # Eq. M3
+            self._balance(F, lim_lo, lim_hi)                         # Eq. M3
             self.balanced_ticks += 1
         f2 = 0.0
         sp, ff = self.setpoint_pa, self.ff_v
         for i in range(n):
             (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._consts[i]
-            base_l, base_u = bases[i]
+            base_l, base_u = bases_l[i], bases_u[i]
             f = F[i]
             p_l = base_l + 0.5 * f / a_l                               # split_force's usual case
             p_u = base_u - 0.5 * f / a_u
@@ -744,14 +831,15 @@ class PlatformIsolation:
             sp[i_u] = p_u
             dp_l, dp_u = p_l - base_l, p_u - base_u
             if tk_l or tk_u:                                           # force_feedforward, low-passed
-                pl, pu = self._dp[i]
+                pl, pu = self._dp_l[i], self._dp_u[i]
                 lp_l, lp_u = self._ffl[i]
                 ff[i_l] = lp_l.step(tk_l * (dp_l - pl) / dt, dt)
                 ff[i_u] = lp_u.step(tk_u * (dp_u - pu) / dt, dt)
-            self._dp[i] = (dp_l, dp_u)
+            self._dp_l[i] = dp_l
+            self._dp_u[i] = dp_u
         self.force_n, self.force_demand_n = math.sqrt(f2), demand
 
-    def _balance(self, F: list, lims: list) -> None:
+    def _balance(self, F: list, lim_lo: list, lim_hi: list) -> None:
         """Eq. M3: ``F + N z`` with z the least squares that brings the struts outside their
         force range to its edge (three passes of the active set: a strut the shift pushes out
         joins); the wrench ``J^T F`` is unchanged. Real-time safe for a null space of one or
@@ -762,7 +850,7 @@ class PlatformIsolation:
             rows, rhs = [], []
             for i in range(n):
                 g = F[i] + sum(N[i][j] * z[j] for j in range(m))
-                lo, hi = lims[i]
+                lo, hi = lim_lo[i], lim_hi[i]
                 if g < lo:
                     rows.append(N[i]), rhs.append(lo - F[i])
                 elif g > hi:
@@ -828,6 +916,9 @@ def platform_outer_loop(exp, plans: dict, pf, modes=None) -> PlatformIsolation:
     if not ff_ok:                                  # a state-space model has no single T
         gains = dataclasses.replace(gains, force_feedforward=False)
     modes = pf.tangent_modes if modes is None else modes
+    vented = [held_modes(pf, i, "tracking") for i in range(len(pf.names))]
     return PlatformIsolation(struts, pf.J, pf.M, modes.shapes, 2.0 * math.pi * np.asarray(modes.frequency_hz),
                              gains, n_poly=cfg.gas.n, dt=1.0 / cfg.loop.rate_hz, n_chambers=len(names),
-                             names=list(pf.names))
+                             names=list(pf.names),
+                             held_modes=[None if m is None else (m.shapes, 2.0 * math.pi * np.asarray(m.frequency_hz))
+                                         for m in vented])
