@@ -274,7 +274,7 @@ def test_a_failed_strut_leaves_the_run_degraded_and_well_below_passive(runs, tmp
     stuck at 150 s) completes (exit 0) degraded with the strut named (summary.json's
     platform.held_struts, the strut_held event), and from the hold on the peak of ||T||_F / sqrt 6
     (summary.json's transmissibility6, its degraded part) stays at least 6 dB under the passive
-    run's. Measured: the hold 0.35 s after the fault (s3 at its stop), +9.09 dB at 19.5 Hz after
+    run's. Measured: the hold 0.35 s after the fault (s3 at its stop), +10.51 dB at 19.1 Hz after
     against 17.53 passive."""
     status, summary, events, _ = runs.get("passive")
     passive = summary["transmissibility6"]["peaks"]["frobenius"]["measured"]["magnitude_db"]
