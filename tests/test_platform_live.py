@@ -198,6 +198,7 @@ def fast_run(tmp_path_factory):
     return out, json.loads((out / "summary.json").read_text()), seen
 
 
+@pytest.mark.slow   # a fast-sim platform run (17 s of the default set's time): the synthetic tests above hold live = file
 def test_a_platform_runs_summary_6x6_is_the_files_without_reading_it(fast_run):
     """Guards the run's stop end to end: summary.json's transmissibility6 of a fast-sim modal
     run of config/platform.yaml is platform_summary_block's of its data.tdms (to 1e-9: peaks
@@ -256,6 +257,7 @@ def test_the_stop_does_not_read_the_file_for_the_6x6(tmp_path, monkeypatch):
     assert warned and warned[0][0] == "transmissibility6_failed" and "no 6x6 sums" in warned[0][1]["cause"]
 
 
+@pytest.mark.slow   # a fast-sim platform run (17 s of the default set's time): the synthetic tests above hold live = file
 def test_the_status_names_each_struts_stroke_force_and_geophone(fast_run):
     """Guards what a watcher reads of a platform (rtctl status, the panel's strip): the status
     at 6 s of a modal run has isolation.struts, one per strut of config/platform.yaml in its
