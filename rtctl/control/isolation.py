@@ -348,6 +348,21 @@ def split_force(F: float, lower: StrutChamber, upper: StrutChamber, base_l: floa
                   upper.hi_pa, base_l, base_u)
 
 
+def split_tick(F: float, a_l: float, a_u: float, lo_l: float, hi_l: float, lo_u: float, hi_u: float,
+               base_l: float, base_u: float) -> tuple[float, float, float, bool]:
+    """:func:`split_force` as a tick computes it: the usual case (nothing at a limit: half the
+    force from each chamber) written out first, else :func:`_split`; returns (p_l, p_u, the
+    force given, whether the limits cut it). The one home of the strut's split for the strut's
+    loop and the platform's. Real-time safe (floats only)."""
+    p_l = base_l + 0.5 * F / a_l
+    p_u = base_u - 0.5 * F / a_u
+    if lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u:
+        return p_l, p_u, F, False
+    p_l, p_u, given = _split(F, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
+    d = given - F
+    return p_l, p_u, given, d * d > 1e-12 * (1.0 + F * F)
+
+
 def _split(F: float, a_l: float, a_u: float, lo_l: float, hi_l: float, lo_u: float, hi_u: float, base_l: float,
            base_u: float) -> tuple[float, float, float]:
     """:func:`split_force` on plain numbers (the outer loop's tick calls this). Real-time safe."""
@@ -572,15 +587,9 @@ class StrutIsolation:
         else:
             F = 0.0
         self.force_demand_n = F
-        p_l = base_l + 0.5 * F / a_l                                   # split_force's usual case
-        p_u = base_u - 0.5 * F / a_u
-        if lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u:
-            given = F
-        else:
-            p_l, p_u, given = _split(F, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
-            d = given - F
-            if d * d > 1e-12 * (1.0 + F * F):                          # limited: counted
-                self.saturated_ticks += 1
+        p_l, p_u, given, limited = split_tick(F, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
+        if limited:                                                    # limited: counted
+            self.saturated_ticks += 1
         self.force_n = given
         sp = self.setpoint_pa
         sp[i_l] = p_l

@@ -72,7 +72,7 @@ import numpy as np
 
 from hal.physics import sealed_pressure
 from rtctl.control.isolation import (GeophoneExtension, Highpass, IsolationGains, Lowpass, StrutChamber,
-                                     StrutIsolation, _split)
+                                     StrutIsolation, _split, split_tick)
 
 __all__ = ["PlatformGains", "StrutView", "ResidualTest", "PlatformIsolation", "platform_outer_loop",
            "modal_damping_gain", "held_modes", "SENSOR_FAULT_KINDS", "DEFAULT_MODE_DAMPING", "DEFAULT_RESIDUAL"]
@@ -816,15 +816,9 @@ class PlatformIsolation:
             (i_l, i_u, p0_l, e_l, p0_u, e_u, a_l, a_u, lo_l, hi_l, lo_u, hi_u, tk_l, tk_u) = self._consts[i]
             base_l, base_u = bases_l[i], bases_u[i]
             f = F[i]
-            p_l = base_l + 0.5 * f / a_l                               # split_force's usual case
-            p_u = base_u - 0.5 * f / a_u
-            if lo_l < p_l < hi_l and lo_u < p_u < hi_u and lo_l < base_l < hi_l and lo_u < base_u < hi_u:
-                given = f
-            else:
-                p_l, p_u, given = _split(f, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
-                d = given - f
-                if d * d > 1e-12 * (1.0 + f * f):
-                    self.saturated_ticks_own += 1
+            p_l, p_u, given, limited = split_tick(f, a_l, a_u, lo_l, hi_l, lo_u, hi_u, base_l, base_u)
+            if limited:
+                self.saturated_ticks_own += 1
             self.strut_force_n[i] = given
             f2 += given * given
             sp[i_l] = p_l
